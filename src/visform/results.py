@@ -1,0 +1,185 @@
+"""The result of a simulation: labelled arrays, metrics, files and figures.
+
+Every array is sampled at the output rate on the *true* state. Shapes: T output
+samples, N robots, F followers (in the order of ``formation.followers``).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from visform.camera import desired_position, visible
+from visform.formation import Formation
+from visform.geometry import Array
+
+
+def atomic_write(path: Path, data: str | bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename.
+
+    An interrupted run leaves either the old file, or none, never half of a new one.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data.encode() if isinstance(data, str) else data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def funnel_ratio(e: Array, lower: Array, upper: Array) -> Array:
+    """``e / (C_hi rho)`` where ``e >= 0``, else ``-e / (C_lo rho)``: below 1 inside the funnel (16)."""
+    return np.where(e >= 0, e / upper, e / lower)
+
+
+def settling_time(t: Array, err: Array, threshold: float) -> float | None:
+    """Earliest sample time after which ``err`` stays at or below ``threshold`` (None if never)."""
+    above = np.flatnonzero(err > threshold)
+    if above.size == 0:
+        return float(t[0])
+    if above[-1] == len(t) - 1:
+        return None
+    return float(t[above[-1] + 1])
+
+
+@dataclass
+class SimulationResult:
+    """Arrays of one run and what is measured on them."""
+
+    name: str
+    formation: Formation
+    t: Array  # (T,)
+    poses: Array  # (T, N, 3)
+    rel: Array  # (T, F, 3) leader pose in follower frame
+    s: Array  # (T, F, 2) true normalized feature
+    e: Array  # (T, F, 2) image error (15)
+    lower: Array  # (T, F, 2) funnel bounds (16)
+    upper: Array
+    lam_hat: Array  # (T, F)
+    v: Array  # (T, N)
+    omega: Array  # (T, N)
+    clamped: Array  # (T, F) bool: the law saw xi outside its funnel
+    info: dict = field(default_factory=dict)
+
+    # ---- derived signals -------------------------------------------------
+    def pixel_error(self) -> Array:
+        """``sqrt((fx e_p)^2 + (fy e_q)^2)`` per sample and follower, (T, F)."""
+        return np.linalg.norm(self.e * self.formation.camera.focal, axis=-1)
+
+    def desired_positions(self) -> Array:
+        """Desired leader position in each follower frame (F, 2), from s* and the true h."""
+        return desired_position(self.formation.params.s_star, self.formation.height)
+
+    def formation_error(self) -> Array:
+        """``||r_lf - r_lf^d||`` per sample and pair (T, F), as Fig. 5(b)."""
+        return np.linalg.norm(self.rel[..., :2] - self.desired_positions(), axis=-1)
+
+    def visible(self) -> Array:
+        """True where the ball is in front of the camera and inside the image (T, F)."""
+        return visible(self.rel, self.s, self.formation.camera.fov())
+
+    # ---- metrics ---------------------------------------------------------
+    def metrics(self) -> dict:
+        """The numbers of metrics.json (see README, 'Metrics')."""
+        fm = self.formation
+        rho_inf_px = fm.params.rho_inf * fm.camera.focal  # (F, 2)
+        ratio = funnel_ratio(self.e, self.lower, self.upper)
+        err_px = self.pixel_error()
+        tail = self.t >= self.t[-1] - 0.1 * (self.t[-1] - self.t[0]) - 1e-12
+        ferr = self.formation_error()
+        vis = self.visible()
+        out = {}
+        for j, name in enumerate(fm.follower_names):
+            out[name] = {
+                "leader": fm.names[fm.leaders_of_followers[j]],
+                "fov_violated": bool(not vis[:, j].all()),
+                "max_funnel_ratio": float(np.max(ratio[:, j])),
+                "steady_state_error_px": float(np.mean(err_px[tail, j])),
+                "settling_time_s": settling_time(self.t, err_px[:, j], 2.0 * float(np.max(rho_inf_px[j]))),
+                "max_error_px": float(np.max(err_px[:, j])),
+                "lambda_hat_final": float(self.lam_hat[-1, j]),
+                "lambda_true": float(1.0 / fm.height[j]),
+                "formation_error_final_m": float(ferr[-1, j]),
+                "funnel_clamped_samples": int(np.count_nonzero(self.clamped[:, j])),
+                "peak_abs_v": float(np.max(np.abs(self.v[:, fm.followers[j]]))),
+                "peak_abs_omega": float(np.max(np.abs(self.omega[:, fm.followers[j]]))),
+            }
+        return {
+            "scenario": self.name,
+            "duration": float(self.t[-1]),
+            "samples": int(len(self.t)),
+            "sim": {k: v for k, v in self.info.items()},
+            "followers": out,
+        }
+
+    # ---- files -----------------------------------------------------------
+    def timeseries_columns(self) -> tuple[list[str], Array]:
+        """Column names and a (T, C) table: time, every robot's pose and command, every follower's signals."""
+        fm = self.formation
+        names, cols = ["t"], [self.t]
+        for i, r in enumerate(fm.names):
+            for k, lab in enumerate(("x", "y", "theta")):
+                names.append(f"{r}.{lab}")
+                cols.append(self.poses[:, i, k])
+            names += [f"{r}.v", f"{r}.omega"]
+            cols += [self.v[:, i], self.omega[:, i]]
+        for j, r in enumerate(fm.follower_names):
+            for k, c in enumerate("pq"):
+                names += [f"{r}.e_{c}", f"{r}.lower_{c}", f"{r}.upper_{c}"]
+                cols += [self.e[:, j, k], self.lower[:, j, k], self.upper[:, j, k]]
+            names += [f"{r}.lambda_hat", f"{r}.formation_error"]
+            cols += [self.lam_hat[:, j], self.formation_error()[:, j]]
+        return names, np.stack(cols, axis=1)
+
+    def to_csv(self) -> str:
+        names, table = self.timeseries_columns()
+        buf = io.StringIO()
+        np.savetxt(buf, table, delimiter=",", header=",".join(names), comments="", fmt="%.10g")
+        return buf.getvalue()
+
+    def to_pandas(self):
+        """The time series as a pandas DataFrame (pandas must be installed)."""
+        try:
+            import pandas as pd
+        except ImportError as exc:  # pragma: no cover - depends on the environment
+            raise ImportError("to_pandas needs pandas: pip install pandas") from exc
+        names, table = self.timeseries_columns()
+        return pd.DataFrame(table, columns=names)
+
+    def save(self, out_dir: Path, *, resolved_toml: str | None = None, figures: bool = True) -> dict[str, Path]:
+        """Write metrics.json, timeseries.csv, scenario.resolved.toml and the figures into ``out_dir``.
+
+        Each file is written atomically; metrics.json, the summary, is written last.
+        """
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        files: dict[str, Path] = {}
+        if resolved_toml is not None:
+            files["scenario"] = out_dir / "scenario.resolved.toml"
+            atomic_write(files["scenario"], resolved_toml)
+        files["timeseries"] = out_dir / "timeseries.csv"
+        atomic_write(files["timeseries"], self.to_csv())
+        if figures:
+            files.update(self.plot(out_dir))
+        files["metrics"] = out_dir / "metrics.json"
+        atomic_write(files["metrics"], json.dumps(self.metrics(), indent=2) + "\n")
+        return files
+
+    # ---- figures ---------------------------------------------------------
+    def plot(self, out_dir: Path) -> dict[str, Path]:
+        """PNG figures mirroring Fig. 5 of the paper; returns their paths by name."""
+        from visform import figures
+
+        return figures.save_all(self, Path(out_dir))
