@@ -1,0 +1,365 @@
+"""Scenario files (TOML): schema, validation and the objects they describe.
+
+Pydantic checks the structure (unknown keys, types, signs) where the file enters;
+:func:`check` then checks what needs the whole scenario (the tree, the geometry,
+Assumptions 2 and 3) and names the field of every problem, e.g.
+``robots[2].desired_position: the ball would be outside the image (p = 0.71 > p_max = 0.52)``.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+import tomli_w
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from visform.camera import Camera, desired_feature, feature
+from visform.control.ppc import make_params
+from visform.formation import Formation, VelocityProfile
+from visform.funnel import funnel_constants
+from visform.geometry import relative_pose
+
+Pos = Annotated[float, Field(gt=0)]
+Vec2 = tuple[float, float]
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be run; ``problems`` lists ``(field, reason)`` pairs."""
+
+    def __init__(self, problems: list[tuple[str, str]]):
+        self.problems = problems
+        super().__init__("; ".join(f"{f}: {r}" if f else r for f, r in problems))
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class SimConfig(_Model):
+    mode: Literal["continuous"] = "continuous"
+    output_rate_hz: Pos = 100.0
+    method: Literal["LSODA", "Radau", "BDF", "RK45", "DOP853"] = "LSODA"
+    rtol: Pos = 1e-7
+    atol: Pos = 1e-9
+
+
+class CameraConfig(_Model):
+    fx: Pos = 616.0
+    fy: Pos = 616.0
+    cx: float = 320.0
+    cy: float = 240.0
+    width: Annotated[int, Field(gt=0)] = 640
+    height: Annotated[int, Field(gt=0)] = 480
+
+    def camera(self) -> Camera:
+        return Camera(self.fx, self.fy, self.cx, self.cy, self.width, self.height)
+
+
+class ControllerConfig(_Model):
+    k1: tuple[Pos, Pos] = (0.05, 0.08)
+    k2: tuple[Pos, Pos] = (0.005, 0.002)
+    gamma: Pos = 0.5
+    rho_inf_px: Pos = 5.0
+    decay: Pos = 2.0
+    height_bounds: tuple[float, float] = (0.05, 1.0)
+    transform: Literal["paper", "centered"] = "paper"
+
+
+class ControllerOverride(_Model):
+    k1: tuple[Pos, Pos] | None = None
+    k2: tuple[Pos, Pos] | None = None
+    gamma: Pos | None = None
+    rho_inf_px: Pos | None = None
+    decay: Pos | None = None
+    height_bounds: tuple[float, float] | None = None
+    transform: Literal["paper", "centered"] | None = None
+
+
+class RobotConfig(_Model):
+    name: Annotated[str, Field(min_length=1)]
+    leader: str | list[str] | None = None
+    pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    velocity: Vec2 | list[tuple[float, float, float]] | None = None
+    height: float | None = None
+    desired_position: Vec2 | None = None
+    desired_feature: Vec2 | None = None
+    desired_feature_px: Vec2 | None = None
+    lambda_hat0: float | None = None
+    controller: ControllerOverride | None = None
+
+
+class ScenarioFile(_Model):
+    name: Annotated[str, Field(min_length=1)]
+    duration: Pos
+    sim: SimConfig = SimConfig()
+    camera: CameraConfig = CameraConfig()
+    controller: ControllerConfig = ControllerConfig()
+    robots: Annotated[list[RobotConfig], Field(min_length=2)]
+
+
+def _loc(loc: tuple) -> str:
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        elif part in ("tuple[float, float]", "list[tuple[float, float, float]]", "str", "list[str]"):
+            continue  # union branch names pydantic adds to the location
+        else:
+            out += ("." if out else "") + str(part)
+    return out
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario and the simulation it describes."""
+
+    spec: ScenarioFile
+    formation: Formation
+    poses0: np.ndarray  # (N, 3)
+    lam_hat0: np.ndarray  # (F,)
+    controllers: tuple[ControllerConfig, ...]  # resolved, per follower
+
+    @property
+    def name(self) -> str:
+        return self.spec.name
+
+    def resolved(self) -> dict[str, Any]:
+        """The scenario with every default filled in (each follower's controller resolved)."""
+        d = self.spec.model_dump(mode="json", exclude_none=True)
+        fol = {int(i): j for j, i in enumerate(self.formation.followers)}
+        for i, r in enumerate(d["robots"]):
+            if i in fol:
+                j = fol[i]
+                r["controller"] = self.controllers[j].model_dump(mode="json")
+                r["lambda_hat0"] = float(self.lam_hat0[j])
+                r["desired_feature"] = [float(x) for x in self.formation.params.s_star[j]]
+        return d
+
+    def resolved_toml(self) -> str:
+        return tomli_w.dumps(self.resolved())
+
+    def with_overrides(self, **controller: Any) -> "Scenario":
+        """The same scenario with ``[controller]`` keys replaced for every follower (e.g. transform)."""
+        d = self.spec.model_dump(mode="json", exclude_none=True)
+        d["controller"].update(controller)
+        for r in d["robots"]:
+            for k in controller:
+                r.get("controller", {}).pop(k, None)
+        return from_dict(d)
+
+
+def load(path: str | Path) -> Scenario:
+    """Read and validate a scenario file; raises :class:`ScenarioError` naming the field."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ScenarioError([("", f"cannot read {path}: {exc.strerror}")]) from exc
+    return loads(text)
+
+
+def loads(text: str) -> Scenario:
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError([("", f"not valid TOML: {exc}")]) from exc
+    return from_dict(data)
+
+
+def from_dict(data: dict[str, Any]) -> Scenario:
+    """Validate a scenario given as a dict (the parsed TOML)."""
+    try:
+        spec = ScenarioFile.model_validate(data)
+    except ValidationError as exc:
+        problems = []
+        for err in exc.errors():
+            msg = err["msg"]
+            if err["type"] == "extra_forbidden":
+                msg = "unknown key"
+            problems.append((_loc(err["loc"]), msg))
+        raise ScenarioError(problems) from None
+    return check(spec)
+
+
+def _merge(base: ControllerConfig, over: ControllerOverride | None) -> ControllerConfig:
+    if over is None:
+        return base
+    return base.model_copy(update={k: v for k, v in over.model_dump().items() if v is not None})
+
+
+def check(spec: ScenarioFile) -> Scenario:
+    """Check the whole scenario and build its :class:`Formation`; raises :class:`ScenarioError`."""
+    problems: list[tuple[str, str]] = []
+    bad = problems.append
+    robots = spec.robots
+    cam = spec.camera.camera()
+    fov = cam.fov()
+    index: dict[str, int] = {}
+    for i, r in enumerate(robots):
+        if r.name in index:
+            bad((f"robots[{i}].name", f"duplicate robot name {r.name!r} (also robots[{index[r.name]}]); "
+                 "a robot has one entry and one leader"))
+        else:
+            index[r.name] = i
+    leader = np.full(len(robots), -1)
+    for i, r in enumerate(robots):
+        f = f"robots[{i}]"
+        names = [r.leader] if isinstance(r.leader, str) else (r.leader or [])
+        if len(names) > 1:
+            bad((f"{f}.leader", f"a robot follows exactly one leader, got {len(names)} ({', '.join(names)})"))
+            continue
+        if names:
+            if names[0] not in index:
+                bad((f"{f}.leader", f"no robot named {names[0]!r}"))
+            elif names[0] == r.name:
+                bad((f"{f}.leader", "a robot cannot follow itself"))
+            else:
+                leader[i] = index[names[0]]
+    # cycles
+    for i in range(len(robots)):
+        chain, j = [i], leader[i]
+        while j >= 0 and j not in chain:
+            chain.append(j)
+            j = leader[j]
+        if j >= 0 and j == i:
+            cyc = " -> ".join(robots[k].name for k in chain + [i])
+            bad((f"robots[{i}].leader", f"the leaders form a cycle ({cyc})"))
+    if problems:
+        raise ScenarioError(problems)
+    if (leader < 0).all():
+        raise ScenarioError([("robots", "no robot has a leader: a formation needs at least one follower")])
+
+    profiles = []
+    followers = []
+    for i, r in enumerate(robots):
+        f = f"robots[{i}]"
+        if leader[i] < 0:
+            for key in ("height", "desired_position", "desired_feature", "desired_feature_px", "lambda_hat0", "controller"):
+                if getattr(r, key) is not None:
+                    bad((f"{f}.{key}", "only a follower (a robot with a leader) has this key"))
+            if r.velocity is None:
+                bad((f"{f}.velocity", "a robot without a leader is driven and needs a velocity [v, omega] "
+                     "or a table [[t, v, omega], ...]"))
+                continue
+            if isinstance(r.velocity, tuple):
+                profiles.append(VelocityProfile.constant(*r.velocity))
+            else:
+                tab = np.array(r.velocity, float)
+                if len(tab) == 0 or tab[0, 0] != 0.0:
+                    bad((f"{f}.velocity", "a velocity table starts at t = 0"))
+                    continue
+                if (np.diff(tab[:, 0]) <= 0).any():
+                    bad((f"{f}.velocity", "the times of a velocity table must increase strictly"))
+                    continue
+                profiles.append(VelocityProfile(tab[:, 0].copy(), tab[:, 1:].copy()))
+        else:
+            if r.velocity is not None:
+                bad((f"{f}.velocity", "a follower's velocity comes from its controller; remove the key"))
+            followers.append(i)
+
+    heights, s_stars, ctrls, lam0s = [], [], [], []
+    for i in followers:
+        r = robots[i]
+        f = f"robots[{i}]"
+        c = _merge(spec.controller, r.controller)
+        cfield = f"{f}.controller" if (r.controller and r.controller.height_bounds is not None) else "controller"
+        hmin, hmax = c.height_bounds
+        hb_ok = 0 < hmin < hmax
+        if not hb_ok:
+            bad((f"{cfield}.height_bounds", f"need 0 < min < max, got [{hmin:g}, {hmax:g}]"))
+        if r.height is None:
+            bad((f"{f}.height", "a follower needs the true height h of its camera below the leader's ball (m)"))
+            continue
+        h = r.height
+        if h == 0:
+            bad((f"{f}.height", "h = 0 puts the ball on the horizon line where G is singular (Assumption 3)"))
+            continue
+        if hb_ok and not (hmin <= abs(h) <= hmax):
+            bad((f"{f}.height", f"|h| = {abs(h):g} is outside height_bounds [{hmin:g}, {hmax:g}] (Assumption 3)"))
+        given = [k for k in ("desired_position", "desired_feature", "desired_feature_px") if getattr(r, k) is not None]
+        if len(given) != 1:
+            bad((f"{f}.desired_position", "give exactly one of desired_position, desired_feature, desired_feature_px"
+                 + (f" (got {', '.join(given)})" if given else "")))
+            continue
+        key = given[0]
+        if key == "desired_position":
+            xd, yd = r.desired_position
+            if xd <= 0:
+                bad((f"{f}.desired_position", f"the leader must be in front of the camera (x = {xd:g} <= 0)"))
+                continue
+            s = desired_feature(np.array([xd, yd]), h)
+        else:
+            s = np.array(r.desired_feature, float) if key == "desired_feature" else cam.normalize(r.desired_feature_px)
+            if s[1] == 0 or np.sign(s[1]) != np.sign(h):
+                bad((f"{f}.{key}", f"q* = {s[1]:.4g} must be non-zero with the sign of h = {h:g}, "
+                     "else the ball would be behind the camera"))
+                continue
+        ok = True
+        for k, c_ in enumerate("pq"):
+            lo, hi = fov[k]
+            if not lo < s[k] < hi:
+                rel = f"{c_} = {s[k]:.4g} {'<' if s[k] <= lo else '>'} {c_}_{'min' if s[k] <= lo else 'max'} = {lo if s[k] <= lo else hi:.4g}"
+                bad((f"{f}.{key}", f"the ball would be outside the image ({rel})"))
+                ok = False
+        if not ok:
+            continue
+        C_lo, C_hi = funnel_constants(s, fov)
+        rho_inf = c.rho_inf_px / cam.focal
+        rfield = f"{f}.controller.rho_inf_px" if (r.controller and r.controller.rho_inf_px is not None) else "controller.rho_inf_px"
+        for k, c_ in enumerate("pq"):
+            if rho_inf[k] >= max(C_lo[k], C_hi[k]):
+                bad((rfield, f"rho_inf = {rho_inf[k]:.4g} is not smaller than the funnel it bounds for {robots[i].name} "
+                     f"(max(C_lo, C_hi) = {max(C_lo[k], C_hi[k]):.4g} on {c_})"))
+        lam0 = r.lambda_hat0 if r.lambda_hat0 is not None else np.sign(h) / hmax
+        if hb_ok and not (1 / hmax <= np.sign(h) * lam0 <= 1 / hmin):
+            bad((f"{f}.lambda_hat0", f"sgn(h) lambda_hat0 = {np.sign(h) * lam0:g} is outside the projection set "
+                 f"[1/h_max, 1/h_min] = [{1 / hmax:g}, {1 / hmin:g}]"))
+        # Assumption 2: the ball in front of the camera and inside the image at t = 0
+        rel = relative_pose(np.array(robots[leader[i]].pose), np.array(r.pose))
+        s0 = feature(rel, h)
+        if rel[0] <= 0:
+            bad((f"{f}.pose", f"the leader {robots[leader[i]].name} is behind the camera at t = 0 "
+                 f"(x_lf = {rel[0]:.3g} m; Assumption 2)"))
+        else:
+            for k, c_ in enumerate("pq"):
+                lo, hi = fov[k]
+                if not lo < s0[k] < hi:
+                    bad((f"{f}.pose", f"the ball is outside the image at t = 0 ({c_} = {s0[k]:.4g} not in "
+                         f"({lo:.4g}, {hi:.4g}); Assumption 2)"))
+        heights.append(h)
+        s_stars.append(s)
+        ctrls.append(c)
+        lam0s.append(lam0)
+    if problems:
+        raise ScenarioError(problems)
+
+    params = make_params(
+        np.array(s_stars),
+        fov,
+        k1=np.array([c.k1 for c in ctrls]),
+        k2=np.array([c.k2 for c in ctrls]),
+        gamma=np.array([c.gamma for c in ctrls]),
+        rho_inf=np.array([c.rho_inf_px for c in ctrls])[:, None] / cam.focal,
+        decay=np.array([c.decay for c in ctrls]),
+        height_bounds=np.array([c.height_bounds for c in ctrls]),
+        h_sign=np.sign(heights),
+        transform=np.array([c.transform for c in ctrls]),
+    )
+    formation = Formation(
+        names=tuple(r.name for r in robots),
+        leader=leader,
+        camera=cam,
+        params=params,
+        height=np.array(heights, float),
+        profiles=tuple(profiles),
+    )
+    return Scenario(spec, formation, np.array([r.pose for r in robots], float), np.array(lam0s, float), tuple(ctrls))
+
+
+def dumps(data: dict[str, Any]) -> str:
+    """TOML text of a scenario dict (the inverse of :func:`loads` for valid data)."""
+    return tomli_w.dumps(data)
