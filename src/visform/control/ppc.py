@@ -7,8 +7,10 @@ per-coordinate quantities.
 
 Edges, handled in the law itself so a robot gets the same behaviour:
 
-* a non-finite measurement or time: the command is (0, 0), the adaptation
-  rate 0, and ``valid`` is False in the diagnostics;
+* a non-finite measurement or time, or a measurement outside the image: the
+  command is (0, 0), the adaptation rate 0, and ``valid`` is False in the
+  diagnostics (the robot loop treats it as a lost ball); a negative time is
+  taken as 0, where the funnel starts;
 * ``xi`` outside the open funnel ``(-C_lo, C_hi)``, where (22) is a log of a
   negative number: ``xi`` is clamped to a point ``XI_MARGIN (C_lo + C_hi)``
   inside the edge, so eps and J are large but finite, and ``clamped`` is set;
@@ -138,11 +140,13 @@ def ppc_law(params: LawParams, s: ArrayLike, t: ArrayLike, lam_hat: ArrayLike) -
     P = params
     s = np.asarray(s, float)
     t = np.asarray(t, float)
-    valid = np.isfinite(s).all(axis=-1) & np.isfinite(t)
-    s = np.where(valid[..., None], s, P.s_star)
-    t = np.where(valid, t, 0.0)
-
     e = s - P.s_star
+    # a measurement is used only when finite and inside the image (-C_lo <= e <= C_hi, (18)-(19))
+    valid = ((e >= -P.C_lo) & (e <= P.C_hi)).all(axis=-1) & np.isfinite(t)
+    e = np.where(valid[..., None], e, 0.0)
+    s = P.s_star + e
+    t = np.where(valid, np.maximum(t, 0.0), 0.0)  # the funnel starts at t = 0
+
     rho = funnel.performance(t, P.rho_inf, P.C_lo, P.C_hi, P.decay)
     xi = e / rho
     width = P.C_lo + P.C_hi
