@@ -136,7 +136,6 @@ class Scenario:
                 j = fol[i]
                 r["controller"] = self.controllers[j].model_dump(mode="json")
                 r["lambda_hat0"] = float(self.lam_hat0[j])
-                r["desired_feature"] = [float(x) for x in self.formation.params.s_star[j]]
         return d
 
     def resolved_toml(self) -> str:
