@@ -1,0 +1,178 @@
+"""Continuous-time reproduction: Fig. 5, the steady-state bias, integrators, the funnel invariant."""
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from scipy.integrate import solve_ivp
+
+import reference
+from visform import funnel
+from visform import scenario as scn
+from visform.geometry import unicycle_arc
+from visform.sim import simulate, simulate_continuous
+
+
+@pytest.fixture(scope="module")
+def fig5(request):
+    from conftest import ROOT
+
+    s = scn.load(ROOT / "scenarios" / "paper_fig5.toml")
+    return s, simulate(s)
+
+
+def test_fig5_stays_in_its_funnel_and_reaches_about_3px(fig5):
+    s, res = fig5
+    m = res.metrics()["followers"]
+    err = res.pixel_error()
+    late = res.t >= 2.5
+    for j, name in enumerate(s.formation.follower_names):
+        assert m[name]["max_funnel_ratio"] < 1, name
+        assert not m[name]["fov_violated"], name
+        assert err[late, j].max() < 8.0, name  # the V formation at about t = 2 s (Fig. 5(a))
+        # "about 0.005 (3 pixels)" in section IV-A
+        assert 2.5 < m[name]["steady_state_error_px"] < 3.5, name
+        assert m[name]["formation_error_final_m"] < 0.02
+    # lambda_hat bounded (Fig. 5(c)): inside the projection set
+    P = s.formation.params
+    a = P.h_sign * res.lam_hat
+    assert (a >= P.lam_lo - 1e-12).all() and (a <= P.lam_hi + 1e-12).all()
+
+
+def test_fig5_with_the_centered_transform_has_no_bias(fig5):
+    s, _ = fig5
+    res = simulate(s.with_overrides(transform="centered"))
+    for name, m in res.metrics()["followers"].items():
+        assert m["max_funnel_ratio"] < 1 and not m["fov_violated"]
+        assert m["steady_state_error_px"] < 0.5, name
+
+
+def static_leader(s_star, h, decay=2.0, rho_inf_px=5.0, transform="paper", duration=12.0):
+    # the follower starts 1.3 desired distances behind, 0.1 rad off
+    xd = h / s_star[1]
+    d = {
+        "name": "static", "duration": duration,
+        "controller": {"rho_inf_px": rho_inf_px, "decay": decay, "transform": transform},
+        "robots": [
+            {"name": "L", "pose": [0.0, 0.0, 0.0], "velocity": [0.0, 0.0]},
+            {"name": "F", "leader": "L", "pose": [-1.3 * xd, 0.0, 0.1], "height": h,
+             "desired_feature": list(s_star)},
+        ],
+    }
+    return scn.from_dict(d)
+
+
+@pytest.mark.parametrize("s_star,h", [((0.25, -0.3375), -0.27), ((-0.25, 0.3375), 0.27), ((0.1, -0.2), -0.5),
+                                      ((-0.4, 0.1), 0.15)])
+def test_steady_state_bias_of_the_paper_transform_matches_the_derivation(s_star, h):
+    s = static_leader(s_star, h)
+    res = simulate(s)
+    P = s.formation.params
+    expected = funnel.steady_state_bias(P.rho_inf[0], P.C_lo[0], P.C_hi[0])  # rho_inf (C_hi - C_lo) / (2 max C)
+    e_end = res.e[-1, 0]
+    np.testing.assert_allclose(e_end, expected, rtol=1e-3, atol=1e-7)
+    # and the centered transform removes it
+    res_c = simulate(s.with_overrides(transform="centered"))
+    assert np.abs(res_c.e[-1, 0]).max() < 1e-3 * np.abs(expected).max()
+
+
+def test_integrators_agree_on_fig5(fig5):
+    s, res = fig5
+    other = simulate_continuous(s.formation, s.poses0, s.lam_hat0, s.spec.duration, method="Radau")
+    assert np.abs(other.pixel_error() - res.pixel_error()).max() < 0.01
+    assert np.abs(other.poses - res.poses).max() < 1e-4
+
+
+def test_simulator_matches_an_independent_pure_python_integration(fig5):
+    # The plant and law transcribed independently (tests/reference.py), adaptation off in both
+    # (the exact projection of (27) is discontinuous, which the reference integrator cannot step across).
+    s, _ = fig5
+    fm = s.formation
+    P = fm.params._replace(gamma=fm.params.gamma * 0)
+    fm0 = type(fm)(fm.names, fm.leader, fm.camera, P, fm.height, fm.profiles)
+    ours = simulate_continuous(fm0, s.poses0, s.lam_hat0, 4.0)
+    consts = [(P.C_lo[j], P.C_hi[j], P.rho_inf[j], 2.0, P.k1[j], P.k2[j], 0.0, P.h_sign[j], P.lam_lo[j], P.lam_hi[j])
+              for j in range(4)]
+    y0 = np.concatenate([s.poses0.ravel(), s.lam_hat0])
+    ref = solve_ivp(lambda t, y: reference.plant_rhs(y, t, list(fm.leader), fm.height, P.s_star, consts,
+                                                     {0: (1.0, 0.0)}),
+                    (0, 4.0), y0, method="LSODA", rtol=1e-9, atol=1e-11, t_eval=ours.t)
+    assert ref.success
+    np.testing.assert_allclose(ref.y[:15].T.reshape(-1, 5, 3), ours.poses, atol=2e-5)
+
+
+def test_driven_robot_follows_its_piecewise_profile_exactly():
+    d = {
+        "name": "pw", "duration": 3.0,
+        "robots": [
+            {"name": "L", "pose": [0.0, 0.0, 0.0], "velocity": [[0.0, 0.5, 0.0], [1.0, 0.3, 0.6], [2.2, 0.2, -0.4]]},
+            {"name": "F", "leader": "L", "pose": [-1.0, 0.0, 0.0], "height": -0.27, "desired_position": [0.9, 0.0]},
+        ],
+    }
+    res = simulate(scn.from_dict(d))
+    p = unicycle_arc(unicycle_arc(unicycle_arc(np.zeros(3), 0.5, 0.0, 1.0), 0.3, 0.6, 1.2), 0.2, -0.4, 0.8)
+    np.testing.assert_allclose(res.poses[-1, 0], p, atol=1e-6)
+    assert res.metrics()["followers"]["F"]["max_funnel_ratio"] < 1
+
+
+# ---- property: from any valid start, the funnel and the image hold in continuous time ----
+
+@st.composite
+def valid_scenarios(draw):
+    u = lambda lo, hi: draw(st.floats(lo, hi, allow_nan=False))  # noqa: E731
+    width, height = draw(st.sampled_from([(640, 480), (1280, 720), (320, 240)]))
+    f = u(300.0, 900.0)
+    cam = {"fx": f, "fy": f * u(0.9, 1.1), "cx": width / 2 + u(-20, 20), "cy": height / 2 + u(-20, 20),
+           "width": width, "height": height}
+    from visform.camera import Camera
+
+    fov = Camera(**cam).fov()
+    robots = [{"name": "R0", "pose": [0.0, 0.0, u(-3.2, 3.2)], "velocity": [u(-0.3, 1.0), u(-0.4, 0.4)]}]
+    n_followers = draw(st.integers(1, 3))
+    for i in range(1, n_followers + 1):
+        leader = robots[draw(st.integers(0, i - 1))]
+        h = draw(st.sampled_from([-1, 1])) * u(0.1, 0.6)
+
+        def point(margin):
+            p = u(fov[0, 0] * margin, fov[0, 1] * margin)
+            qlo, qhi = (0.05, fov[1, 1] * margin) if h > 0 else (fov[1, 0] * margin, -0.05)
+            return p, u(qlo, qhi)
+
+        p_star, q_star = point(0.8)
+        p0, q0 = point(0.85)
+        x0 = h / q0
+        th_f = leader["pose"][2] + u(-0.5, 0.5)
+        rx, ry = x0, -p0 * x0  # leader in the follower frame
+        lx, ly = leader["pose"][:2]
+        c, s = np.cos(th_f), np.sin(th_f)
+        pose = [lx - (c * rx - s * ry), ly - (s * rx + c * ry), th_f]
+        robots.append({"name": f"R{i}", "leader": leader["name"], "pose": pose, "height": h,
+                       "desired_feature": [p_star, q_star],
+                       "controller": {"k1": [u(0.02, 0.2), u(0.02, 0.2)], "k2": [u(0.001, 0.02), u(0.001, 0.02)],
+                                      "decay": u(0.3, 3.0), "rho_inf_px": u(3.0, 15.0),
+                                      "transform": draw(st.sampled_from(["paper", "centered"]))}})
+    return {"name": "prop", "duration": 4.0, "camera": cam, "robots": robots}
+
+
+def _never_leaves(d):
+    try:
+        s = scn.from_dict(d)
+    except scn.ScenarioError as exc:  # the generator only makes valid scenarios
+        raise AssertionError(f"generated scenario refused: {exc}") from exc
+    res = simulate(s)
+    for name, m in res.metrics()["followers"].items():
+        assert not m["fov_violated"], name
+        assert m["max_funnel_ratio"] < 1, (name, m["max_funnel_ratio"])
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(valid_scenarios())
+def test_random_valid_scenarios_never_leave_the_funnel_or_the_image(d):
+    _never_leaves(d)
+
+
+@pytest.mark.slow
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(valid_scenarios())
+def test_random_valid_scenarios_never_leave_the_funnel_or_the_image_slow(d):
+    _never_leaves(d)
