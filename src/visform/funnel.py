@@ -42,8 +42,7 @@ def rho_floor(rho_inf: ArrayLike, C_lo: ArrayLike, C_hi: ArrayLike) -> Array:
 def performance(t: ArrayLike, rho_inf: ArrayLike, C_lo: ArrayLike, C_hi: ArrayLike, decay: ArrayLike) -> Array:
     """Performance function rho_k(t), eq. (17): ``(1 - r) e^{-l t} + r``, ``r = rho_inf/max(C_lo, C_hi)``."""
     r = rho_floor(rho_inf, C_lo, C_hi)
-    t = np.asarray(t, float)
-    return (1.0 - r) * np.exp(-np.asarray(decay, float) * t[..., None]) + r
+    return (1.0 - r) * np.exp(-np.asarray(decay, float) * np.asarray(t, float)[..., None]) + r
 
 
 def performance_rate(t: ArrayLike, rho_inf: ArrayLike, C_lo: ArrayLike, C_hi: ArrayLike, decay: ArrayLike) -> Array:
@@ -92,7 +91,7 @@ def inverse_transform(xi: ArrayLike, C_lo: ArrayLike, C_hi: ArrayLike, offset: A
     """
     xi = np.asarray(xi, float)
     with np.errstate(divide="ignore", invalid="ignore"):
-        return np.log(xi + C_lo) - np.log(C_hi - xi) - offset
+        return np.log((xi + C_lo) / (C_hi - xi)) - offset
 
 
 def jacobian(xi: ArrayLike, rho: ArrayLike, C_lo: ArrayLike, C_hi: ArrayLike) -> Array:

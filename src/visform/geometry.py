@@ -58,7 +58,7 @@ def relative_pose(leader: ArrayLike, follower: ArrayLike) -> Array:
 
     Returns ``(..., 3)`` with ``(x_lf, y_lf, theta_lf)`` where
     ``r_lf = R(theta_f)(r_l - r_f)`` and ``theta_lf = theta_l - theta_f``
-    (wrapped to ``(-pi, pi]``).
+    (wrapped to ``[-pi, pi)``).
     """
     leader = np.asarray(leader, dtype=float)
     follower = np.asarray(follower, dtype=float)
@@ -66,7 +66,7 @@ def relative_pose(leader: ArrayLike, follower: ArrayLike) -> Array:
     dy = leader[..., 1] - follower[..., 1]
     th = follower[..., 2]
     c, s = np.cos(th), np.sin(th)
-    th_lf = np.angle(np.exp(1j * (leader[..., 2] - th)))
+    th_lf = np.remainder(leader[..., 2] - th + np.pi, 2 * np.pi) - np.pi
     return np.stack([c * dx + s * dy, -s * dx + c * dy, th_lf], axis=-1)
 
 

@@ -125,7 +125,7 @@ def make_params(
 
 def project_lam_hat(params: LawParams, lam_hat: ArrayLike) -> Array:
     """Projection set of (27): ``1/h_max <= sgn(h) lam_hat <= 1/h_min``."""
-    a = np.clip(params.h_sign * np.asarray(lam_hat, float), params.lam_lo, params.lam_hi)
+    a = np.minimum(np.maximum(params.h_sign * np.asarray(lam_hat, float), params.lam_lo), params.lam_hi)
     return params.h_sign * a
 
 
@@ -141,7 +141,8 @@ def ppc_law(params: LawParams, s: ArrayLike, t: ArrayLike, lam_hat: ArrayLike) -
     s = np.asarray(s, float)
     t = np.asarray(t, float)
     e = s - P.s_star
-    # a measurement is used only when finite and inside the image (-C_lo <= e <= C_hi, (18)-(19))
+    # a measurement is used only when finite and inside the image (-C_lo <= e <= C_hi, (18)-(19));
+    # NaN fails both comparisons
     valid = ((e >= -P.C_lo) & (e <= P.C_hi)).all(axis=-1) & np.isfinite(t)
     e = np.where(valid[..., None], e, 0.0)
     s = P.s_star + e
@@ -149,8 +150,8 @@ def ppc_law(params: LawParams, s: ArrayLike, t: ArrayLike, lam_hat: ArrayLike) -
 
     rho = funnel.performance(t, P.rho_inf, P.C_lo, P.C_hi, P.decay)
     xi = e / rho
-    width = P.C_lo + P.C_hi
-    xi_c = np.clip(xi, -P.C_lo + XI_MARGIN * width, P.C_hi - XI_MARGIN * width)
+    margin = XI_MARGIN * (P.C_lo + P.C_hi)
+    xi_c = np.minimum(np.maximum(xi, margin - P.C_lo), P.C_hi - margin)
     clamped = (xi_c != xi).any(axis=-1)
     eps = funnel.inverse_transform(xi_c, P.C_lo, P.C_hi, P.eps_offset)
     J = funnel.jacobian(xi_c, rho, P.C_lo, P.C_hi)
@@ -158,20 +159,25 @@ def ppc_law(params: LawParams, s: ArrayLike, t: ArrayLike, lam_hat: ArrayLike) -
 
     p = s[..., 0]
     q = s[..., 1]
-    q = np.where(np.abs(q) < Q_MIN, np.where(q == 0, P.h_sign, np.sign(q)) * Q_MIN, q)
+    # a visible ball has q of the sign of h; near q = 0 (the horizon) G is singular
+    q = np.where(np.abs(q) < Q_MIN, P.h_sign * Q_MIN, q)
     # G^-1 u in closed form, det G = -q^2 (23)
-    vbar = ((1.0 + p * p) * u[..., 1] - p * q * u[..., 0]) / (q * q)
+    pq = p * q
+    vbar = ((1.0 + p * p) * u[..., 1] - pq * u[..., 0]) / (q * q)
     wbar = u[..., 0] - (p / q) * u[..., 1]
 
     lam = project_lam_hat(P, lam_hat)
     v = vbar / lam
     omega = wbar
-    rate = P.gamma * (eps[..., 0] * J[..., 0] * p * q + eps[..., 1] * J[..., 1] * q * q) * v
+    EJ = eps * J
+    rate = P.gamma * (EJ[..., 0] * pq + EJ[..., 1] * q * q) * v  # gamma eps^T J g v, g = [pq, q^2]
     a = P.h_sign * lam
-    outward = P.h_sign * rate
-    dist = np.where(outward < 0, a - P.lam_lo, P.lam_hi - a)  # distance to the bound rate pushes towards
-    layer = PROJECTION_LAYER * (P.lam_hi - P.lam_lo)
-    scale = np.clip(dist / layer, 0.0, 1.0) if PROJECTION_LAYER > 0 else (dist > 0).astype(float)
+    # distance to the bound the rate pushes towards, in units of the boundary layer
+    dist = np.where(P.h_sign * rate < 0, a - P.lam_lo, P.lam_hi - a)
+    if PROJECTION_LAYER > 0:
+        scale = np.minimum(np.maximum(dist / (PROJECTION_LAYER * (P.lam_hi - P.lam_lo)), 0.0), 1.0)
+    else:
+        scale = dist > 0
     rate = np.where(valid, rate * scale, 0.0)
     v = np.where(valid, v, 0.0)
     omega = np.where(valid, omega, 0.0)

@@ -1,0 +1,110 @@
+"""visform benchmarks: medians of repeated runs and ratios against a baseline run in the same process.
+
+Not a test: machines are noisy, so read the ratios. Run with ``make bench``.
+"""
+
+from __future__ import annotations
+
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+
+import reference  # noqa: E402  (the independent pure-Python transcription)
+
+from visform import scenario as scn  # noqa: E402
+from visform.formation import Formation  # noqa: E402
+from visform.sim import simulate_continuous  # noqa: E402
+
+
+def median_time(fn, repeat: int) -> tuple[float, object]:
+    times, out = [], None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times), out
+
+
+def bench_fig5(repeat: int = 5) -> None:
+    s = scn.load(ROOT / "scenarios" / "paper_fig5.toml")
+    fm = s.formation
+    T = s.spec.duration
+
+    def ours(formation=fm):
+        return simulate_continuous(formation, s.poses0, s.lam_hat0, T)
+
+    t_ours, res = median_time(ours, repeat)
+    # baseline: the scalar pure-Python right-hand side (tests/reference.py) with LSODA; adaptation
+    # off on both sides (the reference has the exact, discontinuous projection of (27)).
+    P0 = fm.params._replace(gamma=fm.params.gamma * 0)
+    fm0 = Formation(fm.names, fm.leader, fm.camera, P0, fm.height, fm.profiles)
+    consts = [(P0.C_lo[j], P0.C_hi[j], P0.rho_inf[j], float(P0.decay[j, 0]), P0.k1[j], P0.k2[j], 0.0,
+               P0.h_sign[j], P0.lam_lo[j], P0.lam_hi[j]) for j in range(len(fm.followers))]
+    y0 = np.concatenate([s.poses0.ravel(), s.lam_hat0])
+    driven = {int(i): tuple(fm.driven_velocity(0.0)[k]) for k, i in enumerate(fm.driven)}
+
+    def baseline():
+        return solve_ivp(lambda t, y: reference.plant_rhs(y, t, list(fm.leader), fm.height, P0.s_star, consts, driven),
+                         (0, T), y0, method="LSODA", rtol=1e-7, atol=1e-9, t_eval=res.t)
+
+    t_ours0, res0 = median_time(lambda: ours(fm0), repeat)
+    t_base, base = median_time(baseline, max(1, repeat // 2))
+    print(f"paper_fig5 continuous, {T:g} s simulated, LSODA rtol 1e-7 (figures excluded), median of {repeat}:")
+    print(f"  visform (vectorized rhs, adaptation on):   {t_ours:7.3f} s wall  ({res.info['nfev']} rhs calls)")
+    print(f"  visform (vectorized rhs, adaptation off):  {t_ours0:7.3f} s wall  ({res0.info['nfev']} rhs calls)")
+    print(f"  baseline pure-Python rhs (adaptation off): {t_base:7.3f} s wall  ({base.nfev} rhs calls)")
+    print(f"  ratio baseline / visform (adaptation off): {t_base / t_ours0:7.2f}x")
+    print(f"  per rhs call: visform {1e6 * t_ours0 / res0.info['nfev']:.0f} us, baseline {1e6 * t_base / base.nfev:.0f} us")
+
+
+def chain_of_vs(n_pairs: int) -> dict:
+    """A scenario dict: Fig. 5's V grown to ``2 n_pairs`` followers (two chains behind one leader)."""
+    robots = [{"name": "R1", "pose": [0.0, 0.0, 0.0], "velocity": [1.0, 0.0]}]
+    for k in range(n_pairs):
+        for side, (y, h) in enumerate([(0.2, -0.27 if k == 0 else 0.27), (-0.2, -0.27 if k == 0 else 0.27)]):
+            name = f"{'AB'[side]}{k}"
+            leader = "R1" if k == 0 else f"{'AB'[side]}{k - 1}"
+            robots.append({"name": name, "leader": leader, "pose": [-0.85 * (k + 1), (k + 1) * (0.25 if side == 0 else -0.25), 0.0],
+                           "height": h, "desired_position": [0.8, -y]})
+    return {"name": f"v{2 * n_pairs}", "duration": 5.0, "robots": robots}
+
+
+def bench_scaling(sizes=(2, 8, 32)) -> None:
+    print("vectorized vs scalar right-hand side, one call, by number of followers F (median of 2000):")
+    for n in sizes:
+        s = scn.from_dict(chain_of_vs(n // 2))
+        fm = s.formation
+        from visform.sim.continuous import formation_rhs
+
+        rhs = formation_rhs(fm, fm.driven_velocity(0.0))
+        P = fm.params
+        consts = [(P.C_lo[j], P.C_hi[j], P.rho_inf[j], float(P.decay[j, 0]), P.k1[j], P.k2[j], float(P.gamma[j]),
+                   P.h_sign[j], P.lam_lo[j], P.lam_hi[j]) for j in range(len(fm.followers))]
+        driven = {int(i): tuple(fm.driven_velocity(0.0)[k]) for k, i in enumerate(fm.driven)}
+        y = np.concatenate([s.poses0.ravel(), s.lam_hat0])
+        leader = list(fm.leader)
+
+        def one(fn, k=2000):
+            ts = []
+            for _ in range(5):
+                t0 = time.perf_counter()
+                for _ in range(k // 5):
+                    fn()
+                ts.append((time.perf_counter() - t0) / (k // 5))
+            return statistics.median(ts)
+
+        a = one(lambda: rhs(0.1, y))
+        b = one(lambda: reference.plant_rhs(y, 0.1, leader, fm.height, P.s_star, consts, driven))
+        print(f"  F = {len(fm.followers):3d}: visform {1e6 * a:7.1f} us, pure-Python {1e6 * b:7.1f} us, ratio {b / a:5.2f}x")
+
+
+if __name__ == "__main__":
+    bench_fig5()
+    bench_scaling()

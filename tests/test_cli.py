@@ -1,0 +1,102 @@
+"""The command line as a user runs it: files written, metrics present, bad input refused in one line."""
+
+import csv
+import json
+import subprocess
+import sys
+import tomllib
+
+import pytest
+from typer.testing import CliRunner
+
+from visform.cli import app
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def fig5_run(tmp_path_factory):
+    from conftest import ROOT
+
+    out = tmp_path_factory.mktemp("run") / "fig5"
+    result = runner.invoke(app, ["run", str(ROOT / "scenarios" / "paper_fig5.toml"), "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    return out, result.output
+
+
+def test_run_writes_the_run_directory(fig5_run):
+    out, text = fig5_run
+    names = sorted(p.name for p in out.iterdir())
+    assert names == sorted(["metrics.json", "timeseries.csv", "scenario.resolved.toml", "fig_trajectories.png",
+                            "fig_formation_error.png", "fig_lambda_hat.png", "fig_image_errors.png"])
+    for p in out.glob("*.png"):
+        assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert str(out / "fig_trajectories.png") in text.replace("\n", "")
+
+
+def test_metrics_json_has_the_documented_fields(fig5_run):
+    out, _ = fig5_run
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["scenario"] == "paper_fig5"
+    assert set(m["followers"]) == {"R2", "R3", "R4", "R5"}
+    for f in m["followers"].values():
+        for key in ("fov_violated", "max_funnel_ratio", "steady_state_error_px", "settling_time_s",
+                    "lambda_hat_final", "formation_error_final_m"):
+            assert key in f
+        assert f["fov_violated"] is False and f["max_funnel_ratio"] < 1
+
+
+def test_timeseries_csv_has_a_row_per_output_sample_and_the_columns(fig5_run):
+    out, _ = fig5_run
+    with open(out / "timeseries.csv") as fh:
+        rows = list(csv.reader(fh))
+    header = rows[0]
+    assert len(rows) - 1 == 1001  # 10 s at 100 Hz, both ends
+    for col in ("t", "R2.x", "R2.y", "R2.theta", "R2.e_p", "R2.e_q", "R2.lower_p", "R2.upper_p", "R2.lower_q",
+                "R2.upper_q", "R2.lambda_hat", "R2.v", "R2.omega"):
+        assert col in header
+    assert float(rows[-1][0]) == pytest.approx(10.0)
+
+
+def test_resolved_scenario_reruns_to_the_same_numbers(fig5_run, tmp_path):
+    out, _ = fig5_run
+    resolved = out / "scenario.resolved.toml"
+    tomllib.loads(resolved.read_text())
+    result = runner.invoke(app, ["run", str(resolved), "--out", str(tmp_path), "--no-figures"])
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "timeseries.csv").read_bytes() == (out / "timeseries.csv").read_bytes()
+
+
+def test_bad_scenario_exits_nonzero_with_one_line_naming_the_field(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "x"\nduration = 1.0\n[[robots]]\nname = "A"\nvelocity = [1.0, 0.0]\n'
+                   '[[robots]]\nname = "B"\nleader = "C"\nheight = -0.27\ndesired_position = [0.8, 0.0]\n')
+    proc = subprocess.run([sys.executable, "-m", "visform.cli", "run", str(bad), "--out", str(tmp_path / "o")],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "robots[1].leader: no robot named 'C'" in lines[0]
+    assert not (tmp_path / "o").exists()
+
+
+def test_help_explains_itself():
+    r = runner.invoke(app, ["--help"])
+    assert r.exit_code == 0 and "run" in r.output and "scenario" in r.output.lower()
+    r = runner.invoke(app, ["run", "--help"])
+    assert r.exit_code == 0 and "--out" in r.output
+
+
+def test_interrupted_write_leaves_no_half_file(tmp_path, monkeypatch):
+    from visform import results
+
+    target = tmp_path / "metrics.json"
+    target.write_text("old")
+
+    def boom(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(results.os, "replace", boom)
+    with pytest.raises(KeyboardInterrupt):
+        results.atomic_write(target, "new" * 1000)
+    assert target.read_text() == "old"
+    assert list(tmp_path.iterdir()) == [target]
