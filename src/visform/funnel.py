@@ -117,3 +117,20 @@ def steady_state_bias(rho_inf: ArrayLike, C_lo: ArrayLike, C_hi: ArrayLike) -> A
     C_lo = np.asarray(C_lo, float)
     C_hi = np.asarray(C_hi, float)
     return np.asarray(rho_inf, float) * (C_hi - C_lo) / (2.0 * np.maximum(C_lo, C_hi))
+
+
+def per_side_bounds(
+    t: ArrayLike, rho_inf: ArrayLike, C_lo: ArrayLike, C_hi: ArrayLike, decay: ArrayLike
+) -> tuple[Array, Array]:
+    """visform's per-side funnel (docs/sampled.md, eq. (S1)), in image-error units.
+
+    ``lower = -((C_lo - rho_inf) e^{-l t} + rho_inf)``, ``upper = (C_hi - rho_inf) e^{-l t} + rho_inf``:
+    each side starts at its own distance to the image edge, as (16)-(19), decays at
+    the same rate l, and ends at ``rho_inf`` (not at ``C rho_inf / max C``, which is
+    below a pixel on the side nearer the edge).
+    """
+    rho_inf = np.asarray(rho_inf, float)
+    decay_t = np.exp(-np.asarray(decay, float) * np.asarray(t, float)[..., None])
+    lo = (np.asarray(C_lo) - rho_inf) * decay_t + rho_inf
+    hi = (np.asarray(C_hi) - rho_inf) * decay_t + rho_inf
+    return -lo, hi

@@ -72,6 +72,10 @@ class SimulationResult:
     omega: Array  # (T, N)
     clamped: Array  # (T, F) bool: the law saw xi outside its funnel
     info: dict = field(default_factory=dict)
+    paper_lower: Array | None = None  # (T, F, 2) the paper's funnel (17)-(19) where the law uses another
+    paper_upper: Array | None = None
+    counters: dict = field(default_factory=dict)  # per-follower frame counts of a sampled run, (F,) each
+    laws: tuple[str, ...] = ()  # the law of each follower
 
     # ---- derived signals -------------------------------------------------
     def pixel_error(self) -> Array:
@@ -96,6 +100,10 @@ class SimulationResult:
         fm = self.formation
         rho_inf_px = fm.params.rho_inf * fm.camera.focal  # (F, 2)
         ratio = funnel_ratio(self.e, self.lower, self.upper)
+        pl = self.lower if self.paper_lower is None else self.paper_lower
+        pu = self.upper if self.paper_upper is None else self.paper_upper
+        paper_ratio = funnel_ratio(self.e, pl, pu)
+        frames = self.counters.get("frames")
         err_px = self.pixel_error()
         tail = self.t >= self.t[-1] - 0.1 * (self.t[-1] - self.t[0]) - 1e-12
         ferr = self.formation_error()
@@ -105,7 +113,9 @@ class SimulationResult:
             out[name] = {
                 "leader": fm.names[fm.leaders_of_followers[j]],
                 "fov_violated": bool(not vis[:, j].all()),
+                "law": self.laws[j] if self.laws else "paper",
                 "max_funnel_ratio": float(np.max(ratio[:, j])),
+                "max_paper_funnel_ratio": float(np.max(paper_ratio[:, j])),
                 "steady_state_error_px": float(np.mean(err_px[tail, j])),
                 "settling_time_s": settling_time(self.t, err_px[:, j], 2.0 * float(np.max(rho_inf_px[j]))),
                 "max_error_px": float(np.max(err_px[:, j])),
@@ -113,6 +123,9 @@ class SimulationResult:
                 "lambda_true": float(1.0 / fm.height[j]),
                 "formation_error_final_m": float(ferr[-1, j]),
                 "funnel_clamped_samples": int(np.count_nonzero(self.clamped[:, j])),
+                "funnel_clamped_frames": int(self.counters["clamped"][j]) if frames else 0,
+                "lost_frames": int(self.counters["lost"][j]) if frames else 0,
+                "saturated_fraction": float(self.counters["saturated"][j] / frames) if frames else 0.0,
                 "peak_abs_v": float(np.max(np.abs(self.v[:, fm.followers[j]]))),
                 "peak_abs_omega": float(np.max(np.abs(self.omega[:, fm.followers[j]]))),
             }

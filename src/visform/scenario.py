@@ -40,11 +40,31 @@ class _Model(BaseModel):
 
 
 class SimConfig(_Model):
-    mode: Literal["continuous"] = "continuous"
+    mode: Literal["continuous", "sampled"] = "continuous"
     output_rate_hz: Pos = 100.0
-    method: Literal["LSODA", "Radau", "BDF", "RK45", "DOP853"] = "LSODA"
+    method: Literal["LSODA", "Radau", "BDF", "RK45", "DOP853"] = "LSODA"  # continuous mode
     rtol: Pos = 1e-7
     atol: Pos = 1e-9
+    frame_rate_hz: Pos = 50.0  # sampled mode: the controller runs once per frame
+    latency_frames: Annotated[int, Field(ge=0, le=100)] = 0
+    seed: Annotated[int, Field(ge=0)] = 0
+
+
+class MeasurementConfig(_Model):
+    source: Literal["geometric"] = "geometric"
+    noise_px: Annotated[float, Field(ge=0)] = 0.0
+    quantize: bool = False
+    dropout_prob: Annotated[float, Field(ge=0, lt=1)] = 0.0  # long-run fraction of frames lost
+    dropout_burst_frames: Annotated[int, Field(ge=1)] = 1
+
+
+class LimitsConfig(_Model):
+    """Actuator limits of every follower (absent: unlimited)."""
+
+    v_max: Pos | None = None  # m/s
+    omega_max: Pos | None = None  # rad/s
+    a_max: Pos | None = None  # m/s^2
+    alpha_max: Pos | None = None  # rad/s^2
 
 
 class CameraConfig(_Model):
@@ -67,6 +87,13 @@ class ControllerConfig(_Model):
     decay: Pos = 2.0
     height_bounds: tuple[float, float] = (0.05, 1.0)
     transform: Literal["paper", "centered"] = "paper"
+    law: Literal["paper", "sampled", "ibvs"] = "paper"
+    on_lost: Literal["stop", "hold", "coast"] = "hold"
+    max_lost_frames: Annotated[int, Field(ge=0)] = 25
+    bandwidth: Pos | None = None  # sampled law, rad/s; default max(4, 3 decay)
+    measurement_noise_px: Pos | None = None  # sampled law's filter; default from [measurement]
+    drift_psd: Pos = 0.01  # sampled law: random-walk intensity of the leader's image drift
+    ibvs_gain: Pos = 2.0  # IBVS baseline, 1/s
 
 
 class ControllerOverride(_Model):
@@ -77,6 +104,13 @@ class ControllerOverride(_Model):
     decay: Pos | None = None
     height_bounds: tuple[float, float] | None = None
     transform: Literal["paper", "centered"] | None = None
+    law: Literal["paper", "sampled", "ibvs"] | None = None
+    on_lost: Literal["stop", "hold", "coast"] | None = None
+    max_lost_frames: Annotated[int, Field(ge=0)] | None = None
+    bandwidth: Pos | None = None
+    measurement_noise_px: Pos | None = None
+    drift_psd: Pos | None = None
+    ibvs_gain: Pos | None = None
 
 
 class RobotConfig(_Model):
@@ -96,6 +130,8 @@ class ScenarioFile(_Model):
     name: Annotated[str, Field(min_length=1)]
     duration: Pos
     sim: SimConfig = SimConfig()
+    measurement: MeasurementConfig = MeasurementConfig()
+    limits: LimitsConfig = LimitsConfig()
     camera: CameraConfig = CameraConfig()
     controller: ControllerConfig = ControllerConfig()
     robots: Annotated[list[RobotConfig], Field(min_length=2)]
@@ -127,6 +163,52 @@ class Scenario:
     def name(self) -> str:
         return self.spec.name
 
+    @staticmethod
+    def bandwidth(c: ControllerConfig) -> float:
+        """The sampled law's closed-loop bandwidth w_c (rad/s): as given, else max(4, 3 l)."""
+        return float(c.bandwidth) if c.bandwidth is not None else max(4.0, 3.0 * c.decay)
+
+    def measurement_noise_px(self, c: ControllerConfig) -> float:
+        """The noise the sampled law's filter assumes: as given, else [measurement] noise_px."""
+        return float(c.measurement_noise_px) if c.measurement_noise_px is not None else self.spec.measurement.noise_px
+
+    def loop_params(self):
+        """The per-frame controller of every follower (:class:`visform.control.loop.LoopParams`)."""
+        from visform.control import loop as lp
+        from visform.control import sampled as sl
+
+        fm, spec = self.formation, self.spec
+        P = fm.params
+        cs = self.controllers
+        T = 1.0 / spec.sim.frame_rate_hz
+        lim = spec.limits
+        inf = np.inf
+        F = len(cs)
+        meas = spec.measurement
+        noise_px = np.array([self.measurement_noise_px(c) for c in cs])
+        var_px = np.maximum(noise_px**2 + (1 / 12 if meas.quantize else 0.0), 0.1**2)
+        sp = sl.SampledParams(
+            s_star=P.s_star, C_lo=P.C_lo, C_hi=P.C_hi, rho_inf=P.rho_inf, decay=P.decay,
+            kappa=sl.contraction(np.array([self.bandwidth(c) for c in cs]), T),
+            funnel_margin=np.full(F, 0.8),
+            h_sign=P.h_sign, lam_lo=P.lam_lo, lam_hi=P.lam_hi,
+            meas_var=var_px[:, None] / fm.camera.focal**2,
+            drift_psd=np.array([c.drift_psd for c in cs]),
+            lam_psd=np.full(F, 1e-2),
+        )
+        full = lambda x: np.full(F, inf if x is None else float(x))  # noqa: E731
+        return lp.LoopParams(
+            law=np.array([lp.LAWS.index(c.law) for c in cs]),
+            ppc=P, sampled=sp,
+            ibvs_gain=np.array([c.ibvs_gain for c in cs]),
+            lam_ibvs=1.0 / fm.height,
+            lam_hat0=self.lam_hat0,
+            on_lost=np.array([lp.ON_LOST.index(c.on_lost) for c in cs]),
+            max_lost=np.array([c.max_lost_frames for c in cs]),
+            limits=lp.Limits(full(lim.v_max), full(lim.omega_max), full(lim.a_max), full(lim.alpha_max)),
+            latency=spec.sim.latency_frames,
+        )
+
     def resolved(self) -> dict[str, Any]:
         """The scenario with every default filled in (each follower's controller resolved)."""
         d = self.spec.model_dump(mode="json", exclude_none=True)
@@ -134,7 +216,10 @@ class Scenario:
         for i, r in enumerate(d["robots"]):
             if i in fol:
                 j = fol[i]
-                r["controller"] = self.controllers[j].model_dump(mode="json")
+                c = self.controllers[j]
+                r["controller"] = c.model_copy(update={"bandwidth": self.bandwidth(c),
+                                                       "measurement_noise_px": self.measurement_noise_px(c) or None}
+                                               ).model_dump(mode="json", exclude_none=True)
                 r["lambda_hat0"] = float(self.lam_hat0[j])
         return d
 

@@ -14,6 +14,18 @@ def simulate(scenario, progress=None):
             output_rate_hz=cfg.output_rate_hz, method=cfg.method, rtol=cfg.rtol, atol=cfg.atol,
             name=scenario.name, progress=progress,
         )
+    if cfg.mode == "sampled":
+        import numpy as np
+
+        from visform.sim.sampled import MeasurementModel, simulate_sampled
+
+        m = scenario.spec.measurement
+        return simulate_sampled(
+            scenario.formation, scenario.loop_params(), scenario.poses0, scenario.spec.duration,
+            frame_rate_hz=cfg.frame_rate_hz, output_rate_hz=cfg.output_rate_hz,
+            measurement=MeasurementModel(m.noise_px, m.quantize, m.dropout_prob, m.dropout_burst_frames),
+            rng=np.random.default_rng(cfg.seed), name=scenario.name, progress=progress,
+        )
     raise ValueError(f"unknown sim.mode {cfg.mode!r}")
 
 

@@ -1,0 +1,196 @@
+"""The per-frame controller of a robot: law, lost ball, actuator limits (batch-first).
+
+:func:`loop_step` is what runs once per camera frame, on a robot (through
+:class:`visform.control.Follower`) and in the sampled-data simulator alike:
+
+1. the measurement is *valid* when finite and inside the image (else: lost, counted);
+2. the law of each follower (``"paper"`` (25)-(27), ``"sampled"`` (docs/sampled.md),
+   ``"ibvs"``: the classic baseline with the true h and no funnel) gives a command;
+3. a lost ball is handled by ``on_lost``: ``stop`` (zero command), ``hold`` (repeat the
+   last command) or ``coast`` (run the law on the predicted feature), the last two
+   for at most ``max_lost_frames`` frames, then stop; the next valid measurement
+   re-acquires;
+4. the command is limited: scaled down uniformly to ``|v| <= v_max``, ``|omega| <= omega_max``
+   (which keeps its direction in the image), then rate-limited to the accelerations;
+   any non-finite value becomes 0. Commands are always finite and inside the limits.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from visform import funnel
+from visform.control import sampled as sl
+from visform.control.ppc import LawParams, Q_MIN, ppc_law, project_lam_hat
+from visform.geometry import Array
+
+LAWS = ("paper", "sampled", "ibvs")
+ON_LOST = ("stop", "hold", "coast")
+
+
+class Limits(NamedTuple):
+    v_max: Array  # (...,) inf where unlimited
+    omega_max: Array
+    a_max: Array  # linear acceleration, m/s^2
+    alpha_max: Array  # angular acceleration, rad/s^2
+
+
+class LoopParams(NamedTuple):
+    law: Array  # (...,) int index into LAWS
+    ppc: LawParams
+    sampled: sl.SampledParams
+    ibvs_gain: Array  # (...,) 1/s
+    lam_ibvs: Array  # (...,) the true 1/h the IBVS baseline is given
+    lam_hat0: Array  # (...,) initial estimate of 1/h
+    on_lost: Array  # (...,) int index into ON_LOST
+    max_lost: Array  # (...,) int
+    limits: Limits
+    latency: int  # frames between capture and use, known to the controller
+
+
+class LoopState(NamedTuple):
+    t_prev: Array  # (...,) time of the previous step (nan before the first)
+    lam_hat: Array  # (...,) the paper law's estimate
+    rate_prev: Array  # (...,) its adaptation rate at the previous step
+    cmd: Array  # (..., 2) the last command sent
+    lost: Array  # (...,) int: consecutive frames without a valid measurement
+    s_last: Array  # (..., 2) last valid measurement (paper / ibvs coasting)
+    filt: sl.FilterState  # sampled law: estimate at the time of the last processed measurement
+    started: Array  # (...,) bool: the filter has been initialized
+    hist: Array  # (..., latency + 1, 2) the commands of the last latency + 1 frames, oldest first
+
+
+class StepInfo(NamedTuple):
+    valid: Array  # measurement used
+    saturated: Array  # the command was limited
+    clamped: Array  # the law's error was outside its funnel
+    lam_hat: Array  # the law's estimate of 1/h
+    s_hat: Array  # (..., 2) the feature the law acted on
+
+
+def initial_state(params: LoopParams) -> LoopState:
+    shape = params.law.shape
+    nan2 = np.full(shape + (2,), np.nan)
+    x = np.zeros(shape + (5,))
+    return LoopState(
+        t_prev=np.full(shape, np.nan),
+        lam_hat=project_lam_hat(params.ppc, params.lam_hat0),
+        rate_prev=np.zeros(shape),
+        cmd=np.zeros(shape + (2,)),
+        lost=np.zeros(shape, int),
+        s_last=nan2,
+        filt=sl.FilterState(x, np.broadcast_to(np.eye(5), shape + (5, 5)).copy()),
+        started=np.zeros(shape, bool),
+        hist=np.zeros(shape + (params.latency + 1, 2)),
+    )
+
+
+def saturate(cmd: Array, prev: Array, limits: Limits, dt: Array) -> tuple[Array, Array]:
+    """Limit a command: uniform scaling to the speed limits, then the acceleration limits."""
+    cmd = np.where(np.isfinite(cmd), cmd, 0.0)
+    v, w = cmd[..., 0], cmd[..., 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f = np.minimum(1.0, np.minimum(np.where(np.abs(v) > 0, limits.v_max / np.abs(v), np.inf),
+                                       np.where(np.abs(w) > 0, limits.omega_max / np.abs(w), np.inf)))
+    v, w = v * f, w * f
+    dt = np.where(np.isfinite(dt), dt, 0.0)
+    v = np.clip(v, prev[..., 0] - limits.a_max * dt, prev[..., 0] + limits.a_max * dt)
+    w = np.clip(w, prev[..., 1] - limits.alpha_max * dt, prev[..., 1] + limits.alpha_max * dt)
+    out = np.stack([v, w], -1)
+    # inside the limits whatever the arithmetic did
+    out = np.clip(out, -np.stack([limits.v_max, limits.omega_max], -1), np.stack([limits.v_max, limits.omega_max], -1))
+    sat = (np.abs(out - cmd) > 1e-12 * (1 + np.abs(cmd))).any(-1)
+    return out, sat
+
+
+def _ibvs(params: LoopParams, s: Array) -> Array:
+    """Classic IBVS: ``[v/h, omega] = -G^-1 k e`` with the true h, no funnel (the baseline)."""
+    e = s - params.ppc.s_star
+    u = -params.ibvs_gain[..., None] * e
+    p, q = s[..., 0], s[..., 1]
+    q = np.where(np.abs(q) < Q_MIN, params.ppc.h_sign * Q_MIN, q)
+    vbar = ((1.0 + p * p) * u[..., 1] - p * q * u[..., 0]) / (q * q)
+    return np.stack([vbar / params.lam_ibvs, u[..., 0] - (p / q) * u[..., 1]], -1)
+
+
+def loop_step(params: LoopParams, state: LoopState, z: Array, t: Array, dt: Array) -> tuple[Array, LoopState, StepInfo]:
+    """One camera frame: measurement ``z`` (..., 2, NaN when not detected) at time ``t``; ``dt`` the frame period."""
+    P = params
+    z = np.asarray(z, float)
+    t = np.broadcast_to(np.asarray(t, float), P.law.shape)
+    dt = np.broadcast_to(np.asarray(dt, float), P.law.shape)
+    e = z - P.ppc.s_star
+    valid = ((e >= -P.ppc.C_lo) & (e <= P.ppc.C_hi)).all(-1)
+    lost = np.where(valid, 0, state.lost + 1)
+    within = lost <= P.max_lost
+    law = P.law
+    out = np.zeros(P.law.shape + (2,))
+    clamped = np.zeros(P.law.shape, bool)
+    lam_out = np.zeros(P.law.shape)
+    s_hat = np.where(valid[..., None], z, np.nan)
+
+    # ---- paper law (25)-(27): lam_hat by Euler over the frame, exact projection ----
+    gap = np.where(np.isfinite(state.t_prev), t - state.t_prev, 0.0)
+    lam_hat = project_lam_hat(P.ppc, state.lam_hat + gap * state.rate_prev)
+    s_last = np.where(valid[..., None], z, state.s_last)
+    # coasting paper / ibvs: the last measurement moved by (14) with the last command, no leader term
+    lam_pred = np.where(law == 2, P.lam_ibvs, lam_hat)
+    x_pred = np.concatenate([state.s_last, np.zeros_like(state.s_last), lam_pred[..., None]], -1)
+    with np.errstate(invalid="ignore"):  # s_last is NaN before the first measurement
+        s_coast = state.s_last + gap[..., None] * sl.feature_rate(x_pred, state.cmd[..., 0], state.cmd[..., 1])
+    s_use = np.where(valid[..., None], z, s_coast)
+    s_last = np.where(valid[..., None], z, np.where((law != 1)[..., None], s_coast, s_last))
+    rate = np.zeros(P.law.shape)
+    if (law == 0).any():
+        o = ppc_law(P.ppc, s_use, t, lam_hat)
+        pick = law == 0
+        out = np.where(pick[..., None], np.stack([o.v, o.omega], -1), out)
+        clamped = np.where(pick, o.diag.clamped, clamped)
+        rate = np.where(pick & valid, o.lam_hat_rate, 0.0)
+        lam_out = np.where(pick, lam_hat, lam_out)
+    if (law == 2).any():
+        pick = law == 2
+        out = np.where(pick[..., None], _ibvs(P, s_use), out)
+        lam_out = np.where(pick, P.lam_ibvs, lam_out)
+    s_hat = np.where((law != 1)[..., None], s_use, s_hat)
+
+    # ---- sampled law: filter at the capture time, then predicted to now ----
+    filt, started, hist = state.filt, state.started, state.hist
+    if (law == 1).any():
+        sp = P.sampled
+        # time update to the capture time of z with the command that was active then
+        filt = sl.predict(filt, sp, hist[..., 0, 0], hist[..., 0, 1], dt)
+        # (re-)initialize where the first valid measurement arrives
+        fresh = valid & ~started
+        x0 = np.concatenate([np.where(np.isfinite(z), z, 0.0), np.zeros_like(z), P.lam_hat0[..., None]], -1)
+        P0 = np.zeros(P.law.shape + (5, 5))
+        P0[..., 0, 0] = P0[..., 1, 1] = np.max(sp.meas_var, -1)
+        P0[..., 2, 2] = P0[..., 3, 3] = 0.25  # drift: up to ~0.5/s in normalized units
+        P0[..., 4, 4] = ((sp.lam_hi - sp.lam_lo) / 2) ** 2
+        filt = sl.FilterState(np.where(fresh[..., None], x0, filt.x), np.where(fresh[..., None, None], P0, filt.P))
+        filt = sl.update(filt, sp, np.where(valid[..., None], z, 0.0), valid & started)
+        started = started | valid
+        # predict to the present with the commands sent since the capture
+        now = filt
+        for j in range(1, P.latency + 1):
+            now = sl.predict(now, sp, hist[..., j, 0], hist[..., j, 1], dt)
+        v, w = sl.command(sp, now, t, dt)
+        pick = law == 1
+        out = np.where(pick[..., None], np.where(started[..., None], np.stack([v, w], -1), 0.0), out)
+        s_hat = np.where(pick[..., None], now.x[..., :2], s_hat)
+        lam_out = np.where(pick, now.x[..., 4], lam_out)
+        lo, hi = funnel.per_side_bounds(t, P.ppc.rho_inf, P.ppc.C_lo, P.ppc.C_hi, P.ppc.decay)
+        e_hat = now.x[..., :2] - P.ppc.s_star
+        clamped = np.where(pick, ((e_hat <= lo) | (e_hat >= hi)).any(-1) & started, clamped)
+
+    # ---- lost ball ----
+    mode = P.on_lost
+    lost_cmd = np.where((mode == 1)[..., None], state.cmd, np.where((mode == 2)[..., None], out, 0.0))
+    lost_cmd = np.where(within[..., None], lost_cmd, 0.0)
+    out = np.where(valid[..., None], out, lost_cmd)
+    cmd, sat = saturate(out, state.cmd, P.limits, dt)
+    hist = np.concatenate([hist[..., 1:, :], cmd[..., None, :]], axis=-2)
+    new = LoopState(t, lam_hat, rate, cmd, lost, s_last, filt, started, hist)
+    return cmd, new, StepInfo(valid, sat, clamped, lam_out, s_hat)
