@@ -21,9 +21,15 @@ out = Console(soft_wrap=True)
 err = Console(stderr=True)
 
 
-def _load(path: Path, **overrides) -> scn.Scenario:
+SetOption = Annotated[
+    Optional[list[str]],
+    typer.Option("--set", help="Override a scenario key, KEY=VALUE (TOML value), e.g. sim.frame_rate_hz=30. Repeatable."),
+]
+
+
+def _load(path: Path, sets: list[str] | None = None, **overrides) -> scn.Scenario:
     try:
-        s = scn.load(path)
+        s = scn.load(path, sets)
         return s.with_overrides(**overrides) if overrides else s
     except scn.ScenarioError as exc:
         err.print(f"[red]error[/red] in {path}: {exc}", soft_wrap=True, highlight=False)
@@ -38,21 +44,16 @@ def run(
         Optional[str], typer.Option(help="Override [controller] transform for every follower: paper or centered.")
     ] = None,
     figures: Annotated[bool, typer.Option(help="Write the PNG figures.")] = True,
+    sets: SetOption = None,
 ) -> None:
     """Simulate a scenario; write metrics.json, timeseries.csv, scenario.resolved.toml and figures into --out."""
-    from visform.sim import simulate
-
-    s = _load(scenario, **({"transform": transform} if transform else {}))
+    s = _load(scenario, sets, **({"transform": transform} if transform else {}))
     out_dir = out_dir or Path("runs") / s.name
-    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.fields[t]}"),
-                  TimeElapsedColumn(), console=err, transient=True) as bar:
-        task = bar.add_task(f"simulating {s.name}", total=1.0, t="")
-        res = simulate(s, progress=lambda f: bar.update(task, completed=f, t=f"t = {f * s.spec.duration:6.2f} s"))
-        bar.update(task, description="writing files", completed=1.0)
-        files = res.save(out_dir, resolved_toml=s.resolved_toml(), figures=figures)
+    res, files = _simulate_and_save(s, out_dir, figures)
     m = res.metrics()
-    out.print(f"[bold]{s.name}[/bold]: {m['duration']:g} s simulated in {res.info['wall_s']:.2f} s "
-              f"({res.info['method']}, {res.info['nfev']} right-hand-side calls)")
+    how = (f"{res.info['method']}, {res.info['nfev']} right-hand-side calls" if res.info["mode"] == "continuous"
+           else f"sampled at {res.info['frame_rate_hz']:g} Hz, {res.info['frames']} frames")
+    out.print(f"[bold]{s.name}[/bold]: {m['duration']:g} s simulated in {res.info['wall_s']:.2f} s ({how})")
     for name, fm in m["followers"].items():
         st = fm["settling_time_s"]
         out.print(f"  {name} (leader {fm['leader']}): max funnel ratio {fm['max_funnel_ratio']:.3f}, "
@@ -62,6 +63,82 @@ def run(
     out.print(f"wrote {out_dir}/")
     for name, p in files.items():
         out.print(f"  {p}")
+
+
+def _simulate_and_save(s: scn.Scenario, out_dir: Path, figures: bool, label: str = ""):
+    from visform.sim import simulate
+
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.fields[t]}"),
+                  TimeElapsedColumn(), console=err, transient=True) as bar:
+        task = bar.add_task(f"simulating {s.name}{label}", total=1.0, t="")
+        res = simulate(s, progress=lambda f: bar.update(task, completed=f, t=f"t = {f * s.spec.duration:6.2f} s"))
+        bar.update(task, description="writing files", completed=1.0)
+        files = res.save(out_dir, resolved_toml=s.resolved_toml(), figures=figures)
+    return res, files
+
+
+COMPARE_COLUMNS = [
+    ("fov_violated", "FOV violated", "{}"),
+    ("max_funnel_ratio", "funnel ratio", "{:.3g}"),
+    ("max_paper_funnel_ratio", "paper funnel ratio", "{:.3g}"),
+    ("settling_time_s", "settling s", "{:.2f}"),
+    ("steady_state_error_px", "steady px", "{:.2f}"),
+    ("peak_abs_v", "peak |v|", "{:.3g}"),
+    ("peak_abs_omega", "peak |omega|", "{:.3g}"),
+    ("saturated_fraction", "saturated", "{:.2f}"),
+    ("lost_frames", "lost frames", "{}"),
+]
+
+
+@app.command()
+def compare(
+    scenario: Annotated[Path, typer.Argument(help="Scenario file (TOML).")],
+    laws: Annotated[str, typer.Option(help="Comma-separated laws: paper, sampled, ibvs.")] = "paper,sampled,ibvs",
+    out_dir: Annotated[Optional[Path], typer.Option("--out", "-o", help="Output folder (default runs/NAME-compare).")] = None,
+    figures: Annotated[bool, typer.Option(help="Write the PNG figures of every run.")] = False,
+    sets: SetOption = None,
+) -> None:
+    """Run one scenario with each law (same seed); write DIR/LAW/metrics.json, DIR/compare.csv; print the table."""
+    import csv
+    import io
+
+    from rich.table import Table
+
+    from visform.control.loop import LAWS
+    from visform.results import atomic_write
+
+    names = [x.strip() for x in laws.split(",") if x.strip()]
+    bad = [x for x in names if x not in LAWS]
+    if bad or not names:
+        err.print(f"[red]error[/red]: --laws: unknown law(s) {', '.join(bad) or '(none given)'}; choose from {', '.join(LAWS)}",
+                  soft_wrap=True, highlight=False)
+        raise typer.Exit(2)
+    base = _load(scenario, sets)
+    out_dir = out_dir or Path("runs") / f"{base.name}-compare"
+    rows = []
+    for law in names:
+        s = _load(scenario, sets, law=law)
+        res, _ = _simulate_and_save(s, out_dir / law, figures, label=f" ({law})")
+        for name, m in res.metrics()["followers"].items():
+            rows.append({"law": law, "follower": name, **{k: m[k] for k, _, _ in COMPARE_COLUMNS}})
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=["law", "follower"] + [k for k, _, _ in COMPARE_COLUMNS])
+    w.writeheader()
+    w.writerows(rows)
+    atomic_write(out_dir / "compare.csv", buf.getvalue())
+    info = base.spec.sim
+    title = (f"{base.name}: {info.mode}" + (f", {info.frame_rate_hz:g} Hz, latency {info.latency_frames} frame(s), "
+             f"noise {base.spec.measurement.noise_px:g} px" if info.mode == "sampled" else ""))
+    table = Table(title=title)
+    table.add_column("law")
+    table.add_column("follower")
+    for _, head, _ in COMPARE_COLUMNS:
+        table.add_column(head, justify="right")
+    for r in rows:
+        table.add_row(r["law"], r["follower"],
+                      *("never" if r[k] is None else fmt.format(r[k]) for k, _, fmt in COMPARE_COLUMNS))
+    Console(width=max(out.width, 160)).print(table)
+    out.print(f"wrote {out_dir / 'compare.csv'} and {', '.join(str(out_dir / x / 'metrics.json') for x in names)}")
 
 
 @app.command()

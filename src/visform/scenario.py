@@ -236,22 +236,63 @@ class Scenario:
         return from_dict(d)
 
 
-def load(path: str | Path) -> Scenario:
-    """Read and validate a scenario file; raises :class:`ScenarioError` naming the field."""
+def load(path: str | Path, overrides: list[str] | None = None) -> Scenario:
+    """Read and validate a scenario file; raises :class:`ScenarioError` naming the field.
+
+    ``overrides`` are ``KEY=VALUE`` strings applied first (see :func:`apply_overrides`).
+    """
     path = Path(path)
     try:
         text = path.read_text()
     except OSError as exc:
         raise ScenarioError([("", f"cannot read {path}: {exc.strerror}")]) from exc
-    return loads(text)
+    return loads(text, overrides)
 
 
-def loads(text: str) -> Scenario:
+def loads(text: str, overrides: list[str] | None = None) -> Scenario:
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError([("", f"not valid TOML: {exc}")]) from exc
-    return from_dict(data)
+    return from_dict(apply_overrides(data, overrides or []))
+
+
+def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """Set keys of a parsed scenario from ``KEY=VALUE`` strings, e.g. ``sim.frame_rate_hz=30``,
+    ``controller.law="ibvs"`` (quotes optional for words), ``robots[1].pose=[0, 0, 0]``.
+
+    VALUE is read as a TOML value, else as a string. Returns a new dict.
+    """
+    import copy
+    import re
+
+    data = copy.deepcopy(data)
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            raise ScenarioError([("--set", f"{item!r} is not KEY=VALUE")])
+        try:
+            value = tomllib.loads(f"v = {raw.strip()}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = raw.strip()
+        parts = [p for p in re.split(r"\.|\[(\d+)\]", key.strip()) if p]
+        node: Any = data
+        for i, part in enumerate(parts):
+            last = i == len(parts) - 1
+            idx: Any = int(part) if part.isdigit() else part
+            if isinstance(node, list):
+                if not isinstance(idx, int) or idx >= len(node):
+                    raise ScenarioError([(key, f"--set: no list item {part}")])
+            elif not isinstance(node, dict):
+                raise ScenarioError([(key, "--set: not a table")])
+            if last:
+                node[idx] = value
+            else:
+                if isinstance(node, dict):
+                    node = node.setdefault(idx, {})
+                else:
+                    node = node[idx]
+    return data
 
 
 def from_dict(data: dict[str, Any]) -> Scenario:

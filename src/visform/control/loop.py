@@ -138,7 +138,7 @@ def loop_step(params: LoopParams, state: LoopState, z: Array, t: Array, dt: Arra
     # coasting paper / ibvs: the last measurement moved by (14) with the last command, no leader term
     lam_pred = np.where(law == 2, P.lam_ibvs, lam_hat)
     x_pred = np.concatenate([state.s_last, np.zeros_like(state.s_last), lam_pred[..., None]], -1)
-    with np.errstate(invalid="ignore"):  # s_last is NaN before the first measurement
+    with np.errstate(invalid="ignore", over="ignore"):  # s_last is NaN before the first measurement
         s_coast = state.s_last + gap[..., None] * sl.feature_rate(x_pred, state.cmd[..., 0], state.cmd[..., 1])
     s_use = np.where(valid[..., None], z, s_coast)
     s_last = np.where(valid[..., None], z, np.where((law != 1)[..., None], s_coast, s_last))
