@@ -174,39 +174,24 @@ class Scenario:
 
     def loop_params(self):
         """The per-frame controller of every follower (:class:`visform.control.loop.LoopParams`)."""
-        from visform.control import loop as lp
-        from visform.control import sampled as sl
+        from visform.control.loop import make_loop_params
 
-        fm, spec = self.formation, self.spec
-        P = fm.params
-        cs = self.controllers
-        T = 1.0 / spec.sim.frame_rate_hz
+        fm, spec, cs = self.formation, self.spec, self.controllers
         lim = spec.limits
-        inf = np.inf
-        F = len(cs)
-        meas = spec.measurement
-        noise_px = np.array([self.measurement_noise_px(c) for c in cs])
-        var_px = np.maximum(noise_px**2 + (1 / 12 if meas.quantize else 0.0), 0.1**2)
-        sp = sl.SampledParams(
-            s_star=P.s_star, C_lo=P.C_lo, C_hi=P.C_hi, rho_inf=P.rho_inf, decay=P.decay,
-            kappa=sl.contraction(np.array([self.bandwidth(c) for c in cs]), T),
-            funnel_margin=np.full(F, 0.8),
-            h_sign=P.h_sign, lam_lo=P.lam_lo, lam_hi=P.lam_hi,
-            meas_var=var_px[:, None] / fm.camera.focal**2,
+        return make_loop_params(
+            fm.params, fm.camera.focal,
+            frame_period=1.0 / spec.sim.frame_rate_hz,
+            law=np.array([c.law for c in cs]),
+            lam_hat0=self.lam_hat0, lam_true=1.0 / fm.height,
+            on_lost=np.array([c.on_lost for c in cs]),
+            max_lost_frames=np.array([c.max_lost_frames for c in cs]),
+            v_max=lim.v_max, omega_max=lim.omega_max, a_max=lim.a_max, alpha_max=lim.alpha_max,
+            latency_frames=spec.sim.latency_frames,
+            bandwidth=np.array([self.bandwidth(c) for c in cs]),
+            noise_px=np.array([self.measurement_noise_px(c) for c in cs]),
+            quantize=spec.measurement.quantize,
             drift_psd=np.array([c.drift_psd for c in cs]),
-            lam_psd=np.full(F, 1e-2),
-        )
-        full = lambda x: np.full(F, inf if x is None else float(x))  # noqa: E731
-        return lp.LoopParams(
-            law=np.array([lp.LAWS.index(c.law) for c in cs]),
-            ppc=P, sampled=sp,
             ibvs_gain=np.array([c.ibvs_gain for c in cs]),
-            lam_ibvs=1.0 / fm.height,
-            lam_hat0=self.lam_hat0,
-            on_lost=np.array([lp.ON_LOST.index(c.on_lost) for c in cs]),
-            max_lost=np.array([c.max_lost_frames for c in cs]),
-            limits=lp.Limits(full(lim.v_max), full(lim.omega_max), full(lim.a_max), full(lim.alpha_max)),
-            latency=spec.sim.latency_frames,
         )
 
     def resolved(self) -> dict[str, Any]:

@@ -1,4 +1,4 @@
-"""A thin stateful shell around :func:`visform.control.ppc.ppc_law` for a hand-written robot loop."""
+"""A thin stateful shell around :func:`visform.control.loop.loop_step` for a hand-written robot loop."""
 
 from __future__ import annotations
 
@@ -8,29 +8,31 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from visform.camera import Camera, desired_feature
-from visform.control.ppc import Diagnostics, LawParams, make_params, ppc_law, project_lam_hat
+from visform.control.loop import LoopParams, LoopState, StepInfo, initial_state, loop_step, make_loop_params
+from visform.control.ppc import make_params
 
 
 @dataclass
 class Follower:
-    """One follower's controller: feed it measurements, get ``(v, omega)``.
+    """One follower's controller: feed it each camera frame's measurement, get ``(v, omega)``.
 
     Example, in a robot loop running at camera rate::
 
-        ctrl = Follower.from_desired_pixel(camera, (474.0, 30.6), h_sign=-1)
+        ctrl = Follower.from_desired_pixel(camera, (474.0, 32.1), h_sign=-1, law="sampled",
+                                           frame_rate_hz=50, latency_frames=1, v_max=0.5, omega_max=1.5)
         while True:
             m, n = detect_ball(frame)            # pixels; None when not found
-            v, omega, diag = ctrl.update((m, n), t)
+            v, omega, info = ctrl.update((m, n), t)
 
-    ``lam_hat`` (the estimate of 1/h) is integrated between calls with the
-    adaptation rate of the previous call (zero-order hold, as the command).
+    Everything at the edges (lost ball, non-finite or out-of-image input, the error
+    outside the funnel, the limits) is decided in :func:`loop_step`, as in the simulator.
     """
 
     camera: Camera
-    params: LawParams
-    lam_hat: float
+    params: LoopParams
+    state: LoopState
+    frame_period: float
     _t_prev: float | None = field(default=None, repr=False)
-    _rate_prev: float = field(default=0.0, repr=False)
 
     @classmethod
     def from_desired_feature(
@@ -46,24 +48,23 @@ class Follower:
         decay: float = 2.0,
         height_bounds: ArrayLike = (0.05, 1.0),
         transform: str = "paper",
-        lam_hat0: float | None = None,
+        frame_rate_hz: float = 50.0,
+        **loop,
     ) -> "Follower":
-        """Controller for the desired normalized feature ``s* = (p*, q*)``; defaults are the paper's simulation."""
-        params = make_params(
-            np.asarray(s_star, float),
-            camera.fov(),
-            k1=k1,
-            k2=k2,
-            gamma=gamma,
-            rho_inf=rho_inf_px / camera.focal,
-            decay=decay,
-            height_bounds=height_bounds,
-            h_sign=h_sign,
-            transform=transform,
+        """Controller for the desired normalized feature ``s* = (p*, q*)``.
+
+        Defaults are the paper's simulation parameters and law; ``loop`` takes the
+        keywords of :func:`visform.control.loop.make_loop_params` (``law``, ``latency_frames``,
+        ``v_max``, ``omega_max``, ``on_lost``, ``noise_px``, ...).
+        """
+        ppc = make_params(
+            np.asarray(s_star, float), camera.fov(), k1=k1, k2=k2, gamma=gamma,
+            rho_inf=rho_inf_px / camera.focal, decay=decay, height_bounds=height_bounds,
+            h_sign=h_sign, transform=transform,
         )
-        if lam_hat0 is None:
-            lam_hat0 = np.sign(h_sign) / float(np.asarray(height_bounds)[1])
-        return cls(camera, params, float(project_lam_hat(params, lam_hat0)))
+        T = 1.0 / frame_rate_hz
+        params = make_loop_params(ppc, camera.focal, frame_period=T, **loop)
+        return cls(camera, params, initial_state(params), T)
 
     @classmethod
     def from_desired_pixel(cls, camera: Camera, pixel: ArrayLike, **kw) -> "Follower":
@@ -75,17 +76,20 @@ class Follower:
         """Controller for a desired leader position ``(x_d, y_d)`` in the follower frame, given h."""
         return cls.from_desired_feature(camera, desired_feature(position, h), h_sign=np.sign(h), **kw)
 
-    def update(self, measurement: ArrayLike | None, t: float, *, normalized: bool = False) -> tuple[float, float, Diagnostics]:
-        """One control step: measurement in pixels (or normalized with ``normalized=True``; None if not seen)."""
+    @property
+    def lam_hat(self) -> float:
+        """The current estimate of 1/h."""
+        return float(self.state.lam_hat if self.params.law != 1 else self.state.filt.x[..., 4])
+
+    def update(self, measurement: ArrayLike | None, t: float, *, normalized: bool = False) -> tuple[float, float, StepInfo]:
+        """One frame: the ball's pixel (or normalized with ``normalized=True``; None if not found) at time t."""
+        s = np.full(2, np.nan) if measurement is None else np.asarray(measurement, float)
+        if measurement is not None and not normalized:
+            s = self.camera.normalize(s)
+        dt = self.frame_period
         if self._t_prev is not None and np.isfinite(t) and t > self._t_prev:
-            self.lam_hat = float(project_lam_hat(self.params, self.lam_hat + (t - self._t_prev) * self._rate_prev))
-        if measurement is None:
-            s = np.full(2, np.nan)
-        else:
-            s = np.asarray(measurement, float)
-            s = s if normalized else self.camera.normalize(s)
-        out = ppc_law(self.params, s, t, self.lam_hat)
+            dt = t - self._t_prev
+        cmd, self.state, info = loop_step(self.params, self.state, s, t, dt)
         if np.isfinite(t):
             self._t_prev = float(t)
-        self._rate_prev = float(out.lam_hat_rate)
-        return float(out.v), float(out.omega), out.diag
+        return float(cmd[0]), float(cmd[1]), info

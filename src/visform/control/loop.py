@@ -68,6 +68,64 @@ class StepInfo(NamedTuple):
     clamped: Array  # the law's error was outside its funnel
     lam_hat: Array  # the law's estimate of 1/h
     s_hat: Array  # (..., 2) the feature the law acted on
+    e: Array  # (..., 2) s_hat - s*
+    lower: Array  # (..., 2) the law's funnel at t ((17) for paper and ibvs, (S1) for sampled)
+    upper: Array
+    lost: Array  # consecutive frames without a valid measurement
+
+
+def make_loop_params(
+    ppc: LawParams,
+    focal: Array,
+    *,
+    frame_period: float,
+    law: str | Array = "paper",
+    lam_hat0: Array | float | None = None,
+    lam_true: Array | float | None = None,
+    on_lost: str | Array = "hold",
+    max_lost_frames: int | Array = 25,
+    v_max: float | Array | None = None,
+    omega_max: float | Array | None = None,
+    a_max: float | Array | None = None,
+    alpha_max: float | Array | None = None,
+    latency_frames: int = 0,
+    bandwidth: float | Array | None = None,
+    noise_px: float | Array = 0.5,
+    quantize: bool = False,
+    drift_psd: float | Array = 0.01,
+    ibvs_gain: float | Array = 2.0,
+    funnel_margin: float = 0.8,
+) -> LoopParams:
+    """Per-frame controller parameters for the batch of ``ppc`` (names or arrays of names broadcast).
+
+    ``bandwidth`` (rad/s) of the sampled law defaults to ``max(4, 3 l)``; ``noise_px`` is
+    what its filter assumes (plus 1/12 px^2 with ``quantize``, at least 0.1 px).
+    ``lam_true`` (the true 1/h) is needed by the IBVS baseline only.
+    """
+    shape = ppc.h_sign.shape
+    full = lambda x: np.broadcast_to(np.asarray(np.inf if x is None else x, float), shape).copy()  # noqa: E731
+    index = lambda names, table: np.broadcast_to(  # noqa: E731
+        np.vectorize(table.index, otypes=[int])(np.asarray(names)), shape).copy()
+    laws = index(law, LAWS)
+    if (laws == 2).any() and lam_true is None:
+        raise ValueError("law 'ibvs' is the baseline with the true h: give lam_true = 1/h")
+    decay = ppc.decay[..., 0]
+    bw = np.maximum(4.0, 3.0 * decay) if bandwidth is None else full(bandwidth)
+    var_px = np.maximum(full(noise_px) ** 2 + (1 / 12 if quantize else 0.0), 0.1**2)
+    sp = sl.SampledParams(
+        s_star=ppc.s_star, C_lo=ppc.C_lo, C_hi=ppc.C_hi, rho_inf=ppc.rho_inf, decay=ppc.decay,
+        kappa=sl.contraction(bw, frame_period), funnel_margin=full(funnel_margin),
+        h_sign=ppc.h_sign, lam_lo=ppc.lam_lo, lam_hi=ppc.lam_hi,
+        meas_var=var_px[..., None] / np.asarray(focal, float) ** 2,
+        drift_psd=full(drift_psd), lam_psd=full(1e-2),
+    )
+    lam0 = ppc.h_sign * ppc.lam_lo if lam_hat0 is None else full(lam_hat0)
+    return LoopParams(
+        law=laws, ppc=ppc, sampled=sp, ibvs_gain=full(ibvs_gain),
+        lam_ibvs=full(np.nan if lam_true is None else lam_true), lam_hat0=lam0,
+        on_lost=index(on_lost, ON_LOST), max_lost=np.broadcast_to(np.asarray(max_lost_frames, int), shape).copy(),
+        limits=Limits(full(v_max), full(omega_max), full(a_max), full(alpha_max)), latency=int(latency_frames),
+    )
 
 
 def initial_state(params: LoopParams) -> LoopState:
@@ -193,4 +251,10 @@ def loop_step(params: LoopParams, state: LoopState, z: Array, t: Array, dt: Arra
     cmd, sat = saturate(out, state.cmd, P.limits, dt)
     hist = np.concatenate([hist[..., 1:, :], cmd[..., None, :]], axis=-2)
     new = LoopState(t, lam_hat, rate, cmd, lost, s_last, filt, started, hist)
-    return cmd, new, StepInfo(valid, sat, clamped, lam_out, s_hat)
+    rho = funnel.performance(t, P.ppc.rho_inf, P.ppc.C_lo, P.ppc.C_hi, P.ppc.decay)
+    lower, upper = funnel.bounds(rho, P.ppc.C_lo, P.ppc.C_hi)
+    if (law == 1).any():
+        lower = np.where((law == 1)[..., None], lo, lower)
+        upper = np.where((law == 1)[..., None], hi, upper)
+    info = StepInfo(valid, sat, clamped, lam_out, s_hat, s_hat - P.ppc.s_star, lower, upper, lost)
+    return cmd, new, info

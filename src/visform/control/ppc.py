@@ -124,8 +124,9 @@ def make_params(
 
 
 def project_lam_hat(params: LawParams, lam_hat: ArrayLike) -> Array:
-    """Projection set of (27): ``1/h_max <= sgn(h) lam_hat <= 1/h_min``."""
-    a = np.minimum(np.maximum(params.h_sign * np.asarray(lam_hat, float), params.lam_lo), params.lam_hi)
+    """Projection set of (27): ``1/h_max <= sgn(h) lam_hat <= 1/h_min`` (a non-finite estimate -> 1/h_max)."""
+    a = params.h_sign * np.asarray(lam_hat, float)
+    a = np.where(np.isfinite(a), np.minimum(np.maximum(a, params.lam_lo), params.lam_hi), params.lam_lo)
     return params.h_sign * a
 
 
