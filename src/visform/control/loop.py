@@ -178,6 +178,7 @@ def loop_step(params: LoopParams, state: LoopState, z: Array, t: Array, dt: Arra
     P = params
     z = np.asarray(z, float)
     t = np.broadcast_to(np.asarray(t, float), P.law.shape)
+    t = np.where(np.isfinite(t), np.maximum(t, 0.0), 0.0)  # the funnel starts at t = 0
     dt = np.broadcast_to(np.asarray(dt, float), P.law.shape)
     e = z - P.ppc.s_star
     valid = ((e >= -P.ppc.C_lo) & (e <= P.ppc.C_hi)).all(-1)
