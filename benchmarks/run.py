@@ -105,6 +105,47 @@ def bench_scaling(sizes=(2, 8, 32)) -> None:
         print(f"  F = {len(fm.followers):3d}: visform {1e6 * a:7.1f} us, pure-Python {1e6 * b:7.1f} us, ratio {b / a:5.2f}x")
 
 
+def bench_fuzz(n: int = 1_000_000) -> None:
+    """10^6 random measurements, times and states through the per-frame loop of each law."""
+    from visform import Camera
+    from visform.control.loop import LAWS, initial_state, loop_step, make_loop_params
+    from visform.control.ppc import make_params
+
+    cam = Camera(616.0, 616.0, 320.0, 240.0, 640, 480)
+    rng = np.random.default_rng(12)
+    print(f"fuzzing the per-frame loop with {n:.0e} random inputs per law (NaN, inf, 1e300, q = 0, out of funnel):")
+    for law in LAWS:
+        h = rng.choice([-1, 1], n) * rng.uniform(0.1, 0.9, n)
+        s_star = np.column_stack([rng.uniform(-0.45, 0.45, n), np.sign(h) * rng.uniform(0.05, 0.35, n)])
+        ppc = make_params(s_star, cam.fov(), k1=[0.05, 0.08], k2=[0.005, 0.002], gamma=0.5, rho_inf=5 / cam.focal,
+                          decay=2.0, height_bounds=[0.05, 1.0], h_sign=np.sign(h))
+        P = make_loop_params(ppc, cam.focal, frame_period=0.02, law=law, lam_true=1 / h, v_max=0.5, omega_max=1.5)
+        kinds = rng.integers(0, 6, n)
+        z = rng.uniform(-0.6, 0.6, (n, 2))
+        z[kinds == 0] = np.nan
+        z[kinds == 1] = np.inf
+        z[kinds == 2] *= 1e300
+        z[kinds == 3, 1] = 0.0
+        t = rng.choice([0.0, 0.5, 5.0, 1e12, np.nan, -1.0], n)
+        t0 = time.perf_counter()
+        with np.errstate(all="ignore"):
+            cmd, _, _ = loop_step(P, initial_state(P), z, t, 0.02)
+        wall = time.perf_counter() - t0
+        bad = int((~np.isfinite(cmd)).any(-1).sum() + (np.abs(cmd[:, 0]) > 0.5).sum() + (np.abs(cmd[:, 1]) > 1.5).sum())
+        print(f"  {law:8s}: {bad} commands non-finite or outside the limits; {1e9 * wall / n:6.0f} ns per follower-step")
+
+
+def bench_sampled(repeat: int = 3) -> None:
+    s = scn.load(ROOT / "scenarios" / "paper_fig5_50hz.toml")
+    from visform.sim import simulate
+
+    t, res = median_time(lambda: simulate(s), repeat)
+    print(f"paper_fig5_50hz sampled (10 s, 500 frames, sampled law): {t:.3f} s wall, "
+          f"{1e3 * t / res.info['frames']:.2f} ms per frame for 4 followers")
+
+
 if __name__ == "__main__":
     bench_fig5()
     bench_scaling()
+    bench_sampled()
+    bench_fuzz()

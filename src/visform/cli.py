@@ -83,8 +83,8 @@ COMPARE_COLUMNS = [
     ("max_paper_funnel_ratio", "paper funnel ratio", "{:.3g}"),
     ("settling_time_s", "settling s", "{:.2f}"),
     ("steady_state_error_px", "steady px", "{:.2f}"),
-    ("peak_abs_v", "peak |v|", "{:.3g}"),
-    ("peak_abs_omega", "peak |omega|", "{:.3g}"),
+    ("peak_abs_v", "peak v", "{:.3g}"),
+    ("peak_abs_omega", "peak omega", "{:.3g}"),
     ("saturated_fraction", "saturated", "{:.2f}"),
     ("lost_frames", "lost frames", "{}"),
 ]
@@ -138,7 +138,15 @@ def compare(
         table.add_row(r["law"], r["follower"],
                       *("never" if r[k] is None else fmt.format(r[k]) for k, _, fmt in COMPARE_COLUMNS))
     Console(width=max(out.width, 160)).print(table)
-    out.print(f"wrote {out_dir / 'compare.csv'} and {', '.join(str(out_dir / x / 'metrics.json') for x in names)}")
+    md = [f"**{title}** (`visform compare {scenario.name}" + "".join(f" --set {x}" for x in sets or []) + "`)", "",
+          "| law | follower | " + " | ".join(h for _, h, _ in COMPARE_COLUMNS) + " |",
+          "|---" * (2 + len(COMPARE_COLUMNS)) + "|"]
+    for r in rows:
+        cells = ["never" if r[k] is None else fmt.format(r[k]) for k, _, fmt in COMPARE_COLUMNS]
+        md.append(f"| {r['law']} | {r['follower']} | " + " | ".join(cells).replace("|", "|") + " |")
+    atomic_write(out_dir / "compare.md", "\n".join(md) + "\n")
+    out.print(f"wrote {out_dir / 'compare.csv'}, {out_dir / 'compare.md'} and "
+              f"{', '.join(str(out_dir / x / 'metrics.json') for x in names)}")
 
 
 @app.command()
