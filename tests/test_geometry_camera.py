@@ -80,3 +80,15 @@ def test_desired_features_of_fig5_match_the_paper():
 def test_visible_checks_the_image_box_and_the_front_of_the_camera(rel, ok):
     rel = np.array(rel)
     assert bool(visible(rel, feature(rel, -0.27), CAM.fov())) is ok
+
+
+def test_closed_form_G_inverse_equals_a_linear_solve():
+    from visform.camera import interaction_matrix, interaction_solve
+
+    rng = np.random.default_rng(10)
+    s = np.column_stack([rng.uniform(-0.5, 0.5, 300), rng.choice([-1, 1], 300) * rng.uniform(0.05, 0.4, 300)])
+    r = rng.normal(size=(300, 2))
+    a, b = interaction_solve(s, r, np.sign(s[:, 1]))
+    np.testing.assert_allclose(np.column_stack([a, b]), np.linalg.solve(interaction_matrix(s), r[..., None])[..., 0],
+                               rtol=1e-10)
+    assert np.isfinite(interaction_solve(np.array([0.2, 0.0]), np.array([1.0, 1.0]), -1.0)).all()

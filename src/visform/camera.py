@@ -99,6 +99,30 @@ def interaction_matrix(s: ArrayLike) -> Array:
     return np.stack([np.stack([pq, 1 + p * p], -1), np.stack([q * q, pq], -1)], -2)
 
 
+Q_MIN = 1e-6  # |q| below this is the horizon line, where G is singular
+
+
+def interaction_solve(s: ArrayLike, r: ArrayLike, q_sign: ArrayLike) -> tuple[Array, Array]:
+    """``[a, b] = G(s)^-1 r`` in closed form (23): ``det G = -q^2``.
+
+    Where ``|q| < Q_MIN`` (G singular: the ball on the horizon line, Assumption 3)
+    q is replaced by ``q_sign Q_MIN`` so the result stays finite.
+    """
+    s = np.asarray(s, float)
+    r = np.asarray(r, float)
+    p, q = s[..., 0], s[..., 1]
+    q = np.where(np.abs(q) < Q_MIN, np.asarray(q_sign, float) * Q_MIN, q)
+    return ((1.0 + p * p) * r[..., 1] - p * q * r[..., 0]) / (q * q), r[..., 0] - (p / q) * r[..., 1]
+
+
+def own_motion_rate(s: ArrayLike, lam_v: ArrayLike, omega: ArrayLike) -> Array:
+    """``G(s) [lam v, omega]``: the feature velocity the follower's own motion causes, (14)/(23)."""
+    s = np.asarray(s, float)
+    p, q = s[..., 0], s[..., 1]
+    pq = p * q
+    return np.stack([pq * lam_v + (1 + p * p) * omega, q * q * lam_v + pq * omega], -1)
+
+
 def leader_term(s: ArrayLike, theta_lf: ArrayLike) -> Array:
     """``f = [-q sin th_lf - pq cos th_lf, -q^2 cos th_lf]`` of eq. (23)."""
     s = np.asarray(s, dtype=float)
@@ -112,6 +136,5 @@ def image_kinematics(
 ) -> Array:
     """Feature velocity, eq. (14) = (23): ``s' = G [v_f/h, omega_f] + f v_l / h``."""
     lam = 1.0 / np.asarray(h, dtype=float)
-    u = np.stack(np.broadcast_arrays(lam * np.asarray(v_f, float), np.asarray(omega_f, float)), -1)
-    G = interaction_matrix(s)
-    return np.einsum("...ij,...j->...i", G, u) + (lam * np.asarray(v_l, float))[..., None] * leader_term(s, theta_lf)
+    own = own_motion_rate(s, lam * np.asarray(v_f, float), np.asarray(omega_f, float))
+    return own + (lam * np.asarray(v_l, float))[..., None] * leader_term(s, theta_lf)

@@ -89,17 +89,6 @@ class Formation:
         """``"R1-R2"`` (leader-follower) for each follower."""
         return [f"{self.names[j]}-{self.names[i]}" for i, j in zip(self.followers, self.leaders_of_followers)]
 
-    def depth(self) -> Array:
-        """Number of leaders above each robot (0 for driven robots)."""
-        leader = np.asarray(self.leader)
-        d = np.zeros(len(leader), int)
-        for i in range(len(leader)):
-            j = leader[i]
-            while j >= 0:
-                d[i] += 1
-                j = leader[j]
-        return d
-
     def driven_velocity(self, t: float) -> Array:
         """``(v, omega)`` of the driven robots at time t, (R, 2)."""
         return np.stack([p.at(t) for p in self.profiles]) if self.profiles else np.zeros((0, 2))

@@ -46,13 +46,6 @@ def unicycle_arc(pose: ArrayLike, v: ArrayLike, omega: ArrayLike, dt: float) -> 
     )
 
 
-def rotation(theta: ArrayLike) -> Array:
-    """The rotation matrix R(theta) of eq. (2), world frame to body frame, shape (..., 2, 2)."""
-    theta = np.asarray(theta, dtype=float)
-    c, s = np.cos(theta), np.sin(theta)
-    return np.stack([np.stack([c, s], -1), np.stack([-s, c], -1)], -2)
-
-
 def relative_pose(leader: ArrayLike, follower: ArrayLike) -> Array:
     """Leader pose in the follower frame, eqs. (2) and (4).
 

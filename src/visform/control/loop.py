@@ -23,7 +23,8 @@ import numpy as np
 
 from visform import funnel
 from visform.control import sampled as sl
-from visform.control.ppc import LawParams, Q_MIN, ppc_law, project_lam_hat
+from visform.camera import interaction_solve
+from visform.control.ppc import LawParams, ppc_law, project_lam_hat
 from visform.geometry import Array
 
 LAWS = ("paper", "sampled", "ibvs")
@@ -165,12 +166,9 @@ def saturate(cmd: Array, prev: Array, limits: Limits, dt: Array) -> tuple[Array,
 
 def _ibvs(params: LoopParams, s: Array) -> Array:
     """Classic IBVS: ``[v/h, omega] = -G^-1 k e`` with the true h, no funnel (the baseline)."""
-    e = s - params.ppc.s_star
-    u = -params.ibvs_gain[..., None] * e
-    p, q = s[..., 0], s[..., 1]
-    q = np.where(np.abs(q) < Q_MIN, params.ppc.h_sign * Q_MIN, q)
-    vbar = ((1.0 + p * p) * u[..., 1] - p * q * u[..., 0]) / (q * q)
-    return np.stack([vbar / params.lam_ibvs, u[..., 0] - (p / q) * u[..., 1]], -1)
+    u = -params.ibvs_gain[..., None] * (s - params.ppc.s_star)
+    vbar, omega = interaction_solve(s, u, params.ppc.h_sign)
+    return np.stack([vbar / params.lam_ibvs, omega], -1)
 
 
 def loop_step(params: LoopParams, state: LoopState, z: Array, t: Array, dt: Array) -> tuple[Array, LoopState, StepInfo]:

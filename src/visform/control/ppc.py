@@ -36,10 +36,10 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from visform import funnel
+from visform.camera import Q_MIN, interaction_solve
 from visform.geometry import Array
 
 XI_MARGIN = 1e-9
-Q_MIN = 1e-6
 PROJECTION_LAYER = 1e-4
 
 
@@ -158,14 +158,11 @@ def ppc_law(params: LawParams, s: ArrayLike, t: ArrayLike, lam_hat: ArrayLike) -
     J = funnel.jacobian(xi_c, rho, P.C_lo, P.C_hi)
     u = -(P.k1 / J + P.k2 * J) * eps  # (J^-1 K1 + K2 J) eps, J diagonal
 
-    p = s[..., 0]
-    q = s[..., 1]
     # a visible ball has q of the sign of h; near q = 0 (the horizon) G is singular
-    q = np.where(np.abs(q) < Q_MIN, P.h_sign * Q_MIN, q)
-    # G^-1 u in closed form, det G = -q^2 (23)
+    vbar, wbar = interaction_solve(s, u, P.h_sign)
+    p = s[..., 0]
+    q = np.where(np.abs(s[..., 1]) < Q_MIN, P.h_sign * Q_MIN, s[..., 1])
     pq = p * q
-    vbar = ((1.0 + p * p) * u[..., 1] - pq * u[..., 0]) / (q * q)
-    wbar = u[..., 0] - (p / q) * u[..., 1]
 
     lam = project_lam_hat(P, lam_hat)
     v = vbar / lam

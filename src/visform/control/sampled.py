@@ -25,7 +25,7 @@ from typing import NamedTuple
 import numpy as np
 
 from visform import funnel
-from visform.control.ppc import Q_MIN
+from visform.camera import interaction_solve, own_motion_rate
 from visform.geometry import Array
 
 N_SUBSTEPS = 4  # Euler substeps of (14) inside one frame for the filter's prediction
@@ -54,9 +54,7 @@ class FilterState(NamedTuple):
 
 def feature_rate(x: Array, v: Array, omega: Array) -> Array:
     """``s' = G(s) [lam v, omega] + d``, eqs. (14)/(23) with the leader term as a drift d."""
-    p, q, lam = x[..., 0], x[..., 1], x[..., 4]
-    lv = lam * v
-    return np.stack([p * q * lv + (1 + p * p) * omega + x[..., 2], q * q * lv + p * q * omega + x[..., 3]], -1)
+    return own_motion_rate(x[..., :2], x[..., 4] * v, omega) + x[..., 2:4]
 
 
 def predict(fs: FilterState, params: SampledParams, v: Array, omega: Array, T: Array) -> FilterState:
@@ -139,15 +137,8 @@ def command(params: SampledParams, fs: FilterState, t: Array, T: Array) -> tuple
     kappa = contraction_needed(params, e, np.asarray(t, float) + T)
     r_fb = -(kappa / T[..., None]) * e  # feedback: contract the error
     r_ff = -x[..., 2:4]  # feedforward: cancel the leader's drift
-    p = s[..., 0]
-    q = s[..., 1]
-    q = np.where(np.abs(q) < Q_MIN, params.h_sign * Q_MIN, q)
-
-    def g_inv(r):  # G^-1 r in closed form, det G = -q^2 (23)
-        return ((1.0 + p * p) * r[..., 1] - p * q * r[..., 0]) / (q * q), r[..., 0] - (p / q) * r[..., 1]
-
-    vb_fb, w_fb = g_inv(r_fb)
-    vb_ff, w_ff = g_inv(r_ff)
+    vb_fb, w_fb = interaction_solve(s, r_fb, params.h_sign)
+    vb_ff, w_ff = interaction_solve(s, r_ff, params.h_sign)
     a = params.h_sign * x[..., 4]
     lam_hat = params.h_sign * np.minimum(np.maximum(a, params.lam_lo), params.lam_hi)
     cautious = a + np.sqrt(np.maximum(fs.P[..., 4, 4], 0.0))
