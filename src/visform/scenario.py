@@ -11,11 +11,11 @@ from __future__ import annotations
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, Optional
 
 import numpy as np
 import tomli_w
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 
 from visform.camera import Camera, desired_feature, feature
 from visform.control.ppc import make_params
@@ -96,21 +96,12 @@ class ControllerConfig(_Model):
     ibvs_gain: Pos = 2.0  # IBVS baseline, 1/s
 
 
-class ControllerOverride(_Model):
-    k1: tuple[Pos, Pos] | None = None
-    k2: tuple[Pos, Pos] | None = None
-    gamma: Pos | None = None
-    rho_inf_px: Pos | None = None
-    decay: Pos | None = None
-    height_bounds: tuple[float, float] | None = None
-    transform: Literal["paper", "centered"] | None = None
-    law: Literal["paper", "sampled", "ibvs"] | None = None
-    on_lost: Literal["stop", "hold", "coast"] | None = None
-    max_lost_frames: Annotated[int, Field(ge=0)] | None = None
-    bandwidth: Pos | None = None
-    measurement_noise_px: Pos | None = None
-    drift_psd: Pos | None = None
-    ibvs_gain: Pos | None = None
+# [robots.controller]: any [controller] key, each optional (None: take the [controller] value)
+ControllerOverride = create_model(
+    "ControllerOverride",
+    __base__=_Model,
+    **{k: (Optional[f.annotation], None) for k, f in ControllerConfig.model_fields.items()},
+)
 
 
 class RobotConfig(_Model):
