@@ -50,6 +50,25 @@ class Detection(NamedTuple):
 NOT_FOUND = Detection(False, np.array([np.nan, np.nan]), float("nan"), 0.0, np.array([np.nan, np.nan]))
 
 
+def _median(x: Array) -> float:
+    k = len(x) // 2
+    return float(np.partition(x, k)[k])
+
+
+def _solve3(A: Array, b: Array) -> Array:
+    """Solve a 3x3 system by Cramer's rule in plain floats (numpy's solve costs ~50 us here)."""
+    (a, b_, c), (d, e, f), (g, h, i) = A.tolist()
+    x, y, z = b.tolist()
+    det = a * (e * i - f * h) - b_ * (d * i - f * g) + c * (d * h - e * g)
+    if det == 0 or not np.isfinite(det):
+        return np.linalg.lstsq(A, b, rcond=None)[0]
+    return np.array([
+        (x * (e * i - f * h) - b_ * (y * i - f * z) + c * (y * h - e * z)) / det,
+        (a * (y * i - f * z) - x * (d * i - f * g) + c * (d * z - y * g)) / det,
+        (a * (e * z - y * h) - b_ * (d * z - y * g) + x * (d * h - e * g)) / det,
+    ])
+
+
 def fit_circle(x: Array, y: Array, iterations: int = 5) -> tuple[float, float, float, Array]:
     """Least-squares circle through points: algebraic (Kasa) start, geometric Gauss-Newton, MAD outliers out.
 
@@ -57,7 +76,7 @@ def fit_circle(x: Array, y: Array, iterations: int = 5) -> tuple[float, float, f
     """
     A = np.column_stack([x, y, np.ones_like(x)])
     b = x * x + y * y
-    sol, *_ = np.linalg.lstsq(A, b, rcond=None)
+    sol = _solve3(A.T @ A, A.T @ b)
     xc, yc = sol[0] / 2, sol[1] / 2
     r = np.sqrt(max(sol[2] + xc * xc + yc * yc, 1e-12))
     keep = np.ones(len(x), bool)
@@ -66,54 +85,56 @@ def fit_circle(x: Array, y: Array, iterations: int = 5) -> tuple[float, float, f
         d = np.hypot(dx, dy)
         res = d - r
         if it >= 1:
-            mad = np.median(np.abs(res[keep] - np.median(res[keep]))) + 1e-3
+            mad = _median(np.abs(res[keep] - _median(res[keep]))) + 1e-3
             keep = np.abs(res) < 3.0 * 1.4826 * mad + 0.05
             if keep.sum() < 6:
                 keep[:] = True
         dk = np.maximum(d[keep], 1e-9)
         Jm = np.column_stack([-dx[keep] / dk, -dy[keep] / dk, -np.ones(keep.sum())])
-        step, *_ = np.linalg.lstsq(Jm, -res[keep], rcond=None)
+        step = _solve3(Jm.T @ Jm, -(Jm.T @ res[keep]))
         xc, yc, r = xc + step[0], yc + step[1], r + step[2]
     return float(xc), float(yc), float(abs(r)), keep
 
 
 def fit_sphere_image(camera: Camera, m: Array, n: Array, center0: Array, radius0: float,
-                     iterations: int = 6) -> tuple[Array, float, Array]:
+                     iterations: int = 3) -> tuple[Array, float, Array]:
     """Fit the exact image of a sphere to silhouette points (pixels); returns (centre px, alpha, inliers).
 
     The silhouette of a sphere is the cone of rays at the angle ``alpha`` (its angular
-    radius) around the direction ``w`` of its centre. Gauss-Newton on ``(p, q, alpha)``, with
-    ``w ~ (p, q, 1)``, minimizing ``f (angle(d_i, w) - alpha)`` (about pixels), outliers out
-    at 3 MADs. The image of the centre is ``(p, q)`` itself: no radius of the ball is needed,
-    and the outward shift of the ellipse's centre never enters.
+    radius) around the direction ``w`` of its centre: ``d_i . w = cos(alpha)`` for unit rays
+    ``d_i``. Gauss-Newton on ``(p, q, c = cos alpha)`` with ``w ~ (p, q, 1)`` on the residual
+    ``(d_i . w - c) f / sin(alpha)`` (about pixels), outliers out at 3 MADs. The image of the
+    centre is ``(p, q)`` itself: no radius of the ball is needed, and the outward shift of the
+    ellipse's centre never enters.
     """
     d = np.column_stack([(m - camera.cx) / camera.fx, (n - camera.cy) / camera.fy, np.ones_like(m)])
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    d /= np.sqrt((d * d).sum(axis=1))[:, None]
     f = 0.5 * (camera.fx + camera.fy)
     s0 = camera.normalize(center0)
-    x = np.array([s0[0], s0[1], np.arctan(radius0 / f)])
+    p, q = s0
+    c = np.cos(np.arctan(radius0 / f))
     keep = np.ones(len(m), bool)
-
-    def residual(x):
-        w = np.array([x[0], x[1], 1.0])
-        w /= np.linalg.norm(w)
-        ang = np.arctan2(np.linalg.norm(np.cross(d, w), axis=1), d @ w)
-        return f * (ang - x[2])
-
-    h = 1e-7
     for it in range(iterations):
-        r = residual(x)
-        if it >= 1:
-            mad = np.median(np.abs(r[keep] - np.median(r[keep]))) + 1e-3
-            keep = np.abs(r) < 3.0 * 1.4826 * mad + 0.05
+        k = np.sqrt(p * p + q * q + 1.0)
+        w = np.array([p, q, 1.0]) / k
+        dw = d @ w
+        sa = np.sqrt(max(1.0 - c * c, 1e-12))
+        r = (dw - c) * (f / sa)
+        if it == 1:  # outliers (occlusion, a distractor's edge) out once the fit is close
+            med = _median(r)
+            mad = _median(np.abs(r - med)) + 1e-3
+            keep = np.abs(r - med) < 3.0 * 1.4826 * mad + 0.05
             if keep.sum() < 6:
                 keep[:] = True
-        Jm = np.column_stack([(residual(x + h * e) - r) / h for e in np.eye(3)])[keep]
-        step, *_ = np.linalg.lstsq(Jm, -r[keep], rcond=None)
-        x = x + step
-        if np.abs(step[:2]).max() < 1e-9:
+        # d(d.w)/dp = (d_x - w_x (d.w)) / k, likewise for q
+        Jp = (d[:, 0] - w[0] * dw) / k
+        Jq = (d[:, 1] - w[1] * dw) / k
+        Jm = np.column_stack([Jp, Jq, -np.ones_like(dw)])[keep]
+        step = _solve3(Jm.T @ Jm, -(Jm.T @ (dw - c)[keep]))
+        p, q, c = p + step[0], q + step[1], float(np.clip(c + step[2], -1.0, 1.0 - 1e-12))
+        if abs(step[0]) + abs(step[1]) < 1e-10:
             break
-    return camera.to_pixel(x[:2]), float(x[2]), keep
+    return camera.to_pixel([p, q]), float(np.arccos(c)), keep
 
 
 @dataclass
@@ -142,8 +163,13 @@ class BallDetector:
     def detect(self, rgb: Array) -> Detection:
         """Detect the ball in one frame (H, W, 3) uint8 RGB."""
         H, W = rgb.shape[:2]
-        if self.tracking and self._last is not None:
+        if self.tracking and self._last is not None and self.method == "contour":
+            # first try the edge search around the last circle itself (no segmentation)
             m, n, r = self._last
+            det = self._refine(rgb, m - 0.5, n - 0.5, r, np.pi * r * r)
+            if det.found and abs(det.radius - r) < 0.2 * r + 2 and np.hypot(*(det.center_fit - (m, n))) < 0.5 * r + 3:
+                self._last = (*det.center_fit, det.radius)
+                return det
             half = 2.0 * r + 12
             j0, j1 = max(int(m - half), 0), min(int(m + half) + 1, W)
             i0, i1 = max(int(n - half), 0), min(int(n + half) + 1, H)
@@ -167,48 +193,60 @@ class BallDetector:
     def _detect_in(self, rgb: Array, j0: int, i0: int, j1: int, i1: int) -> Detection:
         cv2 = require_cv2()
         roi = rgb[i0:i1, j0:j1]
-        hsv = cv2.cvtColor(roi, cv2.COLOR_RGB2HSV)
+        # the coarse search runs at half resolution on large windows (4x fewer pixels)
+        scale = 2 if roi.shape[0] * roi.shape[1] > 40_000 else 1
+        small = cv2.resize(roi, (roi.shape[1] // 2, roi.shape[0] // 2), interpolation=cv2.INTER_NEAREST) if scale > 1 else roi
+        hsv = cv2.cvtColor(small, cv2.COLOR_RGB2HSV)
         mask = cv2.inRange(hsv, self.hsv_lo, self.hsv_hi)
         mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, self._kernel)
         if self.method == "hough":
-            return self._hough(mask, j0, i0)
-        contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+            return self._hough(cv2.inRange(cv2.cvtColor(roi, cv2.COLOR_RGB2HSV), self.hsv_lo, self.hsv_hi), j0, i0)
+        contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         best, area = None, 0.0
         for c in contours:
             a = cv2.contourArea(c)
             if a > area:
                 best, area = c, a
+        area *= scale * scale
         if best is None or area < self.min_area_px:
             return NOT_FOUND
-        (cm, cn), r0 = cv2.minEnclosingCircle(best)
-        mom = cv2.moments(best)
-        if mom["m00"] > 0:
-            cm, cn = mom["m10"] / mom["m00"], mom["m01"] / mom["m00"]
-        r0 = max(np.sqrt(area / np.pi), 2.0)
-        return self._refine(rgb, roi, j0, i0, cm, cn, r0, area)
+        # coarse circle: algebraic fit to the contour points off the frame border (a cut ball
+        # keeps its true radius), in frame coordinates
+        pts = best[:, 0, :].astype(float) * scale + [j0, i0]
+        H, W = rgb.shape[:2]
+        inner = (pts[:, 0] > scale) & (pts[:, 0] < W - 1 - scale) & (pts[:, 1] > scale) & (pts[:, 1] < H - 1 - scale)
+        if inner.sum() >= 5:
+            cm, cn, r0, _ = fit_circle(pts[inner, 0], pts[inner, 1], iterations=0)
+        else:
+            (cm, cn), r0 = cv2.minEnclosingCircle(pts.astype(np.float32))
+        if not np.isfinite([cm, cn, r0]).all() or r0 > 2 * max(H, W):
+            return NOT_FOUND
+        return self._refine(rgb, cm, cn, max(r0 + 0.5 * (scale - 1), 2.0), area)
 
-    def _refine(self, rgb, roi, j0, i0, cm, cn, r0, area) -> Detection:
-        """Sub-pixel edge points along rays, circle fit, perspective correction (steps 3-5)."""
+    def _refine(self, rgb, gm, gn, r0, area) -> Detection:
+        """Sub-pixel edge points along rays, circle fit, perspective correction (steps 3-5).
+
+        ``(gm, gn, r0)``: the coarse circle in frame coordinates (pixel centres at integers).
+        """
         cv2 = require_cv2()
         H, W = rgb.shape[:2]
-        # the contrast channel R - B on a crop around the coarse circle only (frame coordinates)
-        reach = 1.5 * r0 + 5.0
-        gm, gn = cm + j0, cn + i0
+        band = 5.0 + 0.1 * r0  # how far the coarse radius may be off
+        reach = r0 + band + 2.0
         c0, c1 = max(int(gm - reach), 0), min(int(gm + reach) + 2, W)
         r0_, r1_ = max(int(gn - reach), 0), min(int(gn + reach) + 2, H)
+        if c1 - c0 < 3 or r1_ - r0_ < 3:
+            return NOT_FOUND
         crop = rgb[r0_:r1_, c0:c1]
-        contrast = cv2.subtract(crop[..., 0], crop[..., 2], dtype=cv2.CV_32F)
-        # samples from 0.5 r0 to 1.5 r0 + 3 px along each ray, 0.25 px apart
-        radii = np.arange(0.5 * r0, 1.5 * r0 + 3.0, 0.25, dtype=np.float32)
-        xs = (gm - c0 + self._dirs[:, :1] * radii).astype(np.float32)  # crop pixel coordinates
+        contrast = cv2.subtract(crop[..., 0], crop[..., 2], dtype=cv2.CV_32F)  # R - B
+        radii = np.arange(max(r0 - band, 0.5), r0 + band, 0.25, dtype=np.float32)
+        xs = (gm - c0 + self._dirs[:, :1] * radii).astype(np.float32)  # crop coordinates
         ys = (gn - r0_ + self._dirs[:, 1:] * radii).astype(np.float32)
         prof = cv2.remap(contrast, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        # a sample outside the frame is not data: rays that leave the image end there
-        off = ((xs + c0 < 0) | (xs + c0 > W - 1) | (ys + r0_ < 0) | (ys + r0_ > H - 1))
-        k_in = max(int(np.searchsorted(radii, r0 - 2.0)), 1)
-        k_out = min(int(np.searchsorted(radii, r0 + 2.0)), len(radii) - 1)
-        inside = np.median(prof[:, :k_in], axis=1)
-        outside = np.median(prof[:, k_out:], axis=1)
+        # a ray that leaves the frame is not data
+        off = ((xs[:, -1] + c0 < 0) | (xs[:, -1] + c0 > W - 1) | (ys[:, -1] + r0_ < 0) | (ys[:, -1] + r0_ > H - 1))
+        n4 = 8  # 2 px of samples at each end give the local inside and outside levels
+        inside = prof[:, :n4].mean(axis=1)
+        outside = prof[:, -n4:].mean(axis=1)
         level = 0.5 * (inside + outside)
         above = prof > level[:, None]
         cross = above[:, :-1] & ~above[:, 1:]
@@ -218,22 +256,21 @@ class BallDetector:
         p0 = prof[rows, last]
         p1 = prof[rows, last + 1]
         with np.errstate(divide="ignore", invalid="ignore"):
-            pts_r = radii[last] + (p0 - level) / (p0 - p1) * (radii[1] - radii[0])
-        ok = has & (inside - outside > 20) & ~off.any(axis=1) & np.isfinite(pts_r)
-        ex = gm + self._dirs[:, 0] * pts_r  # frame coordinates, pixel centres at integers
+            pts_r = radii[last] + (p0 - level) / (p0 - p1) * 0.25
+        ex = gm + self._dirs[:, 0] * pts_r
         ey = gn + self._dirs[:, 1] * pts_r
-        # drop points at the image border (ball cut by the edge)
-        ok &= (ex > 1.0) & (ex < W - 2.0) & (ey > 1.0) & (ey < H - 2.0)
+        # keep rays with a clear edge, inside the frame (a ball cut by the edge loses those rays)
+        ok = has & (inside - outside > 20) & ~off & (ex > 1.0) & (ex < W - 2.0) & (ey > 1.0) & (ey < H - 2.0)
         if ok.sum() < 8:
             return NOT_FOUND
-        xc, yc, r, inl = fit_circle(ex[ok], ey[ok])
+        xc, yc, r, inl = fit_circle(ex[ok], ey[ok], iterations=0 if self.camera is not None else 5)
         if not np.isfinite([xc, yc, r]).all() or r <= 0:
             return NOT_FOUND
         center_fit = np.array([xc + 0.5, yc + 0.5])  # to the camera's pixel convention
-        conf = float(ok.sum() / N_RAYS) * float(inl.mean()) * min(1.0, area / (np.pi * r * r) + 0.2)
         center = center_fit
         if self.camera is not None:
-            center, _, _ = fit_sphere_image(self.camera, ex[ok] + 0.5, ey[ok] + 0.5, center_fit, r)
+            center, _, inl = fit_sphere_image(self.camera, ex[ok] + 0.5, ey[ok] + 0.5, center_fit, r)
+        conf = float(ok.sum() / N_RAYS) * float(inl.mean()) * min(1.0, area / (np.pi * r * r) + 0.2)
         return Detection(True, center, r, float(np.clip(conf, 0, 1)), center_fit)
 
     def _hough(self, mask: Array, j0: int, i0: int) -> Detection:
