@@ -167,7 +167,10 @@ class BallDetector:
             # first try the edge search around the last circle itself (no segmentation)
             m, n, r = self._last
             det = self._refine(rgb, m - 0.5, n - 0.5, r, np.pi * r * r)
-            if det.found and abs(det.radius - r) < 0.2 * r + 2 and np.hypot(*(det.center_fit - (m, n))) < 0.5 * r + 3:
+            if det.found and np.hypot(*(det.center_fit - (m, n))) > 1.0:  # moved: search again from there
+                m2, n2 = det.center_fit
+                det = self._refine(rgb, m2 - 0.5, n2 - 0.5, det.radius, np.pi * det.radius**2)
+            if det.found and det.confidence > 0.8 and abs(det.radius - r) < 0.2 * r + 2:
                 self._last = (*det.center_fit, det.radius)
                 return det
             half = 2.0 * r + 12
@@ -257,8 +260,9 @@ class BallDetector:
         p1 = prof[rows, last + 1]
         with np.errstate(divide="ignore", invalid="ignore"):
             pts_r = radii[last] + (p0 - level) / (p0 - p1) * 0.25
-        ex = gm + self._dirs[:, 0] * pts_r
-        ey = gn + self._dirs[:, 1] * pts_r
+        with np.errstate(invalid="ignore"):
+            ex = gm + self._dirs[:, 0] * pts_r
+            ey = gn + self._dirs[:, 1] * pts_r
         # keep rays with a clear edge, inside the frame (a ball cut by the edge loses those rays)
         ok = has & (inside - outside > 20) & ~off & (ex > 1.0) & (ex < W - 2.0) & (ey > 1.0) & (ey < H - 2.0)
         if ok.sum() < 8:

@@ -1,0 +1,86 @@
+"""The detector on rendered frames with known truth; the renderer's geometry."""
+
+import numpy as np
+import pytest
+
+cv2 = pytest.importorskip("cv2", reason="the vision extra is installed by make test")
+
+from visform import Camera  # noqa: E402
+from visform.vision.detect import BallDetector, fit_sphere_image  # noqa: E402
+from visform.vision.render import Renderer, Sphere, conic_center, sphere_conic  # noqa: E402
+from visform.vision.synthetic import random_frames  # noqa: E402
+
+CAM = Camera(616.0, 616.0, 320.0, 240.0, 640, 480)
+
+
+@pytest.fixture(scope="module")
+def ball_frames():
+    return random_frames(CAM, np.random.default_rng(20), 700)
+
+
+def errors(frames, det):
+    errs, found, n = [], 0, 0
+    for f in frames:
+        if f.visible_fraction < 0.5:
+            continue
+        n += 1
+        d = det.detect(f.image)
+        if d.found:
+            found += 1
+            errs.append(np.hypot(*(d.center - f.truth)))
+    return np.array(errs), found / n
+
+
+def test_default_detector_accuracy_and_rate_on_rendered_frames(ball_frames):
+    errs, rate = errors(ball_frames, BallDetector(CAM, tracking=False))
+    assert np.median(errs) <= 0.1
+    assert np.percentile(errs, 99) <= 0.5
+    assert rate >= 0.995
+
+
+def test_the_hough_reference_is_far_less_precise(ball_frames):
+    errs, _ = errors(ball_frames, BallDetector(CAM, method="hough", tracking=False))
+    ours, _ = errors(ball_frames, BallDetector(CAM, tracking=False))
+    assert np.median(errs) > 5 * np.median(ours)
+
+
+def test_no_false_positives_without_the_ball():
+    frames = random_frames(CAM, np.random.default_rng(21), 1000, ball=False, max_distractors=3)
+    det = BallDetector(CAM, tracking=False)
+    assert sum(det.detect(f.image).found for f in frames) == 0
+
+
+def test_tracking_gives_the_same_answer_as_a_full_search():
+    rend = Renderer(CAM, seed=4)
+    track, full = BallDetector(CAM, tracking=True), BallDetector(CAM, tracking=False)
+    for k in range(60):
+        img = rend.render([Sphere((0.3 - 0.01 * k, -0.2 + 0.004 * k, 0.9 + 0.01 * k), 0.04)], (0.0, 0.0, 0.1 * k))
+        a, b = track.detect(img), full.detect(img)
+        assert a.found and b.found
+        assert np.hypot(*(a.center - b.center)) < 0.05
+
+
+def test_the_image_of_a_sphere_is_an_ellipse_centred_outwards_of_its_centre():
+    # about 0.9 px near the image edge for the paper's camera and a 4 cm ball at 0.9 m (issue text)
+    P = np.array([0.5, 0.0, 0.9]) * 0.9 / np.linalg.norm([0.5, 0.0, 0.9])
+    C = sphere_conic(CAM, P, 0.04)
+    shift = conic_center(C) - CAM.to_pixel(P[:2] / P[2])
+    assert 0.6 < shift[0] < 1.2 and abs(shift[1]) < 1e-9
+    # the sphere-image fit recovers the centre's image from exact silhouette points
+    ang = np.linspace(0, 2 * np.pi, 64, endpoint=False)
+    D = np.linalg.inv(C)  # dual conic: points of the ellipse from its parametrization
+    c = conic_center(C)
+    A = C[:2, :2] / (c @ C[:2, :2] @ c - C[2, 2])
+    w, V = np.linalg.eigh(A)
+    pts = c + (V @ (np.stack([np.cos(ang), np.sin(ang)]) / np.sqrt(np.abs(w))[:, None])).T
+    assert np.allclose([p @ C[:2, :2] @ p + 2 * C[:2, 2] @ p + C[2, 2] for p in pts], 0, atol=1e-6 * abs(D[2, 2]) + 1e-9)
+    center, _, _ = fit_sphere_image(CAM, pts[:, 0], pts[:, 1], c, 25.0)
+    np.testing.assert_allclose(center, CAM.to_pixel(P[:2] / P[2]), atol=1e-6)
+
+
+def test_renderer_is_deterministic_and_draws_the_ball_where_the_camera_projects_it():
+    a = Renderer(CAM, seed=1).render([Sphere((0.1, -0.2, 1.0), 0.05)], (0.0, 0.0, 0.0))
+    b = Renderer(CAM, seed=1).render([Sphere((0.1, -0.2, 1.0), 0.05)], (0.0, 0.0, 0.0))
+    assert (a == b).all()
+    m, n = CAM.to_pixel([0.1, -0.2])
+    assert a[int(n), int(m), 0] > 150 and a[int(n), int(m), 2] < 80  # orange at the centre's image
