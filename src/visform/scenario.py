@@ -51,8 +51,11 @@ class SimConfig(_Model):
 
 
 class MeasurementConfig(_Model):
-    source: Literal["geometric"] = "geometric"
-    noise_px: Annotated[float, Field(ge=0)] = 0.0
+    source: Literal["geometric", "rendered"] = "geometric"
+    noise_px: Annotated[float, Field(ge=0)] = 0.0  # geometric: Gaussian pixel noise
+    ball_radius: Pos = 0.04  # rendered: m
+    image_noise: Annotated[float, Field(ge=0)] = 2.0  # rendered: sensor noise, grey levels
+    blur_px: Annotated[float, Field(ge=0)] = 0.0  # rendered: Gaussian blur sigma
     quantize: bool = False
     dropout_prob: Annotated[float, Field(ge=0, lt=1)] = 0.0  # long-run fraction of frames lost
     dropout_burst_frames: Annotated[int, Field(ge=1)] = 1

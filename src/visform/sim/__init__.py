@@ -23,7 +23,8 @@ def simulate(scenario, progress=None):
         return simulate_sampled(
             scenario.formation, scenario.loop_params(), scenario.poses0, scenario.spec.duration,
             frame_rate_hz=cfg.frame_rate_hz, output_rate_hz=cfg.output_rate_hz,
-            measurement=MeasurementModel(m.noise_px, m.quantize, m.dropout_prob, m.dropout_burst_frames),
+            measurement=MeasurementModel(m.noise_px, m.quantize, m.dropout_prob, m.dropout_burst_frames,
+                                         m.source, m.ball_radius, m.image_noise, m.blur_px),
             rng=np.random.default_rng(cfg.seed), name=scenario.name, progress=progress,
         )
     raise ValueError(f"unknown sim.mode {cfg.mode!r}")

@@ -37,6 +37,10 @@ class MeasurementModel:
     quantize: bool = False
     dropout_prob: float = 0.0  # long-run fraction of frames lost
     dropout_burst_frames: int = 1
+    source: str = "geometric"  # or "rendered": draw the camera image, detect the ball in it
+    ball_radius: float = 0.04
+    image_noise: float = 2.0
+    blur_px: float = 0.0
 
     def burst_start_prob(self) -> float:
         """Probability that a burst starts at a frame not in a burst, for a lost fraction ``dropout_prob``.
@@ -78,6 +82,14 @@ def simulate_sampled(
     bursts = np.zeros(nF, int)
     p_start = measurement.burst_start_prob()
     buffer: deque = deque([np.full((nF, 2), np.nan)] * loop.latency, maxlen=loop.latency + 1)
+    if measurement.source == "rendered":
+        from visform.camera import camera_point
+        from visform.vision.detect import BallDetector
+        from visform.vision.render import Renderer, Sphere
+
+        renderer = Renderer(cam, noise_sigma=measurement.image_noise, blur_sigma_px=measurement.blur_px,
+                            seed=int(rng.integers(1 << 31)))
+        detectors = [BallDetector(cam) for _ in range(nF)]
     state = initial_state(loop)
     counts = {"lost": np.zeros(nF, int), "saturated": np.zeros(nF, int), "clamped": np.zeros(nF, int)}
     breaks = formation.breakpoints(duration)
@@ -92,9 +104,20 @@ def simulate_sampled(
         seen = visible(rel, s_true, fov)
         noise = rng.standard_normal((nF, 2)) * measurement.noise_px
         u_drop = rng.random(nF)
-        pix = cam.to_pixel(np.where(seen[:, None], s_true, 0.0)) + noise
-        if measurement.quantize:
-            pix = np.round(pix)
+        if measurement.source == "rendered":
+            # the follower's camera image, the ball found in it (the detector decides what is seen)
+            P = camera_point(rel, formation.height)
+            pix = np.full((nF, 2), np.nan)
+            for j in range(nF):
+                if P[j, 2] > measurement.ball_radius:
+                    img = renderer.render([Sphere(tuple(P[j]), measurement.ball_radius)], poses[fol[j]])
+                    d = detectors[j].detect(img)
+                    pix[j] = d.center
+            seen = np.isfinite(pix).all(axis=1)
+        else:
+            pix = cam.to_pixel(np.where(seen[:, None], s_true, 0.0)) + noise
+            if measurement.quantize:
+                pix = np.round(pix)
         start = (bursts == 0) & (u_drop < p_start)
         bursts = np.where(start, measurement.dropout_burst_frames, bursts)
         dropped = bursts > 0
@@ -141,7 +164,8 @@ def simulate_sampled(
     counts["frames"] = n_frames
     info = {"mode": "sampled", "frame_rate_hz": frame_rate_hz, "latency_frames": loop.latency,
             "frames": n_frames, "wall_s": wall, "noise_px": measurement.noise_px, "quantize": measurement.quantize,
-            "dropout_prob": measurement.dropout_prob, "dropout_burst_frames": measurement.dropout_burst_frames}
+            "dropout_prob": measurement.dropout_prob, "dropout_burst_frames": measurement.dropout_burst_frames,
+            "source": measurement.source}
     return SimulationResult(
         name=name, formation=formation, t=t_out, poses=out_poses, rel=rel, s=s, e=e,
         lower=np.where(use_side, sl_lo, pl), upper=np.where(use_side, sl_hi, pu),
