@@ -144,7 +144,46 @@ def bench_sampled(repeat: int = 3) -> None:
           f"{1e3 * t / res.info['frames']:.2f} ms per frame for 4 followers")
 
 
+def bench_vision(n: int = 400) -> None:
+    """Detector frames/s and accuracy against the Hough reference, renderer ms/frame, on one core."""
+    try:
+        import cv2
+    except ImportError:
+        print("vision: skipped (pip install 'visform[vision]')")
+        return
+    from visform import Camera
+    from visform.vision.detect import BallDetector
+    from visform.vision.render import Renderer, Sphere
+    from visform.vision.synthetic import random_frames
+
+    cv2.setNumThreads(1)
+    cam = Camera(616.0, 616.0, 320.0, 240.0, 640, 480)
+    frames = random_frames(cam, np.random.default_rng(30), n)
+    print(f"vision, 640 x 480, one core (cv2.setNumThreads(1)), {n} rendered frames, ball radius 6-60 px:")
+    results = {}
+    for name, det in [("hough (paper)", BallDetector(cam, method="hough", tracking=False)),
+                      ("default, full frame", BallDetector(cam, tracking=False))]:
+        t, dets = median_time(lambda det=det: [det.detect(f.image) for f in frames], 3)
+        half = [(d, f) for d, f in zip(dets, frames) if f.visible_fraction >= 0.5]
+        errs = np.array([np.hypot(*(d.center - f.truth)) for d, f in half if d.found])
+        rate = np.mean([d.found for d, _ in half])
+        results[name] = n / t
+        print(f"  {name:22s}: {n / t:7.0f} frames/s, centre error median {np.median(errs):.3f} px, "
+              f"p99 {np.percentile(errs, 99):.3f} px, detection rate {100 * rate:.2f} % (>= half visible)")
+    rend = Renderer(cam, seed=1)
+    seq = [rend.render([Sphere((0.25 - 0.002 * k, -0.2, 0.9), 0.04)], (0.0, 0.0, 0.01 * k)) for k in range(n)]
+    det = BallDetector(cam, tracking=True)
+    t, _ = median_time(lambda: [det.detect(f) for f in seq], 3)
+    results["tracking"] = n / t
+    print(f"  {'default, tracking':22s}: {n / t:7.0f} frames/s (a ball moving 1-2 px a frame)")
+    print(f"  ratio to Hough: full frame {results['default, full frame'] / results['hough (paper)']:.1f}x, "
+          f"tracking {results['tracking'] / results['hough (paper)']:.1f}x")
+    t, _ = median_time(lambda: [rend.render([Sphere((0.25, -0.2, 0.9), 0.04)], (0.0, 0.0, 0.3)) for _ in range(200)], 3)
+    print(f"  built-in renderer: {1e3 * t / 200:.2f} ms per frame (one ball, floor, sky, noise)")
+
+
 if __name__ == "__main__":
+    bench_vision()
     bench_fig5()
     bench_scaling()
     bench_sampled()

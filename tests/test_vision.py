@@ -84,3 +84,42 @@ def test_renderer_is_deterministic_and_draws_the_ball_where_the_camera_projects_
     assert (a == b).all()
     m, n = CAM.to_pixel([0.1, -0.2])
     assert a[int(n), int(m), 0] > 150 and a[int(n), int(m), 2] < 80  # orange at the centre's image
+
+
+def test_closed_loop_from_rendered_pixels_matches_the_geometric_run():
+    # paper_case2_50hz: the camera image is rendered and the ball detected in it, every frame
+    from conftest import ROOT
+    from visform import scenario as scn
+    from visform.sim import simulate
+
+    path = ROOT / "scenarios" / "paper_case2_50hz.toml"
+    geo = simulate(scn.load(path)).metrics()["followers"]["follower"]
+    ren = simulate(scn.load(path, ["measurement.source='rendered'"])).metrics()["followers"]["follower"]
+    assert ren["max_funnel_ratio"] < 1 and not ren["fov_violated"]
+    assert abs(ren["steady_state_error_px"] - geo["steady_state_error_px"]) < 1.0
+
+
+def test_camera_video_shows_the_ball_inside_the_drawn_funnel_box(tmp_path):
+    import imageio.v3 as iio
+
+    from conftest import ROOT
+    from visform import scenario as scn
+    from visform.sim import simulate
+    from visform.vision.video import camera_frames, save_videos
+
+    res = simulate(scn.load(ROOT / "scenarios" / "paper_case2_50hz.toml", ["duration=4.0"]))
+    det = BallDetector(CAM)
+    fm = res.formation
+    # every drawn frame: the detected ball centre inside the box s* + [lower, upper]
+    from visform.vision.video import sample_indices
+
+    for k, img in zip(sample_indices(res, 25.0), camera_frames(res, 0, 25.0)):
+        d = det.detect(img)
+        assert d.found
+        lo = CAM.to_pixel(fm.params.s_star[0] + res.lower[k, 0])
+        hi = CAM.to_pixel(fm.params.s_star[0] + res.upper[k, 0])
+        assert (lo - 1 <= d.center).all() and (d.center <= hi + 1).all()
+    files = save_videos(res, tmp_path)
+    frames = iio.imread(files["camera_follower"], index=None)
+    assert frames.shape[1:] == (480, 640, 3) and len(frames) == len(sample_indices(res, 25.0))
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []

@@ -44,12 +44,23 @@ def run(
         Optional[str], typer.Option(help="Override [controller] transform for every follower: paper or centered.")
     ] = None,
     figures: Annotated[bool, typer.Option(help="Write the PNG figures.")] = True,
+    video: Annotated[bool, typer.Option(help="Write MP4s of each follower's camera view and of the formation "
+                                              "(needs the vision extra).")] = False,
     sets: SetOption = None,
 ) -> None:
     """Simulate a scenario; write metrics.json, timeseries.csv, scenario.resolved.toml and figures into --out."""
     s = _load(scenario, sets, **({"transform": transform} if transform else {}))
     out_dir = out_dir or Path("runs") / s.name
     res, files = _simulate_and_save(s, out_dir, figures)
+    if video:
+        try:
+            from visform.vision.video import save_videos
+        except ImportError as exc:
+            err.print(f"[red]error[/red]: {exc}", soft_wrap=True, highlight=False)
+            raise typer.Exit(2) from None
+        with Progress(TextColumn("[bold]writing videos"), TimeElapsedColumn(), console=err, transient=True) as bar:
+            bar.add_task("videos")
+            files.update(save_videos(res, out_dir, ball_radius=s.spec.measurement.ball_radius))
     m = res.metrics()
     how = (f"{res.info['method']}, {res.info['nfev']} right-hand-side calls" if res.info["mode"] == "continuous"
            else f"sampled at {res.info['frame_rate_hz']:g} Hz, {res.info['frames']} frames")
