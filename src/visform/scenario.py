@@ -51,7 +51,7 @@ class SimConfig(_Model):
 
 
 class MeasurementConfig(_Model):
-    source: Literal["geometric", "rendered"] = "geometric"
+    source: Literal["geometric", "rendered", "mujoco"] = "geometric"
     noise_px: Annotated[float, Field(ge=0)] = 0.0  # geometric: Gaussian pixel noise
     ball_radius: Pos = 0.04  # rendered: m
     image_noise: Annotated[float, Field(ge=0)] = 2.0  # rendered: sensor noise, grey levels

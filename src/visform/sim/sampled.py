@@ -37,7 +37,7 @@ class MeasurementModel:
     quantize: bool = False
     dropout_prob: float = 0.0  # long-run fraction of frames lost
     dropout_burst_frames: int = 1
-    source: str = "geometric"  # or "rendered": draw the camera image, detect the ball in it
+    source: str = "geometric"  # "rendered": draw the camera image, detect the ball; "mujoco": MuJoCo physics and images
     ball_radius: float = 0.04
     image_noise: float = 2.0
     blur_px: float = 0.0
@@ -90,10 +90,17 @@ def simulate_sampled(
         renderer = Renderer(cam, noise_sigma=measurement.image_noise, blur_sigma_px=measurement.blur_px,
                             seed=int(rng.integers(1 << 31)))
         detectors = [BallDetector(cam) for _ in range(nF)]
+    plant = None
+    if measurement.source == "mujoco":
+        from visform.sim.mujoco_plant import MujocoPlant
+        from visform.vision.detect import BallDetector
+
+        plant = MujocoPlant(formation, poses0, measurement.ball_radius)
+        detectors = [BallDetector(cam) for _ in range(nF)]
     state = initial_state(loop)
     counts = {"lost": np.zeros(nF, int), "saturated": np.zeros(nF, int), "clamped": np.zeros(nF, int)}
     breaks = formation.breakpoints(duration)
-    poses = np.asarray(poses0, float).copy()
+    poses = np.asarray(poses0, float).copy() if plant is None else plant.poses()
     k_out = 0
     wall0 = time.perf_counter()
     for k in range(n_frames):
@@ -104,7 +111,10 @@ def simulate_sampled(
         seen = visible(rel, s_true, fov)
         noise = rng.standard_normal((nF, 2)) * measurement.noise_px
         u_drop = rng.random(nF)
-        if measurement.source == "rendered":
+        if plant is not None:
+            pix = np.array([detectors[j].detect(plant.render(formation.names[fol[j]])).center for j in range(nF)])
+            seen = np.isfinite(pix).all(axis=1)
+        elif measurement.source == "rendered":
             # the follower's camera image, the ball found in it (the detector decides what is seen)
             P = camera_point(rel, formation.height)
             pix = np.full((nF, 2), np.nan)
@@ -140,7 +150,11 @@ def simulate_sampled(
                 mid = 0.5 * (tc + tm)
                 if len(formation.driven):
                     u[formation.driven] = formation.driven_velocity(mid)
-                poses = unicycle_arc(poses, u[:, 0], u[:, 1], tm - tc)
+                if plant is None:
+                    poses = unicycle_arc(poses, u[:, 0], u[:, 1], tm - tc)
+                else:
+                    plant.advance(u, tm - tc)
+                    poses = plant.poses()
                 tc = tm
             if k_out < len(t_out) and abs(tm - t_out[k_out]) < 1e-9:
                 out_poses[k_out] = poses

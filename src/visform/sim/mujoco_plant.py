@@ -1,0 +1,140 @@
+"""MuJoCo physics for the sampled loop (``[measurement] source = "mujoco"``, extra ``mujoco``).
+
+Every robot is a two-wheeled differential-drive body (chassis, two wheels on hinge joints
+driven by velocity actuators, two frictionless casters) on a checkered floor; every leader
+carries an orange ball, every follower a camera with the scenario's intrinsics. A unicycle
+command ``(v, omega)`` is mapped to wheel speeds ``(v -+ omega b/2) / r``; what the robot
+then does (wheel slip, actuator lag, the chassis pitching) is MuJoCo's. Images are rendered
+offscreen (``MUJOCO_GL=egl`` by default; Mesa's software renderer works).
+
+Heights: the ball of leader L is at ``z_cam - h`` above the floor for each of its followers
+(camera height ``z_cam``, h of (10) positive when the ball is below the camera), so every
+pair's h must agree with one ball height per leader.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from visform.camera import Camera
+from visform.formation import Formation
+from visform.geometry import Array
+
+WHEEL_RADIUS = 0.035
+WHEEL_BASE = 0.18
+TIMESTEP = 0.002
+
+
+def _import_mujoco():
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        import mujoco
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        raise ImportError("source = 'mujoco' needs MuJoCo: pip install 'visform[mujoco]'") from exc
+    return mujoco
+
+
+def ball_heights(formation: Formation, camera_height: float) -> dict[int, float]:
+    """Height of each leader's ball above the floor; ValueError when the pairs' h disagree."""
+    z: dict[int, float] = {}
+    for f, l, h in zip(formation.followers, formation.leaders_of_followers, formation.height):
+        want = camera_height - h
+        if int(l) in z and abs(z[int(l)] - want) > 1e-9:
+            raise ValueError(f"robot {formation.names[l]!r} would need two ball heights ({z[int(l)]:g}, {want:g} m) "
+                             "for its followers' h; MuJoCo has one ball per leader")
+        z[int(l)] = want
+    return z
+
+
+def model_xml(formation: Formation, poses0: Array, camera: Camera, ball_radius: float,
+              camera_height: float = 0.35) -> str:
+    """The MJCF of the formation at its initial poses."""
+    if abs(camera.cx - camera.width / 2) > 1e-6 or abs(camera.cy - camera.height / 2) > 1e-6 or camera.fx != camera.fy:
+        raise ValueError("source = 'mujoco' needs fx = fy and the principal point at the image centre")
+    fovy = np.degrees(2 * np.arctan(camera.height / 2 / camera.fy))
+    balls = ball_heights(formation, camera_height)
+    for l, zb in balls.items():
+        if zb - ball_radius <= 0:
+            raise ValueError(f"the ball of {formation.names[l]!r} would be below the floor (z = {zb:g} m)")
+    followers = set(int(i) for i in formation.followers)
+    bodies = []
+    for i, name in enumerate(formation.names):
+        x, y, th = poses0[i]
+        parts = [
+            f'<body name="{name}" pos="{x} {y} {WHEEL_RADIUS}" euler="0 0 {np.degrees(th)}">',
+            "<freejoint/>",
+            '<geom type="box" size="0.09 0.07 0.025" pos="0 0 0.03" rgba=".25 .25 .3 1" mass="2"/>',
+            '<geom type="sphere" size="0.015" pos="0.075 0 -0.0190" friction="0 0 0" mass="0.05"/>',
+            '<geom type="sphere" size="0.015" pos="-0.075 0 -0.0190" friction="0 0 0" mass="0.05"/>',
+        ]
+        for side, yy in (("l", WHEEL_BASE / 2), ("r", -WHEEL_BASE / 2)):
+            parts.append(f'<body name="{name}_w{side}" pos="0 {yy} 0"><joint name="{name}_j{side}" type="hinge" '
+                         f'axis="0 1 0" damping="0.001"/><geom type="cylinder" size="{WHEEL_RADIUS} 0.012" euler="90 0 0" '
+                         f'friction="1.5 0.01 0.0001" rgba=".1 .1 .1 1" mass="0.15"/></body>')
+        if i in balls:
+            parts.append(f'<geom type="cylinder" size="0.006 {(balls[i] - WHEEL_RADIUS) / 2}" '
+                         f'pos="0 0 {(balls[i] - WHEEL_RADIUS) / 2}" rgba=".6 .6 .6 1" contype="0" conaffinity="0" mass="0.01"/>')
+            parts.append(f'<geom type="sphere" size="{ball_radius}" pos="0 0 {balls[i] - WHEEL_RADIUS}" '
+                         'rgba="1 .43 .08 1" contype="0" conaffinity="0" mass="0.01"/>')
+        if i in followers:
+            parts.append(f'<camera name="{name}_cam" pos="0 0 {camera_height - WHEEL_RADIUS}" xyaxes="0 -1 0 0 0 1" '
+                         f'fovy="{fovy}"/>')
+        parts.append("</body>")
+        bodies.append("\n".join(parts))
+    acts = "\n".join(f'<velocity name="{n}_a{s}" joint="{n}_j{s}" kv="0.5" ctrlrange="-60 60" forcerange="-0.25 0.25"/>'
+                     for n in formation.names for s in "lr")
+    return f"""<mujoco model="visform">
+<option timestep="{TIMESTEP}" integrator="implicitfast"/>
+<visual><global offwidth="{camera.width}" offheight="{camera.height}"/><quality shadowsize="0"/>
+<headlight ambient=".45 .45 .45" diffuse=".6 .6 .6"/></visual>
+<asset><texture name="grid" type="2d" builtin="checker" rgb1=".59 .57 .55" rgb2=".37 .36 .35" width="512" height="512"/>
+<texture name="sky" type="skybox" builtin="gradient" rgb1=".55 .69 .82" rgb2=".35 .45 .6" width="64" height="64"/>
+<material name="grid" texture="grid" texrepeat="50 50"/></asset>
+<worldbody><geom name="floor" type="plane" size="50 50 0.1" material="grid" friction="1.5 0.01 0.0001"/>
+{chr(10).join(bodies)}
+</worldbody>
+<actuator>{acts}</actuator>
+</mujoco>"""
+
+
+class MujocoPlant:
+    """The robots in MuJoCo: set unicycle commands, advance, read poses, render a follower's camera."""
+
+    def __init__(self, formation: Formation, poses0: Array, ball_radius: float, camera_height: float = 0.35):
+        mujoco = _import_mujoco()
+        self._mj = mujoco
+        self.formation = formation
+        cam = formation.camera
+        self.model = mujoco.MjModel.from_xml_string(model_xml(formation, np.asarray(poses0, float), cam,
+                                                              ball_radius, camera_height))
+        self.data = mujoco.MjData(self.model)
+        mujoco.mj_forward(self.model, self.data)
+        self._bodies = [self.model.body(n).id for n in formation.names]
+        self._renderer = None
+
+    def poses(self) -> Array:
+        """(N, 3) ``x, y, theta`` of every robot's chassis."""
+        out = np.empty((len(self._bodies), 3))
+        for i, b in enumerate(self._bodies):
+            R = self.data.xmat[b].reshape(3, 3)
+            out[i] = (*self.data.xpos[b][:2], np.arctan2(R[1, 0], R[0, 0]))
+        return out
+
+    def advance(self, u: Array, dt: float) -> None:
+        """Hold wheel speeds for unicycle commands ``u`` (N, 2) during ``dt`` s of physics."""
+        v, w = u[:, 0], u[:, 1]
+        wl = (v - w * WHEEL_BASE / 2) / WHEEL_RADIUS
+        wr = (v + w * WHEEL_BASE / 2) / WHEEL_RADIUS
+        self.data.ctrl[:] = np.column_stack([wl, wr]).ravel()
+        for _ in range(max(int(round(dt / TIMESTEP)), 0)):
+            self._mj.mj_step(self.model, self.data)
+
+    def render(self, follower_name: str) -> Array:
+        """The RGB image of a follower's camera (H, W, 3) uint8."""
+        if self._renderer is None:
+            cam = self.formation.camera
+            self._renderer = self._mj.Renderer(self.model, cam.height, cam.width)
+        self._renderer.update_scene(self.data, camera=f"{follower_name}_cam")
+        return self._renderer.render()

@@ -1,0 +1,45 @@
+"""MuJoCo: the robots on wheels, the camera images MuJoCo's, the sampled law in the loop."""
+
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen, before mujoco is imported (Mesa's software EGL)
+pytest.importorskip("mujoco", reason="the mujoco extra (installed by make test)")
+pytest.importorskip("cv2", reason="the vision extra (installed by make test)")
+
+from conftest import ROOT  # noqa: E402
+from visform import scenario as scn  # noqa: E402
+from visform.sim import simulate  # noqa: E402
+from visform.sim.mujoco_plant import MujocoPlant  # noqa: E402
+from visform.vision.detect import BallDetector  # noqa: E402
+
+CASE1 = ROOT / "scenarios" / "paper_case1_50hz.toml"
+
+
+def test_mujoco_camera_sees_the_ball_where_the_pinhole_model_puts_it():
+    s = scn.load(CASE1)
+    plant = MujocoPlant(s.formation, s.poses0, 0.04)
+    rel, sf = s.formation.observe(plant.poses())
+    d = BallDetector(s.formation.camera).detect(plant.render("follower"))
+    assert d.found and np.hypot(*(d.center - s.formation.camera.to_pixel(sf[0]))) < 1.0
+
+
+def test_wheels_realize_unicycle_commands_in_steady_state():
+    s = scn.load(CASE1)
+    plant = MujocoPlant(s.formation, s.poses0, 0.04)
+    plant.advance(np.array([[0.0, 0.0], [0.3, 0.0]]), 1.0)  # accelerate
+    p0 = plant.poses()[1]
+    plant.advance(np.array([[0.0, 0.0], [0.3, 0.0]]), 1.0)
+    assert abs(plant.poses()[1, 0] - p0[0] - 0.3) < 0.03
+
+
+def test_mujoco_run_of_paper_case1_converges():
+    res = simulate(scn.load(CASE1, ["measurement.source='mujoco'", "duration=12.0"]))
+    m = res.metrics()["followers"]["follower"]
+    # converges: the ball kept in view, the goal reached (wheel dynamics and a chassis that rocks on
+    # its casters leave a few px of jitter: docs/vision.md)
+    assert not m["fov_violated"]
+    assert res.pixel_error()[-100:, 0].max() < 20.0  # within 2 rho_inf_px of the goal at the end
+    assert m["formation_error_final_m"] < 0.1
