@@ -182,8 +182,29 @@ def bench_vision(n: int = 400) -> None:
     print(f"  built-in renderer: {1e3 * t / 200:.2f} ms per frame (one ball, floor, sky, noise)")
 
 
+def bench_mujoco(n: int = 50) -> None:
+    """MuJoCo physics step (one frame of 20 ms = 10 steps) and offscreen render times, paper_case1."""
+    import os
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        from visform.sim.mujoco_plant import MujocoPlant
+    except ImportError:
+        print("mujoco: skipped (pip install 'visform[mujoco]')")
+        return
+    s = scn.load(ROOT / "scenarios" / "paper_case1_50hz.toml")
+    plant = MujocoPlant(s.formation, s.poses0, 0.04)
+    u = np.array([[0.0, 0.0], [0.3, 0.2]])
+    t_step, _ = median_time(lambda: [plant.advance(u, 0.02) for _ in range(n)], 3)
+    plant.render("follower")
+    t_render, _ = median_time(lambda: [plant.render("follower") for _ in range(n)], 3)
+    print(f"mujoco (EGL, Mesa software): {1e3 * t_step / n:.2f} ms per 20 ms frame of physics (10 steps, 2 robots), "
+          f"{1e3 * t_render / n:.1f} ms per 640 x 480 render")
+
+
 if __name__ == "__main__":
     bench_vision()
+    bench_mujoco()
     bench_fig5()
     bench_scaling()
     bench_sampled()
