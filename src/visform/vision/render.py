@@ -103,9 +103,9 @@ class Renderer:
         yf = np.maximum(y[self._row0:], 1e-6)
         fade = np.clip(self.camera_height / yf / 15.0, 0, 1).astype(np.float32)
         nf = cam.height - self._row0
-        # the floor is drawn at half resolution, then resized (about 4x cheaper)
-        self._half = ((cam.width + 1) // 2, (nf + 1) // 2)
-        fade = fade[::2][: self._half[1]]
+        # the floor is drawn at a quarter of the resolution, then resized (about 16x cheaper)
+        self._half = ((cam.width + 3) // 4, (nf + 3) // 4)
+        fade = fade[::4][: self._half[1]]
         self._fade = (np.ascontiguousarray(np.broadcast_to((1 - fade)[:, None], self._half[::-1])),
                       np.ascontiguousarray(np.broadcast_to(fade[:, None], self._half[::-1])))
         self._fog = np.full(self._half[::-1] + (3,), (120, 116, 110), np.uint8)
@@ -121,7 +121,7 @@ class Renderer:
         c, s = np.cos(th), np.sin(th)
         # floor point (wx, wy) -> camera frame [X, Y, Z] = [s dx - c dy, h_c, c dx + s dy], (10)
         A = np.array([[s, -c, -s * px + c * py], [0, 0, self.camera_height], [c, s, -c * px - s * py]])
-        K = np.array([[cam.fx / 2, 0, (cam.cx - 1.0) / 2], [0, cam.fy / 2, (cam.cy - 1.0 - self._row0) / 2], [0, 0, 1]])
+        K = np.array([[cam.fx / 4, 0, (cam.cx - 2.0) / 4], [0, cam.fy / 4, (cam.cy - 2.0 - self._row0) / 4], [0, 0, 1]])
         S = np.diag([1 / self._ppm, 1 / self._ppm, 1.0])
         H = K @ A @ S
         nf = cam.height - self._row0
@@ -149,20 +149,22 @@ class Renderer:
         i0, i1 = max(int(np.floor(n0)) - 2, 0), min(int(np.ceil(n1)) + 2, cam.height)
         if j0 >= j1 or i0 >= i1:
             return
-        mm, nn = np.meshgrid(np.arange(j0, j1) + 0.5, np.arange(i0, i1) + 0.5)
-        F = C[0, 0] * mm * mm + 2 * C[0, 1] * mm * nn + C[1, 1] * nn * nn + 2 * C[0, 2] * mm + 2 * C[1, 2] * nn + C[2, 2]
+        # rows and columns of pixel centres; the conic and the shading are separable sums of them
+        mm = (np.arange(j0, j1) + 0.5)[None, :]
+        nn = (np.arange(i0, i1) + 0.5)[:, None]
         gm = 2 * (C[0, 0] * mm + C[0, 1] * nn + C[0, 2])
         gn = 2 * (C[0, 1] * mm + C[1, 1] * nn + C[1, 2])
-        alpha = np.clip(0.5 + F / np.maximum(np.hypot(gm, gn), 1e-12), 0.0, 1.0)
+        F = 0.5 * (gm * mm + gn * nn) + C[0, 2] * mm + C[1, 2] * nn + C[2, 2]  # u^T C u
+        alpha = np.clip(0.5 + F / np.sqrt(gm * gm + gn * gn + 1e-24), 0.0, 1.0)
         # Lambert shading of the visible surface point along each ray
         dx = (mm - cam.cx) / cam.fx
         dy = (nn - cam.cy) / cam.fy
         a = dx * dx + dy * dy + 1
         b = dx * P[0] + dy * P[1] + P[2]
-        disc = np.maximum(b * b - a * (P @ P - s.radius**2), 0.0)
-        tt = (b - np.sqrt(disc)) / a
-        nx, ny, nz = (tt * dx - P[0]) / s.radius, (tt * dy - P[1]) / s.radius, (tt - P[2]) / s.radius
-        shade = 0.45 + 0.55 * np.clip(nx * self._L[0] + ny * self._L[1] + nz * self._L[2], 0.0, 1.0)
+        tt = (b - np.sqrt(np.maximum(b * b - a * (P @ P - s.radius**2), 0.0))) / a
+        L = self._L / s.radius
+        ndotl = (tt * dx - P[0]) * L[0] + (tt * dy - P[1]) * L[1] + (tt - P[2]) * L[2]
+        shade = 0.45 + 0.55 * np.clip(ndotl, 0.0, 1.0)
         color = shade[..., None] * np.asarray(s.color, np.float32)
         patch = img[i0:i1, j0:j1].astype(np.float32)
         img[i0:i1, j0:j1] = np.clip(patch + alpha[..., None] * (color - patch) + 0.5, 0, 255).astype(np.uint8)
