@@ -123,3 +123,30 @@ def test_camera_video_shows_the_ball_inside_the_drawn_funnel_box(tmp_path):
     frames = iio.imread(files["camera_follower"], index=None)
     assert frames.shape[1:] == (480, 640, 3) and len(frames) == len(sample_indices(res, 25.0))
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+
+
+def test_compiled_kernels_equal_the_numpy_reference():
+    from visform.vision import kernels
+
+    if not kernels.HAVE_NUMBA:
+        pytest.skip("numba not installed: only the numpy path exists")
+    rng = np.random.default_rng(22)
+    det = BallDetector(CAM)
+    n_ok = 0
+    for f in random_frames(CAM, rng, 40):
+        contrast = cv2.subtract(f.image[..., 0], f.image[..., 2], dtype=cv2.CV_64F)
+        gm, gn = f.truth - 0.5 + rng.normal(0, 1.0, 2)  # rays from near the ball's centre
+        r0 = max(f.radius_px - 6.0, 0.5)
+        args = (contrast, gm, gn, r0, 48 + int(0.8 * f.radius_px), det._dirs, 640, 480, 0, 0)
+        a, b = kernels.edge_points_numpy(*args), kernels.edge_points_numba(*args)
+        assert (a[2] == b[2]).all()
+        n_ok += a[2].sum()
+        np.testing.assert_allclose(a[0][a[2]], b[0][b[2]], atol=1e-9)
+        np.testing.assert_allclose(a[1][a[2]], b[1][b[2]], atol=1e-9)
+    assert n_ok > 40 * 64 * 0.5  # most rays found an edge: the comparison is not vacuous
+    ang = np.linspace(0, 6.0, 50)
+    m, n = 300 + 30 * np.cos(ang) + rng.normal(0, 0.2, 50), 200 + 31 * np.sin(ang) + rng.normal(0, 0.2, 50)
+    args = (m, n, 616.0, 616.0, 320.0, 240.0, -0.03, -0.06, 0.998, 4)
+    ra, rb = kernels.sphere_fit_numpy(*args), kernels.sphere_fit_numba(*args)
+    np.testing.assert_allclose(ra[:3], rb[:3], atol=1e-12)
+    assert (ra[3] == rb[3]).all()

@@ -34,7 +34,7 @@ import numpy as np
 
 from visform.camera import Camera
 from visform.geometry import Array
-from visform.vision import require_cv2
+from visform.vision import kernels, require_cv2
 
 N_RAYS = 64
 
@@ -56,17 +56,10 @@ def _median(x: Array) -> float:
 
 
 def _solve3(A: Array, b: Array) -> Array:
-    """Solve a 3x3 system by Cramer's rule in plain floats (numpy's solve costs ~50 us here)."""
-    (a, b_, c), (d, e, f), (g, h, i) = A.tolist()
-    x, y, z = b.tolist()
-    det = a * (e * i - f * h) - b_ * (d * i - f * g) + c * (d * h - e * g)
-    if det == 0 or not np.isfinite(det):
-        return np.linalg.lstsq(A, b, rcond=None)[0]
-    return np.array([
-        (x * (e * i - f * h) - b_ * (y * i - f * z) + c * (y * h - e * z)) / det,
-        (a * (y * i - f * z) - x * (d * i - f * g) + c * (d * z - y * g)) / det,
-        (a * (e * z - y * h) - b_ * (d * z - y * g) + x * (d * h - e * g)) / det,
-    ])
+    """Solve a 3x3 system by Cramer's rule (numpy's solve costs ~50 us here); lstsq if singular."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = np.array(kernels._cramer3(*A.ravel().tolist(), *b.tolist()))
+    return x if np.isfinite(x).all() else np.linalg.lstsq(A, b, rcond=None)[0]
 
 
 def fit_circle(x: Array, y: Array, iterations: int = 5) -> tuple[float, float, float, Array]:
@@ -107,33 +100,10 @@ def fit_sphere_image(camera: Camera, m: Array, n: Array, center0: Array, radius0
     centre is ``(p, q)`` itself: no radius of the ball is needed, and the outward shift of the
     ellipse's centre never enters.
     """
-    d = np.column_stack([(m - camera.cx) / camera.fx, (n - camera.cy) / camera.fy, np.ones_like(m)])
-    d /= np.sqrt((d * d).sum(axis=1))[:, None]
     f = 0.5 * (camera.fx + camera.fy)
     s0 = camera.normalize(center0)
-    p, q = s0
-    c = np.cos(np.arctan(radius0 / f))
-    keep = np.ones(len(m), bool)
-    for it in range(iterations):
-        k = np.sqrt(p * p + q * q + 1.0)
-        w = np.array([p, q, 1.0]) / k
-        dw = d @ w
-        sa = np.sqrt(max(1.0 - c * c, 1e-12))
-        r = (dw - c) * (f / sa)
-        if it == 1:  # outliers (occlusion, a distractor's edge) out once the fit is close
-            med = _median(r)
-            mad = _median(np.abs(r - med)) + 1e-3
-            keep = np.abs(r - med) < 3.0 * 1.4826 * mad + 0.05
-            if keep.sum() < 6:
-                keep[:] = True
-        # d(d.w)/dp = (d_x - w_x (d.w)) / k, likewise for q
-        Jp = (d[:, 0] - w[0] * dw) / k
-        Jq = (d[:, 1] - w[1] * dw) / k
-        Jm = np.column_stack([Jp, Jq, -np.ones_like(dw)])[keep]
-        step = _solve3(Jm.T @ Jm, -(Jm.T @ (dw - c)[keep]))
-        p, q, c = p + step[0], q + step[1], float(np.clip(c + step[2], -1.0, 1.0 - 1e-12))
-        if abs(step[0]) + abs(step[1]) < 1e-10:
-            break
+    p, q, c, keep = kernels.sphere_fit(m, n, camera.fx, camera.fy, camera.cx, camera.cy, s0[0], s0[1],
+                                       np.cos(np.arctan(radius0 / f)), iterations)
     return camera.to_pixel([p, q]), float(np.arccos(c)), keep
 
 
@@ -240,31 +210,10 @@ class BallDetector:
         if c1 - c0 < 3 or r1_ - r0_ < 3:
             return NOT_FOUND
         crop = rgb[r0_:r1_, c0:c1]
-        contrast = cv2.subtract(crop[..., 0], crop[..., 2], dtype=cv2.CV_32F)  # R - B
-        radii = np.arange(max(r0 - band, 0.5), r0 + band, 0.25, dtype=np.float32)
-        xs = (gm - c0 + self._dirs[:, :1] * radii).astype(np.float32)  # crop coordinates
-        ys = (gn - r0_ + self._dirs[:, 1:] * radii).astype(np.float32)
-        prof = cv2.remap(contrast, xs, ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        # a ray that leaves the frame is not data
-        off = ((xs[:, -1] + c0 < 0) | (xs[:, -1] + c0 > W - 1) | (ys[:, -1] + r0_ < 0) | (ys[:, -1] + r0_ > H - 1))
-        n4 = 8  # 2 px of samples at each end give the local inside and outside levels
-        inside = prof[:, :n4].mean(axis=1)
-        outside = prof[:, -n4:].mean(axis=1)
-        level = 0.5 * (inside + outside)
-        above = prof > level[:, None]
-        cross = above[:, :-1] & ~above[:, 1:]
-        has = cross.any(axis=1)
-        last = cross.shape[1] - 1 - np.argmax(cross[:, ::-1], axis=1)  # last inside->outside crossing
-        rows = np.arange(N_RAYS)
-        p0 = prof[rows, last]
-        p1 = prof[rows, last + 1]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            pts_r = radii[last] + (p0 - level) / (p0 - p1) * 0.25
-        with np.errstate(invalid="ignore"):
-            ex = gm + self._dirs[:, 0] * pts_r
-            ey = gn + self._dirs[:, 1] * pts_r
-        # keep rays with a clear edge, inside the frame (a ball cut by the edge loses those rays)
-        ok = has & (inside - outside > 20) & ~off & (ex > 1.0) & (ex < W - 2.0) & (ey > 1.0) & (ey < H - 2.0)
+        contrast = cv2.subtract(crop[..., 0], crop[..., 2], dtype=cv2.CV_64F)  # R - B
+        r_first = max(r0 - band, 0.5)
+        nk = int(np.ceil((r0 + band - r_first) / kernels.STEP))
+        ex, ey, ok = kernels.edge_points(contrast, gm, gn, r_first, nk, self._dirs, W, H, c0, r0_)
         if ok.sum() < 8:
             return NOT_FOUND
         xc, yc, r, inl = fit_circle(ex[ok], ey[ok], iterations=0 if self.camera is not None else 5)
