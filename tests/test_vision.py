@@ -150,3 +150,16 @@ def test_compiled_kernels_equal_the_numpy_reference():
     ra, rb = kernels.sphere_fit_numpy(*args), kernels.sphere_fit_numba(*args)
     np.testing.assert_allclose(ra[:3], rb[:3], atol=1e-12)
     assert (ra[3] == rb[3]).all()
+
+
+def test_degenerate_edge_points_do_not_raise():
+    # three identical points: the normal equations are singular; the detector must not crash
+    from visform.vision.detect import fit_circle
+
+    x = np.array([1.0, 1.0, 1.0, 1.0])
+    out = fit_circle(x, x, iterations=0)
+    assert len(out) == 4
+    det = BallDetector(CAM)
+    flat = np.zeros((480, 640, 3), np.uint8)
+    flat[100:102, 100:400] = (255, 110, 20)  # a thin orange line, not a ball
+    assert np.isfinite(det.detect(flat).confidence)

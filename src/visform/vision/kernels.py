@@ -101,10 +101,10 @@ try:  # pragma: no cover - the compiled path is exercised where numba is install
     import numba
 
     # the same Python source, compiled (numba resolves _cramer3 to its compiled version)
-    _cramer3 = numba.njit(cache=True)(_cramer3)
-    sphere_fit_numba = numba.njit(cache=True)(sphere_fit_numpy)
+    _cramer3 = numba.njit(cache=True, error_model="numpy")(_cramer3)
+    sphere_fit_numba = numba.njit(cache=True, error_model="numpy")(sphere_fit_numpy)
 
-    @numba.njit(cache=True, fastmath=False)
+    @numba.njit(cache=True, error_model="numpy")
     def edge_points_numba(contrast, gm, gn, r_first, nk, dirs, W, H, ox, oy):
         nr = dirs.shape[0]
         Hc, Wc = contrast.shape
