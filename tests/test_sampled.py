@@ -167,3 +167,22 @@ def test_the_paper_law_leaves_its_funnel_at_30hz():
     # Regression test of the finding (NOTES.md 3, docs/sampled.md): not to be 'fixed' away silently.
     m = run("paper_fig5_30hz", "controller.law='paper'")
     assert max(fm["max_funnel_ratio"] for fm in m.values()) > 1.5
+
+
+def test_the_batched_engine_reproduces_the_scalar_runs():
+    # four runs of Fig. 5 at 50 Hz that differ in seed, noise, dropouts, h, gains, law and start
+    from visform.sim import simulate_batch
+
+    sets = [
+        [],
+        ["sim.seed=3", "measurement.noise_px=1.0", "measurement.dropout_prob=0.1", "measurement.dropout_burst_frames=3"],
+        ["sim.seed=5", "robots[1].height=-0.3", "controller.k1=[0.1, 0.1]", "controller.law='paper'"],
+        ["sim.seed=7", "robots[2].pose=[-1.0, -0.3, 0.0]", "controller.law='ibvs'", "measurement.dropout_prob=0.05"],
+    ]
+    scns = [scn.load(SC / "paper_fig5_50hz.toml", ["duration=2.0"] + s) for s in sets]
+    batch = simulate_batch(scns)
+    for s, b in zip(scns, batch):
+        one = simulate(s)
+        np.testing.assert_allclose(b.poses, one.poses, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(b.lam_hat, one.lam_hat, rtol=0, atol=1e-9)
+        assert b.metrics()["followers"]["R4"]["lost_frames"] == one.metrics()["followers"]["R4"]["lost_frames"]

@@ -30,4 +30,64 @@ def simulate(scenario, progress=None):
     raise ValueError(f"unknown sim.mode {cfg.mode!r}")
 
 
-__all__ += ["simulate"]
+def _stack(items):
+    """Stack NamedTuples of arrays (nested) along a new leading axis; ints must agree."""
+    import numpy as np
+
+    first = items[0]
+    if isinstance(first, tuple) and hasattr(first, "_fields"):
+        return type(first)(*(_stack([getattr(x, k) for x in items]) for k in first._fields))
+    if isinstance(first, np.ndarray):
+        return np.stack(items)
+    if any(x != first for x in items[1:]):
+        raise ValueError(f"runs in one batch must agree on {first!r}")
+    return first
+
+
+BATCH_KEYS = ("duration", "frame_rate_hz", "output_rate_hz", "latency_frames", "quantize", "source")
+
+
+def batch_key(scenario) -> tuple:
+    """What runs in one lock-step batch must share (the tree, timing, latency, measurement kind)."""
+    sp = scenario.spec
+    fm = scenario.formation
+    return (fm.names, tuple(int(i) for i in fm.leader), sp.duration, sp.sim.frame_rate_hz, sp.sim.output_rate_hz,
+            sp.sim.latency_frames, sp.measurement.quantize, sp.measurement.source,
+            tuple(map(str, [p.times.tolist() + p.values.ravel().tolist() for p in fm.profiles])))
+
+
+def simulate_batch(scenarios, rngs=None, progress=None):
+    """Run sampled-mode scenarios that share :func:`batch_key` in lock-step; one result per scenario.
+
+    Each run's numbers come from its own Generator (default: its scenario's ``seed``), so a
+    run gives the same numbers alone or in any batch.
+    """
+    import numpy as np
+
+    from visform.sim.sampled import MeasurementModel, formation_batch, simulate_sampled_batch
+
+    if not scenarios:
+        return []
+    keys = {batch_key(s) for s in scenarios}
+    if len(keys) > 1:
+        raise ValueError("scenarios in one batch must share the tree, timing, latency and measurement kind")
+    if any(s.spec.sim.mode != "sampled" for s in scenarios):
+        raise ValueError("simulate_batch runs sampled-mode scenarios")
+    s0 = scenarios[0]
+    m = s0.spec.measurement
+    meas = MeasurementModel(
+        np.array([s.spec.measurement.noise_px for s in scenarios]), m.quantize,
+        np.array([s.spec.measurement.dropout_prob for s in scenarios]),
+        np.array([s.spec.measurement.dropout_burst_frames for s in scenarios]),
+        m.source, m.ball_radius, m.image_noise, m.blur_px,
+    )
+    rngs = rngs or [np.random.default_rng(s.spec.sim.seed) for s in scenarios]
+    return simulate_sampled_batch(
+        formation_batch([s.formation for s in scenarios]), _stack([s.loop_params() for s in scenarios]),
+        np.stack([s.poses0 for s in scenarios]), s0.spec.duration, frame_rate_hz=s0.spec.sim.frame_rate_hz,
+        output_rate_hz=s0.spec.sim.output_rate_hz, measurement=meas, rngs=rngs,
+        names=[s.name for s in scenarios], progress=progress,
+    )
+
+
+__all__ += ["batch_key", "simulate", "simulate_batch"]

@@ -33,23 +33,36 @@ from visform.sim.continuous import output_times
 
 @dataclass(frozen=True)
 class MeasurementModel:
-    noise_px: float = 0.0
+    """The detector's model. In a batch, the numeric fields may be arrays, one value per run."""
+
+    noise_px: float | Array = 0.0
     quantize: bool = False
-    dropout_prob: float = 0.0  # long-run fraction of frames lost
-    dropout_burst_frames: int = 1
+    dropout_prob: float | Array = 0.0  # long-run fraction of frames lost
+    dropout_burst_frames: int | Array = 1
     source: str = "geometric"  # "rendered": draw the camera image, detect the ball; "mujoco": MuJoCo physics and images
     ball_radius: float = 0.04
     image_noise: float = 2.0
     blur_px: float = 0.0
 
-    def burst_start_prob(self) -> float:
+    def burst_start_prob(self) -> Array:
         """Probability that a burst starts at a frame not in a burst, for a lost fraction ``dropout_prob``.
 
         A burst of N frames after a geometric wait with start probability p loses the
         fraction ``N p / (N p + 1 - p)``; solved for p.
         """
-        f, n = self.dropout_prob, self.dropout_burst_frames
-        return 0.0 if f <= 0 else f / (n * (1 - f) + f)
+        f = np.asarray(self.dropout_prob, float)
+        n = np.asarray(self.dropout_burst_frames, float)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(f > 0, f / (n * (1 - f) + f), 0.0)
+
+
+def draw_noise(rng: np.random.Generator, n_frames: int, n_followers: int) -> tuple[Array, Array]:
+    """One run's random numbers, drawn at once: pixel noise (frames, F, 2) and dropout uniforms (frames, F)."""
+    return rng.standard_normal((n_frames, n_followers, 2)), rng.random((n_frames, n_followers))
+
+
+def n_frames_of(duration: float, frame_rate_hz: float) -> int:
+    return int(np.ceil(duration * frame_rate_hz - 1e-9))
 
 
 def simulate_sampled(
@@ -65,42 +78,100 @@ def simulate_sampled(
     name: str = "",
     progress: Callable[[float], None] | None = None,
 ) -> SimulationResult:
-    """Run the formation at camera rate from ``poses0`` (N, 3); see the module docstring."""
+    """Run one formation at camera rate from ``poses0`` (N, 3): a batch of one of :func:`simulate_sampled_batch`."""
     rng = np.random.default_rng(0) if rng is None else rng
+    batch = formation_batch([formation])
+    lp = LoopParams(*(a[None] if isinstance(a, np.ndarray) else _batch_field(a) for a in loop))
+    return simulate_sampled_batch(batch, lp, np.asarray(poses0, float)[None], duration, frame_rate_hz=frame_rate_hz,
+                                  output_rate_hz=output_rate_hz, measurement=measurement, rngs=[rng], names=[name],
+                                  progress=progress)[0]
+
+
+def _batch_field(a):
+    """Add a leading batch axis of one to every array of a (nested) NamedTuple; leave ints alone."""
+    if isinstance(a, tuple) and hasattr(a, "_fields"):
+        return type(a)(*(_batch_field(x) for x in a))
+    return a[None] if isinstance(a, np.ndarray) else a
+
+
+def formation_batch(formations: list[Formation]) -> Formation:
+    """B formations with the same tree and driven motion as one Formation with batched params (B, F, ...)."""
+    f0 = formations[0]
+    for f in formations[1:]:
+        if f.names != f0.names or (f.leader != f0.leader).any():
+            raise ValueError("a batch needs formations with the same robots and tree")
+    params = type(f0.params)(*(np.stack([getattr(f.params, k) for f in formations]) for k in f0.params._fields))
+    return Formation(f0.names, f0.leader, f0.camera, params, np.stack([f.height for f in formations]), f0.profiles)
+
+
+def take(formation: Formation, b: int) -> Formation:
+    """Run ``b`` of a batched formation."""
+    return Formation(formation.names, formation.leader, formation.camera,
+                     type(formation.params)(*(a[b] for a in formation.params)), formation.height[b], formation.profiles)
+
+
+def simulate_sampled_batch(
+    formation: Formation,
+    loop: LoopParams,
+    poses0: Array,
+    duration: float,
+    *,
+    frame_rate_hz: float,
+    output_rate_hz: float = 100.0,
+    measurement: MeasurementModel = MeasurementModel(),
+    rngs: list[np.random.Generator],
+    names: list[str] | None = None,
+    progress: Callable[[float], None] | None = None,
+) -> list[SimulationResult]:
+    """B independent runs of one formation tree in lock-step (batch-first: (B, F, ...) everywhere).
+
+    ``formation`` and ``loop`` carry parameters with a leading batch axis (:func:`formation_batch`),
+    ``poses0`` is (B, N, 3), ``rngs`` one Generator per run (its numbers are drawn at once with
+    :func:`draw_noise`, so a run's numbers do not depend on the batch it is in).
+    """
     cam = formation.camera
     fov = cam.fov()
     fol = formation.followers
+    B = poses0.shape[0]
     nF = len(fol)
     n = len(formation.names)
     T = 1.0 / frame_rate_hz
-    n_frames = int(np.ceil(duration * frame_rate_hz - 1e-9))
+    n_frames = n_frames_of(duration, frame_rate_hz)
     t_out = output_times(duration, output_rate_hz)
-    out_poses = np.empty((len(t_out), n, 3))
-    out_cmd = np.zeros((len(t_out), n, 2))
-    out_lam = np.empty((len(t_out), nF))
-    out_clamped = np.zeros((len(t_out), nF), bool)
-    bursts = np.zeros(nF, int)
-    p_start = measurement.burst_start_prob()
-    buffer: deque = deque([np.full((nF, 2), np.nan)] * loop.latency, maxlen=loop.latency + 1)
-    if measurement.source == "rendered":
-        from visform.camera import camera_point
-        from visform.vision.detect import BallDetector
-        from visform.vision.render import Renderer, Sphere
-
-        renderer = Renderer(cam, noise_sigma=measurement.image_noise, blur_sigma_px=measurement.blur_px,
-                            seed=int(rng.integers(1 << 31)))
-        detectors = [BallDetector(cam) for _ in range(nF)]
-    plant = None
-    if measurement.source == "mujoco":
-        from visform.sim.mujoco_plant import MujocoPlant
+    out_poses = np.empty((len(t_out), B, n, 3))
+    out_cmd = np.zeros((len(t_out), B, n, 2))
+    out_lam = np.empty((len(t_out), B, nF))
+    out_clamped = np.zeros((len(t_out), B, nF), bool)
+    drawn = [draw_noise(r, n_frames, nF) for r in rngs]
+    noise_all = np.stack([d[0] for d in drawn], axis=1)  # (frames, B, F, 2)
+    u_all = np.stack([d[1] for d in drawn], axis=1)  # (frames, B, F)
+    noise_px = np.broadcast_to(np.asarray(measurement.noise_px, float), (B,))[:, None, None]
+    burst_len = np.broadcast_to(np.asarray(measurement.dropout_burst_frames, int), (B,))[:, None]
+    p_start = np.broadcast_to(measurement.burst_start_prob(), (B,))[:, None]
+    bursts = np.zeros((B, nF), int)
+    buffer: deque = deque([np.full((B, nF, 2), np.nan)] * loop.latency, maxlen=loop.latency + 1)
+    plant = renderer = None
+    if measurement.source in ("rendered", "mujoco"):
+        if B != 1:
+            raise ValueError(f"source = {measurement.source!r} runs one formation at a time")
         from visform.vision.detect import BallDetector
 
-        plant = MujocoPlant(formation, poses0, measurement.ball_radius)
         detectors = [BallDetector(cam) for _ in range(nF)]
+        if measurement.source == "rendered":
+            from visform.camera import camera_point
+            from visform.vision.render import Renderer, Sphere
+
+            renderer = Renderer(cam, noise_sigma=measurement.image_noise, blur_sigma_px=measurement.blur_px,
+                                seed=int(rngs[0].integers(1 << 31)))
+        else:
+            from visform.sim.mujoco_plant import MujocoPlant
+
+            plant = MujocoPlant(take(formation, 0), poses0[0], measurement.ball_radius)
     state = initial_state(loop)
-    counts = {"lost": np.zeros(nF, int), "saturated": np.zeros(nF, int), "clamped": np.zeros(nF, int)}
+    counts = {"lost": np.zeros((B, nF), int), "saturated": np.zeros((B, nF), int), "clamped": np.zeros((B, nF), int)}
     breaks = formation.breakpoints(duration)
-    poses = np.asarray(poses0, float).copy() if plant is None else plant.poses()
+    poses = np.asarray(poses0, float).copy() if plant is None else plant.poses()[None]
+    driven = formation.driven
     k_out = 0
     wall0 = time.perf_counter()
     for k in range(n_frames):
@@ -109,30 +180,27 @@ def simulate_sampled(
         # ---- camera and detector ----
         rel, s_true = formation.observe(poses)
         seen = visible(rel, s_true, fov)
-        noise = rng.standard_normal((nF, 2)) * measurement.noise_px
-        u_drop = rng.random(nF)
         if plant is not None:
-            pix = np.array([detectors[j].detect(plant.render(formation.names[fol[j]])).center for j in range(nF)])
-            seen = np.isfinite(pix).all(axis=1)
-        elif measurement.source == "rendered":
+            pix = np.array([[detectors[j].detect(plant.render(formation.names[fol[j]])).center for j in range(nF)]])
+            seen = np.isfinite(pix).all(axis=-1)
+        elif renderer is not None:
             # the follower's camera image, the ball found in it (the detector decides what is seen)
             P = camera_point(rel, formation.height)
-            pix = np.full((nF, 2), np.nan)
+            pix = np.full((1, nF, 2), np.nan)
             for j in range(nF):
-                if P[j, 2] > measurement.ball_radius:
-                    img = renderer.render([Sphere(tuple(P[j]), measurement.ball_radius)], poses[fol[j]])
-                    d = detectors[j].detect(img)
-                    pix[j] = d.center
-            seen = np.isfinite(pix).all(axis=1)
+                if P[0, j, 2] > measurement.ball_radius:
+                    img = renderer.render([Sphere(tuple(P[0, j]), measurement.ball_radius)], poses[0, fol[j]])
+                    pix[0, j] = detectors[j].detect(img).center
+            seen = np.isfinite(pix).all(axis=-1)
         else:
-            pix = cam.to_pixel(np.where(seen[:, None], s_true, 0.0)) + noise
+            pix = cam.to_pixel(np.where(seen[..., None], s_true, 0.0)) + noise_all[k] * noise_px
             if measurement.quantize:
                 pix = np.round(pix)
-        start = (bursts == 0) & (u_drop < p_start)
-        bursts = np.where(start, measurement.dropout_burst_frames, bursts)
+        start = (bursts == 0) & (u_all[k] < p_start)
+        bursts = np.where(start, burst_len, bursts)
         dropped = bursts > 0
         bursts = np.maximum(bursts - 1, 0)
-        buffer.append(np.where((seen & ~dropped)[:, None], cam.normalize(pix), np.nan))
+        buffer.append(np.where((seen & ~dropped)[..., None], cam.normalize(pix), np.nan))
         z = buffer[0]
         # ---- controller ----
         cmd, state, info = loop_step(loop, state, z, t0, T)
@@ -140,27 +208,26 @@ def simulate_sampled(
         counts["saturated"] += info.saturated
         counts["clamped"] += info.clamped
         # ---- hold the command, move exactly, record the true state ----
-        u = np.zeros((n, 2))
-        u[fol] = cmd
+        u = np.zeros((B, n, 2))
+        u[:, fol] = cmd
         ts = t_out[(t_out >= t0 - 1e-12) & (t_out < t1 - 1e-12)] if k < n_frames - 1 else t_out[t_out >= t0 - 1e-12]
         marks = np.unique(np.concatenate([[t0], ts, breaks[(breaks > t0) & (breaks < t1)], [t1]]))
         tc = t0
         for tm in marks:
             if tm > tc:
-                mid = 0.5 * (tc + tm)
-                if len(formation.driven):
-                    u[formation.driven] = formation.driven_velocity(mid)
+                if len(driven):
+                    u[:, driven] = formation.driven_velocity(0.5 * (tc + tm))
                 if plant is None:
-                    poses = unicycle_arc(poses, u[:, 0], u[:, 1], tm - tc)
+                    poses = unicycle_arc(poses, u[..., 0], u[..., 1], tm - tc)
                 else:
-                    plant.advance(u, tm - tc)
-                    poses = plant.poses()
+                    plant.advance(u[0], tm - tc)
+                    poses = plant.poses()[None]
                 tc = tm
             if k_out < len(t_out) and abs(tm - t_out[k_out]) < 1e-9:
                 out_poses[k_out] = poses
                 uu = u.copy()
-                if len(formation.driven):
-                    uu[formation.driven] = formation.driven_velocity(tm)
+                if len(driven):
+                    uu[:, driven] = formation.driven_velocity(tm)
                 out_cmd[k_out] = uu
                 out_lam[k_out] = info.lam_hat
                 out_clamped[k_out] = info.clamped
@@ -168,21 +235,26 @@ def simulate_sampled(
         if progress is not None:
             progress(t1 / duration)
     wall = time.perf_counter() - wall0
-    rel, s = formation.observe(out_poses)
-    P = loop.ppc
-    e = s - P.s_star
-    rho = funnel.performance(t_out[:, None], P.rho_inf, P.C_lo, P.C_hi, P.decay)
-    pl, pu = funnel.bounds(rho, P.C_lo, P.C_hi)
-    sl_lo, sl_hi = funnel.per_side_bounds(t_out[:, None], P.rho_inf, P.C_lo, P.C_hi, P.decay)
-    use_side = (loop.law == 1)[None, :, None]
-    counts["frames"] = n_frames
-    info = {"mode": "sampled", "frame_rate_hz": frame_rate_hz, "latency_frames": loop.latency,
-            "frames": n_frames, "wall_s": wall, "noise_px": measurement.noise_px, "quantize": measurement.quantize,
-            "dropout_prob": measurement.dropout_prob, "dropout_burst_frames": measurement.dropout_burst_frames,
-            "source": measurement.source}
-    return SimulationResult(
-        name=name, formation=formation, t=t_out, poses=out_poses, rel=rel, s=s, e=e,
-        lower=np.where(use_side, sl_lo, pl), upper=np.where(use_side, sl_hi, pu),
-        lam_hat=out_lam, v=out_cmd[..., 0], omega=out_cmd[..., 1], clamped=out_clamped, info=info,
-        paper_lower=pl, paper_upper=pu, counters=counts, laws=tuple(LAWS[i] for i in loop.law),
-    )
+    results = []
+    for b in range(B):
+        fb = take(formation, b)
+        rel, s = fb.observe(out_poses[:, b])
+        P = fb.params
+        rho = funnel.performance(t_out[:, None], P.rho_inf, P.C_lo, P.C_hi, P.decay)
+        pl, pu = funnel.bounds(rho, P.C_lo, P.C_hi)
+        sl_lo, sl_hi = funnel.per_side_bounds(t_out[:, None], P.rho_inf, P.C_lo, P.C_hi, P.decay)
+        use_side = (loop.law[b] == 1)[None, :, None]
+        cb = {k: v[b] for k, v in counts.items()}
+        cb["frames"] = n_frames
+        info = {"mode": "sampled", "frame_rate_hz": frame_rate_hz, "latency_frames": loop.latency,
+                "frames": n_frames, "wall_s": wall, "batch": B,
+                "noise_px": float(noise_px[min(b, len(noise_px) - 1), 0, 0]), "quantize": measurement.quantize,
+                "dropout_prob": float(np.broadcast_to(measurement.dropout_prob, (B,))[b]),
+                "dropout_burst_frames": int(burst_len[b, 0]), "source": measurement.source}
+        results.append(SimulationResult(
+            name=(names or [""] * B)[b], formation=fb, t=t_out, poses=out_poses[:, b], rel=rel, s=s, e=s - P.s_star,
+            lower=np.where(use_side, sl_lo, pl), upper=np.where(use_side, sl_hi, pu),
+            lam_hat=out_lam[:, b], v=out_cmd[:, b, :, 0], omega=out_cmd[:, b, :, 1], clamped=out_clamped[:, b],
+            info=info, paper_lower=pl, paper_upper=pu, counters=cb, laws=tuple(LAWS[i] for i in loop.law[b]),
+        ))
+    return results
