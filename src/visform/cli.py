@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -158,6 +159,53 @@ def compare(
     atomic_write(out_dir / "compare.md", "\n".join(md) + "\n")
     out.print(f"wrote {out_dir / 'compare.csv'}, {out_dir / 'compare.md'} and "
               f"{', '.join(str(out_dir / x / 'metrics.json') for x in names)}")
+
+
+@app.command()
+def sweep(
+    sweep_file: Annotated[Path, typer.Argument(help="Sweep file (TOML): a base scenario, [grid] and [random] keys.")],
+    out_dir: Annotated[Optional[Path], typer.Option("--out", "-o", help="Output folder (default runs/NAME-sweep).")] = None,
+    resume: Annotated[bool, typer.Option(help="Keep the parts already written and run the rest.")] = False,
+    backend: Annotated[str, typer.Option(help="local (processes on this machine) or ray.")] = "local",
+    address: Annotated[Optional[str], typer.Option(help="Ray cluster address (backend ray), e.g. 127.0.0.1:6379.")] = None,
+    workers: Annotated[Optional[int], typer.Option(help="Local processes (default: all cores).")] = None,
+) -> None:
+    """Run a Monte Carlo sweep into DIR/results.parquet (resumable) and summarize it."""
+    from rich.progress import MofNCompleteColumn, TimeRemainingColumn
+    from rich.table import Table
+
+    from visform import sweep as sw
+    from visform.results import atomic_write
+
+    try:
+        spec = sw.load_sweep(sweep_file)
+    except scn.ScenarioError as exc:
+        err.print(f"[red]error[/red] in {sweep_file}: {exc}", soft_wrap=True, highlight=False)
+        raise typer.Exit(2) from None
+    if backend not in ("local", "ray"):
+        err.print(f"[red]error[/red]: --backend: must be local or ray, got {backend!r}", soft_wrap=True)
+        raise typer.Exit(2)
+    out_dir = out_dir or Path("runs") / f"{spec.name}-sweep"
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  TimeRemainingColumn(), console=err) as bar:
+        task = bar.add_task(f"{spec.name}: {spec.total} runs", total=len(spec.chunks()))
+        results = sw.run_sweep(spec, out_dir, resume=resume, backend=backend, address=address, workers=workers,
+                               progress=lambda d, n: bar.update(task, completed=d))
+    rows = sw.summarize(results, spec)
+    pngs = sw.plot_summary(rows, out_dir)
+    cols = ["parameter", "value", "runs", "followers", "violation_rate", "steady_state_error_px_median", "refused"]
+    md = ["| " + " | ".join(cols) + " |", "|---" * len(cols) + "|"]
+    table = Table(title=f"{spec.name}: violation rate (FOV lost or funnel ratio >= 1) and steady-state error")
+    for c in cols:
+        table.add_column(c, justify="left" if c in ("parameter", "value") else "right")
+    for r in rows:
+        cells = [f"{r[c]:.3g}" if isinstance(r[c], float) else str(r[c]) for c in cols]
+        table.add_row(*cells)
+        md.append("| " + " | ".join(cells) + " |")
+    atomic_write(out_dir / "summary.md", "\n".join(md) + "\n")
+    atomic_write(out_dir / "summary.json", json.dumps(rows, indent=2) + "\n")
+    Console(width=max(out.width, 140)).print(table)
+    out.print(f"wrote {results}, {out_dir / 'summary.md'} and {len(pngs)} plot(s)")
 
 
 @app.command()

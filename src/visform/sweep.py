@@ -1,0 +1,336 @@
+"""Monte Carlo sweeps: a base scenario, grids and distributions over its keys, results to Parquet.
+
+A sweep file (TOML)::
+
+    name = "frame_rate"
+    base = "../scenarios/paper_fig5_50hz.toml"   # relative to the sweep file
+    runs = 100                                   # random draws per grid point
+    seed = 0
+    chunk_size = 50                              # runs per lock-step batch and per Parquet part
+
+    [grid]                                       # every combination
+    "sim.frame_rate_hz" = [15.0, 30.0, 50.0, 100.0]
+    "controller.law" = ["paper", "sampled"]
+
+    [random]                                     # drawn per run
+    "robots[1].pose" = { perturb = [0.1, 0.1, 0.05] }   # base + U(-a, a) per component
+    "robots[1].height" = { uniform = [-0.3, -0.24] }    # also: normal = [mu, sigma], choice = [...]
+
+Run ``i`` gets ``SeedSequence(seed).spawn(n)[i]``: one child for its parameters, one for its
+simulation, so the numbers do not depend on the chunking, the backend or the number of
+workers. Each chunk is written to ``DIR/parts/part-NNNNN.parquet`` atomically; ``--resume``
+skips the parts that exist, so an interrupted sweep finishes with no lost and no duplicated
+rows. ``DIR/results.parquet`` is one row per run and follower: the sampled parameters, the
+metrics of metrics.json, and ``status`` (``ok`` or the reason the drawn scenario was refused).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import tomllib
+from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from visform import scenario as scn
+
+METRIC_KEYS = ("fov_violated", "max_funnel_ratio", "max_paper_funnel_ratio", "steady_state_error_px",
+               "settling_time_s", "lambda_hat_final", "formation_error_final_m", "saturated_fraction",
+               "lost_frames", "funnel_clamped_frames", "peak_abs_v", "peak_abs_omega")
+
+
+def _require_pyarrow():
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError as exc:  # pragma: no cover
+        raise ImportError("sweeps write Parquet: pip install 'visform[sweep]'") from exc
+    return pa, pq
+
+
+@dataclass(frozen=True)
+class Sweep:
+    name: str
+    base_text: str  # the base scenario's TOML
+    base_dir: Path
+    runs: int
+    seed: int
+    chunk_size: int
+    grid: dict[str, list]
+    random: dict[str, dict]
+
+    @property
+    def grid_points(self) -> list[dict[str, Any]]:
+        keys = list(self.grid)
+        return [dict(zip(keys, vals)) for vals in itertools.product(*(self.grid[k] for k in keys))] or [{}]
+
+    @property
+    def total(self) -> int:
+        return len(self.grid_points) * self.runs
+
+    def chunks(self) -> list[tuple[int, int]]:
+        """``(first, stop)`` run indices of each chunk; a chunk never spans two grid points."""
+        out = []
+        for g in range(len(self.grid_points)):
+            for a in range(0, self.runs, self.chunk_size):
+                out.append((g * self.runs + a, g * self.runs + min(a + self.chunk_size, self.runs)))
+        return out
+
+
+def load_sweep(path: str | Path) -> Sweep:
+    """Read a sweep file; errors name the key (as scenario errors do)."""
+    path = Path(path)
+    try:
+        d = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise scn.ScenarioError([("", f"cannot read sweep {path}: {exc}")]) from exc
+    known = {"name", "base", "runs", "seed", "chunk_size", "grid", "random"}
+    for k in d:
+        if k not in known:
+            raise scn.ScenarioError([(k, "unknown key in a sweep file")])
+    for k in ("name", "base"):
+        if k not in d:
+            raise scn.ScenarioError([(k, "missing")])
+    base = (path.parent / d["base"]).resolve()
+    try:
+        text = base.read_text()
+    except OSError as exc:
+        raise scn.ScenarioError([("base", f"cannot read {base}: {exc.strerror}")]) from exc
+    runs, chunk = int(d.get("runs", 1)), int(d.get("chunk_size", 64))
+    if runs < 1 or chunk < 1:
+        raise scn.ScenarioError([("runs" if runs < 1 else "chunk_size", "must be >= 1")])
+    grid = d.get("grid", {})
+    for k, v in grid.items():
+        if not isinstance(v, list) or not v:
+            raise scn.ScenarioError([(f"grid.{k}", "a grid is a non-empty list of values")])
+    rand = d.get("random", {})
+    for k, v in rand.items():
+        if not isinstance(v, dict) or len(v) != 1 or next(iter(v)) not in ("uniform", "normal", "choice", "perturb"):
+            raise scn.ScenarioError([(f"random.{k}", "give one of uniform = [lo, hi], normal = [mu, sigma], "
+                                      "choice = [...], perturb = [a, ...]")])
+    sw = Sweep(d["name"], text, base.parent, runs, int(d.get("seed", 0)), chunk, grid, rand)
+    scn.loads(text, [f"{k}={_toml(v)}" for k, v in sw.grid_points[0].items()])  # the base must be valid
+    return sw
+
+
+def _toml(v: Any) -> str:
+    import tomli_w
+
+    return tomli_w.dumps({"v": v}).split("=", 1)[1].strip()
+
+
+def _get(data: dict, key: str):
+    import re
+
+    node: Any = data
+    for part in [p for p in re.split(r"\.|\[(\d+)\]", key) if p]:
+        node = node[int(part)] if part.isdigit() else node[part]
+    return node
+
+
+def draw_run(sweep: Sweep, index: int, base_data: dict) -> tuple[dict[str, Any], np.random.Generator]:
+    """The parameters of run ``index`` and the Generator of its simulation."""
+    # the index-th child of SeedSequence(seed), i.e. SeedSequence(seed).spawn(n)[index], without the spawn
+    child = np.random.SeedSequence(sweep.seed, spawn_key=(index,))
+    p_seq, s_seq = child.spawn(2)
+    rng = np.random.default_rng(p_seq)
+    params: dict[str, Any] = dict(sweep.grid_points[index // sweep.runs])
+    for key, dist in sweep.random.items():
+        kind, arg = next(iter(dist.items()))
+        if kind == "uniform":
+            params[key] = float(rng.uniform(arg[0], arg[1]))
+        elif kind == "normal":
+            params[key] = float(rng.normal(arg[0], arg[1]))
+        elif kind == "choice":
+            params[key] = arg[int(rng.integers(len(arg)))]
+        else:  # perturb
+            base = np.asarray(_get(base_data, key), float)
+            params[key] = (base + rng.uniform(-1, 1, base.shape) * np.asarray(arg, float)).tolist()
+    return params, np.random.default_rng(s_seq)
+
+
+def run_chunk(sweep: Sweep, first: int, stop: int) -> dict[str, list]:
+    """Simulate runs ``first..stop-1`` (one lock-step batch) and return their rows as columns."""
+    from visform.sim import simulate_batch
+
+    base_data = tomllib.loads(sweep.base_text)
+    rows: list[dict[str, Any]] = []
+    ok_scn, ok_meta, rngs = [], [], []
+    for i in range(first, stop):
+        params, rng = draw_run(sweep, i, base_data)
+        flat = {f"param.{k}": json.dumps(v) if isinstance(v, list) else v for k, v in params.items()}
+        try:
+            s = scn.from_dict(scn.apply_overrides(base_data, [f"{k}={_toml(v)}" for k, v in params.items()]))
+        except scn.ScenarioError as exc:
+            rows.append({"run": i, "follower": "", "status": f"refused: {exc}", **flat})
+            continue
+        ok_scn.append(s)
+        ok_meta.append((i, flat))
+        rngs.append(rng)
+    if ok_scn:
+        results = simulate_batch(ok_scn, rngs=rngs)
+        for (i, flat), res in zip(ok_meta, results):
+            for fname, m in res.metrics()["followers"].items():
+                rows.append({"run": i, "follower": fname, "status": "ok", **flat,
+                             **{k: m[k] for k in METRIC_KEYS}})
+    cols: dict[str, list] = {}
+    keys = ["run", "follower", "status"] + sorted({k for r in rows for k in r if k.startswith("param.")}) + list(METRIC_KEYS)
+    for k in keys:
+        cols[k] = [r.get(k, None) for r in rows]
+    return cols
+
+
+def _write_part(path: Path, cols: dict[str, list]) -> int:
+    pa, pq = _require_pyarrow()
+    table = pa.table(cols)
+    tmp = path.with_name(f".{path.name}.tmp")
+    pq.write_table(table, tmp)
+    os.replace(tmp, path)
+    return table.num_rows
+
+
+def _part(out: Path, k: int) -> Path:
+    return out / "parts" / f"part-{k:05d}.parquet"
+
+
+def run_sweep(sweep: Sweep, out: Path, *, resume: bool = False, backend: str = "local", workers: int | None = None,
+              address: str | None = None, progress: Callable[[int, int], None] | None = None) -> Path:
+    """Run every chunk not already written, then gather ``results.parquet``; returns its path."""
+    out = Path(out)
+    (out / "parts").mkdir(parents=True, exist_ok=True)
+    chunks = sweep.chunks()
+    if not resume:
+        for p in (out / "parts").glob("part-*.parquet"):
+            p.unlink()
+    todo = [k for k in range(len(chunks)) if not _part(out, k).exists()]
+    done = len(chunks) - len(todo)
+    if progress:
+        progress(done, len(chunks))
+    if backend == "local":
+        workers = workers or os.cpu_count() or 1
+        if workers == 1:
+            for k in todo:
+                _write_part(_part(out, k), run_chunk(sweep, *chunks[k]))
+                done += 1
+                if progress:
+                    progress(done, len(chunks))
+        else:
+            with ProcessPoolExecutor(max_workers=workers) as ex:
+                futs = {ex.submit(run_chunk, sweep, *chunks[k]): k for k in todo}
+                for f in as_completed(futs):
+                    _write_part(_part(out, futs[f]), f.result())
+                    done += 1
+                    if progress:
+                        progress(done, len(chunks))
+    elif backend == "ray":
+        try:
+            import ray
+        except ImportError as exc:
+            raise ImportError("backend 'ray' needs Ray: pip install 'visform[ray]'") from exc
+        ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
+        remote = ray.remote(run_chunk)
+        pending = {remote.remote(sweep, *chunks[k]): k for k in todo}
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            for r in ready:
+                _write_part(_part(out, pending.pop(r)), ray.get(r))
+                done += 1
+                if progress:
+                    progress(done, len(chunks))
+    else:
+        raise ValueError(f"backend must be 'local' or 'ray', got {backend!r}")
+    return gather(out, len(chunks))
+
+
+def gather(out: Path, n_parts: int) -> Path:
+    """Concatenate the parts (in run order) into ``results.parquet``, atomically."""
+    pa, pq = _require_pyarrow()
+    tables = [pq.read_table(_part(out, k)) for k in range(n_parts)]
+    table = pa.concat_tables(tables, promote_options="default")
+    dest = out / "results.parquet"
+    tmp = dest.with_name(".results.parquet.tmp")
+    pq.write_table(table, tmp)
+    os.replace(tmp, dest)
+    return dest
+
+
+def summarize(results: Path, sweep: Sweep) -> list[dict[str, Any]]:
+    """Violation rate (FOV lost or funnel ratio >= 1) and steady-state error against each swept key."""
+    _, pq = _require_pyarrow()
+    t = pq.read_table(results).to_pydict()
+    ok = np.array([s == "ok" for s in t["status"]])
+    viol = np.array([bool(f) or (r is not None and r >= 1) for f, r in zip(t["fov_violated"], t["max_funnel_ratio"])])
+    sse = np.array([np.nan if v is None else v for v in t["steady_state_error_px"]], float)
+    rows = []
+    for key in list(sweep.grid) + [k for k, d in sweep.random.items() if "perturb" not in d]:
+        col = t[f"param.{key}"]
+        values = sweep.grid.get(key) or sweep.random.get(key, {}).get("choice")
+        if values is not None:  # categorical: one group per value
+            groups = [(str(v), np.array([c == v for c in col])) for v in values]
+        else:
+            x = np.array(col, float)
+            edges = np.quantile(x, [0, 0.25, 0.5, 0.75, 1.0])
+            groups = [(f"[{a:.3g}, {b:.3g}]", (x >= a) & (x <= b)) for a, b in zip(edges[:-1], edges[1:])]
+        for label, sel in groups:
+            s = sel & ok
+            rows.append({"parameter": key, "value": label, "runs": int(len(set(np.array(t["run"])[sel]))),
+                         "followers": int(s.sum()), "violation_rate": float(viol[s].mean()) if s.any() else float("nan"),
+                         "steady_state_error_px_median": float(np.nanmedian(sse[s])) if s.any() else float("nan"),
+                         "refused": int((sel & ~ok).sum())})
+    # the grid's joint cells, for two-key grids (frame rate x law)
+    if len(sweep.grid) == 2:
+        k1, k2 = list(sweep.grid)
+        for v1, v2 in itertools.product(sweep.grid[k1], sweep.grid[k2]):
+            s = ok & np.array([a == v1 and b == v2 for a, b in zip(t[f"param.{k1}"], t[f"param.{k2}"])])
+            rows.append({"parameter": f"{k1} x {k2}", "value": f"{v1} x {v2}", "runs": int(s.sum()),
+                         "followers": int(s.sum()), "violation_rate": float(viol[s].mean()) if s.any() else float("nan"),
+                         "steady_state_error_px_median": float(np.nanmedian(sse[s])) if s.any() else float("nan"),
+                         "refused": 0})
+    return rows
+
+
+def plot_summary(rows: list[dict[str, Any]], out: Path) -> list[Path]:
+    """One PNG per swept key: violation rate and median steady-state error per value."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from visform.results import atomic_write
+
+    paths = []
+    for key in dict.fromkeys(r["parameter"] for r in rows):
+        sub = [r for r in rows if r["parameter"] == key]
+        fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 3.5))
+        labels = [r["value"] for r in sub]
+        a1.bar(labels, [r["violation_rate"] for r in sub], color="tab:red")
+        a1.set_ylabel("violation rate")
+        a1.set_ylim(0, 1)
+        a2.bar(labels, [r["steady_state_error_px_median"] for r in sub], color="tab:blue")
+        a2.set_ylabel("median steady-state error (px)")
+        a2.set_yscale("log")
+        for a in (a1, a2):
+            a.tick_params(axis="x", rotation=30, labelsize=7)
+            a.set_xlabel(key)
+        fig.tight_layout()
+        import io
+
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=110)
+        plt.close(fig)
+        p = out / f"summary_{''.join(c if c.isalnum() else '_' for c in key)}.png"
+        atomic_write(p, buf.getvalue())
+        paths.append(p)
+    return paths
+
+
+def iter_rows(results: Path) -> Iterator[dict[str, Any]]:
+    _, pq = _require_pyarrow()
+    t = pq.read_table(results).to_pylist()
+    yield from t

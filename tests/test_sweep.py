@@ -1,0 +1,98 @@
+"""Sweeps: per-run seeds independent of the workers, resumable after kill -9, Parquet rows."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+pq = pytest.importorskip("pyarrow.parquet", reason="the sweep extra (installed by make test)")
+
+from conftest import ROOT  # noqa: E402
+from visform import sweep as sw  # noqa: E402
+
+SWEEP = """
+name = "t"
+base = "{base}"
+runs = {runs}
+seed = 4
+chunk_size = {chunk}
+[grid]
+"controller.law" = ["paper", "sampled"]
+[random]
+"robots[1].pose" = {{ perturb = [0.1, 0.1, 0.05] }}
+"measurement.noise_px" = {{ uniform = [0.2, 1.0] }}
+"duration" = {{ choice = [{duration}] }}
+"""
+
+
+def write_sweep(tmp_path, runs=4, chunk=2, duration=2.0, name="s.toml"):
+    p = tmp_path / name
+    p.write_text(SWEEP.format(base=ROOT / "scenarios" / "paper_case1_50hz.toml", runs=runs, chunk=chunk,
+                              duration=duration))
+    return p
+
+
+def rows(path):
+    t = pq.read_table(path).to_pylist()
+    return sorted(t, key=lambda r: (r["run"], r["follower"]))
+
+
+def test_results_do_not_depend_on_the_number_of_workers(tmp_path):
+    spec = sw.load_sweep(write_sweep(tmp_path))
+    a = rows(sw.run_sweep(spec, tmp_path / "one", workers=1))
+    b = rows(sw.run_sweep(spec, tmp_path / "two", workers=2))
+    assert len(a) == spec.total == 8  # one follower per run
+    assert a == b
+    assert {r["status"] for r in a} == {"ok"}
+    # the random parameters really vary and are recorded
+    assert len({r["param.measurement.noise_px"] for r in a}) == 8
+
+
+def test_a_run_has_the_same_numbers_in_any_chunking(tmp_path):
+    s1 = sw.load_sweep(write_sweep(tmp_path, chunk=1, name="c1.toml"))
+    s4 = sw.load_sweep(write_sweep(tmp_path, chunk=4, name="c4.toml"))
+    assert rows(sw.run_sweep(s1, tmp_path / "c1", workers=1)) == rows(sw.run_sweep(s4, tmp_path / "c4", workers=1))
+
+
+def test_resume_after_kill_9_loses_and_duplicates_nothing(tmp_path):
+    path = write_sweep(tmp_path, runs=8, chunk=1, duration=4.0)
+    out = tmp_path / "killed"
+    proc = subprocess.Popen([sys.executable, "-m", "visform.cli", "sweep", str(path), "--out", str(out),
+                             "--workers", "1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list((out / "parts").glob("part-*.parquet"))) < 3:
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    n_before = len(list((out / "parts").glob("part-*.parquet")))
+    assert 3 <= n_before < 16, "the sweep must be interrupted mid-way"
+    assert not (out / "results.parquet").exists()
+    r = subprocess.run([sys.executable, "-m", "visform.cli", "sweep", str(path), "--out", str(out), "--resume",
+                        "--workers", "1"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    got = rows(out / "results.parquet")
+    keys = [(x["run"], x["follower"]) for x in got]
+    assert len(keys) == len(set(keys)) == 16
+    ref = rows(sw.run_sweep(sw.load_sweep(path), tmp_path / "ref", workers=2))
+    assert got == ref
+
+
+def test_sweep_file_errors_name_the_key(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text('name = "x"\nbase = "nowhere.toml"\n')
+    with pytest.raises(sw.scn.ScenarioError, match="base: cannot read"):
+        sw.load_sweep(p)
+    p.write_text(f'name = "x"\nbase = "{ROOT / "scenarios" / "paper_case1_50hz.toml"}"\n[random]\n"duration" = {{ wide = 1 }}\n')
+    with pytest.raises(sw.scn.ScenarioError, match=r"random.duration: give one of"):
+        sw.load_sweep(p)
+
+
+def test_shipped_frame_rate_sweep_loads():
+    spec = sw.load_sweep(ROOT / "sweeps" / "frame_rate.toml")
+    assert spec.total == 4 * 2 * spec.runs
+    assert np.isclose(sorted(spec.grid["sim.frame_rate_hz"]), [15, 30, 50, 100]).all()
