@@ -96,3 +96,35 @@ def test_shipped_frame_rate_sweep_loads():
     spec = sw.load_sweep(ROOT / "sweeps" / "frame_rate.toml")
     assert spec.total == 4 * 2 * spec.runs
     assert np.isclose(sorted(spec.grid["sim.frame_rate_hz"]), [15, 30, 50, 100]).all()
+
+
+def test_ray_backend_on_a_real_local_cluster_equals_the_local_one(tmp_path, monkeypatch):
+    pytest.importorskip("ray", reason="the ray extra (installed by make test)")
+    import secrets
+    import shutil
+    import socket
+
+    ray_bin = shutil.which("ray", path=os.path.dirname(sys.executable)) or shutil.which("ray")
+    assert ray_bin, "the ray command comes with the ray extra"
+    with socket.socket() as s:  # a free loopback port
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    # token authentication (on by default in recent Ray): one shared secret for cluster and driver
+    token = secrets.token_hex(16)
+    for k, v in {"RAY_USAGE_STATS_ENABLED": "0", "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": token}.items():
+        monkeypatch.setenv(k, v)
+    env = dict(os.environ)
+    start = subprocess.run([ray_bin, "start", "--head", "--node-ip-address=127.0.0.1", f"--port={port}",
+                            "--num-cpus=2", "--include-dashboard=false", "--disable-usage-stats"],
+                           capture_output=True, text=True, timeout=180, env=env)
+    assert start.returncode == 0, start.stderr[-2000:]
+    try:
+        spec = sw.load_sweep(write_sweep(tmp_path))
+        got = rows(sw.run_sweep(spec, tmp_path / "ray", backend="ray", address=f"127.0.0.1:{port}"))
+        ref = rows(sw.run_sweep(spec, tmp_path / "local", workers=2))
+        assert got == ref and len(got) == spec.total
+    finally:
+        import ray
+
+        ray.shutdown()
+        subprocess.run([ray_bin, "stop", "--force"], capture_output=True, timeout=120, env=env)
