@@ -202,7 +202,32 @@ def bench_mujoco(n: int = 50) -> None:
           f"{1e3 * t_render / n:.1f} ms per 640 x 480 render")
 
 
+def bench_sweep(runs: int = 200) -> None:
+    """A closed-loop sweep: Fig. 5 at 50 Hz, sampled law, noise and latency on, local backend (all cores)."""
+    import resource
+    import tempfile
+
+    try:
+        from visform import sweep as sw
+    except ImportError:
+        print("sweep: skipped (pip install 'visform[sweep]')")
+        return
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / "bench.toml"
+        p.write_text(f'name = "bench"\nbase = "{ROOT / "scenarios" / "paper_fig5_50hz.toml"}"\nruns = {runs}\n'
+                     'seed = 0\nchunk_size = 50\n[random]\n"robots[1].pose" = { perturb = [0.03, 0.03, 0.03] }\n')
+        spec = sw.load_sweep(p)
+        t0 = time.perf_counter()
+        sw.run_sweep(spec, Path(d) / "out")
+        wall = time.perf_counter() - t0
+    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    print(f"sweep: {runs} runs of paper_fig5_50hz (10 s at 50 Hz, sampled law, noise, latency), local backend: "
+          f"{wall:.1f} s ({runs / wall:.0f} runs/s; 100,000 runs would take about {1e5 / (runs / wall):.0f} s), "
+          f"peak worker memory {peak:.0f} MiB")
+
+
 if __name__ == "__main__":
+    bench_sweep()
     bench_vision()
     bench_mujoco()
     bench_fig5()

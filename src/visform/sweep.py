@@ -287,11 +287,12 @@ def summarize(results: Path, sweep: Sweep) -> list[dict[str, Any]]:
     if len(sweep.grid) == 2:
         k1, k2 = list(sweep.grid)
         for v1, v2 in itertools.product(sweep.grid[k1], sweep.grid[k2]):
-            s = ok & np.array([a == v1 and b == v2 for a, b in zip(t[f"param.{k1}"], t[f"param.{k2}"])])
-            rows.append({"parameter": f"{k1} x {k2}", "value": f"{v1} x {v2}", "runs": int(s.sum()),
-                         "followers": int(s.sum()), "violation_rate": float(viol[s].mean()) if s.any() else float("nan"),
+            cell = np.array([a == v1 and b == v2 for a, b in zip(t[f"param.{k1}"], t[f"param.{k2}"])])
+            s = ok & cell
+            rows.append({"parameter": f"{k1} x {k2}", "value": f"{v1} x {v2}",
+                         "runs": int(len(set(np.array(t["run"])[cell]))), "followers": int(s.sum()), "violation_rate": float(viol[s].mean()) if s.any() else float("nan"),
                          "steady_state_error_px_median": float(np.nanmedian(sse[s])) if s.any() else float("nan"),
-                         "refused": 0})
+                         "refused": int((cell & ~ok).sum())})
     return rows
 
 
