@@ -135,6 +135,34 @@ def bench_fuzz(n: int = 1_000_000) -> None:
         print(f"  {law:8s}: {bad} commands non-finite or outside the limits; {1e9 * wall / n:6.0f} ns per follower-step")
 
 
+def bench_law_throughput(n: int = 100_000, steps: int = 5) -> None:
+    """ns per follower-step of the per-frame loop: scalar Python (a batch of one) against one batch of n."""
+    from visform import Camera
+    from visform.control.loop import LAWS, initial_state, loop_step, make_loop_params
+    from visform.control.ppc import make_params
+
+    cam = Camera(616.0, 616.0, 320.0, 240.0, 640, 480)
+    rng = np.random.default_rng(13)
+    print(f"per-frame loop throughput (numpy), ns per follower-step: a batch of 1 (the scalar path) vs {n:.0e}:")
+    for law in LAWS:
+        out = {}
+        for size in (1, n):
+            h = rng.choice([-1, 1], size) * rng.uniform(0.1, 0.9, size)
+            s_star = np.column_stack([rng.uniform(-0.4, 0.4, size), np.sign(h) * rng.uniform(0.1, 0.35, size)])
+            ppc = make_params(s_star, cam.fov(), k1=[0.05, 0.08], k2=[0.005, 0.002], gamma=0.5,
+                              rho_inf=5 / cam.focal, decay=2.0, height_bounds=[0.05, 1.0], h_sign=np.sign(h))
+            P = make_loop_params(ppc, cam.focal, frame_period=0.02, law=law, lam_true=1 / h, v_max=0.5,
+                                 omega_max=1.5, latency_frames=1)
+            z = s_star + rng.normal(0, 0.01, (size, 2))
+            reps = 200 if size == 1 else steps
+            state = initial_state(P)
+            t0 = time.perf_counter()
+            for k in range(reps):
+                _, state, _ = loop_step(P, state, z, 0.02 * k, 0.02)
+            out[size] = (time.perf_counter() - t0) / (reps * size)
+        print(f"  {law:8s}: scalar {1e9 * out[1]:9.0f} ns, batch {1e9 * out[n]:7.0f} ns, ratio {out[1] / out[n]:6.0f}x")
+
+
 def bench_sampled(repeat: int = 3) -> None:
     s = scn.load(ROOT / "scenarios" / "paper_fig5_50hz.toml")
     from visform.sim import simulate
@@ -227,6 +255,7 @@ def bench_sweep(runs: int = 200) -> None:
 
 
 if __name__ == "__main__":
+    bench_law_throughput()
     bench_sweep()
     bench_vision()
     bench_mujoco()
