@@ -107,19 +107,12 @@ def bench_scaling(sizes=(2, 8, 32)) -> None:
 
 def bench_fuzz(n: int = 1_000_000) -> None:
     """10^6 random measurements, times and states through the per-frame loop of each law."""
-    from visform import Camera
-    from visform.control.loop import LAWS, initial_state, loop_step, make_loop_params
-    from visform.control.ppc import make_params
+    from visform.control.loop import LAWS, initial_state, loop_step
 
-    cam = Camera(616.0, 616.0, 320.0, 240.0, 640, 480)
     rng = np.random.default_rng(12)
     print(f"fuzzing the per-frame loop with {n:.0e} random inputs per law (NaN, inf, 1e300, q = 0, out of funnel):")
     for law in LAWS:
-        h = rng.choice([-1, 1], n) * rng.uniform(0.1, 0.9, n)
-        s_star = np.column_stack([rng.uniform(-0.45, 0.45, n), np.sign(h) * rng.uniform(0.05, 0.35, n)])
-        ppc = make_params(s_star, cam.fov(), k1=[0.05, 0.08], k2=[0.005, 0.002], gamma=0.5, rho_inf=5 / cam.focal,
-                          decay=2.0, height_bounds=[0.05, 1.0], h_sign=np.sign(h))
-        P = make_loop_params(ppc, cam.focal, frame_period=0.02, law=law, lam_true=1 / h, v_max=0.5, omega_max=1.5)
+        P = random_loop(law, n, rng)
         kinds = rng.integers(0, 6, n)
         z = rng.uniform(-0.6, 0.6, (n, 2))
         z[kinds == 0] = np.nan
@@ -135,25 +128,32 @@ def bench_fuzz(n: int = 1_000_000) -> None:
         print(f"  {law:8s}: {bad} commands non-finite or outside the limits; {1e9 * wall / n:6.0f} ns per follower-step")
 
 
-def bench_law_throughput(n: int = 100_000, steps: int = 5) -> None:
-    """ns per follower-step of the per-frame loop: scalar Python (a batch of one) against one batch of n."""
+def random_loop(law: str, n: int, rng: np.random.Generator, **kw):
+    """Per-frame controllers of n followers with random h and desired features (the paper's camera)."""
     from visform import Camera
-    from visform.control.loop import LAWS, initial_state, loop_step, make_loop_params
+    from visform.control.loop import make_loop_params
     from visform.control.ppc import make_params
 
     cam = Camera(616.0, 616.0, 320.0, 240.0, 640, 480)
+    h = rng.choice([-1, 1], n) * rng.uniform(0.1, 0.9, n)
+    s_star = np.column_stack([rng.uniform(-0.4, 0.4, n), np.sign(h) * rng.uniform(0.1, 0.35, n)])
+    ppc = make_params(s_star, cam.fov(), k1=[0.05, 0.08], k2=[0.005, 0.002], gamma=0.5, rho_inf=5 / cam.focal,
+                      decay=2.0, height_bounds=[0.05, 1.0], h_sign=np.sign(h))
+    return make_loop_params(ppc, cam.focal, frame_period=0.02, law=law, lam_true=1 / h, v_max=0.5, omega_max=1.5,
+                            **kw)
+
+
+def bench_law_throughput(n: int = 100_000, steps: int = 5) -> None:
+    """ns per follower-step of the per-frame loop: scalar Python (a batch of one) against one batch of n."""
+    from visform.control.loop import LAWS, initial_state, loop_step
+
     rng = np.random.default_rng(13)
     print(f"per-frame loop throughput (numpy), ns per follower-step: a batch of 1 (the scalar path) vs {n:.0e}:")
     for law in LAWS:
         out = {}
         for size in (1, n):
-            h = rng.choice([-1, 1], size) * rng.uniform(0.1, 0.9, size)
-            s_star = np.column_stack([rng.uniform(-0.4, 0.4, size), np.sign(h) * rng.uniform(0.1, 0.35, size)])
-            ppc = make_params(s_star, cam.fov(), k1=[0.05, 0.08], k2=[0.005, 0.002], gamma=0.5,
-                              rho_inf=5 / cam.focal, decay=2.0, height_bounds=[0.05, 1.0], h_sign=np.sign(h))
-            P = make_loop_params(ppc, cam.focal, frame_period=0.02, law=law, lam_true=1 / h, v_max=0.5,
-                                 omega_max=1.5, latency_frames=1)
-            z = s_star + rng.normal(0, 0.01, (size, 2))
+            P = random_loop(law, size, rng, latency_frames=1)
+            z = P.ppc.s_star + rng.normal(0, 0.01, (size, 2))
             reps = 200 if size == 1 else steps
             state = initial_state(P)
             t0 = time.perf_counter()
