@@ -163,6 +163,27 @@ def bench_law_throughput(n: int = 100_000, steps: int = 5) -> None:
         print(f"  {law:8s}: scalar {1e9 * out[1]:9.0f} ns, batch {1e9 * out[n]:7.0f} ns, ratio {out[1] / out[n]:6.0f}x")
 
 
+def bench_law_kernel(n: int = 200_000, repeat: int = 7) -> None:
+    """The paper's law alone: numba kernel (parallel, 2 cores) vs numpy-vectorized vs scalar, ns per follower-step."""
+    from visform.control import kernels
+    from visform.control.ppc import ppc_law
+
+    if not kernels.HAVE_NUMBA:
+        print("compiled law: skipped (numba not installed)")
+        return
+    rng = np.random.default_rng(14)
+    P = random_loop("paper", n, rng).ppc
+    s = P.s_star + rng.normal(0, 0.01, (n, 2))
+    lam = P.h_sign * 2.0
+    kernels.ppc_law_compiled(P, s, 0.5, lam)  # compile (cached on disk afterwards)
+    t_nb, _ = median_time(lambda: kernels.ppc_law_compiled(P, s, 0.5, lam), repeat)
+    t_np, _ = median_time(lambda: ppc_law(P, s, 0.5, lam), repeat)
+    P1 = type(P)(*(a[:1] for a in P))
+    t_sc, _ = median_time(lambda: [ppc_law(P1, s[:1], 0.5, lam[:1]) for _ in range(1000)], 3)
+    print(f"the paper's law alone, {n:.0e} followers: compiled {1e9 * t_nb / n:6.1f} ns, numpy {1e9 * t_np / n:6.1f} ns, "
+          f"scalar {1e9 * t_sc / 1000:8.0f} ns per follower-step (numpy/compiled {t_np / t_nb:.1f}x)")
+
+
 def bench_sampled(repeat: int = 3) -> None:
     s = scn.load(ROOT / "scenarios" / "paper_fig5_50hz.toml")
     from visform.sim import simulate
@@ -255,6 +276,7 @@ def bench_sweep(runs: int = 200) -> None:
 
 
 if __name__ == "__main__":
+    bench_law_kernel()
     bench_law_throughput()
     bench_sweep()
     bench_vision()

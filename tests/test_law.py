@@ -148,3 +148,26 @@ def test_follower_wrapper_in_a_hand_written_loop_converges_on_a_static_leader():
     assert np.linalg.norm(diag.e * CAM.focal) < 5.0
     v, w, diag = ctrl.update(None, 6.0)  # ball not seen: stop, flagged
     assert (v, w) == (0.0, 0.0) and not diag.valid
+
+
+def test_the_compiled_law_equals_the_numpy_reference():
+    from visform.control import kernels
+
+    if not kernels.HAVE_NUMBA:
+        pytest.skip("numba not installed: only the numpy law exists")
+    rng = np.random.default_rng(12)
+    n = 5000
+    h, s_star = random_case(rng, n)
+    P = params_for(s_star, h, np.where(rng.random(n) < 0.5, "paper", "centered"))
+    t = rng.choice([0.0, 0.3, 2.0, 9.0, -1.0, np.nan], n)
+    rho = funnel.performance(np.nan_to_num(np.maximum(t, 0)), P.rho_inf, P.C_lo, P.C_hi, P.decay)
+    s = s_star + inside(rng, P, rho, 1.3)  # some outside the funnel, some outside the image
+    s[rng.random(n) < 0.05] = np.nan
+    s[rng.random(n) < 0.05, 1] = 0.0
+    lam = np.sign(h) * rng.uniform(0.5, 25.0, n)
+    ref = ppc_law(P, s, t, lam)
+    v, w, r = kernels.ppc_law_compiled(P, s, t, lam)
+    np.testing.assert_allclose(v, ref.v, rtol=1e-12, atol=1e-300)
+    np.testing.assert_allclose(w, ref.omega, rtol=1e-12, atol=1e-300)
+    np.testing.assert_allclose(r, ref.lam_hat_rate, rtol=1e-12, atol=1e-300)
+    assert ref.diag.clamped.any() and (~ref.diag.valid).any()  # the edges were exercised
