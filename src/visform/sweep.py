@@ -30,7 +30,7 @@ import itertools
 import json
 import os
 import tomllib
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
@@ -329,9 +329,3 @@ def plot_summary(rows: list[dict[str, Any]], out: Path) -> list[Path]:
         atomic_write(p, buf.getvalue())
         paths.append(p)
     return paths
-
-
-def iter_rows(results: Path) -> Iterator[dict[str, Any]]:
-    _, pq = _require_pyarrow()
-    t = pq.read_table(results).to_pylist()
-    yield from t
