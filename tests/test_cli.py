@@ -100,3 +100,26 @@ def test_interrupted_write_leaves_no_half_file(tmp_path, monkeypatch):
         results.atomic_write(target, "new" * 1000)
     assert target.read_text() == "old"
     assert list(tmp_path.iterdir()) == [target]
+
+
+def test_compare_runs_each_law_with_the_same_seed_and_writes_the_table(tmp_path):
+    import csv as _csv
+
+    from conftest import ROOT
+
+    out = tmp_path / "cmp"
+    r = runner.invoke(app, ["compare", str(ROOT / "scenarios" / "paper_case1_50hz.toml"), "--laws", "paper,sampled,ibvs",
+                            "--out", str(out), "--set", "duration=3.0"])
+    assert r.exit_code == 0, r.output
+    for law in ("paper", "sampled", "ibvs"):
+        m = json.loads((out / law / "metrics.json").read_text())
+        assert m["followers"]["follower"]["law"] == law
+    rows = list(_csv.DictReader(open(out / "compare.csv")))
+    assert [x["law"] for x in rows] == ["paper", "sampled", "ibvs"]
+    for col in ("fov_violated", "max_funnel_ratio", "max_paper_funnel_ratio", "settling_time_s",
+                "steady_state_error_px", "peak_abs_v", "peak_abs_omega", "saturated_fraction", "lost_frames"):
+        assert col in rows[0]
+    assert "| sampled | follower |" in (out / "compare.md").read_text()
+    assert "sampled" in r.output and "funnel ratio" in r.output
+    bad = runner.invoke(app, ["compare", str(ROOT / "scenarios" / "paper_case1_50hz.toml"), "--laws", "pid"])
+    assert bad.exit_code == 2
