@@ -159,8 +159,10 @@ class Scenario:
 
     @staticmethod
     def bandwidth(c: ControllerConfig) -> float:
-        """The sampled law's closed-loop bandwidth w_c (rad/s): as given, else max(4, 3 l)."""
-        return float(c.bandwidth) if c.bandwidth is not None else max(4.0, 3.0 * c.decay)
+        """The sampled law's closed-loop bandwidth w_c (rad/s): as given, else the default of (S4)."""
+        from visform.control.sampled import default_bandwidth
+
+        return float(c.bandwidth) if c.bandwidth is not None else float(default_bandwidth(c.decay))
 
     def measurement_noise_px(self, c: ControllerConfig) -> float:
         """The noise the sampled law's filter assumes: as given, else [measurement] noise_px."""
@@ -462,8 +464,3 @@ def check(spec: ScenarioFile) -> Scenario:
         profiles=tuple(profiles),
     )
     return Scenario(spec, formation, np.array([r.pose for r in robots], float), np.array(lam0s, float), tuple(ctrls))
-
-
-def dumps(data: dict[str, Any]) -> str:
-    """TOML text of a scenario dict (the inverse of :func:`loads` for valid data)."""
-    return tomli_w.dumps(data)

@@ -75,6 +75,22 @@ class StepInfo(NamedTuple):
     lost: Array  # consecutive frames without a valid measurement
 
 
+def law_funnel(ppc: LawParams, law: Array, t: Array) -> tuple[Array, Array]:
+    """The funnel each follower's law uses at times ``t`` (..., broadcast against the batch).
+
+    (16)-(19) with (17) for ``paper`` and ``ibvs`` (which has none of its own), the per-side
+    funnel (S1) for ``sampled``.
+    """
+    t = np.asarray(t, float)
+    rho = funnel.performance(t, ppc.rho_inf, ppc.C_lo, ppc.C_hi, ppc.decay)
+    lower, upper = funnel.bounds(rho, ppc.C_lo, ppc.C_hi)
+    side = (np.asarray(law) == 1)[..., None]
+    if side.any():
+        lo, hi = funnel.per_side_bounds(t, ppc.rho_inf, ppc.C_lo, ppc.C_hi, ppc.decay)
+        lower, upper = np.where(side, lo, lower), np.where(side, hi, upper)
+    return lower, upper
+
+
 def make_loop_params(
     ppc: LawParams,
     focal: Array,
@@ -111,7 +127,7 @@ def make_loop_params(
     if (laws == 2).any() and lam_true is None:
         raise ValueError("law 'ibvs' is the baseline with the true h: give lam_true = 1/h")
     decay = ppc.decay[..., 0]
-    bw = np.maximum(4.0, 3.0 * decay) if bandwidth is None else full(bandwidth)
+    bw = sl.default_bandwidth(decay) if bandwidth is None else full(bandwidth)
     var_px = np.maximum(full(noise_px) ** 2 + (1 / 12 if quantize else 0.0), 0.1**2)
     sp = sl.SampledParams(
         s_star=ppc.s_star, C_lo=ppc.C_lo, C_hi=ppc.C_hi, rho_inf=ppc.rho_inf, decay=ppc.decay,
@@ -191,14 +207,13 @@ def loop_step(params: LoopParams, state: LoopState, z: Array, t: Array, dt: Arra
     # ---- paper law (25)-(27): lam_hat by Euler over the frame, exact projection ----
     gap = np.where(np.isfinite(state.t_prev), t - state.t_prev, 0.0)
     lam_hat = project_lam_hat(P.ppc, state.lam_hat + gap * state.rate_prev)
-    s_last = np.where(valid[..., None], z, state.s_last)
     # coasting paper / ibvs: the last measurement moved by (14) with the last command, no leader term
     lam_pred = np.where(law == 2, P.lam_ibvs, lam_hat)
     x_pred = np.concatenate([state.s_last, np.zeros_like(state.s_last), lam_pred[..., None]], -1)
     with np.errstate(invalid="ignore", over="ignore"):  # s_last is NaN before the first measurement
         s_coast = state.s_last + gap[..., None] * sl.feature_rate(x_pred, state.cmd[..., 0], state.cmd[..., 1])
     s_use = np.where(valid[..., None], z, s_coast)
-    s_last = np.where(valid[..., None], z, np.where((law != 1)[..., None], s_coast, s_last))
+    s_last = np.where(valid[..., None], z, np.where((law != 1)[..., None], s_coast, state.s_last))
     rate = np.zeros(P.law.shape)
     if (law == 0).any():
         o = ppc_law(P.ppc, s_use, t, lam_hat)
@@ -238,7 +253,7 @@ def loop_step(params: LoopParams, state: LoopState, z: Array, t: Array, dt: Arra
         out = np.where(pick[..., None], np.where(started[..., None], np.stack([v, w], -1), 0.0), out)
         s_hat = np.where(pick[..., None], now.x[..., :2], s_hat)
         lam_out = np.where(pick, now.x[..., 4], lam_out)
-        lo, hi = funnel.per_side_bounds(t, P.ppc.rho_inf, P.ppc.C_lo, P.ppc.C_hi, P.ppc.decay)
+        lo, hi = law_funnel(P.ppc, law, t)
         e_hat = now.x[..., :2] - P.ppc.s_star
         clamped = np.where(pick, ((e_hat <= lo) | (e_hat >= hi)).any(-1) & started, clamped)
 
@@ -250,10 +265,6 @@ def loop_step(params: LoopParams, state: LoopState, z: Array, t: Array, dt: Arra
     cmd, sat = saturate(out, state.cmd, P.limits, dt)
     hist = np.concatenate([hist[..., 1:, :], cmd[..., None, :]], axis=-2)
     new = LoopState(t, lam_hat, rate, cmd, lost, s_last, filt, started, hist)
-    rho = funnel.performance(t, P.ppc.rho_inf, P.ppc.C_lo, P.ppc.C_hi, P.ppc.decay)
-    lower, upper = funnel.bounds(rho, P.ppc.C_lo, P.ppc.C_hi)
-    if (law == 1).any():
-        lower = np.where((law == 1)[..., None], lo, lower)
-        upper = np.where((law == 1)[..., None], hi, upper)
+    lower, upper = law_funnel(P.ppc, law, t)
     info = StepInfo(valid, sat, clamped, lam_out, s_hat, s_hat - P.ppc.s_star, lower, upper, lost)
     return cmd, new, info

@@ -60,7 +60,7 @@ def feature_rate(x: Array, v: Array, omega: Array) -> Array:
 def predict(fs: FilterState, params: SampledParams, v: Array, omega: Array, T: Array) -> FilterState:
     """EKF time update over one frame of length ``T`` with ``(v, omega)`` held (S2)."""
     x, P = fs
-    h = np.asarray(T, float) / N_SUBSTEPS
+    h = np.asarray(T, float) / N_SUBSTEPS  # (...,) or scalar
     n = x.shape[:-1]
     F = np.broadcast_to(np.eye(5), n + (5, 5)).copy()
     for _ in range(N_SUBSTEPS):
@@ -75,10 +75,10 @@ def predict(fs: FilterState, params: SampledParams, v: Array, omega: Array, T: A
         A[..., 1, 1] = 2 * q * lv + p * omega
         A[..., 1, 3] = 1.0
         A[..., 1, 4] = q * q * v
-        step = np.eye(5) + h[..., None, None] * A if np.ndim(h) else np.eye(5) + h * A
+        step = np.eye(5) + h[..., None, None] * A
         F = step @ F
         x = x.copy()
-        x[..., :2] = x[..., :2] + (h[..., None] if np.ndim(h) else h) * feature_rate(x, v, omega)
+        x[..., :2] = x[..., :2] + h[..., None] * feature_rate(x, v, omega)
     Tt = np.asarray(T, float)
     Q = np.zeros(n + (5, 5))
     # white-noise jerk on the drift: d is a random walk, integrated into s
@@ -144,6 +144,11 @@ def command(params: SampledParams, fs: FilterState, t: Array, T: Array) -> tuple
     cautious = a + np.sqrt(np.maximum(fs.P[..., 4, 4], 0.0))
     lam_c = params.h_sign * np.minimum(np.maximum(cautious, params.lam_lo), params.lam_hi)
     return vb_fb / lam_c + vb_ff / lam_hat, w_fb + w_ff
+
+
+def default_bandwidth(decay: Array) -> Array:
+    """The closed-loop bandwidth w_c (rad/s) when none is given: ``max(4, 3 l)``, three times the funnel's decay."""
+    return np.maximum(4.0, 3.0 * np.asarray(decay, float))
 
 
 def contraction(bandwidth: Array, T: Array) -> Array:

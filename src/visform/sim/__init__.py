@@ -44,9 +44,6 @@ def _stack(items):
     return first
 
 
-BATCH_KEYS = ("duration", "frame_rate_hz", "output_rate_hz", "latency_frames", "quantize", "source")
-
-
 def batch_key(scenario) -> tuple:
     """What runs in one lock-step batch must share (the tree, timing, latency, measurement kind)."""
     sp = scenario.spec

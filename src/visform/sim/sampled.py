@@ -22,9 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from visform import funnel
 from visform.camera import visible
-from visform.control.loop import LAWS, LoopParams, initial_state, loop_step
+from visform.control.loop import LAWS, LoopParams, initial_state, law_funnel, loop_step
 from visform.formation import Formation
 from visform.geometry import Array, unicycle_arc
 from visform.results import SimulationResult
@@ -81,8 +80,7 @@ def simulate_sampled(
     """Run one formation at camera rate from ``poses0`` (N, 3): a batch of one of :func:`simulate_sampled_batch`."""
     rng = np.random.default_rng(0) if rng is None else rng
     batch = formation_batch([formation])
-    lp = LoopParams(*(a[None] if isinstance(a, np.ndarray) else _batch_field(a) for a in loop))
-    return simulate_sampled_batch(batch, lp, np.asarray(poses0, float)[None], duration, frame_rate_hz=frame_rate_hz,
+    return simulate_sampled_batch(batch, _batch_field(loop), np.asarray(poses0, float)[None], duration, frame_rate_hz=frame_rate_hz,
                                   output_rate_hz=output_rate_hz, measurement=measurement, rngs=[rng], names=[name],
                                   progress=progress)[0]
 
@@ -240,20 +238,18 @@ def simulate_sampled_batch(
         fb = take(formation, b)
         rel, s = fb.observe(out_poses[:, b])
         P = fb.params
-        rho = funnel.performance(t_out[:, None], P.rho_inf, P.C_lo, P.C_hi, P.decay)
-        pl, pu = funnel.bounds(rho, P.C_lo, P.C_hi)
-        sl_lo, sl_hi = funnel.per_side_bounds(t_out[:, None], P.rho_inf, P.C_lo, P.C_hi, P.decay)
-        use_side = (loop.law[b] == 1)[None, :, None]
+        lower, upper = law_funnel(P, loop.law[b], t_out[:, None])
+        pl, pu = law_funnel(P, np.zeros_like(loop.law[b]), t_out[:, None])  # the paper's (17)-(19)
         cb = {k: v[b] for k, v in counts.items()}
         cb["frames"] = n_frames
         info = {"mode": "sampled", "frame_rate_hz": frame_rate_hz, "latency_frames": loop.latency,
                 "frames": n_frames, "wall_s": wall, "batch": B,
-                "noise_px": float(noise_px[min(b, len(noise_px) - 1), 0, 0]), "quantize": measurement.quantize,
+                "noise_px": float(noise_px[b, 0, 0]), "quantize": measurement.quantize,
                 "dropout_prob": float(np.broadcast_to(measurement.dropout_prob, (B,))[b]),
                 "dropout_burst_frames": int(burst_len[b, 0]), "source": measurement.source}
         results.append(SimulationResult(
             name=(names or [""] * B)[b], formation=fb, t=t_out, poses=out_poses[:, b], rel=rel, s=s, e=s - P.s_star,
-            lower=np.where(use_side, sl_lo, pl), upper=np.where(use_side, sl_hi, pu),
+            lower=lower, upper=upper,
             lam_hat=out_lam[:, b], v=out_cmd[:, b, :, 0], omega=out_cmd[:, b, :, 1], clamped=out_clamped[:, b],
             info=info, paper_lower=pl, paper_upper=pu, counters=cb, laws=tuple(LAWS[i] for i in loop.law[b]),
         ))
