@@ -238,6 +238,21 @@ def loads(text: str, overrides: list[str] | None = None) -> Scenario:
     return from_dict(apply_overrides(data, overrides or []))
 
 
+def key_path(key: str) -> list[str | int]:
+    """``"robots[1].pose"`` -> ``["robots", 1, "pose"]``: the path of a dotted scenario key."""
+    import re
+
+    return [int(p) if p.isdigit() else p for p in re.split(r"\.|\[(\d+)\]", key.strip()) if p]
+
+
+def get_key(data: dict[str, Any], key: str) -> Any:
+    """The value at a dotted key (:func:`key_path`) of a parsed scenario."""
+    node: Any = data
+    for part in key_path(key):
+        node = node[part]
+    return node
+
+
 def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
     """Set keys of a parsed scenario from ``KEY=VALUE`` strings, e.g. ``sim.frame_rate_hz=30``,
     ``controller.law="ibvs"`` (quotes optional for words), ``robots[1].pose=[0, 0, 0]``.
@@ -245,7 +260,6 @@ def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any
     VALUE is read as a TOML value, else as a string. Returns a new dict.
     """
     import copy
-    import re
 
     data = copy.deepcopy(data)
     for item in overrides:
@@ -256,14 +270,13 @@ def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any
             value = tomllib.loads(f"v = {raw.strip()}")["v"]
         except tomllib.TOMLDecodeError:
             value = raw.strip()
-        parts = [p for p in re.split(r"\.|\[(\d+)\]", key.strip()) if p]
+        parts = key_path(key)
         node: Any = data
-        for i, part in enumerate(parts):
+        for i, idx in enumerate(parts):
             last = i == len(parts) - 1
-            idx: Any = int(part) if part.isdigit() else part
             if isinstance(node, list):
                 if not isinstance(idx, int) or idx >= len(node):
-                    raise ScenarioError([(key, f"--set: no list item {part}")])
+                    raise ScenarioError([(key, f"--set: no list item {idx}")])
             elif not isinstance(node, dict):
                 raise ScenarioError([(key, "--set: not a table")])
             if last:

@@ -125,15 +125,6 @@ def _toml(v: Any) -> str:
     return tomli_w.dumps({"v": v}).split("=", 1)[1].strip()
 
 
-def _get(data: dict, key: str):
-    import re
-
-    node: Any = data
-    for part in [p for p in re.split(r"\.|\[(\d+)\]", key) if p]:
-        node = node[int(part)] if part.isdigit() else node[part]
-    return node
-
-
 def draw_run(sweep: Sweep, index: int, base_data: dict) -> tuple[dict[str, Any], np.random.Generator]:
     """The parameters of run ``index`` and the Generator of its simulation."""
     # the index-th child of SeedSequence(seed), i.e. SeedSequence(seed).spawn(n)[index], without the spawn
@@ -150,7 +141,7 @@ def draw_run(sweep: Sweep, index: int, base_data: dict) -> tuple[dict[str, Any],
         elif kind == "choice":
             params[key] = arg[int(rng.integers(len(arg)))]
         else:  # perturb
-            base = np.asarray(_get(base_data, key), float)
+            base = np.asarray(scn.get_key(base_data, key), float)
             params[key] = (base + rng.uniform(-1, 1, base.shape) * np.asarray(arg, float)).tolist()
     return params, np.random.default_rng(s_seq)
 

@@ -42,6 +42,13 @@ def sphere_conic(camera: Camera, center: Array, radius: float) -> Array:
     return Kinv.T @ C @ Kinv
 
 
+def conic_value(C: Array, m: Array, n: Array) -> tuple[Array, Array, Array]:
+    """``F = u^T C u`` at pixels ``u = (m, n, 1)`` and its gradient ``(dF/dm, dF/dn)`` (broadcast)."""
+    gm = 2 * (C[0, 0] * m + C[0, 1] * n + C[0, 2])
+    gn = 2 * (C[0, 1] * m + C[1, 1] * n + C[1, 2])
+    return 0.5 * (gm * m + gn * n) + C[0, 2] * m + C[1, 2] * n + C[2, 2], gm, gn
+
+
 def conic_bbox(C: Array) -> tuple[float, float, float, float] | None:
     """``(m0, m1, n0, n1)``: bounding box of an ellipse conic (from its dual), None if not an ellipse."""
     try:
@@ -149,12 +156,10 @@ class Renderer:
         i0, i1 = max(int(np.floor(n0)) - 2, 0), min(int(np.ceil(n1)) + 2, cam.height)
         if j0 >= j1 or i0 >= i1:
             return
-        # rows and columns of pixel centres; the conic and the shading are separable sums of them
+        # a row and a column of pixel centres, broadcast
         mm = (np.arange(j0, j1) + 0.5)[None, :]
         nn = (np.arange(i0, i1) + 0.5)[:, None]
-        gm = 2 * (C[0, 0] * mm + C[0, 1] * nn + C[0, 2])
-        gn = 2 * (C[0, 1] * mm + C[1, 1] * nn + C[1, 2])
-        F = 0.5 * (gm * mm + gn * nn) + C[0, 2] * mm + C[1, 2] * nn + C[2, 2]  # u^T C u
+        F, gm, gn = conic_value(C, mm, nn)
         alpha = np.clip(0.5 + F / np.sqrt(gm * gm + gn * gn + 1e-24), 0.0, 1.0)
         # Lambert shading of the visible surface point along each ray
         dx = (mm - cam.cx) / cam.fx

@@ -8,7 +8,7 @@ import numpy as np
 
 from visform.camera import Camera
 from visform.geometry import Array
-from visform.vision.render import DISTRACTOR_COLORS, Renderer, Sphere, sphere_conic
+from visform.vision.render import DISTRACTOR_COLORS, Renderer, Sphere, conic_value, sphere_conic
 
 
 class Frame(NamedTuple):
@@ -24,8 +24,7 @@ def visible_fraction(camera: Camera, center: Array, radius: float, margin: int =
     m = np.arange(-margin, camera.width + margin) + 0.5
     n = np.arange(-margin, camera.height + margin) + 0.5
     mm, nn = np.meshgrid(m, n)
-    F = C[0, 0] * mm * mm + 2 * C[0, 1] * mm * nn + C[1, 1] * nn * nn + 2 * C[0, 2] * mm + 2 * C[1, 2] * nn + C[2, 2]
-    inside = F > 0
+    inside = conic_value(C, mm, nn)[0] > 0
     total = inside.sum()
     if total == 0:
         return 0.0
