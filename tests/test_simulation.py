@@ -7,7 +7,6 @@ from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
 import reference
-from visform import funnel
 from visform import scenario as scn
 from visform.geometry import unicycle_arc
 from visform.sim import simulate, simulate_continuous
@@ -67,8 +66,12 @@ def static_leader(s_star, h, decay=2.0, rho_inf_px=5.0, transform="paper", durat
 def test_steady_state_bias_of_the_paper_transform_matches_the_derivation(s_star, h):
     s = static_leader(s_star, h)
     res = simulate(s)
-    P = s.formation.params
-    expected = funnel.steady_state_bias(P.rho_inf[0], P.C_lo[0], P.C_hi[0])  # rho_inf (C_hi - C_lo) / (2 max C)
+    # the derivation (docs/errata.md 2), from the paper camera's numbers: the image spans
+    # p in +-320/616, q in +-240/616; C_lo = s* - s_min, C_hi = s_max - s* (18)-(19); rho_inf = 5/616
+    s_star = np.asarray(s_star)
+    half = np.array([320.0, 240.0]) / 616.0
+    C_lo, C_hi = s_star + half, half - s_star
+    expected = (5.0 / 616.0) * (C_hi - C_lo) / (2.0 * np.maximum(C_lo, C_hi))
     e_end = res.e[-1, 0]
     np.testing.assert_allclose(e_end, expected, rtol=1e-3, atol=1e-7)
     # and the centered transform removes it
