@@ -102,6 +102,12 @@ def interaction_matrix(s: ArrayLike) -> Array:
 Q_MIN = 1e-6  # |q| below this is the horizon line, where G is singular
 
 
+def guard_q(q: ArrayLike, q_sign: ArrayLike) -> Array:
+    """q away from the horizon line: ``|q| < Q_MIN`` (G singular, Assumption 3) becomes ``q_sign Q_MIN``."""
+    q = np.asarray(q, float)
+    return np.where(np.abs(q) < Q_MIN, np.asarray(q_sign, float) * Q_MIN, q)
+
+
 def interaction_solve(s: ArrayLike, r: ArrayLike, q_sign: ArrayLike) -> tuple[Array, Array]:
     """``[a, b] = G(s)^-1 r`` in closed form (23): ``det G = -q^2``.
 
@@ -110,8 +116,7 @@ def interaction_solve(s: ArrayLike, r: ArrayLike, q_sign: ArrayLike) -> tuple[Ar
     """
     s = np.asarray(s, float)
     r = np.asarray(r, float)
-    p, q = s[..., 0], s[..., 1]
-    q = np.where(np.abs(q) < Q_MIN, np.asarray(q_sign, float) * Q_MIN, q)
+    p, q = s[..., 0], guard_q(s[..., 1], q_sign)
     return ((1.0 + p * p) * r[..., 1] - p * q * r[..., 0]) / (q * q), r[..., 0] - (p / q) * r[..., 1]
 
 

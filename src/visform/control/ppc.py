@@ -36,7 +36,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from visform import funnel
-from visform.camera import Q_MIN, interaction_solve
+from visform.camera import guard_q, interaction_solve
 from visform.geometry import Array
 
 XI_MARGIN = 1e-9
@@ -161,7 +161,7 @@ def ppc_law(params: LawParams, s: ArrayLike, t: ArrayLike, lam_hat: ArrayLike) -
     # a visible ball has q of the sign of h; near q = 0 (the horizon) G is singular
     vbar, wbar = interaction_solve(s, u, P.h_sign)
     p = s[..., 0]
-    q = np.where(np.abs(s[..., 1]) < Q_MIN, P.h_sign * Q_MIN, s[..., 1])
+    q = guard_q(s[..., 1], P.h_sign)  # as inside interaction_solve, for g = [pq, q^2]
     pq = p * q
 
     lam = project_lam_hat(P, lam_hat)

@@ -136,8 +136,8 @@ try:  # pragma: no cover - the compiled path is exercised where numba is install
             for i in range(nk - 1):
                 if prof[i] > level and not prof[i + 1] > level:
                     last = i
-            xe = gm - ox + dx * (r_first + STEP * (nk - 1)) + ox
-            ye = gn - oy + dy * (r_first + STEP * (nk - 1)) + oy
+            xe = gm + dx * (r_first + STEP * (nk - 1))  # the ray's last sample, frame coordinates
+            ye = gn + dy * (r_first + STEP * (nk - 1))
             if last < 0 or not inside - outside > MIN_CONTRAST or xe < 0 or xe > W - 1 or ye < 0 or ye > H - 1:
                 continue
             p0, p1 = prof[last], prof[last + 1]
