@@ -163,8 +163,13 @@ def bench_law_throughput(n: int = 100_000, steps: int = 5) -> None:
         print(f"  {law:8s}: scalar {1e9 * out[1]:9.0f} ns, batch {1e9 * out[n]:7.0f} ns, ratio {out[1] / out[n]:6.0f}x")
 
 
-def bench_law_kernel(n: int = 200_000, repeat: int = 7) -> None:
-    """The paper's law alone: numba kernel (parallel, 2 cores) vs numpy-vectorized vs scalar, ns per follower-step."""
+def bench_law_kernel(n: int = 1_000_000, repeat: int = 9) -> None:
+    """The paper's law alone, ns per follower-step: numba kernel (parallel, all cores) vs numpy vs scalar.
+
+    The compiled law runs twice: with its parameters per follower (~250 B read per step) and
+    as a sweep lays a batch out, K = 4 parameter sets (the four followers of Fig. 5) shared by
+    n / 4 formations in lock-step, so a step reads only its state and one index.
+    """
     from visform.control import kernels
     from visform.control.ppc import ppc_law
 
@@ -172,16 +177,23 @@ def bench_law_kernel(n: int = 200_000, repeat: int = 7) -> None:
         print("compiled law: skipped (numba not installed)")
         return
     rng = np.random.default_rng(14)
-    P = random_loop("paper", n, rng).ppc
+    K = 4
+    sets = random_loop("paper", K, rng).ppc
+    kind = np.arange(n) % K
+    P = type(sets)(*(a[kind] for a in sets))
     s = P.s_star + rng.normal(0, 0.01, (n, 2))
     lam = P.h_sign * 2.0
     kernels.ppc_law_compiled(P, s, 0.5, lam)  # compile (cached on disk afterwards)
+    t_sets, _ = median_time(lambda: kernels.ppc_law_compiled(sets, s, 0.5, lam, kind=kind), repeat)
     t_nb, _ = median_time(lambda: kernels.ppc_law_compiled(P, s, 0.5, lam), repeat)
-    t_np, _ = median_time(lambda: ppc_law(P, s, 0.5, lam), repeat)
+    t_np, _ = median_time(lambda: ppc_law(P, s, 0.5, lam), 3)
     P1 = type(P)(*(a[:1] for a in P))
     t_sc, _ = median_time(lambda: [ppc_law(P1, s[:1], 0.5, lam[:1]) for _ in range(1000)], 3)
-    print(f"the paper's law alone, {n:.0e} followers: compiled {1e9 * t_nb / n:6.1f} ns, numpy {1e9 * t_np / n:6.1f} ns, "
-          f"scalar {1e9 * t_sc / 1000:8.0f} ns per follower-step (numpy/compiled {t_np / t_nb:.1f}x)")
+    print(f"the paper's law alone, {n:.0e} followers (goal <= 20 ns): compiled with {K} shared parameter sets "
+          f"{1e9 * t_sets / n:5.1f} ns, compiled per-follower parameters {1e9 * t_nb / n:5.1f} ns, "
+          f"numpy {1e9 * t_np / n:5.1f} ns, scalar {1e9 * t_sc / 1000:7.0f} ns per follower-step; "
+          f"ratios numpy/compiled-sets {t_np / t_sets:.1f}x, per-follower/sets {t_nb / t_sets:.1f}x, "
+          f"scalar/compiled-sets {t_sc / 1000 / (t_sets / n):.0f}x")
 
 
 def bench_sampled(repeat: int = 3) -> None:

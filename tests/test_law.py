@@ -171,3 +171,34 @@ def test_the_compiled_law_equals_the_numpy_reference():
     np.testing.assert_allclose(w, ref.omega, rtol=1e-12, atol=1e-300)
     np.testing.assert_allclose(r, ref.lam_hat_rate, rtol=1e-12, atol=1e-300)
     assert ref.diag.clamped.any() and (~ref.diag.valid).any()  # the edges were exercised
+
+
+def test_the_compiled_law_with_shared_parameter_sets_and_one_time():
+    """Followers indexing K parameter sets, one time for the batch: equal to ppc_law on the expanded params."""
+    from visform.control import kernels
+
+    if not kernels.HAVE_NUMBA:
+        pytest.skip("numba not installed: only the numpy law exists")
+    rng = np.random.default_rng(13)
+    K, n = 7, 4000
+    h, s_star = random_case(rng, K)
+    P = params_for(s_star, h, np.where(rng.random(K) < 0.5, "paper", "centered"))
+    kind = rng.integers(0, K, n)
+    Pn = type(P)(*(a[kind] for a in P))
+    clamped = invalid = False
+    for t in (0.0, 0.4, 3.0, -2.0):
+        rho = funnel.performance(max(t, 0.0), Pn.rho_inf, Pn.C_lo, Pn.C_hi, Pn.decay)
+        s = Pn.s_star + inside(rng, Pn, rho, 1.3)
+        s[rng.random(n) < 0.05] = np.nan
+        lam = Pn.h_sign * rng.uniform(0.5, 25.0, n)
+        ref = ppc_law(Pn, s, t, lam)
+        v, w, r = kernels.ppc_law_compiled(P, s, t, lam, kind=kind)
+        np.testing.assert_allclose(v, ref.v, rtol=1e-12, atol=1e-12)  # atol: cancellation near 0
+        np.testing.assert_allclose(w, ref.omega, rtol=1e-12, atol=1e-12)  # atol: cancellation near 0
+        np.testing.assert_allclose(r, ref.lam_hat_rate, rtol=1e-12, atol=1e-12)  # atol: cancellation near 0
+        clamped, invalid = clamped or ref.diag.clamped.any(), invalid or (~ref.diag.valid).any()
+    assert clamped and invalid  # the edges were exercised
+    v, w, r = kernels.ppc_law_compiled(P, s, np.nan, lam, kind=kind)  # no valid time: stop
+    assert not v.any() and not w.any() and not r.any()
+    with pytest.raises(ValueError, match="kind"):
+        kernels.ppc_law_compiled(P, s, 0.0, lam, kind=np.full(n, K))
