@@ -64,6 +64,50 @@ def n_frames_of(duration: float, frame_rate_hz: float) -> int:
     return int(np.ceil(duration * frame_rate_hz - 1e-9))
 
 
+@dataclass(frozen=True)
+class Schedule:
+    """How time advances between frames, the same for every run of a batch.
+
+    Frame k holds its command over the pieces ``start[k] <= e < start[k + 1]``: piece e moves
+    every robot on its arc for ``dt[e]`` (0: no motion) with the driven robots at
+    ``driven[e]`` (R, 2), then records output sample ``record[e]`` (-1: none). Pieces end at
+    the output times and at the driven robots' breakpoints, so nothing between frames is missed.
+    """
+
+    start: Array  # (frames + 1,) int
+    dt: Array  # (E,)
+    driven: Array  # (E, R, 2)
+    record: Array  # (E,) int
+
+
+def frame_schedule(formation: Formation, duration: float, frame_rate_hz: float, t_out: Array) -> Schedule:
+    """The :class:`Schedule` of a run of ``duration`` at ``frame_rate_hz`` with output times ``t_out``."""
+    T = 1.0 / frame_rate_hz
+    n_frames = n_frames_of(duration, frame_rate_hz)
+    breaks = formation.breakpoints(duration)
+    R = len(formation.driven)
+    start, dts, drv, rec = [0], [], [], []
+    k_out = 0
+    for k in range(n_frames):
+        t0 = k * T
+        t1 = min((k + 1) * T, duration)
+        ts = t_out[(t_out >= t0 - 1e-12) & (t_out < t1 - 1e-12)] if k < n_frames - 1 else t_out[t_out >= t0 - 1e-12]
+        marks = np.unique(np.concatenate([[t0], ts, breaks[(breaks > t0) & (breaks < t1)], [t1]]))
+        tc = t0
+        for tm in marks:
+            dt = tm - tc if tm > tc else 0.0
+            drv.append(formation.driven_velocity(0.5 * (tc + tm)) if dt > 0 and R else np.zeros((R, 2)))
+            tc = tm if dt > 0 else tc
+            dts.append(dt)
+            if k_out < len(t_out) and abs(tm - t_out[k_out]) < 1e-9:
+                rec.append(k_out)
+                k_out += 1
+            else:
+                rec.append(-1)
+        start.append(len(dts))
+    return Schedule(np.array(start), np.array(dts), np.array(drv).reshape(len(dts), R, 2), np.array(rec))
+
+
 def simulate_sampled(
     formation: Formation,
     loop: LoopParams,
@@ -167,14 +211,12 @@ def simulate_sampled_batch(
             plant = MujocoPlant(take(formation, 0), poses0[0], measurement.ball_radius)
     state = initial_state(loop)
     counts = {"lost": np.zeros((B, nF), int), "saturated": np.zeros((B, nF), int), "clamped": np.zeros((B, nF), int)}
-    breaks = formation.breakpoints(duration)
+    sched = frame_schedule(formation, duration, frame_rate_hz, t_out)
     poses = np.asarray(poses0, float).copy() if plant is None else plant.poses()[None]
     driven = formation.driven
-    k_out = 0
     wall0 = time.perf_counter()
     for k in range(n_frames):
         t0 = k * T
-        t1 = min((k + 1) * T, duration)
         # ---- camera and detector ----
         rel, s_true = formation.observe(poses)
         seen = visible(rel, s_true, fov)
@@ -208,30 +250,25 @@ def simulate_sampled_batch(
         # ---- hold the command, move exactly, record the true state ----
         u = np.zeros((B, n, 2))
         u[:, fol] = cmd
-        ts = t_out[(t_out >= t0 - 1e-12) & (t_out < t1 - 1e-12)] if k < n_frames - 1 else t_out[t_out >= t0 - 1e-12]
-        marks = np.unique(np.concatenate([[t0], ts, breaks[(breaks > t0) & (breaks < t1)], [t1]]))
-        tc = t0
-        for tm in marks:
-            if tm > tc:
-                if len(driven):
-                    u[:, driven] = formation.driven_velocity(0.5 * (tc + tm))
+        for e in range(sched.start[k], sched.start[k + 1]):
+            if sched.dt[e] > 0:
+                u[:, driven] = sched.driven[e]
                 if plant is None:
-                    poses = unicycle_arc(poses, u[..., 0], u[..., 1], tm - tc)
+                    poses = unicycle_arc(poses, u[..., 0], u[..., 1], sched.dt[e])
                 else:
-                    plant.advance(u[0], tm - tc)
+                    plant.advance(u[0], sched.dt[e])
                     poses = plant.poses()[None]
-                tc = tm
-            if k_out < len(t_out) and abs(tm - t_out[k_out]) < 1e-9:
-                out_poses[k_out] = poses
+            r = sched.record[e]
+            if r >= 0:
+                out_poses[r] = poses
                 uu = u.copy()
                 if len(driven):
-                    uu[:, driven] = formation.driven_velocity(tm)
-                out_cmd[k_out] = uu
-                out_lam[k_out] = info.lam_hat
-                out_clamped[k_out] = info.clamped
-                k_out += 1
+                    uu[:, driven] = formation.driven_velocity(t_out[r])
+                out_cmd[r] = uu
+                out_lam[r] = info.lam_hat
+                out_clamped[r] = info.clamped
         if progress is not None:
-            progress(t1 / duration)
+            progress(min((k + 1) * T, duration) / duration)
     wall = time.perf_counter() - wall0
     results = []
     for b in range(B):
