@@ -1,0 +1,642 @@
+"""The sampled-data engine compiled with numba, for sweeps: metrics only, no time series.
+
+It runs what :func:`visform.sim.sampled.simulate_sampled_batch` runs for the geometric
+detector model (the projection, seeded pixel noise, quantization, dropout bursts, latency,
+:func:`visform.control.loop.loop_step` with its three laws, the lost-ball modes and the
+limits, exact unicycle arcs on the same :func:`~visform.sim.sampled.frame_schedule`) and
+measures on the fly, at the output times, what :meth:`visform.results.SimulationResult.metrics`
+measures on the stored arrays. Runs are independent and go in parallel over the cores.
+
+This is a second transcription of the numpy code, kept for speed (about 30x less time per
+run, see ``make bench``): the numpy engine stays the readable reference that a robot and
+every other simulator run, and ``tests/test_compiled.py`` checks the two give the same
+metrics to 1e-9 on heterogeneous batches that exercise every law, lost-ball mode, limit and
+edge. Change one, change the other. Each function names the numpy function it transcribes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from visform.camera import Q_MIN
+from visform.control.loop import LAWS, LoopParams
+from visform.control.ppc import PROJECTION_LAYER, XI_MARGIN
+from visform.control.sampled import N_SUBSTEPS
+from visform.formation import Formation
+from visform.geometry import Array
+
+try:
+    import numba
+
+    HAVE_NUMBA = True
+except ImportError:  # pragma: no cover
+    HAVE_NUMBA = False
+
+# per-follower parameter columns of the packed (B, F, NP) array
+_COLUMNS = ("s_star0", "s_star1", "C_lo0", "C_lo1", "C_hi0", "C_hi1", "rho_inf0", "rho_inf1", "decay0", "decay1",
+            "eps_offset0", "eps_offset1", "k1_0", "k1_1", "k2_0", "k2_1", "gamma", "h_sign", "lam_lo", "lam_hi",
+            "law", "on_lost", "max_lost", "ibvs_gain", "lam_ibvs", "lam_hat0", "v_max", "omega_max", "a_max",
+            "alpha_max", "kappa", "beta", "meas_var0", "meas_var1", "drift_psd", "lam_psd", "height")
+(S0, S1, CL0, CL1, CH0, CH1, RI0, RI1, DC0, DC1, EO0, EO1, K10, K11, K20, K21, GAMMA, HS, LLO, LHI, LAW, ONLOST,
+ MAXLOST, IBVS, LIBVS, LAM0, VMAX, WMAX, AMAX, ALMAX, KAPPA, BETA, MV0, MV1, DPSD, LPSD, HGT) = range(len(_COLUMNS))
+
+METRICS = ("fov_violated", "max_funnel_ratio", "max_paper_funnel_ratio", "steady_state_error_px", "settling_time_s",
+           "max_error_px", "lambda_hat_final", "formation_error_final_m", "funnel_clamped_samples",
+           "funnel_clamped_frames", "lost_frames", "saturated_frames", "peak_abs_v", "peak_abs_omega")
+(M_FOV, M_RATIO, M_PRATIO, M_STEADY, M_SETTLE, M_MAXERR, M_LAM, M_FERR, M_CLS, M_CLF, M_LOST, M_SAT, M_PV,
+ M_PW) = range(len(METRICS))
+
+
+def pack(loop: LoopParams, height: Array) -> Array:
+    """The per-follower parameters of a batch as one (B, F, NP) float array (columns :data:`_COLUMNS`)."""
+    ppc, sp, lim = loop.ppc, loop.sampled, loop.limits
+    for name in ("s_star", "C_lo", "C_hi", "rho_inf", "decay", "h_sign", "lam_lo", "lam_hi"):
+        if not np.array_equal(getattr(ppc, name), getattr(sp, name)):
+            raise ValueError(f"the compiled engine needs the sampled law's {name} equal to the paper law's")
+    cols = [ppc.s_star, ppc.C_lo, ppc.C_hi, ppc.rho_inf, ppc.decay, ppc.eps_offset, ppc.k1, ppc.k2, ppc.gamma,
+            ppc.h_sign, ppc.lam_lo, ppc.lam_hi, loop.law, loop.on_lost, loop.max_lost, loop.ibvs_gain, loop.lam_ibvs,
+            loop.lam_hat0, lim.v_max, lim.omega_max, lim.a_max, lim.alpha_max, sp.kappa, sp.funnel_margin,
+            sp.meas_var, sp.drift_psd, sp.lam_psd, height]
+    shape = np.shape(ppc.h_sign)
+    out = np.concatenate([np.asarray(c, float).reshape(shape + (-1,)) for c in cols], axis=-1)
+    assert out.shape[-1] == len(_COLUMNS)
+    return np.ascontiguousarray(out)
+
+
+# ---------------------------------------------------------------- the law, per follower
+def _solve(p, q, r0, r1, hs):  # pragma: no cover - compiled
+    """camera.interaction_solve: ``G(s)^-1 r`` with the q guard."""
+    if abs(q) < Q_MIN:
+        q = hs * Q_MIN
+    return ((1.0 + p * p) * r1 - p * q * r0) / (q * q), r0 - (p / q) * r1
+
+
+def _project(a_signed, hs, lo, hi):  # pragma: no cover - compiled
+    """ppc.project_lam_hat."""
+    a = hs * a_signed
+    if np.isfinite(a):
+        a = min(max(a, lo), hi)
+    else:
+        a = lo
+    return hs * a
+
+
+def _ppc(P, s0, s1, t, lam_hat):  # pragma: no cover - compiled
+    """ppc.ppc_law for one follower at a finite t >= 0: (v, omega, rate, clamped)."""
+    e0 = s0 - P[S0]
+    e1 = s1 - P[S1]
+    if not ((e0 >= -P[CL0]) and (e0 <= P[CH0]) and (e1 >= -P[CL1]) and (e1 <= P[CH1])):
+        return 0.0, 0.0, 0.0, False
+    lo0, hi0, lo1, hi1 = P[CL0], P[CH0], P[CL1], P[CH1]
+    r = P[RI0] / max(lo0, hi0)
+    rho0 = (1.0 - r) * np.exp(-P[DC0] * t) + r
+    r = P[RI1] / max(lo1, hi1)
+    rho1 = (1.0 - r) * np.exp(-P[DC1] * t) + r
+    xi0 = e0 / rho0
+    xi1 = e1 / rho1
+    m0 = XI_MARGIN * (lo0 + hi0)
+    m1 = XI_MARGIN * (lo1 + hi1)
+    c0 = min(max(xi0, m0 - lo0), hi0 - m0)
+    c1 = min(max(xi1, m1 - lo1), hi1 - m1)
+    clamped = (c0 != xi0) or (c1 != xi1)
+    eps0 = np.log((c0 + lo0) / (hi0 - c0)) - P[EO0]
+    eps1 = np.log((c1 + lo1) / (hi1 - c1)) - P[EO1]
+    J0 = (hi0 + lo0) / ((c0 + lo0) * (hi0 - c0) * rho0)
+    J1 = (hi1 + lo1) / ((c1 + lo1) * (hi1 - c1) * rho1)
+    u0 = -(P[K10] / J0 + P[K20] * J0) * eps0
+    u1 = -(P[K11] / J1 + P[K21] * J1) * eps1
+    hs = P[HS]
+    p = P[S0] + e0
+    qs = P[S1] + e1
+    vbar, wbar = _solve(p, qs, u0, u1, hs)
+    q = hs * Q_MIN if abs(qs) < Q_MIN else qs
+    lam = _project(lam_hat, hs, P[LLO], P[LHI])
+    v = vbar / lam
+    rate = P[GAMMA] * (eps0 * J0 * (p * q) + eps1 * J1 * q * q) * v
+    a = hs * lam
+    dist = a - P[LLO] if hs * rate < 0 else P[LHI] - a
+    scale = min(max(dist / (PROJECTION_LAYER * (P[LHI] - P[LLO])), 0.0), 1.0)
+    return v, wbar, rate * scale, clamped
+
+
+def _predict(P, x, C, v, w, T, M, A, N, FC):  # pragma: no cover - compiled
+    """sampled.predict in place: x (5,), covariance C (5, 5), command (v, w) held over T.
+
+    The Jacobian of (14) has nonzero rows 0 and 1 only, so the transition F keeps rows
+    2..4 of the identity; only its rows 0 and 1 (M, 2 x 5) are formed. M, A, N (2, 5) and
+    FC (5, 5) are scratch.
+    """
+    h = T / N_SUBSTEPS
+    M[:] = 0.0
+    M[0, 0] = 1.0
+    M[1, 1] = 1.0
+    A[:] = 0.0
+    for _ in range(N_SUBSTEPS):
+        p, q, lam = x[0], x[1], x[4]
+        lv = lam * v
+        A[0, 0] = q * lv + 2 * p * w
+        A[0, 1] = p * lv + p * w
+        A[0, 2] = 1.0
+        A[0, 4] = p * q * v
+        A[1, 0] = q * w
+        A[1, 1] = 2 * q * lv + p * w
+        A[1, 3] = 1.0
+        A[1, 4] = q * q * v
+        for r in range(2):
+            for c in range(5):
+                acc = A[r, 0] * M[0, c] + A[r, 1] * M[1, c]
+                if c >= 2:
+                    acc += A[r, c]
+                N[r, c] = M[r, c] + h * acc
+        M[:] = N
+        pq = p * q
+        x0 = x[0] + h * (pq * lv + (1 + p * p) * w + x[2])
+        x1 = x[1] + h * (q * q * lv + pq * w + x[3])
+        x[0] = x0
+        x[1] = x1
+    # C <- F C F^T + Q, F = [M; 0 I]
+    for r in range(2):
+        for c in range(5):
+            acc = 0.0
+            for k in range(5):
+                acc += M[r, k] * C[k, c]
+            FC[r, c] = acc
+    for r in range(2, 5):
+        for c in range(5):
+            FC[r, c] = C[r, c]
+    for r in range(5):
+        for c in range(5):
+            if c < 2:
+                acc = 0.0
+                for k in range(5):
+                    acc += FC[r, k] * M[c, k]
+                C[r, c] = acc
+            else:
+                C[r, c] = FC[r, c]
+    qd = P[DPSD] * T
+    C[2, 2] += qd
+    C[3, 3] += qd
+    C[0, 0] += qd * T * T / 3
+    C[1, 1] += qd * T * T / 3
+    C[0, 2] += qd * T / 2
+    C[2, 0] += qd * T / 2
+    C[1, 3] += qd * T / 2
+    C[3, 1] += qd * T / 2
+    C[4, 4] += P[LPSD] * T
+
+
+def _update(P, x, C, z0, z1, valid, K, D):  # pragma: no cover - compiled
+    """sampled.update in place, then lam kept in its projection set; K (5, 2) and D (5, 5) are scratch."""
+    if valid:
+        s00 = C[0, 0] + P[MV0]
+        s01 = C[0, 1]
+        s10 = C[1, 0]
+        s11 = C[1, 1] + P[MV1]
+        det = s00 * s11 - s01 * s10
+        i00, i01, i10, i11 = s11 / det, -s01 / det, -s10 / det, s00 / det
+        for r in range(5):
+            K[r, 0] = C[r, 0] * i00 + C[r, 1] * i10
+            K[r, 1] = C[r, 0] * i01 + C[r, 1] * i11
+        n0 = z0 - x[0]
+        n1 = z1 - x[1]
+        for r in range(5):
+            x[r] += K[r, 0] * n0 + K[r, 1] * n1
+        for r in range(5):
+            for c in range(5):
+                D[r, c] = C[r, c] - (K[r, 0] * C[0, c] + K[r, 1] * C[1, c])
+        for r in range(5):
+            for c in range(5):
+                C[r, c] = 0.5 * (D[r, c] + D[c, r])
+    hs = P[HS]
+    x[4] = hs * min(max(hs * x[4], P[LLO]), P[LHI])
+
+
+def _side(P, t):  # pragma: no cover - compiled
+    """funnel.per_side_bounds (S1) at t: (lo0, lo1, hi0, hi1)."""
+    d0 = np.exp(-P[DC0] * t)
+    d1 = np.exp(-P[DC1] * t)
+    return (-((P[CL0] - P[RI0]) * d0 + P[RI0]), -((P[CL1] - P[RI1]) * d1 + P[RI1]),
+            (P[CH0] - P[RI0]) * d0 + P[RI0], (P[CH1] - P[RI1]) * d1 + P[RI1])
+
+
+def _paper_funnel(P, t):  # pragma: no cover - compiled
+    """(16)-(17) at t: (lo0, lo1, hi0, hi1)."""
+    r = P[RI0] / max(P[CL0], P[CH0])
+    rho0 = (1.0 - r) * np.exp(-P[DC0] * t) + r
+    r = P[RI1] / max(P[CL1], P[CH1])
+    rho1 = (1.0 - r) * np.exp(-P[DC1] * t) + r
+    return -P[CL0] * rho0, -P[CL1] * rho1, P[CH0] * rho0, P[CH1] * rho1
+
+
+def _command(P, x, C, t, T):  # pragma: no cover - compiled
+    """sampled.command (S4)-(S6) with sampled.contraction_needed (S5)."""
+    lo0, lo1, hi0, hi1 = _side(P, t + T)
+    e0 = x[0] - P[S0]
+    e1 = x[1] - P[S1]
+    kap = P[KAPPA]
+    b0 = -lo0 if e0 < 0 else hi0
+    b1 = -lo1 if e1 < 0 else hi1
+    need0 = 1.0 - P[BETA] * b0 / abs(e0) if abs(e0) > 0 else 0.0
+    need1 = 1.0 - P[BETA] * b1 / abs(e1) if abs(e1) > 0 else 0.0
+    k0 = min(max(kap, need0), 1.0)
+    k1 = min(max(kap, need1), 1.0)
+    hs = P[HS]
+    vb_fb, w_fb = _solve(x[0], x[1], -(k0 / T) * e0, -(k1 / T) * e1, hs)
+    vb_ff, w_ff = _solve(x[0], x[1], -x[2], -x[3], hs)
+    a = hs * x[4]
+    lam_hat = hs * min(max(a, P[LLO]), P[LHI])
+    cautious = a + np.sqrt(max(C[4, 4], 0.0))
+    lam_c = hs * min(max(cautious, P[LLO]), P[LHI])
+    return vb_fb / lam_c + vb_ff / lam_hat, w_fb + w_ff
+
+
+def _clip(x, lo, hi):  # pragma: no cover - compiled
+    return min(max(x, lo), hi)
+
+
+def _saturate(P, v, w, pv, pw, dt):  # pragma: no cover - compiled
+    """loop.saturate: (v, w, saturated)."""
+    v = v if np.isfinite(v) else 0.0
+    w = w if np.isfinite(w) else 0.0
+    fv = P[VMAX] / abs(v) if abs(v) > 0 else np.inf
+    fw = P[WMAX] / abs(w) if abs(w) > 0 else np.inf
+    f = min(1.0, min(fv, fw))
+    ov, ow = v * f, w * f
+    dt = dt if np.isfinite(dt) else 0.0
+    ov = _clip(ov, pv - P[AMAX] * dt, pv + P[AMAX] * dt)
+    ow = _clip(ow, pw - P[ALMAX] * dt, pw + P[ALMAX] * dt)
+    ov = _clip(ov, -P[VMAX], P[VMAX])
+    ow = _clip(ow, -P[WMAX], P[WMAX])
+    sat = (abs(ov - v) > 1e-12 * (1 + abs(v))) or (abs(ow - w) > 1e-12 * (1 + abs(w)))
+    return ov, ow, sat
+
+
+# ---------------------------------------------------------------- one run
+def _run(prm, poses0, fol, lead, driven, cam, fov, T, latency, quantize, start, seg_dt, seg_drv, seg_rec, t_out,
+         tail, noise, unif, noise_px, burst_len, p_start, out):  # pragma: no cover - compiled
+    """One formation through every frame; writes its metrics (F, len(METRICS)) into ``out``."""
+    F = fol.shape[0]
+    N = poses0.shape[0]
+    n_frames = start.shape[0] - 1
+    L = latency
+    poses = poses0.copy()
+    # loop state (LoopState), per follower
+    t_prev = np.full(F, np.nan)
+    lam_hat = np.empty(F)
+    for j in range(F):
+        lam_hat[j] = _project(prm[j, LAM0], prm[j, HS], prm[j, LLO], prm[j, LHI])
+    rate_prev = np.zeros(F)
+    cmd = np.zeros((F, 2))
+    lost = np.zeros(F, np.int64)
+    s_last = np.full((F, 2), np.nan)
+    X = np.zeros((F, 5))
+    C = np.zeros((F, 5, 5))
+    for j in range(F):
+        for r in range(5):
+            C[j, r, r] = 1.0
+    started = np.zeros(F, np.bool_)
+    hist = np.zeros((F, L + 1, 2))
+    ring = np.full((F, L + 1, 2), np.nan)  # the measurement buffer of the latency
+    bursts = np.zeros(F, np.int64)
+    # what a frame leaves for the records
+    lam_out = np.zeros(F)
+    clamped = np.zeros(F, np.bool_)
+    # metrics accumulators
+    for j in range(F):
+        for m in range(out.shape[1]):
+            out[j, m] = 0.0
+        out[j, M_RATIO] = -np.inf
+        out[j, M_PRATIO] = -np.inf
+        out[j, M_MAXERR] = -np.inf
+    last_above = np.full(F, -1, np.int64)
+    n_tail = 0
+    for i in range(tail.shape[0]):
+        n_tail += tail[i]
+    fx, fy, cx, cy = cam[0], cam[1], cam[2], cam[3]
+    u = np.zeros((N, 2))
+    xv = np.empty(5)
+    Cn = np.empty((5, 5))
+    wM, wA, wN, wK = np.empty((2, 5)), np.empty((2, 5)), np.empty((2, 5)), np.empty((5, 2))
+    wFC, wD = np.empty((5, 5)), np.empty((5, 5))
+    for k in range(n_frames):
+        t = k * T
+        for j in range(F):
+            P = prm[j]
+            # ---- camera and detector (sim.sampled) ----
+            lp = poses[lead[j]]
+            fp = poses[fol[j]]
+            dx = lp[0] - fp[0]
+            dy = lp[1] - fp[1]
+            c, sn = np.cos(fp[2]), np.sin(fp[2])
+            xr = c * dx + sn * dy
+            yr = -sn * dx + c * dy
+            p = -yr / xr
+            q = P[HGT] / xr
+            seen = (xr > 0) and (p >= fov[0, 0]) and (p <= fov[0, 1]) and (q >= fov[1, 0]) and (q <= fov[1, 1])
+            if not seen:
+                p = 0.0
+                q = 0.0
+            m0 = p * fx + cx + noise[k, j, 0] * noise_px
+            m1 = q * fy + cy + noise[k, j, 1] * noise_px
+            if quantize:
+                m0 = np.rint(m0)
+                m1 = np.rint(m1)
+            if bursts[j] == 0 and unif[k, j] < p_start:
+                bursts[j] = burst_len
+            dropped = bursts[j] > 0
+            bursts[j] = max(bursts[j] - 1, 0)
+            slot = k % (L + 1)
+            if seen and not dropped:
+                ring[j, slot, 0] = (m0 - cx) / fx
+                ring[j, slot, 1] = (m1 - cy) / fy
+            else:
+                ring[j, slot, 0] = np.nan
+                ring[j, slot, 1] = np.nan
+            if k >= L:
+                z0 = ring[j, (k - L) % (L + 1), 0]
+                z1 = ring[j, (k - L) % (L + 1), 1]
+            else:
+                z0 = np.nan
+                z1 = np.nan
+            # ---- controller (control.loop.loop_step) ----
+            law = int(P[LAW])
+            hs = P[HS]
+            e0 = z0 - P[S0]
+            e1 = z1 - P[S1]
+            valid = (e0 >= -P[CL0]) and (e0 <= P[CH0]) and (e1 >= -P[CL1]) and (e1 <= P[CH1])
+            lost[j] = 0 if valid else lost[j] + 1
+            within = lost[j] <= P[MAXLOST]
+            ov, ow = 0.0, 0.0
+            cl = False
+            lo_ = 0.0
+            gap = t - t_prev[j] if np.isfinite(t_prev[j]) else 0.0
+            lh = _project(lam_hat[j] + gap * rate_prev[j], hs, P[LLO], P[LHI])
+            lam_pred = P[LIBVS] if law == 2 else lh
+            sp0, sp1 = s_last[j, 0], s_last[j, 1]
+            lv = lam_pred * cmd[j, 0]
+            pq = sp0 * sp1
+            c0 = sp0 + gap * (pq * lv + (1 + sp0 * sp0) * cmd[j, 1])
+            c1 = sp1 + gap * (sp1 * sp1 * lv + pq * cmd[j, 1])
+            su0 = z0 if valid else c0
+            su1 = z1 if valid else c1
+            if valid:
+                s_last[j, 0] = z0
+                s_last[j, 1] = z1
+            elif law != 1:
+                s_last[j, 0] = c0
+                s_last[j, 1] = c1
+            rate = 0.0
+            if law == 0:
+                ov, ow, r, cl = _ppc(P, su0, su1, t, lh)
+                rate = r if valid else 0.0
+                lo_ = lh
+            elif law == 2:
+                vb, ow = _solve(su0, su1, -P[IBVS] * (su0 - P[S0]), -P[IBVS] * (su1 - P[S1]), hs)
+                ov = vb / P[LIBVS]
+                lo_ = P[LIBVS]
+            else:
+                x = X[j]
+                Cj = C[j]
+                _predict(P, x, Cj, hist[j, 0, 0], hist[j, 0, 1], T, wM, wA, wN, wFC)
+                if valid and not started[j]:
+                    x[0] = z0
+                    x[1] = z1
+                    x[2] = 0.0
+                    x[3] = 0.0
+                    x[4] = P[LAM0]
+                    for r in range(5):
+                        for cc in range(5):
+                            Cj[r, cc] = 0.0
+                    Cj[0, 0] = max(P[MV0], P[MV1])
+                    Cj[1, 1] = Cj[0, 0]
+                    Cj[2, 2] = 0.25
+                    Cj[3, 3] = 0.25
+                    Cj[4, 4] = ((P[LHI] - P[LLO]) / 2) ** 2
+                _update(P, x, Cj, z0 if valid else 0.0, z1 if valid else 0.0, valid and started[j], wK, wD)
+                started[j] = started[j] or valid
+                xv[:] = x
+                Cn[:] = Cj
+                for jj in range(1, L + 1):
+                    _predict(P, xv, Cn, hist[j, jj, 0], hist[j, jj, 1], T, wM, wA, wN, wFC)
+                if started[j]:
+                    ov, ow = _command(P, xv, Cn, t, T)
+                lo_ = xv[4]
+                slo0, slo1, shi0, shi1 = _side(P, t)
+                ee0 = xv[0] - P[S0]
+                ee1 = xv[1] - P[S1]
+                cl = ((ee0 <= slo0) or (ee0 >= shi0) or (ee1 <= slo1) or (ee1 >= shi1)) and started[j]
+            if not valid:
+                mode = int(P[ONLOST])
+                if not within or mode == 0:
+                    ov, ow = 0.0, 0.0
+                elif mode == 1:
+                    ov, ow = cmd[j, 0], cmd[j, 1]
+            nv, nw, sat = _saturate(P, ov, ow, cmd[j, 0], cmd[j, 1], T)
+            for jj in range(L):
+                hist[j, jj, 0] = hist[j, jj + 1, 0]
+                hist[j, jj, 1] = hist[j, jj + 1, 1]
+            hist[j, L, 0] = nv
+            hist[j, L, 1] = nw
+            cmd[j, 0] = nv
+            cmd[j, 1] = nw
+            t_prev[j] = t
+            lam_hat[j] = lh
+            rate_prev[j] = rate
+            lam_out[j] = lo_
+            clamped[j] = cl
+            out[j, M_LOST] += 0.0 if valid else 1.0
+            out[j, M_SAT] += 1.0 if sat else 0.0
+            out[j, M_CLF] += 1.0 if cl else 0.0
+        # ---- hold the command, move exactly, record the true state ----
+        for j in range(F):
+            u[fol[j], 0] = cmd[j, 0]
+            u[fol[j], 1] = cmd[j, 1]
+        for e in range(start[k], start[k + 1]):
+            dt = seg_dt[e]
+            if dt > 0:
+                for d in range(driven.shape[0]):
+                    u[driven[d], 0] = seg_drv[e, d, 0]
+                    u[driven[d], 1] = seg_drv[e, d, 1]
+                for i in range(N):  # geometry.unicycle_arc, np.sinc as numpy writes it
+                    half = 0.5 * u[i, 1] * dt
+                    y = half / np.pi
+                    y = np.pi * (y if y != 0 else 1.0e-20)
+                    chord = u[i, 0] * dt * (np.sin(y) / y)
+                    th = poses[i, 2]
+                    mid = th + half
+                    poses[i, 0] = poses[i, 0] + chord * np.cos(mid)
+                    poses[i, 1] = poses[i, 1] + chord * np.sin(mid)
+                    poses[i, 2] = th + u[i, 1] * dt
+            rec = seg_rec[e]
+            if rec >= 0:
+                _record(prm, poses, fol, lead, cam, fov, t_out, tail, rec, cmd, lam_out, clamped, out, last_above,
+                        n_tail)
+    for j in range(F):
+        n_out = t_out.shape[0]
+        if last_above[j] < 0:
+            out[j, M_SETTLE] = t_out[0]
+        elif last_above[j] == n_out - 1:
+            out[j, M_SETTLE] = np.nan
+        else:
+            out[j, M_SETTLE] = t_out[last_above[j] + 1]
+
+
+def _record(prm, poses, fol, lead, cam, fov, t_out, tail, rec, cmd, lam_out, clamped, out, last_above,
+            n_tail):  # pragma: no cover - compiled
+    """SimulationResult.metrics, one output sample at a time."""
+    t = t_out[rec]
+    last = rec == t_out.shape[0] - 1
+    for j in range(fol.shape[0]):
+        P = prm[j]
+        lp = poses[lead[j]]
+        fp = poses[fol[j]]
+        dx = lp[0] - fp[0]
+        dy = lp[1] - fp[1]
+        c, sn = np.cos(fp[2]), np.sin(fp[2])
+        xr = c * dx + sn * dy
+        yr = -sn * dx + c * dy
+        p = -yr / xr
+        q = P[HGT] / xr
+        e0 = p - P[S0]
+        e1 = q - P[S1]
+        seen = (xr > 0) and (p >= fov[0, 0]) and (p <= fov[0, 1]) and (q >= fov[1, 0]) and (q <= fov[1, 1])
+        if not seen:
+            out[j, M_FOV] = 1.0
+        plo0, plo1, phi0, phi1 = _paper_funnel(P, t)
+        if int(P[LAW]) == 1:
+            lo0, lo1, hi0, hi1 = _side(P, t)
+        else:
+            lo0, lo1, hi0, hi1 = plo0, plo1, phi0, phi1
+        # results.funnel_ratio on the law's funnel and on the paper's
+        out[j, M_RATIO] = _nanmax(_nanmax(out[j, M_RATIO], e0 / hi0 if e0 >= 0 else e0 / lo0),
+                                  e1 / hi1 if e1 >= 0 else e1 / lo1)
+        out[j, M_PRATIO] = _nanmax(_nanmax(out[j, M_PRATIO], e0 / phi0 if e0 >= 0 else e0 / plo0),
+                                   e1 / phi1 if e1 >= 0 else e1 / plo1)
+        err = np.sqrt((e0 * cam[0]) ** 2 + (e1 * cam[1]) ** 2)
+        out[j, M_MAXERR] = _nanmax(out[j, M_MAXERR], err)
+        if tail[rec]:
+            out[j, M_STEADY] += err / n_tail
+        if err > 2.0 * max(P[RI0] * cam[0], P[RI1] * cam[1]):
+            last_above[j] = rec
+        out[j, M_CLS] += 1.0 if clamped[j] else 0.0
+        out[j, M_PV] = max(out[j, M_PV], abs(cmd[j, 0]))
+        out[j, M_PW] = max(out[j, M_PW], abs(cmd[j, 1]))
+        if last:
+            out[j, M_LAM] = lam_out[j]
+            xd = P[HGT] / P[S1]  # camera.desired_position
+            out[j, M_FERR] = np.sqrt((xr - xd) ** 2 + (yr + P[S0] * xd) ** 2)
+
+
+def _nanmax(a, b):  # pragma: no cover - compiled
+    """np.max: NaN wins."""
+    if np.isnan(a) or np.isnan(b):
+        return np.nan
+    return max(a, b)
+
+
+def _batch(prm, poses0, fol, lead, driven, cam, fov, T, latency, quantize, start, seg_dt, seg_drv, seg_rec, t_out,
+           tail, noise, unif, noise_px, burst_len, p_start, out):  # pragma: no cover - compiled
+    for b in numba.prange(prm.shape[0]):
+        _run(prm[b], poses0[b], fol, lead, driven, cam, fov, T, latency, quantize, start, seg_dt, seg_drv, seg_rec,
+             t_out, tail, noise[b], unif[b], noise_px[b], burst_len[b], p_start[b], out[b])
+
+
+if HAVE_NUMBA:
+    _jit = dict(error_model="numpy", cache=True)
+    for _name in ("_solve", "_project", "_ppc", "_predict", "_update", "_side", "_paper_funnel", "_command", "_clip",
+                  "_saturate", "_run", "_record", "_nanmax"):
+        globals()[_name] = numba.njit(**_jit)(globals()[_name])
+    _batch = numba.njit(parallel=True, **_jit)(_batch)
+
+
+def _metrics(formation: Formation, prm: Array, latency: int, poses0: Array, duration: float, frame_rate_hz: float,
+             output_rate_hz: float, noise: Array, unif: Array, meas) -> Array:
+    """Metrics (B, F, len(:data:`METRICS`)) of B runs; ``noise`` (B, frames, F, 2), ``unif`` (B, frames, F)."""
+    if not HAVE_NUMBA:
+        raise ImportError("the compiled engine needs numba: pip install 'visform[vision]'")
+    from visform.sim.continuous import output_times
+    from visform.sim.sampled import frame_schedule
+
+    t_out = output_times(duration, output_rate_hz)
+    sched = frame_schedule(formation, duration, frame_rate_hz, t_out)
+    tail = t_out >= t_out[-1] - 0.1 * (t_out[-1] - t_out[0]) - 1e-12
+    B, F = prm.shape[:2]
+    cam = formation.camera
+    out = np.empty((B, F, len(METRICS)))
+    vec = lambda a, dtype: np.ascontiguousarray(np.broadcast_to(np.asarray(a, dtype), (B,)))  # noqa: E731
+    _batch(np.ascontiguousarray(prm), np.ascontiguousarray(poses0, float), formation.followers.astype(np.int64),
+           formation.leaders_of_followers.astype(np.int64), formation.driven.astype(np.int64),
+           np.array([cam.fx, cam.fy, cam.cx, cam.cy], float), np.ascontiguousarray(cam.fov()), 1.0 / frame_rate_hz,
+           int(latency), bool(meas.quantize), sched.start.astype(np.int64), sched.dt.astype(float),
+           np.ascontiguousarray(sched.driven, float), sched.record.astype(np.int64), t_out, tail,
+           np.ascontiguousarray(noise, float), np.ascontiguousarray(unif, float), vec(meas.noise_px, float),
+           vec(meas.dropout_burst_frames, np.int64), vec(meas.burst_start_prob(), float), out)
+    return out
+
+
+
+
+def follower_metrics(scenarios, rngs, poses0=None) -> list[dict[str, dict]]:
+    """``SimulationResult.metrics()["followers"]`` of sampled-mode scenarios run in one compiled batch.
+
+    The scenarios must share :func:`visform.sim.batch_key` and use the geometric detector
+    model; ``rngs`` holds one Generator per run (drawn as the numpy engine draws them) and
+    ``poses0`` (B, N, 3), if given, replaces the scenarios' start poses. A scenario object
+    given several times (a sweep's runs that differ only in their start) is packed once.
+    """
+    from visform.sim import batch_key
+    from visform.sim.sampled import MeasurementModel, draw_noise, n_frames_of
+
+    if len({batch_key(s) for s in scenarios}) > 1:
+        raise ValueError("scenarios in one batch must share the tree, timing, latency and measurement kind")
+    s0 = scenarios[0]
+    sp = s0.spec
+    if sp.sim.mode != "sampled" or sp.measurement.source != "geometric":
+        raise ValueError("the compiled engine runs sampled-mode scenarios with source = 'geometric'")
+    packed: dict[int, tuple] = {}
+    for s in scenarios:
+        if id(s) not in packed:
+            lp = s.loop_params()
+            packed[id(s)] = (pack(lp, s.formation.height), tuple(LAWS[i] for i in lp.law), lp.latency)
+    prm = np.stack([packed[id(s)][0] for s in scenarios])
+    fm = s0.formation
+    F = len(fm.followers)
+    n_frames = n_frames_of(sp.duration, sp.sim.frame_rate_hz)
+    drawn = [draw_noise(r, n_frames, F) for r in rngs]
+    meas = MeasurementModel(np.array([s.spec.measurement.noise_px for s in scenarios]), sp.measurement.quantize,
+                            np.array([s.spec.measurement.dropout_prob for s in scenarios]),
+                            np.array([s.spec.measurement.dropout_burst_frames for s in scenarios]))
+    poses0 = np.stack([s.poses0 for s in scenarios]) if poses0 is None else np.asarray(poses0, float)
+    out = _metrics(fm, prm, packed[id(s0)][2], poses0, sp.duration, sp.sim.frame_rate_hz, sp.sim.output_rate_hz,
+                   np.stack([d[0] for d in drawn]), np.stack([d[1] for d in drawn]), meas)
+    results = []
+    for b, s in enumerate(scenarios):
+        laws = packed[id(s)][1]
+        h = s.formation.height
+        rows = {}
+        for j, name in enumerate(fm.follower_names):
+            m = dict(zip(METRICS, out[b, j].tolist()))
+            rows[name] = {
+                "leader": fm.names[fm.leaders_of_followers[j]],
+                "fov_violated": bool(m["fov_violated"]),
+                "law": laws[j],
+                "max_funnel_ratio": m["max_funnel_ratio"],
+                "max_paper_funnel_ratio": m["max_paper_funnel_ratio"],
+                "steady_state_error_px": m["steady_state_error_px"],
+                "settling_time_s": None if np.isnan(m["settling_time_s"]) else m["settling_time_s"],
+                "max_error_px": m["max_error_px"],
+                "lambda_hat_final": m["lambda_hat_final"],
+                "lambda_true": float(1.0 / h[j]),
+                "formation_error_final_m": m["formation_error_final_m"],
+                "funnel_clamped_samples": int(m["funnel_clamped_samples"]),
+                "funnel_clamped_frames": int(m["funnel_clamped_frames"]),
+                "lost_frames": int(m["lost_frames"]),
+                "saturated_fraction": m["saturated_frames"] / n_frames,
+                "peak_abs_v": m["peak_abs_v"],
+                "peak_abs_omega": m["peak_abs_omega"],
+            }
+        results.append(rows)
+    return results
+
+
+__all__ = ["HAVE_NUMBA", "METRICS", "follower_metrics", "pack"]
