@@ -81,17 +81,14 @@ def _project(a_signed, hs, lo, hi):  # pragma: no cover - compiled
     return hs * a
 
 
-def _ppc(P, s0, s1, t, lam_hat):  # pragma: no cover - compiled
-    """ppc.ppc_law for one follower at a finite t >= 0: (v, omega, rate, clamped)."""
-    e0 = s0 - P[S0]
-    e1 = s1 - P[S1]
-    if not ((e0 >= -P[CL0]) and (e0 <= P[CH0]) and (e1 >= -P[CL1]) and (e1 <= P[CH1])):
+def _ppc(P, j, s0, s1, d0, d1, lam_hat):  # pragma: no cover - compiled
+    """ppc.ppc_law for one follower, the decay factors of (17) given: (v, omega, rate, clamped)."""
+    e0 = s0 - P[j, S0]
+    e1 = s1 - P[j, S1]
+    if not ((e0 >= -P[j, CL0]) and (e0 <= P[j, CH0]) and (e1 >= -P[j, CL1]) and (e1 <= P[j, CH1])):
         return 0.0, 0.0, 0.0, False
-    lo0, hi0, lo1, hi1 = P[CL0], P[CH0], P[CL1], P[CH1]
-    r = P[RI0] / max(lo0, hi0)
-    rho0 = (1.0 - r) * np.exp(-P[DC0] * t) + r
-    r = P[RI1] / max(lo1, hi1)
-    rho1 = (1.0 - r) * np.exp(-P[DC1] * t) + r
+    lo0, hi0, lo1, hi1 = P[j, CL0], P[j, CH0], P[j, CL1], P[j, CH1]
+    rho0, rho1 = _rho(P, j, d0, d1)
     xi0 = e0 / rho0
     xi1 = e1 / rho1
     m0 = XI_MARGIN * (lo0 + hi0)
@@ -99,154 +96,178 @@ def _ppc(P, s0, s1, t, lam_hat):  # pragma: no cover - compiled
     c0 = min(max(xi0, m0 - lo0), hi0 - m0)
     c1 = min(max(xi1, m1 - lo1), hi1 - m1)
     clamped = (c0 != xi0) or (c1 != xi1)
-    eps0 = np.log((c0 + lo0) / (hi0 - c0)) - P[EO0]
-    eps1 = np.log((c1 + lo1) / (hi1 - c1)) - P[EO1]
+    eps0 = np.log((c0 + lo0) / (hi0 - c0)) - P[j, EO0]
+    eps1 = np.log((c1 + lo1) / (hi1 - c1)) - P[j, EO1]
     J0 = (hi0 + lo0) / ((c0 + lo0) * (hi0 - c0) * rho0)
     J1 = (hi1 + lo1) / ((c1 + lo1) * (hi1 - c1) * rho1)
-    u0 = -(P[K10] / J0 + P[K20] * J0) * eps0
-    u1 = -(P[K11] / J1 + P[K21] * J1) * eps1
-    hs = P[HS]
-    p = P[S0] + e0
-    qs = P[S1] + e1
+    u0 = -(P[j, K10] / J0 + P[j, K20] * J0) * eps0
+    u1 = -(P[j, K11] / J1 + P[j, K21] * J1) * eps1
+    hs = P[j, HS]
+    p = P[j, S0] + e0
+    qs = P[j, S1] + e1
     vbar, wbar = _solve(p, qs, u0, u1, hs)
     q = hs * Q_MIN if abs(qs) < Q_MIN else qs
-    lam = _project(lam_hat, hs, P[LLO], P[LHI])
+    lam = _project(lam_hat, hs, P[j, LLO], P[j, LHI])
     v = vbar / lam
-    rate = P[GAMMA] * (eps0 * J0 * (p * q) + eps1 * J1 * q * q) * v
+    rate = P[j, GAMMA] * (eps0 * J0 * (p * q) + eps1 * J1 * q * q) * v
     a = hs * lam
-    dist = a - P[LLO] if hs * rate < 0 else P[LHI] - a
-    scale = min(max(dist / (PROJECTION_LAYER * (P[LHI] - P[LLO])), 0.0), 1.0)
+    dist = a - P[j, LLO] if hs * rate < 0 else P[j, LHI] - a
+    scale = min(max(dist / (PROJECTION_LAYER * (P[j, LHI] - P[j, LLO])), 0.0), 1.0)
     return v, wbar, rate * scale, clamped
 
 
-def _predict(P, x, C, v, w, T, M, A, N, FC):  # pragma: no cover - compiled
+def _predict(P, j, X, C, v, w, T, W):  # pragma: no cover - compiled
     """sampled.predict in place: x (5,), covariance C (5, 5), command (v, w) held over T.
 
     The Jacobian of (14) has nonzero rows 0 and 1 only, so the transition F keeps rows
-    2..4 of the identity; only its rows 0 and 1 (M, 2 x 5) are formed. M, A, N (2, 5) and
-    FC (5, 5) are scratch.
+    2..4 of the identity; only its rows 0 and 1 (M) are formed. ``W`` (4, 5, 5) is scratch:
+    ``W[0, :2]`` M, ``W[1, :2]`` the Jacobian A, ``W[2, :2]`` the next M, ``W[3]`` F C.
     """
     h = T / N_SUBSTEPS
-    M[:] = 0.0
-    M[0, 0] = 1.0
-    M[1, 1] = 1.0
-    A[:] = 0.0
+    for r in range(2):
+        for c in range(5):
+            W[0, r, c] = 1.0 if r == c else 0.0
+            W[1, r, c] = 0.0
     for _ in range(N_SUBSTEPS):
-        p, q, lam = x[0], x[1], x[4]
+        p, q, lam = X[j, 0], X[j, 1], X[j, 4]
         lv = lam * v
-        A[0, 0] = q * lv + 2 * p * w
-        A[0, 1] = p * lv + p * w
-        A[0, 2] = 1.0
-        A[0, 4] = p * q * v
-        A[1, 0] = q * w
-        A[1, 1] = 2 * q * lv + p * w
-        A[1, 3] = 1.0
-        A[1, 4] = q * q * v
+        W[1, 0, 0] = q * lv + 2 * p * w
+        W[1, 0, 1] = p * lv + p * w
+        W[1, 0, 2] = 1.0
+        W[1, 0, 4] = p * q * v
+        W[1, 1, 0] = q * w
+        W[1, 1, 1] = 2 * q * lv + p * w
+        W[1, 1, 3] = 1.0
+        W[1, 1, 4] = q * q * v
         for r in range(2):
             for c in range(5):
-                acc = A[r, 0] * M[0, c] + A[r, 1] * M[1, c]
+                acc = W[1, r, 0] * W[0, 0, c] + W[1, r, 1] * W[0, 1, c]
                 if c >= 2:
-                    acc += A[r, c]
-                N[r, c] = M[r, c] + h * acc
-        M[:] = N
+                    acc += W[1, r, c]
+                W[2, r, c] = W[0, r, c] + h * acc
+        for r in range(2):
+            for c in range(5):
+                W[0, r, c] = W[2, r, c]
         pq = p * q
-        x0 = x[0] + h * (pq * lv + (1 + p * p) * w + x[2])
-        x1 = x[1] + h * (q * q * lv + pq * w + x[3])
-        x[0] = x0
-        x[1] = x1
+        x0 = X[j, 0] + h * (pq * lv + (1 + p * p) * w + X[j, 2])
+        x1 = X[j, 1] + h * (q * q * lv + pq * w + X[j, 3])
+        X[j, 0] = x0
+        X[j, 1] = x1
     # C <- F C F^T + Q, F = [M; 0 I]
     for r in range(2):
         for c in range(5):
             acc = 0.0
             for k in range(5):
-                acc += M[r, k] * C[k, c]
-            FC[r, c] = acc
+                acc += W[0, r, k] * C[j, k, c]
+            W[3, r, c] = acc
     for r in range(2, 5):
         for c in range(5):
-            FC[r, c] = C[r, c]
+            W[3, r, c] = C[j, r, c]
     for r in range(5):
         for c in range(5):
             if c < 2:
                 acc = 0.0
                 for k in range(5):
-                    acc += FC[r, k] * M[c, k]
-                C[r, c] = acc
+                    acc += W[3, r, k] * W[0, c, k]
+                C[j, r, c] = acc
             else:
-                C[r, c] = FC[r, c]
-    qd = P[DPSD] * T
-    C[2, 2] += qd
-    C[3, 3] += qd
-    C[0, 0] += qd * T * T / 3
-    C[1, 1] += qd * T * T / 3
-    C[0, 2] += qd * T / 2
-    C[2, 0] += qd * T / 2
-    C[1, 3] += qd * T / 2
-    C[3, 1] += qd * T / 2
-    C[4, 4] += P[LPSD] * T
+                C[j, r, c] = W[3, r, c]
+    qd = P[j, DPSD] * T
+    C[j, 2, 2] += qd
+    C[j, 3, 3] += qd
+    C[j, 0, 0] += qd * T * T / 3
+    C[j, 1, 1] += qd * T * T / 3
+    C[j, 0, 2] += qd * T / 2
+    C[j, 2, 0] += qd * T / 2
+    C[j, 1, 3] += qd * T / 2
+    C[j, 3, 1] += qd * T / 2
+    C[j, 4, 4] += P[j, LPSD] * T
 
 
-def _update(P, x, C, z0, z1, valid, K, D):  # pragma: no cover - compiled
-    """sampled.update in place, then lam kept in its projection set; K (5, 2) and D (5, 5) are scratch."""
+def _predict_mean(x, v, w, T):  # pragma: no cover - compiled
+    """The mean part of :func:`_predict` (the substeps of (14) on x only)."""
+    h = T / N_SUBSTEPS
+    for _ in range(N_SUBSTEPS):
+        p, q = x[0], x[1]
+        lv = x[4] * v
+        pq = p * q
+        x0 = x[0] + h * (pq * lv + (1 + p * p) * w + x[2])
+        x1 = x[1] + h * (q * q * lv + pq * w + x[3])
+        x[0] = x0
+        x[1] = x1
+
+
+def _update(P, j, X, C, z0, z1, valid, W):  # pragma: no cover - compiled
+    """sampled.update in place, then lam kept in its projection set; ``W`` (4, 5, 5) scratch: K in W[0], C - K C in W[1]."""
     if valid:
-        s00 = C[0, 0] + P[MV0]
-        s01 = C[0, 1]
-        s10 = C[1, 0]
-        s11 = C[1, 1] + P[MV1]
+        s00 = C[j, 0, 0] + P[j, MV0]
+        s01 = C[j, 0, 1]
+        s10 = C[j, 1, 0]
+        s11 = C[j, 1, 1] + P[j, MV1]
         det = s00 * s11 - s01 * s10
         i00, i01, i10, i11 = s11 / det, -s01 / det, -s10 / det, s00 / det
         for r in range(5):
-            K[r, 0] = C[r, 0] * i00 + C[r, 1] * i10
-            K[r, 1] = C[r, 0] * i01 + C[r, 1] * i11
-        n0 = z0 - x[0]
-        n1 = z1 - x[1]
+            W[0, r, 0] = C[j, r, 0] * i00 + C[j, r, 1] * i10
+            W[0, r, 1] = C[j, r, 0] * i01 + C[j, r, 1] * i11
+        n0 = z0 - X[j, 0]
+        n1 = z1 - X[j, 1]
         for r in range(5):
-            x[r] += K[r, 0] * n0 + K[r, 1] * n1
-        for r in range(5):
-            for c in range(5):
-                D[r, c] = C[r, c] - (K[r, 0] * C[0, c] + K[r, 1] * C[1, c])
+            X[j, r] += W[0, r, 0] * n0 + W[0, r, 1] * n1
         for r in range(5):
             for c in range(5):
-                C[r, c] = 0.5 * (D[r, c] + D[c, r])
-    hs = P[HS]
-    x[4] = hs * min(max(hs * x[4], P[LLO]), P[LHI])
+                W[1, r, c] = C[j, r, c] - (W[0, r, 0] * C[j, 0, c] + W[0, r, 1] * C[j, 1, c])
+        for r in range(5):
+            for c in range(5):
+                C[j, r, c] = 0.5 * (W[1, r, c] + W[1, c, r])
+    hs = P[j, HS]
+    X[j, 4] = hs * min(max(hs * X[j, 4], P[j, LLO]), P[j, LHI])
 
 
-def _side(P, t):  # pragma: no cover - compiled
-    """funnel.per_side_bounds (S1) at t: (lo0, lo1, hi0, hi1)."""
-    d0 = np.exp(-P[DC0] * t)
-    d1 = np.exp(-P[DC1] * t)
-    return (-((P[CL0] - P[RI0]) * d0 + P[RI0]), -((P[CL1] - P[RI1]) * d1 + P[RI1]),
-            (P[CH0] - P[RI0]) * d0 + P[RI0], (P[CH1] - P[RI1]) * d1 + P[RI1])
+def _decay(P, j, t):  # pragma: no cover - compiled
+    """``e^{-l t}`` per coordinate, the factor of (17) and (S1) (one exp when l is the same on both)."""
+    d0 = np.exp(-P[j, DC0] * t)
+    return d0, (d0 if P[j, DC1] == P[j, DC0] else np.exp(-P[j, DC1] * t))
 
 
-def _paper_funnel(P, t):  # pragma: no cover - compiled
-    """(16)-(17) at t: (lo0, lo1, hi0, hi1)."""
-    r = P[RI0] / max(P[CL0], P[CH0])
-    rho0 = (1.0 - r) * np.exp(-P[DC0] * t) + r
-    r = P[RI1] / max(P[CL1], P[CH1])
-    rho1 = (1.0 - r) * np.exp(-P[DC1] * t) + r
-    return -P[CL0] * rho0, -P[CL1] * rho1, P[CH0] * rho0, P[CH1] * rho1
+def _side(P, j, d0, d1):  # pragma: no cover - compiled
+    """funnel.per_side_bounds (S1) from the decay factors: (lo0, lo1, hi0, hi1)."""
+    return (-((P[j, CL0] - P[j, RI0]) * d0 + P[j, RI0]), -((P[j, CL1] - P[j, RI1]) * d1 + P[j, RI1]),
+            (P[j, CH0] - P[j, RI0]) * d0 + P[j, RI0], (P[j, CH1] - P[j, RI1]) * d1 + P[j, RI1])
 
 
-def _command(P, x, C, t, T):  # pragma: no cover - compiled
-    """sampled.command (S4)-(S6) with sampled.contraction_needed (S5)."""
-    lo0, lo1, hi0, hi1 = _side(P, t + T)
-    e0 = x[0] - P[S0]
-    e1 = x[1] - P[S1]
-    kap = P[KAPPA]
+def _rho(P, j, d0, d1):  # pragma: no cover - compiled
+    """funnel.performance (17) from the decay factors: (rho0, rho1)."""
+    r0 = P[j, RI0] / max(P[j, CL0], P[j, CH0])
+    r1 = P[j, RI1] / max(P[j, CL1], P[j, CH1])
+    return (1.0 - r0) * d0 + r0, (1.0 - r1) * d1 + r1
+
+
+def _paper_funnel(P, j, d0, d1):  # pragma: no cover - compiled
+    """(16)-(17) from the decay factors: (lo0, lo1, hi0, hi1)."""
+    rho0, rho1 = _rho(P, j, d0, d1)
+    return -P[j, CL0] * rho0, -P[j, CL1] * rho1, P[j, CH0] * rho0, P[j, CH1] * rho1
+
+
+def _command(P, j, x, C44, t, T):  # pragma: no cover - compiled
+    """sampled.command (S4)-(S6) with sampled.contraction_needed (S5); ``C44`` the variance of lam."""
+    d0, d1 = _decay(P, j, t + T)
+    lo0, lo1, hi0, hi1 = _side(P, j, d0, d1)
+    e0 = x[0] - P[j, S0]
+    e1 = x[1] - P[j, S1]
+    kap = P[j, KAPPA]
     b0 = -lo0 if e0 < 0 else hi0
     b1 = -lo1 if e1 < 0 else hi1
-    need0 = 1.0 - P[BETA] * b0 / abs(e0) if abs(e0) > 0 else 0.0
-    need1 = 1.0 - P[BETA] * b1 / abs(e1) if abs(e1) > 0 else 0.0
+    need0 = 1.0 - P[j, BETA] * b0 / abs(e0) if abs(e0) > 0 else 0.0
+    need1 = 1.0 - P[j, BETA] * b1 / abs(e1) if abs(e1) > 0 else 0.0
     k0 = min(max(kap, need0), 1.0)
     k1 = min(max(kap, need1), 1.0)
-    hs = P[HS]
+    hs = P[j, HS]
     vb_fb, w_fb = _solve(x[0], x[1], -(k0 / T) * e0, -(k1 / T) * e1, hs)
     vb_ff, w_ff = _solve(x[0], x[1], -x[2], -x[3], hs)
     a = hs * x[4]
-    lam_hat = hs * min(max(a, P[LLO]), P[LHI])
-    cautious = a + np.sqrt(max(C[4, 4], 0.0))
-    lam_c = hs * min(max(cautious, P[LLO]), P[LHI])
+    lam_hat = hs * min(max(a, P[j, LLO]), P[j, LHI])
+    cautious = a + np.sqrt(max(C44, 0.0))
+    lam_c = hs * min(max(cautious, P[j, LLO]), P[j, LHI])
     return vb_fb / lam_c + vb_ff / lam_hat, w_fb + w_ff
 
 
@@ -254,85 +275,124 @@ def _clip(x, lo, hi):  # pragma: no cover - compiled
     return min(max(x, lo), hi)
 
 
-def _saturate(P, v, w, pv, pw, dt):  # pragma: no cover - compiled
+def _saturate(P, j, v, w, pv, pw, dt):  # pragma: no cover - compiled
     """loop.saturate: (v, w, saturated)."""
     v = v if np.isfinite(v) else 0.0
     w = w if np.isfinite(w) else 0.0
-    fv = P[VMAX] / abs(v) if abs(v) > 0 else np.inf
-    fw = P[WMAX] / abs(w) if abs(w) > 0 else np.inf
+    fv = P[j, VMAX] / abs(v) if abs(v) > 0 else np.inf
+    fw = P[j, WMAX] / abs(w) if abs(w) > 0 else np.inf
     f = min(1.0, min(fv, fw))
     ov, ow = v * f, w * f
     dt = dt if np.isfinite(dt) else 0.0
-    ov = _clip(ov, pv - P[AMAX] * dt, pv + P[AMAX] * dt)
-    ow = _clip(ow, pw - P[ALMAX] * dt, pw + P[ALMAX] * dt)
-    ov = _clip(ov, -P[VMAX], P[VMAX])
-    ow = _clip(ow, -P[WMAX], P[WMAX])
+    ov = _clip(ov, pv - P[j, AMAX] * dt, pv + P[j, AMAX] * dt)
+    ow = _clip(ow, pw - P[j, ALMAX] * dt, pw + P[j, ALMAX] * dt)
+    ov = _clip(ov, -P[j, VMAX], P[j, VMAX])
+    ow = _clip(ow, -P[j, WMAX], P[j, WMAX])
     sat = (abs(ov - v) > 1e-12 * (1 + abs(v))) or (abs(ow - w) > 1e-12 * (1 + abs(w)))
     return ov, ow, sat
 
 
+# ---------------------------------------------------------------- the plant
+def _arc(x, y, th, c, s, v, w, dt):  # pragma: no cover - compiled
+    """geometry.unicycle_arc with (c, s) = (cos, sin) of the heading carried by rotation: the new (x, y, th, c, s).
+
+    ``chord = v dt sin(h)/h`` along ``theta + h``, ``h = w dt / 2``; the heading's cosine and
+    sine turn by ``2h`` through the angle-sum formulas, so an arc costs one sin and one cos
+    (none when w = 0) and the camera needs none.
+    """
+    half = 0.5 * w * dt
+    if half == 0.0:
+        return x + v * dt * c, y + v * dt * s, th, c, s
+    sh, ch = np.sin(half), np.cos(half)
+    chord = v * dt * (sh / half)
+    cm = c * ch - s * sh  # cos, sin of theta + h
+    sm = s * ch + c * sh
+    return x + chord * cm, y + chord * sm, th + w * dt, cm * ch - sm * sh, sm * ch + cm * sh
+
+
+def _relative(lx, ly, fx, fy, c, s):  # pragma: no cover - compiled
+    """geometry.relative_pose (2), (4): the leader's (x_lf, y_lf) in the follower's frame (c, s of its heading)."""
+    dx = lx - fx
+    dy = ly - fy
+    return c * dx + s * dy, -s * dx + c * dy
+
+
+def _sees(xr, p, q, fov):  # pragma: no cover - compiled
+    """camera.visible: in front of the camera and inside the image; ``fov`` = (p_min, p_max, q_min, q_max)."""
+    return (xr > 0) and (p >= fov[0]) and (p <= fov[1]) and (q >= fov[2]) and (q <= fov[3])
+
+
 # ---------------------------------------------------------------- one run
+def _workspace(F, N, L):  # pragma: no cover - compiled
+    """The state of one run (LoopState, the plant, the detector's buffers), allocated outside :func:`_run`."""
+    return (np.empty((N, 3)), np.empty((N, 2)), np.empty((N, 2)), np.empty(F), np.empty(F), np.empty(F),
+            np.empty((F, 2)), np.empty(F, np.int64), np.empty((F, 2)), np.empty((F, 5)), np.empty((F, 5, 5)),
+            np.empty(F, np.bool_), np.empty((F, L + 1, 2)), np.empty((F, L + 1, 2)), np.empty(F, np.int64),
+            np.empty(F), np.empty(F, np.bool_), np.empty(F, np.int64), np.empty(5), np.empty((4, 5, 5)))
+
+
 def _run(prm, poses0, fol, lead, driven, cam, fov, T, latency, quantize, start, seg_dt, seg_drv, seg_rec, t_out,
-         tail, noise, unif, noise_px, burst_len, p_start, out):  # pragma: no cover - compiled
-    """One formation through every frame; writes its metrics (F, len(METRICS)) into ``out``."""
+         tail, noise, unif, noise_px, burst_len, p_start, out,
+         poses, heading, u, t_prev, lam_hat, rate_prev, cmd, lost, s_last, X, C, started, hist, ring, bursts,
+         lam_out, clamped, last_above, xv, W):  # pragma: no cover - compiled
+    """One formation through every frame; writes its metrics (F, len(METRICS)) into ``out``.
+
+    Compiled without numba's reference counting (it allocates nothing: :func:`_workspace`
+    does), so that the inlined helpers cost no atomic operations on the arrays they are given.
+    """
     F = fol.shape[0]
     N = poses0.shape[0]
     n_frames = start.shape[0] - 1
     L = latency
-    poses = poses0.copy()
-    # loop state (LoopState), per follower
-    t_prev = np.full(F, np.nan)
-    lam_hat = np.empty(F)
+    for i in range(N):
+        for c in range(3):
+            poses[i, c] = poses0[i, c]
+        heading[i, 0] = np.cos(poses[i, 2])  # cos and sin of each robot's theta, carried along the arcs
+        heading[i, 1] = np.sin(poses[i, 2])
+        u[i, 0] = 0.0
+        u[i, 1] = 0.0
+    fv = (fov[0, 0], fov[0, 1], fov[1, 0], fov[1, 1])
+    # loop state (control.loop.initial_state), per follower
     for j in range(F):
+        t_prev[j] = np.nan
         lam_hat[j] = _project(prm[j, LAM0], prm[j, HS], prm[j, LLO], prm[j, LHI])
-    rate_prev = np.zeros(F)
-    cmd = np.zeros((F, 2))
-    lost = np.zeros(F, np.int64)
-    s_last = np.full((F, 2), np.nan)
-    X = np.zeros((F, 5))
-    C = np.zeros((F, 5, 5))
-    for j in range(F):
+        rate_prev[j] = 0.0
+        lost[j] = 0
+        started[j] = False
+        bursts[j] = 0
+        lam_out[j] = 0.0
+        clamped[j] = False
+        last_above[j] = -1
+        for c in range(2):
+            cmd[j, c] = 0.0
+            s_last[j, c] = np.nan
+            for r in range(L + 1):
+                hist[j, r, c] = 0.0
+                ring[j, r, c] = np.nan  # the measurement buffer of the latency
         for r in range(5):
-            C[j, r, r] = 1.0
-    started = np.zeros(F, np.bool_)
-    hist = np.zeros((F, L + 1, 2))
-    ring = np.full((F, L + 1, 2), np.nan)  # the measurement buffer of the latency
-    bursts = np.zeros(F, np.int64)
-    # what a frame leaves for the records
-    lam_out = np.zeros(F)
-    clamped = np.zeros(F, np.bool_)
-    # metrics accumulators
-    for j in range(F):
+            X[j, r] = 0.0
+            for c in range(5):
+                C[j, r, c] = 1.0 if r == c else 0.0
+        # metrics accumulators
         for m in range(out.shape[1]):
             out[j, m] = 0.0
         out[j, M_RATIO] = -np.inf
         out[j, M_PRATIO] = -np.inf
         out[j, M_MAXERR] = -np.inf
-    last_above = np.full(F, -1, np.int64)
     n_tail = 0
     for i in range(tail.shape[0]):
         n_tail += tail[i]
     fx, fy, cx, cy = cam[0], cam[1], cam[2], cam[3]
-    u = np.zeros((N, 2))
-    xv = np.empty(5)
-    Cn = np.empty((5, 5))
-    wM, wA, wN, wK = np.empty((2, 5)), np.empty((2, 5)), np.empty((2, 5)), np.empty((5, 2))
-    wFC, wD = np.empty((5, 5)), np.empty((5, 5))
     for k in range(n_frames):
         t = k * T
         for j in range(F):
-            P = prm[j]
             # ---- camera and detector (sim.sampled) ----
-            lp = poses[lead[j]]
-            fp = poses[fol[j]]
-            dx = lp[0] - fp[0]
-            dy = lp[1] - fp[1]
-            c, sn = np.cos(fp[2]), np.sin(fp[2])
-            xr = c * dx + sn * dy
-            yr = -sn * dx + c * dy
+            a, f = lead[j], fol[j]
+            xr, yr = _relative(poses[a, 0], poses[a, 1], poses[f, 0], poses[f, 1], heading[f, 0], heading[f, 1])
             p = -yr / xr
-            q = P[HGT] / xr
-            seen = (xr > 0) and (p >= fov[0, 0]) and (p <= fov[0, 1]) and (q >= fov[1, 0]) and (q <= fov[1, 1])
+            q = prm[j, HGT] / xr
+            d0, d1 = _decay(prm, j, t)
+            seen = _sees(xr, p, q, fv)
             if not seen:
                 p = 0.0
                 q = 0.0
@@ -359,19 +419,19 @@ def _run(prm, poses0, fol, lead, driven, cam, fov, T, latency, quantize, start, 
                 z0 = np.nan
                 z1 = np.nan
             # ---- controller (control.loop.loop_step) ----
-            law = int(P[LAW])
-            hs = P[HS]
-            e0 = z0 - P[S0]
-            e1 = z1 - P[S1]
-            valid = (e0 >= -P[CL0]) and (e0 <= P[CH0]) and (e1 >= -P[CL1]) and (e1 <= P[CH1])
+            law = int(prm[j, LAW])
+            hs = prm[j, HS]
+            e0 = z0 - prm[j, S0]
+            e1 = z1 - prm[j, S1]
+            valid = (e0 >= -prm[j, CL0]) and (e0 <= prm[j, CH0]) and (e1 >= -prm[j, CL1]) and (e1 <= prm[j, CH1])
             lost[j] = 0 if valid else lost[j] + 1
-            within = lost[j] <= P[MAXLOST]
+            within = lost[j] <= prm[j, MAXLOST]
             ov, ow = 0.0, 0.0
             cl = False
             lo_ = 0.0
             gap = t - t_prev[j] if np.isfinite(t_prev[j]) else 0.0
-            lh = _project(lam_hat[j] + gap * rate_prev[j], hs, P[LLO], P[LHI])
-            lam_pred = P[LIBVS] if law == 2 else lh
+            lh = _project(lam_hat[j] + gap * rate_prev[j], hs, prm[j, LLO], prm[j, LHI])
+            lam_pred = prm[j, LIBVS] if law == 2 else lh
             sp0, sp1 = s_last[j, 0], s_last[j, 1]
             lv = lam_pred * cmd[j, 0]
             pq = sp0 * sp1
@@ -387,51 +447,51 @@ def _run(prm, poses0, fol, lead, driven, cam, fov, T, latency, quantize, start, 
                 s_last[j, 1] = c1
             rate = 0.0
             if law == 0:
-                ov, ow, r, cl = _ppc(P, su0, su1, t, lh)
+                ov, ow, r, cl = _ppc(prm, j, su0, su1, d0, d1, lh)
                 rate = r if valid else 0.0
                 lo_ = lh
             elif law == 2:
-                vb, ow = _solve(su0, su1, -P[IBVS] * (su0 - P[S0]), -P[IBVS] * (su1 - P[S1]), hs)
-                ov = vb / P[LIBVS]
-                lo_ = P[LIBVS]
+                vb, ow = _solve(su0, su1, -prm[j, IBVS] * (su0 - prm[j, S0]), -prm[j, IBVS] * (su1 - prm[j, S1]), hs)
+                ov = vb / prm[j, LIBVS]
+                lo_ = prm[j, LIBVS]
             else:
-                x = X[j]
-                Cj = C[j]
-                _predict(P, x, Cj, hist[j, 0, 0], hist[j, 0, 1], T, wM, wA, wN, wFC)
+                _predict(prm, j, X, C, hist[j, 0, 0], hist[j, 0, 1], T, W)
                 if valid and not started[j]:
-                    x[0] = z0
-                    x[1] = z1
-                    x[2] = 0.0
-                    x[3] = 0.0
-                    x[4] = P[LAM0]
+                    X[j, 0] = z0
+                    X[j, 1] = z1
+                    X[j, 2] = 0.0
+                    X[j, 3] = 0.0
+                    X[j, 4] = prm[j, LAM0]
                     for r in range(5):
                         for cc in range(5):
-                            Cj[r, cc] = 0.0
-                    Cj[0, 0] = max(P[MV0], P[MV1])
-                    Cj[1, 1] = Cj[0, 0]
-                    Cj[2, 2] = 0.25
-                    Cj[3, 3] = 0.25
-                    Cj[4, 4] = ((P[LHI] - P[LLO]) / 2) ** 2
-                _update(P, x, Cj, z0 if valid else 0.0, z1 if valid else 0.0, valid and started[j], wK, wD)
+                            C[j, r, cc] = 0.0
+                    C[j, 0, 0] = max(prm[j, MV0], prm[j, MV1])
+                    C[j, 1, 1] = C[j, 0, 0]
+                    C[j, 2, 2] = 0.25
+                    C[j, 3, 3] = 0.25
+                    C[j, 4, 4] = ((prm[j, LHI] - prm[j, LLO]) / 2) ** 2
+                _update(prm, j, X, C, z0 if valid else 0.0, z1 if valid else 0.0, valid and started[j], W)
                 started[j] = started[j] or valid
-                xv[:] = x
-                Cn[:] = Cj
+                # to the present: F keeps the lam row of the identity, so of the covariance
+                # only lam's variance is used, and it grows by the process noise alone
+                for r in range(5):
+                    xv[r] = X[j, r]
                 for jj in range(1, L + 1):
-                    _predict(P, xv, Cn, hist[j, jj, 0], hist[j, jj, 1], T, wM, wA, wN, wFC)
+                    _predict_mean(xv, hist[j, jj, 0], hist[j, jj, 1], T)
                 if started[j]:
-                    ov, ow = _command(P, xv, Cn, t, T)
+                    ov, ow = _command(prm, j, xv, C[j, 4, 4] + L * prm[j, LPSD] * T, t, T)
                 lo_ = xv[4]
-                slo0, slo1, shi0, shi1 = _side(P, t)
-                ee0 = xv[0] - P[S0]
-                ee1 = xv[1] - P[S1]
+                slo0, slo1, shi0, shi1 = _side(prm, j, d0, d1)
+                ee0 = xv[0] - prm[j, S0]
+                ee1 = xv[1] - prm[j, S1]
                 cl = ((ee0 <= slo0) or (ee0 >= shi0) or (ee1 <= slo1) or (ee1 >= shi1)) and started[j]
             if not valid:
-                mode = int(P[ONLOST])
+                mode = int(prm[j, ONLOST])
                 if not within or mode == 0:
                     ov, ow = 0.0, 0.0
                 elif mode == 1:
                     ov, ow = cmd[j, 0], cmd[j, 1]
-            nv, nw, sat = _saturate(P, ov, ow, cmd[j, 0], cmd[j, 1], T)
+            nv, nw, sat = _saturate(prm, j, ov, ow, cmd[j, 0], cmd[j, 1], T)
             for jj in range(L):
                 hist[j, jj, 0] = hist[j, jj + 1, 0]
                 hist[j, jj, 1] = hist[j, jj + 1, 1]
@@ -457,20 +517,47 @@ def _run(prm, poses0, fol, lead, driven, cam, fov, T, latency, quantize, start, 
                 for d in range(driven.shape[0]):
                     u[driven[d], 0] = seg_drv[e, d, 0]
                     u[driven[d], 1] = seg_drv[e, d, 1]
-                for i in range(N):  # geometry.unicycle_arc, np.sinc as numpy writes it
-                    half = 0.5 * u[i, 1] * dt
-                    y = half / np.pi
-                    y = np.pi * (y if y != 0 else 1.0e-20)
-                    chord = u[i, 0] * dt * (np.sin(y) / y)
-                    th = poses[i, 2]
-                    mid = th + half
-                    poses[i, 0] = poses[i, 0] + chord * np.cos(mid)
-                    poses[i, 1] = poses[i, 1] + chord * np.sin(mid)
-                    poses[i, 2] = th + u[i, 1] * dt
+                for i in range(N):
+                    poses[i, 0], poses[i, 1], poses[i, 2], heading[i, 0], heading[i, 1] = _arc(
+                        poses[i, 0], poses[i, 1], poses[i, 2], heading[i, 0], heading[i, 1], u[i, 0], u[i, 1], dt)
             rec = seg_rec[e]
-            if rec >= 0:
-                _record(prm, poses, fol, lead, cam, fov, t_out, tail, rec, cmd, lam_out, clamped, out, last_above,
-                        n_tail)
+            if rec < 0:
+                continue
+            # ---- SimulationResult.metrics, one output sample at a time ----
+            tr = t_out[rec]
+            for j in range(F):
+                a, f = lead[j], fol[j]
+                xr, yr = _relative(poses[a, 0], poses[a, 1], poses[f, 0], poses[f, 1], heading[f, 0], heading[f, 1])
+                p = -yr / xr
+                q = prm[j, HGT] / xr
+                e0 = p - prm[j, S0]
+                e1 = q - prm[j, S1]
+                if not _sees(xr, p, q, fv):
+                    out[j, M_FOV] = 1.0
+                d0, d1 = _decay(prm, j, tr)
+                plo0, plo1, phi0, phi1 = _paper_funnel(prm, j, d0, d1)
+                if int(prm[j, LAW]) == 1:
+                    lo0, lo1, hi0, hi1 = _side(prm, j, d0, d1)
+                else:
+                    lo0, lo1, hi0, hi1 = plo0, plo1, phi0, phi1
+                # results.funnel_ratio on the law's funnel and on the paper's
+                out[j, M_RATIO] = _nanmax(_nanmax(out[j, M_RATIO], e0 / hi0 if e0 >= 0 else e0 / lo0),
+                                          e1 / hi1 if e1 >= 0 else e1 / lo1)
+                out[j, M_PRATIO] = _nanmax(_nanmax(out[j, M_PRATIO], e0 / phi0 if e0 >= 0 else e0 / plo0),
+                                           e1 / phi1 if e1 >= 0 else e1 / plo1)
+                err = np.sqrt((e0 * fx) ** 2 + (e1 * fy) ** 2)
+                out[j, M_MAXERR] = _nanmax(out[j, M_MAXERR], err)
+                if tail[rec]:
+                    out[j, M_STEADY] += err / n_tail
+                if err > 2.0 * max(prm[j, RI0] * fx, prm[j, RI1] * fy):
+                    last_above[j] = rec
+                out[j, M_CLS] += 1.0 if clamped[j] else 0.0
+                out[j, M_PV] = max(out[j, M_PV], abs(cmd[j, 0]))
+                out[j, M_PW] = max(out[j, M_PW], abs(cmd[j, 1]))
+                if rec == t_out.shape[0] - 1:
+                    out[j, M_LAM] = lam_out[j]
+                    xd = prm[j, HGT] / prm[j, S1]  # camera.desired_position
+                    out[j, M_FERR] = np.sqrt((xr - xd) ** 2 + (yr + prm[j, S0] * xd) ** 2)
     for j in range(F):
         n_out = t_out.shape[0]
         if last_above[j] < 0:
@@ -479,52 +566,6 @@ def _run(prm, poses0, fol, lead, driven, cam, fov, T, latency, quantize, start, 
             out[j, M_SETTLE] = np.nan
         else:
             out[j, M_SETTLE] = t_out[last_above[j] + 1]
-
-
-def _record(prm, poses, fol, lead, cam, fov, t_out, tail, rec, cmd, lam_out, clamped, out, last_above,
-            n_tail):  # pragma: no cover - compiled
-    """SimulationResult.metrics, one output sample at a time."""
-    t = t_out[rec]
-    last = rec == t_out.shape[0] - 1
-    for j in range(fol.shape[0]):
-        P = prm[j]
-        lp = poses[lead[j]]
-        fp = poses[fol[j]]
-        dx = lp[0] - fp[0]
-        dy = lp[1] - fp[1]
-        c, sn = np.cos(fp[2]), np.sin(fp[2])
-        xr = c * dx + sn * dy
-        yr = -sn * dx + c * dy
-        p = -yr / xr
-        q = P[HGT] / xr
-        e0 = p - P[S0]
-        e1 = q - P[S1]
-        seen = (xr > 0) and (p >= fov[0, 0]) and (p <= fov[0, 1]) and (q >= fov[1, 0]) and (q <= fov[1, 1])
-        if not seen:
-            out[j, M_FOV] = 1.0
-        plo0, plo1, phi0, phi1 = _paper_funnel(P, t)
-        if int(P[LAW]) == 1:
-            lo0, lo1, hi0, hi1 = _side(P, t)
-        else:
-            lo0, lo1, hi0, hi1 = plo0, plo1, phi0, phi1
-        # results.funnel_ratio on the law's funnel and on the paper's
-        out[j, M_RATIO] = _nanmax(_nanmax(out[j, M_RATIO], e0 / hi0 if e0 >= 0 else e0 / lo0),
-                                  e1 / hi1 if e1 >= 0 else e1 / lo1)
-        out[j, M_PRATIO] = _nanmax(_nanmax(out[j, M_PRATIO], e0 / phi0 if e0 >= 0 else e0 / plo0),
-                                   e1 / phi1 if e1 >= 0 else e1 / plo1)
-        err = np.sqrt((e0 * cam[0]) ** 2 + (e1 * cam[1]) ** 2)
-        out[j, M_MAXERR] = _nanmax(out[j, M_MAXERR], err)
-        if tail[rec]:
-            out[j, M_STEADY] += err / n_tail
-        if err > 2.0 * max(P[RI0] * cam[0], P[RI1] * cam[1]):
-            last_above[j] = rec
-        out[j, M_CLS] += 1.0 if clamped[j] else 0.0
-        out[j, M_PV] = max(out[j, M_PV], abs(cmd[j, 0]))
-        out[j, M_PW] = max(out[j, M_PW], abs(cmd[j, 1]))
-        if last:
-            out[j, M_LAM] = lam_out[j]
-            xd = P[HGT] / P[S1]  # camera.desired_position
-            out[j, M_FERR] = np.sqrt((xr - xd) ** 2 + (yr + P[S0] * xd) ** 2)
 
 
 def _nanmax(a, b):  # pragma: no cover - compiled
@@ -536,16 +577,22 @@ def _nanmax(a, b):  # pragma: no cover - compiled
 
 def _batch(prm, poses0, fol, lead, driven, cam, fov, T, latency, quantize, start, seg_dt, seg_drv, seg_rec, t_out,
            tail, noise, unif, noise_px, burst_len, p_start, out):  # pragma: no cover - compiled
+    F, N = fol.shape[0], poses0.shape[1]
     for b in numba.prange(prm.shape[0]):
+        ws = _workspace(F, N, latency)
         _run(prm[b], poses0[b], fol, lead, driven, cam, fov, T, latency, quantize, start, seg_dt, seg_drv, seg_rec,
-             t_out, tail, noise[b], unif[b], noise_px[b], burst_len[b], p_start[b], out[b])
+             t_out, tail, noise[b], unif[b], noise_px[b], burst_len[b], p_start[b], out[b], *ws)
 
 
 if HAVE_NUMBA:
     _jit = dict(error_model="numpy", cache=True)
-    for _name in ("_solve", "_project", "_ppc", "_predict", "_update", "_side", "_paper_funnel", "_command", "_clip",
-                  "_saturate", "_run", "_record", "_nanmax"):
-        globals()[_name] = numba.njit(**_jit)(globals()[_name])
+    # _run and its helpers (inlined by numba itself) run without reference counting: with it, every
+    # array handed to a helper costs two atomic operations (measured: a third of the run time)
+    for _name in ("_solve", "_project", "_ppc", "_predict", "_predict_mean", "_update", "_decay", "_side", "_rho",
+                  "_paper_funnel", "_command", "_clip", "_saturate", "_arc", "_relative", "_sees", "_nanmax"):
+        globals()[_name] = numba.njit(inline="always", _nrt=False, **_jit)(globals()[_name])
+    _run = numba.njit(_nrt=False, **_jit)(_run)
+    _workspace = numba.njit(**_jit)(_workspace)
     _batch = numba.njit(parallel=True, **_jit)(_batch)
 
 
