@@ -128,3 +128,83 @@ def test_ray_backend_on_a_real_local_cluster_equals_the_local_one(tmp_path, monk
 
         ray.shutdown()
         subprocess.run([ray_bin, "stop", "--force"], capture_output=True, timeout=120, env=env)
+
+
+ENGINE_SWEEP = """
+name = "e"
+base = "{base}"
+runs = 6
+seed = 2
+chunk_size = 4
+engine = "{engine}"
+[grid]
+"controller.law" = ["paper", "sampled"]
+[random]
+"robots[1].pose" = {{ perturb = [0.25, 0.25, 0.3] }}
+"robots[3].pose" = {{ perturb = [0.05, 0.05, 0.05] }}
+"sim.frame_rate_hz" = {{ choice = [30.0, 50.0] }}
+"duration" = {{ choice = [1.5] }}
+"""
+
+
+def test_the_compiled_and_the_numpy_engine_give_the_same_rows(tmp_path):
+    # random frame rates put runs with different batch keys in one chunk; wide start perturbations
+    # make some starts break Assumption 2 (refused, with the full validation's reason)
+    from visform.sim import compiled
+
+    if not compiled.HAVE_NUMBA:
+        pytest.skip("numba not installed: only the numpy engine exists")
+    out = {}
+    for engine in ("numpy", "compiled"):
+        p = tmp_path / f"{engine}.toml"
+        p.write_text(ENGINE_SWEEP.format(base=ROOT / "scenarios" / "paper_fig5_50hz.toml", engine=engine))
+        out[engine] = rows(sw.run_sweep(sw.load_sweep(p), tmp_path / engine, workers=1))
+    a, b = out["numpy"], out["compiled"]
+    assert len(a) == len(b)
+    statuses = {r["status"] for r in a}
+    assert "ok" in statuses and any(s.startswith("refused") and "Assumption 2" in s for s in statuses)
+    for ra, rb in zip(a, b):
+        assert {k: v for k, v in ra.items() if not isinstance(v, float)} == \
+            {k: v for k, v in rb.items() if not isinstance(v, float)}
+        tol = 1e-9 if ra["status"] == "ok" and ra["max_funnel_ratio"] < 1 and not ra["funnel_clamped_frames"] else 1e-6
+        for k, v in ra.items():
+            if isinstance(v, float):
+                np.testing.assert_allclose(rb[k], v, rtol=tol, atol=tol, err_msg=k)
+    assert {r["param.sim.frame_rate_hz"] for r in a} == {30.0, 50.0}
+
+
+def test_a_start_checked_alone_is_refused_or_accepted_as_the_full_validation_does():
+    import tomllib
+
+    from visform import scenario as scn
+
+    base = tomllib.loads((ROOT / "scenarios" / "paper_fig5_50hz.toml").read_text())
+    rng = np.random.default_rng(3)
+    cache: dict = {}
+    verdicts = set()
+    for _ in range(40):
+        params = {"robots[1].pose": (np.array(base["robots"][1]["pose"]) + rng.uniform(-0.4, 0.4, 3)).tolist(),
+                  "robots[4].pose": (np.array(base["robots"][4]["pose"]) + rng.uniform(-0.4, 0.4, 3)).tolist(),
+                  "controller.gamma": float(rng.choice([0.5, 1.0]))}
+        full = [f"{k}={sw._toml(v)}" for k, v in params.items()]
+        try:
+            want = scn.from_dict(scn.apply_overrides(base, full))
+        except scn.ScenarioError as exc:
+            with pytest.raises(scn.ScenarioError) as got:
+                sw._scenario(base, params, cache)
+            assert str(got.value) == str(exc)
+            verdicts.add("refused")
+            continue
+        s, poses0 = sw._scenario(base, params, cache)
+        np.testing.assert_array_equal(poses0, want.poses0)
+        assert s.formation.params.gamma[0] == want.formation.params.gamma[0]
+        verdicts.add("ok")
+    assert verdicts == {"ok", "refused"}
+    assert len(cache) == 2  # one validation per value of the other keys
+
+
+def test_an_unknown_engine_is_refused(tmp_path):
+    p = tmp_path / "x.toml"
+    p.write_text(ENGINE_SWEEP.format(base=ROOT / "scenarios" / "paper_fig5_50hz.toml", engine="gpu"))
+    with pytest.raises(Exception, match="engine"):
+        sw.load_sweep(p)

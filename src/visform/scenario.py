@@ -289,8 +289,8 @@ def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any
     return data
 
 
-def from_dict(data: dict[str, Any]) -> Scenario:
-    """Validate a scenario given as a dict (the parsed TOML)."""
+def from_dict(data: dict[str, Any], *, start: bool = True) -> Scenario:
+    """Validate a scenario given as a dict (the parsed TOML); ``start`` as in :func:`check`."""
     try:
         spec = ScenarioFile.model_validate(data)
     except ValidationError as exc:
@@ -301,7 +301,7 @@ def from_dict(data: dict[str, Any]) -> Scenario:
                 msg = "unknown key"
             problems.append((_loc(err["loc"]), msg))
         raise ScenarioError(problems) from None
-    return check(spec)
+    return check(spec, start=start)
 
 
 def _merge(base: ControllerConfig, over: ControllerOverride | None) -> ControllerConfig:
@@ -310,8 +310,29 @@ def _merge(base: ControllerConfig, over: ControllerOverride | None) -> Controlle
     return base.model_copy(update={k: v for k, v in over.model_dump().items() if v is not None})
 
 
-def check(spec: ScenarioFile) -> Scenario:
-    """Check the whole scenario and build its :class:`Formation`; raises :class:`ScenarioError`."""
+def start_problems(field: str, leader_name: str, leader_pose, pose, h: float, fov) -> list[tuple[str, str]]:
+    """Assumption 2 for the follower at ``field`` (``robots[i]``): its leader's ball in front of the camera
+    and inside the image at t = 0. The problems, as :class:`ScenarioError` lists them (none: [])."""
+    rel = relative_pose(np.asarray(leader_pose, float), np.asarray(pose, float))
+    s0 = feature(rel, h)
+    if rel[0] <= 0:
+        return [(f"{field}.pose", f"the leader {leader_name} is behind the camera at t = 0 "
+                 f"(x_lf = {rel[0]:.3g} m; Assumption 2)")]
+    out = []
+    for k, c_ in enumerate("pq"):
+        lo, hi = fov[k]
+        if not lo < s0[k] < hi:
+            out.append((f"{field}.pose", f"the ball is outside the image at t = 0 ({c_} = {s0[k]:.4g} not in "
+                        f"({lo:.4g}, {hi:.4g}); Assumption 2)"))
+    return out
+
+
+def check(spec: ScenarioFile, *, start: bool = True) -> Scenario:
+    """Check the whole scenario and build its :class:`Formation`; raises :class:`ScenarioError`.
+
+    ``start=False`` leaves out :func:`start_problems` (the start poses), for a caller that
+    checks each of many starts itself (a sweep over initial poses).
+    """
     problems: list[tuple[str, str]] = []
     bad = problems.append
     robots = spec.robots
@@ -437,18 +458,8 @@ def check(spec: ScenarioFile) -> Scenario:
         if hb_ok and not (1 / hmax <= np.sign(h) * lam0 <= 1 / hmin):
             bad((f"{f}.lambda_hat0", f"sgn(h) lambda_hat0 = {np.sign(h) * lam0:g} is outside the projection set "
                  f"[1/h_max, 1/h_min] = [{1 / hmax:g}, {1 / hmin:g}]"))
-        # Assumption 2: the ball in front of the camera and inside the image at t = 0
-        rel = relative_pose(np.array(robots[leader[i]].pose), np.array(r.pose))
-        s0 = feature(rel, h)
-        if rel[0] <= 0:
-            bad((f"{f}.pose", f"the leader {robots[leader[i]].name} is behind the camera at t = 0 "
-                 f"(x_lf = {rel[0]:.3g} m; Assumption 2)"))
-        else:
-            for k, c_ in enumerate("pq"):
-                lo, hi = fov[k]
-                if not lo < s0[k] < hi:
-                    bad((f"{f}.pose", f"the ball is outside the image at t = 0 ({c_} = {s0[k]:.4g} not in "
-                         f"({lo:.4g}, {hi:.4g}); Assumption 2)"))
+        if start:
+            problems += start_problems(f, robots[leader[i]].name, robots[leader[i]].pose, r.pose, h, fov)
         heights.append(h)
         s_stars.append(s)
         ctrls.append(c)

@@ -7,6 +7,7 @@ A sweep file (TOML)::
     runs = 100                                   # random draws per grid point
     seed = 0
     chunk_size = 50                              # runs per lock-step batch and per Parquet part
+    engine = "auto"                              # "compiled" (numba, sampled + geometric), "numpy", or auto
 
     [grid]                                       # every combination
     "sim.frame_rate_hz" = [15.0, 30.0, 50.0, 100.0]
@@ -26,9 +27,12 @@ metrics of metrics.json, and ``status`` (``ok`` or the reason the drawn scenario
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
+import multiprocessing
 import os
+import re
 import tomllib
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -39,7 +43,9 @@ from typing import Any
 import numpy as np
 
 from visform import scenario as scn
+from visform.geometry import Array
 
+ENGINES = ("auto", "compiled", "numpy")
 METRIC_KEYS = ("fov_violated", "max_funnel_ratio", "max_paper_funnel_ratio", "steady_state_error_px",
                "settling_time_s", "lambda_hat_final", "formation_error_final_m", "saturated_fraction",
                "lost_frames", "funnel_clamped_frames", "peak_abs_v", "peak_abs_omega")
@@ -64,6 +70,7 @@ class Sweep:
     chunk_size: int
     grid: dict[str, list]
     random: dict[str, dict]
+    engine: str = "auto"  # "auto": compiled where it runs the scenario, else numpy; or "compiled", "numpy"
 
     @property
     def grid_points(self) -> list[dict[str, Any]]:
@@ -90,7 +97,7 @@ def load_sweep(path: str | Path) -> Sweep:
         d = tomllib.loads(path.read_text())
     except (OSError, tomllib.TOMLDecodeError) as exc:
         raise scn.ScenarioError([("", f"cannot read sweep {path}: {exc}")]) from exc
-    known = {"name", "base", "runs", "seed", "chunk_size", "grid", "random"}
+    known = {"name", "base", "runs", "seed", "chunk_size", "grid", "random", "engine"}
     for k in d:
         if k not in known:
             raise scn.ScenarioError([(k, "unknown key in a sweep file")])
@@ -114,7 +121,10 @@ def load_sweep(path: str | Path) -> Sweep:
         if not isinstance(v, dict) or len(v) != 1 or next(iter(v)) not in ("uniform", "normal", "choice", "perturb"):
             raise scn.ScenarioError([(f"random.{k}", "give one of uniform = [lo, hi], normal = [mu, sigma], "
                                       "choice = [...], perturb = [a, ...]")])
-    sw = Sweep(d["name"], text, base.parent, runs, int(d.get("seed", 0)), chunk, grid, rand)
+    engine = d.get("engine", "auto")
+    if engine not in ENGINES:
+        raise scn.ScenarioError([("engine", f"must be one of {', '.join(ENGINES)}, got {engine!r}")])
+    sw = Sweep(d["name"], text, base.parent, runs, int(d.get("seed", 0)), chunk, grid, rand, engine)
     scn.loads(text, [f"{k}={_toml(v)}" for k, v in sw.grid_points[0].items()])  # the base must be valid
     return sw
 
@@ -146,35 +156,104 @@ def draw_run(sweep: Sweep, index: int, base_data: dict) -> tuple[dict[str, Any],
     return params, np.random.default_rng(s_seq)
 
 
+_POSE_KEY = re.compile(r"^robots\[(\d+)\]\.pose$")
+
+
+def _scenario(base_data: dict, params: dict[str, Any], cache: dict) -> tuple[scn.Scenario, Array]:
+    """The validated scenario of one run's parameters and its start poses (N, 3); raises ScenarioError.
+
+    Start poses (``robots[i].pose``) are what random sweeps vary most, and they change nothing
+    but ``poses0`` and Assumption 2: the scenario of the other keys is validated once per chunk
+    (``cache``) and each run's start checked with :func:`visform.scenario.start_problems`, the
+    check the full validation makes. Anything else goes through the full validation.
+    """
+    poses = {int(m.group(1)): v for k, v in params.items() if (m := _POSE_KEY.match(k))}
+    other = {k: v for k, v in params.items() if not _POSE_KEY.match(k)}
+    key = json.dumps(other, sort_keys=True, default=str)
+    s = cache.get(key)
+    if s is None:
+        try:
+            s = scn.from_dict(scn.apply_overrides(base_data, [f"{k}={_toml(v)}" for k, v in other.items()]),
+                              start=not poses)
+        except scn.ScenarioError as exc:
+            s = exc
+        cache[key] = s
+    if isinstance(s, scn.ScenarioError):
+        raise s
+    n = len(s.poses0)
+    p0 = s.poses0.copy()
+    for i, v in poses.items():
+        a = np.asarray(v, float) if isinstance(v, (list, tuple)) else None
+        if i >= n or a is None or a.shape != (3,):  # unusual: let the full validation say what is wrong
+            s = scn.from_dict(scn.apply_overrides(base_data, [f"{k}={_toml(v)}" for k, v in params.items()]))
+            return s, s.poses0
+        p0[i] = a
+    fm = s.formation
+    problems = []
+    for j, (fi, li) in enumerate(zip(fm.followers, fm.leaders_of_followers)):
+        problems += scn.start_problems(f"robots[{fi}]", fm.names[li], p0[li], p0[fi], fm.height[j], fm.camera.fov())
+    if problems:
+        raise scn.ScenarioError(problems)
+    return s, p0
+
+
+def _use_compiled(sweep: Sweep, s: scn.Scenario) -> bool:
+    """``engine = "auto"``: the compiled engine where it runs the scenario (sampled, geometric) and numba is there."""
+    if sweep.engine == "numpy":
+        return False
+    from visform.sim import compiled
+
+    fits = s.spec.sim.mode == "sampled" and s.spec.measurement.source == "geometric"
+    if sweep.engine == "compiled" and not (fits and compiled.HAVE_NUMBA):
+        raise ValueError("engine = 'compiled' runs sampled-mode scenarios with source = 'geometric' and needs "
+                         "numba: pip install 'visform[vision]'")
+    return fits and compiled.HAVE_NUMBA
+
+
 def run_chunk(sweep: Sweep, first: int, stop: int) -> dict[str, list]:
-    """Simulate runs ``first..stop-1`` (one lock-step batch) and return their rows as columns."""
-    from visform.sim import simulate_batch
+    """Simulate runs ``first..stop-1`` (lock-step batches of runs that share a batch key); their rows as columns."""
+    from visform.sim import batch_key, compiled, simulate_batch
 
     base_data = tomllib.loads(sweep.base_text)
-    rows: list[dict[str, Any]] = []
-    ok_scn, ok_meta, rngs = [], [], []
+    rows: dict[int, list[dict[str, Any]]] = {}
+    groups: dict[tuple, list] = {}
+    cache: dict = {}
     for i in range(first, stop):
         params, rng = draw_run(sweep, i, base_data)
         flat = {f"param.{k}": json.dumps(v) if isinstance(v, list) else v for k, v in params.items()}
         try:
-            s = scn.from_dict(scn.apply_overrides(base_data, [f"{k}={_toml(v)}" for k, v in params.items()]))
+            s, poses0 = _scenario(base_data, params, cache)
         except scn.ScenarioError as exc:
-            rows.append({"run": i, "follower": "", "status": f"refused: {exc}", **flat})
+            rows[i] = [{"run": i, "follower": "", "status": f"refused: {exc}", **flat}]
             continue
-        ok_scn.append(s)
-        ok_meta.append((i, flat))
-        rngs.append(rng)
-    if ok_scn:
-        results = simulate_batch(ok_scn, rngs=rngs)
-        for (i, flat), res in zip(ok_meta, results):
-            for fname, m in res.metrics()["followers"].items():
-                rows.append({"run": i, "follower": fname, "status": "ok", **flat,
-                             **{k: m[k] for k in METRIC_KEYS}})
+        groups.setdefault(batch_key(s), []).append((i, flat, s, poses0, rng))
+    for items in groups.values():
+        scns, rngs, poses0 = [it[2] for it in items], [it[4] for it in items], np.stack([it[3] for it in items])
+        if _use_compiled(sweep, scns[0]):
+            metrics = compiled.follower_metrics(scns, rngs, poses0=poses0)
+        else:
+            runs = [dataclasses.replace(s, poses0=p) for s, p in zip(scns, poses0)]
+            metrics = [r.metrics()["followers"] for r in simulate_batch(runs, rngs=rngs)]
+        for (i, flat, *_), m in zip(items, metrics):
+            rows[i] = [{"run": i, "follower": fname, "status": "ok", **flat, **{k: fm[k] for k in METRIC_KEYS}}
+                       for fname, fm in m.items()]
+    ordered = [r for i in sorted(rows) for r in rows[i]]
     cols: dict[str, list] = {}
-    keys = ["run", "follower", "status"] + sorted({k for r in rows for k in r if k.startswith("param.")}) + list(METRIC_KEYS)
+    keys = ["run", "follower", "status"] + sorted({k for r in ordered for k in r if k.startswith("param.")}) + list(METRIC_KEYS)
     for k in keys:
-        cols[k] = [r.get(k, None) for r in rows]
+        cols[k] = [r.get(k, None) for r in ordered]
     return cols
+
+
+def _worker_chunk(sweep: Sweep, first: int, stop: int) -> dict[str, list]:
+    """:func:`run_chunk` in a worker process (local pool or Ray task): one thread, the processes share the cores."""
+    try:
+        import numba
+
+        numba.set_num_threads(1)
+    except ImportError:  # pragma: no cover - the numpy engine does not need it
+        pass
+    return run_chunk(sweep, first, stop)
 
 
 def _write_part(path: Path, cols: dict[str, list]) -> int:
@@ -212,8 +291,9 @@ def run_sweep(sweep: Sweep, out: Path, *, resume: bool = False, backend: str = "
                 if progress:
                     progress(done, len(chunks))
         else:
-            with ProcessPoolExecutor(max_workers=workers) as ex:
-                futs = {ex.submit(run_chunk, sweep, *chunks[k]): k for k in todo}
+            # spawned, not forked: a fork of a process whose OpenMP threads (numba's) have run may hang or die
+            with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as ex:
+                futs = {ex.submit(_worker_chunk, sweep, *chunks[k]): k for k in todo}
                 for f in as_completed(futs):
                     _write_part(_part(out, futs[f]), f.result())
                     done += 1
@@ -225,7 +305,7 @@ def run_sweep(sweep: Sweep, out: Path, *, resume: bool = False, backend: str = "
         except ImportError as exc:
             raise ImportError("backend 'ray' needs Ray: pip install 'visform[ray]'") from exc
         ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
-        remote = ray.remote(run_chunk)
+        remote = ray.remote(_worker_chunk)
         pending = {remote.remote(sweep, *chunks[k]): k for k in todo}
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1)
