@@ -8,6 +8,8 @@ Assumptions 2 and 3) and names the field of every problem, e.g.
 
 from __future__ import annotations
 
+import math
+
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,11 +19,10 @@ import numpy as np
 import tomli_w
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 
-from visform.camera import Camera, desired_feature, feature
+from visform.camera import Camera, desired_feature
 from visform.control.ppc import make_params
 from visform.formation import Formation, VelocityProfile
 from visform.funnel import funnel_constants
-from visform.geometry import relative_pose
 
 Pos = Annotated[float, Field(gt=0)]
 Vec2 = tuple[float, float]
@@ -312,17 +313,23 @@ def _merge(base: ControllerConfig, over: ControllerOverride | None) -> Controlle
 
 def start_problems(field: str, leader_name: str, leader_pose, pose, h: float, fov) -> list[tuple[str, str]]:
     """Assumption 2 for the follower at ``field`` (``robots[i]``): its leader's ball in front of the camera
-    and inside the image at t = 0. The problems, as :class:`ScenarioError` lists them (none: [])."""
-    rel = relative_pose(np.asarray(leader_pose, float), np.asarray(pose, float))
-    s0 = feature(rel, h)
-    if rel[0] <= 0:
+    and inside the image at t = 0. The problems, as :class:`ScenarioError` lists them (none: []).
+
+    Plain floats, eqs. (2), (4), (10), (13) as :func:`~visform.geometry.relative_pose` and
+    :func:`~visform.camera.feature` write them:
+    a sweep checks every one of its starts with this.
+    """
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    dx, dy = leader_pose[0] - pose[0], leader_pose[1] - pose[1]
+    x, y = c * dx + s * dy, -s * dx + c * dy
+    if x <= 0:
         return [(f"{field}.pose", f"the leader {leader_name} is behind the camera at t = 0 "
-                 f"(x_lf = {rel[0]:.3g} m; Assumption 2)")]
+                 f"(x_lf = {x:.3g} m; Assumption 2)")]
     out = []
-    for k, c_ in enumerate("pq"):
+    for k, (c_, v) in enumerate((("p", -y / x), ("q", h / x))):
         lo, hi = fov[k]
-        if not lo < s0[k] < hi:
-            out.append((f"{field}.pose", f"the ball is outside the image at t = 0 ({c_} = {s0[k]:.4g} not in "
+        if not lo < v < hi:
+            out.append((f"{field}.pose", f"the ball is outside the image at t = 0 ({c_} = {v:.4g} not in "
                         f"({lo:.4g}, {hi:.4g}); Assumption 2)"))
     return out
 

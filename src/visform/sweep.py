@@ -30,7 +30,6 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import json
-import multiprocessing
 import os
 import re
 import tomllib
@@ -189,9 +188,11 @@ def _scenario(base_data: dict, params: dict[str, Any], cache: dict) -> tuple[scn
             return s, s.poses0
         p0[i] = a
     fm = s.formation
+    fov = fm.camera.fov().tolist()
     problems = []
-    for j, (fi, li) in enumerate(zip(fm.followers, fm.leaders_of_followers)):
-        problems += scn.start_problems(f"robots[{fi}]", fm.names[li], p0[li], p0[fi], fm.height[j], fm.camera.fov())
+    for j, (fi, li) in enumerate(zip(fm.followers.tolist(), fm.leaders_of_followers.tolist())):
+        problems += scn.start_problems(f"robots[{fi}]", fm.names[li], p0[li].tolist(), p0[fi].tolist(),
+                                       float(fm.height[j]), fov)
     if problems:
         raise scn.ScenarioError(problems)
     return s, p0
@@ -210,8 +211,11 @@ def _use_compiled(sweep: Sweep, s: scn.Scenario) -> bool:
     return fits and compiled.HAVE_NUMBA
 
 
-def run_chunk(sweep: Sweep, first: int, stop: int) -> dict[str, list]:
-    """Simulate runs ``first..stop-1`` (lock-step batches of runs that share a batch key); their rows as columns."""
+def run_chunk(sweep: Sweep, first: int, stop: int, parallel: bool = True) -> dict[str, list]:
+    """Simulate runs ``first..stop-1`` (lock-step batches of runs that share a batch key); their rows as columns.
+
+    ``parallel``: the compiled engine spreads the runs over the cores (one worker, no pool).
+    """
     from visform.sim import batch_key, compiled, simulate_batch
 
     base_data = tomllib.loads(sweep.base_text)
@@ -230,7 +234,7 @@ def run_chunk(sweep: Sweep, first: int, stop: int) -> dict[str, list]:
     for items in groups.values():
         scns, rngs, poses0 = [it[2] for it in items], [it[4] for it in items], np.stack([it[3] for it in items])
         if _use_compiled(sweep, scns[0]):
-            metrics = compiled.follower_metrics(scns, rngs, poses0=poses0)
+            metrics = compiled.follower_metrics(scns, rngs, poses0=poses0, parallel=parallel)
         else:
             runs = [dataclasses.replace(s, poses0=p) for s, p in zip(scns, poses0)]
             metrics = [r.metrics()["followers"] for r in simulate_batch(runs, rngs=rngs)]
@@ -246,14 +250,12 @@ def run_chunk(sweep: Sweep, first: int, stop: int) -> dict[str, list]:
 
 
 def _worker_chunk(sweep: Sweep, first: int, stop: int) -> dict[str, list]:
-    """:func:`run_chunk` in a worker process (local pool or Ray task): one thread, the processes share the cores."""
-    try:
-        import numba
+    """:func:`run_chunk` in a worker process (local pool or Ray task): serial, the processes share the cores.
 
-        numba.set_num_threads(1)
-    except ImportError:  # pragma: no cover - the numpy engine does not need it
-        pass
-    return run_chunk(sweep, first, stop)
+    Serial also because the pool forks: a forked child must not enter OpenMP (numba's
+    parallel loops) when its parent has, or it may hang.
+    """
+    return run_chunk(sweep, first, stop, parallel=False)
 
 
 def _write_part(path: Path, cols: dict[str, list]) -> int:
@@ -291,8 +293,7 @@ def run_sweep(sweep: Sweep, out: Path, *, resume: bool = False, backend: str = "
                 if progress:
                     progress(done, len(chunks))
         else:
-            # spawned, not forked: a fork of a process whose OpenMP threads (numba's) have run may hang or die
-            with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as ex:
+            with ProcessPoolExecutor(max_workers=workers) as ex:
                 futs = {ex.submit(_worker_chunk, sweep, *chunks[k]): k for k in todo}
                 for f in as_completed(futs):
                     _write_part(_part(out, futs[f]), f.result())

@@ -153,25 +153,26 @@ def _predict(P, j, X, C, v, w, T, W):  # pragma: no cover - compiled
         x1 = X[j, 1] + h * (q * q * lv + pq * w + X[j, 3])
         X[j, 0] = x0
         X[j, 1] = x1
-    # C <- F C F^T + Q, F = [M; 0 I]
+    # C <- F C F^T + Q, F = [M; 0 I]: rows 0, 1 of F C are M C (W[3]), rows 2..4 those of C; then
+    # columns 0, 1 of (F C) F^T are (F C) M^T, columns 2..4 those of F C (so C[2:, 2:] stays)
     for r in range(2):
         for c in range(5):
             acc = 0.0
             for k in range(5):
                 acc += W[0, r, k] * C[j, k, c]
             W[3, r, c] = acc
-    for r in range(2, 5):
-        for c in range(5):
-            W[3, r, c] = C[j, r, c]
     for r in range(5):
-        for c in range(5):
-            if c < 2:
-                acc = 0.0
-                for k in range(5):
-                    acc += W[3, r, k] * W[0, c, k]
-                C[j, r, c] = acc
-            else:
+        a0 = 0.0
+        a1 = 0.0
+        for k in range(5):
+            fc = W[3, r, k] if r < 2 else C[j, r, k]
+            a0 += fc * W[0, 0, k]
+            a1 += fc * W[0, 1, k]
+        if r < 2:
+            for c in range(2, 5):
                 C[j, r, c] = W[3, r, c]
+        C[j, r, 0] = a0
+        C[j, r, 1] = a1
     qd = P[j, DPSD] * T
     C[j, 2, 2] += qd
     C[j, 3, 3] += qd
@@ -597,7 +598,7 @@ if HAVE_NUMBA:
 
 
 def _metrics(formation: Formation, prm: Array, latency: int, poses0: Array, duration: float, frame_rate_hz: float,
-             output_rate_hz: float, noise: Array, unif: Array, meas) -> Array:
+             output_rate_hz: float, noise: Array, unif: Array, meas, parallel: bool = True) -> Array:
     """Metrics (B, F, len(:data:`METRICS`)) of B runs; ``noise`` (B, frames, F, 2), ``unif`` (B, frames, F)."""
     if not HAVE_NUMBA:
         raise ImportError("the compiled engine needs numba: pip install 'visform[vision]'")
@@ -611,25 +612,33 @@ def _metrics(formation: Formation, prm: Array, latency: int, poses0: Array, dura
     cam = formation.camera
     out = np.empty((B, F, len(METRICS)))
     vec = lambda a, dtype: np.ascontiguousarray(np.broadcast_to(np.asarray(a, dtype), (B,)))  # noqa: E731
-    _batch(np.ascontiguousarray(prm), np.ascontiguousarray(poses0, float), formation.followers.astype(np.int64),
-           formation.leaders_of_followers.astype(np.int64), formation.driven.astype(np.int64),
-           np.array([cam.fx, cam.fy, cam.cx, cam.cy], float), np.ascontiguousarray(cam.fov()), 1.0 / frame_rate_hz,
-           int(latency), bool(meas.quantize), sched.start.astype(np.int64), sched.dt.astype(float),
-           np.ascontiguousarray(sched.driven, float), sched.record.astype(np.int64), t_out, tail,
-           np.ascontiguousarray(noise, float), np.ascontiguousarray(unif, float), vec(meas.noise_px, float),
-           vec(meas.dropout_burst_frames, np.int64), vec(meas.burst_start_prob(), float), out)
+    shared = (formation.followers.astype(np.int64), formation.leaders_of_followers.astype(np.int64),
+              formation.driven.astype(np.int64), np.array([cam.fx, cam.fy, cam.cx, cam.cy], float),
+              np.ascontiguousarray(cam.fov()), 1.0 / frame_rate_hz, int(latency), bool(meas.quantize),
+              sched.start.astype(np.int64), sched.dt.astype(float), np.ascontiguousarray(sched.driven, float),
+              sched.record.astype(np.int64), t_out, tail)
+    prm, poses0 = np.ascontiguousarray(prm), np.ascontiguousarray(poses0, float)
+    noise, unif = np.ascontiguousarray(noise, float), np.ascontiguousarray(unif, float)
+    noise_px = vec(meas.noise_px, float)
+    burst = vec(meas.dropout_burst_frames, np.int64)
+    p_start = vec(meas.burst_start_prob(), float)
+    if parallel:
+        _batch(prm, poses0, *shared, noise, unif, noise_px, burst, p_start, out)
+    else:
+        for b in range(B):
+            _run(prm[b], poses0[b], *shared, noise[b], unif[b], noise_px[b], burst[b], p_start[b], out[b],
+                 *_workspace(F, poses0.shape[1], int(latency)))
     return out
 
 
-
-
-def follower_metrics(scenarios, rngs, poses0=None) -> list[dict[str, dict]]:
+def follower_metrics(scenarios, rngs, poses0=None, parallel: bool = True) -> list[dict[str, dict]]:
     """``SimulationResult.metrics()["followers"]`` of sampled-mode scenarios run in one compiled batch.
 
     The scenarios must share :func:`visform.sim.batch_key` and use the geometric detector
     model; ``rngs`` holds one Generator per run (drawn as the numpy engine draws them) and
     ``poses0`` (B, N, 3), if given, replaces the scenarios' start poses. A scenario object
     given several times (a sweep's runs that differ only in their start) is packed once.
+    ``parallel``: the runs go over all cores (numba threads); else one after the other.
     """
     from visform.sim import batch_key
     from visform.sim.sampled import MeasurementModel, draw_noise, n_frames_of
@@ -655,7 +664,7 @@ def follower_metrics(scenarios, rngs, poses0=None) -> list[dict[str, dict]]:
                             np.array([s.spec.measurement.dropout_burst_frames for s in scenarios]))
     poses0 = np.stack([s.poses0 for s in scenarios]) if poses0 is None else np.asarray(poses0, float)
     out = _metrics(fm, prm, packed[id(s0)][2], poses0, sp.duration, sp.sim.frame_rate_hz, sp.sim.output_rate_hz,
-                   np.stack([d[0] for d in drawn]), np.stack([d[1] for d in drawn]), meas)
+                   np.stack([d[0] for d in drawn]), np.stack([d[1] for d in drawn]), meas, parallel)
     results = []
     for b, s in enumerate(scenarios):
         laws = packed[id(s)][1]
