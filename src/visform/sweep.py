@@ -28,6 +28,7 @@ metrics of metrics.json, and ``status`` (``ok`` or the reason the drawn scenario
 from __future__ import annotations
 
 import dataclasses
+import gc
 import itertools
 import json
 import os
@@ -36,6 +37,7 @@ import tomllib
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -71,7 +73,7 @@ class Sweep:
     random: dict[str, dict]
     engine: str = "auto"  # "auto": compiled where it runs the scenario, else numpy; or "compiled", "numpy"
 
-    @property
+    @cached_property
     def grid_points(self) -> list[dict[str, Any]]:
         keys = list(self.grid)
         return [dict(zip(keys, vals)) for vals in itertools.product(*(self.grid[k] for k in keys))] or [{}]
@@ -216,6 +218,16 @@ def run_chunk(sweep: Sweep, first: int, stop: int, parallel: bool = True) -> dic
 
     ``parallel``: the compiled engine spreads the runs over the cores (one worker, no pool).
     """
+    gc_was_on = gc.isenabled()
+    gc.disable()  # the chunk's many small dicts would trigger collections that find nothing to free
+    try:
+        return _run_chunk(sweep, first, stop, parallel)
+    finally:
+        if gc_was_on:
+            gc.enable()
+
+
+def _run_chunk(sweep: Sweep, first: int, stop: int, parallel: bool) -> dict[str, list]:
     from visform.sim import batch_key, compiled, simulate_batch
 
     base_data = tomllib.loads(sweep.base_text)

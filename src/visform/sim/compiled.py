@@ -116,63 +116,64 @@ def _ppc(P, j, s0, s1, d0, d1, lam_hat):  # pragma: no cover - compiled
     return v, wbar, rate * scale, clamped
 
 
-def _predict(P, j, X, C, v, w, T, W):  # pragma: no cover - compiled
-    """sampled.predict in place: x (5,), covariance C (5, 5), command (v, w) held over T.
+def _row_times(m, C, j):  # pragma: no cover - compiled
+    """The row vector m (a 5-tuple) times C[j] (5 x 5), as a 5-tuple."""
+    a0 = a1 = a2 = a3 = a4 = 0.0
+    for k in range(5):
+        mk = m[k]
+        a0 += mk * C[j, k, 0]
+        a1 += mk * C[j, k, 1]
+        a2 += mk * C[j, k, 2]
+        a3 += mk * C[j, k, 3]
+        a4 += mk * C[j, k, 4]
+    return (a0, a1, a2, a3, a4)
+
+
+def _dot(a, b):  # pragma: no cover - compiled
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3] + a[4] * b[4]
+
+
+def _predict(P, j, X, C, v, w, T):  # pragma: no cover - compiled
+    """sampled.predict in place on X[j] (5,) and C[j] (5, 5), the command (v, w) held over T.
 
     The Jacobian of (14) has nonzero rows 0 and 1 only, so the transition F keeps rows
-    2..4 of the identity; only its rows 0 and 1 (M) are formed. ``W`` (4, 5, 5) is scratch:
-    ``W[0, :2]`` M, ``W[1, :2]`` the Jacobian A, ``W[2, :2]`` the next M, ``W[3]`` F C.
+    2..4 of the identity; only its rows 0 and 1 (M) are formed. Local scalars and tuples
+    throughout: the compiler keeps them in registers, which it cannot do for arrays that
+    might overlap.
     """
     h = T / N_SUBSTEPS
-    for r in range(2):
-        for c in range(5):
-            W[0, r, c] = 1.0 if r == c else 0.0
-            W[1, r, c] = 0.0
+    m00, m01, m02, m03, m04 = 1.0, 0.0, 0.0, 0.0, 0.0  # M = rows 0, 1 of F, starting at the identity
+    m10, m11, m12, m13, m14 = 0.0, 1.0, 0.0, 0.0, 0.0
+    p, q, dp, dq, lam = X[j, 0], X[j, 1], X[j, 2], X[j, 3], X[j, 4]
+    lv = lam * v
     for _ in range(N_SUBSTEPS):
-        p, q, lam = X[j, 0], X[j, 1], X[j, 4]
-        lv = lam * v
-        W[1, 0, 0] = q * lv + 2 * p * w
-        W[1, 0, 1] = p * lv + p * w
-        W[1, 0, 2] = 1.0
-        W[1, 0, 4] = p * q * v
-        W[1, 1, 0] = q * w
-        W[1, 1, 1] = 2 * q * lv + p * w
-        W[1, 1, 3] = 1.0
-        W[1, 1, 4] = q * q * v
-        for r in range(2):
-            for c in range(5):
-                acc = W[1, r, 0] * W[0, 0, c] + W[1, r, 1] * W[0, 1, c]
-                if c >= 2:
-                    acc += W[1, r, c]
-                W[2, r, c] = W[0, r, c] + h * acc
-        for r in range(2):
-            for c in range(5):
-                W[0, r, c] = W[2, r, c]
+        # M <- (I + h A) M with A the Jacobian of (14): rows 0, 1 are
+        # [q lv + 2 p w, p lv + p w, 1, 0, p q v] and [q w, 2 q lv + p w, 0, 1, q^2 v]
+        b00 = h * (q * lv + 2 * p * w)
+        b01 = h * (p * lv + p * w)
+        b10 = h * (q * w)
+        b11 = h * (2 * q * lv + p * w)
+        m00, m10 = m00 + b00 * m00 + b01 * m10, m10 + b10 * m00 + b11 * m10
+        m01, m11 = m01 + b00 * m01 + b01 * m11, m11 + b10 * m01 + b11 * m11
+        m02, m12 = m02 + b00 * m02 + b01 * m12 + h, m12 + b10 * m02 + b11 * m12
+        m03, m13 = m03 + b00 * m03 + b01 * m13, m13 + b10 * m03 + b11 * m13 + h
+        m04, m14 = m04 + b00 * m04 + b01 * m14 + h * (p * q * v), m14 + b10 * m04 + b11 * m14 + h * (q * q * v)
         pq = p * q
-        x0 = X[j, 0] + h * (pq * lv + (1 + p * p) * w + X[j, 2])
-        x1 = X[j, 1] + h * (q * q * lv + pq * w + X[j, 3])
-        X[j, 0] = x0
-        X[j, 1] = x1
-    # C <- F C F^T + Q, F = [M; 0 I]: rows 0, 1 of F C are M C (W[3]), rows 2..4 those of C; then
+        p, q = p + h * (pq * lv + (1 + p * p) * w + dp), q + h * (q * q * lv + pq * w + dq)
+    X[j, 0] = p
+    X[j, 1] = q
+    # C <- F C F^T + Q, F = [M; 0 I]: rows 0, 1 of F C are M C, rows 2..4 those of C; then
     # columns 0, 1 of (F C) F^T are (F C) M^T, columns 2..4 those of F C (so C[2:, 2:] stays)
-    for r in range(2):
-        for c in range(5):
-            acc = 0.0
-            for k in range(5):
-                acc += W[0, r, k] * C[j, k, c]
-            W[3, r, c] = acc
-    for r in range(5):
-        a0 = 0.0
-        a1 = 0.0
-        for k in range(5):
-            fc = W[3, r, k] if r < 2 else C[j, r, k]
-            a0 += fc * W[0, 0, k]
-            a1 += fc * W[0, 1, k]
-        if r < 2:
-            for c in range(2, 5):
-                C[j, r, c] = W[3, r, c]
-        C[j, r, 0] = a0
-        C[j, r, 1] = a1
+    M0 = (m00, m01, m02, m03, m04)
+    M1 = (m10, m11, m12, m13, m14)
+    fc0 = _row_times(M0, C, j)
+    fc1 = _row_times(M1, C, j)
+    C[j, 0, 0], C[j, 0, 1], C[j, 0, 2], C[j, 0, 3], C[j, 0, 4] = _dot(fc0, M0), _dot(fc0, M1), fc0[2], fc0[3], fc0[4]
+    C[j, 1, 0], C[j, 1, 1], C[j, 1, 2], C[j, 1, 3], C[j, 1, 4] = _dot(fc1, M0), _dot(fc1, M1), fc1[2], fc1[3], fc1[4]
+    for r in range(2, 5):
+        row = (C[j, r, 0], C[j, r, 1], C[j, r, 2], C[j, r, 3], C[j, r, 4])
+        C[j, r, 0] = _dot(row, M0)
+        C[j, r, 1] = _dot(row, M1)
     qd = P[j, DPSD] * T
     C[j, 2, 2] += qd
     C[j, 3, 3] += qd
@@ -198,8 +199,8 @@ def _predict_mean(x, v, w, T):  # pragma: no cover - compiled
         x[1] = x1
 
 
-def _update(P, j, X, C, z0, z1, valid, W):  # pragma: no cover - compiled
-    """sampled.update in place, then lam kept in its projection set; ``W`` (4, 5, 5) scratch: K in W[0], C - K C in W[1]."""
+def _update(P, j, X, C, z0, z1, valid):  # pragma: no cover - compiled
+    """sampled.update in place on X[j], C[j], then lam kept in its projection set (scalars, as :func:`_predict`)."""
     if valid:
         s00 = C[j, 0, 0] + P[j, MV0]
         s01 = C[j, 0, 1]
@@ -207,19 +208,26 @@ def _update(P, j, X, C, z0, z1, valid, W):  # pragma: no cover - compiled
         s11 = C[j, 1, 1] + P[j, MV1]
         det = s00 * s11 - s01 * s10
         i00, i01, i10, i11 = s11 / det, -s01 / det, -s10 / det, s00 / det
-        for r in range(5):
-            W[0, r, 0] = C[j, r, 0] * i00 + C[j, r, 1] * i10
-            W[0, r, 1] = C[j, r, 0] * i01 + C[j, r, 1] * i11
+        # K = C[:, :2] S^-1 (5 x 2), and the rows 0, 1 of C before the update
+        c0 = (C[j, 0, 0], C[j, 1, 0], C[j, 2, 0], C[j, 3, 0], C[j, 4, 0])
+        c1 = (C[j, 0, 1], C[j, 1, 1], C[j, 2, 1], C[j, 3, 1], C[j, 4, 1])
+        K0 = (c0[0] * i00 + c1[0] * i10, c0[1] * i00 + c1[1] * i10, c0[2] * i00 + c1[2] * i10,
+              c0[3] * i00 + c1[3] * i10, c0[4] * i00 + c1[4] * i10)
+        K1 = (c0[0] * i01 + c1[0] * i11, c0[1] * i01 + c1[1] * i11, c0[2] * i01 + c1[2] * i11,
+              c0[3] * i01 + c1[3] * i11, c0[4] * i01 + c1[4] * i11)
+        R0 = (C[j, 0, 0], C[j, 0, 1], C[j, 0, 2], C[j, 0, 3], C[j, 0, 4])
+        R1 = (C[j, 1, 0], C[j, 1, 1], C[j, 1, 2], C[j, 1, 3], C[j, 1, 4])
         n0 = z0 - X[j, 0]
         n1 = z1 - X[j, 1]
         for r in range(5):
-            X[j, r] += W[0, r, 0] * n0 + W[0, r, 1] * n1
+            X[j, r] += K0[r] * n0 + K1[r] * n1
+        # C - K C[:2, :], symmetrized
         for r in range(5):
-            for c in range(5):
-                W[1, r, c] = C[j, r, c] - (W[0, r, 0] * C[j, 0, c] + W[0, r, 1] * C[j, 1, c])
-        for r in range(5):
-            for c in range(5):
-                C[j, r, c] = 0.5 * (W[1, r, c] + W[1, c, r])
+            for c in range(r, 5):
+                d_rc = C[j, r, c] - (K0[r] * R0[c] + K1[r] * R1[c])
+                d_cr = C[j, c, r] - (K0[c] * R0[r] + K1[c] * R1[r])
+                C[j, r, c] = 0.5 * (d_rc + d_cr)
+                C[j, c, r] = C[j, r, c]
     hs = P[j, HS]
     X[j, 4] = hs * min(max(hs * X[j, 4], P[j, LLO]), P[j, LHI])
 
@@ -329,13 +337,13 @@ def _workspace(F, N, L):  # pragma: no cover - compiled
     return (np.empty((N, 3)), np.empty((N, 2)), np.empty((N, 2)), np.empty(F), np.empty(F), np.empty(F),
             np.empty((F, 2)), np.empty(F, np.int64), np.empty((F, 2)), np.empty((F, 5)), np.empty((F, 5, 5)),
             np.empty(F, np.bool_), np.empty((F, L + 1, 2)), np.empty((F, L + 1, 2)), np.empty(F, np.int64),
-            np.empty(F), np.empty(F, np.bool_), np.empty(F, np.int64), np.empty(5), np.empty((4, 5, 5)))
+            np.empty(F), np.empty(F, np.bool_), np.empty(F, np.int64), np.empty(5))
 
 
 def _run(prm, poses0, fol, lead, driven, cam, fov, T, latency, quantize, start, seg_dt, seg_drv, seg_rec, t_out,
          tail, noise, unif, noise_px, burst_len, p_start, out,
          poses, heading, u, t_prev, lam_hat, rate_prev, cmd, lost, s_last, X, C, started, hist, ring, bursts,
-         lam_out, clamped, last_above, xv, W):  # pragma: no cover - compiled
+         lam_out, clamped, last_above, xv):  # pragma: no cover - compiled
     """One formation through every frame; writes its metrics (F, len(METRICS)) into ``out``.
 
     Compiled without numba's reference counting (it allocates nothing: :func:`_workspace`
@@ -456,7 +464,7 @@ def _run(prm, poses0, fol, lead, driven, cam, fov, T, latency, quantize, start, 
                 ov = vb / prm[j, LIBVS]
                 lo_ = prm[j, LIBVS]
             else:
-                _predict(prm, j, X, C, hist[j, 0, 0], hist[j, 0, 1], T, W)
+                _predict(prm, j, X, C, hist[j, 0, 0], hist[j, 0, 1], T)
                 if valid and not started[j]:
                     X[j, 0] = z0
                     X[j, 1] = z1
@@ -471,7 +479,7 @@ def _run(prm, poses0, fol, lead, driven, cam, fov, T, latency, quantize, start, 
                     C[j, 2, 2] = 0.25
                     C[j, 3, 3] = 0.25
                     C[j, 4, 4] = ((prm[j, LHI] - prm[j, LLO]) / 2) ** 2
-                _update(prm, j, X, C, z0 if valid else 0.0, z1 if valid else 0.0, valid and started[j], W)
+                _update(prm, j, X, C, z0 if valid else 0.0, z1 if valid else 0.0, valid and started[j])
                 started[j] = started[j] or valid
                 # to the present: F keeps the lam row of the identity, so of the covariance
                 # only lam's variance is used, and it grows by the process noise alone
@@ -589,12 +597,15 @@ if HAVE_NUMBA:
     _jit = dict(error_model="numpy", cache=True)
     # _run and its helpers (inlined by numba itself) run without reference counting: with it, every
     # array handed to a helper costs two atomic operations (measured: a third of the run time)
-    for _name in ("_solve", "_project", "_ppc", "_predict", "_predict_mean", "_update", "_decay", "_side", "_rho",
+    for _name in ("_solve", "_project", "_ppc", "_row_times", "_dot", "_predict", "_predict_mean", "_update", "_decay", "_side", "_rho",
                   "_paper_funnel", "_command", "_clip", "_saturate", "_arc", "_relative", "_sees", "_nanmax"):
         globals()[_name] = numba.njit(inline="always", _nrt=False, **_jit)(globals()[_name])
     _run = numba.njit(_nrt=False, **_jit)(_run)
     _workspace = numba.njit(**_jit)(_workspace)
     _batch = numba.njit(parallel=True, **_jit)(_batch)
+
+
+_SCHEDULES: dict = {}
 
 
 def _metrics(formation: Formation, prm: Array, latency: int, poses0: Array, duration: float, frame_rate_hz: float,
@@ -605,8 +616,13 @@ def _metrics(formation: Formation, prm: Array, latency: int, poses0: Array, dura
     from visform.sim.continuous import output_times
     from visform.sim.sampled import frame_schedule
 
-    t_out = output_times(duration, output_rate_hz)
-    sched = frame_schedule(formation, duration, frame_rate_hz, t_out)
+    key = (duration, frame_rate_hz, output_rate_hz, len(formation.names),
+           tuple((p.times.tobytes(), p.values.tobytes()) for p in formation.profiles))
+    if key not in _SCHEDULES:  # the same for every chunk of a sweep
+        t_out = output_times(duration, output_rate_hz)
+        _SCHEDULES.clear()
+        _SCHEDULES[key] = (t_out, frame_schedule(formation, duration, frame_rate_hz, t_out))
+    t_out, sched = _SCHEDULES[key]
     tail = t_out >= t_out[-1] - 0.1 * (t_out[-1] - t_out[0]) - 1e-12
     B, F = prm.shape[:2]
     cam = formation.camera
@@ -658,13 +674,16 @@ def follower_metrics(scenarios, rngs, poses0=None, parallel: bool = True) -> lis
     fm = s0.formation
     F = len(fm.followers)
     n_frames = n_frames_of(sp.duration, sp.sim.frame_rate_hz)
-    drawn = [draw_noise(r, n_frames, F) for r in rngs]
+    B = len(scenarios)
+    noise, unif = np.empty((B, n_frames, F, 2)), np.empty((B, n_frames, F))
+    for b, r in enumerate(rngs):
+        draw_noise(r, n_frames, F, out=(noise[b], unif[b]))
     meas = MeasurementModel(np.array([s.spec.measurement.noise_px for s in scenarios]), sp.measurement.quantize,
                             np.array([s.spec.measurement.dropout_prob for s in scenarios]),
                             np.array([s.spec.measurement.dropout_burst_frames for s in scenarios]))
     poses0 = np.stack([s.poses0 for s in scenarios]) if poses0 is None else np.asarray(poses0, float)
     out = _metrics(fm, prm, packed[id(s0)][2], poses0, sp.duration, sp.sim.frame_rate_hz, sp.sim.output_rate_hz,
-                   np.stack([d[0] for d in drawn]), np.stack([d[1] for d in drawn]), meas, parallel)
+                   noise, unif, meas, parallel)
     results = []
     for b, s in enumerate(scenarios):
         laws = packed[id(s)][1]

@@ -55,9 +55,17 @@ class MeasurementModel:
             return np.where(f > 0, f / (n * (1 - f) + f), 0.0)
 
 
-def draw_noise(rng: np.random.Generator, n_frames: int, n_followers: int) -> tuple[Array, Array]:
-    """One run's random numbers, drawn at once: pixel noise (frames, F, 2) and dropout uniforms (frames, F)."""
-    return rng.standard_normal((n_frames, n_followers, 2)), rng.random((n_frames, n_followers))
+def draw_noise(rng: np.random.Generator, n_frames: int, n_followers: int,
+               out: tuple[Array, Array] | None = None) -> tuple[Array, Array]:
+    """One run's random numbers, drawn at once: pixel noise (frames, F, 2) and dropout uniforms (frames, F).
+
+    ``out``: two arrays of those shapes to draw into (the same numbers).
+    """
+    if out is None:
+        return rng.standard_normal((n_frames, n_followers, 2)), rng.random((n_frames, n_followers))
+    rng.standard_normal(out=out[0])
+    rng.random(out=out[1])
+    return out
 
 
 def n_frames_of(duration: float, frame_rate_hz: float) -> int:
