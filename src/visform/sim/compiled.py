@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from visform import funnel
 from visform.camera import Q_MIN
 from visform.control.loop import LAWS, LoopParams
 from visform.control.ppc import PROJECTION_LAYER, XI_MARGIN
@@ -36,9 +37,9 @@ except ImportError:  # pragma: no cover
 _COLUMNS = ("s_star0", "s_star1", "C_lo0", "C_lo1", "C_hi0", "C_hi1", "rho_inf0", "rho_inf1", "decay0", "decay1",
             "eps_offset0", "eps_offset1", "k1_0", "k1_1", "k2_0", "k2_1", "gamma", "h_sign", "lam_lo", "lam_hi",
             "law", "on_lost", "max_lost", "ibvs_gain", "lam_ibvs", "lam_hat0", "v_max", "omega_max", "a_max",
-            "alpha_max", "kappa", "beta", "meas_var0", "meas_var1", "drift_psd", "lam_psd", "height")
+            "alpha_max", "kappa", "beta", "meas_var0", "meas_var1", "drift_psd", "lam_psd", "height", "floor0", "floor1")
 (S0, S1, CL0, CL1, CH0, CH1, RI0, RI1, DC0, DC1, EO0, EO1, K10, K11, K20, K21, GAMMA, HS, LLO, LHI, LAW, ONLOST,
- MAXLOST, IBVS, LIBVS, LAM0, VMAX, WMAX, AMAX, ALMAX, KAPPA, BETA, MV0, MV1, DPSD, LPSD, HGT) = range(len(_COLUMNS))
+ MAXLOST, IBVS, LIBVS, LAM0, VMAX, WMAX, AMAX, ALMAX, KAPPA, BETA, MV0, MV1, DPSD, LPSD, HGT, FL0, FL1) = range(len(_COLUMNS))
 
 METRICS = ("fov_violated", "max_funnel_ratio", "max_paper_funnel_ratio", "steady_state_error_px", "settling_time_s",
            "max_error_px", "lambda_hat_final", "formation_error_final_m", "funnel_clamped_samples",
@@ -56,7 +57,7 @@ def pack(loop: LoopParams, height: Array) -> Array:
     cols = [ppc.s_star, ppc.C_lo, ppc.C_hi, ppc.rho_inf, ppc.decay, ppc.eps_offset, ppc.k1, ppc.k2, ppc.gamma,
             ppc.h_sign, ppc.lam_lo, ppc.lam_hi, loop.law, loop.on_lost, loop.max_lost, loop.ibvs_gain, loop.lam_ibvs,
             loop.lam_hat0, lim.v_max, lim.omega_max, lim.a_max, lim.alpha_max, sp.kappa, sp.funnel_margin,
-            sp.meas_var, sp.drift_psd, sp.lam_psd, height]
+            sp.meas_var, sp.drift_psd, sp.lam_psd, height, funnel.rho_floor(ppc.rho_inf, ppc.C_lo, ppc.C_hi)]
     shape = np.shape(ppc.h_sign)
     out = np.concatenate([np.asarray(c, float).reshape(shape + (-1,)) for c in cols], axis=-1)
     assert out.shape[-1] == len(_COLUMNS)
@@ -245,9 +246,8 @@ def _side(P, j, d0, d1):  # pragma: no cover - compiled
 
 
 def _rho(P, j, d0, d1):  # pragma: no cover - compiled
-    """funnel.performance (17) from the decay factors: (rho0, rho1)."""
-    r0 = P[j, RI0] / max(P[j, CL0], P[j, CH0])
-    r1 = P[j, RI1] / max(P[j, CL1], P[j, CH1])
+    """funnel.performance (17) from the decay factors: (rho0, rho1); the floors r come packed (funnel.rho_floor)."""
+    r0, r1 = P[j, FL0], P[j, FL1]
     return (1.0 - r0) * d0 + r0, (1.0 - r1) * d1 + r1
 
 
@@ -394,6 +394,8 @@ def _run(prm, poses0, fol, lead, driven, cam, fov, T, latency, quantize, start, 
     fx, fy, cx, cy = cam[0], cam[1], cam[2], cam[3]
     for k in range(n_frames):
         t = k * T
+        slot = k % (L + 1)  # this frame's measurement; the one taken L frames ago is the oldest
+        oldest = (slot + 1) % (L + 1)
         for j in range(F):
             # ---- camera and detector (sim.sampled) ----
             a, f = lead[j], fol[j]
@@ -414,7 +416,6 @@ def _run(prm, poses0, fol, lead, driven, cam, fov, T, latency, quantize, start, 
                 bursts[j] = burst_len
             dropped = bursts[j] > 0
             bursts[j] = max(bursts[j] - 1, 0)
-            slot = k % (L + 1)
             if seen and not dropped:
                 ring[j, slot, 0] = (m0 - cx) / fx
                 ring[j, slot, 1] = (m1 - cy) / fy
@@ -422,8 +423,8 @@ def _run(prm, poses0, fol, lead, driven, cam, fov, T, latency, quantize, start, 
                 ring[j, slot, 0] = np.nan
                 ring[j, slot, 1] = np.nan
             if k >= L:
-                z0 = ring[j, (k - L) % (L + 1), 0]
-                z1 = ring[j, (k - L) % (L + 1), 1]
+                z0 = ring[j, oldest, 0]
+                z1 = ring[j, oldest, 1]
             else:
                 z0 = np.nan
                 z1 = np.nan
