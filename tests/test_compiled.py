@@ -18,7 +18,7 @@ TURNING = "robots[0].velocity=[[0.0, 0.8, 0.0], [1.013, 0.8, 0.4], [2.207, 0.6, 
 RUNS = [
     [],
     ["sim.seed=1", "measurement.noise_px=0.2", "robots[3].pose=[-1.7, 0.5, 0.05]"],
-    ["sim.seed=2", "controller.bandwidth=6.0", "measurement.dropout_prob=0.02"],
+    ["sim.seed=2", "controller.bandwidth=6.0", "measurement.dropout_prob=0.02", "robots[2].controller.decay=3.0"],
     ["sim.seed=3", "measurement.noise_px=1.5", "measurement.dropout_prob=0.2", "measurement.dropout_burst_frames=4",
      "controller.on_lost='coast'", "controller.max_lost_frames=2"],
     ["sim.seed=5", "robots[1].height=-0.3", "controller.k1=[0.1, 0.1]", "controller.law='paper'",

@@ -239,6 +239,11 @@ def _decay(P, j, t):  # pragma: no cover - compiled
     return d0, (d0 if P[j, DC1] == P[j, DC0] else np.exp(-P[j, DC1] * t))
 
 
+def _decay_differs(P, j):  # pragma: no cover - compiled
+    """Follower j's l is not follower j - 1's (so :func:`_decay` of j - 1 cannot be reused)."""
+    return P[j, DC0] != P[j - 1, DC0] or P[j, DC1] != P[j - 1, DC1]
+
+
 def _side(P, j, d0, d1):  # pragma: no cover - compiled
     """funnel.per_side_bounds (S1) from the decay factors: (lo0, lo1, hi0, hi1)."""
     return (-((P[j, CL0] - P[j, RI0]) * d0 + P[j, RI0]), -((P[j, CL1] - P[j, RI1]) * d1 + P[j, RI1]),
@@ -257,9 +262,9 @@ def _paper_funnel(P, j, d0, d1):  # pragma: no cover - compiled
     return -P[j, CL0] * rho0, -P[j, CL1] * rho1, P[j, CH0] * rho0, P[j, CH1] * rho1
 
 
-def _command(P, j, x, C44, t, T):  # pragma: no cover - compiled
-    """sampled.command (S4)-(S6) with sampled.contraction_needed (S5); ``C44`` the variance of lam."""
-    d0, d1 = _decay(P, j, t + T)
+def _command(P, j, x, C44, d0, d1, T):  # pragma: no cover - compiled
+    """sampled.command (S4)-(S6) with sampled.contraction_needed (S5); ``C44`` the variance of lam,
+    ``d0, d1`` the decay factors at the next frame's time (:func:`_decay` at t + T)."""
     lo0, lo1, hi0, hi1 = _side(P, j, d0, d1)
     e0 = x[0] - P[j, S0]
     e1 = x[1] - P[j, S1]
@@ -402,7 +407,9 @@ def _run(prm, poses0, fol, lead, driven, cam, fov, T, latency, quantize, start, 
             xr, yr = _relative(poses[a, 0], poses[a, 1], poses[f, 0], poses[f, 1], heading[f, 0], heading[f, 1])
             p = -yr / xr
             q = prm[j, HGT] / xr
-            d0, d1 = _decay(prm, j, t)
+            if j == 0 or _decay_differs(prm, j):  # followers mostly share l: one exp per frame
+                d0, d1 = _decay(prm, j, t)
+                n0, n1 = _decay(prm, j, t + T)
             seen = _sees(xr, p, q, fv)
             if not seen:
                 p = 0.0
@@ -489,7 +496,7 @@ def _run(prm, poses0, fol, lead, driven, cam, fov, T, latency, quantize, start, 
                 for jj in range(1, L + 1):
                     _predict_mean(xv, hist[j, jj, 0], hist[j, jj, 1], T)
                 if started[j]:
-                    ov, ow = _command(prm, j, xv, C[j, 4, 4] + L * prm[j, LPSD] * T, t, T)
+                    ov, ow = _command(prm, j, xv, C[j, 4, 4] + L * prm[j, LPSD] * T, n0, n1, T)
                 lo_ = xv[4]
                 slo0, slo1, shi0, shi1 = _side(prm, j, d0, d1)
                 ee0 = xv[0] - prm[j, S0]
@@ -544,7 +551,8 @@ def _run(prm, poses0, fol, lead, driven, cam, fov, T, latency, quantize, start, 
                 e1 = q - prm[j, S1]
                 if not _sees(xr, p, q, fv):
                     out[j, M_FOV] = 1.0
-                d0, d1 = _decay(prm, j, tr)
+                if j == 0 or _decay_differs(prm, j):
+                    d0, d1 = _decay(prm, j, tr)
                 plo0, plo1, phi0, phi1 = _paper_funnel(prm, j, d0, d1)
                 if int(prm[j, LAW]) == 1:
                     lo0, lo1, hi0, hi1 = _side(prm, j, d0, d1)
@@ -598,7 +606,8 @@ if HAVE_NUMBA:
     _jit = dict(error_model="numpy", cache=True)
     # _run and its helpers (inlined by numba itself) run without reference counting: with it, every
     # array handed to a helper costs two atomic operations (measured: a third of the run time)
-    for _name in ("_solve", "_project", "_ppc", "_row_times", "_dot", "_predict", "_predict_mean", "_update", "_decay", "_side", "_rho",
+    for _name in ("_solve", "_project", "_ppc", "_row_times", "_dot", "_predict", "_predict_mean", "_update", "_decay",
+                  "_decay_differs", "_side", "_rho",
                   "_paper_funnel", "_command", "_clip", "_saturate", "_arc", "_relative", "_sees", "_nanmax"):
         globals()[_name] = numba.njit(inline="always", _nrt=False, **_jit)(globals()[_name])
     _run = numba.njit(_nrt=False, **_jit)(_run)
