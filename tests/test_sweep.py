@@ -208,3 +208,15 @@ def test_an_unknown_engine_is_refused(tmp_path):
     p.write_text(ENGINE_SWEEP.format(base=ROOT / "scenarios" / "paper_fig5_50hz.toml", engine="gpu"))
     with pytest.raises(Exception, match="engine"):
         sw.load_sweep(p)
+
+
+def test_run_seeds_are_the_children_of_seedsequence_spawn(tmp_path):
+    import tomllib
+
+    spec = sw.load_sweep(write_sweep(tmp_path, runs=5))
+    base = tomllib.loads(spec.base_text)
+    children = np.random.SeedSequence(spec.seed).spawn(spec.total)
+    for i in (0, 3, 7):
+        _, rng = sw.draw_run(spec, i, base)
+        want = np.random.default_rng(children[i].spawn(2)[1])
+        assert np.array_equal(rng.random(5), want.random(5))

@@ -138,10 +138,9 @@ def _toml(v: Any) -> str:
 
 def draw_run(sweep: Sweep, index: int, base_data: dict) -> tuple[dict[str, Any], np.random.Generator]:
     """The parameters of run ``index`` and the Generator of its simulation."""
-    # the index-th child of SeedSequence(seed), i.e. SeedSequence(seed).spawn(n)[index], without the spawn
-    child = np.random.SeedSequence(sweep.seed, spawn_key=(index,))
-    p_seq, s_seq = child.spawn(2)
-    rng = np.random.default_rng(p_seq)
+    # the index-th child of SeedSequence(seed) (= SeedSequence(seed).spawn(n)[index]) has two children of
+    # its own, one for the parameters and one for the simulation: spawn keys (index, 0) and (index, 1)
+    rng = np.random.default_rng(np.random.SeedSequence(sweep.seed, spawn_key=(index, 0)))
     params: dict[str, Any] = dict(sweep.grid_points[index // sweep.runs])
     for key, dist in sweep.random.items():
         kind, arg = next(iter(dist.items()))
@@ -154,7 +153,7 @@ def draw_run(sweep: Sweep, index: int, base_data: dict) -> tuple[dict[str, Any],
         else:  # perturb
             base = np.asarray(scn.get_key(base_data, key), float)
             params[key] = (base + rng.uniform(-1, 1, base.shape) * np.asarray(arg, float)).tolist()
-    return params, np.random.default_rng(s_seq)
+    return params, np.random.default_rng(np.random.SeedSequence(sweep.seed, spawn_key=(index, 1)))
 
 
 _POSE_KEY = re.compile(r"^robots\[(\d+)\]\.pose$")
@@ -171,16 +170,21 @@ def _scenario(base_data: dict, params: dict[str, Any], cache: dict) -> tuple[scn
     poses = {int(m.group(1)): v for k, v in params.items() if (m := _POSE_KEY.match(k))}
     other = {k: v for k, v in params.items() if not _POSE_KEY.match(k)}
     key = json.dumps(other, sort_keys=True, default=str)
-    s = cache.get(key)
-    if s is None:
+    entry = cache.get(key)
+    if entry is None:
         try:
             s = scn.from_dict(scn.apply_overrides(base_data, [f"{k}={_toml(v)}" for k, v in other.items()]),
                               start=not poses)
+            fm = s.formation
+            entry = (s, [(f"robots[{fi}]", fm.names[li], li, fi, float(fm.height[j])) for j, (fi, li)
+                         in enumerate(zip(fm.followers.tolist(), fm.leaders_of_followers.tolist()))],
+                     fm.camera.fov().tolist())
         except scn.ScenarioError as exc:
-            s = exc
-        cache[key] = s
-    if isinstance(s, scn.ScenarioError):
-        raise s
+            entry = exc
+        cache[key] = entry
+    if isinstance(entry, scn.ScenarioError):
+        raise entry
+    s, pairs, fov = entry
     n = len(s.poses0)
     p0 = s.poses0.copy()
     for i, v in poses.items():
@@ -189,12 +193,9 @@ def _scenario(base_data: dict, params: dict[str, Any], cache: dict) -> tuple[scn
             s = scn.from_dict(scn.apply_overrides(base_data, [f"{k}={_toml(v)}" for k, v in params.items()]))
             return s, s.poses0
         p0[i] = a
-    fm = s.formation
-    fov = fm.camera.fov().tolist()
     problems = []
-    for j, (fi, li) in enumerate(zip(fm.followers.tolist(), fm.leaders_of_followers.tolist())):
-        problems += scn.start_problems(f"robots[{fi}]", fm.names[li], p0[li].tolist(), p0[fi].tolist(),
-                                       float(fm.height[j]), fov)
+    for field, leader_name, li, fi, h in pairs:
+        problems += scn.start_problems(field, leader_name, p0[li].tolist(), p0[fi].tolist(), h, fov)
     if problems:
         raise scn.ScenarioError(problems)
     return s, p0
