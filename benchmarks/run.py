@@ -263,8 +263,45 @@ def bench_mujoco(n: int = 50) -> None:
           f"{1e3 * t_render / n:.1f} ms per 640 x 480 render")
 
 
-def bench_sweep(runs: int = 200) -> None:
-    """A closed-loop sweep: Fig. 5 at 50 Hz, sampled law, noise and latency on, local backend (all cores)."""
+def _sweep_file(d: Path, runs: int, engine: str) -> Path:
+    """Fig. 5 at 50 Hz (sampled law, 0.5 px noise, quantized, one frame of latency), every follower's start perturbed."""
+    p = Path(d) / f"bench_{engine}.toml"
+    p.write_text(f'name = "bench"\nbase = "{ROOT / "scenarios" / "paper_fig5_50hz.toml"}"\nruns = {runs}\n'
+                 f'seed = 0\nchunk_size = {min(1000, max(1, runs // 4))}\nengine = "{engine}"\n[random]\n'
+                 + "".join(f'"robots[{i}].pose" = {{ perturb = [0.03, 0.03, 0.03] }}\n' for i in range(1, 5)))
+    return p
+
+
+def bench_engine(n_compiled: int = 400, n_numpy: int = 100) -> None:
+    """One core: the compiled sweep engine vs the numpy batched engine, ms per Fig. 5 run (10 s at 50 Hz)."""
+    try:
+        from visform import sweep as sw
+        from visform.sim import compiled
+    except ImportError:
+        print("engines: skipped (pip install 'visform[sweep]')")
+        return
+    if not compiled.HAVE_NUMBA:
+        print("engines: skipped (numba not installed)")
+        return
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        sc = sw.load_sweep(_sweep_file(Path(d), n_compiled, "compiled"))
+        sn = sw.load_sweep(_sweep_file(Path(d), n_numpy, "numpy"))
+        sw.run_chunk(sc, 0, 4, parallel=False)  # compile / load the cached kernel
+        t_c, _ = median_time(lambda: sw.run_chunk(sc, 0, n_compiled, parallel=False), 3)
+        t_n, _ = median_time(lambda: sw.run_chunk(sn, 0, n_numpy, parallel=False), 1)
+    print(f"sweep engines, one core, per run of paper_fig5_50hz: compiled {1e3 * t_c / n_compiled:.2f} ms, "
+          f"numpy (a lock-step batch of {n_numpy}) {1e3 * t_n / n_numpy:.1f} ms, ratio {t_n / n_numpy / (t_c / n_compiled):.0f}x")
+
+
+def bench_sweep(runs: int = 100_000, baseline_runs: int = 200) -> None:
+    """The goal of issue 5: 100,000 runs of Fig. 5 for 10 s at 50 Hz (sampled law, noise and latency on)
+    with the local backend on all cores, against the numpy engine on ``baseline_runs`` in the same process.
+
+    ``VISFORM_BENCH_SWEEP_RUNS`` sets ``runs`` (for a quicker look).
+    """
+    import os
     import resource
     import tempfile
 
@@ -273,23 +310,27 @@ def bench_sweep(runs: int = 200) -> None:
     except ImportError:
         print("sweep: skipped (pip install 'visform[sweep]')")
         return
+    runs = int(os.environ.get("VISFORM_BENCH_SWEEP_RUNS", runs))
+    walls = {}
     with tempfile.TemporaryDirectory() as d:
-        p = Path(d) / "bench.toml"
-        p.write_text(f'name = "bench"\nbase = "{ROOT / "scenarios" / "paper_fig5_50hz.toml"}"\nruns = {runs}\n'
-                     'seed = 0\nchunk_size = 50\n[random]\n"robots[1].pose" = { perturb = [0.03, 0.03, 0.03] }\n')
-        spec = sw.load_sweep(p)
-        t0 = time.perf_counter()
-        sw.run_sweep(spec, Path(d) / "out")
-        wall = time.perf_counter() - t0
-    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-    print(f"sweep: {runs} runs of paper_fig5_50hz (10 s at 50 Hz, sampled law, noise, latency), local backend: "
-          f"{wall:.1f} s ({runs / wall:.0f} runs/s; 100,000 runs would take about {1e5 / (runs / wall):.0f} s), "
-          f"peak worker memory {peak:.0f} MiB")
+        for engine, n in (("numpy", baseline_runs), ("compiled", runs)):
+            spec = sw.load_sweep(_sweep_file(Path(d), n, engine))
+            t0 = time.perf_counter()
+            sw.run_sweep(spec, Path(d) / engine)
+            walls[engine] = time.perf_counter() - t0
+    peak_child = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    peak_self = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    rate_n, rate_c = baseline_runs / walls["numpy"], runs / walls["compiled"]
+    print(f"sweep of paper_fig5_50hz (10 s at 50 Hz, sampled law, noise, latency), local backend, {os.cpu_count()} cores: "
+          f"{runs:,} runs with the compiled engine in {walls['compiled']:.1f} s ({rate_c:.0f} runs/s; goal: 100,000 in "
+          f"< 60 s), numpy engine {rate_n:.0f} runs/s ({baseline_runs} runs), ratio {rate_c / rate_n:.0f}x; "
+          f"peak memory: worker {peak_child:.0f} MiB, driver {peak_self:.0f} MiB")
 
 
 if __name__ == "__main__":
     bench_law_kernel()
     bench_law_throughput()
+    bench_engine()
     bench_sweep()
     bench_vision()
     bench_mujoco()

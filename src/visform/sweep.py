@@ -346,38 +346,51 @@ def gather(out: Path, n_parts: int) -> Path:
 
 
 def summarize(results: Path, sweep: Sweep) -> list[dict[str, Any]]:
-    """Violation rate (FOV lost or funnel ratio >= 1) and steady-state error against each swept key."""
+    """Violation rate (FOV lost or funnel ratio >= 1) and steady-state error against each swept key.
+
+    Reads only the columns it needs, as arrays (a 100,000-run sweep has 400,000 rows).
+    """
     _, pq = _require_pyarrow()
-    t = pq.read_table(results).to_pydict()
-    ok = np.array([s == "ok" for s in t["status"]])
-    viol = np.array([bool(f) or (r is not None and r >= 1) for f, r in zip(t["fov_violated"], t["max_funnel_ratio"])])
-    sse = np.array([np.nan if v is None else v for v in t["steady_state_error_px"]], float)
+    keys = list(sweep.grid) + [k for k, d in sweep.random.items() if "perturb" not in d]
+    names = ["run", "status", "fov_violated", "max_funnel_ratio", "steady_state_error_px"] + [f"param.{k}" for k in keys]
+    t = pq.read_table(results, columns=names)
+
+    def column(name: str, fill=None) -> np.ndarray:
+        c = t.column(name)
+        if fill is not None:
+            c = c.fill_null(fill)
+        return c.to_numpy(zero_copy_only=False)
+
+    ok = column("status") == "ok"
+    viol = column("fov_violated", False).astype(bool) | (column("max_funnel_ratio", 0.0).astype(float) >= 1)
+    sse = column("steady_state_error_px", float("nan")).astype(float)
+    run = column("run")
     rows = []
-    for key in list(sweep.grid) + [k for k, d in sweep.random.items() if "perturb" not in d]:
-        col = t[f"param.{key}"]
+
+    def add(parameter: str, value: str, sel: np.ndarray) -> None:
+        s = sel & ok
+        rows.append({"parameter": parameter, "value": value, "runs": int(len(np.unique(run[sel]))),
+                     "followers": int(s.sum()), "violation_rate": float(viol[s].mean()) if s.any() else float("nan"),
+                     "steady_state_error_px_median": float(np.nanmedian(sse[s])) if s.any() else float("nan"),
+                     "refused": int((sel & ~ok).sum())})
+
+    params = {k: column(f"param.{k}") for k in keys}
+    for key in keys:
+        col = params[key]
         values = sweep.grid.get(key) or sweep.random.get(key, {}).get("choice")
         if values is not None:  # categorical: one group per value
-            groups = [(str(v), np.array([c == v for c in col])) for v in values]
+            for v in values:
+                add(key, str(v), col == v)
         else:
-            x = np.array(col, float)
+            x = col.astype(float)
             edges = np.quantile(x, [0, 0.25, 0.5, 0.75, 1.0])
-            groups = [(f"[{a:.3g}, {b:.3g}]", (x >= a) & (x <= b)) for a, b in zip(edges[:-1], edges[1:])]
-        for label, sel in groups:
-            s = sel & ok
-            rows.append({"parameter": key, "value": label, "runs": int(len(set(np.array(t["run"])[sel]))),
-                         "followers": int(s.sum()), "violation_rate": float(viol[s].mean()) if s.any() else float("nan"),
-                         "steady_state_error_px_median": float(np.nanmedian(sse[s])) if s.any() else float("nan"),
-                         "refused": int((sel & ~ok).sum())})
+            for a, b in zip(edges[:-1], edges[1:]):
+                add(key, f"[{a:.3g}, {b:.3g}]", (x >= a) & (x <= b))
     # the grid's joint cells, for two-key grids (frame rate x law)
     if len(sweep.grid) == 2:
         k1, k2 = list(sweep.grid)
         for v1, v2 in itertools.product(sweep.grid[k1], sweep.grid[k2]):
-            cell = np.array([a == v1 and b == v2 for a, b in zip(t[f"param.{k1}"], t[f"param.{k2}"])])
-            s = ok & cell
-            rows.append({"parameter": f"{k1} x {k2}", "value": f"{v1} x {v2}",
-                         "runs": int(len(set(np.array(t["run"])[cell]))), "followers": int(s.sum()), "violation_rate": float(viol[s].mean()) if s.any() else float("nan"),
-                         "steady_state_error_px_median": float(np.nanmedian(sse[s])) if s.any() else float("nan"),
-                         "refused": int((cell & ~ok).sum())})
+            add(f"{k1} x {k2}", f"{v1} x {v2}", (params[k1] == v1) & (params[k2] == v2))
     return rows
 
 

@@ -7,11 +7,15 @@ limits, exact unicycle arcs on the same :func:`~visform.sim.sampled.frame_schedu
 measures on the fly, at the output times, what :meth:`visform.results.SimulationResult.metrics`
 measures on the stored arrays. Runs are independent and go in parallel over the cores.
 
-This is a second transcription of the numpy code, kept for speed (about 30x less time per
-run, see ``make bench``): the numpy engine stays the readable reference that a robot and
-every other simulator run, and ``tests/test_compiled.py`` checks the two give the same
-metrics to 1e-9 on heterogeneous batches that exercise every law, lost-ball mode, limit and
-edge. Change one, change the other. Each function names the numpy function it transcribes.
+This is a second transcription of the numpy code, kept for speed (about 20x less time per
+run on one core, ``make bench``): the numpy engine stays the readable reference that a robot
+and every other simulator run, and ``tests/test_compiled.py`` checks the two give the same
+metrics on heterogeneous batches that exercise every law, lost-ball mode, limit and edge: to
+1e-9 for followers that keep their funnel, to 1e-6 where the loop is at a discontinuity that
+multiplies last-bit differences (the two differ in the last bits of exp/sin and in the order
+of sums). A last-bit difference can also move a quantized pixel across a rounding boundary;
+such a run then takes another, equally valid path (docs/sweep.md). Change one, change the
+other. Each function names the numpy function it transcribes.
 """
 
 from __future__ import annotations
