@@ -220,3 +220,16 @@ def test_run_seeds_are_the_children_of_seedsequence_spawn(tmp_path):
         _, rng = sw.draw_run(spec, i, base)
         want = np.random.default_rng(children[i].spawn(2)[1])
         assert np.array_equal(rng.random(5), want.random(5))
+
+
+def test_parts_of_refused_runs_only_gather_with_the_others(tmp_path):
+    # chunks of one run: a refused run's part has null metric columns; gather unifies the schemas
+    p = tmp_path / "r.toml"
+    p.write_text(ENGINE_SWEEP.format(base=ROOT / "scenarios" / "paper_fig5_50hz.toml", engine="auto")
+                 .replace("chunk_size = 4", "chunk_size = 1"))
+    spec = sw.load_sweep(p)
+    table = pq.read_table(sw.run_sweep(spec, tmp_path / "out", workers=2))
+    statuses = table.column("status").to_pylist()
+    assert any(s != "ok" for s in statuses) and "ok" in statuses
+    assert table.schema.field("max_funnel_ratio").type == "double"
+    assert sorted(set(table.column("run").to_pylist())) == list(range(spec.total))

@@ -35,7 +35,7 @@ import os
 import re
 import tomllib
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -306,13 +306,20 @@ def run_sweep(sweep: Sweep, out: Path, *, resume: bool = False, backend: str = "
                 if progress:
                     progress(done, len(chunks))
         else:
+            # at most two chunks per worker in flight, each written and dropped as it arrives: the
+            # driver holds a few chunks' rows, whatever the size of the sweep
             with ProcessPoolExecutor(max_workers=workers) as ex:
-                futs = {ex.submit(_worker_chunk, sweep, *chunks[k]): k for k in todo}
-                for f in as_completed(futs):
-                    _write_part(_part(out, futs[f]), f.result())
-                    done += 1
-                    if progress:
-                        progress(done, len(chunks))
+                queue, futs = list(todo), {}
+                while queue or futs:
+                    while queue and len(futs) < 2 * workers:
+                        k = queue.pop(0)
+                        futs[ex.submit(_worker_chunk, sweep, *chunks[k])] = k
+                    finished, _ = wait(futs, return_when=FIRST_COMPLETED)
+                    for f in finished:
+                        _write_part(_part(out, futs.pop(f)), f.result())
+                        done += 1
+                        if progress:
+                            progress(done, len(chunks))
     elif backend == "ray":
         try:
             import ray
@@ -334,13 +341,20 @@ def run_sweep(sweep: Sweep, out: Path, *, resume: bool = False, backend: str = "
 
 
 def gather(out: Path, n_parts: int) -> Path:
-    """Concatenate the parts (in run order) into ``results.parquet``, atomically."""
+    """Concatenate the parts (in run order) into ``results.parquet``, atomically, one part in memory at a time."""
     pa, pq = _require_pyarrow()
-    tables = [pq.read_table(_part(out, k)) for k in range(n_parts)]
-    table = pa.concat_tables(tables, promote_options="default")
+    parts = [_part(out, k) for k in range(n_parts)]
+    # one schema for all: a part of refused runs only has null metric columns
+    schema = pa.unify_schemas([pq.read_schema(p) for p in parts], promote_options="default")
     dest = out / "results.parquet"
     tmp = dest.with_name(".results.parquet.tmp")
-    pq.write_table(table, tmp)
+    with pq.ParquetWriter(tmp, schema) as writer:
+        for p in parts:
+            t = pq.read_table(p)
+            for name in schema.names:
+                if name not in t.column_names:
+                    t = t.append_column(name, pa.nulls(len(t), schema.field(name).type))
+            writer.write_table(t.select(schema.names).cast(schema))
     os.replace(tmp, dest)
     return dest
 
