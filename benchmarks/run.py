@@ -327,11 +327,21 @@ def bench_sweep(runs: int = 100_000, baseline_runs: int = 200) -> None:
           f"peak memory: worker {peak_child:.0f} MiB, driver {peak_self:.0f} MiB")
 
 
-if __name__ == "__main__":
+def bench_sweep_fresh() -> None:
+    """:func:`bench_sweep` in a fresh interpreter, so that its peak memory is the sweep's own
+    (a pool forked from this process would count the arrays of the benchmarks before it)."""
+    import subprocess
+
+    subprocess.run([sys.executable, __file__, "--sweep"], check=True)
+
+
+if __name__ == "__main__" and sys.argv[1:] == ["--sweep"]:
+    bench_sweep()
+elif __name__ == "__main__":
     bench_law_kernel()
     bench_law_throughput()
     bench_engine()
-    bench_sweep()
+    bench_sweep_fresh()
     bench_vision()
     bench_mujoco()
     bench_fig5()

@@ -233,3 +233,12 @@ def test_parts_of_refused_runs_only_gather_with_the_others(tmp_path):
     assert any(s != "ok" for s in statuses) and "ok" in statuses
     assert table.schema.field("max_funnel_ratio").type == "double"
     assert sorted(set(table.column("run").to_pylist())) == list(range(spec.total))
+
+
+def test_a_sweep_needs_a_sampled_base_and_the_cli_engine_overrides_the_files(tmp_path):
+    p = tmp_path / "c.toml"
+    p.write_text(ENGINE_SWEEP.format(base=ROOT / "scenarios" / "paper_fig5.toml", engine="compiled"))
+    with pytest.raises(Exception, match="base.*sampled-mode"):
+        sw.load_sweep(p)
+    p.write_text(ENGINE_SWEEP.format(base=ROOT / "scenarios" / "paper_fig5_50hz.toml", engine="compiled"))
+    assert sw.load_sweep(p, engine="numpy").engine == "numpy"  # the CLI's --engine overrides the file

@@ -169,6 +169,8 @@ def sweep(
     backend: Annotated[str, typer.Option(help="local (processes on this machine) or ray.")] = "local",
     address: Annotated[Optional[str], typer.Option(help="Ray cluster address (backend ray), e.g. 127.0.0.1:6379.")] = None,
     workers: Annotated[Optional[int], typer.Option(help="Local processes (default: all cores).")] = None,
+    engine: Annotated[Optional[str], typer.Option(
+        help="auto (compiled where it runs the scenario), compiled or numpy; default: the sweep file's.")] = None,
 ) -> None:
     """Run a Monte Carlo sweep into DIR/results.parquet (resumable) and summarize it."""
     from rich.progress import MofNCompleteColumn, TimeRemainingColumn
@@ -178,7 +180,7 @@ def sweep(
     from visform.results import atomic_write
 
     try:
-        spec = sw.load_sweep(sweep_file)
+        spec = sw.load_sweep(sweep_file, engine=engine)
     except scn.ScenarioError as exc:
         err.print(f"[red]error[/red] in {sweep_file}: {exc}", soft_wrap=True, highlight=False)
         raise typer.Exit(2) from None
@@ -188,7 +190,7 @@ def sweep(
     out_dir = out_dir or Path("runs") / f"{spec.name}-sweep"
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   TimeRemainingColumn(), console=err) as bar:
-        task = bar.add_task(f"{spec.name}: {spec.total} runs", total=len(spec.chunks()))
+        task = bar.add_task(f"{spec.name}: {spec.total} runs ({spec.engine} engine)", total=len(spec.chunks()))
         results = sw.run_sweep(spec, out_dir, resume=resume, backend=backend, address=address, workers=workers,
                                progress=lambda d, n: bar.update(task, completed=d))
     rows = sw.summarize(results, spec)

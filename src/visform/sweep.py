@@ -91,8 +91,8 @@ class Sweep:
         return out
 
 
-def load_sweep(path: str | Path) -> Sweep:
-    """Read a sweep file; errors name the key (as scenario errors do)."""
+def load_sweep(path: str | Path, engine: str | None = None) -> Sweep:
+    """Read a sweep file; errors name the key (as scenario errors do). ``engine`` overrides the file's."""
     path = Path(path)
     try:
         d = tomllib.loads(path.read_text())
@@ -122,11 +122,22 @@ def load_sweep(path: str | Path) -> Sweep:
         if not isinstance(v, dict) or len(v) != 1 or next(iter(v)) not in ("uniform", "normal", "choice", "perturb"):
             raise scn.ScenarioError([(f"random.{k}", "give one of uniform = [lo, hi], normal = [mu, sigma], "
                                       "choice = [...], perturb = [a, ...]")])
-    engine = d.get("engine", "auto")
+    engine = engine or d.get("engine", "auto")
     if engine not in ENGINES:
         raise scn.ScenarioError([("engine", f"must be one of {', '.join(ENGINES)}, got {engine!r}")])
     sw = Sweep(d["name"], text, base.parent, runs, int(d.get("seed", 0)), chunk, grid, rand, engine)
-    scn.loads(text, [f"{k}={_toml(v)}" for k, v in sw.grid_points[0].items()])  # the base must be valid
+    first = scn.loads(text, [f"{k}={_toml(v)}" for k, v in sw.grid_points[0].items()])  # the base must be valid
+    if first.spec.sim.mode != "sampled":
+        raise scn.ScenarioError([("base", "a sweep runs sampled-mode scenarios: set [sim] mode = \"sampled\" "
+                                  "(and a frame rate) in the base scenario")])
+    if engine == "compiled":
+        from visform.sim import compiled
+
+        if not compiled.HAVE_NUMBA:
+            raise scn.ScenarioError([("engine", "'compiled' needs numba: pip install 'visform[vision]'")])
+        if first.spec.sim.mode != "sampled" or first.spec.measurement.source != "geometric":
+            raise scn.ScenarioError([("engine", "'compiled' runs sampled-mode scenarios with source = 'geometric'; "
+                                      "use 'auto' or 'numpy'")])
     return sw
 
 
