@@ -139,6 +139,7 @@ chunk_size = 4
 engine = "{engine}"
 [grid]
 "controller.law" = ["paper", "sampled"]
+"measurement.quantize" = [false]
 [random]
 "robots[1].pose" = {{ perturb = [0.25, 0.25, 0.3] }}
 "robots[3].pose" = {{ perturb = [0.05, 0.05, 0.05] }}
@@ -149,7 +150,9 @@ engine = "{engine}"
 
 def test_the_compiled_and_the_numpy_engine_give_the_same_rows(tmp_path):
     # random frame rates put runs with different batch keys in one chunk; wide start perturbations
-    # make some starts break Assumption 2 (refused, with the full validation's reason)
+    # make some starts break Assumption 2 (refused, with the full validation's reason). Pixels are
+    # not quantized: a last-bit difference between the engines can move a quantized pixel across
+    # its rounding boundary and send a run on another path (docs/sweep.md)
     from visform.sim import compiled
 
     if not compiled.HAVE_NUMBA:

@@ -607,7 +607,9 @@ def _batch(prm, poses0, fol, lead, driven, cam, fov, T, latency, quantize, start
 
 
 if HAVE_NUMBA:
-    _jit = dict(error_model="numpy", cache=True)
+    # fused multiply-adds, reciprocal multiplication for division, no signed zeros: about 10 % less
+    # time (measured A/B); no 'nnan'/'ninf', so the NaN and infinity checks of the edges stay exact
+    _jit = dict(error_model="numpy", cache=True, fastmath={"contract", "arcp", "nsz"})
     # _run and its helpers (inlined by numba itself) run without reference counting: with it, every
     # array handed to a helper costs two atomic operations (measured: a third of the run time)
     for _name in ("_solve", "_project", "_ppc", "_row_times", "_dot", "_predict", "_predict_mean", "_update", "_decay",
