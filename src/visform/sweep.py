@@ -267,7 +267,8 @@ def _run_chunk(sweep: Sweep, first: int, stop: int, parallel: bool) -> dict[str,
                        for fname, fm in m.items()]
     ordered = [r for i in sorted(rows) for r in rows[i]]
     cols: dict[str, list] = {}
-    keys = ["run", "follower", "status"] + sorted({k for r in ordered for k in r if k.startswith("param.")}) + list(METRIC_KEYS)
+    params = sorted({k for r in ordered for k in r if k.startswith("param.")})
+    keys = ["run", "follower", "status"] + params + list(METRIC_KEYS)
     for k in keys:
         cols[k] = [r.get(k, None) for r in ordered]
     return cols

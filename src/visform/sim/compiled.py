@@ -41,9 +41,11 @@ except ImportError:  # pragma: no cover
 _COLUMNS = ("s_star0", "s_star1", "C_lo0", "C_lo1", "C_hi0", "C_hi1", "rho_inf0", "rho_inf1", "decay0", "decay1",
             "eps_offset0", "eps_offset1", "k1_0", "k1_1", "k2_0", "k2_1", "gamma", "h_sign", "lam_lo", "lam_hi",
             "law", "on_lost", "max_lost", "ibvs_gain", "lam_ibvs", "lam_hat0", "v_max", "omega_max", "a_max",
-            "alpha_max", "kappa", "beta", "meas_var0", "meas_var1", "drift_psd", "lam_psd", "height", "floor0", "floor1")
+            "alpha_max", "kappa", "beta", "meas_var0", "meas_var1", "drift_psd", "lam_psd", "height",
+            "floor0", "floor1")
 (S0, S1, CL0, CL1, CH0, CH1, RI0, RI1, DC0, DC1, EO0, EO1, K10, K11, K20, K21, GAMMA, HS, LLO, LHI, LAW, ONLOST,
- MAXLOST, IBVS, LIBVS, LAM0, VMAX, WMAX, AMAX, ALMAX, KAPPA, BETA, MV0, MV1, DPSD, LPSD, HGT, FL0, FL1) = range(len(_COLUMNS))
+ MAXLOST, IBVS, LIBVS, LAM0, VMAX, WMAX, AMAX, ALMAX, KAPPA, BETA, MV0, MV1, DPSD, LPSD, HGT, FL0,
+ FL1) = range(len(_COLUMNS))
 
 METRICS = ("fov_violated", "max_funnel_ratio", "max_paper_funnel_ratio", "steady_state_error_px", "settling_time_s",
            "max_error_px", "lambda_hat_final", "formation_error_final_m", "funnel_clamped_samples",
@@ -311,21 +313,31 @@ def _saturate(P, j, v, w, pv, pw, dt):  # pragma: no cover - compiled
 
 
 # ---------------------------------------------------------------- the plant
-def _arc(x, y, th, c, s, v, w, dt):  # pragma: no cover - compiled
+def _arc(x, y, th, c, s, v, w, dt, sh, ch):  # pragma: no cover - compiled
     """geometry.unicycle_arc with (c, s) = (cos, sin) of the heading carried by rotation: the new (x, y, th, c, s).
 
-    ``chord = v dt sin(h)/h`` along ``theta + h``, ``h = w dt / 2``; the heading's cosine and
-    sine turn by ``2h`` through the angle-sum formulas, so an arc costs one sin and one cos
-    (none when w = 0) and the camera needs none.
+    ``chord = v dt sin(h)/h`` along ``theta + h``, ``h = w dt / 2``, with ``sh, ch = sin h, cos h``
+    given (:func:`_half_turn`); the heading's cosine and sine turn by ``2h`` through the
+    angle-sum formulas, so the camera needs no trigonometry.
     """
     half = 0.5 * w * dt
     if half == 0.0:
         return x + v * dt * c, y + v * dt * s, th, c, s
-    sh, ch = np.sin(half), np.cos(half)
     chord = v * dt * (sh / half)
     cm = c * ch - s * sh  # cos, sin of theta + h
     sm = s * ch + c * sh
     return x + chord * cm, y + chord * sm, th + w * dt, cm * ch - sm * sh, sm * ch + cm * sh
+
+
+def _half_turn(trig, i, w, dt):  # pragma: no cover - compiled
+    """``sin h, cos h`` of robot i's half turn ``h = w dt / 2``, kept in ``trig[i] = (h, sin h, cos h)``:
+    the pieces of a frame mostly share their length, and the command is held over them."""
+    half = 0.5 * w * dt
+    if half != trig[i, 0]:
+        trig[i, 0] = half
+        trig[i, 1] = np.sin(half)
+        trig[i, 2] = np.cos(half)
+    return trig[i, 1], trig[i, 2]
 
 
 def _relative(lx, ly, fx, fy, c, s):  # pragma: no cover - compiled
@@ -346,13 +358,13 @@ def _workspace(F, N, L):  # pragma: no cover - compiled
     return (np.empty((N, 3)), np.empty((N, 2)), np.empty((N, 2)), np.empty(F), np.empty(F), np.empty(F),
             np.empty((F, 2)), np.empty(F, np.int64), np.empty((F, 2)), np.empty((F, 5)), np.empty((F, 5, 5)),
             np.empty(F, np.bool_), np.empty((F, L + 1, 2)), np.empty((F, L + 1, 2)), np.empty(F, np.int64),
-            np.empty(F), np.empty(F, np.bool_), np.empty(F, np.int64), np.empty(5))
+            np.empty(F), np.empty(F, np.bool_), np.empty(F, np.int64), np.empty(5), np.empty((N, 3)))
 
 
 def _run(prm, poses0, fol, lead, driven, cam, fov, T, latency, quantize, start, seg_dt, seg_drv, seg_rec, t_out,
          tail, noise, unif, noise_px, burst_len, p_start, out,
          poses, heading, u, t_prev, lam_hat, rate_prev, cmd, lost, s_last, X, C, started, hist, ring, bursts,
-         lam_out, clamped, last_above, xv):  # pragma: no cover - compiled
+         lam_out, clamped, last_above, xv, trig):  # pragma: no cover - compiled
     """One formation through every frame; writes its metrics (F, len(METRICS)) into ``out``.
 
     Compiled without numba's reference counting (it allocates nothing: :func:`_workspace`
@@ -369,6 +381,9 @@ def _run(prm, poses0, fol, lead, driven, cam, fov, T, latency, quantize, start, 
         heading[i, 1] = np.sin(poses[i, 2])
         u[i, 0] = 0.0
         u[i, 1] = 0.0
+        trig[i, 0] = 0.0  # h = 0: sin 0, cos 0
+        trig[i, 1] = 0.0
+        trig[i, 2] = 1.0
     fv = (fov[0, 0], fov[0, 1], fov[1, 0], fov[1, 1])
     # loop state (control.loop.initial_state), per follower
     for j in range(F):
@@ -539,8 +554,10 @@ def _run(prm, poses0, fol, lead, driven, cam, fov, T, latency, quantize, start, 
                     u[driven[d], 0] = seg_drv[e, d, 0]
                     u[driven[d], 1] = seg_drv[e, d, 1]
                 for i in range(N):
+                    sh, ch = _half_turn(trig, i, u[i, 1], dt)
                     poses[i, 0], poses[i, 1], poses[i, 2], heading[i, 0], heading[i, 1] = _arc(
-                        poses[i, 0], poses[i, 1], poses[i, 2], heading[i, 0], heading[i, 1], u[i, 0], u[i, 1], dt)
+                        poses[i, 0], poses[i, 1], poses[i, 2], heading[i, 0], heading[i, 1], u[i, 0], u[i, 1], dt,
+                        sh, ch)
             rec = seg_rec[e]
             if rec < 0:
                 continue
@@ -613,8 +630,8 @@ if HAVE_NUMBA:
     # _run and its helpers (inlined by numba itself) run without reference counting: with it, every
     # array handed to a helper costs two atomic operations (measured: a third of the run time)
     for _name in ("_solve", "_project", "_ppc", "_row_times", "_dot", "_predict", "_predict_mean", "_update", "_decay",
-                  "_decay_differs", "_side", "_rho",
-                  "_paper_funnel", "_command", "_clip", "_saturate", "_arc", "_relative", "_sees", "_nanmax"):
+                  "_decay_differs", "_side", "_rho", "_paper_funnel", "_command", "_clip", "_saturate", "_arc",
+                  "_half_turn", "_relative", "_sees", "_nanmax"):
         globals()[_name] = numba.njit(inline="always", _nrt=False, **_jit)(globals()[_name])
     _run = numba.njit(_nrt=False, **_jit)(_run)
     _workspace = numba.njit(**_jit)(_workspace)
