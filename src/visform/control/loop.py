@@ -232,8 +232,10 @@ def loop_step(params: LoopParams, state: LoopState, z: Array, t: Array, dt: Arra
     filt, started, hist = state.filt, state.started, state.hist
     if (law == 1).any():
         sp = P.sampled
+        # the commands that drive the filter; a follower on another law does not drive its (unused) filter
+        drive = np.where((law == 1)[..., None, None], hist, 0.0)
         # time update to the capture time of z with the command that was active then
-        filt = sl.predict(filt, sp, hist[..., 0, 0], hist[..., 0, 1], dt)
+        filt = sl.predict(filt, sp, drive[..., 0, 0], drive[..., 0, 1], dt)
         # (re-)initialize where the first valid measurement arrives
         fresh = valid & ~started
         x0 = np.concatenate([np.where(np.isfinite(z), z, 0.0), np.zeros_like(z), P.lam_hat0[..., None]], -1)
@@ -247,7 +249,7 @@ def loop_step(params: LoopParams, state: LoopState, z: Array, t: Array, dt: Arra
         # predict to the present with the commands sent since the capture
         now = filt
         for j in range(1, P.latency + 1):
-            now = sl.predict(now, sp, hist[..., j, 0], hist[..., j, 1], dt)
+            now = sl.predict(now, sp, drive[..., j, 0], drive[..., j, 1], dt)
         v, w = sl.command(sp, now, t, dt)
         pick = law == 1
         out = np.where(pick[..., None], np.where(started[..., None], np.stack([v, w], -1), 0.0), out)
