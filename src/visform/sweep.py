@@ -274,13 +274,15 @@ def _run_chunk(sweep: Sweep, first: int, stop: int, parallel: bool) -> dict[str,
     return cols
 
 
-def _worker_chunk(sweep: Sweep, first: int, stop: int) -> dict[str, list]:
+def _worker_chunk(sweep: Sweep, first: int, stop: int, part: Path | None = None) -> dict[str, list] | int:
     """:func:`run_chunk` in a worker process (local pool or Ray task): serial, the processes share the cores.
 
     Serial also because the pool forks: a forked child must not enter OpenMP (numba's
-    parallel loops) when its parent has, or it may hang.
+    parallel loops) when its parent has, or it may hang. With ``part`` (local pool: one file
+    system) the worker writes the part itself and returns its row count; else the rows.
     """
-    return run_chunk(sweep, first, stop, parallel=False)
+    cols = run_chunk(sweep, first, stop, parallel=False)
+    return cols if part is None else _write_part(part, cols)
 
 
 def _write_part(path: Path, cols: dict[str, list]) -> int:
@@ -318,17 +320,17 @@ def run_sweep(sweep: Sweep, out: Path, *, resume: bool = False, backend: str = "
                 if progress:
                     progress(done, len(chunks))
         else:
-            # at most two chunks per worker in flight, each written and dropped as it arrives: the
-            # driver holds a few chunks' rows, whatever the size of the sweep
+            # the workers write their parts (atomically); at most two chunks per worker in flight
             with ProcessPoolExecutor(max_workers=workers) as ex:
                 queue, futs = list(todo), {}
                 while queue or futs:
                     while queue and len(futs) < 2 * workers:
                         k = queue.pop(0)
-                        futs[ex.submit(_worker_chunk, sweep, *chunks[k])] = k
+                        futs[ex.submit(_worker_chunk, sweep, *chunks[k], _part(out, k))] = k
                     finished, _ = wait(futs, return_when=FIRST_COMPLETED)
                     for f in finished:
-                        _write_part(_part(out, futs.pop(f)), f.result())
+                        futs.pop(f)
+                        f.result()  # the part is written (or the worker's error is raised here)
                         done += 1
                         if progress:
                             progress(done, len(chunks))
