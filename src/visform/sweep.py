@@ -6,7 +6,7 @@ A sweep file (TOML)::
     base = "../scenarios/paper_fig5_50hz.toml"   # relative to the sweep file
     runs = 100                                   # random draws per grid point
     seed = 0
-    chunk_size = 50                              # runs per lock-step batch and per Parquet part
+    chunk_size = 50                              # runs per task and per Parquet part
     engine = "auto"                              # "compiled" (numba, sampled + geometric), "numpy", or auto
 
     [grid]                                       # every combination
@@ -19,7 +19,9 @@ A sweep file (TOML)::
 
 Run ``i`` gets ``SeedSequence(seed).spawn(n)[i]``: one child for its parameters, one for its
 simulation, so the numbers do not depend on the chunking, the backend or the number of
-workers. Each chunk is written to ``DIR/parts/part-NNNNN.parquet`` atomically; ``--resume``
+workers. A chunk's runs that share a batch key go through one engine call: the compiled
+engine (``visform.sim.compiled``, metrics only) where it runs the scenario, else the numpy
+engine (``visform.sim.simulate_batch``, the reference); docs/sweep.md says how they agree. Each chunk is written to ``DIR/parts/part-NNNNN.parquet`` atomically; ``--resume``
 skips the parts that exist, so an interrupted sweep finishes with no lost and no duplicated
 rows. ``DIR/results.parquet`` is one row per run and follower: the sampled parameters, the
 metrics of metrics.json, and ``status`` (``ok`` or the reason the drawn scenario was refused).
