@@ -262,6 +262,7 @@ def _run_chunk(sweep: Sweep, first: int, stop: int, parallel: bool) -> dict[str,
         if _use_compiled(sweep, scns[0]):
             metrics = compiled.follower_metrics(scns, rngs, poses0=poses0, parallel=parallel)
         else:
+            # the run's start poses (its spec keeps the base's: the engine reads poses0 only)
             runs = [dataclasses.replace(s, poses0=p) for s, p in zip(scns, poses0)]
             metrics = [r.metrics()["followers"] for r in simulate_batch(runs, rngs=rngs)]
         for (i, flat, *_), m in zip(items, metrics):
