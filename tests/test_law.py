@@ -150,9 +150,10 @@ def test_follower_wrapper_in_a_hand_written_loop_converges_on_a_static_leader():
     assert (v, w) == (0.0, 0.0) and not diag.valid
 
 
-def test_the_compiled_law_equals_the_numpy_reference():
+def test_the_compiled_law_equals_the_numpy_reference(monkeypatch):
     from visform.control import kernels
 
+    monkeypatch.setattr(kernels, "BLOCK", 1500)  # several blocks, the last one short
     if not kernels.HAVE_NUMBA:
         pytest.skip("numba not installed: only the numpy law exists")
     rng = np.random.default_rng(12)
@@ -173,10 +174,11 @@ def test_the_compiled_law_equals_the_numpy_reference():
     assert ref.diag.clamped.any() and (~ref.diag.valid).any()  # the edges were exercised
 
 
-def test_the_compiled_law_with_shared_parameter_sets_and_one_time():
+def test_the_compiled_law_with_shared_parameter_sets_and_one_time(monkeypatch):
     """Followers indexing K parameter sets, one time for the batch: equal to ppc_law on the expanded params."""
     from visform.control import kernels
 
+    monkeypatch.setattr(kernels, "BLOCK", 1024)
     if not kernels.HAVE_NUMBA:
         pytest.skip("numba not installed: only the numpy law exists")
     rng = np.random.default_rng(13)
