@@ -319,12 +319,26 @@ def bench_sweep(runs: int = 100_000, baseline_runs: int = 200) -> None:
             sw.run_sweep(spec, Path(d) / engine)
             walls[engine] = time.perf_counter() - t0
     peak_child = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-    peak_self = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    peak_self = _peak_rss_mib()
     rate_n, rate_c = baseline_runs / walls["numpy"], runs / walls["compiled"]
     print(f"sweep of paper_fig5_50hz (10 s at 50 Hz, sampled law, noise, latency), local backend, {os.cpu_count()} cores: "
           f"{runs:,} runs with the compiled engine in {walls['compiled']:.1f} s ({rate_c:.0f} runs/s; goal: 100,000 in "
           f"< 60 s), numpy engine {rate_n:.0f} runs/s ({baseline_runs} runs), ratio {rate_c / rate_n:.0f}x; "
           f"peak memory: worker {peak_child:.0f} MiB, driver {peak_self:.0f} MiB")
+
+
+def _peak_rss_mib() -> float:
+    """This process's peak resident memory since it started (VmHWM; ru_maxrss also counts the
+    parent's pages it was forked with, before the exec)."""
+    import resource
+
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:  # pragma: no cover - not Linux
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def bench_sweep_fresh() -> None:
