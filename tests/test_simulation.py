@@ -179,3 +179,23 @@ def test_random_valid_scenarios_never_leave_the_funnel_or_the_image(d):
 @given(valid_scenarios())
 def test_random_valid_scenarios_never_leave_the_funnel_or_the_image_slow(d):
     _never_leaves(d)
+
+
+@pytest.mark.slow  # LSODA takes about 90 s to give up near the singularity
+def test_a_funnel_across_the_horizon_is_a_known_limit_of_the_continuous_law():
+    # Found by the slow property test (docs/errata.md, 6): R1's funnel on q contains q = 0 (its
+    # q* = 0.056 is nearer the horizon than the image's edge), q is driven towards it, G(s) becomes
+    # singular (det G = -q^2), v grows without bound and every integrator stops. Pinned so that a
+    # fix shows here; the simulator says where it stopped instead of returning garbage.
+    import importlib.util
+
+    from conftest import ROOT
+
+    spec = importlib.util.spec_from_file_location("cx", ROOT / "tests" / "data" / "horizon_counterexample.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    s = scn.from_dict(mod.SCENARIO)
+    r1 = s.formation.params
+    assert r1.s_star[0, 1] - 0.0 < r1.C_lo[0, 1]  # the horizon lies inside R1's funnel on q
+    with pytest.raises(RuntimeError, match=r"integrator LSODA failed at t = 0\.2"):
+        simulate(s)
