@@ -8,7 +8,6 @@ Assumptions 2 and 3) and names the field of every problem, e.g.
 
 from __future__ import annotations
 
-import math
 
 import tomllib
 from dataclasses import dataclass
@@ -19,10 +18,11 @@ import numpy as np
 import tomli_w
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 
-from visform.camera import Camera, desired_feature
+from visform.camera import Camera, desired_feature, feature
 from visform.control.ppc import make_params
 from visform.formation import Formation, VelocityProfile
 from visform.funnel import funnel_constants
+from visform.geometry import relative_pose
 
 Pos = Annotated[float, Field(gt=0)]
 Vec2 = tuple[float, float]
@@ -311,26 +311,34 @@ def _merge(base: ControllerConfig, over: ControllerOverride | None) -> Controlle
     return base.model_copy(update={k: v for k, v in over.model_dump().items() if v is not None})
 
 
-def start_problems(field: str, leader_name: str, leader_pose, pose, h: float, fov) -> list[tuple[str, str]]:
-    """Assumption 2 for the follower at ``field`` (``robots[i]``): its leader's ball in front of the camera
-    and inside the image at t = 0. The problems, as :class:`ScenarioError` lists them (none: []).
+def start_visible(leader_poses, poses, h, fov):
+    """Assumption 2, batch-first: ``(rel, s0, ok)`` with ``ok`` True where the leader's ball is in front
+    of the camera and strictly inside the image at t = 0 (poses (..., 3), h (...))."""
+    rel = relative_pose(np.asarray(leader_poses, float), np.asarray(poses, float))  # (2), (4)
+    s0 = feature(rel, np.asarray(h, float))  # (10), (13)
+    fov = np.asarray(fov, float)
+    with np.errstate(invalid="ignore"):
+        ok = (rel[..., 0] > 0) & ((s0 > fov[:, 0]) & (s0 < fov[:, 1])).all(-1)
+    return rel, s0, ok
 
-    Plain floats, eqs. (2), (4), (10), (13) as :func:`~visform.geometry.relative_pose` and
-    :func:`~visform.camera.feature` write them:
-    a sweep checks every one of its starts with this.
-    """
-    c, s = math.cos(pose[2]), math.sin(pose[2])
-    dx, dy = leader_pose[0] - pose[0], leader_pose[1] - pose[1]
-    x, y = c * dx + s * dy, -s * dx + c * dy
-    if x <= 0:
-        return [(f"{field}.pose", f"the leader {leader_name} is behind the camera at t = 0 "
-                 f"(x_lf = {x:.3g} m; Assumption 2)")]
+
+def start_problems(fields: list[str], leader_names: list[str], leader_poses, poses, h, fov) -> list[tuple[str, str]]:
+    """:func:`start_visible` for followers at ``fields`` (``robots[i]``), poses (F, 3), h (F,): the
+    problems, as :class:`ScenarioError` lists them (none: [])."""
+    rel, s0, ok = start_visible(leader_poses, poses, h, fov)
     out = []
-    for k, (c_, v) in enumerate((("p", -y / x), ("q", h / x))):
-        lo, hi = fov[k]
-        if not lo < v < hi:
-            out.append((f"{field}.pose", f"the ball is outside the image at t = 0 ({c_} = {v:.4g} not in "
-                        f"({lo:.4g}, {hi:.4g}); Assumption 2)"))
+    for field, name, r, s, good in zip(fields, leader_names, rel.tolist(), s0.tolist(), ok.tolist()):
+        if good:
+            continue
+        if r[0] <= 0:
+            out.append((f"{field}.pose", f"the leader {name} is behind the camera at t = 0 "
+                        f"(x_lf = {r[0]:.3g} m; Assumption 2)"))
+            continue
+        for k, c_ in enumerate("pq"):
+            lo, hi = fov[k]
+            if not lo < s[k] < hi:
+                out.append((f"{field}.pose", f"the ball is outside the image at t = 0 ({c_} = {s[k]:.4g} not in "
+                            f"({lo:.4g}, {hi:.4g}); Assumption 2)"))
     return out
 
 
@@ -466,7 +474,7 @@ def check(spec: ScenarioFile, *, start: bool = True) -> Scenario:
             bad((f"{f}.lambda_hat0", f"sgn(h) lambda_hat0 = {np.sign(h) * lam0:g} is outside the projection set "
                  f"[1/h_max, 1/h_min] = [{1 / hmax:g}, {1 / hmin:g}]"))
         if start:
-            problems += start_problems(f, robots[leader[i]].name, robots[leader[i]].pose, r.pose, h, fov)
+            problems += start_problems([f], [robots[leader[i]].name], [robots[leader[i]].pose], [r.pose], [h], fov)
         heights.append(h)
         s_stars.append(s)
         ctrls.append(c)

@@ -172,46 +172,47 @@ def draw_run(sweep: Sweep, index: int, base_data: dict) -> tuple[dict[str, Any],
 _POSE_KEY = re.compile(r"^robots\[(\d+)\]\.pose$")
 
 
-def _scenario(base_data: dict, params: dict[str, Any], cache: dict) -> tuple[scn.Scenario, Array]:
-    """The validated scenario of one run's parameters and its start poses (N, 3); raises ScenarioError.
+def _scenario(base_data: dict, params: dict[str, Any], cache: dict) -> tuple[scn.Scenario, Array, bool]:
+    """The validated scenario of one run's parameters, its start poses (N, 3), and whether those
+    still need :func:`_refuse_bad_starts`; raises ScenarioError.
 
     Start poses (``robots[i].pose``) are what random sweeps vary most, and they change nothing
     but ``poses0`` and Assumption 2: the scenario of the other keys is validated once per chunk
-    (``cache``) and each run's start checked with :func:`visform.scenario.start_problems`, the
-    check the full validation makes. Anything else goes through the full validation.
+    (``cache``, without its start) and the starts of the chunk's runs are checked together.
+    Anything else goes through the full validation.
     """
     poses = {int(m.group(1)): v for k, v in params.items() if (m := _POSE_KEY.match(k))}
     other = {k: v for k, v in params.items() if not _POSE_KEY.match(k)}
     key = json.dumps(other, sort_keys=True, default=str)
-    entry = cache.get(key)
-    if entry is None:
+    s = cache.get(key)
+    if s is None:
         try:
             s = scn.from_dict(scn.apply_overrides(base_data, [f"{k}={_toml(v)}" for k, v in other.items()]),
                               start=not poses)
-            fm = s.formation
-            entry = (s, [(f"robots[{fi}]", fm.names[li], li, fi, float(fm.height[j])) for j, (fi, li)
-                         in enumerate(zip(fm.followers.tolist(), fm.leaders_of_followers.tolist()))],
-                     fm.camera.fov().tolist())
         except scn.ScenarioError as exc:
-            entry = exc
-        cache[key] = entry
-    if isinstance(entry, scn.ScenarioError):
-        raise entry
-    s, pairs, fov = entry
-    n = len(s.poses0)
+            s = exc
+        cache[key] = s
+    if isinstance(s, scn.ScenarioError):
+        raise s
     p0 = s.poses0.copy()
     for i, v in poses.items():
         a = np.asarray(v, float) if isinstance(v, (list, tuple)) else None
-        if i >= n or a is None or a.shape != (3,):  # unusual: let the full validation say what is wrong
+        if i >= len(p0) or a is None or a.shape != (3,):  # unusual: let the full validation say what is wrong
             s = scn.from_dict(scn.apply_overrides(base_data, [f"{k}={_toml(v)}" for k, v in params.items()]))
-            return s, s.poses0
+            return s, s.poses0, False
         p0[i] = a
-    problems = []
-    for field, leader_name, li, fi, h in pairs:
-        problems += scn.start_problems(field, leader_name, p0[li].tolist(), p0[fi].tolist(), h, fov)
-    if problems:
-        raise scn.ScenarioError(problems)
-    return s, p0
+    return s, p0, bool(poses)
+
+
+def _refuse_bad_starts(s: scn.Scenario, poses0: Array) -> list[list[tuple[str, str]]]:
+    """Assumption 2 for B starts (B, N, 3) of scenario ``s``, at once: per start, its problems ([]: none)."""
+    fm = s.formation
+    fol, lead = fm.followers, fm.leaders_of_followers
+    fov = fm.camera.fov()
+    ok = scn.start_visible(poses0[:, lead], poses0[:, fol], fm.height, fov)[2].all(-1)
+    fields, names = [f"robots[{i}]" for i in fol], [fm.names[i] for i in lead]
+    return [[] if good else scn.start_problems(fields, names, p[lead], p[fol], fm.height, fov)
+            for p, good in zip(poses0, ok)]
 
 
 def _use_compiled(sweep: Sweep, s: scn.Scenario) -> bool:
@@ -248,15 +249,28 @@ def _run_chunk(sweep: Sweep, first: int, stop: int, parallel: bool) -> dict[str,
     rows: dict[int, list[dict[str, Any]]] = {}
     groups: dict[tuple, list] = {}
     cache: dict = {}
+    unchecked: dict[int, list] = {}
     for i in range(first, stop):
         params, rng = draw_run(sweep, i, base_data)
         flat = {f"param.{k}": json.dumps(v) if isinstance(v, list) else v for k, v in params.items()}
         try:
-            s, poses0 = _scenario(base_data, params, cache)
+            s, poses0, check = _scenario(base_data, params, cache)
         except scn.ScenarioError as exc:
             rows[i] = [{"run": i, "follower": "", "status": f"refused: {exc}", **flat}]
             continue
-        groups.setdefault(batch_key(s), []).append((i, flat, s, poses0, rng))
+        item = (i, flat, s, poses0, rng)
+        if check:
+            unchecked.setdefault(id(s), []).append(item)
+        else:
+            groups.setdefault(batch_key(s), []).append(item)
+    for items in unchecked.values():
+        s = items[0][2]
+        for item, problems in zip(items, _refuse_bad_starts(s, np.stack([it[3] for it in items]))):
+            if problems:
+                i, flat = item[:2]
+                rows[i] = [{"run": i, "follower": "", "status": f"refused: {scn.ScenarioError(problems)}", **flat}]
+            else:
+                groups.setdefault(batch_key(s), []).append(item)
     for items in groups.values():
         scns, rngs, poses0 = [it[2] for it in items], [it[4] for it in items], np.stack([it[3] for it in items])
         if _use_compiled(sweep, scns[0]):
