@@ -216,16 +216,13 @@ def _refuse_bad_starts(s: scn.Scenario, poses0: Array) -> list[list[tuple[str, s
 
 
 def _use_compiled(sweep: Sweep, s: scn.Scenario) -> bool:
-    """``engine = "auto"``: the compiled engine where it runs the scenario (sampled, geometric) and numba is there."""
-    if sweep.engine == "numpy":
-        return False
+    """Whether the compiled engine runs ``s``: ``"auto"`` where it can (sampled, geometric, numba there);
+    ``"compiled"`` always (it refuses, with the reason, what it cannot run)."""
+    if sweep.engine != "auto":
+        return sweep.engine == "compiled"
     from visform.sim import compiled
 
-    fits = s.spec.sim.mode == "sampled" and s.spec.measurement.source == "geometric"
-    if sweep.engine == "compiled" and not (fits and compiled.HAVE_NUMBA):
-        raise ValueError("engine = 'compiled' runs sampled-mode scenarios with source = 'geometric' and needs "
-                         "numba: pip install 'visform[vision]'")
-    return fits and compiled.HAVE_NUMBA
+    return compiled.HAVE_NUMBA and s.spec.measurement.source == "geometric" and s.spec.sim.mode == "sampled"
 
 
 def run_chunk(sweep: Sweep, first: int, stop: int, parallel: bool = True) -> dict[str, list]:

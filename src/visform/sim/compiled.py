@@ -692,7 +692,7 @@ def follower_metrics(scenarios, rngs, poses0=None, parallel: bool = True) -> lis
     from visform.sim import batch_key
     from visform.sim.sampled import MeasurementModel, draw_noise, n_frames_of
 
-    if len({batch_key(s) for s in scenarios}) > 1:
+    if len({batch_key(s) for s in {id(s): s for s in scenarios}.values()}) > 1:
         raise ValueError("scenarios in one batch must share the tree, timing, latency and measurement kind")
     s0 = scenarios[0]
     sp = s0.spec

@@ -116,25 +116,13 @@ def frame_schedule(formation: Formation, duration: float, frame_rate_hz: float, 
     return Schedule(np.array(start), np.array(dts), np.array(drv).reshape(len(dts), R, 2), np.array(rec))
 
 
-def simulate_sampled(
-    formation: Formation,
-    loop: LoopParams,
-    poses0: Array,
-    duration: float,
-    *,
-    frame_rate_hz: float,
-    output_rate_hz: float = 100.0,
-    measurement: MeasurementModel = MeasurementModel(),
-    rng: np.random.Generator | None = None,
-    name: str = "",
-    progress: Callable[[float], None] | None = None,
-) -> SimulationResult:
-    """Run one formation at camera rate from ``poses0`` (N, 3): a batch of one of :func:`simulate_sampled_batch`."""
+def simulate_sampled(formation: Formation, loop: LoopParams, poses0: Array, duration: float, *,
+                     rng: np.random.Generator | None = None, name: str = "", **batch_keywords) -> SimulationResult:
+    """Run one formation at camera rate from ``poses0`` (N, 3): a batch of one of :func:`simulate_sampled_batch`,
+    whose keywords (``frame_rate_hz``, ``output_rate_hz``, ``measurement``, ``progress``) it passes on."""
     rng = np.random.default_rng(0) if rng is None else rng
-    batch = formation_batch([formation])
-    return simulate_sampled_batch(batch, _batch_field(loop), np.asarray(poses0, float)[None], duration, frame_rate_hz=frame_rate_hz,
-                                  output_rate_hz=output_rate_hz, measurement=measurement, rngs=[rng], names=[name],
-                                  progress=progress)[0]
+    return simulate_sampled_batch(formation_batch([formation]), _batch_field(loop), np.asarray(poses0, float)[None],
+                                  duration, rngs=[rng], names=[name], **batch_keywords)[0]
 
 
 def _batch_field(a):
