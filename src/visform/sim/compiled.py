@@ -649,7 +649,8 @@ def _metrics(formation: Formation, prm: Array, latency: int, poses0: Array, dura
     from visform.sim.continuous import output_times
     from visform.sim.sampled import frame_schedule
 
-    key = (duration, frame_rate_hz, output_rate_hz, tuple((p.times.tobytes(), p.values.tobytes()) for p in formation.profiles))
+    profiles = tuple((p.times.tobytes(), p.values.tobytes()) for p in formation.profiles)
+    key = (duration, frame_rate_hz, output_rate_hz, profiles)
     if key not in _SCHEDULES:  # the same for every chunk of a sweep
         t_out = output_times(duration, output_rate_hz)
         _SCHEDULES.clear()
