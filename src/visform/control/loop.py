@@ -33,6 +33,7 @@ from numpy.typing import ArrayLike
 from visform import funnel
 from visform.camera import own_rate_k, solve_k
 from visform.control import baselines as bl
+from visform.control import certified as cl
 from visform.control import sampled as sl
 from visform.control.ppc import clip_k, decay_k, horizon_clip_k, in_image_k, law_bounds_k, ppc_k, project_k
 from visform.control.records import PARAMS, Law, OnLost, index_of, names, state_dtype
@@ -60,11 +61,8 @@ def law_funnel_d(prm, d0: float, d1: float) -> tuple[float, float, float, float]
     (16)-(19) with (17) for ``paper`` and ``ibvs`` (which has none of its own), (S1) for ``sampled``,
     the horizon side of q bounded in both (:func:`visform.control.ppc.horizon_clip_k`).
     """
-    if prm["law"] == Law.SAMPLED:
-        lo1, hi1 = horizon_clip_k(prm, -funnel.side_bound_d(d1, prm["C_lo"][1], prm["rho_inf"][1]),
-                                  funnel.side_bound_d(d1, prm["C_hi"][1], prm["rho_inf"][1]))
-        return (-funnel.side_bound_d(d0, prm["C_lo"][0], prm["rho_inf"][0]), lo1,
-                funnel.side_bound_d(d0, prm["C_hi"][0], prm["rho_inf"][0]), hi1)
+    if prm["law"] == Law.SAMPLED or prm["law"] == Law.CERTIFIED:
+        return sl.sampled_funnel_d(prm, d0, d1)
     return law_bounds_k(prm, d0, d1)
 
 
@@ -144,11 +142,15 @@ def init_state_k(prm, st) -> None:
     st["rate_prev"] = 0.0
     st["lost"] = 0
     st["started"] = False
+    st["box_on"] = False
+    st["flags"] = 0
     for c in range(2):
         st["cmd"][c] = 0.0
+        st["ua"][c] = 0.0
         st["s_last"][c] = math.nan
         for r in range(st["hist"].shape[0]):
             st["hist"][r, c] = 0.0
+            st["ua_hist"][r, c] = 0.0
     for r in range(5):
         st["x"][r] = 0.0
         st["x_now"][r] = 0.0
@@ -196,6 +198,22 @@ def _sampled_law(prm, st, z0: float, z1: float, valid: bool, t: float):
 
 
 @kernel
+def _certified_law(prm, st, z0: float, z1: float, valid: bool, t: float):
+    """(C1)-(C3) on this frame: the sampled law's command as the nominal one, then the certified command
+    closest to it; ``st["flags"]`` says how it went. Before the first measurement: 0."""
+    v, omega, clamped = _sampled_law(prm, st, z0, z1, valid, t)
+    flags = cl.box_update_k(prm, st, z0, z1, valid)
+    if st["box_on"]:
+        v, omega, f = cl.certify_k(prm, st, t, v, omega)
+        flags |= f
+    else:
+        v, omega = 0.0, 0.0
+        flags |= cl.UNCERTIFIED if st["started"] else 0
+    st["flags"] = flags
+    return v, omega, clamped
+
+
+@kernel
 def step_k(prm, st, z0: float, z1: float, t: float):
     """One camera frame of one follower: measurement ``(z0, z1)`` (normalized, NaN when not detected) at ``t``.
 
@@ -222,7 +240,7 @@ def step_k(prm, st, z0: float, z1: float, t: float):
     s0, s1 = (z0, z1) if valid else (c0, c1)
     if valid:
         s_last[0], s_last[1] = z0, z1
-    elif law != Law.SAMPLED:
+    elif law != Law.SAMPLED and law != Law.CERTIFIED:
         s_last[0], s_last[1] = c0, c1
     v, omega, rate, clamped, lam_out = 0.0, 0.0, 0.0, False, 0.0
     if law == Law.PAPER:
@@ -238,20 +256,25 @@ def step_k(prm, st, z0: float, z1: float, t: float):
     elif law == Law.CBF:
         v, omega, clamped = bl.cbf_k(prm, s0, s1, bl.cbf_horizon_k(prm))  # clamped: the filter changed the IBVS command
         lam_out = prm["lam_ibvs"]
-    else:
+    elif law == Law.SAMPLED:
         v, omega, clamped = _sampled_law(prm, st, z0, z1, valid, t)
         s0, s1, lam_out = st["x_now"][0], st["x_now"][1], st["x_now"][4]
-    if not valid:
+    else:
+        v, omega, clamped = _certified_law(prm, st, z0, z1, valid, t)
+        s0, s1, lam_out = st["x_now"][0], st["x_now"][1], st["x_now"][4]
+    if not valid and law != Law.CERTIFIED:  # the certified law carries its box through lost frames
         mode = prm["on_lost"]
         if not within or mode == OnLost.STOP:
             v, omega = 0.0, 0.0
         elif mode == OnLost.HOLD:
             v, omega = st["cmd"][0], st["cmd"][1]
     nv, nw, sat = saturate_k(prm, v, omega, st["cmd"][0], st["cmd"][1])
-    hist = st["hist"]
+    hist, uah = st["hist"], st["ua_hist"]
     for j in range(hist.shape[0] - 1):
         hist[j, 0], hist[j, 1] = hist[j + 1, 0], hist[j + 1, 1]
+        uah[j, 0], uah[j, 1] = uah[j + 1, 0], uah[j + 1, 1]
     hist[hist.shape[0] - 1, 0], hist[hist.shape[0] - 1, 1] = nv, nw
+    uah[hist.shape[0] - 1, 0], uah[hist.shape[0] - 1, 1] = st["ua"][0], st["ua"][1]
     st["cmd"][0], st["cmd"][1] = nv, nw
     st["t_prev"] = t
     st["lam_hat"] = lam_hat
@@ -265,7 +288,7 @@ def predicted_next_k(prm, st) -> tuple[float, float]:
     detector's gate. Sampled law: its filter through the commands held since the last capture (S3);
     paper and ibvs: the last measurement moved by (14) with the last command over one frame."""
     T = prm["frame_period"]
-    if prm["law"] == Law.SAMPLED:
+    if prm["law"] == Law.SAMPLED or prm["law"] == Law.CERTIFIED:
         if not st["started"]:
             return math.nan, math.nan
         now = st["x_now"]  # scratch: step_k refills it from x each frame
@@ -342,6 +365,9 @@ def make_loop_params(
     sd_beta: Array | None = None,
     cbf_alpha: float | Array = bl.CBF_ALPHA,
     drift_bound: Array | float = 0.0,
+    velocity_lag: Array | float = 0.0,
+    leader_speed: float | Array | None = None,
+    noise_bound_px: float | Array | None = None,
 ) -> np.recarray:
     """The records of :func:`visform.control.ppc.make_params` with the per-frame loop's fields set.
 
@@ -391,6 +417,21 @@ def make_loop_params(
     if not (np.isfinite(drift) & (drift >= 0)).all():
         raise ValueError("drift_bound must be finite and >= 0 (normalized units/s)")
     P.drift_bound = drift
+    lag = np.broadcast_to(np.asarray(velocity_lag, float), shape + (2,))
+    if not (np.isfinite(lag) & (lag >= 0)).all():
+        raise ValueError("velocity_lag must be finite and >= 0 (s)")
+    P.lag = lag
+    speed = full(leader_speed)
+    if (np.isnan(speed) | (speed < 0)).any():
+        raise ValueError("leader_speed must be >= 0 (m/s)")
+    P.leader_speed = speed
+    nb = 4.0 * full(noise_px) if noise_bound_px is None else full(noise_bound_px)
+    if (np.isnan(nb) | (nb < 0)).any():
+        raise ValueError("noise_bound_px must be >= 0 (px)")
+    P.noise_bound = (nb + (0.5 if quantize else 0.0))[..., None] / np.asarray(focal, float)
+    cert = P.law == Law.CERTIFIED
+    if cert.any() and not (np.isfinite(P.v_max[cert]).all() and np.isfinite(P.omega_max[cert]).all()):
+        raise ValueError("law 'certified' needs finite v_max and omega_max (its worst case is bounded by them)")
     return P
 
 

@@ -22,6 +22,7 @@ class Law(IntEnum):
     IBVS = 2  # classic IBVS with the true h, no funnel: the baseline
     FUNNEL_SD = 3  # sampled-data funnel control (Lanza et al., arXiv 2303.00523), docs/baselines.md
     CBF = 4  # IBVS filtered by a sampled-data CBF keeping the ball in the image (Breeden et al.), docs/baselines.md
+    CERTIFIED = 5  # the sampled law with a per-frame worst-case certificate (C1)-(C3), docs/certified.md
 
 
 class OnLost(IntEnum):
@@ -88,6 +89,10 @@ PARAMS = np.dtype([
     ("sd_beta", *_F2),  # funnel_sd: magnitude of the safety branch, image velocity (normalized units/s)
     ("cbf_alpha", "f8"),  # cbf: the class-K function alpha(b) = cbf_alpha b, 1/s
     ("drift_bound", *_F2),  # both: bound on the image velocity the law does not command (leader, model), 1/s
+    # the certified law's declared bounds (docs/certified.md); lag: the kinematic plant follows it too
+    ("lag", *_F2),  # time constants of the velocity loop's first-order lag (v, omega), s (0: none)
+    ("leader_speed", "f8"),  # bound on the leader's speed, m/s
+    ("noise_bound", *_F2),  # hard bound on the measurement's error, normalized units
 ], align=True)
 
 
@@ -105,4 +110,12 @@ def state_dtype(latency: int) -> np.dtype:
         ("x_now", "f8", (5,)),  # that estimate predicted to the present (latency compensation, S3)
         ("started", "?"),  # the filter has been initialized
         ("hist", "f8", (int(latency) + 1, 2)),  # the commands of the last latency + 1 frames, oldest first
+        # the certified law (C1)-(C3)
+        ("ua_hist", "f8", (int(latency) + 1, 2)),  # the velocity (after the lag) at the start of each hist frame
+        ("ua", "f8", (2,)),  # the velocity now
+        ("box", "f8", (2, 2)),  # the box of the present feature, [coordinate, lo/hi]
+        ("mbox", "f8", (2, 2)),  # scratch: the measurement's box
+        ("box_on", "?"),  # the box exists
+        ("flags", "i8"),  # this frame's certificate flags (control.certified)
+        ("lp", "f8", (12, 3)),  # scratch: the half-planes of (C3)
     ], align=True)

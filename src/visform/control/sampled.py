@@ -27,7 +27,7 @@ import numpy as np
 
 from visform import funnel
 from visform.camera import own_rate_k, solve_k
-from visform.control.ppc import clip_k, decay_k
+from visform.control.ppc import clip_k, decay_k, horizon_clip_k
 from visform.geometry import Array
 from visform.jit import kernel
 
@@ -141,6 +141,16 @@ def lam_in_set_k(prm, lam: float) -> float:
     """lam kept in the projection set ``[1/h_max, 1/h_min]`` (times sgn h) after each update (S2)."""
     hs = prm["h_sign"]
     return hs * clip_k(hs * lam, prm["lam_lo"], prm["lam_hi"])
+
+
+@kernel
+def sampled_funnel_d(prm, d0: float, d1: float) -> tuple[float, float, float, float]:
+    """The per-side funnel (S1) from the decay factors, the horizon side of q bounded
+    (:func:`visform.control.ppc.horizon_clip_k`): ``(lower_p, lower_q, upper_p, upper_q)``."""
+    lo1, hi1 = horizon_clip_k(prm, -funnel.side_bound_d(d1, prm["C_lo"][1], prm["rho_inf"][1]),
+                              funnel.side_bound_d(d1, prm["C_hi"][1], prm["rho_inf"][1]))
+    return (-funnel.side_bound_d(d0, prm["C_lo"][0], prm["rho_inf"][0]), lo1,
+            funnel.side_bound_d(d0, prm["C_hi"][0], prm["rho_inf"][0]), hi1)
 
 
 @kernel

@@ -343,7 +343,7 @@ class SilPlant:
                 "wall_s": wall_s, "batch": 1, "noise_px": 0.0, "quantize": False, "dropout_prob": 0.0,
                 "dropout_burst_frames": 1, "source": "rendered (ROS software in the loop)"}
         counters = {"lost": np.zeros(nF, int), "saturated": np.zeros(nF, int), "clamped": np.zeros(nF, int),
-                    "frames": self.k}
+                    "uncertified": np.zeros(nF, int), "inconsistent": np.zeros(nF, int), "frames": self.k}
         return SimulationResult(
             name=self.scenario.name, formation=fm, t=t, poses=poses, rel=rel, s=s, e=s - P.s_star,
             lower=lower, upper=upper, lam_hat=self.out_lam[:r], v=self.out_cmd[:r, :, 0], omega=self.out_cmd[:r, :, 1],

@@ -193,10 +193,12 @@ def _follower(spec: ScenarioFile, i: int, leader_name: str, leader_pose, cam, st
                   else "controller.horizon_margin_px")
         bad((mfield, f"the horizon bound |q*| - m = {abs(s[1]) * cam.fy - c.horizon_margin_px:.3g} px must exceed "
              f"rho_inf ({c.rho_inf_px:g} px): q* = {s[1]:.4g} is too near the horizon (docs/errata.md, 7)"))
-    if spec.sim.mode == "continuous" and c.law in ("sampled", "funnel_sd"):
-        lfield = f"{f}.controller.law" if (r.controller and r.controller.law is not None) else "controller.law"
+    lfield = f"{f}.controller.law" if (r.controller and r.controller.law is not None) else "controller.law"
+    if spec.sim.mode == "continuous" and c.law in ("sampled", "funnel_sd", "certified"):
         bad((lfield, f"'{c.law}' is a sampled-data law: set [sim] mode = \"sampled\" (and a frame rate), or law = "
              "\"paper\", \"ibvs\" or \"cbf\""))
+    if c.law == "certified" and (spec.limits.v_max is None or spec.limits.omega_max is None):
+        bad((lfield, "'certified' bounds its worst case by the actuator limits: set [limits] v_max and omega_max"))
     lam0 = r.lambda_hat0 if r.lambda_hat0 is not None else np.sign(h) / hmax
     if hb_ok and not (1 / hmax <= np.sign(h) * lam0 <= 1 / hmin):
         bad((f"{f}.lambda_hat0", f"sgn(h) lambda_hat0 = {np.sign(h) * lam0:g} is outside the projection set "

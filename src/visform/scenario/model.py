@@ -37,6 +37,29 @@ class Scenario:
         """The noise the sampled law's filter assumes: as given, else [measurement] noise_px."""
         return float(c.measurement_noise_px) if c.measurement_noise_px is not None else self.spec.measurement.noise_px
 
+    def leader_speed(self) -> np.ndarray:
+        """The leader speed bound of each follower (m/s) the certified law assumes: ``[bounds] leader_speed``, else
+        a driven leader's largest speed and a following leader's ``v_max`` (inf when it has none)."""
+        fm, spec = self.formation, self.spec
+        if spec.bounds.leader_speed is not None:
+            return np.full(len(fm.follower_names), float(spec.bounds.leader_speed))
+        driven = [int(i) for i in fm.driven]
+        out = []
+        for a in fm.leaders_of_followers:
+            if int(a) in driven:
+                out.append(float(np.abs(fm.profiles[driven.index(int(a))].values[:, 0]).max(initial=0.0)))
+            else:
+                out.append(np.inf if spec.limits.v_max is None else float(spec.limits.v_max))
+        return np.array(out)
+
+    def noise_bound_px(self) -> float:
+        """The hard bound on the detector's error the certified law assumes (px, before quantization's half pixel):
+        ``[bounds] noise_px``, else ``measurement.noise_max_px``, else 4 ``measurement.noise_px``."""
+        b, m = self.spec.bounds, self.spec.measurement
+        if b.noise_px is not None:
+            return float(b.noise_px)
+        return float(m.noise_max_px) if m.noise_max_px is not None else 4.0 * float(m.noise_px)
+
     def loop_params(self):
         """The per-frame controller of every follower: its record (:data:`visform.control.records.PARAMS`), (F,)."""
         from visform.control.loop import make_loop_params
@@ -62,6 +85,9 @@ class Scenario:
                      if all(c.sd_beta_px_s is not None for c in cs) else None),
             cbf_alpha=np.array([c.cbf_alpha for c in cs]),
             drift_bound=np.array([c.drift_bound_px_s for c in cs]) / fm.camera.focal,
+            velocity_lag=np.array(lim.velocity_lag_s, float),
+            leader_speed=self.leader_speed(),
+            noise_bound_px=self.noise_bound_px(),
         )
 
     def scene(self):

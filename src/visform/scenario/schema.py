@@ -74,6 +74,7 @@ class SimConfig(_Model):
 class MeasurementConfig(_Model):
     source: Literal["geometric", "rendered", "mujoco"] = "geometric"
     noise_px: NonNeg = 0.0  # geometric: Gaussian pixel noise
+    noise_max_px: NonNeg | None = None  # geometric: the Gaussian truncated at this bound (None: not truncated)
     ball_radius: Pos = 0.04  # rendered: m
     image_noise: NonNeg = 2.0  # rendered: sensor noise, grey levels
     blur_px: NonNeg = 0.0  # rendered: Gaussian blur sigma
@@ -89,6 +90,18 @@ class LimitsConfig(_Model):
     omega_max: Pos | None = None  # rad/s
     a_max: Pos | None = None  # m/s^2
     alpha_max: Pos | None = None  # rad/s^2
+    # the velocity loop's response: a first-order lag per channel (v, omega), s. The kinematic plant of the
+    # sampled simulator follows it; the certified law assumes it (docs/certified.md)
+    velocity_lag_s: Annotated[tuple[NonNeg, NonNeg], Strict(False)] = (0.0, 0.0)
+
+
+class BoundsConfig(_Model):
+    """What the user declares about the world, for the certified law and ``visform certify`` (docs/certified.md).
+    The interval of h is ``controller.height_bounds``, the latency ``sim.latency_frames``, the actuator limits and
+    the velocity loop's lag ``[limits]``."""
+
+    leader_speed: NonNeg | None = None  # m/s, every leader; None: a driven leader's largest speed, else v_max
+    noise_px: NonNeg | None = None  # hard bound on the detector's error, px; None: noise_max_px, else 4 noise_px
 
 
 class CameraConfig(_Model):
@@ -113,7 +126,7 @@ class ControllerConfig(_Model):
     transform: Literal["paper", "centered"] = "paper"
     funnel: Literal["horizon", "paper"] = "horizon"  # horizon: q's funnel bounded by the horizon (docs/errata.md, 7)
     horizon_margin_px: NonNeg = 0.0  # m of the horizon bound |q*| - m, in pixels
-    law: Literal["paper", "sampled", "ibvs", "funnel_sd", "cbf"] = "paper"
+    law: Literal["paper", "sampled", "ibvs", "funnel_sd", "cbf", "certified"] = "paper"
     on_lost: Literal["stop", "hold", "coast"] = "hold"
     max_lost_frames: Annotated[int, Field(ge=0)] = 25
     bandwidth: Pos | None = None  # sampled law, rad/s; default max(4, 3 decay)
@@ -167,6 +180,7 @@ class ScenarioFile(_Model):
     sim: SimConfig = SimConfig()
     measurement: MeasurementConfig = MeasurementConfig()
     limits: LimitsConfig = LimitsConfig()
+    bounds: BoundsConfig = BoundsConfig()
     camera: CameraConfig = CameraConfig()
     controller: ControllerConfig = ControllerConfig()
     robots: Annotated[list[RobotConfig], Field(min_length=2)]

@@ -35,7 +35,8 @@ def measurement_model(scenario):
     from visform.sim.sampled import MeasurementModel
 
     m = scenario.spec.measurement
-    return MeasurementModel(m.noise_px, m.quantize, m.dropout_prob, m.dropout_burst_frames, m.source, m.ball_radius,
+    return MeasurementModel(m.noise_px, m.quantize, m.dropout_prob, m.dropout_burst_frames,
+                            float("inf") if m.noise_max_px is None else m.noise_max_px, m.source, m.ball_radius,
                             m.image_noise, m.blur_px)
 
 
@@ -89,6 +90,8 @@ def simulate_batch(scenarios, rngs=None, progress=None):
         np.array([s.spec.measurement.noise_px for s in scenarios]), m.quantize,
         np.array([s.spec.measurement.dropout_prob for s in scenarios]),
         np.array([s.spec.measurement.dropout_burst_frames for s in scenarios]),
+        np.array([np.inf if s.spec.measurement.noise_max_px is None else s.spec.measurement.noise_max_px
+                  for s in scenarios]),
         m.source, m.ball_radius, m.image_noise, m.blur_px,
     )
     rngs = rngs or [run_generator(s) for s in scenarios]

@@ -38,8 +38,8 @@ def follower_metrics(scenarios, rngs, poses0=None, parallel: bool = True) -> lis
     ``parallel``: the runs go over all cores (numba threads); else one after the other.
     """
     from visform.sim import batch_key
-    from visform.sim.engine import run_batch_k, run_k, workspace_k
-    from visform.sim.sampled import MeasurementModel, draw_noise, n_frames_of
+    from visform.sim.engine import N_COUNTS, run_batch_k, run_k, workspace_k
+    from visform.sim.sampled import MeasurementModel, counter_dict, draw_noise, n_frames_of, truncate_noise
 
     distinct = {id(s): s for s in scenarios}
     if len({batch_key(s) for s in distinct.values()}) > 1:
@@ -59,6 +59,7 @@ def follower_metrics(scenarios, rngs, poses0=None, parallel: bool = True) -> lis
         draw_noise(r, n_frames, F, out=(noise[b], unif[b]))
     meas = [s.spec.measurement for s in scenarios]
     noise_px = np.array([m.noise_px for m in meas], float)
+    truncate_noise(noise, noise_px, np.array([np.inf if m.noise_max_px is None else m.noise_max_px for m in meas]))
     burst = np.array([m.dropout_burst_frames for m in meas], np.int64)
     p_start = np.asarray(MeasurementModel(dropout_prob=np.array([m.dropout_prob for m in meas]),
                                           dropout_burst_frames=burst).burst_start_prob(), float)
@@ -66,7 +67,7 @@ def follower_metrics(scenarios, rngs, poses0=None, parallel: bool = True) -> lis
     h = np.stack([s.formation.height for s in scenarios]).astype(float)
     st = initial_state(prm)
     acc = np.zeros((B, F), ACC)
-    counts = np.zeros((B, F, 3), np.int64)
+    counts = np.zeros((B, F, N_COUNTS), np.int64)
     args = (sh["fol"], sh["lead"], sh["driven"], sh["cam"], sh["fov"], bool(sp.measurement.quantize), sh["start"],
             sh["seg_dt"], sh["seg_drv"], sh["seg_rec"], sh["t_out"], sh["tail"])
     poses0 = np.ascontiguousarray(poses0)
@@ -83,7 +84,7 @@ def follower_metrics(scenarios, rngs, poses0=None, parallel: bool = True) -> lis
     leaders = [fm.names[i] for i in fm.leaders_of_followers]
     out = []
     for b in range(B):
-        c = {"lost": counts[b, :, 0], "saturated": counts[b, :, 1], "clamped": counts[b, :, 2], "frames": n_frames}
+        c = counter_dict(counts[b], n_frames)
         out.append(follower_rows(acc[b], sh["t_out"], names, leaders, [LAWS[i] for i in prm[b]["law"]],
                                  1.0 / h[b], c))
     return out

@@ -23,7 +23,9 @@ import math
 import numpy as np
 
 from visform.camera import feature_k, visible_k
+from visform.control.certified import INCONSISTENT, UNCERTIFIED
 from visform.control.loop import step_k
+from visform.control.records import Law
 from visform.control.ppc import decay_k
 from visform.geometry import arc_turned_k, relative_k, wrap_k
 from visform.jit import kernel, prange
@@ -32,6 +34,9 @@ from visform.sim.metrics import accumulate_k, reset_k
 # columns of a frame's per-follower info: the step's outputs, then the measurement it was given
 (I_V, I_W, I_VALID, I_SAT, I_CLAMPED, I_LAM, I_SP, I_SQ, I_VRAW, I_WRAW, I_ZP, I_ZQ) = range(12)
 N_INFO = 12
+# columns of a run's per-follower frame counts
+(C_LOST, C_SAT, C_CLAMPED, C_UNCERTIFIED, C_INCONSISTENT) = range(5)
+N_COUNTS = 5
 
 
 @kernel
@@ -61,7 +66,8 @@ def dropout_k(bursts: int, u: float, p_start: float, burst_len: int) -> tuple[bo
 @kernel
 def control_frame_k(prm, st, z, t: float, info, counts) -> None:
     """:func:`visform.control.loop.step_k` for every follower on measurements ``z`` (F, 2);
-    ``info`` (F, N_INFO) gets its outputs and ``counts`` (F, 3) the lost, saturated and clamped frames."""
+    ``info`` (F, N_INFO) gets its outputs and ``counts`` (F, N_COUNTS) the lost, saturated, clamped frames and the
+    certified law's uncertified and inconsistent ones (:mod:`visform.control.certified`)."""
     for j in range(prm.shape[0]):
         r = step_k(prm[j], st[j], z[j, 0], z[j, 1], t)
         info[j, I_V], info[j, I_W], info[j, I_VALID], info[j, I_SAT], info[j, I_CLAMPED] = r[0], r[1], r[2], r[3], r[4]
@@ -71,6 +77,9 @@ def control_frame_k(prm, st, z, t: float, info, counts) -> None:
         counts[j, 0] += 0 if r[2] else 1
         counts[j, 1] += 1 if r[3] else 0
         counts[j, 2] += 1 if r[4] else 0
+        if prm[j]["law"] == Law.CERTIFIED:
+            counts[j, 3] += 1 if st[j]["flags"] & UNCERTIFIED else 0
+            counts[j, 4] += 1 if st[j]["flags"] & INCONSISTENT else 0
 
 
 @kernel
@@ -97,6 +106,40 @@ def move_k(poses, heading, trig, u, dt: float) -> None:
         poses[i, 0], poses[i, 1], poses[i, 2], heading[i, 0], heading[i, 1] = arc_turned_k(
             poses[i, 0], poses[i, 1], poses[i, 2], heading[i, 0], heading[i, 1], u[i, 0], u[i, 1], dt,
             trig[i, 1], trig[i, 2])
+
+
+LAG_SUBSTEP_S = 0.002  # a lagged follower's piece is moved in substeps no longer than this
+
+
+@kernel
+def lagged_move_k(prm, fol, poses, heading, trig, u, ua, um, dt: float) -> None:
+    """:func:`move_k` with every follower's velocity loop a first-order lag (``prm[j]["lag"]``, s per channel)
+    from its held command ``u``; ``ua`` (N, 2) the velocities (updated), ``um`` scratch. Each substep moves on
+    the arc of the substep's exact mean velocity. With no lag anywhere: :func:`move_k` on ``u`` itself."""
+    lagged = False
+    for j in range(fol.shape[0]):
+        lagged = lagged or prm[j]["lag"][0] > 0 or prm[j]["lag"][1] > 0
+    if not lagged:
+        move_k(poses, heading, trig, u, dt)
+        for j in range(fol.shape[0]):
+            ua[fol[j], 0], ua[fol[j], 1] = u[fol[j], 0], u[fol[j], 1]
+        return
+    n = max(1, int(math.ceil(dt / LAG_SUBSTEP_S)))
+    h = dt / n
+    for i in range(poses.shape[0]):
+        um[i, 0], um[i, 1] = u[i, 0], u[i, 1]
+    for _ in range(n):
+        for j in range(fol.shape[0]):
+            f = fol[j]
+            for c in range(2):
+                tau = prm[j]["lag"][c]
+                if tau > 0:
+                    g = -math.expm1(-h / tau)  # 1 - e^{-h/tau}
+                    um[f, c] = u[f, c] + (ua[f, c] - u[f, c]) * (tau / h) * g
+                    ua[f, c] = u[f, c] + (ua[f, c] - u[f, c]) * (1.0 - g)
+                else:
+                    um[f, c] = ua[f, c] = u[f, c]
+        move_k(poses, heading, trig, um, h)
 
 
 @kernel
@@ -130,7 +173,7 @@ def sample_k(prm, h, poses, heading, lead, fol, u, info, t: float, tail: bool, l
 def workspace_k(F: int, N: int, L: int):
     """The arrays one run works in (:func:`run_k` allocates nothing itself)."""
     return (np.empty((N, 3)), np.empty((N, 2)), np.empty((N, 3)), np.empty((N, 2)), np.empty((F, L + 1, 2)),
-            np.empty(F, np.int64), np.empty((F, 2)), np.empty((F, N_INFO)))
+            np.empty(F, np.int64), np.empty((F, 2)), np.empty((F, N_INFO)), np.empty((N, 2)), np.empty((N, 2)))
 
 
 @kernel
@@ -140,20 +183,22 @@ def run_k(prm, st, h, poses0, fol, lead, driven, cam, fov, quantize, start, seg_
     """One run with the geometric detector model through every frame (module docstring).
 
     ``prm``, ``st`` (F,) parameter and state records, ``h`` (F,) the true heights, ``poses0`` (N, 3),
-    ``cam = (fx, fy, cx, cy)``, the schedule's arrays, ``noise`` (frames, F, 2) standard normals and
-    ``unif`` (frames, F) uniforms of this run; ``acc`` (F,) metrics, ``counts`` (F, 3) frame counts;
+    ``cam = (fx, fy, cx, cy)``, the schedule's arrays, ``noise`` (frames, F, 2) standard normals (truncated
+    by :func:`visform.sim.sampled.truncate_noise`) and
+    ``unif`` (frames, F) uniforms of this run; ``acc`` (F,) metrics, ``counts`` (F, N_COUNTS) frame counts;
     ``ws`` its :func:`workspace_k`.
     """
     F, N = fol.shape[0], poses0.shape[0]
     T = prm[0]["frame_period"]
     L = st[0]["hist"].shape[0] - 1
     n_frames = start.shape[0] - 1
-    poses, heading, trig, u, ring, bursts, z, info = ws  # ring: the measurements of the last L + 1 frames
+    poses, heading, trig, u, ring, bursts, z, info, ua, um = ws  # ring: the measurements of the last L + 1 frames
     for i in range(N):
         for c in range(3):
             poses[i, c] = poses0[i, c]
         trig[i, 0], trig[i, 1], trig[i, 2] = 0.0, 0.0, 1.0  # h = 0: sin 0, cos 0
         u[i, 0], u[i, 1] = 0.0, 0.0
+        ua[i, 0], ua[i, 1] = 0.0, 0.0
     set_heading_k(poses, heading)
     for j in range(F):
         bursts[j] = 0
@@ -162,7 +207,7 @@ def run_k(prm, st, h, poses0, fol, lead, driven, cam, fov, quantize, start, seg_
         for r in range(L + 1):
             ring[j, r, 0], ring[j, r, 1] = math.nan, math.nan
         reset_k(acc[j])
-        for c in range(3):
+        for c in range(N_COUNTS):
             counts[j, c] = 0
     fx, fy, cx, cy = cam[0], cam[1], cam[2], cam[3]
     n_out = t_out.shape[0]
@@ -192,7 +237,7 @@ def run_k(prm, st, h, poses0, fol, lead, driven, cam, fov, quantize, start, seg_
                 for d in range(driven.shape[0]):
                     u[driven[d], 0] = seg_drv[e, d, 0]
                     u[driven[d], 1] = seg_drv[e, d, 1]
-                move_k(poses, heading, trig, u, seg_dt[e])
+                lagged_move_k(prm, fol, poses, heading, trig, u, ua, um, seg_dt[e])
             rec = seg_rec[e]
             if rec >= 0:
                 sample_k(prm, h, poses, heading, lead, fol, u, info, t_out[rec], tail[rec], rec == n_out - 1, cam, fov,

@@ -143,6 +143,8 @@ def follower_rows(acc: np.ndarray, t: np.ndarray, names: list[str], leaders: lis
             "funnel_clamped_samples": int(a["clamped_samples"]),
             "funnel_clamped_frames": int(counters["clamped"][j]) if frames else 0,
             "lost_frames": int(counters["lost"][j]) if frames else 0,
+            "uncertified_frames": int(counters["uncertified"][j]) if frames else 0,
+            "inconsistent_frames": int(counters["inconsistent"][j]) if frames else 0,
             "saturated_fraction": float(counters["saturated"][j] / frames) if frames else 0.0,
             "peak_abs_v": _finite(a["peak_v"]),
             "peak_abs_omega": _finite(a["peak_w"]),

@@ -43,6 +43,7 @@ class MeasurementModel:
     quantize: bool = False
     dropout_prob: float | Array = 0.0  # long-run fraction of frames lost
     dropout_burst_frames: int | Array = 1
+    noise_max_px: float | Array = np.inf  # the Gaussian noise truncated at this bound (a detector with a hard bound)
     source: str = "geometric"  # "rendered": draw the camera image, detect the ball; "mujoco": MuJoCo physics and images
     ball_radius: float = 0.04
     image_noise: float = 2.0
@@ -71,6 +72,23 @@ def draw_noise(rng: np.random.Generator, n_frames: int, n_followers: int,
     rng.standard_normal(out=out[0])
     rng.random(out=out[1])
     return out
+
+
+def truncate_noise(noise: Array, noise_px: Array, noise_max_px: Array) -> Array:
+    """The standard normals of a run's pixel noise clipped at ``noise_max_px / noise_px`` (in place): the
+    detector's error then never exceeds ``noise_max_px``. Leading axes of ``noise`` match the arrays'."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c = np.where(np.asarray(noise_px, float) > 0, np.asarray(noise_max_px, float) / np.asarray(noise_px, float),
+                     np.inf)
+    c = np.reshape(c, np.shape(c) + (1,) * (noise.ndim - np.ndim(c)))
+    return np.clip(noise, -c, c, out=noise)
+
+
+def counter_dict(counts: Array, n_frames: int) -> dict:
+    """A run's frame counts (F, N_COUNTS) by name, as :func:`visform.sim.metrics.follower_rows` reads them."""
+    return {"lost": counts[:, engine.C_LOST], "saturated": counts[:, engine.C_SAT], "clamped": counts[:, engine.C_CLAMPED],
+            "uncertified": counts[:, engine.C_UNCERTIFIED], "inconsistent": counts[:, engine.C_INCONSISTENT],
+            "frames": n_frames}
 
 
 def n_frames_of(duration: float, frame_rate_hz: float) -> int:
@@ -161,7 +179,7 @@ class Recording:
     @classmethod
     def empty(cls, n_out: int, n: int, f: int) -> Recording:
         return cls(np.zeros((n_out, n, 3)), np.zeros((n_out, n, 2)), np.zeros((n_out, f, 3)),
-                   np.zeros((n_out, f, engine.N_INFO)), np.zeros(f, ACC), np.zeros((f, 3), np.int64))
+                   np.zeros((n_out, f, engine.N_INFO)), np.zeros(f, ACC), np.zeros((f, engine.N_COUNTS), np.int64))
 
 
 def _shared(formation: Formation, duration: float, frame_rate_hz: float, output_rate_hz: float):
@@ -228,6 +246,7 @@ def _run_frames(sh: dict, formation: Formation, prm: np.ndarray, poses0: Array, 
     trig = np.zeros((N, 3))
     trig[:, 2] = 1.0
     u = np.zeros((N, 2))
+    ua, um = np.zeros((N, 2)), np.zeros((N, 2))
     info = np.zeros((F, engine.N_INFO))
     predicted = np.full((F, 2), np.nan)
     flag_counts = np.zeros((F, 3), np.int64)
@@ -247,7 +266,7 @@ def _run_frames(sh: dict, formation: Formation, prm: np.ndarray, poses0: Array, 
             if dt > 0:
                 u[driven] = sh["seg_drv"][e]
                 if plant is None:
-                    engine.move_k(poses, heading, trig, u, dt)
+                    engine.lagged_move_k(prm, fol, poses, heading, trig, u, ua, um, dt)
                 else:
                     plant.advance(u, dt)
                     poses = plant.poses()
@@ -301,6 +320,7 @@ def simulate_sampled_batch(
             rec = _run_frames(sh, fb, prm, poses0[b], measurement, rngs[b], progress, scene)
         else:
             noise, unif = draw_noise(rngs[b], n_frames, nF)
+            truncate_noise(noise, noise_px[b], np.broadcast_to(measurement.noise_max_px, (B,))[b])
             rec = _run_geometric(sh, prm, np.ascontiguousarray(fb.height, float),
                                  np.ascontiguousarray(poses0[b], float), bool(measurement.quantize), noise, unif,
                                  float(noise_px[b]), int(burst_len[b]), float(p_start[b]))
@@ -326,8 +346,7 @@ def _result(fm: Formation, prm: np.ndarray, t_out: Array, rec: Recording, info: 
     lower, upper = law_funnel(prm, t_out[:, None])
     pl, pu = paper_funnel(prm, t_out[:, None])  # the paper's (16)-(19), as max_paper_funnel_ratio measures
     info_ = rec.info
-    counters = {"lost": rec.counts[:, 0], "saturated": rec.counts[:, 1], "clamped": rec.counts[:, 2],
-                "frames": n_frames}
+    counters = counter_dict(rec.counts, n_frames)
     if rec.flags is not None:
         counters.update(wrong_target=rec.flags[:, 0], ambiguous=rec.flags[:, 1], occluded=rec.flags[:, 2])
     return SimulationResult(

@@ -18,7 +18,7 @@ from visform.sweep.spec import Sweep
 
 METRIC_KEYS = ("fov_violated", "max_funnel_ratio", "max_paper_funnel_ratio", "steady_state_error_px",
                "settling_time_s", "lambda_hat_final", "formation_error_final_m", "saturated_fraction",
-               "lost_frames", "funnel_clamped_frames", "peak_abs_v", "peak_abs_omega")
+               "lost_frames", "funnel_clamped_frames", "uncertified_frames", "peak_abs_v", "peak_abs_omega")
 
 _POSE_KEY = re.compile(r"^robots\[(\d+)\]\.pose$")
 
