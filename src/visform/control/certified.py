@@ -287,6 +287,14 @@ def _funnel_rows(prm, lp, n: int, box, g00: float, g01: float, g10: float, g11: 
 
 
 @kernel
+def start_ok_k(prm, box, R0: float, R1: float, lo0: float, lo1: float, hi0: float, hi1: float) -> bool:
+    """A frame's start condition (C3): ``E - s* +- R`` inside the funnel ``[lo, hi]`` at the frame's end (the
+    funnel does not grow, so then inside it all through the frame, whatever the command)."""
+    return (box[0, 0] - prm["s_star"][0] - R0 >= lo0 and box[0, 1] - prm["s_star"][0] + R0 <= hi0
+            and box[1, 0] - prm["s_star"][1] - R1 >= lo1 and box[1, 1] - prm["s_star"][1] + R1 <= hi1)
+
+
+@kernel
 def certify_k(prm, st, t: float, v_nom: float, w_nom: float) -> tuple[float, float, int]:
     """(C3) on the box ``st["box"]`` at time ``t``: the certified command closest to ``(v_nom, w_nom)`` and the
     frame's flags (0, TIGHT or UNCERTIFIED), on the funnel (S1) with its horizon bound."""
@@ -301,9 +309,7 @@ def certify_k(prm, st, t: float, v_nom: float, w_nom: float) -> tuple[float, flo
         return v_nom, w_nom, UNCERTIFIED
     d0, d1 = decay_k(prm, t + T)
     lo0, lo1, hi0, hi1 = sampled_funnel_d(prm, d0, d1)
-    # the frame's start condition: E - s* +- R inside the funnel at t + T (independent of the command)
-    start = (box[0, 0] - prm["s_star"][0] - R0 >= lo0 and box[0, 1] - prm["s_star"][0] + R0 <= hi0
-             and box[1, 0] - prm["s_star"][1] - R1 >= lo1 and box[1, 1] - prm["s_star"][1] + R1 <= hi1)
+    start = start_ok_k(prm, box, R0, R1, lo0, lo1, hi0, hi1)
     flags = 0
     for level in range(2):
         if level == 0:  # the next frame's start condition too: margin 2 R at t + 2 T

@@ -35,7 +35,7 @@ from visform.camera import own_rate_k, solve_k
 from visform.control import baselines as bl
 from visform.control import certified as cl
 from visform.control import sampled as sl
-from visform.control.ppc import clip_k, decay_k, horizon_clip_k, in_image_k, law_bounds_k, ppc_k, project_k
+from visform.control.ppc import clip_k, decay_k, in_image_k, law_bounds_k, ppc_k, project_k
 from visform.control.records import PARAMS, Law, OnLost, index_of, names, state_dtype
 from visform.geometry import Array
 from visform.jit import kernel

@@ -25,8 +25,8 @@ import numpy as np
 from visform.camera import feature_k, visible_k
 from visform.control.certified import INCONSISTENT, UNCERTIFIED
 from visform.control.loop import step_k
-from visform.control.records import Law
 from visform.control.ppc import decay_k
+from visform.control.records import Law
 from visform.geometry import arc_turned_k, relative_k, wrap_k
 from visform.jit import kernel, prange
 from visform.sim.metrics import accumulate_k, reset_k

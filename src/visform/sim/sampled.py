@@ -86,8 +86,9 @@ def truncate_noise(noise: Array, noise_px: Array, noise_max_px: Array) -> Array:
 
 def counter_dict(counts: Array, n_frames: int) -> dict:
     """A run's frame counts (F, N_COUNTS) by name, as :func:`visform.sim.metrics.follower_rows` reads them."""
-    return {"lost": counts[:, engine.C_LOST], "saturated": counts[:, engine.C_SAT], "clamped": counts[:, engine.C_CLAMPED],
-            "uncertified": counts[:, engine.C_UNCERTIFIED], "inconsistent": counts[:, engine.C_INCONSISTENT],
+    return {"lost": counts[:, engine.C_LOST], "saturated": counts[:, engine.C_SAT],
+            "clamped": counts[:, engine.C_CLAMPED], "uncertified": counts[:, engine.C_UNCERTIFIED],
+            "inconsistent": counts[:, engine.C_INCONSISTENT],
             "frames": n_frames}
 
 
