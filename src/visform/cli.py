@@ -483,6 +483,34 @@ def check(
 
 
 @app.command()
+def certify(
+    scenario: Annotated[Path, typer.Argument(help="Scenario file (TOML), or the name of a shipped one.")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print the verdicts as JSON.")] = False,
+    sets: SetOption = None,
+) -> None:
+    """Say per follower whether the certified law's guarantee holds for the bounds the scenario declares; if not,
+    which bound breaks it and the largest frame period and latency at which it would (docs/certified.md).
+    Exit status 1 when some follower is not certified."""
+    from visform.control.certificate import certify as run_certify
+    from visform.control.certificate import verdict_line
+
+    s = _load(_scenario_path(scenario), sets)
+    _warn(s)
+    try:
+        verdicts = run_certify(s)
+    except ValueError as exc:
+        _fail(str(exc), scenario)
+    if as_json:
+        out.print(json_dumps_strict({"scenario": s.name, "followers": [v.as_dict() for v in verdicts]}, indent=2),
+                  markup=False, highlight=False)
+    else:
+        for v in verdicts:
+            out.print(verdict_line(v), markup=False, highlight=False)
+    if not all(v.holds for v in verdicts):
+        raise typer.Exit(1)
+
+
+@app.command()
 def report(
     folder: Annotated[Path, typer.Argument(help="A run, visform compare or visform sweep folder.")],
     out_file: Annotated[Optional[Path], typer.Option("--out", "-o", help="HTML file (default DIR/report.html).")

@@ -17,11 +17,19 @@ START_RATIO_WARN = 0.8  # a start this close to the funnel's edge is worth a war
 
 
 def certificate_line(s: scn.Scenario) -> str | None:
-    """The frame period against the sampled law's certificate, when one is computed for this scenario.
+    """The offline certificate's verdict (docs/certified.md) for the bounds the scenario declares, in one line
+    (``visform certify`` gives the bounds that break it and the largest frame period and latency)."""
+    from visform.control.certificate import certify
 
-    The place for the certificate of a later issue; None until then (the summary then says so).
-    """
-    return None
+    verdicts = certify(s, analyse=False)
+    good = [v.follower for v in verdicts if v.holds]
+    bad = [v for v in verdicts if not v.holds]
+    if not bad:
+        return f"certificate: holds for every follower ({', '.join(good)})"
+    first = bad[0]
+    why = first.reason + (f" (from t = {first.fails_at_s:.3g} s)" if first.fails_at_s is not None else "")
+    return (f"certificate: not for {', '.join(v.follower for v in bad)}"
+            + (f"; holds for {', '.join(good)}" if good else "") + f"; {first.follower}: {why} (visform certify)")
 
 
 def _profile_words(p) -> str:

@@ -25,7 +25,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from visform.control.certified import certify_k, frame_reach_k, propagate_box_k, rates_k, start_ok_k, velocity_bounds_k
+from visform.control.certified import (TRUST, certify_k, frame_reach_k, propagate_box_k, rates_k, start_ok_k,
+                                       velocity_bounds_k)
 from visform.control.loop import initial_state
 from visform.control.ppc import decay_k
 from visform.control.sampled import sampled_funnel_d
@@ -60,8 +61,10 @@ def _frame_start_ok(prm, st, t: float, v: float, w: float, held: bool) -> bool:
     T = prm["frame_period"]
     if held:
         vm, wm, dv, dw = abs(v), abs(w), 0.0, 0.0
-    else:
-        _, _, _, _, vm, wm, dv, dw = velocity_bounds_k(prm, v, w, v, w)
+    else:  # the smallest trust region certify_k tries: the region where some command may be certified
+        ok, _, _, _, _, vm, wm, dv, dw = velocity_bounds_k(prm, v, w, v, w, TRUST[len(TRUST) - 1])
+        if not ok:
+            ok, _, _, _, _, vm, wm, dv, dw = velocity_bounds_k(prm, v, w, v, w, 1.0)
     ok, _, _, _, _, R0, R1 = frame_reach_k(prm, st["box"], v, w, vm, wm, dv, dw)
     if not ok:
         return False
@@ -263,11 +266,12 @@ def _largest_latency(prm: np.ndarray, s0, duration: float, up_to: int = 10) -> i
     return best
 
 
-def certify(scenario) -> list[Verdict]:
+def certify(scenario, analyse: bool = True) -> list[Verdict]:
     """The offline certificate of every follower of a sampled-mode :class:`visform.scenario.Scenario`, computed for
-    the certified law with the bounds the scenario declares (whatever law it runs)."""
-    import dataclasses
-
+    the certified law with the bounds the scenario declares (whatever law it runs). ``analyse``: also the bounds
+    that break it and the largest frame period and latency (a few dozen checks more)."""
+    if scenario.spec.sim.mode != "sampled":
+        raise ValueError("the certificate is for a robot loop: set [sim] mode = \"sampled\" (and a frame rate)")
     from visform.control.records import Law
 
     prm_all = np.array(scenario.loop_params(), copy=True)
@@ -298,11 +302,14 @@ def certify(scenario) -> list[Verdict]:
             out.append(v)
             continue
         v.holds, v.fails_at_s, v.reason = check(prm, s0, duration)
+        if not analyse:
+            out.append(v)
+            continue
         if not v.holds:
             v.breaks, v.breaks_together = _breaking(prm, 1.0 / float(fm.height[j]), s0, duration)
         v.max_frame_period_s = _largest_period(prm, s0, duration)
         v.max_latency_frames = _largest_latency(prm, s0, duration)
-        out.append(dataclasses.replace(v))
+        out.append(v)
     return out
 
 
@@ -311,4 +318,25 @@ def _json_float(x) -> float | None:
     return x if math.isfinite(x) else None
 
 
-__all__ = ["Verdict", "certify", "check"]
+def verdict_line(v: Verdict) -> str:
+    """One line of ``visform certify``'s answer for a follower."""
+    head = f"{v.follower} (of {v.leader}): "
+    if v.holds:
+        line = head + "certified"
+    elif v.fails_at_s is None:
+        line = head + f"not certified: {v.reason}"
+    else:
+        line = head + f"not certified from t = {v.fails_at_s:.3g} s: {v.reason}"
+    if v.breaks:
+        line += "; holds with " + (" and " if v.breaks_together else " or ").join(v.breaks) + " relaxed"
+    if v.max_frame_period_s is not None:
+        line += (f"; largest frame period {1e3 * v.max_frame_period_s:.3g} ms ({1 / v.max_frame_period_s:.3g} Hz; "
+                 f"now {1e3 * v.frame_period_s:.3g} ms)")
+    elif not v.holds and not v.reason.startswith("unbounded"):
+        line += f"; not at any frame period down to {1e3 * v.frame_period_s / 64:.3g} ms"
+    if v.max_latency_frames is not None:
+        line += f"; largest latency {v.max_latency_frames} frame(s) (now {v.latency_frames})"
+    return line
+
+
+__all__ = ["Verdict", "certify", "check", "verdict_line"]

@@ -43,6 +43,7 @@ INCONSISTENT = 2  # the measurement's box missed the prediction: a declared boun
 TIGHT = 4  # only the frame's own safety held (the next frame's start condition not ensured)
 N_ROWS = 12  # half-planes of (C3): 2 coordinates x 2 sides x 2 ends of 1/h, and the limits' 4
 ENCLOSURE_ITERATIONS = 30
+TRUST = (1.0, 0.25, 0.0625)  # the trust regions of the limits' box certify_k tries, largest first
 
 
 @kernel
@@ -152,23 +153,26 @@ def lin_k(prm, g0: float, g1: float, lam: float, v: float, w: float, va0: float,
 
 
 @kernel
-def velocity_bounds_k(prm, va0: float, wa0: float, v_prev: float, w_prev: float):
-    """The limits' box of this frame's command (speed limits and the rate limits from the last command) and,
-    from it, the bounds (C2) needs: ``(vlo, vhi, wlo, whi, vm, wm, dv, dw)``."""
+def velocity_bounds_k(prm, va0: float, wa0: float, v_prev: float, w_prev: float, trust: float):
+    """The box of this frame's command (the speed limits times ``trust`` in (0, 1], and the rate limits from the last
+    command) and, from it, the bounds (C2) needs: ``(ok, vlo, vhi, wlo, whi, vm, wm, dv, dw)`` (``ok`` False: the box
+    is empty, the rate limits keep the command out of the trust region). Without a lag the velocity is the command,
+    so ``vm`` bounds the command; with one it also bounds the velocity the frame starts with."""
     T = prm["frame_period"]
-    vlo = max(-prm["v_max"], v_prev - prm["a_max"] * T)
-    vhi = min(prm["v_max"], v_prev + prm["a_max"] * T)
-    wlo = max(-prm["omega_max"], w_prev - prm["alpha_max"] * T)
-    whi = min(prm["omega_max"], w_prev + prm["alpha_max"] * T)
-    if vlo > vhi:  # the last command outside the limits (it never is): the speed limits win
-        vlo, vhi = -prm["v_max"], prm["v_max"]
-    if wlo > whi:
-        wlo, whi = -prm["omega_max"], prm["omega_max"]
-    vm = max(abs(va0), max(abs(vlo), abs(vhi)))
-    wm = max(abs(wa0), max(abs(wlo), abs(whi)))
+    vlo = max(-trust * prm["v_max"], v_prev - prm["a_max"] * T)
+    vhi = min(trust * prm["v_max"], v_prev + prm["a_max"] * T)
+    wlo = max(-trust * prm["omega_max"], w_prev - prm["alpha_max"] * T)
+    whi = min(trust * prm["omega_max"], w_prev + prm["alpha_max"] * T)
+    ok = vlo <= vhi and wlo <= whi
+    vm = max(abs(vlo), abs(vhi))
+    wm = max(abs(wlo), abs(whi))
+    if prm["lag"][0] > 0:
+        vm = max(vm, abs(va0))
+    if prm["lag"][1] > 0:
+        wm = max(wm, abs(wa0))
     dv = max(abs(va0 - vlo), abs(va0 - vhi))
     dw = max(abs(wa0 - wlo), abs(wa0 - whi))
-    return vlo, vhi, wlo, whi, vm, wm, dv, dw
+    return ok, vlo, vhi, wlo, whi, vm, wm, dv, dw
 
 
 @kernel
@@ -297,37 +301,42 @@ def start_ok_k(prm, box, R0: float, R1: float, lo0: float, lo1: float, hi0: floa
 @kernel
 def certify_k(prm, st, t: float, v_nom: float, w_nom: float) -> tuple[float, float, int]:
     """(C3) on the box ``st["box"]`` at time ``t``: the certified command closest to ``(v_nom, w_nom)`` and the
-    frame's flags (0, TIGHT or UNCERTIFIED), on the funnel (S1) with its horizon bound."""
+    frame's flags (0, TIGHT or UNCERTIFIED), on the funnel (S1) with its horizon bound.
+
+    The remainder R of (C2) grows with the speeds the frame may command, so each level is tried on the whole
+    limits' box first and then on the trust regions ``TRUST`` of it (a smaller R, less authority): the first
+    feasible one is taken. Level 0 keeps the next frame's start condition too (margin 2 R at ``t + 2 T``),
+    level 1 this frame's safety alone.
+    """
     T = prm["frame_period"]
     box, lp = st["box"], st["lp"]
     va0, wa0 = st["ua"][0], st["ua"][1]
-    vlo, vhi, wlo, whi, vm, wm, dv, dw = velocity_bounds_k(prm, va0, wa0, st["cmd"][0], st["cmd"][1])
     sv = prm["v_max"] if math.isfinite(prm["v_max"]) else 1.0
     sw = prm["omega_max"] if math.isfinite(prm["omega_max"]) else 1.0
-    ok, g00, g01, g10, g11, R0, R1 = frame_reach_k(prm, box, va0, wa0, vm, wm, dv, dw)
-    if not ok:
-        return v_nom, w_nom, UNCERTIFIED
     d0, d1 = decay_k(prm, t + T)
     lo0, lo1, hi0, hi1 = sampled_funnel_d(prm, d0, d1)
-    start = start_ok_k(prm, box, R0, R1, lo0, lo1, hi0, hi1)
-    flags = 0
+    e0, e1 = decay_k(prm, t + 2 * T)
+    nlo0, nlo1, nhi0, nhi1 = sampled_funnel_d(prm, e0, e1)
     for level in range(2):
-        if level == 0:  # the next frame's start condition too: margin 2 R at t + 2 T
-            e0, e1 = decay_k(prm, t + 2 * T)
-            flo0, flo1, fhi0, fhi1 = sampled_funnel_d(prm, e0, e1)
-            margin = 2.0
-        else:  # this frame's safety alone
-            flo0, flo1, fhi0, fhi1 = lo0, lo1, hi0, hi1
-            margin = 1.0
-        n_f = _funnel_rows(prm, lp, 0, box, g00, g01, g10, g11, R0, R1, margin, va0, wa0, flo0, flo1, fhi0, fhi1)
-        n = _row(lp, n_f, 1.0, 0.0, vhi)
-        n = _row(lp, n, -1.0, 0.0, -vlo)
-        n = _row(lp, n, 0.0, 1.0, whi)
-        n = _row(lp, n, 0.0, -1.0, -wlo)
-        v, w, feasible = closest_k(lp, n_f, n, v_nom, w_nom, sv, sw, vlo, vhi, wlo, whi)
-        if feasible and start:
-            return v, w, flags
-        flags = TIGHT
+        for it in range(len(TRUST)):
+            ok, vlo, vhi, wlo, whi, vm, wm, dv, dw = velocity_bounds_k(prm, va0, wa0, st["cmd"][0], st["cmd"][1],
+                                                                       TRUST[it])
+            if not ok:
+                continue
+            ok, g00, g01, g10, g11, R0, R1 = frame_reach_k(prm, box, va0, wa0, vm, wm, dv, dw)
+            if not (ok and start_ok_k(prm, box, R0, R1, lo0, lo1, hi0, hi1)):
+                continue
+            if level == 0:
+                n_f = _funnel_rows(prm, lp, 0, box, g00, g01, g10, g11, R0, R1, 2.0, va0, wa0, nlo0, nlo1, nhi0, nhi1)
+            else:
+                n_f = _funnel_rows(prm, lp, 0, box, g00, g01, g10, g11, R0, R1, 1.0, va0, wa0, lo0, lo1, hi0, hi1)
+            n = _row(lp, n_f, 1.0, 0.0, vhi)
+            n = _row(lp, n, -1.0, 0.0, -vlo)
+            n = _row(lp, n, 0.0, 1.0, whi)
+            n = _row(lp, n, 0.0, -1.0, -wlo)
+            v, w, feasible = closest_k(lp, n_f, n, v_nom, w_nom, sv, sw, vlo, vhi, wlo, whi)
+            if feasible:
+                return v, w, (0 if level == 0 else TIGHT)
     return v_nom, w_nom, UNCERTIFIED  # no certificate: the nominal (sampled law's) command
 
 
