@@ -25,8 +25,15 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from visform.control.certified import (TRUST, certify_k, frame_reach_k, propagate_box_k, rates_k, start_ok_k,
-                                       velocity_bounds_k)
+from visform.control.certified import (
+    TRUST,
+    certify_k,
+    frame_reach_k,
+    propagate_box_k,
+    rates_k,
+    start_ok_k,
+    velocity_bounds_k,
+)
 from visform.control.loop import initial_state
 from visform.control.ppc import decay_k
 from visform.control.sampled import sampled_funnel_d

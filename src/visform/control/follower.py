@@ -10,6 +10,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from visform.camera import Camera, desired_feature
+from visform.control.certified import UNCERTIFIED
 from visform.control.loop import LAWS, initial_state, law_funnel_k, make_loop_params, predicted_next_k, step_k
 from visform.control.ppc import make_params
 from visform.control.records import Law
@@ -29,6 +30,7 @@ class FollowerInfo(NamedTuple):
     upper: tuple[float, float]
     lost: int  # consecutive frames without a valid measurement
     cmd_raw: tuple[float, float]  # the law's command before the limits
+    certified: bool | None = None  # law = "certified": this frame's command carries the certificate (else None)
 
 
 @kernel
@@ -40,7 +42,7 @@ def _predicted(P, S):
 def _update(P, S, z0: float, z1: float, t: float):
     r = step_k(P[0], S[0], z0, z1, t)
     f = law_funnel_k(P[0], max(t, 0.0) if math.isfinite(t) else 0.0)
-    return r, f, S[0]["lost"], (r[6] - P[0]["s_star"][0], r[7] - P[0]["s_star"][1])
+    return r, f, S[0]["lost"], (r[6] - P[0]["s_star"][0], r[7] - P[0]["s_star"][1]), S[0]["flags"]
 
 
 def _positive(name: str, value: Any, *, allow_none: bool = False) -> float | None:
@@ -124,6 +126,8 @@ class Follower:
         if funnel not in ("horizon", "paper"):
             raise ValueError(f"funnel: must be 'horizon' (q's funnel bounded by the horizon) or 'paper', "
                              f"got {funnel!r}")
+        if law == "certified" and loop.get("leader_speed") is None:
+            raise ValueError("leader_speed: law 'certified' needs the bound on the leader's speed (m/s) it certifies")
         fr = _positive("frame_rate_hz", frame_rate_hz)
         limits = {k: _positive(k, v) for k, v in (("v_max", v_max), ("omega_max", omega_max))}
         for k in ("a_max", "alpha_max"):
@@ -170,7 +174,7 @@ class Follower:
     def lam_hat(self) -> float:
         """The current estimate of 1/h."""
         st = self.state[0]
-        return float(st["x"][4] if self.params.law[0] == Law.SAMPLED else st["lam_hat"])
+        return float(st["x"][4] if self.params.law[0] in (Law.SAMPLED, Law.CERTIFIED) else st["lam_hat"])
 
     def predicted(self, state: np.ndarray | None = None) -> tuple[float, float]:
         """Where the law expects the ball at the next frame's capture, normalized (NaN: no estimate yet):
@@ -197,8 +201,12 @@ class Follower:
             t = float(t)
         except (TypeError, ValueError):
             t = math.nan
-        r, f, lost, e = _update(self._records, self.state, z0, z1, t)
-        info = FollowerInfo(r[2], r[3], r[4], r[5], (r[6], r[7]), e, (f[0], f[1]), (f[2], f[3]), lost, (r[8], r[9]))
+        r, f, lost, e, flags = _update(self._records, self.state, z0, z1, t)
+        cert = None
+        if self.params.law[0] == Law.CERTIFIED:
+            cert = bool(self.state[0]["box_on"]) and not flags & UNCERTIFIED
+        info = FollowerInfo(r[2], r[3], r[4], r[5], (r[6], r[7]), e, (f[0], f[1]), (f[2], f[3]), lost, (r[8], r[9]),
+                            cert)
         return float(r[0]), float(r[1]), info
 
 
