@@ -1,0 +1,207 @@
+"""The certified law (C1)-(C3) and the offline certificate (docs/certified.md).
+
+References: the lag's integrals by numerical quadrature, the 2-D projection by scipy's SLSQP, the
+enclosure (C2) against trajectories of (23) integrated by scipy (the paper's image kinematics written
+out here, with the leader term and a first-order velocity lag), and whole runs of the simulator.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import numpy as np
+import pytest
+from scipy.integrate import quad, solve_ivp
+from scipy.optimize import minimize
+
+from visform import scenario as scn
+from visform.control import certified as cl
+from visform.control.certificate import certify
+from visform.control.loop import initial_state
+from visform.control.records import Law
+from visform.sim import simulate
+
+pytestmark = pytest.mark.xdist_group("certified")
+
+CASE1 = "scenarios/paper_case1_50hz.toml"
+TIGHT = "controller.height_bounds=[0.25,0.3]"  # the true h is 0.27 m
+
+
+@pytest.mark.parametrize("tau", [0.0, 0.01, 0.05, 0.3])
+def test_lag_split_by_quadrature(tau):
+    T = 0.02
+    a, b, phi = cl.lag_split_k(T, tau)
+    if tau == 0:
+        assert (a, b, phi) == (T, 0.0, 0.0)
+        return
+    # u(t) = u_c + (u_0 - u_c) e^{-t/tau}: int_0^T u = a u_c + b u_0
+    u_c, u_0 = 0.7, -0.3
+    num = quad(lambda t: u_c + (u_0 - u_c) * math.exp(-t / tau), 0, T)[0]
+    assert a * u_c + b * u_0 == pytest.approx(num, rel=1e-10)
+    # phi: the largest gap between int_0^t and its chord, per unit |u_0 - u_c|
+    ts = np.linspace(0, T, 20001)
+    gap = tau * (1 - np.exp(-ts / tau)) - ts / T * tau * (1 - math.exp(-T / tau))
+    assert phi == pytest.approx(gap.max(), rel=1e-6)
+
+
+def test_closest_point_against_slsqp():
+    rng = np.random.default_rng(3)
+    lp = np.zeros((12, 3))
+    checked = 0
+    for _ in range(200):
+        n_f = 6
+        lp[:n_f, :2] = rng.normal(size=(n_f, 2))
+        lp[:n_f, 2] = rng.uniform(-0.2, 1.0, n_f)
+        v0, w0 = rng.uniform(-3, 3, 2)
+        box = (-1.0, 1.0, -2.0, 2.0)
+        n = n_f
+        for a0, a1, c in ((1, 0, box[1]), (-1, 0, -box[0]), (0, 1, box[3]), (0, -1, -box[2])):
+            lp[n] = a0, a1, c
+            n += 1
+        v, w, feas = cl.closest_k(lp, n_f, n, v0, w0, 1.0, 2.0, *box)
+        cons = [{"type": "ineq", "fun": (lambda x, i=i: lp[i, 2] - lp[i, 0] * x[0] - lp[i, 1] * x[1])}
+                for i in range(n)]
+        ref = minimize(lambda x: (x[0] - v0) ** 2 + ((x[1] - w0) / 2.0) ** 2, [0.0, 0.0], constraints=cons,
+                       method="SLSQP", options={"ftol": 1e-12, "maxiter": 500})
+        ref_ok = ref.success and max(lp[i, 0] * ref.x[0] + lp[i, 1] * ref.x[1] - lp[i, 2] for i in range(n)) < 1e-7
+        if feas:
+            assert max(lp[i, 0] * v + lp[i, 1] * w - lp[i, 2] for i in range(n)) < 1e-9
+        if ref_ok:
+            assert feas
+            assert (v - v0) ** 2 + ((w - w0) / 2) ** 2 <= ref.fun + 1e-7
+            checked += 1
+    assert checked > 50
+
+
+def _case_records(sets=(TIGHT,), **fields):
+    s = scn.load(CASE1, ["controller.law=\"certified\"", *sets])
+    prm = np.array(s.loop_params(), copy=True)
+    for k, v in fields.items():
+        prm[k] = v
+    return s, prm
+
+
+def _rhs(t, y, lam, v_c, w_c, tau, vl, th_rate, th0):
+    """(23) with the follower's velocity lagged: y = [p, q, v_a, w_a]; the leader at speed vl turning
+    its relative heading at th_rate."""
+    p, q, va, wa = y
+    th = th0 + th_rate * t
+    f0 = -q * math.sin(th) - p * q * math.cos(th)
+    f1 = -q * q * math.cos(th)
+    dp = p * q * lam * va + (1 + p * p) * wa + lam * f0 * vl
+    dq = q * q * lam * va + p * q * wa + lam * f1 * vl
+    dva = (v_c - va) / tau[0] if tau[0] > 0 else 0.0
+    dwa = (w_c - wa) / tau[1] if tau[1] > 0 else 0.0
+    return [dp, dq, dva, dwa]
+
+
+@pytest.mark.parametrize("lag", [(0.0, 0.0), (0.05, 0.08)])
+def test_enclosure_contains_true_trajectories(lag):
+    """(C2): every trajectory from the box, for any 1/h in its interval, any leader heading and speed up to the
+    bound and the lag, stays in (E - s*) + (t/T) Lin +- R, and ends inside the propagated box."""
+    _, prm = _case_records(lag=lag, leader_speed=0.4)
+    p = prm[0]
+    T = p["frame_period"]
+    rng = np.random.default_rng(5)
+    st = initial_state(prm)[0]
+    for trial in range(40):
+        c = p["s_star"] + rng.uniform(-0.05, 0.05, 2)
+        half = rng.uniform(0.0, 0.01, 2)
+        box = np.array([[c[0] - half[0], c[0] + half[0]], [c[1] - half[1], c[1] + half[1]]])
+        v_c, w_c = rng.uniform(-p["v_max"], p["v_max"]), rng.uniform(-p["omega_max"], p["omega_max"])
+        va0 = rng.uniform(-p["v_max"], p["v_max"]) if lag[0] > 0 else v_c
+        wa0 = rng.uniform(-p["omega_max"], p["omega_max"]) if lag[1] > 0 else w_c
+        vm, wm = max(abs(v_c), abs(va0)), max(abs(w_c), abs(wa0))
+        ok, g00, g01, g10, g11, R0, R1 = cl.frame_reach_k(p, box, va0, wa0, vm, wm, abs(va0 - v_c), abs(wa0 - w_c))
+        assert ok
+        end = box.copy()
+        assert cl.propagate_box_k(p, end, v_c, w_c, va0, wa0)
+        for _ in range(6):
+            s0 = rng.uniform(box[:, 0], box[:, 1])
+            lam = p["h_sign"] * rng.uniform(p["lam_lo"], p["lam_hi"])
+            vl = rng.uniform(0, p["leader_speed"])
+            sol = solve_ivp(_rhs, (0, T), [s0[0], s0[1], va0, wa0], rtol=1e-10, atol=1e-12, dense_output=True,
+                            args=(lam, v_c, w_c, lag, vl, rng.uniform(-3, 3), rng.uniform(-math.pi, math.pi)))
+            for tt in np.linspace(0, T, 21):
+                s = sol.sol(tt)[:2]
+                lin0 = cl.lin_k(p, g00, g01, lam, v_c, w_c, va0, wa0) * tt / T
+                lin1 = cl.lin_k(p, g10, g11, lam, v_c, w_c, va0, wa0) * tt / T
+                assert box[0, 0] + lin0 - R0 - 1e-12 <= s[0] <= box[0, 1] + lin0 + R0 + 1e-12, (trial, tt)
+                assert box[1, 0] + lin1 - R1 - 1e-12 <= s[1] <= box[1, 1] + lin1 + R1 + 1e-12, (trial, tt)
+            s_end = sol.y[:2, -1]
+            assert end[0, 0] <= s_end[0] <= end[0, 1] and end[1, 0] <= s_end[1] <= end[1, 1]
+
+
+def _run(sets):
+    s = scn.load(CASE1, ["controller.law=\"certified\"", *sets])
+    return simulate(s).metrics()["followers"]["follower"]
+
+
+def test_certified_run_keeps_its_certificate_and_funnel():
+    """A case the offline certificate certifies: every frame certified at run time, inside the funnel, at 30 Hz,
+    latency 2, 0.5 px noise truncated at its declared bound (the default bound: noise_max_px)."""
+    sets = [TIGHT, "sim.frame_rate_hz=30", "sim.latency_frames=2", "measurement.noise_px=0.5",
+            "measurement.noise_max_px=1.5"]
+    (v,) = certify(scn.load(CASE1, sets), analyse=False)
+    assert v.holds, v.reason
+    m = _run(sets)
+    assert m["uncertified_frames"] == 0 and m["inconsistent_frames"] == 0
+    assert m["max_funnel_ratio"] < 1 and not m["fov_violated"]
+
+
+def test_wrong_declared_bound_is_detected():
+    """The leader moves at 0.3 m/s where 0 was declared: the measurements leave the predicted box."""
+    m = _run([TIGHT, "robots[0].velocity=[0.3, 0.0]", "bounds.leader_speed=0.0"])
+    assert m["inconsistent_frames"] > 0
+
+
+def test_wide_h_interval_is_not_certified_and_says_why():
+    (v,) = certify(scn.load(CASE1, []))
+    assert not v.holds
+    assert any("height_bounds" in b for b in v.breaks)
+    # at run time (the leader on a circle, h anywhere in [0.05, 1]): frames without a certificate send the
+    # sampled law's command, counted
+    s = scn.load("scenarios/paper_case2_50hz.toml", ["controller.law=\"certified\""])
+    m = simulate(s).metrics()["followers"]["follower"]
+    assert m["uncertified_frames"] > 100 and m["max_funnel_ratio"] < 1
+
+
+def test_figure_eight_tree_at_30hz_is_refused_with_a_frame_period():
+    (v, *_) = certify(scn.load("scenarios/figure_eight_tree.toml", [TIGHT]))
+    assert not v.holds
+    assert v.max_frame_period_s is not None and v.max_frame_period_s < 1 / 30
+    assert "bounds.leader_speed" in v.breaks
+
+
+def test_cli_certify_json_and_exit_status():
+    from typer.testing import CliRunner
+
+    from visform.cli import app
+
+    runner = CliRunner()
+    ok = runner.invoke(app, ["certify", CASE1, "--set", TIGHT, "--json"])
+    assert ok.exit_code == 0, ok.output
+    data = json.loads(ok.stdout)
+    assert data["followers"][0]["holds"] is True and data["followers"][0]["max_latency_frames"] >= 1
+    bad = runner.invoke(app, ["certify", CASE1])
+    assert bad.exit_code == 1 and "not certified" in bad.stdout
+    cont = runner.invoke(app, ["certify", "scenarios/paper_fig5.toml"])
+    assert cont.exit_code == 2 and "sampled" in cont.output
+    chk = runner.invoke(app, ["check", CASE1, "--set", TIGHT])
+    assert "certificate: holds for every follower" in chk.stdout
+
+
+def test_follower_api_certified():
+    from visform import Camera, Follower
+
+    cam = Camera(616, 616, 320, 240, 640, 480)
+    with pytest.raises(ValueError, match="leader_speed"):
+        Follower.from_desired_pixel(cam, (320, 55), h_sign=-1, law="certified", v_max=0.5, omega_max=1.5)
+    f = Follower.from_desired_pixel(cam, (320, 55), h_sign=-1, law="certified", v_max=0.5, omega_max=1.5,
+                                    leader_speed=0.0, height_bounds=(0.25, 0.3), noise_px=0.5)
+    v, w, info = f.update((330.0, 80.0), 0.0)
+    assert info.certified is True and math.isfinite(v) and math.isfinite(w)
+    for bad in [(math.nan, 1.0), (1e300, -1e300), None]:
+        v, w, info = f.update(bad, 0.02)
+        assert math.isfinite(v) and math.isfinite(w) and abs(v) <= 0.5 and abs(w) <= 1.5
+    assert f.params.law[0] == Law.CERTIFIED
