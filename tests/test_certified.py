@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+
 import numpy as np
 import pytest
 from scipy.integrate import quad, solve_ivp
@@ -17,7 +18,6 @@ from scipy.optimize import minimize
 from visform import scenario as scn
 from visform.control import certified as cl
 from visform.control.certificate import certify
-from visform.control.loop import initial_state
 from visform.control.records import Law
 from visform.sim import simulate
 
@@ -103,7 +103,6 @@ def test_enclosure_contains_true_trajectories(lag):
     p = prm[0]
     T = p["frame_period"]
     rng = np.random.default_rng(5)
-    st = initial_state(prm)[0]
     for trial in range(40):
         c = p["s_star"] + rng.uniform(-0.05, 0.05, 2)
         half = rng.uniform(0.0, 0.01, 2)
