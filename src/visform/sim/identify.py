@@ -1,0 +1,72 @@
+"""The velocity loop's response, identified from a step: the ``[limits] velocity_lag_s`` the certified law
+declares (docs/certified.md, section 6).
+
+:func:`fit_first_order_lag` fits ``y(t) = y_inf (1 - exp(-(t - t0) / tau))`` to a logged step response (scipy's
+least squares); :func:`mujoco_step_response` logs one from the MuJoCo plant (extra ``mujoco``): a follower of a
+scenario given a step in ``v`` or ``omega`` from rest, its chassis velocity measured from its poses.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import curve_fit
+
+from visform.geometry import Array
+
+
+@dataclass(frozen=True)
+class LagFit:
+    tau: float  # s
+    gain: float  # y_inf / the step
+    delay: float  # s, dead time before the response starts
+    rms: float  # residual of the fit, in the response's units
+    peak_error: float  # largest residual
+
+
+def fit_first_order_lag(t: Array, y: Array, step: float) -> LagFit:
+    """Fit ``y(t) = g step (1 - exp(-(t - d)/tau))`` for ``t >= d`` (0 before) to a step response."""
+    t, y = np.asarray(t, float), np.asarray(y, float)
+    if t.shape != y.shape or t.size < 5 or not np.isfinite(t).all() or not np.isfinite(y).all():
+        raise ValueError("a step response needs t and y of the same length (at least 5 finite samples)")
+    if step == 0:
+        raise ValueError("the step must be nonzero")
+
+    def model(tt, tau, gain, delay):
+        r = np.clip(tt - delay, 0.0, None)
+        return gain * step * -np.expm1(-r / max(tau, 1e-9))
+
+    p0 = (max((t[-1] - t[0]) / 10, 1e-3), 1.0, 0.0)
+    bounds = ([1e-6, 0.0, 0.0], [10 * (t[-1] - t[0]) + 1, 10.0, t[-1] - t[0]])
+    (tau, gain, delay), _ = curve_fit(model, t - t[0], y, p0=p0, bounds=bounds, maxfev=20000)
+    res = y - model(t - t[0], tau, gain, delay)
+    return LagFit(float(tau), float(gain), float(delay), float(np.sqrt(np.mean(res**2))), float(np.abs(res).max()))
+
+
+def mujoco_step_response(scenario, follower: int = 0, v: float = 0.0, omega: float = 0.0, duration: float = 1.0,
+                         dt: float = 0.004) -> tuple[Array, Array, Array]:
+    """The follower's chassis velocity ``(t, v, omega)`` after a step command ``(v, omega)`` from rest, every
+    other robot at rest, on the MuJoCo plant of ``scenario`` (its start poses and ball)."""
+    from visform.sim.mujoco_plant import MujocoPlant
+
+    fm = scenario.formation
+    plant = MujocoPlant(fm, scenario.poses0, scenario.spec.measurement.ball_radius, scene=scenario.scene())
+    f = int(fm.followers[follower])
+    u = np.zeros((len(fm.names), 2))
+    u[f] = v, omega
+    n = int(round(duration / dt))
+    poses = [plant.poses()[f]]
+    for _ in range(n):
+        plant.advance(u, dt)
+        poses.append(plant.poses()[f])
+    P = np.array(poses)
+    d = np.diff(P, axis=0)
+    mid = P[:-1, 2] + 0.5 * np.unwrap(P[:, 2])[1:] - 0.5 * np.unwrap(P[:, 2])[:-1]
+    speed = (d[:, 0] * np.cos(mid) + d[:, 1] * np.sin(mid)) / dt
+    turn = np.diff(np.unwrap(P[:, 2])) / dt
+    t = (np.arange(n) + 0.5) * dt
+    return t, speed, turn
+
+
+__all__ = ["LagFit", "fit_first_order_lag", "mujoco_step_response"]
