@@ -162,11 +162,13 @@ def bench_follower(n: int = 20_000) -> None:
                           -1.0, 1.0, 20.0)
 
     t_ref, _ = median_time(ref, 3)
-    print(f"Follower.update per call from Python (goal: paper <= 5 us, sampled <= 20 us), median of 3 x {n}:")
+    print(f"Follower.update per call from Python (goal: paper <= 5 us, sampled <= 20 us, certified << 1 ms: a 50 Hz "
+          f"frame is 20 ms), median of 3 x {n}:")
     print(f"  pure-Python reference law (tests/reference.py, the law alone): {1e6 * t_ref / n:6.2f} us")
-    for law in ("paper", "sampled", "ibvs"):
+    for law in ("paper", "sampled", "ibvs", "certified"):
+        extra = dict(leader_speed=0.5, height_bounds=(0.25, 0.3)) if law == "certified" else {}
         ctrl = Follower.from_desired_pixel(cam, (474.0, 32.1), h_sign=-1, law=law, latency_frames=1, v_max=0.5,
-                                           omega_max=1.5, noise_px=0.5, lam_true=-1 / 0.27)
+                                           omega_max=1.5, noise_px=0.5, lam_true=-1 / 0.27, **extra)
 
         def loop(c=ctrl):
             for k, z in enumerate(zs):
@@ -284,11 +286,14 @@ def bench_mujoco(n: int = 50) -> None:
           f"{1e3 * t_render / n:.1f} ms per 640 x 480 render")
 
 
-def _sweep_file(d: Path, runs: int, engine: str) -> Path:
-    """Fig. 5 at 50 Hz (sampled law, 0.5 px noise, quantized, one frame of latency), every follower's start perturbed."""
-    p = Path(d) / f"bench_{engine}.toml"
+def _sweep_file(d: Path, runs: int, engine: str, law: str = "sampled") -> Path:
+    """Fig. 5 at 50 Hz (0.5 px noise, quantized, one frame of latency), every follower's start perturbed; ``law``
+    for every follower (the certified law: h in [0.05, 1] certifies no frame there, so every frame tries every
+    trust region, its most expensive path)."""
+    p = Path(d) / f"bench_{engine}_{law}.toml"
+    grid = f'[grid]\n"controller.law" = ["{law}"]\n'
     p.write_text(f'name = "bench"\nbase = "{ROOT / "scenarios" / "paper_fig5_50hz.toml"}"\nruns = {runs}\n'
-                 f'seed = 0\nchunk_size = {min(1000, max(1, runs // 4))}\nengine = "{engine}"\n[random]\n'
+                 f'seed = 0\nchunk_size = {min(1000, max(1, runs // 4))}\nengine = "{engine}"\n{grid}[random]\n'
                  + "".join(f'"robots[{i}].pose" = {{ perturb = [0.03, 0.03, 0.03] }}\n' for i in range(1, 5)))
     return p
 
@@ -311,6 +316,15 @@ def bench_engine(n_compiled: int = 400, n_numpy: int = 100) -> None:
         t_n, _ = median_time(lambda: sw.run_chunk(sn, 0, n_numpy, parallel=False), 1)
     print(f"sweep engines, one core, per run of paper_fig5_50hz: compiled {1e3 * t_c / n_compiled:.2f} ms, "
           f"recorded (engine = numpy, {n_numpy} runs) {1e3 * t_n / n_numpy:.1f} ms, ratio {t_n / n_numpy / (t_c / n_compiled):.0f}x")
+    with tempfile.TemporaryDirectory() as d:  # the certified law's cost in the sweep engine, same process
+        times = {}
+        for law in ("sampled", "certified"):
+            sl = sw.load_sweep(_sweep_file(Path(d), n_compiled, "compiled", law))
+            sw.run_chunk(sl, 0, 4, parallel=False)
+            times[law], _ = median_time(lambda s_=sl: sw.run_chunk(s_, 0, n_compiled, parallel=False), 3)
+    print(f"  certified law in the sweep engine, one core: {1e3 * times['certified'] / n_compiled:.2f} ms per run "
+          f"against the sampled law's {1e3 * times['sampled'] / n_compiled:.2f} ms (ratio "
+          f"{times['certified'] / times['sampled']:.2f}x: the 100,000-run sweep's time scales by it)")
 
 
 def bench_sweep(runs: int = 100_000, baseline_runs: int = 200) -> None:

@@ -204,3 +204,25 @@ def test_follower_api_certified():
         v, w, info = f.update(bad, 0.02)
         assert math.isfinite(v) and math.isfinite(w) and abs(v) <= 0.5 and abs(w) <= 1.5
     assert f.params.law[0] == Law.CERTIFIED
+
+
+def test_lag_fit_recovers_a_known_response():
+    from visform.sim.identify import fit_first_order_lag
+
+    t = np.linspace(0, 0.5, 200)
+    y = 0.3 * 0.95 * -np.expm1(-np.clip(t - 0.01, 0, None) / 0.04) + np.random.default_rng(0).normal(0, 1e-4, t.size)
+    fit = fit_first_order_lag(t, y, 0.3)
+    assert fit.tau == pytest.approx(0.04, rel=0.02) and fit.gain == pytest.approx(0.95, rel=0.01)
+    assert fit.delay == pytest.approx(0.01, abs=1e-3) and fit.rms < 1e-3
+    with pytest.raises(ValueError):
+        fit_first_order_lag(t[:3], y[:3], 0.3)
+
+
+def test_mujoco_plant_breaks_the_declared_lag():
+    """scenarios/mujoco_certified.toml: visform certify says beforehand that MuJoCo's velocity loop is not the
+    declared first-order lag (the kinematic plant with that lag and MuJoCo-free rendering keeps every frame)."""
+    pytest.importorskip("mujoco")
+    (v,) = certify(scn.load("scenarios/mujoco_certified.toml"))
+    assert not v.holds and "limits.velocity_lag_s" in v.reason and "MuJoCo" in v.reason
+    (k,) = certify(scn.load("scenarios/mujoco_certified.toml", ['measurement.source="geometric"']))
+    assert k.holds, k.reason

@@ -281,6 +281,11 @@ def certify(scenario, analyse: bool = True) -> list[Verdict]:
         raise ValueError("the certificate is for a robot loop: set [sim] mode = \"sampled\" (and a frame rate)")
     from visform.control.records import Law
 
+    plant = []
+    if scenario.spec.measurement.source == "mujoco":  # the plant is MuJoCo's: does it follow the declared lag?
+        from visform.sim.identify import plant_check
+
+        plant = plant_check(scenario)
     prm_all = np.array(scenario.loop_params(), copy=True)
     prm_all["law"] = Law.CERTIFIED
     fm = scenario.formation
@@ -309,10 +314,13 @@ def certify(scenario, analyse: bool = True) -> list[Verdict]:
             out.append(v)
             continue
         v.holds, v.fails_at_s, v.reason = check(prm, s0, duration)
-        if not analyse:
+        if plant:
+            v.holds, v.fails_at_s = False, None
+            v.reason = "the plant breaks a declared bound: " + "; ".join(plant)
+        if not analyse or plant:
             out.append(v)
             continue
-        if not v.holds:
+        if not v.holds and not plant:
             v.breaks, v.breaks_together = _breaking(prm, 1.0 / float(fm.height[j]), s0, duration)
         v.max_frame_period_s = _largest_period(prm, s0, duration)
         v.max_latency_frames = _largest_latency(prm, s0, duration)

@@ -69,4 +69,31 @@ def mujoco_step_response(scenario, follower: int = 0, v: float = 0.0, omega: flo
     return t, speed, turn
 
 
-__all__ = ["LagFit", "fit_first_order_lag", "mujoco_step_response"]
+PLANT_TOLERANCE = 0.02  # largest departure from the declared lag, as a fraction of the step, the check accepts
+
+
+def plant_check(scenario, follower: int = 0) -> list[str]:
+    """The MuJoCo plant against the velocity loop the scenario declares (``limits.velocity_lag_s``): step responses
+    in ``v`` and ``omega`` (half the limits) from rest; what breaks the declared first-order lag, one line each
+    (empty: none). The certified law has no allowance for a velocity loop other than the declared one."""
+    lim = scenario.spec.limits
+    tau = lim.velocity_lag_s
+    problems = []
+    steps = (("v", 0.5 * (lim.v_max or 0.5)), ("omega", 0.5 * (lim.omega_max or 1.5)))
+    for c, (name, step) in enumerate(steps):
+        t, sp, tu = mujoco_step_response(scenario, follower, v=step if c == 0 else 0.0,
+                                         omega=step if c == 1 else 0.0)
+        y = sp if c == 0 else tu
+        declared = step * (-np.expm1(-t / tau[c]) if tau[c] > 0 else np.ones_like(t))
+        worst = float(np.abs(y - declared).max() / abs(step))
+        if worst > PLANT_TOLERANCE:
+            fit = fit_first_order_lag(t, y, step)
+            problems.append(
+                f"limits.velocity_lag_s: MuJoCo's {name} step response departs from the declared lag "
+                f"(tau = {tau[c]:g} s) by up to {100 * worst:.0f} % of the step; its best first-order fit: "
+                f"tau = {fit.tau:.3g} s, gain {fit.gain:.3f}, dead time {1e3 * fit.delay:.0f} ms, residual "
+                f"{100 * fit.rms / abs(step):.0f} % rms")
+    return problems
+
+
+__all__ = ["LagFit", "fit_first_order_lag", "mujoco_step_response", "plant_check"]
