@@ -341,9 +341,8 @@ def test_scene_video_marks_the_chosen_ball_and_the_rejected_candidates(tmp_path)
 def test_compiled_sphere_compositing_equals_the_numpy_reference():
     from visform.vision import kernels
     from visform.vision.render import sphere_conic
+    from vision_reference import composite_sphere_ref
 
-    if not kernels.HAVE_NUMBA:
-        pytest.skip("numba not installed: only the numpy path exists")
     rng = np.random.default_rng(41)
     rend = Renderer(CAM, seed=0)
     changed = 0
@@ -354,8 +353,8 @@ def test_compiled_sphere_compositing_equals_the_numpy_reference():
         a, b = base.copy(), base.copy()
         args = (sphere_conic(CAM, P, R), P, R, rend._L, np.array([255.0, 110.0, 20.0]), 616.0, 616.0, 320.0, 240.0,
                 0, 480, 0, 640)
-        kernels.composite_sphere_numpy(a, *args)
-        kernels.composite_sphere_numba(b, *args)
+        composite_sphere_ref(a, *args)
+        kernels.composite_sphere(b, *args)
         assert (a == b).all()
         changed += (a != base).any(axis=-1).sum()
     assert changed > 20 * 500  # the balls were drawn: the comparison is not vacuous

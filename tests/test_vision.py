@@ -127,9 +127,8 @@ def test_camera_video_shows_the_ball_inside_the_drawn_funnel_box(tmp_path):
 
 def test_compiled_kernels_equal_the_numpy_reference():
     from visform.vision import kernels
+    from vision_reference import edge_points_ref
 
-    if not kernels.HAVE_NUMBA:
-        pytest.skip("numba not installed: only the numpy path exists")
     rng = np.random.default_rng(22)
     det = BallDetector(CAM)
     n_ok = 0
@@ -138,7 +137,7 @@ def test_compiled_kernels_equal_the_numpy_reference():
         gm, gn = f.truth - 0.5 + rng.normal(0, 1.0, 2)  # rays from near the ball's centre
         r0 = max(f.radius_px - 6.0, 0.5)
         args = (contrast, gm, gn, r0, 48 + int(0.8 * f.radius_px), det._dirs, 640, 480, 0, 0)
-        a, b = kernels.edge_points_numpy(*args), kernels.edge_points_numba(*args)
+        a, b = edge_points_ref(*args), kernels.edge_points(*args)
         assert (a[2] == b[2]).all()
         n_ok += a[2].sum()
         np.testing.assert_allclose(a[0][a[2]], b[0][b[2]], atol=1e-9)
@@ -147,7 +146,7 @@ def test_compiled_kernels_equal_the_numpy_reference():
     ang = np.linspace(0, 6.0, 50)
     m, n = 300 + 30 * np.cos(ang) + rng.normal(0, 0.2, 50), 200 + 31 * np.sin(ang) + rng.normal(0, 0.2, 50)
     args = (m, n, 616.0, 616.0, 320.0, 240.0, -0.03, -0.06, 0.998, 4)
-    ra, rb = kernels.sphere_fit_numpy(*args), kernels.sphere_fit_numba(*args)
+    ra, rb = kernels.sphere_fit.py_func(*args), kernels.sphere_fit(*args)  # plain Python and compiled
     np.testing.assert_allclose(ra[:3], rb[:3], atol=1e-12)
     assert (ra[3] == rb[3]).all()
 

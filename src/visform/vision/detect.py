@@ -142,8 +142,9 @@ def fit_sphere_image(
     f = 0.5 * (camera.fx + camera.fy)
     s0 = camera.normalize(center0)
     p, q, c, keep = kernels.sphere_fit(
-        m, n, camera.fx, camera.fy, camera.cx, camera.cy, s0[0], s0[1], np.cos(np.arctan(radius0 / f)), iterations
-    )
+        np.ascontiguousarray(m, float), np.ascontiguousarray(n, float), float(camera.fx), float(camera.fy),
+        float(camera.cx), float(camera.cy), float(s0[0]), float(s0[1]), float(np.cos(np.arctan(radius0 / f))),
+        int(iterations))
     return camera.to_pixel([p, q]), float(np.arccos(c)), keep
 
 
@@ -436,7 +437,8 @@ class BallDetector:
         contrast = self._contrast(rgb[r0_:r1_, c0:c1])
         r_first = max(r0 - band, 0.5)
         nk = int(np.ceil((r0 + band - r_first) / kernels.STEP))
-        ex, ey, ok = kernels.edge_points(contrast, gm, gn, r_first, nk, self._dirs, W, H, c0, r0_)
+        ex, ey, ok = kernels.edge_points(contrast, float(gm), float(gn), float(r_first), nk, self._dirs, int(W), int(H),
+                                         int(c0), int(r0_))
         if ok.sum() < 8:
             return NOT_FOUND
         xc, yc, r, inl = fit_circle(ex[ok], ey[ok], iterations=0 if self.camera is not None else 5)

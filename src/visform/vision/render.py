@@ -228,22 +228,9 @@ class Renderer:
         i0, i1 = max(int(np.floor(n0)) - 2, 0), min(int(np.ceil(n1)) + 2, cam.height)
         if j0 >= j1 or i0 >= i1:
             return
-        kernels.composite_sphere(
-            img,
-            C,
-            P,
-            float(s.radius),
-            self._L,
-            np.asarray(s.color, float),
-            cam.fx,
-            cam.fy,
-            cam.cx,
-            cam.cy,
-            i0,
-            i1,
-            j0,
-            j1,
-        )
+        kernels.composite_sphere(img, np.ascontiguousarray(C, float), np.ascontiguousarray(P, float), float(s.radius),
+                                 np.ascontiguousarray(self._L, float), np.asarray(s.color, float), float(cam.fx),
+                                 float(cam.fy), float(cam.cx), float(cam.cy), i0, i1, j0, j1)
 
     def draw_solid(self, img: Array, s: Solid) -> None:
         """Composite a convex solid into the image in place: its front faces, Lambert-shaded, anti-aliased."""
