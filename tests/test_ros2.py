@@ -67,7 +67,7 @@ def _reference(frames):
         cam, (-0.3, -0.3), h_sign=-1, k1=(0.008, 0.003), k2=(0.023, 0.010), gamma=0.5, rho_inf_px=15.0, decay=0.1,
         height_bounds=(0.05, 1.0), transform="paper", frame_rate_hz=50.0, law="sampled", latency_frames=1,
         v_max=0.5, omega_max=1.5, on_lost="hold", max_lost_frames=25, noise_px=0.5, quantize=True,
-        lam_hat0=-1.0, bandwidth=4.0, drift_psd=0.01, ibvs_gain=2.0)
+        lam_hat0=-1.0, bandwidth=4.0, drift_psd=0.01, ibvs_gain=2.0, leader_speed=0.2)  # the leader's 0.2 m/s
     tracker = LeaderTracker(cam, (255, 110, 20), cam.to_pixel((-0.3, -0.3)))
     ctrl.update(None, 0.0)  # the latency buffer's first, empty frame (docs/ros.md: time convention)
     states = deque([ctrl.state.copy()], maxlen=2)

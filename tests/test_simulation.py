@@ -247,6 +247,37 @@ def test_a_funnel_across_the_horizon_keeps_the_ball_on_its_side(d):
     _stays_on_its_side_of_the_horizon(d)
 
 
+def _sampled_on_its_side_of_the_horizon(d, law: str, limits: bool):
+    d = dict(d, sim={"mode": "sampled", "frame_rate_hz": 50.0}, controller={"law": law})
+    if limits:
+        d["limits"] = {"v_max": 2.0, "omega_max": 3.0}
+    d["robots"] = [dict(r, controller={k: v for k, v in r["controller"].items() if k in ("decay", "rho_inf_px")})
+                   if "controller" in r else r for r in d["robots"]]
+    s = scn.from_dict(d)
+    res = simulate(s)  # finishes
+    side = res.s[..., 1] * np.sign(s.formation.height)
+    assert (side > 0).all(), side.min(axis=0)
+    assert np.isfinite(res.v).all() and np.isfinite(res.omega).all()
+    for name, m in res.metrics()["followers"].items():
+        assert not m["fov_violated"], name
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(horizon_scenarios(), st.booleans())
+def test_a_funnel_across_the_horizon_with_the_sampled_law(d, limits):
+    # the same 200 admissible scenarios on a robot loop (50 Hz, sampled law, with or without limits): every run
+    # finishes, the ball stays in view, sgn(h) q > 0, commands finite. The case the slow test once drew (h = -0.05,
+    # 1/h 20x its first estimate) asked for 130 m/s through the drift's feedforward; it is now bounded by what a
+    # leader at its speed bound can cause (docs/sampled.md, S6)
+    _sampled_on_its_side_of_the_horizon(d, "sampled", limits)
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(horizon_scenarios())
+def test_a_funnel_across_the_horizon_with_the_certified_law(d):
+    _sampled_on_its_side_of_the_horizon(d, "certified", True)
+
+
 def test_the_horizon_counterexample_runs_to_the_end_with_the_horizon_safe_funnel():
     # docs/errata.md, 6-7: the scenario the slow property test drew; R1's funnel on q contains q = 0
     import importlib.util

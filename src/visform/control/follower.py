@@ -114,7 +114,8 @@ class Follower:
 
         Gains default to the paper's simulation parameters; ``loop`` takes the other keywords of
         :func:`visform.control.loop.make_loop_params` (``latency_frames``, ``a_max``, ``alpha_max``,
-        ``on_lost``, ``max_lost_frames``, ``noise_px``, ``lam_true``, ...). Every argument is checked:
+        ``on_lost``, ``max_lost_frames``, ``noise_px``, ``lam_true``, ``leader_speed`` (default ``v_max``; the
+        certified law needs it given), ...). Every argument is checked:
         a ValueError names the one that is wrong.
         """
         if not isinstance(h_sign, (int, float, np.integer, np.floating)) or h_sign not in (-1, 1):
@@ -128,6 +129,8 @@ class Follower:
                              f"got {funnel!r}")
         if law == "certified" and loop.get("leader_speed") is None:
             raise ValueError("leader_speed: law 'certified' needs the bound on the leader's speed (m/s) it certifies")
+        if loop.get("leader_speed") is None:  # a leader faster than the follower could not be followed
+            loop["leader_speed"] = v_max
         fr = _positive("frame_rate_hz", frame_rate_hz)
         limits = {k: _positive(k, v) for k, v in (("v_max", v_max), ("omega_max", omega_max))}
         for k in ("a_max", "alpha_max"):

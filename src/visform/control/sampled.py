@@ -177,7 +177,8 @@ def command_k(prm, x, var_lam: float, t: float) -> tuple[float, float]:
     The feedback part uses ``lam_c = sgn(h) (|lam_hat| + sigma_lam)`` (cautious certainty
     equivalence, S6; ``var_lam`` the variance of lam): while 1/h is uncertain the law assumes
     the larger |1/h| of its one-sigma band, i.e. a stronger image response to v, and so moves
-    less; the feedforward part uses ``lam_hat``, so that the drift is cancelled in full.
+    less; the feedforward part uses ``lam_hat``, so that the drift is cancelled in full, within what a leader
+    at the declared speed bound (``leader_speed``) can cause.
     """
     T = prm["frame_period"]
     e0 = x[0] - prm["s_star"][0]
@@ -191,7 +192,12 @@ def command_k(prm, x, var_lam: float, t: float) -> tuple[float, float]:
     a = hs * x[4]
     lam_hat = hs * clip_k(a, prm["lam_lo"], prm["lam_hi"])
     lam_c = hs * clip_k(a + math.sqrt(max(var_lam, 0.0)), prm["lam_lo"], prm["lam_hi"])
-    return vb_fb / lam_c + vb_ff / lam_hat, w_fb + w_ff
+    # a leader at speed <= V needs v_ff = v_l (cos th - p sin th), omega_ff = lam v_l q sin th (23): no more
+    # (an estimated drift that absorbed a wrong 1/h would otherwise ask for any speed, S6)
+    V = prm["leader_speed"]
+    v_ff = clip_k(vb_ff / lam_hat, -V * math.sqrt(1.0 + x[0] * x[0]), V * math.sqrt(1.0 + x[0] * x[0]))
+    w_ff = clip_k(w_ff, -prm["lam_hi"] * V * abs(x[1]), prm["lam_hi"] * V * abs(x[1]))
+    return vb_fb / lam_c + v_ff, w_fb + w_ff
 
 
 def default_bandwidth(decay: Array) -> Array:
