@@ -177,6 +177,11 @@ def test_the_lean_batch_law_with_shared_records_equals_the_law():
     lam = P.h_sign * rng.uniform(1, 20, 30_000)
     ref = ppc_law(P, s, 0.4, lam)
     v, w, r = ppc_commands(sets, s, 0.4, lam, kind=kind)
+    # one time for all: two passes around numpy's logarithm, which may differ from libm's in the last bit
+    for got, want in ((v, ref.v), (w, ref.omega), (r, ref.lam_hat_rate)):
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
+    assert (v[~ref.diag.valid] == 0).all()
+    v, w, r = ppc_commands(sets, s, np.full(30_000, 0.4), lam, kind=kind)  # a time per follower: ppc_k itself
     assert (v == ref.v).all() and (w == ref.omega).all() and (r == ref.lam_hat_rate).all()
     assert ref.diag.clamped.any() and (~ref.diag.valid).any()
     with pytest.raises(ValueError, match="kind"):

@@ -67,9 +67,15 @@ def side_bound_k(t: float, C: float, rho_inf: float, decay: float) -> float:
 
 
 @kernel
+def eps_arg_k(xi: float, C_lo: float, C_hi: float) -> float:
+    """The argument of (22)'s logarithm, ``(xi + C_lo)/(C_hi - xi)`` (batches take the logarithm of many at once)."""
+    return (xi + C_lo) / (C_hi - xi)
+
+
+@kernel
 def eps_k(xi: float, C_lo: float, C_hi: float, offset: float) -> float:
     """Transformed error of eq. (22), ``ln((xi + C_lo)/(C_hi - xi)) - offset``; needs ``-C_lo < xi < C_hi``."""
-    return math.log((xi + C_lo) / (C_hi - xi)) - offset
+    return math.log(eps_arg_k(xi, C_lo, C_hi)) - offset
 
 
 @kernel

@@ -98,46 +98,37 @@ def law_bounds_k(prm, d0: float, d1: float) -> tuple[float, float, float, float]
 
 
 @kernel
-def transformed_k(prm, e: float, lower: float, upper: float) -> tuple[float, float, bool]:
-    """(22) and J on the funnel ``lower < e < upper`` (error units): ``(eps, J, clamped)``.
-
-    ``eps = ln((e + L)/(U - e)) - offset`` with ``L = -lower``, ``U = upper`` (with ``L = C_lo rho``,
-    ``U = C_hi rho`` this is (22) in ``xi = e / rho``), ``J = (L + U)/((e + L)(U - e))``; offset 0 for the
-    paper's transformation, ``ln(L/U)`` for the centered one (``e = 0`` gives ``eps = 0``). An ``e`` outside
-    the open funnel is clamped ``XI_MARGIN (L + U)`` inside its edge (``clamped``)."""
-    L = -lower
-    m = XI_MARGIN * (L + upper)
-    c = clip_k(e, m - L, upper - m)
-    offset = math.log(L / upper) if prm["centered"] else 0.0
-    return funnel.eps_k(c, L, upper, offset), funnel.jacobian_k(c, 1.0, L, upper), c != e
+def funnel_at_k(prm, t: float) -> tuple[float, float, float, float, float, float, float, float]:
+    """The part of (25)-(27) that depends on the record and the time alone: ``rho`` of (17) per coordinate,
+    the funnel (16) with the horizon bound (:func:`law_bounds_k`) and the transformation's offsets (0 for
+    the paper's, ``ln(L/U)`` for the centered one): ``(rho0, rho1, lo0, lo1, hi0, hi1, off0, off1)``."""
+    d0, d1 = decay_k(prm, t)
+    lo0, lo1, hi0, hi1 = law_bounds_k(prm, d0, d1)
+    off0 = math.log(-lo0 / hi0) if prm["centered"] else 0.0
+    off1 = math.log(-lo1 / hi1) if prm["centered"] else 0.0
+    return (funnel.rho_d(d0, prm["rho_floor"][0]), funnel.rho_d(d1, prm["rho_floor"][1]), lo0, lo1, hi0, hi1,
+            off0, off1)
 
 
 @kernel
-def ppc_k(prm, s0: float, s1: float, t: float, lam_hat: float):
-    """The adaptive law (25)-(27) for one follower at measurement ``(s0, s1)``, time ``t``, estimate ``lam_hat``.
+def clamped_arg_k(e: float, lower: float, upper: float) -> tuple[float, float, bool]:
+    """The error clamped ``XI_MARGIN (L + U)`` inside the open funnel ``lower < e < upper`` and the argument of
+    (22)'s logarithm there (:func:`visform.funnel.eps_arg_k`): ``(e_clamped, arg, clamped)``."""
+    L = -lower
+    m = XI_MARGIN * (L + upper)
+    c = clip_k(e, m - L, upper - m)
+    return c, funnel.eps_arg_k(c, L, upper), c != e
 
-    ``[v, omega] = [vbar / lam_hat, wbar]`` (25) with ``[vbar, wbar] = -G^-1 (J^-1 K1 + K2 J) eps``
-    (26), J the corrected derivative of (22); ``lam_hat' = gamma eps^T J g v`` (27) with
-    ``g = [pq, q^2]``, scaled down in the projection's boundary layer. Returns
-    ``(v, omega, rate, clamped, valid, e0, e1, xi0, xi1, eps0, eps1, J0, J1, rho0, rho1, lam)``.
-    """
-    valid = in_image_k(prm, s0, s1) and math.isfinite(t)
-    if not valid:
-        s0 = prm["s_star"][0]
-        s1 = prm["s_star"][1]
-        t = 0.0
-    t = max(t, 0.0)  # the funnel starts at t = 0
-    e0 = s0 - prm["s_star"][0]
-    e1 = s1 - prm["s_star"][1]
-    d0, d1 = decay_k(prm, t)
-    rho0 = funnel.rho_d(d0, prm["rho_floor"][0])
-    rho1 = funnel.rho_d(d1, prm["rho_floor"][1])
-    xi0 = e0 / rho0
-    xi1 = e1 / rho1
-    lo0, lo1, hi0, hi1 = law_bounds_k(prm, d0, d1)
-    eps0, J0, cl0 = transformed_k(prm, e0, lo0, hi0)
-    eps1, J1, cl1 = transformed_k(prm, e1, lo1, hi1)
-    clamped = cl0 or cl1
+
+@kernel
+def command_from_eps_k(prm, s0: float, s1: float, lam_hat: float, c0: float, c1: float, eps0: float, eps1: float,
+                       lo0: float, lo1: float, hi0: float, hi1: float):
+    """(25)-(27) from the transformed errors ``eps`` (22) at the clamped errors ``c``: ``(v, omega, rate, J0, J1,
+    lam)`` with J of (22) (corrected, NOTES.md 2), ``[vbar, wbar] = -G^-1 (J^-1 K1 + K2 J) eps`` (26),
+    ``v = vbar / lam_hat`` (25) and ``lam_hat' = gamma eps^T J g v`` (27), ``g = [pq, q^2]``, scaled down in
+    the projection's boundary layer."""
+    J0 = funnel.jacobian_k(c0, 1.0, -lo0, hi0)
+    J1 = funnel.jacobian_k(c1, 1.0, -lo1, hi1)
     u0 = -(prm["k1"][0] / J0 + prm["k2"][0] * J0) * eps0  # (J^-1 K1 + K2 J) eps, J diagonal
     u1 = -(prm["k1"][1] / J1 + prm["k2"][1] * J1) * eps1
     hs = prm["h_sign"]
@@ -153,9 +144,34 @@ def ppc_k(prm, s0: float, s1: float, t: float, lam_hat: float):
         scale = clip_k(dist / (PROJECTION_LAYER * (prm["lam_hi"] - prm["lam_lo"])), 0.0, 1.0)
     else:
         scale = 1.0 if dist > 0 else 0.0
+    return v, wbar, rate * scale, J0, J1, lam
+
+
+@kernel
+def ppc_k(prm, s0: float, s1: float, t: float, lam_hat: float):
+    """The adaptive law (25)-(27) for one follower at measurement ``(s0, s1)``, time ``t``, estimate ``lam_hat``.
+
+    The funnel at ``t`` (:func:`funnel_at_k`), the transformed error (22) of the clamped error
+    (:func:`clamped_arg_k`), then :func:`command_from_eps_k`. Returns
+    ``(v, omega, rate, clamped, valid, e0, e1, xi0, xi1, eps0, eps1, J0, J1, rho0, rho1, lam)``.
+    """
+    valid = in_image_k(prm, s0, s1) and math.isfinite(t)
+    if not valid:
+        s0 = prm["s_star"][0]
+        s1 = prm["s_star"][1]
+        t = 0.0
+    t = max(t, 0.0)  # the funnel starts at t = 0
+    e0 = s0 - prm["s_star"][0]
+    e1 = s1 - prm["s_star"][1]
+    rho0, rho1, lo0, lo1, hi0, hi1, off0, off1 = funnel_at_k(prm, t)
+    c0, a0, cl0 = clamped_arg_k(e0, lo0, hi0)
+    c1, a1, cl1 = clamped_arg_k(e1, lo1, hi1)
+    eps0 = math.log(a0) - off0  # (22): funnel.eps_k
+    eps1 = math.log(a1) - off1
+    v, wbar, rate, J0, J1, lam = command_from_eps_k(prm, s0, s1, lam_hat, c0, c1, eps0, eps1, lo0, lo1, hi0, hi1)
     if not valid:
         v, wbar, rate = 0.0, 0.0, 0.0
-    return (v, wbar, rate * scale, clamped, valid, e0, e1, xi0, xi1, eps0, eps1, J0, J1, rho0, rho1, lam)
+    return (v, wbar, rate, cl0 or cl1, valid, e0, e1, e0 / rho0, e1 / rho1, eps0, eps1, J0, J1, rho0, rho1, lam)
 
 
 def _ppc_into(prm, s, t, lam_hat, out, flags, i):  # pragma: no cover - compiled into the two loops below
@@ -184,12 +200,47 @@ def _ppc_many_parallel(prm, s, t, lam_hat, out, flags):
 
 
 PARALLEL_FROM = 20_000  # followers: below, starting the threads costs more than it saves
+SHARED_FROM = 8  # followers per record from which ppc_commands takes the two-pass path around numpy's log
 
 
 @kernel(parallel=True)
 def _commands_shared(prm, kind, s, t, lam_hat, out):
     for i in prange(s.shape[0]):
         r = ppc_k(prm[kind[i]], s[i, 0], s[i, 1], t[0] if t.shape[0] == 1 else t[i], lam_hat[i])
+        out[i, 0], out[i, 1], out[i, 2] = r[0], r[1], r[2]
+
+
+@kernel(parallel=True)
+def _funnel_table(prm, t: float, F) -> None:
+    for k in prange(prm.shape[0]):
+        F[k, 0], F[k, 1], F[k, 2], F[k, 3], F[k, 4], F[k, 5], F[k, 6], F[k, 7] = funnel_at_k(prm[k], t)
+
+
+@kernel(parallel=True)
+def _lean_args(prm, F, kind, s, A):
+    """Pass 1 of the shared-time lean law: (22)'s log arguments at the clamped errors (NaN: not in the image)."""
+    for i in prange(s.shape[0]):
+        k = kind[i]
+        if not in_image_k(prm[k], s[i, 0], s[i, 1]):
+            A[i, 0] = math.nan
+            continue
+        A[i, 0] = clamped_arg_k(s[i, 0] - prm[k]["s_star"][0], F[k, 2], F[k, 4])[1]
+        A[i, 1] = clamped_arg_k(s[i, 1] - prm[k]["s_star"][1], F[k, 3], F[k, 5])[1]
+
+
+@kernel(parallel=True)
+def _lean_commands(prm, F, kind, s, lam_hat, A, out):
+    """Pass 2: the command from the logarithms ``A`` (numpy's, in between); the clamped errors again (cheaper
+    than storing them: the passes are bound by memory)."""
+    for i in prange(s.shape[0]):
+        if math.isnan(A[i, 0]):
+            out[i, 0], out[i, 1], out[i, 2] = 0.0, 0.0, 0.0
+            continue
+        k = kind[i]
+        c0 = clamped_arg_k(s[i, 0] - prm[k]["s_star"][0], F[k, 2], F[k, 4])[0]
+        c1 = clamped_arg_k(s[i, 1] - prm[k]["s_star"][1], F[k, 3], F[k, 5])[0]
+        r = command_from_eps_k(prm[k], s[i, 0], s[i, 1], lam_hat[i], c0, c1, A[i, 0] - F[k, 6], A[i, 1] - F[k, 7],
+                               F[k, 2], F[k, 3], F[k, 4], F[k, 5])
         out[i, 0], out[i, 1], out[i, 2] = r[0], r[1], r[2]
 
 
@@ -200,6 +251,12 @@ def ppc_commands(params: np.ndarray, s: ArrayLike, t: ArrayLike, lam_hat: ArrayL
     Large batches are mostly many copies of a few followers (a sweep runs one formation from many
     starts): ``params`` may then be K records and ``kind`` (n,) the index of each follower's, so a step
     reads its state and one index instead of a ~400-byte record. ``t`` is one time or one per follower.
+
+    With one time for all and at least SHARED_FROM followers per record, the funnel of each record is computed
+    once (:func:`funnel_at_k`) and the law runs in two compiled passes around numpy's vectorized logarithm of
+    (22) (:func:`clamped_arg_k`, then :func:`command_from_eps_k`: the same functions as :func:`ppc_k`); numpy's
+    logarithm may differ from the C library's in the last bit, so the commands may too (``tests/test_law.py``:
+    within 1e-12).
     """
     P = np.ascontiguousarray(np.asarray(params).view(np.ndarray).reshape(-1))
     s = np.ascontiguousarray(s, float).reshape(-1, 2)
@@ -208,9 +265,18 @@ def ppc_commands(params: np.ndarray, s: ArrayLike, t: ArrayLike, lam_hat: ArrayL
     if kind.shape != (n,) or (n and (kind.min() < 0 or kind.max() >= P.shape[0])):
         raise ValueError(f"kind: one index in [0, {P.shape[0]}) per follower")
     out = np.empty((n, 3))
+    tt = np.ascontiguousarray(np.atleast_1d(np.asarray(t, float)))
+    lam = np.ascontiguousarray(np.broadcast_to(np.asarray(lam_hat, float), (n,)))
     with np.errstate(all="ignore"):
-        _commands_shared(P, kind, s, np.ascontiguousarray(np.atleast_1d(np.asarray(t, float))),
-                         np.ascontiguousarray(np.broadcast_to(np.asarray(lam_hat, float), (n,))), out)
+        if tt.shape[0] != 1 or not np.isfinite(tt[0]) or SHARED_FROM * P.shape[0] > n:
+            _commands_shared(P, kind, s, tt, lam, out)  # one pass: each record read once
+            return out[:, 0], out[:, 1], out[:, 2]
+        F = np.empty((P.shape[0], 8))
+        _funnel_table(P, max(float(tt[0]), 0.0), F)
+        A = np.empty((n, 2))
+        _lean_args(P, F, kind, s, A)
+        np.log(A, out=A)
+        _lean_commands(P, F, kind, s, lam, A, out)
     return out[:, 0], out[:, 1], out[:, 2]
 
 
