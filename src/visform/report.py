@@ -401,7 +401,113 @@ def _sweep_table(results: Path):
     return pq.read_table(results, columns=want + params), params
 
 
+def _sweep_sources(sweep_file: Path | None) -> tuple[str, str | None, str | None]:
+    """The base scenario's path as the rerun commands name it, the sweep file's text and the base's text."""
+    base, sweep_text, base_text = "BASE.toml", None, None
+    if sweep_file is not None:
+        import tomllib
+
+        sweep_file = Path(sweep_file)
+        try:
+            sweep_text = sweep_file.read_text()
+        except OSError as exc:
+            raise ReportError(f"{sweep_file}: cannot read ({exc.strerror})") from None
+        b = tomllib.loads(sweep_text).get("base")
+        if b:
+            base_path = sweep_file.parent / b
+            base = str(base_path)
+            if base_path.exists():
+                base_text = base_path.read_text()
+    return base, sweep_text, base_text
+
+
+def _followers_section(col: dict, ok, fov, ratio, viol) -> str:
+    """Per follower over all runs: verdict, violations with their Wilson interval, median steady state, worst ratio."""
+    import numpy as np
+
+    head = ["follower", "verdict", "runs", "violations", "violation rate", "95 % Wilson", "median steady px",
+            "worst funnel ratio"]
+    sse = np.array(
+        [_num(x) if _num(x) is not None else np.nan for x in col.get("steady_state_error_px", [None] * len(ok))]
+    )
+    fol = np.array(col["follower"])
+    trs = []
+    for f in [f for f in dict.fromkeys(col["follower"]) if f]:
+        s = ok & (fol == f)
+        n, k = int(s.sum()), int(viol[s].sum())
+        lo, hi = wilson_interval(k, n)
+        worst = float(np.nanmax(np.where(fov[s], np.inf, ratio[s]))) if n else float("nan")
+        cls, words = (
+            ("ok", "no violation")
+            if k == 0
+            else (("fov", "FOV lost in some runs") if (fov & s).any() else ("funnel", "left its funnel in some runs"))
+        )
+        trs.append((cls, f, [html.escape(f), words, str(n), str(k), _fmt(k / n if n else None), f"[{lo:.3f}, {hi:.3f}]",
+                             _fmt(np.nanmedian(sse[s]) if n else None, "{:.2f}"),
+                             "FOV lost" if math.isinf(worst) else _fmt(worst)]))
+    return f"<h2>Followers, over all runs</h2>{_table(head, trs, left=2)}"
+
+
+def _keys_section(summary: list[dict]) -> str:
+    """The violation rate against each swept key: a plot and its table."""
+    keys = list(dict.fromkeys(r["parameter"] for r in summary))
+    if not keys:
+        return ""
+    parts = ['<h2>Violation rate per swept key</h2><div class="plots">']
+    for key in keys:
+        sub = [r for r in summary if r["parameter"] == key]
+        parts.append('<div class="cell">' + _img(_violation_plot(key, sub), f"violation rate against {key}"))
+        srows = []
+        for r in sub:
+            n = int(r["followers"])
+            rate = _num(r["violation_rate"])
+            lo, hi = wilson_interval(int(round((rate or 0) * n)), n)
+            srows.append(("", "", [html.escape(str(r["value"])), str(r["runs"]), str(n), _fmt(rate),
+                                   f"[{lo:.3f}, {hi:.3f}]", _fmt(r.get("steady_state_error_px_median"), "{:.2f}"),
+                                   str(r.get("refused", 0))]))
+        head = ["value", "runs", "followers", "violation rate", "95 % Wilson", "median steady px", "refused"]
+        parts.append(_details(f"{key}: table", _table(head, srows)) + "</div>")
+    parts.append("</div>")
+    return "".join(parts)
+
+
+def _worst_section(col: dict, params: list[str], ok, fov, ratio, runs, base: str, folder: Path) -> str:
+    """The WORST_RUNS worst runs, each with the commands that rerun it."""
+    import numpy as np
+
+    score = np.where(ok, np.where(fov, np.inf, np.nan_to_num(ratio, nan=-np.inf)), -np.inf)
+    worst: dict[int, tuple[float, int]] = {}
+    for i, (r, sc) in enumerate(zip(runs.tolist(), score.tolist())):
+        if r not in worst or sc > worst[r][0]:
+            worst[r] = (sc, i)
+    wrows = []
+    for r, (sc, i) in sorted(worst.items(), key=lambda kv: -kv[1][0])[:WORST_RUNS]:
+        if sc == -np.inf:
+            break
+        p = {k[len("param.") :]: col[k][i] for k in params}
+        cls, words = verdict(fov[i], ratio[i])
+        cmd = rerun_command(base, p)
+        rerun = (f"<code>{html.escape(cmd)}</code><br><code>visform sweep {html.escape(shlex.quote(str(folder)))} "
+                 f"--rerun {i}</code>")
+        wrows.append((cls, str(col["follower"][i]), [str(r), str(i), html.escape(str(col["follower"][i])), words,
+                                                     "FOV lost" if math.isinf(sc) else _fmt(sc), rerun]))
+    note = (
+        '<p class="sub">Each run\'s drawn parameters as <code>--set</code> overrides of the base scenario '
+        "(the noise is drawn from the base's seed, not the run's); <code>visform sweep DIR --rerun ROW</code> "
+        "(ROW: the row of results.parquet) reruns the run itself, with its own seed, where that command is "
+        "available.</p>"
+    )
+    if base == "BASE.toml":
+        note += (
+            '<p class="sub">BASE.toml: the sweep\'s base scenario (pass <code>--sweep FILE</code> to '
+            "<code>visform report</code> to name it).</p>"
+        )
+    return (f"<h2>The worst runs</h2>{note}"
+            + _table(["run", "row", "worst follower", "verdict", "funnel ratio", "rerun"], wrows, left=6))
+
+
 def sweep_report(folder: Path, sweep_file: Path | None = None) -> str:
+    """The page of a sweep folder: per follower, per swept key, the worst runs, and the files it came from."""
     import numpy as np
 
     folder = Path(folder)
@@ -418,157 +524,15 @@ def sweep_report(folder: Path, sweep_file: Path | None = None) -> str:
     )
     viol = ok & (fov | (ratio >= 1.0))
     runs = np.array(col["run"])
-    base = "BASE.toml"
-    sweep_text = base_text = None
-    if sweep_file is not None:
-        import tomllib
-
-        sweep_file = Path(sweep_file)
-        try:
-            sweep_text = sweep_file.read_text()
-        except OSError as exc:
-            raise ReportError(f"{sweep_file}: cannot read ({exc.strerror})") from None
-        b = tomllib.loads(sweep_text).get("base")
-        if b:
-            base_path = sweep_file.parent / b
-            base = str(base_path)
-            if base_path.exists():
-                base_text = base_path.read_text()
-    parts = []
-    # per follower
-    fols = [f for f in dict.fromkeys(col["follower"]) if f]
-    head = [
-        "follower",
-        "verdict",
-        "runs",
-        "violations",
-        "violation rate",
-        "95 % Wilson",
-        "median steady px",
-        "worst funnel ratio",
-    ]
-    sse = np.array(
-        [_num(x) if _num(x) is not None else np.nan for x in col.get("steady_state_error_px", [None] * len(ok))]
-    )
-    fol = np.array(col["follower"])
-    trs = []
-    for f in fols:
-        s = ok & (fol == f)
-        n, k = int(s.sum()), int(viol[s].sum())
-        lo, hi = wilson_interval(k, n)
-        worst = float(np.nanmax(np.where(fov[s], np.inf, ratio[s]))) if n else float("nan")
-        cls, words = (
-            ("ok", "no violation")
-            if k == 0
-            else (("fov", "FOV lost in some runs") if (fov & s).any() else ("funnel", "left its funnel in some runs"))
-        )
-        trs.append(
-            (
-                cls,
-                f,
-                [
-                    html.escape(f),
-                    words,
-                    str(n),
-                    str(k),
-                    _fmt(k / n if n else None),
-                    f"[{lo:.3f}, {hi:.3f}]",
-                    _fmt(np.nanmedian(sse[s]) if n else None, "{:.2f}"),
-                    "FOV lost" if math.isinf(worst) else _fmt(worst),
-                ],
-            )
-        )
-    n_runs = len(np.unique(runs))
-    refused = len(np.unique(runs[~ok]))
-    parts.append(f"<h2>Followers, over all runs</h2>{_table(head, trs, left=2)}")
-    # per swept key
-    keys = list(dict.fromkeys(r["parameter"] for r in summary))
-    if keys:
-        parts.append('<h2>Violation rate per swept key</h2><div class="plots">')
-        for key in keys:
-            sub = [r for r in summary if r["parameter"] == key]
-            parts.append('<div class="cell">' + _img(_violation_plot(key, sub), f"violation rate against {key}"))
-            srows = []
-            for r in sub:
-                n = int(r["followers"])
-                rate = _num(r["violation_rate"])
-                lo, hi = wilson_interval(int(round((rate or 0) * n)), n)
-                srows.append(
-                    (
-                        "",
-                        "",
-                        [
-                            html.escape(str(r["value"])),
-                            str(r["runs"]),
-                            str(n),
-                            _fmt(rate),
-                            f"[{lo:.3f}, {hi:.3f}]",
-                            _fmt(r.get("steady_state_error_px_median"), "{:.2f}"),
-                            str(r.get("refused", 0)),
-                        ],
-                    )
-                )
-            parts.append(
-                _details(
-                    f"{key}: table",
-                    _table(
-                        ["value", "runs", "followers", "violation rate", "95 % Wilson", "median steady px", "refused"],
-                        srows,
-                    ),
-                )
-                + "</div>"
-            )
-        parts.append("</div>")
-    # the worst runs
-    score = np.where(ok, np.where(fov, np.inf, np.nan_to_num(ratio, nan=-np.inf)), -np.inf)
-    worst: dict[int, tuple[float, int]] = {}
-    for i, (r, sc) in enumerate(zip(runs.tolist(), score.tolist())):
-        if r not in worst or sc > worst[r][0]:
-            worst[r] = (sc, i)
-    order = sorted(worst.items(), key=lambda kv: -kv[1][0])[:WORST_RUNS]
-    wrows = []
-    for r, (sc, i) in order:
-        if sc == -np.inf:
-            break
-        p = {k[len("param.") :]: col[k][i] for k in params}
-        cls, words = verdict(fov[i], ratio[i])
-        cmd = rerun_command(base, p)
-        wrows.append(
-            (
-                cls,
-                str(col["follower"][i]),
-                [
-                    str(r),
-                    str(i),
-                    html.escape(str(col["follower"][i])),
-                    words,
-                    "FOV lost" if math.isinf(sc) else _fmt(sc),
-                    f"<code>{html.escape(cmd)}</code><br>"
-                    f"<code>visform sweep {html.escape(shlex.quote(str(folder)))} "
-                    f"--rerun {i}</code>",
-                ],
-            )
-        )
-    note = (
-        '<p class="sub">Each run\'s drawn parameters as <code>--set</code> overrides of the base scenario '
-        "(the noise is drawn from the base's seed, not the run's); <code>visform sweep DIR --rerun ROW</code> "
-        "(ROW: the row of results.parquet) reruns the run itself, with its own seed, where that command is "
-        "available.</p>"
-    )
-    if base == "BASE.toml":
-        note += (
-            '<p class="sub">BASE.toml: the sweep\'s base scenario (pass <code>--sweep FILE</code> to '
-            "<code>visform report</code> to name it).</p>"
-        )
-    parts.append(
-        f"<h2>The worst runs</h2>{note}"
-        + _table(["run", "row", "worst follower", "verdict", "funnel ratio", "rerun"], wrows, left=6)
-    )
+    base, sweep_text, base_text = _sweep_sources(sweep_file)
+    parts = [_followers_section(col, ok, fov, ratio, viol), _keys_section(summary),
+             _worst_section(col, params, ok, fov, ratio, runs, base, folder)]
     if sweep_text is not None:
-        parts.append(_details(f"Sweep file ({sweep_file.name})", _pre(sweep_text)))
+        parts.append(_details(f"Sweep file ({Path(sweep_file).name})", _pre(sweep_text)))
     if base_text is not None:
         parts.append(_details(f"Base scenario ({Path(base).name})", _pre(base_text)))
     name = folder.name[: -len("-sweep")] if folder.name.endswith("-sweep") else folder.name
+    n_runs, refused = len(np.unique(runs)), len(np.unique(runs[~ok]))
     sub = (
         f"sweep folder {folder}: {n_runs} runs ({refused} refused), {int(ok.sum())} follower results, "
         f"{int(viol.sum())} violations"

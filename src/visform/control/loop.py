@@ -401,6 +401,14 @@ def make_loop_params(
     P.max_lost = np.broadcast_to(np.asarray(max_lost_frames, np.int64), shape)
     P.v_max, P.omega_max, P.a_max, P.alpha_max = full(v_max), full(omega_max), full(a_max), full(alpha_max)
     P.latency = int(latency_frames)
+    _baseline_fields(P, sd_threshold, sd_beta, cbf_alpha, drift_bound)
+    _certified_fields(P, focal, velocity_lag, leader_speed, noise_bound_px, noise_px, quantize)
+    return P
+
+
+def _baseline_fields(P: np.recarray, sd_threshold, sd_beta, cbf_alpha, drift_bound) -> None:
+    """The fields of the literature's baselines (docs/baselines.md), checked."""
+    shape = P.shape
     thr = np.broadcast_to(np.asarray(sd_threshold, float), shape)
     if not ((thr > 0) & (thr < 1)).all():
         raise ValueError(f"sd_threshold must be in (0, 1), got {sorted(set(thr.ravel().tolist()))}")
@@ -417,6 +425,12 @@ def make_loop_params(
     if not (np.isfinite(drift) & (drift >= 0)).all():
         raise ValueError("drift_bound must be finite and >= 0 (normalized units/s)")
     P.drift_bound = drift
+
+
+def _certified_fields(P: np.recarray, focal, velocity_lag, leader_speed, noise_bound_px, noise_px, quantize) -> None:
+    """The certified law's declared bounds (docs/certified.md), checked."""
+    shape = P.shape
+    full = lambda x: np.broadcast_to(np.asarray(np.inf if x is None else x, float), shape)  # noqa: E731
     lag = np.broadcast_to(np.asarray(velocity_lag, float), shape + (2,))
     if not (np.isfinite(lag) & (lag >= 0)).all():
         raise ValueError("velocity_lag must be finite and >= 0 (s)")
@@ -432,7 +446,6 @@ def make_loop_params(
     cert = P.law == Law.CERTIFIED
     if cert.any() and not (np.isfinite(P.v_max[cert]).all() and np.isfinite(P.omega_max[cert]).all()):
         raise ValueError("law 'certified' needs finite v_max and omega_max (its worst case is bounded by them)")
-    return P
 
 
 def initial_state(params: np.ndarray) -> np.ndarray:
