@@ -138,8 +138,6 @@ def write_bag(res, scenario, path: str | Path, *, images: str = "auto", camera_h
     ts = typestore()
     T = ts.types
     fm = res.formation
-    cam = fm.camera
-    f = cam.focal
     src = res.info.get("source", "geometric")
     if camera_height is None:
         from visform.sim.mujoco_plant import camera_height_for
@@ -152,8 +150,6 @@ def write_bag(res, scenario, path: str | Path, *, images: str = "auto", camera_h
     tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}.")) / "bag"
     followers = fm.follower_names
     leaders = [fm.names[int(fm.leader[i])] for i in fm.followers]
-    valid = getattr(res, "valid", None)
-    z = getattr(res, "z", None)
     try:
         with Writer(tmp, version=9, storage_plugin=StoragePlugin.MCAP) as w:
             c_tf = w.add_connection("/tf", "tf2_msgs/msg/TFMessage", typestore=ts)
@@ -169,55 +165,77 @@ def write_bag(res, scenario, path: str | Path, *, images: str = "auto", camera_h
                 _transform(ts, 0.0, r, f"{r}/camera", 0, 0, height, OPTICAL_QUAT) for r in followers])
             w.write(c_static, 0, ts.serialize_cdr(static, "tf2_msgs/msg/TFMessage"))
             # time order within each topic is what readers need; samples first, then the frames
-            for r_, t in enumerate(res.t):
-                t = float(t)
-                tf = T["tf2_msgs/msg/TFMessage"](transforms=[
-                    _transform(ts, t, "world", name, *res.poses[r_, i, :2], 0.0, yaw_quat(res.poses[r_, i, 2]))
-                    for i, name in enumerate(fm.names)])
-                w.write(c_tf, _ns(t), ts.serialize_cdr(tf, "tf2_msgs/msg/TFMessage"))
-                for j, i in enumerate(fm.followers):
-                    v, om = float(res.v[r_, i]), float(res.omega[r_, i])
-                    tw = T["geometry_msgs/msg/Twist"](linear=T["geometry_msgs/msg/Vector3"](x=v, y=0.0, z=0.0),
-                                                      angular=T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=om))
-                    w.write(c_cmd[j], _ns(t), ts.serialize_cdr(tw, "geometry_msgs/msg/Twist"))
-                    e = res.e[r_, j]
-                    lo, hi = res.lower[r_, j], res.upper[r_, j]
-                    ratio = funnel_ratio(e, lo, hi)
-                    s_true = res.s[r_, j]
-                    meas = z[r_, j] if z is not None else s_true
-                    st = T[STATE_TYPE](
-                        header=_header(ts, t, f"{followers[j]}/camera"), robot=followers[j], leader=leaders[j],
-                        law=res.laws[j],
-                        valid=bool(valid[r_, j]) if valid is not None else bool(np.isfinite(meas).all()),
-                        lost_frames=0, clamped=bool(res.clamped[r_, j]), saturated=False,
-                        pixel=np.asarray(cam.to_pixel(meas), float), feature=np.asarray(s_true, float),
-                        error=np.asarray(e, float), error_px=np.asarray(e * f, float),
-                        lower=np.asarray(lo, float), upper=np.asarray(hi, float), funnel_ratio=ratio,
-                        lambda_hat=float(res.lam_hat[r_, j]), v=v, omega=om)
-                    w.write(c_state[j], _ns(t), ts.serialize_cdr(st, STATE_TYPE))
+            _write_samples(w, ts, res, c_tf, c_cmd, c_state, leaders)
             if with_images:
-                from visform.ros.core import encode_png
-
-                fr = float(res.info["frame_rate_hz"])
-                n_frames = int(res.info["frames"])
-                idx = _frame_samples(res.t, n_frames, 1.0 / fr)
-                for k, j, rgb in follower_images(scenario, res.poses[idx], progress):
-                    t = k / fr
-                    frame = f"{followers[j]}/camera"
-                    msg = T["sensor_msgs/msg/CompressedImage"](
-                        header=_header(ts, t, frame), format="rgb8; png compressed",
-                        data=np.frombuffer(encode_png(rgb), np.uint8))
-                    w.write(c_img[j], _ns(t), ts.serialize_cdr(msg, "sensor_msgs/msg/CompressedImage"))
-                    w.write(c_info[j], _ns(t), ts.serialize_cdr(camera_info_msg(ts, cam, t, frame),
-                                                                "sensor_msgs/msg/CameraInfo"))
-        if path.exists():
-            old = path.with_name(f".{path.name}.old")
-            shutil.rmtree(old, ignore_errors=True)
-            os.replace(path, old)
-            os.replace(tmp, path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, path)
+                _write_images(w, ts, res, scenario, c_img, c_info, progress)
+        _swap_in_bag(tmp, path)
     finally:
         shutil.rmtree(tmp.parent, ignore_errors=True)
     return path
+
+
+def _write_samples(w, ts, res, c_tf, c_cmd, c_state, leaders: list[str]) -> None:
+    """Every output sample: /tf of every robot, each follower's cmd_vel and visform_state."""
+    T = ts.types
+    fm = res.formation
+    cam = fm.camera
+    f = cam.focal
+    followers = fm.follower_names
+    valid = getattr(res, "valid", None)
+    z = getattr(res, "z", None)
+    for r_, t in enumerate(res.t):
+        t = float(t)
+        tf = T["tf2_msgs/msg/TFMessage"](transforms=[
+            _transform(ts, t, "world", name, *res.poses[r_, i, :2], 0.0, yaw_quat(res.poses[r_, i, 2]))
+            for i, name in enumerate(fm.names)])
+        w.write(c_tf, _ns(t), ts.serialize_cdr(tf, "tf2_msgs/msg/TFMessage"))
+        for j, i in enumerate(fm.followers):
+            v, om = float(res.v[r_, i]), float(res.omega[r_, i])
+            tw = T["geometry_msgs/msg/Twist"](linear=T["geometry_msgs/msg/Vector3"](x=v, y=0.0, z=0.0),
+                                              angular=T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=om))
+            w.write(c_cmd[j], _ns(t), ts.serialize_cdr(tw, "geometry_msgs/msg/Twist"))
+            e = res.e[r_, j]
+            lo, hi = res.lower[r_, j], res.upper[r_, j]
+            ratio = funnel_ratio(e, lo, hi)
+            s_true = res.s[r_, j]
+            meas = z[r_, j] if z is not None else s_true
+            st = T[STATE_TYPE](
+                header=_header(ts, t, f"{followers[j]}/camera"), robot=followers[j], leader=leaders[j],
+                law=res.laws[j],
+                valid=bool(valid[r_, j]) if valid is not None else bool(np.isfinite(meas).all()),
+                lost_frames=0, clamped=bool(res.clamped[r_, j]), saturated=False,
+                pixel=np.asarray(cam.to_pixel(meas), float), feature=np.asarray(s_true, float),
+                error=np.asarray(e, float), error_px=np.asarray(e * f, float),
+                lower=np.asarray(lo, float), upper=np.asarray(hi, float), funnel_ratio=ratio,
+                lambda_hat=float(res.lam_hat[r_, j]), v=v, omega=om)
+            w.write(c_state[j], _ns(t), ts.serialize_cdr(st, STATE_TYPE))
+
+
+def _write_images(w, ts, res, scenario, c_img, c_info, progress) -> None:
+    """Each follower's camera image (PNG) and camera_info at every frame, rendered from the recorded poses."""
+    from visform.ros.core import encode_png
+
+    T = ts.types
+    cam = res.formation.camera
+    followers = res.formation.follower_names
+    fr = float(res.info["frame_rate_hz"])
+    idx = _frame_samples(res.t, int(res.info["frames"]), 1.0 / fr)
+    for k, j, rgb in follower_images(scenario, res.poses[idx], progress):
+        t = k / fr
+        frame = f"{followers[j]}/camera"
+        msg = T["sensor_msgs/msg/CompressedImage"](header=_header(ts, t, frame), format="rgb8; png compressed",
+                                                   data=np.frombuffer(encode_png(rgb), np.uint8))
+        w.write(c_img[j], _ns(t), ts.serialize_cdr(msg, "sensor_msgs/msg/CompressedImage"))
+        w.write(c_info[j], _ns(t), ts.serialize_cdr(camera_info_msg(ts, cam, t, frame), "sensor_msgs/msg/CameraInfo"))
+
+
+def _swap_in_bag(tmp: Path, path: Path) -> None:
+    """The complete bag folder ``tmp`` renamed to ``path`` (an existing one replaced only now)."""
+    if path.exists():
+        old = path.with_name(f".{path.name}.old")
+        shutil.rmtree(old, ignore_errors=True)
+        os.replace(path, old)
+        os.replace(tmp, path)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, path)
