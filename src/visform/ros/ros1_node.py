@@ -39,6 +39,112 @@ def state_class():
     return generate_dynamic("visform_msgs/VisformState", text)["visform_msgs/VisformState"]
 
 
+class _Follower:
+    """The follower's state and callbacks (rospy calls them from its threads; one lock)."""
+
+    def __init__(self, rospy, scenario, robot: str, argv: list[str]) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import Twist, TwistStamped
+
+        self.rospy, self.robot = rospy, robot
+        warm_up(scenario, robot)
+        self.core = FollowerCore(scenario, robot)
+        self.State = state_class()
+        rospy.init_node("visform_follower", argv=["visform", *argv], disable_signals=True)
+        self.image_timeout = float(rospy.get_param("~image_timeout", 0.25))
+        self.use_info = bool(rospy.get_param("~use_camera_info", True))
+        self.pub_cmd = rospy.Publisher("cmd_vel", Twist, queue_size=10)
+        self.pub_st = rospy.Publisher("cmd_vel_stamped", TwistStamped, queue_size=10)
+        self.pub_state = rospy.Publisher("visform_state", self.State, queue_size=10)
+        self.pub_diag = rospy.Publisher("/diagnostics", DiagnosticArray, queue_size=10)
+        self.lock = threading.Lock()
+        self.last, self.timed_out, self.state, self.error = time.monotonic(), False, None, None
+
+    def publish_cmd(self, v: float, w: float, stamp=None) -> None:
+        from geometry_msgs.msg import Twist, TwistStamped
+
+        tw = Twist()
+        tw.linear.x, tw.angular.z = float(v), float(w)
+        self.pub_cmd.publish(tw)
+        ts = TwistStamped()
+        ts.header.stamp = stamp if stamp is not None else self.rospy.Time.now()
+        ts.header.frame_id = self.robot
+        ts.twist = tw
+        self.pub_st.publish(ts)
+
+    def step(self, decode, header) -> None:
+        with self.lock:
+            self.last = time.monotonic()
+            self.timed_out = False
+            try:
+                v, w, s = self.core.step_image(decode(), header.stamp.to_sec())
+                self.error = None
+            except ValueError as exc:
+                self.error = str(exc)
+                self.rospy.logerr_throttle(1.0, f"image rejected: {exc}")
+                v, w, s = 0.0, 0.0, None
+            self.last = time.monotonic()
+            self.publish_cmd(v, w, header.stamp)
+            if s is not None:
+                self.state = s
+                m = self.State()
+                m.header = header
+                for k, val in s.items():
+                    setattr(m, k, val)
+                self.pub_state.publish(m)
+
+    def on_info(self, msg) -> None:
+        from visform.camera import Camera
+
+        if self.use_info:
+            k = msg.K
+            cam = Camera(float(k[0]), float(k[4]), float(k[2]), float(k[5]), int(msg.width), int(msg.height))
+            with self.lock:
+                try:
+                    if self.core.set_camera(cam):
+                        self.rospy.loginfo(f"camera intrinsics from camera_info: {cam}")
+                except ValueError as exc:
+                    self.rospy.logerr(f"camera_info rejected: {exc}")
+
+    def on_tick(self, _event) -> None:
+        with self.lock:
+            if time.monotonic() - self.last > self.image_timeout:
+                if not self.timed_out:
+                    self.rospy.logwarn(f"no image for {self.image_timeout:g} s: zero command")
+                self.timed_out = True
+                self.publish_cmd(0.0, 0.0)
+
+    def on_diag(self, _event) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+        core = self.core
+        with self.lock:
+            s, st = self.state, DiagnosticStatus(name=f"visform: {self.robot}", hardware_id=self.robot)
+            level, st.message = diagnostic(s, self.timed_out, self.error, self.image_timeout)
+            st.level = getattr(DiagnosticStatus, level)
+            kv = [("leader", core.leader), ("law", core.law), ("frames", str(core.frames))]
+            if s is not None:
+                kv += [("funnel_ratio", f"{s['funnel_ratio']:.4g}"), ("lambda_hat", f"{s['lambda_hat']:.4g}")]
+            st.values = [KeyValue(key=k, value=v) for k, v in kv]
+        arr = DiagnosticArray(status=[st])
+        arr.header.stamp = self.rospy.Time.now()
+        self.pub_diag.publish(arr)
+
+    def subscribe(self) -> None:
+        from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+
+        rospy = self.rospy
+        big = 1 << 24  # rospy's receive buffer: a whole image, so that frames do not queue behind each other
+        rospy.Subscriber("camera/image_raw", Image, lambda m: self.step(
+            lambda: decode_image(m.encoding, m.height, m.width, m.step, m.data), m.header), queue_size=1,
+            buff_size=big, tcp_nodelay=True)
+        rospy.Subscriber("camera/image_raw/compressed", CompressedImage, lambda m: self.step(
+            lambda: decode_compressed(m.data), m.header), queue_size=1, buff_size=big, tcp_nodelay=True)
+        rospy.Subscriber("camera/camera_info", CameraInfo, self.on_info, queue_size=1)
+        rospy.Timer(rospy.Duration(self.core.frame_period), self.on_tick)
+        rospy.Timer(rospy.Duration(1.0), self.on_diag)
+
+
 def run_follower(scenario, robot: str, argv: list[str] | None = None) -> None:
     """``visform ros1 follower``: run until SIGINT/SIGTERM or rospy shutdown."""
     argv = list(argv or [])
@@ -49,107 +155,18 @@ def run_follower(scenario, robot: str, argv: list[str] | None = None) -> None:
     elif not os.environ.get("ROS_NAMESPACE"):
         os.environ["ROS_NAMESPACE"] = f"/{robot}"
     rospy = _rospy()
-    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-    from geometry_msgs.msg import Twist, TwistStamped
-    from sensor_msgs.msg import CameraInfo, CompressedImage, Image
-
-    from visform.camera import Camera
-
-    warm_up(scenario, robot)
-    core = FollowerCore(scenario, robot)
-    State = state_class()
-    rospy.init_node("visform_follower", argv=["visform", *argv], disable_signals=True)
-    image_timeout = float(rospy.get_param("~image_timeout", 0.25))
-    use_info = bool(rospy.get_param("~use_camera_info", True))
-    pub_cmd = rospy.Publisher("cmd_vel", Twist, queue_size=10)
-    pub_st = rospy.Publisher("cmd_vel_stamped", TwistStamped, queue_size=10)
-    pub_state = rospy.Publisher("visform_state", State, queue_size=10)
-    pub_diag = rospy.Publisher("/diagnostics", DiagnosticArray, queue_size=10)
-    lock = threading.Lock()
-    shared = {"last": time.monotonic(), "timed_out": False, "state": None, "error": None}
-
-    def publish_cmd(v: float, w: float, stamp=None) -> None:
-        tw = Twist()
-        tw.linear.x, tw.angular.z = float(v), float(w)
-        pub_cmd.publish(tw)
-        ts = TwistStamped()
-        ts.header.stamp = stamp if stamp is not None else rospy.Time.now()
-        ts.header.frame_id = robot
-        ts.twist = tw
-        pub_st.publish(ts)
-
-    def step(decode, header) -> None:
-        with lock:
-            shared["last"] = time.monotonic()
-            shared["timed_out"] = False
-            try:
-                v, w, s = core.step_image(decode(), header.stamp.to_sec())
-                shared["error"] = None
-            except ValueError as exc:
-                shared["error"] = str(exc)
-                rospy.logerr_throttle(1.0, f"image rejected: {exc}")
-                v, w, s = 0.0, 0.0, None
-            shared["last"] = time.monotonic()
-            publish_cmd(v, w, header.stamp)
-            if s is not None:
-                shared["state"] = s
-                m = State()
-                m.header = header
-                for k, val in s.items():
-                    setattr(m, k, val)
-                pub_state.publish(m)
-
-    def on_info(msg) -> None:
-        if use_info:
-            k = msg.K
-            cam = Camera(float(k[0]), float(k[4]), float(k[2]), float(k[5]), int(msg.width), int(msg.height))
-            with lock:
-                try:
-                    if core.set_camera(cam):
-                        rospy.loginfo(f"camera intrinsics from camera_info: {cam}")
-                except ValueError as exc:
-                    rospy.logerr(f"camera_info rejected: {exc}")
-
-    big = 1 << 24  # rospy's receive buffer: a whole image, so that frames do not queue behind each other
-    rospy.Subscriber("camera/image_raw", Image, lambda m: step(
-        lambda: decode_image(m.encoding, m.height, m.width, m.step, m.data), m.header), queue_size=1, buff_size=big,
-        tcp_nodelay=True)
-    rospy.Subscriber("camera/image_raw/compressed", CompressedImage, lambda m: step(
-        lambda: decode_compressed(m.data), m.header), queue_size=1, buff_size=big, tcp_nodelay=True)
-    rospy.Subscriber("camera/camera_info", CameraInfo, on_info, queue_size=1)
-
-    def on_tick(_event) -> None:
-        with lock:
-            if time.monotonic() - shared["last"] > image_timeout:
-                if not shared["timed_out"]:
-                    rospy.logwarn(f"no image for {image_timeout:g} s: zero command")
-                shared["timed_out"] = True
-                publish_cmd(0.0, 0.0)
-
-    def on_diag(_event) -> None:
-        with lock:
-            s, st = shared["state"], DiagnosticStatus(name=f"visform: {robot}", hardware_id=robot)
-            level, st.message = diagnostic(s, shared["timed_out"], shared["error"], image_timeout)
-            st.level = getattr(DiagnosticStatus, level)
-            kv = [("leader", core.leader), ("law", core.law), ("frames", str(core.frames))]
-            if s is not None:
-                kv += [("funnel_ratio", f"{s['funnel_ratio']:.4g}"), ("lambda_hat", f"{s['lambda_hat']:.4g}")]
-            st.values = [KeyValue(key=k, value=v) for k, v in kv]
-        arr = DiagnosticArray(status=[st])
-        arr.header.stamp = rospy.Time.now()
-        pub_diag.publish(arr)
-
-    rospy.Timer(rospy.Duration(core.frame_period), on_tick)
-    rospy.Timer(rospy.Duration(1.0), on_diag)
+    node = _Follower(rospy, scenario, robot, argv)
+    node.subscribe()
+    core = node.core
     rospy.loginfo(f"visform follower {robot} (leader {core.leader}, law {core.law}) on {rospy.get_namespace()}")
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     while not stop.is_set() and not rospy.is_shutdown():
         stop.wait(0.05)
-    with lock:
+    with node.lock:
         for _ in range(3):
-            publish_cmd(0.0, 0.0)
+            node.publish_cmd(0.0, 0.0)
             time.sleep(0.01)
     rospy.loginfo("shutdown: zero command sent")
     time.sleep(0.1)

@@ -22,21 +22,8 @@ import math
 import signal
 import threading
 import time
-from collections import deque
-
-import numpy as np
 
 from visform.ros import require
-from visform.ros.core import (
-    STATE_ARRAY_FIELDS,
-    FollowerCore,
-    SilPlant,
-    decode_compressed,
-    decode_image,
-    diagnostic,
-    state_array,
-    warm_up,
-)
 
 ROS2_HINT = "rclpy for ROS 2 (on x86_64 the pip wheels; else your ROS 2 distribution's python3-rclpy)"
 
@@ -74,145 +61,12 @@ def _qos(kind: str, depth: int = 10):
 
 
 def make_follower_node(scenario, robot: str, *, node_name: str = "visform_follower", namespace: str | None = None):
-    """The follower node (an ``rclpy.node.Node``); rclpy must be initialized."""
+    """The follower node (an ``rclpy.node.Node``: :class:`visform.ros.ros2_classes.FollowerNode`); rclpy must be
+    initialized."""
     _rclpy()
-    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-    from geometry_msgs.msg import Twist, TwistStamped
-    from rclpy.node import Node
-    from sensor_msgs.msg import CameraInfo, CompressedImage, Image
-    from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+    from visform.ros.ros2_classes import FollowerNode
 
-    from visform.camera import Camera
-
-    class FollowerNode(Node):
-        def __init__(self) -> None:
-            super().__init__(node_name, namespace=namespace if namespace is not None else f"/{robot}")
-            warm_up(scenario, robot)
-            self.core = FollowerCore(scenario, robot)
-            self.image_timeout = float(self.declare_parameter("image_timeout", 0.25).value)
-            qos = _qos(str(self.declare_parameter("image_qos", "reliable").value))
-            self.use_camera_info = bool(self.declare_parameter("use_camera_info", True).value)
-            self.pub_cmd = self.create_publisher(Twist, "cmd_vel", 10)
-            self.pub_cmd_st = self.create_publisher(TwistStamped, "cmd_vel_stamped", 10)
-            self.state_type = _state_type()
-            self.pub_state = self.create_publisher(self.state_type or Float64MultiArray, "visform_state", 10)
-            self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-            self.create_subscription(Image, "camera/image_raw", self.on_image, qos)
-            self.create_subscription(CompressedImage, "camera/image_raw/compressed", self.on_compressed, qos)
-            self.create_subscription(CameraInfo, "camera/camera_info", self.on_info, 10)
-            self.last_image = None  # monotonic time of the last image
-            self.started = time.monotonic()
-            self.timed_out = False
-            self.last_state: dict | None = None
-            self.error: str | None = None
-            self.step_s: deque = deque(maxlen=500)
-            self.create_timer(self.core.frame_period, self.on_tick)
-            self.create_timer(1.0, self.publish_diagnostics)
-            self._diag = (DiagnosticArray, DiagnosticStatus, KeyValue)
-            self._twist = (Twist, TwistStamped)
-            self._arr = (Float64MultiArray, MultiArrayDimension)
-            self.get_logger().info(
-                f"visform follower {robot} (leader {self.core.leader}, law {self.core.law}, "
-                f"{1 / self.core.frame_period:g} Hz, latency {self.core.latency} frame(s)) on {self.get_namespace()}")
-
-        # ---- inputs ----
-        def on_info(self, msg) -> None:
-            if not self.use_camera_info:
-                return
-            k = msg.k
-            cam = Camera(float(k[0]), float(k[4]), float(k[2]), float(k[5]), int(msg.width), int(msg.height))
-            try:
-                if self.core.set_camera(cam):
-                    self.get_logger().info(f"camera intrinsics from camera_info: {cam}")
-            except ValueError as exc:
-                self.get_logger().error(f"camera_info rejected: {exc}")
-
-        def on_image(self, msg) -> None:
-            self._step(lambda: decode_image(msg.encoding, msg.height, msg.width, msg.step, msg.data), msg.header)
-
-        def on_compressed(self, msg) -> None:
-            self._step(lambda: decode_compressed(msg.data), msg.header)
-
-        def _step(self, decode, header) -> None:
-            t_in = time.perf_counter()
-            self.last_image = time.monotonic()
-            self.timed_out = False
-            try:
-                rgb = decode()
-                v, w, state = self.core.step_image(rgb, _stamp_s(header.stamp))
-                self.error = None
-            except ValueError as exc:  # a bad image: stop, say why
-                self.error = str(exc)
-                self.get_logger().error(f"image rejected: {exc}", throttle_duration_sec=1.0)
-                v, w, state = 0.0, 0.0, None
-            self.last_image = time.monotonic()  # a slow step is not a missing image
-            self.publish_cmd(v, w, header.stamp)
-            self.step_s.append(time.perf_counter() - t_in)  # image in (the callback) to cmd_vel out
-            if state is not None:
-                self.last_state = state
-                self.publish_state(state, header)
-
-        # ---- outputs ----
-        def publish_cmd(self, v: float, w: float, stamp=None) -> None:
-            Twist_, TwistStamped_ = self._twist
-            tw = Twist_()
-            tw.linear.x = float(v)
-            tw.angular.z = float(w)
-            self.pub_cmd.publish(tw)
-            ts = TwistStamped_()
-            if stamp is not None:
-                ts.header.stamp = stamp
-            ts.header.frame_id = robot
-            ts.twist = tw
-            self.pub_cmd_st.publish(ts)
-
-        def publish_state(self, s: dict, header) -> None:
-            if self.state_type is not None:
-                m = self.state_type()
-                m.header = header
-                for k, val in s.items():
-                    setattr(m, k, val)
-                self.pub_state.publish(m)
-                return
-            Arr, Dim = self._arr
-            m = Arr()
-            m.layout.dim = [Dim(label=",".join(STATE_ARRAY_FIELDS), size=len(STATE_ARRAY_FIELDS), stride=1)]
-            m.data = [float(x) for x in state_array(s)]
-            self.pub_state.publish(m)
-
-        def on_tick(self) -> None:
-            ref = self.last_image if self.last_image is not None else self.started
-            if time.monotonic() - ref > self.image_timeout:
-                if not self.timed_out:
-                    self.get_logger().warning(f"no image for {self.image_timeout:g} s: zero command")
-                self.timed_out = True
-                self.publish_cmd(0.0, 0.0, self.get_clock().now().to_msg())
-
-        def diagnostics(self):
-            DiagnosticArray_, DiagnosticStatus_, KeyValue_ = self._diag
-            st = DiagnosticStatus_(name=f"visform: {robot}", hardware_id=robot)
-            s = self.last_state
-            level, st.message = diagnostic(s, self.timed_out, self.error, self.image_timeout)
-            st.level = getattr(DiagnosticStatus_, level)
-            kv = [("leader", self.core.leader), ("law", self.core.law), ("frames", str(self.core.frames))]
-            if self.step_s:
-                ms = 1e3 * np.array(self.step_s)
-                kv += [("step_ms_median", f"{np.median(ms):.3f}"), ("step_ms_p99", f"{np.percentile(ms, 99):.3f}"),
-                       ("step_ms_frames", str(len(ms)))]
-            if s is not None:
-                kv += [("funnel_ratio", f"{s['funnel_ratio']:.4g}"), ("lambda_hat", f"{s['lambda_hat']:.4g}"),
-                       ("error_px", f"{s['error_px'][0]:.3f}, {s['error_px'][1]:.3f}"),
-                       ("lost_frames", str(s["lost_frames"]))]
-            st.values = [KeyValue_(key=k, value=v) for k, v in kv]
-            arr = DiagnosticArray_()
-            arr.header.stamp = self.get_clock().now().to_msg()
-            arr.status = [st]
-            return arr
-
-        def publish_diagnostics(self) -> None:
-            self.pub_diag.publish(self.diagnostics())
-
-    return FollowerNode()
+    return FollowerNode(scenario, robot, node_name, namespace)
 
 
 def _spin_until_signal(node, rclpy, on_exit=None) -> None:
@@ -250,141 +104,12 @@ def run_follower(scenario, robot: str, ros_args: list[str] | None = None) -> Non
 # ---------------------------------------------------------------- the simulator node
 
 def make_sim_node(scenario, *, lockstep: bool = True, reply_timeout: float = 5.0):
-    """The software-in-the-loop simulator node ``visform_sim``: see :func:`run_sim`."""
+    """The software-in-the-loop simulator node ``visform_sim`` (:class:`visform.ros.ros2_classes.SimNode`): see
+    :func:`run_sim`."""
     _rclpy()
-    from geometry_msgs.msg import PoseStamped, Twist, TwistStamped
-    from rclpy.node import Node
-    from sensor_msgs.msg import CameraInfo, Image
+    from visform.ros.ros2_classes import SimNode
 
-    try:
-        from geometry_msgs.msg import TransformStamped
-        from tf2_msgs.msg import TFMessage  # type: ignore[import-not-found]
-    except ImportError:
-        TFMessage = None
-
-    plant = SilPlant(scenario)
-    fm = plant.formation
-    followers = fm.follower_names
-    cam = fm.camera
-    L = int(scenario.loop_params().latency[0])
-
-    class SimNode(Node):
-        def __init__(self) -> None:
-            super().__init__("visform_sim")
-            self.plant = plant
-            self.lockstep = lockstep
-            self.pub_img = [self.create_publisher(Image, f"/{r}/camera/image_raw", 10) for r in followers]
-            self.pub_info = [self.create_publisher(CameraInfo, f"/{r}/camera/camera_info", 10) for r in followers]
-            if TFMessage is not None:
-                self.pub_tf = self.create_publisher(TFMessage, "/tf", 10)
-            else:
-                self.get_logger().warning("tf2_msgs is not installed: robot poses go to /R/pose (PoseStamped), not /tf")
-                self.pub_pose = [self.create_publisher(PoseStamped, f"/{r}/pose", 10) for r in fm.names]
-            self.cmd = np.zeros((len(followers), 2))
-            self.replies: list[dict[int, np.ndarray]] = [dict() for _ in followers]
-            self.queue = [np.zeros((len(followers), 2)) for _ in range(L)]
-            for j, r in enumerate(followers):
-                self.create_subscription(Twist, f"/{r}/cmd_vel", lambda m, j=j: self.on_cmd(j, m), 10)
-                self.create_subscription(TwistStamped, f"/{r}/cmd_vel_stamped", lambda m, j=j: self.on_cmd_st(j, m), 10)
-            self.finished = False
-            self.wall0 = time.perf_counter()
-            self.waiting_since: float | None = None
-            self.error: str | None = None
-            self.sent = -1
-            if not lockstep:
-                if L != 1:
-                    self.get_logger().warning(f"real time: commands take effect one frame after their image, the "
-                                              f"scenario's controller assumes latency_frames = {L}")
-                self.create_timer(plant.T, self.tick_realtime)
-
-        def on_cmd(self, j: int, m) -> None:
-            self.cmd[j] = (m.linear.x, m.angular.z)
-
-        def on_cmd_st(self, j: int, m) -> None:
-            k = int(round(_stamp_s(m.header.stamp) / plant.T))
-            if plant.k <= k <= self.sent:  # a reply to a frame sent and not yet integrated (not a timeout's stop)
-                self.replies[j][k] = np.array([m.twist.linear.x, m.twist.angular.z])
-
-        def publish_frame(self) -> None:
-            t = plant.t()
-            imgs = plant.images()
-            for j, img in enumerate(imgs):  # every follower's view of the whole scene (SilPlant.images)
-                msg = Image(height=cam.height, width=cam.width, encoding="rgb8", is_bigendian=0, step=cam.width * 3)
-                _to_stamp(msg.header.stamp, t)
-                msg.header.frame_id = f"{followers[j]}/camera"
-                msg.data = np.ascontiguousarray(img).tobytes()
-                info = CameraInfo(height=cam.height, width=cam.width, distortion_model="plumb_bob")
-                info.header = msg.header
-                info.k = [cam.fx, 0.0, cam.cx, 0.0, cam.fy, cam.cy, 0.0, 0.0, 1.0]
-                info.p = [cam.fx, 0.0, cam.cx, 0.0, 0.0, cam.fy, cam.cy, 0.0, 0.0, 0.0, 1.0, 0.0]
-                info.r = [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0]
-                info.d = [0.0] * 5
-                self.pub_info[j].publish(info)
-                self.pub_img[j].publish(msg)
-            self.publish_poses(t)
-            self.sent = plant.k
-
-        def publish_poses(self, t: float) -> None:
-            if TFMessage is not None:
-                out = TFMessage()
-                for i, r in enumerate(fm.names):
-                    tr = TransformStamped()
-                    _to_stamp(tr.header.stamp, t)
-                    tr.header.frame_id, tr.child_frame_id = "world", r
-                    x, y, th = plant.poses[0, i]
-                    tr.transform.translation.x, tr.transform.translation.y = float(x), float(y)
-                    tr.transform.rotation.z, tr.transform.rotation.w = math.sin(th / 2), math.cos(th / 2)
-                    out.transforms.append(tr)
-                self.pub_tf.publish(out)
-                return
-            for i, _name in enumerate(fm.names):
-                p = PoseStamped()
-                _to_stamp(p.header.stamp, t)
-                p.header.frame_id = "world"
-                x, y, th = plant.poses[0, i]
-                p.pose.position.x, p.pose.position.y = float(x), float(y)
-                p.pose.orientation.z, p.pose.orientation.w = math.sin(th / 2), math.cos(th / 2)
-                self.pub_pose[i].publish(p)
-
-        def apply(self, cmd: np.ndarray) -> None:
-            """Hold the command of the frame latency_frames ago (the simulator's latency) over this frame."""
-            self.queue.append(np.array(cmd, float))
-            plant.advance(self.queue.pop(0))
-            if plant.done:
-                self.finish()
-
-        def finish(self) -> None:
-            self.publish_poses(plant.t())
-            self.finished = True
-
-        # lock-step: frame k's images out, every follower's reply to them in, then the frame is integrated
-        def poll_lockstep(self) -> None:
-            if self.finished:
-                return
-            k = plant.k
-            if self.sent < k:
-                self.publish_frame()
-                self.waiting_since = time.monotonic()
-            if all(k in r for r in self.replies):
-                cmd = np.stack([r.pop(k) for r in self.replies])
-                self.apply(cmd)
-            elif time.monotonic() - self.waiting_since > reply_timeout:
-                missing = [followers[j] for j, r in enumerate(self.replies) if k not in r]
-                self.error = (f"no cmd_vel_stamped from {', '.join(missing)} for frame {k} within {reply_timeout:g} s "
-                              "(is the follower node running?)")
-                self.finished = True
-
-        # real time: a timer at frame rate; each tick publishes the frame and holds the latest cmd_vel over it
-        def tick_realtime(self) -> None:
-            if self.finished:
-                return
-            self.publish_frame()
-            # the reply to this frame arrives during it and is applied from the next tick: one frame of latency
-            plant.advance(self.cmd.copy())
-            if plant.done:
-                self.finish()
-
-    return SimNode()
+    return SimNode(scenario, lockstep, reply_timeout)
 
 
 def run_sim(scenario, *, lockstep: bool = True, reply_timeout: float = 5.0, ros_args: list[str] | None = None,
