@@ -99,6 +99,30 @@ def _clutter_xml(camera: Camera, ball_radius: float, camera_height: float, slots
 </worldbody></mujoco>"""
 
 
+def _place_distractor(model, data, mocap: dict, rng: np.random.Generator, k: int, B: Array, ball_radius: float) -> int:
+    """Distractor k of a clutter frame: a box or a cylinder of a clutter colour on the floor, 2 to 5 ball radii
+    beside the ball at ``B``; its mocap index."""
+    kind = "box" if rng.random() < 0.5 else "cyl"
+    g = model.geom(f"{kind}{k}").id
+    if kind == "box":
+        half = rng.uniform(0.02, 0.06, 3)
+        model.geom_size[g] = half
+        model.geom_rbound[g] = np.linalg.norm(half)
+        h = half[2]
+    else:
+        r, h = rng.uniform(0.02, 0.05), rng.uniform(0.02, 0.07)
+        model.geom_size[g] = (r, h, 0)
+        model.geom_rbound[g] = np.hypot(r, h)
+    model.geom_rgba[g] = (*(np.array(CLUTTER_COLORS[int(rng.integers(len(CLUTTER_COLORS)))]) / 255), 1)
+    a = rng.uniform(0, 2 * np.pi)
+    d = rng.uniform(2.0, 5.0) * ball_radius + model.geom_rbound[g]
+    k_m = mocap[f"{kind}{k}"]
+    data.mocap_pos[k_m] = np.array([B[0] + d * np.cos(a), B[1] + d * np.sin(a), h])
+    yaw = rng.uniform(0, np.pi)  # a box's yaw about the vertical: the quaternion (cos, 0, 0, sin) of yaw / 2
+    data.mocap_quat[k_m] = (np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)) if kind == "box" else (1, 0, 0, 0)
+    return k_m
+
+
 def mujoco_clutter_frames(
     camera: Camera,
     rng: np.random.Generator,
@@ -145,29 +169,8 @@ def mujoco_clutter_frames(
         lateral = rng.uniform(-0.45, 0.45) * dist
         zb = rng.uniform(ball_radius, 0.6)
         B = np.array([dist, lateral, zb])
-        placed = []
-        for k in range(int(rng.integers(0, max_distractors + 1))):
-            kind = "box" if rng.random() < 0.5 else "cyl"
-            g = model.geom(f"{kind}{k}").id
-            if kind == "box":
-                half = rng.uniform(0.02, 0.06, 3)
-                model.geom_size[g] = half
-                model.geom_rbound[g] = np.linalg.norm(half)
-                h = half[2]
-            else:
-                r, h = rng.uniform(0.02, 0.05), rng.uniform(0.02, 0.07)
-                model.geom_size[g] = (r, h, 0)
-                model.geom_rbound[g] = np.hypot(r, h)
-            model.geom_rgba[g] = (*(np.array(CLUTTER_COLORS[int(rng.integers(len(CLUTTER_COLORS)))]) / 255), 1)
-            # near the ball: 2 to 5 ball radii beside it, a little in front or behind, on the floor
-            a = rng.uniform(0, 2 * np.pi)
-            d = rng.uniform(2.0, 5.0) * ball_radius + model.geom_rbound[g]
-            pos = np.array([B[0] + d * np.cos(a), B[1] + d * np.sin(a), h])
-            k_m = mocap[f"{kind}{k}"]
-            data.mocap_pos[k_m] = pos
-            yaw = rng.uniform(0, np.pi)  # a box's yaw about the vertical: the quaternion (cos, 0, 0, sin) of yaw / 2
-            data.mocap_quat[k_m] = (np.cos(yaw / 2), 0, 0, np.sin(yaw / 2)) if kind == "box" else (1, 0, 0, 0)
-            placed.append(k_m)
+        placed = [_place_distractor(model, data, mocap, rng, k, B, ball_radius)
+                  for k in range(int(rng.integers(0, max_distractors + 1)))]
         truth, r_px, vis = np.array([np.nan, np.nan]), float("nan"), 0.0
         if ball:
             data.mocap_pos[mocap["ball"]] = B
