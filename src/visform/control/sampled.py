@@ -26,7 +26,7 @@ import math
 import numpy as np
 
 from visform import funnel
-from visform.camera import own_rate_k, solve_k
+from visform.camera import guard_q_k, own_rate_k, solve_k
 from visform.control.ppc import clip_k, decay_k, horizon_clip_k
 from visform.geometry import Array
 from visform.jit import kernel
@@ -197,7 +197,12 @@ def command_k(prm, x, var_lam: float, t: float) -> tuple[float, float]:
     V = prm["leader_speed"]
     v_ff = clip_k(vb_ff / lam_hat, -V * math.sqrt(1.0 + x[0] * x[0]), V * math.sqrt(1.0 + x[0] * x[0]))
     w_ff = clip_k(w_ff, -prm["lam_hi"] * V * abs(x[1]), prm["lam_hi"] * V * abs(x[1]))
-    return vb_fb / lam_c + v_ff, w_fb + w_ff
+    v = vb_fb / lam_c + v_ff
+    # omega of G^-1 cancels the p-motion of the vbar it assumed; v moves the image by lam_hat v instead (the
+    # cautious part, the bounded feedforward): omega cancels that one, so p still goes where (S4) sends it
+    p, q = x[0], guard_q_k(x[1], hs)
+    w = w_fb + w_ff + p * q * (vb_fb + vb_ff - lam_hat * v) / (1.0 + p * p)
+    return v, w
 
 
 def default_bandwidth(decay: Array) -> Array:
