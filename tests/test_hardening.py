@@ -314,7 +314,7 @@ def test_14_shipped_scenarios_by_name_list_and_copy(tmp_path, monkeypatch):
         assert p.stem in listed
     r = cli("copy", "frame_rate", "mine")
     assert r.exit_code == 0, r.output
-    assert sw.load_sweep(tmp_path / "mine" / "frame_rate.toml").total == 800  # its base came along
+    assert sw.load_sweep(tmp_path / "mine" / "frame_rate.toml").total == 2400  # its base came along
     assert cli("copy", "frame_rate", "mine").exit_code == 2  # no silent overwrite
     r = cli("run", "paper_fig6")
     assert r.exit_code == 2 and "did you mean 'paper_fig5'?" in r.output

@@ -96,7 +96,7 @@ def test_sweep_file_errors_name_the_key(tmp_path):
 
 def test_shipped_frame_rate_sweep_loads():
     spec = sw.load_sweep(ROOT / "sweeps" / "frame_rate.toml")
-    assert spec.total == 4 * 2 * spec.runs
+    assert spec.total == 4 * 6 * spec.runs  # every law (docs/sweep.md)
     assert np.isclose(sorted(spec.grid["sim.frame_rate_hz"]), [15, 30, 50, 100]).all()
 
 

@@ -325,6 +325,10 @@ def _sweep_spec(sweep_file: Path, engine: str | None):
         _fail_scenario(exc, path)
 
 
+def _fmt(v) -> str:
+    return f"{v:.4g}" if isinstance(v, float) else str(v)
+
+
 def _print_summary(spec, results: Path, out_dir: Path) -> None:
     from rich.table import Table
 
@@ -334,6 +338,10 @@ def _print_summary(spec, results: Path, out_dir: Path) -> None:
     rows = sw.summarize(results, spec)
     pngs = sw.plot_summary(rows, out_dir)
     cols = ["parameter", "value", "runs", "followers", "violation_rate", "steady_state_error_px_median", "refused"]
+    if rows and any(r["zero_uncertified_fraction"] < 1 for r in rows if r["followers"]):  # the certified law ran
+        cols.append("zero_uncertified_fraction")
+    if rows and "certified_fraction" in rows[0]:  # certify = true: the offline verdicts
+        cols += ["certified_fraction", "violations_certified", "violation_rate_uncertified"]
     md = ["| " + " | ".join(cols) + " |", "|---" * len(cols) + "|"]
     table = Table(title=f"{escape(spec.name)}: violation rate (FOV lost or funnel ratio >= 1) and steady-state error")
     for c in cols:
@@ -342,9 +350,20 @@ def _print_summary(spec, results: Path, out_dir: Path) -> None:
         cells = [f"{r[c]:.3g}" if isinstance(r[c], float) else str(r[c]) for c in cols]
         table.add_row(*map(escape, cells))
         md.append("| " + " | ".join(cells) + " |")
+    sound = sw.soundness(results) if spec.certify else None
+    if sound is not None:  # the certificate's soundness: soundness.json and a section of summary.md
+        md += ["", "Offline certificate (per follower run): " + ", ".join(f"{k} = {_fmt(v)}" for k, v in sound.items())]
+        atomic_write(out_dir / "soundness.json", json_dumps_strict(sound, indent=2) + "\n")
     atomic_write(out_dir / "summary.md", "\n".join(md) + "\n")
     atomic_write(out_dir / "summary.json", json_dumps_strict(rows, indent=2) + "\n")
     Console(width=max(out.width, 140)).print(table)
+    if sound is not None:
+        out.print(f"offline certificate: {sound['certified']} of {sound['follower_runs']} follower runs certified "
+                  f"({_fmt(sound['certified_fraction'])}), {sound['violations_certified']} of them violating "
+                  f"(worst funnel ratio {_fmt(sound['max_funnel_ratio_certified'])}), "
+                  f"{sound['certified_with_uncertified_frames']} with uncertified frames; violation rate of the "
+                  f"uncertified {_fmt(sound['violation_rate_uncertified'])} ({sound['violations_uncertified']} of "
+                  f"{sound['uncertified']})", markup=False, highlight=False)
     out.print(f"wrote {results}, {out_dir / 'summary.md'} and {len(pngs)} plot(s)", markup=False, highlight=False)
 
 

@@ -8,6 +8,8 @@ A sweep file (TOML)::
     seed = 0
     chunk_size = 50                              # runs per task and per Parquet part
     engine = "auto"                              # "compiled" (numba, sampled + geometric), "numpy", or auto
+    certify = false                              # true: each follower run's offline verdict (visform certify):
+                                                 # columns certified, certify_fails_at_s, certify_reason
 
     [grid]                                       # every combination
     "sim.frame_rate_hz" = [15.0, 30.0, 50.0, 100.0]
@@ -46,12 +48,12 @@ from visform.sweep.runs import (
 from visform.sweep.seeding import draw_run, draw_value
 from visform.sweep.spec import ENGINES, Sweep, check_sweep, load_sweep
 from visform.sweep.store import _part, _require_pyarrow, _write_part, gather, load_dir, prepare_dir, read_manifest
-from visform.sweep.summary import plot_summary, summarize
+from visform.sweep.summary import plot_summary, soundness, summarize
 
 __all__ = [
     "ENGINES", "METRIC_KEYS", "Sweep", "check_sweep", "draw_run", "draw_value", "dry_run", "estimate_seconds",
     "gather", "load_dir", "load_sweep", "plot_summary", "prepare_dir", "read_manifest", "run_chunk",
-    "run_scenario", "run_sweep", "scn", "summarize",
+    "run_scenario", "run_sweep", "scn", "soundness", "summarize",
     "_part", "_refuse_bad_starts", "_require_pyarrow", "_scenario", "_toml", "_use_compiled", "_worker_chunk",
     "_write_part",
 ]

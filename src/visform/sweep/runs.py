@@ -18,7 +18,12 @@ from visform.sweep.spec import Sweep
 
 METRIC_KEYS = ("fov_violated", "max_funnel_ratio", "max_paper_funnel_ratio", "steady_state_error_px",
                "settling_time_s", "lambda_hat_final", "formation_error_final_m", "saturated_fraction",
-               "lost_frames", "funnel_clamped_frames", "uncertified_frames", "peak_abs_v", "peak_abs_omega")
+               "lost_frames", "funnel_clamped_frames", "uncertified_frames", "inconsistent_frames", "peak_abs_v",
+               "peak_abs_omega")
+
+# with ``certify = true``: each follower's offline verdict (visform.control.certificate.certify, analyse=False)
+# for the run's scenario (its drawn keys and start poses): the certified law's guarantee for the declared bounds
+CERTIFY_KEYS = ("certified", "certify_fails_at_s", "certify_reason")
 
 _POSE_KEY = re.compile(r"^robots\[(\d+)\]\.pose$")
 
@@ -77,6 +82,15 @@ def _use_compiled(sweep: Sweep, s: scn.Scenario) -> bool:
     if sweep.engine != "auto":
         return sweep.engine == "compiled"
     return s.spec.measurement.source == "geometric" and s.spec.sim.mode == "sampled"
+
+
+def offline_verdicts(s: scn.Scenario) -> dict[str, dict[str, Any]]:
+    """``{follower: {certified, certify_fails_at_s, certify_reason}}``: the offline certificate of scenario ``s``
+    (computed for the certified law with the bounds ``s`` declares, whatever law it runs)."""
+    from visform.control.certificate import certify
+
+    return {v.follower: {"certified": bool(v.holds), "certify_fails_at_s": v.fails_at_s, "certify_reason": v.reason}
+            for v in certify(s, analyse=False)}
 
 
 def param_value(v: Any) -> Any:
@@ -152,12 +166,18 @@ def _run_chunk(sweep: Sweep, first: int, stop: int, parallel: bool) -> dict[str,
             # the run's start poses (its spec keeps the base's: the engine reads poses0 only)
             runs = [dataclasses.replace(s, poses0=p) for s, p in zip(scns, poses0)]
             metrics = [r.metrics()["followers"] for r in simulate_batch(runs, rngs=rngs)]
-        for (i, flat, *_), m in zip(items, metrics):
+        for (i, flat, s, p0, _), m in zip(items, metrics):
             rows[i] = [{"run": i, "follower": fname, "status": "ok", "engine": engine, **flat,
                         **{k: fm[k] for k in METRIC_KEYS}} for fname, fm in m.items()]
+            if sweep.certify:
+                verdicts = offline_verdicts(dataclasses.replace(s, poses0=p0))
+                for r in rows[i]:
+                    r.update(verdicts[r["follower"]])
     ordered = [r for i in sorted(rows) for r in rows[i]]
     params = sorted({k for r in ordered for k in r if k.startswith("param.")})
     keys = ["run", "follower", "status", "engine"] + params + list(METRIC_KEYS)
+    if sweep.certify:
+        keys += list(CERTIFY_KEYS)
     return {k: [r.get(k, None) for r in ordered] for k in keys}
 
 

@@ -65,6 +65,7 @@ class SweepFile(_Model):
     seed: Annotated[int, Field(ge=0)] = 0
     chunk_size: Annotated[int, Field(ge=1, le=1_000_000)] = 64
     engine: Literal["auto", "compiled", "numpy"] = "auto"
+    certify: bool = False  # add each follower's offline verdict (visform certify) per run: columns certified, ...
     grid: dict[str, Annotated[list[Value], Field(min_length=1)]] = {}
     random: dict[str, Distribution] = {}
 
@@ -80,6 +81,7 @@ class Sweep:
     grid: dict[str, list]
     random: dict[str, dict]
     engine: str = "auto"  # "auto": compiled where it runs the scenario, else numpy; or "compiled", "numpy"
+    certify: bool = False  # each run's offline certificate per follower (``certified``, ``certify_reason``)
 
     @cached_property
     def grid_points(self) -> list[dict[str, Any]]:
@@ -100,9 +102,12 @@ class Sweep:
 
     def manifest(self) -> dict[str, Any]:
         """What fixes the sweep's rows (the file's values and the parsed base scenario), as JSON data."""
-        return {"name": self.name, "runs": self.runs, "seed": self.seed, "chunk_size": self.chunk_size,
-                "engine": self.engine, "grid": self.grid, "random": self.random,
-                "base": tomllib.loads(self.base_text)}
+        m = {"name": self.name, "runs": self.runs, "seed": self.seed, "chunk_size": self.chunk_size,
+             "engine": self.engine, "grid": self.grid, "random": self.random,
+             "base": tomllib.loads(self.base_text)}
+        if self.certify:  # only when set: the fingerprints of sweeps without it stay as they were
+            m["certify"] = True
+        return m
 
     @cached_property
     def fingerprint(self) -> str:
@@ -116,7 +121,7 @@ class Sweep:
         import tomli_w
 
         return cls(m["name"], tomli_w.dumps(m["base"]), Path(base_dir), m["runs"], m["seed"], m["chunk_size"],
-                   m["grid"], m["random"], m["engine"])
+                   m["grid"], m["random"], m["engine"], bool(m.get("certify", False)))
 
 
 def _spec(d: dict[str, Any]) -> SweepFile:
@@ -166,7 +171,7 @@ def load_sweep(path: str | Path, engine: str | None = None) -> Sweep:
         except scn.ScenarioError as exc:
             raise scn.ScenarioError([(f"{'grid' if k in f.grid else 'random'}.{k}", exc.problems[0][1])]) from None
     sw = Sweep(f.name, text, base.parent, f.runs, f.seed, f.chunk_size, {k: list(v) for k, v in f.grid.items()},
-               {k: {v.kind: v.arg} for k, v in f.random.items()}, engine)
+               {k: {v.kind: v.arg} for k, v in f.random.items()}, engine, f.certify)
     check_sweep(sw)
     return sw
 

@@ -19,10 +19,15 @@ def summarize(results: Path, sweep: Sweep) -> list[dict[str, Any]]:
     Reads only the columns it needs, as arrays (a 100,000-run sweep has 400,000 rows).
     """
     _, pq = _require_pyarrow()
-    keys = list(sweep.grid) + [k for k, d in sweep.random.items() if "perturb" not in d]
-    names = (["run", "status", "fov_violated", "max_funnel_ratio", "steady_state_error_px"]
+    # a one-value grid key (a setting held fixed across the sweep) has nothing to compare
+    keys = [k for k, v in sweep.grid.items() if len(v) > 1] + [k for k, d in sweep.random.items() if "perturb" not in d]
+    names = (["run", "status", "fov_violated", "max_funnel_ratio", "steady_state_error_px", "uncertified_frames"]
              + [f"param.{k}" for k in keys])
-    t = pq.read_table(results, columns=names)
+    have = set(pq.read_schema(results).names)
+    certified = None
+    if "certified" in have:  # a sweep with certify = true: the offline verdict per follower run
+        names.append("certified")
+    t = pq.read_table(results, columns=[n for n in names if n in have])
 
     def column(name: str, fill=None) -> np.ndarray:
         c = t.column(name)
@@ -33,15 +38,28 @@ def summarize(results: Path, sweep: Sweep) -> list[dict[str, Any]]:
     ok = column("status") == "ok"
     viol = column("fov_violated", False).astype(bool) | (column("max_funnel_ratio", 0.0).astype(float) >= 1)
     sse = column("steady_state_error_px", float("nan")).astype(float)
+    # frames whose command had no certificate (the certified law; 0 for the others)
+    uncert = (column("uncertified_frames", 0).astype(float) if "uncertified_frames" in have
+              else np.zeros(len(ok)))
+    if "certified" in have:
+        certified = column("certified", False).astype(bool)
     run = column("run")
     rows = []
 
     def add(parameter: str, value: str, sel: np.ndarray) -> None:
         s = sel & ok
-        rows.append({"parameter": parameter, "value": value, "runs": int(len(np.unique(run[sel]))),
-                     "followers": int(s.sum()), "violation_rate": float(viol[s].mean()) if s.any() else float("nan"),
-                     "steady_state_error_px_median": float(np.nanmedian(sse[s])) if s.any() else float("nan"),
-                     "refused": int((sel & ~ok).sum())})
+        nan = float("nan")
+        row = {"parameter": parameter, "value": value, "runs": int(len(np.unique(run[sel]))),
+               "followers": int(s.sum()), "violation_rate": float(viol[s].mean()) if s.any() else nan,
+               "steady_state_error_px_median": float(np.nanmedian(sse[s])) if s.any() else nan,
+               "refused": int((sel & ~ok).sum()),
+               "zero_uncertified_fraction": float((uncert[s] == 0).mean()) if s.any() else nan}
+        if certified is not None:
+            c = s & certified
+            row["certified_fraction"] = float(certified[s].mean()) if s.any() else nan
+            row["violations_certified"] = int(viol[c].sum())
+            row["violation_rate_uncertified"] = float(viol[s & ~certified].mean()) if (s & ~certified).any() else nan
+        rows.append(row)
 
     params = {k: column(f"param.{k}") for k in keys}
     for key in keys:
@@ -55,9 +73,10 @@ def summarize(results: Path, sweep: Sweep) -> list[dict[str, Any]]:
             edges = np.quantile(x, [0, 0.25, 0.5, 0.75, 1.0])
             for i, (a, b) in enumerate(zip(edges[:-1], edges[1:])):  # each value in one bin: [a, b), the last [a, b]
                 add(key, f"[{a:.3g}, {b:.3g}" + ("]" if i == 3 else ")"), (x >= a) & ((x <= b) if i == 3 else (x < b)))
-    # the grid's joint cells, for two-key grids (frame rate x law)
-    if len(sweep.grid) == 2:
-        k1, k2 = list(sweep.grid)
+    # the grid's joint cells, for two-key grids (frame rate x law; one-value keys do not count)
+    multi = [k for k, v in sweep.grid.items() if len(v) > 1]
+    if len(multi) == 2:
+        k1, k2 = multi
         for v1, v2 in itertools.product(sweep.grid[k1], sweep.grid[k2]):
             add(f"{k1} x {k2}", f"{v1} x {v2}", (params[k1] == v1) & (params[k2] == v2))
     return rows
@@ -94,3 +113,47 @@ def plot_summary(rows: list[dict[str, Any]], out: Path) -> list[Path]:
         atomic_write(p, buf.getvalue())
         paths.append(p)
     return paths
+
+
+def soundness(results: Path) -> dict[str, Any]:
+    """The certificate's soundness, from a sweep with ``certify = true`` (per follower run, refused runs left out):
+    how many it certifies, the violations (FOV lost or funnel ratio >= 1) among those (0 if it is sound), the
+    violation rate among the others, and the certified follower runs whose certified law still had frames without
+    a certificate (``uncertified_frames > 0``: the online law disagrees with the offline verdict)."""
+    _, pq = _require_pyarrow()
+    names = ["run", "follower", "status", "fov_violated", "max_funnel_ratio", "uncertified_frames",
+             "inconsistent_frames", "certified"]
+    have = set(pq.read_schema(results).names)
+    if "certified" not in have:
+        raise ValueError(f"{results} has no 'certified' column: run the sweep with certify = true")
+    t = pq.read_table(results, columns=[n for n in names if n in have])
+
+    def column(name: str, fill) -> np.ndarray:
+        if name not in t.column_names:
+            return np.full(t.num_rows, fill)
+        return t.column(name).fill_null(fill).to_numpy(zero_copy_only=False)
+
+    ok = column("status", "") == "ok"
+    ratio = column("max_funnel_ratio", 0.0).astype(float)
+    viol = column("fov_violated", False).astype(bool) | (ratio >= 1)
+    cert = column("certified", False).astype(bool) & ok
+    unc = ok & ~cert
+    uncert_frames = column("uncertified_frames", 0).astype(int)
+    worst = int(np.argmax(np.where(cert, ratio, -np.inf))) if cert.any() else None
+    bad = np.flatnonzero(cert & viol)
+    return {
+        "runs": int(len(np.unique(column("run", -1)))),
+        "follower_runs": int(ok.sum()),
+        "refused_rows": int((~ok).sum()),
+        "certified": int(cert.sum()),
+        "certified_fraction": float(cert.sum() / ok.sum()) if ok.any() else float("nan"),
+        "violations_certified": int(bad.size),
+        "violating_certified_runs": [int(x) for x in column("run", -1)[bad][:20]],
+        "max_funnel_ratio_certified": float(ratio[worst]) if worst is not None else float("nan"),
+        "uncertified": int(unc.sum()),
+        "violations_uncertified": int((viol & unc).sum()),
+        "violation_rate_uncertified": float(viol[unc].mean()) if unc.any() else float("nan"),
+        "certified_with_uncertified_frames": int((cert & (uncert_frames > 0)).sum()),
+        "certified_with_inconsistent_frames": int((cert & (column("inconsistent_frames", 0).astype(int) > 0)).sum()),
+        "uncertified_with_zero_uncertified_frames": int((unc & (uncert_frames == 0)).sum()),
+    }

@@ -1,0 +1,103 @@
+"""The certificate's soundness sweep (sweeps/certificate_soundness.toml) on a few dozen runs: the offline verdict
+per follower run (certify = true), its summary, and the CLI's soundness.json (docs/certified.md, section 5)."""
+
+import dataclasses
+import json
+import math
+import tomllib
+
+import numpy as np
+import pytest
+
+pq = pytest.importorskip("pyarrow.parquet", reason="the sweep extra (installed by make test)")
+
+from conftest import ROOT  # noqa: E402
+from typer.testing import CliRunner  # noqa: E402
+
+from visform import sweep as sw  # noqa: E402
+from visform.cli import app  # noqa: E402
+from visform.control.certificate import certify  # noqa: E402
+
+SHIPPED = ROOT / "sweeps" / "certificate_soundness.toml"
+
+
+def small(tmp_path, runs=24, duration=4.0):
+    """The shipped soundness sweep with fewer and shorter runs (the same draws otherwise)."""
+    text = SHIPPED.read_text().replace("runs = 10000", f"runs = {runs}").replace("chunk_size = 250", "chunk_size = 12")
+    text = text.replace('base = "../scenarios/', f'base = "{ROOT / "scenarios"}/')
+    text += f'"duration" = {{ choice = [{duration}] }}\n'
+    p = tmp_path / "soundness.toml"
+    p.write_text(text)
+    return p
+
+
+def test_the_shipped_soundness_sweep_draws_inside_its_declared_bounds():
+    spec = sw.load_sweep(SHIPPED)
+    assert spec.certify and spec.total >= 10_000
+    base = tomllib.loads(spec.base_text)
+    hmin, hmax = base["controller"]["height_bounds"]
+    assert base["controller"]["law"] == "certified"
+    vmax = base["bounds"]["leader_speed"]
+    for i in range(0, spec.total, 97):
+        p, _ = sw.draw_run(spec, i, base)
+        assert 10 <= p["sim.frame_rate_hz"] <= 100 and p["sim.latency_frames"] in (0, 1, 2)
+        assert 0 <= p["measurement.noise_px"] <= 1
+        assert hmin <= abs(p["robots[1].height"]) <= hmax
+        v, _omega = p["robots[0].velocity"]
+        assert 0 <= v <= vmax + 1e-12
+    # without certify the manifest (and so the fingerprint of an existing sweep folder) is as before
+    assert "certify" not in dataclasses.replace(spec, certify=False).manifest()
+    assert spec.manifest()["certify"] is True
+
+
+def test_soundness_columns_summary_and_cli(tmp_path):
+    path = small(tmp_path)
+    out = tmp_path / "o"
+    r = CliRunner().invoke(app, ["sweep", str(path), "--out", str(out), "--workers", "1"])
+    assert r.exit_code == 0, r.output
+    assert "offline certificate:" in r.output
+    t = pq.read_table(out / "results.parquet")
+    for c in ("certified", "certify_fails_at_s", "certify_reason", "uncertified_frames", "inconsistent_frames"):
+        assert c in t.column_names, c
+    rows = [x for x in t.to_pylist() if x["status"] == "ok"]
+    assert len(rows) >= 20
+    verdicts = [x["certified"] for x in rows]
+    assert all(isinstance(v, bool) for v in verdicts)
+    for x in rows:  # a verdict's reason and failure time only where it does not hold
+        assert (x["certify_reason"] == "") == x["certified"]
+        assert x["certify_fails_at_s"] is None or not x["certified"]
+    # the column is the verdict of the run's own scenario (rerun through the sweep's run_scenario)
+    spec = sw.load_sweep(path)
+    for x in rows[:3]:
+        s, _ = sw.run_scenario(spec, x["run"])
+        assert certify(s, analyse=False)[0].holds == x["certified"]
+    sound = json.loads((out / "soundness.json").read_text())
+    assert sound == sw.soundness(out / "results.parquet")
+    n_cert = sum(verdicts)
+    assert sound["certified"] == n_cert and sound["follower_runs"] == len(rows)
+    assert sound["uncertified"] == len(rows) - n_cert
+    assert math.isclose(sound["certified_fraction"], n_cert / len(rows))
+    viol = [x["fov_violated"] or x["max_funnel_ratio"] >= 1 for x in rows]
+    assert sound["violations_certified"] == sum(v and c for v, c in zip(viol, verdicts))
+    assert sound["violations_certified"] == 0, [x for x, v, c in zip(rows, viol, verdicts) if v and c]
+    assert sound["certified_with_uncertified_frames"] == sum(
+        c and x["uncertified_frames"] > 0 for x, c in zip(rows, verdicts))
+    summary = json.loads((out / "summary.json").read_text())
+    assert {"certified_fraction", "violations_certified", "violation_rate_uncertified",
+            "zero_uncertified_fraction"} <= set(summary[0])
+    lat = [s for s in summary if s["parameter"] == "sim.latency_frames"]
+    assert sorted(s["value"] for s in lat) == ["0", "1", "2"]
+    assert sum(s["followers"] for s in lat) == len(rows)
+    assert np.isclose(sum(s["certified_fraction"] * s["followers"] for s in lat), n_cert)
+    assert "certified_fraction" in (out / "summary.md").read_text()
+
+
+def test_soundness_needs_the_certified_column(tmp_path):
+    text = SHIPPED.read_text().replace("certify = true", "certify = false").replace("runs = 10000", "runs = 2")
+    text = text.replace('base = "../scenarios/', f'base = "{ROOT / "scenarios"}/') + '"duration" = { choice = [1.0] }\n'
+    p = tmp_path / "s.toml"
+    p.write_text(text)
+    res = sw.run_sweep(sw.load_sweep(p), tmp_path / "o", workers=1)
+    assert "certified" not in pq.read_schema(res).names
+    with pytest.raises(ValueError, match="certify = true"):
+        sw.soundness(res)
