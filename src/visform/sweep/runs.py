@@ -23,7 +23,8 @@ METRIC_KEYS = ("fov_violated", "max_funnel_ratio", "max_paper_funnel_ratio", "st
 
 # with ``certify = true``: each follower's offline verdict (visform.control.certificate.certify, analyse=False)
 # for the run's scenario (its drawn keys and start poses): the certified law's guarantee for the declared bounds
-CERTIFY_KEYS = ("certified", "certify_fails_at_s", "certify_reason")
+# (``law``: the law the follower runs; the verdict is the certified law's whatever it runs)
+CERTIFY_KEYS = ("law", "certified", "certify_fails_at_s", "certify_reason")
 
 _POSE_KEY = re.compile(r"^robots\[(\d+)\]\.pose$")
 
@@ -89,7 +90,7 @@ def offline_verdicts(s: scn.Scenario) -> dict[str, dict[str, Any]]:
     (computed for the certified law with the bounds ``s`` declares, whatever law it runs)."""
     from visform.control.certificate import certify
 
-    return {v.follower: {"certified": bool(v.holds), "certify_fails_at_s": v.fails_at_s, "certify_reason": v.reason}
+    return {v.follower: {"law": v.law, "certified": bool(v.holds), "certify_fails_at_s": v.fails_at_s, "certify_reason": v.reason}
             for v in certify(s, analyse=False)}
 
 

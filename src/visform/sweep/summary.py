@@ -116,13 +116,13 @@ def plot_summary(rows: list[dict[str, Any]], out: Path) -> list[Path]:
 
 
 def soundness(results: Path) -> dict[str, Any]:
-    """The certificate's soundness, from a sweep with ``certify = true`` (per follower run, refused runs left out):
-    how many it certifies, the violations (FOV lost or funnel ratio >= 1) among those (0 if it is sound), the
+    """The certificate's soundness, from a sweep with ``certify = true``, over the follower runs of the certified law
+    (the verdict is that law's; other laws' rows and refused runs are left out): how many it certifies, the violations (FOV lost or funnel ratio >= 1) among those (0 if it is sound), the
     violation rate among the others, and the certified follower runs whose certified law still had frames without
     a certificate (``uncertified_frames > 0``: the online law disagrees with the offline verdict)."""
     _, pq = _require_pyarrow()
     names = ["run", "follower", "status", "fov_violated", "max_funnel_ratio", "uncertified_frames",
-             "inconsistent_frames", "certified"]
+             "inconsistent_frames", "certified", "law"]
     have = set(pq.read_schema(results).names)
     if "certified" not in have:
         raise ValueError(f"{results} has no 'certified' column: run the sweep with certify = true")
@@ -133,7 +133,7 @@ def soundness(results: Path) -> dict[str, Any]:
             return np.full(t.num_rows, fill)
         return t.column(name).fill_null(fill).to_numpy(zero_copy_only=False)
 
-    ok = column("status", "") == "ok"
+    ok = (column("status", "") == "ok") & (column("law", "certified") == "certified")
     ratio = column("max_funnel_ratio", 0.0).astype(float)
     viol = column("fov_violated", False).astype(bool) | (ratio >= 1)
     cert = column("certified", False).astype(bool) & ok
@@ -142,9 +142,9 @@ def soundness(results: Path) -> dict[str, Any]:
     worst = int(np.argmax(np.where(cert, ratio, -np.inf))) if cert.any() else None
     bad = np.flatnonzero(cert & viol)
     return {
-        "runs": int(len(np.unique(column("run", -1)))),
+        "runs": int(len(np.unique(column("run", -1)[ok]))),
         "follower_runs": int(ok.sum()),
-        "refused_rows": int((~ok).sum()),
+        "refused_rows": int((column("status", "") != "ok").sum()),
         "certified": int(cert.sum()),
         "certified_fraction": float(cert.sum() / ok.sum()) if ok.any() else float("nan"),
         "violations_certified": int(bad.size),
