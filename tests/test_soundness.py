@@ -11,9 +11,9 @@ import pytest
 
 pq = pytest.importorskip("pyarrow.parquet", reason="the sweep extra (installed by make test)")
 
-from conftest import ROOT  # noqa: E402
 from typer.testing import CliRunner  # noqa: E402
 
+from conftest import ROOT  # noqa: E402
 from visform import sweep as sw  # noqa: E402
 from visform.cli import app  # noqa: E402
 from visform.control.certificate import certify  # noqa: E402

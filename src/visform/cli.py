@@ -358,9 +358,9 @@ def _print_summary(spec, results: Path, out_dir: Path) -> None:
     atomic_write(out_dir / "summary.json", json_dumps_strict(rows, indent=2) + "\n")
     Console(width=max(out.width, 140 + 24 * (len(cols) - 7))).print(table)
     if sound is not None:
-        out.print(f"offline certificate: {sound['certified']} of {sound['follower_runs']} follower runs of the certified law "
-                  f"certified "
-                  f"({_fmt(sound['certified_fraction'])}), {sound['violations_certified']} of them violating "
+        out.print(f"offline certificate: {sound['certified']} of {sound['follower_runs']} follower runs of the "
+                  f"certified law certified ({_fmt(sound['certified_fraction'])}), "
+                  f"{sound['violations_certified']} of them violating "
                   f"(worst funnel ratio {_fmt(sound['max_funnel_ratio_certified'])}), "
                   f"{sound['certified_with_uncertified_frames']} with uncertified frames; violation rate of the "
                   f"uncertified {_fmt(sound['violation_rate_uncertified'])} ({sound['violations_uncertified']} of "

@@ -90,7 +90,8 @@ def offline_verdicts(s: scn.Scenario) -> dict[str, dict[str, Any]]:
     (computed for the certified law with the bounds ``s`` declares, whatever law it runs)."""
     from visform.control.certificate import certify
 
-    return {v.follower: {"law": v.law, "certified": bool(v.holds), "certify_fails_at_s": v.fails_at_s, "certify_reason": v.reason}
+    return {v.follower: {"law": v.law, "certified": bool(v.holds), "certify_fails_at_s": v.fails_at_s,
+                         "certify_reason": v.reason}
             for v in certify(s, analyse=False)}
 
 

@@ -117,9 +117,10 @@ def plot_summary(rows: list[dict[str, Any]], out: Path) -> list[Path]:
 
 def soundness(results: Path) -> dict[str, Any]:
     """The certificate's soundness, from a sweep with ``certify = true``, over the follower runs of the certified law
-    (the verdict is that law's; other laws' rows and refused runs are left out): how many it certifies, the violations (FOV lost or funnel ratio >= 1) among those (0 if it is sound), the
-    violation rate among the others, and the certified follower runs whose certified law still had frames without
-    a certificate (``uncertified_frames > 0``: the online law disagrees with the offline verdict)."""
+    (the verdict is that law's; other laws' rows and refused runs are left out): how many it certifies, the
+    violations (FOV lost or funnel ratio >= 1) among those (0 if it is sound), the violation rate among the others,
+    and the certified follower runs whose law still had frames without a certificate (``uncertified_frames > 0``:
+    the online law disagrees with the offline verdict)."""
     _, pq = _require_pyarrow()
     names = ["run", "follower", "status", "fov_violated", "max_funnel_ratio", "uncertified_frames",
              "inconsistent_frames", "certified", "law"]
