@@ -101,3 +101,65 @@ def test_soundness_needs_the_certified_column(tmp_path):
     assert "certified" not in pq.read_schema(res).names
     with pytest.raises(ValueError, match="certify = true"):
         sw.soundness(res)
+
+
+# ---- the compiled kernels' on-disk cache across processes (visform.jit._stable_record_mangling) --------------
+
+MANGLE = """
+import sys
+import numba, numpy as np
+from numba.core import itanium_mangler as im
+import visform.jit  # noqa: F401
+for k in range(int(sys.argv[1])):  # other record types first: numba's per-process type codes move
+    numba.from_dtype(np.dtype([("x%d" % k, "f8")]))
+from visform.control.records import state_dtype
+print(" ".join(im.mangle_type_or_value(numba.from_dtype(state_dtype(L))) for L in (0, 1, 2)))
+"""
+
+
+def test_record_types_mangle_by_layout_in_every_process(tmp_path):
+    """A kernel specialized on the state record of latency L has one symbol name in every process, and
+    another than for any other latency: what keeps specializations compiled in different processes (sweep
+    workers) apart when a later process loads them from the on-disk cache."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
+    names = [subprocess.run([sys.executable, "-c", MANGLE, str(shift)], capture_output=True, text=True, env=env,
+                            check=True).stdout.split() for shift in (0, 3)]
+    assert names[0] == names[1]
+    assert len(set(names[0])) == 3
+
+
+SEQUENCE = """
+import dataclasses, sys
+from visform import sweep as sw
+spec = dataclasses.replace(sw.load_sweep(sys.argv[1]), certify=False)
+print(" ".join(repr(sw.run_chunk(spec, int(i), int(i) + 1, parallel=False)["max_funnel_ratio"][0]) for i in sys.argv[2:]))
+"""
+
+
+@pytest.mark.slow
+def test_a_run_gives_the_same_numbers_whatever_ran_before_it_in_the_process(tmp_path):
+    """Specializations for latencies 1, 2, 0 compiled in three processes (a fresh cache), then loaded together
+    by a fourth: each run as in the process that compiled it (before the fix, run 251 of the soundness sweep gave
+    a funnel ratio of 4.47 after run 250 instead of 0.398)."""
+    import os
+    import subprocess
+    import sys
+    import tomllib
+
+    spec = sw.load_sweep(SHIPPED)
+    base = tomllib.loads(spec.base_text)
+    lat = {i: sw.draw_run(spec, i, base)[0]["sim.latency_frames"] for i in range(250, 262)}
+    runs = [next(i for i in lat if lat[i] == L) for L in (1, 2, 0)]
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
+
+    def ratios(*idx):
+        out = subprocess.run([sys.executable, "-c", SEQUENCE, str(SHIPPED), *map(str, idx)], capture_output=True,
+                             text=True, env=env, check=True).stdout.split()
+        return [float(x) for x in out]
+
+    alone = [ratios(i)[0] for i in runs]  # each compiles its latency's specialization
+    assert ratios(runs[2], runs[1], runs[0], runs[1]) == [alone[2], alone[1], alone[0], alone[1]]

@@ -47,6 +47,30 @@ if not os.environ.get("NUMBA_CACHE_DIR"):  # before any kernel is decorated (num
     numba.config.CACHE_DIR = str(cache_dir())
 
 
+def _stable_record_mangling() -> None:
+    """Mangle a numpy record type into symbol names by its layout, not by numba's per-process type code.
+
+    numba names a compiled specialization after its argument types; for a record it uses ``Record._code``, a
+    counter of the process that compiled it. The state records differ by latency (``state_dtype(L)``: the
+    ``hist`` fields hold L + 1 commands), so a kernel specialized for latency 0 in one process and for latency 2
+    in another could get the same symbol name; a third process that loads both from the on-disk cache then ran
+    one with the other's field offsets: other numbers than a fresh process gives, and writes past the record
+    (glibc: "corrupted size vs. prev_size"). Measured: run 251 of sweeps/certificate_soundness.toml gave a
+    funnel ratio of 0.398 alone and 4.47 after run 250 (latency 0), with the sampled law as with the certified
+    one. The record's name lists every field, type, offset and its size: its hash names the same layout the same
+    in every process and different layouts differently (tests/test_soundness.py).
+    """
+    from numba.core.types import npytypes
+
+    def mangling_args(self):
+        return type(self).__name__, ("r" + hashlib.sha256(self.name.encode()).hexdigest()[:20],)
+
+    npytypes.Record.mangling_args = property(mangling_args)
+
+
+_stable_record_mangling()
+
+
 def kernel(fn: Callable | None = None, *, parallel: bool = False, allocates: bool = False) -> Any:
     """``numba.njit`` with visform's options (cache, numpy error model, no fast-math).
 
