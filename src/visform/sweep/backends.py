@@ -55,6 +55,52 @@ def _worker_chunk(sweep: Sweep, first: int, stop: int, part: Path | None = None)
     return cols if part is None else _write_part(part, cols)
 
 
+def warm_up(sweep: Sweep, todo: list[int]) -> list[int]:
+    """Compile, in this process, every specialization of the kernels the workers will call: one run of each
+    latency the chunks ``todo`` hold (the state records' layout, and so the kernels' specializations, differ by
+    latency only), with the workers' serial engine. Returns the runs it ran.
+
+    numba's on-disk cache is not safe for concurrent writes of *different* specializations: two workers that
+    compile, say, latency 0 and latency 2 at once can both save theirs as the function's first entry, and the
+    index then names the one's code for the other's types (measured: "can't unbox array" errors, and other
+    numbers than a fresh process gives). Compiled here first, the workers only read the cache.
+    """
+    import tomllib
+
+    from visform.sweep.seeding import draw_run
+
+    base = tomllib.loads(sweep.base_text)
+    base_latency = base.get("sim", {}).get("latency_frames", 0)
+    chunks = sweep.chunks()
+    n_possible = len(_latencies(sweep, base_latency))
+    wanted: dict[int, list[int]] = {}  # latency: a few runs with it (the first that is not refused compiles)
+    for k in todo:
+        for i in range(*chunks[k]):
+            params, _ = draw_run(sweep, i, base)
+            latency = params.get("sim.latency_frames", base_latency)
+            if isinstance(latency, int) and len(wanted.setdefault(latency, [])) < 5:
+                wanted[latency].append(i)
+        if len(wanted) >= n_possible and all(len(v) >= 5 for v in wanted.values()):
+            break
+    ran = []
+    for candidates in wanted.values():
+        for i in candidates:
+            ran.append(i)
+            if run_chunk(sweep, i, i + 1, parallel=False)["status"][0] == "ok":
+                break
+    return ran
+
+
+def _latencies(sweep: Sweep, base_latency) -> set:
+    """The latencies a sweep's runs can have (its grid's or choice's values, else the base's)."""
+    if "sim.latency_frames" in sweep.grid:
+        return set(map(str, sweep.grid["sim.latency_frames"]))
+    dist = sweep.random.get("sim.latency_frames")
+    if dist and "choice" in dist:
+        return set(map(str, dist["choice"]))
+    return {str(base_latency)} if not dist else set(map(str, range(101)))  # another draw: scan every chunk
+
+
 def _local(sweep: Sweep, out: Path, todo: list[int], workers: int, tick: Callable[[], None]) -> None:
     chunks = sweep.chunks()
     if workers == 1:
@@ -62,6 +108,7 @@ def _local(sweep: Sweep, out: Path, todo: list[int], workers: int, tick: Callabl
             _write_part(_part(out, k), run_chunk(sweep, *chunks[k]))
             tick()
         return
+    warm_up(sweep, todo)  # before the pool: the workers then only read numba's cache
     # the workers write their parts (atomically); at most two chunks per worker in flight
     with ProcessPoolExecutor(max_workers=workers, initializer=_die_with, initargs=(os.getpid(),)) as ex:
         queue, futs = list(todo), {}
