@@ -92,6 +92,19 @@ def test_soundness_columns_summary_and_cli(tmp_path):
     assert "certified_fraction" in (out / "summary.md").read_text()
 
 
+def test_warm_up_compiles_one_run_of_each_latency_before_the_pool(tmp_path):
+    """Before the worker pool starts, the driver runs one (not refused) run of each latency the sweep draws, so
+    that the workers only read numba's cache (concurrent compiles of different specializations corrupt it)."""
+    from visform.sweep.backends import warm_up
+
+    spec = sw.load_sweep(small(tmp_path, runs=24))
+    base = tomllib.loads(spec.base_text)
+    ran = warm_up(spec, list(range(len(spec.chunks()))))
+    latencies = {sw.draw_run(spec, i, base)[0]["sim.latency_frames"] for i in ran}
+    assert latencies == {0, 1, 2}
+    assert len(ran) <= 3 + 12  # at most a few refused candidates per latency
+
+
 def test_soundness_needs_the_certified_column(tmp_path):
     text = SHIPPED.read_text().replace("certify = true", "certify = false").replace("runs = 10000", "runs = 2")
     text = text.replace('base = "../scenarios/', f'base = "{ROOT / "scenarios"}/') + '"duration" = { choice = [1.0] }\n'
