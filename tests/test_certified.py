@@ -168,7 +168,7 @@ def test_wide_h_interval_is_not_certified_and_says_why():
 def test_figure_eight_tree_at_30hz_is_refused_with_a_frame_period():
     (v, *_) = certify(scn.load("scenarios/figure_eight_tree.toml", [TIGHT]))
     assert not v.holds
-    assert v.max_frame_period_s is not None and v.max_frame_period_s < 1 / 30
+    assert v.max_frame_period_s is None or v.max_frame_period_s < 1 / 30  # None: not even at T / 64
     assert "bounds.leader_speed" in v.breaks
 
 

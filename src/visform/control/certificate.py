@@ -39,9 +39,9 @@ from visform.control.ppc import decay_k
 from visform.control.sampled import sampled_funnel_d
 from visform.jit import kernel
 
-GRID = 5  # box positions per coordinate
+GRID = 9  # box positions per coordinate
 FLOOR_TOL = 0.01  # the funnel is "on its floor" once within 1 % of rho_inf
-MAX_CHECKED_FRAMES = 400  # frames of step 3 checked (evenly spaced, the last on the floor always)
+MAX_CHECKED_FRAMES = 5000  # frames of step 3 checked (evenly spaced, the last on the floor always)
 # why a check failed (the first failing frame's)
 OK, BEFORE_FIRST, FIRST_FRAME, NARROW, NO_COMMAND = range(5)
 REASONS = {
@@ -86,6 +86,19 @@ def _certified_at(prm, st, t: float, v_prev: float, w_prev: float) -> bool:
     st["cmd"][0], st["cmd"][1] = v_prev, w_prev
     _, _, flags = certify_k(prm, st, t, v_prev, w_prev)
     return flags == 0
+
+
+OUTSIDE, FEASIBLE, INFEASIBLE = range(3)
+
+
+@kernel
+def _point_k(prm, st, t: float, c0: float, c1: float, w0: float, w1: float, vp: float, wp: float) -> int:
+    """A box centred at ``(c0, c1)``, half-widths ``(w0, w1)``, at ``t`` after the command ``(vp, wp)``: OUTSIDE the
+    region where the start condition holds, else FEASIBLE or INFEASIBLE (a certified command exists or not)."""
+    _set_box(st, c0, c1, w0, w1)
+    if not _frame_start_ok(prm, st, t, vp, wp, False):
+        return OUTSIDE
+    return FEASIBLE if _certified_at(prm, st, t, vp, wp) else INFEASIBLE
 
 
 @kernel
@@ -142,19 +155,19 @@ def check_k(prm, st, s0: float, s1: float, n_check: int) -> tuple[int, int]:
         if a0 > b0 or a1 > b1:
             continue
         inside = 0
-        for i in range(GRID):
-            c0 = a0 + (b0 - a0) * i / (GRID - 1)
-            for j in range(GRID):
-                c1 = a1 + (b1 - a1) * j / (GRID - 1)
-                for cv in range(3 if rate_v else 1):
-                    for cw in range(3 if rate_w else 1):
-                        vp = (cv - 1) * vm if rate_v else 0.0
-                        wp = (cw - 1) * wm if rate_w else 0.0
-                        _set_box(st, c0, c1, w0, w1)
-                        if not _frame_start_ok(prm, st, t, vp, wp, False):
-                            continue  # outside the region the start condition allows
+        for cv in range(3 if rate_v else 1):
+            for cw in range(3 if rate_w else 1):
+                vp = (cv - 1) * vm if rate_v else 0.0
+                wp = (cw - 1) * wm if rate_w else 0.0
+                for i in range(GRID):
+                    for j in range(GRID):
+                        c0 = a0 + (b0 - a0) * i / (GRID - 1)
+                        c1 = a1 + (b1 - a1) * j / (GRID - 1)
+                        got = _point_k(prm, st, t, c0, c1, w0, w1, vp, wp)
+                        if got == OUTSIDE:
+                            continue
                         inside += 1
-                        if not _certified_at(prm, st, t, vp, wp):
+                        if got == INFEASIBLE:
                             return k, NO_COMMAND
         if inside == 0:
             return k, NARROW

@@ -23,8 +23,8 @@ the velocity loop's first-order lag.
   the end box widened by ``2 R`` lies in the funnel at ``t_{k+2}`` (so the next frame's start
   condition holds), and the frame's start condition ``E - s* +- R`` in the funnel at ``t_{k+1}``
   holds. Those are half-planes in ``(v, omega)``: the law sends the certified command closest to
-  the nominal one (:func:`closest_k`, exact in 2-D), else one whose frame alone is safe, else
-  (``uncertified``, counted) the nominal command itself: the frame is then the sampled law's.
+  the nominal one (:func:`closest_k`, exact in 2-D), else (``uncertified``, counted) the nominal command
+  itself: the frame is then the sampled law's.
 
 Scalar kernels on one follower's :data:`~visform.control.records.PARAMS` record and its state.
 """
@@ -40,7 +40,6 @@ from visform.jit import kernel
 # flags a frame of the certified law leaves in the state record ("flags")
 UNCERTIFIED = 1  # no command met (C3) nor the frame's own safety: the fallback was sent
 INCONSISTENT = 2  # the measurement's box missed the prediction: a declared bound does not hold
-TIGHT = 4  # only the frame's own safety held (the next frame's start condition not ensured)
 N_ROWS = 12  # half-planes of (C3): 2 coordinates x 2 sides x 2 ends of 1/h, and the limits' 4
 ENCLOSURE_ITERATIONS = 30
 TRUST = (1.0, 0.25, 0.0625)  # the trust regions of the limits' box certify_k tries, largest first
@@ -301,12 +300,13 @@ def start_ok_k(prm, box, R0: float, R1: float, lo0: float, lo1: float, hi0: floa
 @kernel
 def certify_k(prm, st, t: float, v_nom: float, w_nom: float) -> tuple[float, float, int]:
     """(C3) on the box ``st["box"]`` at time ``t``: the certified command closest to ``(v_nom, w_nom)`` and the
-    frame's flags (0, TIGHT or UNCERTIFIED), on the funnel (S1) with its horizon bound.
+    frame's flags (0, or UNCERTIFIED with the nominal command), on the funnel (S1) with its horizon bound.
 
-    The remainder R of (C2) grows with the speeds the frame may command, so each level is tried on the whole
-    limits' box first and then on the trust regions ``TRUST`` of it (a smaller R, less authority): the first
-    feasible one is taken. Level 0 keeps the next frame's start condition too (margin 2 R at ``t + 2 T``),
-    level 1 this frame's safety alone.
+    The remainder R of (C2) grows with the speeds the frame may command, so the whole limits' box is tried first
+    and then the trust regions ``TRUST`` of it (a smaller R, less authority): the first feasible one is taken.
+    A certified command keeps this frame inside the funnel and the next frame's start condition (margin 2 R
+    at ``t + 2 T``). Without one the nominal command goes out unchanged: a command that only keeps this frame
+    safe (tried once) steered the followers of Fig. 5 far from their targets, frame after frame.
     """
     T = prm["frame_period"]
     box, lp = st["box"], st["lp"]
@@ -317,26 +317,21 @@ def certify_k(prm, st, t: float, v_nom: float, w_nom: float) -> tuple[float, flo
     lo0, lo1, hi0, hi1 = sampled_funnel_d(prm, d0, d1)
     e0, e1 = decay_k(prm, t + 2 * T)
     nlo0, nlo1, nhi0, nhi1 = sampled_funnel_d(prm, e0, e1)
-    for level in range(2):
-        for it in range(len(TRUST)):
-            ok, vlo, vhi, wlo, whi, vm, wm, dv, dw = velocity_bounds_k(prm, va0, wa0, st["cmd"][0], st["cmd"][1],
-                                                                       TRUST[it])
-            if not ok:
-                continue
-            ok, g00, g01, g10, g11, R0, R1 = frame_reach_k(prm, box, va0, wa0, vm, wm, dv, dw)
-            if not (ok and start_ok_k(prm, box, R0, R1, lo0, lo1, hi0, hi1)):
-                continue
-            if level == 0:
-                n_f = _funnel_rows(prm, lp, 0, box, g00, g01, g10, g11, R0, R1, 2.0, va0, wa0, nlo0, nlo1, nhi0, nhi1)
-            else:
-                n_f = _funnel_rows(prm, lp, 0, box, g00, g01, g10, g11, R0, R1, 1.0, va0, wa0, lo0, lo1, hi0, hi1)
-            n = _row(lp, n_f, 1.0, 0.0, vhi)
-            n = _row(lp, n, -1.0, 0.0, -vlo)
-            n = _row(lp, n, 0.0, 1.0, whi)
-            n = _row(lp, n, 0.0, -1.0, -wlo)
-            v, w, feasible = closest_k(lp, n_f, n, v_nom, w_nom, sv, sw, vlo, vhi, wlo, whi)
-            if feasible:
-                return v, w, (0 if level == 0 else TIGHT)
+    for it in range(len(TRUST)):
+        ok, vlo, vhi, wlo, whi, vm, wm, dv, dw = velocity_bounds_k(prm, va0, wa0, st["cmd"][0], st["cmd"][1], TRUST[it])
+        if not ok:
+            continue
+        ok, g00, g01, g10, g11, R0, R1 = frame_reach_k(prm, box, va0, wa0, vm, wm, dv, dw)
+        if not (ok and start_ok_k(prm, box, R0, R1, lo0, lo1, hi0, hi1)):
+            continue
+        n_f = _funnel_rows(prm, lp, 0, box, g00, g01, g10, g11, R0, R1, 2.0, va0, wa0, nlo0, nlo1, nhi0, nhi1)
+        n = _row(lp, n_f, 1.0, 0.0, vhi)
+        n = _row(lp, n, -1.0, 0.0, -vlo)
+        n = _row(lp, n, 0.0, 1.0, whi)
+        n = _row(lp, n, 0.0, -1.0, -wlo)
+        v, w, feasible = closest_k(lp, n_f, n, v_nom, w_nom, sv, sw, vlo, vhi, wlo, whi)
+        if feasible:
+            return v, w, 0
     return v_nom, w_nom, UNCERTIFIED  # no certificate: the nominal (sampled law's) command
 
 

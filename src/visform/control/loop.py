@@ -200,15 +200,15 @@ def _sampled_law(prm, st, z0: float, z1: float, valid: bool, t: float):
 @kernel
 def _certified_law(prm, st, z0: float, z1: float, valid: bool, t: float):
     """(C1)-(C3) on this frame: the sampled law's command as the nominal one, then the certified command
-    closest to it; ``st["flags"]`` says how it went. Before the first measurement: 0."""
+    closest to it; ``st["flags"]`` says how it went. Without a box (before the first measurement, or when (C2)
+    found no enclosure) the nominal command, uncertified once the ball has been seen."""
     v, omega, clamped = _sampled_law(prm, st, z0, z1, valid, t)
     flags = cl.box_update_k(prm, st, z0, z1, valid)
     if st["box_on"]:
         v, omega, f = cl.certify_k(prm, st, t, v, omega)
         flags |= f
-    else:
-        v, omega = 0.0, 0.0
-        flags |= cl.UNCERTIFIED if st["started"] else 0
+    elif st["started"]:
+        flags |= cl.UNCERTIFIED
     st["flags"] = flags
     return v, omega, clamped
 
