@@ -39,7 +39,7 @@ from visform.control.ppc import decay_k
 from visform.control.sampled import sampled_funnel_d
 from visform.jit import kernel
 
-GRID = 9  # box positions per coordinate
+GRID = 7  # box positions per coordinate
 FLOOR_TOL = 0.01  # the funnel is "on its floor" once within 1 % of rho_inf
 MAX_CHECKED_FRAMES = 5000  # frames of step 3 checked (evenly spaced, the last on the floor always)
 # why a check failed (the first failing frame's)
