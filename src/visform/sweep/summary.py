@@ -92,8 +92,9 @@ def plot_summary(rows: list[dict[str, Any]], out: Path) -> list[Path]:
     paths = []
     for key in dict.fromkeys(r["parameter"] for r in rows):
         sub = [r for r in rows if r["parameter"] == key]
-        fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 3.5))
         labels = [r["value"] for r in sub]
+        many = len(labels) > 8  # a grid of two keys: upright labels, a wider figure
+        fig, (a1, a2) = plt.subplots(1, 2, figsize=(max(9.0, 0.32 * len(labels) * 2), 4.5 if many else 3.5))
         a1.bar(labels, [r["violation_rate"] for r in sub], color="tab:red")
         a1.set_ylabel("violation rate")
         a1.set_ylim(0, 1)
@@ -101,7 +102,7 @@ def plot_summary(rows: list[dict[str, Any]], out: Path) -> list[Path]:
         a2.set_ylabel("median steady-state error (px)")
         a2.set_yscale("log")
         for a in (a1, a2):
-            a.tick_params(axis="x", rotation=30, labelsize=7)
+            a.tick_params(axis="x", rotation=90 if many else 30, labelsize=7)
             a.set_xlabel(key)
         fig.tight_layout()
         import io
