@@ -85,9 +85,11 @@ class Follower:
     state: np.ndarray  # (1,) state record
     frame_period: float
     _records: np.ndarray = field(init=False, repr=False)  # params as a plain structured array (fast to pass)
+    _certified: bool = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         self._records = np.asarray(self.params).view(np.ndarray)
+        self._certified = bool(self._records["law"][0] == Law.CERTIFIED)
 
     @classmethod
     def from_desired_feature(
@@ -206,7 +208,7 @@ class Follower:
             t = math.nan
         r, f, lost, e, flags = _update(self._records, self.state, z0, z1, t)
         cert = None
-        if self.params.law[0] == Law.CERTIFIED:
+        if self._certified:
             cert = bool(self.state[0]["box_on"]) and not flags & UNCERTIFIED
         info = FollowerInfo(r[2], r[3], r[4], r[5], (r[6], r[7]), e, (f[0], f[1]), (f[2], f[3]), lost, (r[8], r[9]),
                             cert)
