@@ -231,6 +231,7 @@ def _relaxations(prm: np.ndarray, lam_true: float) -> dict[str, np.ndarray]:
         "bounds.leader_speed": _with(prm, leader_speed=0.0),
         "controller.height_bounds (h known exactly)": _with(prm, lam_lo=lam, lam_hi=lam),
         "limits.velocity_lag_s": _with(prm, lag=0.0),
+        "limits.a_max, limits.alpha_max (the rate limits)": _with(prm, a_max=np.inf, alpha_max=np.inf),
     }
 
 
@@ -292,15 +293,12 @@ def certify(scenario, analyse: bool = True) -> list[Verdict]:
     that break it and the largest frame period and latency (a few dozen checks more)."""
     if scenario.spec.sim.mode != "sampled":
         raise ValueError("the certificate is for a robot loop: set [sim] mode = \"sampled\" (and a frame rate)")
-    from visform.control.records import Law
-
     plant = []
     if scenario.spec.measurement.source == "mujoco":  # the plant is MuJoCo's: does it follow the declared lag?
         from visform.sim.identify import plant_check
 
         plant = plant_check(scenario)
-    prm_all = np.array(scenario.loop_params(), copy=True)
-    prm_all["law"] = Law.CERTIFIED
+    prm_all = np.asarray(scenario.loop_params())  # whatever law the follower runs: the kernels read no law field
     fm = scenario.formation
     _, s0_all = fm.observe(scenario.poses0)
     duration = scenario.spec.duration

@@ -11,7 +11,15 @@ from numpy.typing import ArrayLike
 
 from visform.camera import Camera, desired_feature
 from visform.control.certified import UNCERTIFIED
-from visform.control.loop import LAWS, initial_state, law_funnel_k, make_loop_params, predicted_next_k, step_k
+from visform.control.loop import (
+    LAWS,
+    filtered_k,
+    initial_state,
+    law_funnel_k,
+    make_loop_params,
+    predicted_next_k,
+    step_k,
+)
 from visform.control.ppc import make_params
 from visform.control.records import Law
 from visform.jit import kernel
@@ -179,7 +187,7 @@ class Follower:
     def lam_hat(self) -> float:
         """The current estimate of 1/h."""
         st = self.state[0]
-        return float(st["x"][4] if self.params.law[0] in (Law.SAMPLED, Law.CERTIFIED) else st["lam_hat"])
+        return float(st["x"][4] if filtered_k(int(self._records["law"][0])) else st["lam_hat"])
 
     def predicted(self, state: np.ndarray | None = None) -> tuple[float, float]:
         """Where the law expects the ball at the next frame's capture, normalized (NaN: no estimate yet):

@@ -46,6 +46,12 @@ MAX_GAP_FRAMES = 10.0
 
 
 @kernel
+def filtered_k(law: int) -> bool:
+    """The law runs the sampled law's filter (S2)-(S3) and funnel (S1): ``sampled``, and ``certified`` on top of it."""
+    return law == Law.SAMPLED or law == Law.CERTIFIED
+
+
+@kernel
 def paper_funnel_d(prm, d0: float, d1: float) -> tuple[float, float, float, float]:
     """The paper's funnel (16)-(19) with (17) as printed (no horizon bound), from the decay factors:
     ``(lower_p, lower_q, upper_p, upper_q)``."""
@@ -61,7 +67,7 @@ def law_funnel_d(prm, d0: float, d1: float) -> tuple[float, float, float, float]
     (16)-(19) with (17) for ``paper`` and ``ibvs`` (which has none of its own), (S1) for ``sampled``,
     the horizon side of q bounded in both (:func:`visform.control.ppc.horizon_clip_k`).
     """
-    if prm["law"] == Law.SAMPLED or prm["law"] == Law.CERTIFIED:
+    if filtered_k(prm["law"]):
         return sl.sampled_funnel_d(prm, d0, d1)
     return law_bounds_k(prm, d0, d1)
 
@@ -240,7 +246,7 @@ def step_k(prm, st, z0: float, z1: float, t: float):
     s0, s1 = (z0, z1) if valid else (c0, c1)
     if valid:
         s_last[0], s_last[1] = z0, z1
-    elif law != Law.SAMPLED and law != Law.CERTIFIED:
+    elif not filtered_k(law):
         s_last[0], s_last[1] = c0, c1
     v, omega, rate, clamped, lam_out = 0.0, 0.0, 0.0, False, 0.0
     if law == Law.PAPER:
@@ -288,7 +294,7 @@ def predicted_next_k(prm, st) -> tuple[float, float]:
     detector's gate. Sampled law: its filter through the commands held since the last capture (S3);
     paper and ibvs: the last measurement moved by (14) with the last command over one frame."""
     T = prm["frame_period"]
-    if prm["law"] == Law.SAMPLED or prm["law"] == Law.CERTIFIED:
+    if filtered_k(prm["law"]):
         if not st["started"]:
             return math.nan, math.nan
         now = st["x_now"]  # scratch: step_k refills it from x each frame

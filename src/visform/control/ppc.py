@@ -111,13 +111,13 @@ def funnel_at_k(prm, t: float) -> tuple[float, float, float, float, float, float
 
 
 @kernel
-def clamped_arg_k(e: float, lower: float, upper: float) -> tuple[float, float, bool]:
-    """The error clamped ``XI_MARGIN (L + U)`` inside the open funnel ``lower < e < upper`` and the argument of
-    (22)'s logarithm there (:func:`visform.funnel.eps_arg_k`): ``(e_clamped, arg, clamped)``."""
+def clamped_k(e: float, lower: float, upper: float) -> tuple[float, bool]:
+    """The error clamped ``XI_MARGIN (L + U)`` inside the open funnel ``lower < e < upper``:
+    ``(e_clamped, clamped)``."""
     L = -lower
     m = XI_MARGIN * (L + upper)
     c = clip_k(e, m - L, upper - m)
-    return c, funnel.eps_arg_k(c, L, upper), c != e
+    return c, c != e
 
 
 @kernel
@@ -151,8 +151,8 @@ def command_from_eps_k(prm, s0: float, s1: float, lam_hat: float, c0: float, c1:
 def ppc_k(prm, s0: float, s1: float, t: float, lam_hat: float):
     """The adaptive law (25)-(27) for one follower at measurement ``(s0, s1)``, time ``t``, estimate ``lam_hat``.
 
-    The funnel at ``t`` (:func:`funnel_at_k`), the transformed error (22) of the clamped error
-    (:func:`clamped_arg_k`), then :func:`command_from_eps_k`. Returns
+    The funnel at ``t`` (:func:`funnel_at_k`), the transformed error (22) (:func:`visform.funnel.eps_k`) of the
+    clamped error (:func:`clamped_k`), then :func:`command_from_eps_k`. Returns
     ``(v, omega, rate, clamped, valid, e0, e1, xi0, xi1, eps0, eps1, J0, J1, rho0, rho1, lam)``.
     """
     valid = in_image_k(prm, s0, s1) and math.isfinite(t)
@@ -164,10 +164,10 @@ def ppc_k(prm, s0: float, s1: float, t: float, lam_hat: float):
     e0 = s0 - prm["s_star"][0]
     e1 = s1 - prm["s_star"][1]
     rho0, rho1, lo0, lo1, hi0, hi1, off0, off1 = funnel_at_k(prm, t)
-    c0, a0, cl0 = clamped_arg_k(e0, lo0, hi0)
-    c1, a1, cl1 = clamped_arg_k(e1, lo1, hi1)
-    eps0 = math.log(a0) - off0  # (22): funnel.eps_k
-    eps1 = math.log(a1) - off1
+    c0, cl0 = clamped_k(e0, lo0, hi0)
+    c1, cl1 = clamped_k(e1, lo1, hi1)
+    eps0 = funnel.eps_k(c0, -lo0, hi0, off0)  # (22)
+    eps1 = funnel.eps_k(c1, -lo1, hi1, off1)
     v, wbar, rate, J0, J1, lam = command_from_eps_k(prm, s0, s1, lam_hat, c0, c1, eps0, eps1, lo0, lo1, hi0, hi1)
     if not valid:
         v, wbar, rate = 0.0, 0.0, 0.0
@@ -224,8 +224,10 @@ def _lean_args(prm, F, kind, s, A):
         if not in_image_k(prm[k], s[i, 0], s[i, 1]):
             A[i, 0] = math.nan
             continue
-        A[i, 0] = clamped_arg_k(s[i, 0] - prm[k]["s_star"][0], F[k, 2], F[k, 4])[1]
-        A[i, 1] = clamped_arg_k(s[i, 1] - prm[k]["s_star"][1], F[k, 3], F[k, 5])[1]
+        c0 = clamped_k(s[i, 0] - prm[k]["s_star"][0], F[k, 2], F[k, 4])[0]
+        c1 = clamped_k(s[i, 1] - prm[k]["s_star"][1], F[k, 3], F[k, 5])[0]
+        A[i, 0] = funnel.eps_arg_k(c0, -F[k, 2], F[k, 4])  # (22) up to its logarithm and offset
+        A[i, 1] = funnel.eps_arg_k(c1, -F[k, 3], F[k, 5])
 
 
 @kernel(parallel=True)
@@ -237,8 +239,8 @@ def _lean_commands(prm, F, kind, s, lam_hat, A, out):
             out[i, 0], out[i, 1], out[i, 2] = 0.0, 0.0, 0.0
             continue
         k = kind[i]
-        c0 = clamped_arg_k(s[i, 0] - prm[k]["s_star"][0], F[k, 2], F[k, 4])[0]
-        c1 = clamped_arg_k(s[i, 1] - prm[k]["s_star"][1], F[k, 3], F[k, 5])[0]
+        c0 = clamped_k(s[i, 0] - prm[k]["s_star"][0], F[k, 2], F[k, 4])[0]
+        c1 = clamped_k(s[i, 1] - prm[k]["s_star"][1], F[k, 3], F[k, 5])[0]
         r = command_from_eps_k(prm[k], s[i, 0], s[i, 1], lam_hat[i], c0, c1, A[i, 0] - F[k, 6], A[i, 1] - F[k, 7],
                                F[k, 2], F[k, 3], F[k, 4], F[k, 5])
         out[i, 0], out[i, 1], out[i, 2] = r[0], r[1], r[2]
@@ -254,9 +256,9 @@ def ppc_commands(params: np.ndarray, s: ArrayLike, t: ArrayLike, lam_hat: ArrayL
 
     With one time for all and at least SHARED_FROM followers per record, the funnel of each record is computed
     once (:func:`funnel_at_k`) and the law runs in two compiled passes around numpy's vectorized logarithm of
-    (22) (:func:`clamped_arg_k`, then :func:`command_from_eps_k`: the same functions as :func:`ppc_k`); numpy's
-    logarithm may differ from the C library's in the last bit, so the commands may too (``tests/test_law.py``:
-    within 1e-12).
+    (22) (:func:`clamped_k` and :func:`visform.funnel.eps_arg_k`, then :func:`command_from_eps_k`: the same
+    functions as :func:`ppc_k`); numpy's logarithm may differ from the C library's in the last bit, so the
+    commands may too (``tests/test_law.py``: within 1e-12).
     """
     P = np.ascontiguousarray(np.asarray(params).view(np.ndarray).reshape(-1))
     s = np.ascontiguousarray(s, float).reshape(-1, 2)

@@ -26,7 +26,6 @@ from visform.camera import feature_k, visible_k
 from visform.control.certified import INCONSISTENT, UNCERTIFIED
 from visform.control.loop import step_k
 from visform.control.ppc import decay_k
-from visform.control.records import Law
 from visform.geometry import arc_turned_k, relative_k, wrap_k
 from visform.jit import kernel, prange
 from visform.sim.metrics import accumulate_k, reset_k
@@ -77,9 +76,8 @@ def control_frame_k(prm, st, z, t: float, info, counts) -> None:
         counts[j, 0] += 0 if r[2] else 1
         counts[j, 1] += 1 if r[3] else 0
         counts[j, 2] += 1 if r[4] else 0
-        if prm[j]["law"] == Law.CERTIFIED:
-            counts[j, 3] += 1 if st[j]["flags"] & UNCERTIFIED else 0
-            counts[j, 4] += 1 if st[j]["flags"] & INCONSISTENT else 0
+        counts[j, 3] += 1 if st[j]["flags"] & UNCERTIFIED else 0  # flags: written by the certified law alone
+        counts[j, 4] += 1 if st[j]["flags"] & INCONSISTENT else 0
 
 
 @kernel
