@@ -23,7 +23,7 @@ import math
 import numpy as np
 
 from visform.camera import feature_k, visible_k
-from visform.control.certified import INCONSISTENT, UNCERTIFIED
+from visform.control.certified import INCONSISTENT, UNCERTIFIED, lag_end_k, lag_split_k
 from visform.control.loop import step_k
 from visform.control.ppc import decay_k
 from visform.geometry import arc_turned_k, relative_k, wrap_k
@@ -129,14 +129,11 @@ def lagged_move_k(prm, fol, poses, heading, trig, u, ua, um, dt: float) -> None:
     for _ in range(n):
         for j in range(fol.shape[0]):
             f = fol[j]
-            for c in range(2):
+            for c in range(2):  # the lag's exact mean over the substep and its end (the law's own model)
                 tau = prm[j]["lag"][c]
-                if tau > 0:
-                    g = -math.expm1(-h / tau)  # 1 - e^{-h/tau}
-                    um[f, c] = u[f, c] + (ua[f, c] - u[f, c]) * (tau / h) * g
-                    ua[f, c] = u[f, c] + (ua[f, c] - u[f, c]) * (1.0 - g)
-                else:
-                    um[f, c] = ua[f, c] = u[f, c]
+                a, b, _ = lag_split_k(h, tau)
+                um[f, c] = (a * u[f, c] + b * ua[f, c]) / h
+                ua[f, c] = lag_end_k(h, tau, u[f, c], ua[f, c])
         move_k(poses, heading, trig, um, h)
 
 
