@@ -100,9 +100,9 @@ def test_warm_up_compiles_one_run_of_each_latency_before_the_pool(tmp_path):
     spec = sw.load_sweep(small(tmp_path, runs=24))
     base = tomllib.loads(spec.base_text)
     ran = warm_up(spec, list(range(len(spec.chunks()))))
-    latencies = {sw.draw_run(spec, i, base)[0]["sim.latency_frames"] for i in ran}
-    assert latencies == {0, 1, 2}
-    assert len(ran) <= 3 + 12  # at most a few refused candidates per latency
+    latencies = [sw.draw_run(spec, i, base)[0]["sim.latency_frames"] for i in ran]
+    assert sorted(latencies) == [0, 1, 2]  # one compiled run per latency, none refused
+    assert all(sw.run_chunk(spec, i, i + 1, parallel=False)["status"][0] == "ok" for i in ran)
 
 
 def test_soundness_needs_the_certified_column(tmp_path):

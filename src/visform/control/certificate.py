@@ -293,11 +293,7 @@ def certify(scenario, analyse: bool = True) -> list[Verdict]:
     that break it and the largest frame period and latency (a few dozen checks more)."""
     if scenario.spec.sim.mode != "sampled":
         raise ValueError("the certificate is for a robot loop: set [sim] mode = \"sampled\" (and a frame rate)")
-    plant = []
-    if scenario.spec.measurement.source == "mujoco":  # the plant is MuJoCo's: does it follow the declared lag?
-        from visform.sim.identify import plant_check
-
-        plant = plant_check(scenario)
+    plant: list[str] | None = None  # MuJoCo's plant against the declared lag, checked once, when first needed
     prm_all = np.asarray(scenario.loop_params())  # whatever law the follower runs: the kernels read no law field
     fm = scenario.formation
     _, s0_all = fm.observe(scenario.poses0)
@@ -324,14 +320,21 @@ def certify(scenario, analyse: bool = True) -> list[Verdict]:
             v.reason = f"unbounded: {', '.join(unbounded)} (declare them; the worst case needs every bound)"
             out.append(v)
             continue
-        v.holds, v.fails_at_s, v.reason = check(prm, s0, duration)
+        if plant is None:
+            plant = []
+            if scenario.spec.measurement.source == "mujoco":  # does MuJoCo follow the declared lag?
+                from visform.sim.identify import plant_check
+
+                plant = plant_check(scenario)
         if plant:
-            v.holds, v.fails_at_s = False, None
             v.reason = "the plant breaks a declared bound: " + "; ".join(plant)
-        if not analyse or plant:
             out.append(v)
             continue
-        if not v.holds and not plant:
+        v.holds, v.fails_at_s, v.reason = check(prm, s0, duration)
+        if not analyse:
+            out.append(v)
+            continue
+        if not v.holds:
             v.breaks, v.breaks_together = _breaking(prm, 1.0 / float(fm.height[j]), s0, duration)
         v.max_frame_period_s = _largest_period(prm, s0, duration)
         v.max_latency_frames = _largest_latency(prm, s0, duration)

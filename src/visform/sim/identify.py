@@ -25,6 +25,13 @@ class LagFit:
     peak_error: float  # largest residual
 
 
+def lag_response(t: Array, step: float, tau: float, gain: float = 1.0, delay: float = 0.0) -> Array:
+    """A first-order lag's response to ``step`` from rest: ``gain step (1 - exp(-(t - delay)/tau))``, 0 before
+    ``delay`` (``tau = 0``: the step itself)."""
+    r = np.clip(np.asarray(t, float) - delay, 0.0, None)
+    return gain * step * -np.expm1(-r / max(tau, 1e-12))
+
+
 def fit_first_order_lag(t: Array, y: Array, step: float) -> LagFit:
     """Fit ``y(t) = g step (1 - exp(-(t - d)/tau))`` for ``t >= d`` (0 before) to a step response."""
     t, y = np.asarray(t, float), np.asarray(y, float)
@@ -34,8 +41,7 @@ def fit_first_order_lag(t: Array, y: Array, step: float) -> LagFit:
         raise ValueError("the step must be nonzero")
 
     def model(tt, tau, gain, delay):
-        r = np.clip(tt - delay, 0.0, None)
-        return gain * step * -np.expm1(-r / max(tau, 1e-9))
+        return lag_response(tt, step, tau, gain, delay)
 
     p0 = (max((t[-1] - t[0]) / 10, 1e-3), 1.0, 0.0)
     bounds = ([1e-6, 0.0, 0.0], [10 * (t[-1] - t[0]) + 1, 10.0, t[-1] - t[0]])
@@ -62,9 +68,10 @@ def mujoco_step_response(scenario, follower: int = 0, v: float = 0.0, omega: flo
         poses.append(plant.poses()[f])
     P = np.array(poses)
     d = np.diff(P, axis=0)
-    mid = P[:-1, 2] + 0.5 * np.unwrap(P[:, 2])[1:] - 0.5 * np.unwrap(P[:, 2])[:-1]
+    th = np.unwrap(P[:, 2])
+    turn = np.diff(th) / dt
+    mid = th[:-1] + 0.5 * turn * dt  # the heading half-way through each step
     speed = (d[:, 0] * np.cos(mid) + d[:, 1] * np.sin(mid)) / dt
-    turn = np.diff(np.unwrap(P[:, 2])) / dt
     t = (np.arange(n) + 0.5) * dt
     return t, speed, turn
 
@@ -74,17 +81,15 @@ PLANT_TOLERANCE = 0.02  # largest departure from the declared lag, as a fraction
 
 def plant_check(scenario, follower: int = 0) -> list[str]:
     """The MuJoCo plant against the velocity loop the scenario declares (``limits.velocity_lag_s``): step responses
-    in ``v`` and ``omega`` (half the limits) from rest; what breaks the declared first-order lag, one line each
-    (empty: none). The certified law has no allowance for a velocity loop other than the declared one."""
+    in ``v`` and ``omega`` (half the limits, which it needs) from rest; what breaks the declared first-order lag, one
+    line each (empty: none). The certified law has no allowance for a velocity loop other than the declared one."""
     lim = scenario.spec.limits
     tau = lim.velocity_lag_s
     problems = []
-    steps = (("v", 0.5 * (lim.v_max or 0.5)), ("omega", 0.5 * (lim.omega_max or 1.5)))
-    for c, (name, step) in enumerate(steps):
-        t, sp, tu = mujoco_step_response(scenario, follower, v=step if c == 0 else 0.0,
-                                         omega=step if c == 1 else 0.0)
-        y = sp if c == 0 else tu
-        declared = step * (-np.expm1(-t / tau[c]) if tau[c] > 0 else np.ones_like(t))
+    for c, (name, step) in enumerate((("v", 0.5 * lim.v_max), ("omega", 0.5 * lim.omega_max))):
+        t, sp, tu = mujoco_step_response(scenario, follower, **{name: step})
+        y = (sp, tu)[c]
+        declared = lag_response(t, step, tau[c])
         worst = float(np.abs(y - declared).max() / abs(step))
         if worst > PLANT_TOLERANCE:
             fit = fit_first_order_lag(t, y, step)
@@ -96,4 +101,4 @@ def plant_check(scenario, follower: int = 0) -> list[str]:
     return problems
 
 
-__all__ = ["LagFit", "fit_first_order_lag", "mujoco_step_response", "plant_check"]
+__all__ = ["LagFit", "fit_first_order_lag", "lag_response", "mujoco_step_response", "plant_check"]

@@ -58,7 +58,8 @@ def _worker_chunk(sweep: Sweep, first: int, stop: int, part: Path | None = None)
 def warm_up(sweep: Sweep, todo: list[int]) -> list[int]:
     """Compile, in this process, every specialization of the kernels the workers will call: one run of each
     latency the chunks ``todo`` hold (the state records' layout, and so the kernels' specializations, differ by
-    latency only), with the workers' serial engine. Returns the runs it ran.
+    latency only), with the workers' serial engine. Returns the runs that compiled (one per latency; a refused
+    candidate compiles nothing and the next of its latency is tried).
 
     numba's on-disk cache is not safe for concurrent writes of *different* specializations: two workers that
     compile, say, latency 0 and latency 2 at once can both save theirs as the function's first entry, and the
@@ -85,8 +86,8 @@ def warm_up(sweep: Sweep, todo: list[int]) -> list[int]:
     ran = []
     for candidates in wanted.values():
         for i in candidates:
-            ran.append(i)
             if run_chunk(sweep, i, i + 1, parallel=False)["status"][0] == "ok":
+                ran.append(i)
                 break
     return ran
 
@@ -108,7 +109,6 @@ def _local(sweep: Sweep, out: Path, todo: list[int], workers: int, tick: Callabl
             _write_part(_part(out, k), run_chunk(sweep, *chunks[k]))
             tick()
         return
-    warm_up(sweep, todo)  # before the pool: the workers then only read numba's cache
     # the workers write their parts (atomically); at most two chunks per worker in flight
     with ProcessPoolExecutor(max_workers=workers, initializer=_die_with, initargs=(os.getpid(),)) as ex:
         queue, futs = list(todo), {}
@@ -175,8 +175,12 @@ def run_sweep(sweep: Sweep, out: Path, *, resume: bool = False, backend: str = "
 
     if progress:
         progress(done[0], len(chunks))
+    n_workers = workers or os.cpu_count() or 1
+    if todo and (backend == "ray" or n_workers > 1):
+        warm_up(sweep, todo)  # before any worker: they then only read numba's cache (a Ray cluster's nodes
+        # with caches of their own still compile, and may race, on their first chunks)
     if backend == "local":
-        _local(sweep, out, todo, workers or os.cpu_count() or 1, tick)
+        _local(sweep, out, todo, n_workers, tick)
     else:
         _ray(sweep, out, todo, address, tick)
     return gather(out, len(chunks))
