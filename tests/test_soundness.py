@@ -21,13 +21,16 @@ from visform.control.certificate import certify  # noqa: E402
 SHIPPED = ROOT / "sweeps" / "certificate_soundness.toml"
 
 
-def small(tmp_path, runs=24, duration=4.0):
-    """The shipped soundness sweep with fewer and shorter runs (the same draws otherwise)."""
-    text = SHIPPED.read_text().replace("runs = 10000", f"runs = {runs}").replace("chunk_size = 250", "chunk_size = 12")
-    text = text.replace('base = "../scenarios/', f'base = "{ROOT / "scenarios"}/')
-    text += f'"duration" = {{ choice = [{duration}] }}\n'
+def small(tmp_path, runs=24, duration=4.0, certify=True):
+    """The shipped soundness sweep with fewer and shorter runs (the same draws otherwise), edited as TOML (a
+    changed shipped file cannot silently leave 10,000 runs of 20 s here)."""
+    import tomli_w
+
+    d = tomllib.loads(SHIPPED.read_text())
+    d.update(runs=runs, chunk_size=12, certify=certify, base=str((SHIPPED.parent / d["base"]).resolve()))
+    d["random"]["duration"] = {"choice": [duration]}
     p = tmp_path / "soundness.toml"
-    p.write_text(text)
+    p.write_text(tomli_w.dumps(d))
     return p
 
 
@@ -106,11 +109,8 @@ def test_warm_up_compiles_one_run_of_each_latency_before_the_pool(tmp_path):
 
 
 def test_soundness_needs_the_certified_column(tmp_path):
-    text = SHIPPED.read_text().replace("certify = true", "certify = false").replace("runs = 10000", "runs = 2")
-    text = text.replace('base = "../scenarios/', f'base = "{ROOT / "scenarios"}/') + '"duration" = { choice = [1.0] }\n'
-    p = tmp_path / "s.toml"
-    p.write_text(text)
-    res = sw.run_sweep(sw.load_sweep(p), tmp_path / "o", workers=1)
+    res = sw.run_sweep(sw.load_sweep(small(tmp_path, runs=2, duration=1.0, certify=False)), tmp_path / "o",
+                       workers=1)
     assert "certified" not in pq.read_schema(res).names
     with pytest.raises(ValueError, match="certify = true"):
         sw.soundness(res)

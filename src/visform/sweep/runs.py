@@ -162,17 +162,18 @@ def _run_chunk(sweep: Sweep, first: int, stop: int, parallel: bool) -> dict[str,
     for items in groups.values():
         scns, rngs, poses0 = [it[2] for it in items], [it[4] for it in items], np.stack([it[3] for it in items])
         engine = "compiled" if _use_compiled(sweep, scns[0]) else "numpy"
+        # each run's scenario with its start poses (its spec keeps the base's: the engines read poses0 only)
+        runs = [dataclasses.replace(s, poses0=p) for s, p in zip(scns, poses0)] if engine == "numpy" or sweep.certify \
+            else None
         if engine == "compiled":
             metrics = compiled.follower_metrics(scns, rngs, poses0=poses0, parallel=parallel)
         else:
-            # the run's start poses (its spec keeps the base's: the engine reads poses0 only)
-            runs = [dataclasses.replace(s, poses0=p) for s, p in zip(scns, poses0)]
             metrics = [r.metrics()["followers"] for r in simulate_batch(runs, rngs=rngs)]
-        for (i, flat, s, p0, _), m in zip(items, metrics):
+        for n, ((i, flat, *_), m) in enumerate(zip(items, metrics)):
             rows[i] = [{"run": i, "follower": fname, "status": "ok", "engine": engine, **flat,
                         **{k: fm[k] for k in METRIC_KEYS}} for fname, fm in m.items()]
             if sweep.certify:
-                verdicts = offline_verdicts(dataclasses.replace(s, poses0=p0))
+                verdicts = offline_verdicts(runs[n])
                 for r in rows[i]:
                     r.update(verdicts[r["follower"]])
     ordered = [r for i in sorted(rows) for r in rows[i]]
