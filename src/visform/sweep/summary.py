@@ -18,32 +18,18 @@ def summarize(results: Path, sweep: Sweep) -> list[dict[str, Any]]:
 
     Reads only the columns it needs, as arrays (a 100,000-run sweep has 400,000 rows).
     """
-    _, pq = _require_pyarrow()
     # a one-value grid key (a setting held fixed across the sweep) has nothing to compare
     keys = [k for k, v in sweep.grid.items() if len(v) > 1] + [k for k, d in sweep.random.items() if "perturb" not in d]
     names = (["run", "status", "fov_violated", "max_funnel_ratio", "steady_state_error_px", "uncertified_frames"]
              + [f"param.{k}" for k in keys])
-    have = set(pq.read_schema(results).names)
-    certified = None
-    if "certified" in have:  # a sweep with certify = true: the offline verdict per follower run
-        names.append("certified")
-    t = pq.read_table(results, columns=[n for n in names if n in have])
-
-    def column(name: str, fill=None) -> np.ndarray:
-        c = t.column(name)
-        if fill is not None:
-            c = c.fill_null(fill)
-        return c.to_numpy(zero_copy_only=False)
-
-    ok = column("status") == "ok"
-    viol = column("fov_violated", False).astype(bool) | (column("max_funnel_ratio", 0.0).astype(float) >= 1)
+    column, have = _columns(results, names + ["certified"])
+    ok = column("status", "") == "ok"
+    viol, _ = _violations(column)
     sse = column("steady_state_error_px", float("nan")).astype(float)
-    # frames whose command had no certificate (the certified law; 0 for the others)
-    uncert = (column("uncertified_frames", 0).astype(float) if "uncertified_frames" in have
-              else np.zeros(len(ok)))
-    if "certified" in have:
-        certified = column("certified", False).astype(bool)
-    run = column("run")
+    uncert = column("uncertified_frames", 0).astype(float)  # frames without a certificate (0 but the certified law)
+    # a sweep with certify = true: the offline verdict per follower run
+    certified = column("certified", False).astype(bool) if "certified" in have else None
+    run = column("run", -1)
     rows = []
 
     def add(parameter: str, value: str, sel: np.ndarray) -> None:
@@ -116,32 +102,44 @@ def plot_summary(rows: list[dict[str, Any]], out: Path) -> list[Path]:
     return paths
 
 
+def _columns(results: Path, names: list[str]):
+    """Read the columns ``names`` of a results file (those it has); ``column(name, fill)`` gives one as an array,
+    nulls (and a column the file lacks) as ``fill``. Returns ``(column, the names the file has)``."""
+    _, pq = _require_pyarrow()
+    have = set(pq.read_schema(results).names)
+    t = pq.read_table(results, columns=[n for n in dict.fromkeys(names) if n in have])
+
+    def column(name: str, fill=None) -> np.ndarray:
+        if name not in t.column_names:
+            return np.full(t.num_rows, fill)
+        c = t.column(name)
+        return (c if fill is None else c.fill_null(fill)).to_numpy(zero_copy_only=False)
+
+    return column, have
+
+
+def _violations(column) -> tuple[np.ndarray, np.ndarray]:
+    """Per row: the ball lost or the funnel ratio at or above 1 (a violation), and the funnel ratio."""
+    ratio = column("max_funnel_ratio", 0.0).astype(float)
+    return column("fov_violated", False).astype(bool) | (ratio >= 1), ratio
+
+
 def soundness(results: Path) -> dict[str, Any]:
     """The certificate's soundness, from a sweep with ``certify = true``, over the follower runs of the certified law
     (the verdict is that law's; other laws' rows and refused runs are left out): how many it certifies, the
     violations (FOV lost or funnel ratio >= 1) among those (0 if it is sound), the violation rate among the others,
     and the certified follower runs whose law still had frames without a certificate (``uncertified_frames > 0``:
     the online law disagrees with the offline verdict)."""
-    _, pq = _require_pyarrow()
     names = ["run", "follower", "status", "fov_violated", "max_funnel_ratio", "uncertified_frames",
              "inconsistent_frames", "certified", "law"]
-    have = set(pq.read_schema(results).names)
+    column, have = _columns(results, names)
     if "certified" not in have:
         raise ValueError(f"{results} has no 'certified' column: run the sweep with certify = true")
-    t = pq.read_table(results, columns=[n for n in names if n in have])
-
-    def column(name: str, fill) -> np.ndarray:
-        if name not in t.column_names:
-            return np.full(t.num_rows, fill)
-        return t.column(name).fill_null(fill).to_numpy(zero_copy_only=False)
-
-    ok = (column("status", "") == "ok") & (column("law", "certified") == "certified")
-    ratio = column("max_funnel_ratio", 0.0).astype(float)
-    viol = column("fov_violated", False).astype(bool) | (ratio >= 1)
+    ok = (column("status", "") == "ok") & (column("law", "") == "certified")  # certify = true writes law
+    viol, ratio = _violations(column)
     cert = column("certified", False).astype(bool) & ok
     unc = ok & ~cert
     uncert_frames = column("uncertified_frames", 0).astype(int)
-    worst = int(np.argmax(np.where(cert, ratio, -np.inf))) if cert.any() else None
     bad = np.flatnonzero(cert & viol)
     return {
         "runs": int(len(np.unique(column("run", -1)[ok]))),
@@ -151,7 +149,7 @@ def soundness(results: Path) -> dict[str, Any]:
         "certified_fraction": float(cert.sum() / ok.sum()) if ok.any() else float("nan"),
         "violations_certified": int(bad.size),
         "violating_certified_runs": [int(x) for x in column("run", -1)[bad][:20]],
-        "max_funnel_ratio_certified": float(ratio[worst]) if worst is not None else float("nan"),
+        "max_funnel_ratio_certified": float(ratio[cert].max()) if cert.any() else float("nan"),
         "uncertified": int(unc.sum()),
         "violations_uncertified": int((viol & unc).sum()),
         "violation_rate_uncertified": float(viol[unc].mean()) if unc.any() else float("nan"),
