@@ -19,7 +19,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationError, model_validator
 
 from visform import scenario as scn
-from visform.scenario.schema import did_you_mean, loc_str
+from visform.scenario.schema import SimConfig, did_you_mean, loc_str
 
 ENGINES = ("auto", "compiled", "numpy")
 Fin = Annotated[float, Strict()]
@@ -192,9 +192,11 @@ def check_sweep(sw: Sweep) -> None:
     first = None
     for point in sw.grid_points:
         # the mode first: a continuous run would be refused for its sampled-only keys (law, limits) instead
-        if point.get("sim.mode", base_data.get("sim", {}).get("mode", "continuous")) != "sampled":
-            raise scn.ScenarioError([("base", "a sweep runs sampled-mode scenarios: set [sim] mode = \"sampled\" "
-                                      "(and a frame rate) in the base scenario")])
+        mode = point.get("sim.mode", base_data.get("sim", {}).get("mode", SimConfig.model_fields["mode"].default))
+        if mode != "sampled":
+            where = "grid: sim.mode" if "sim.mode" in point else "base"
+            raise scn.ScenarioError([(where, "a sweep runs sampled-mode scenarios: set [sim] mode = \"sampled\" "
+                                      "(and a frame rate)")])
         try:
             s = scn.from_dict(scn.apply_overrides(base_data, [f"{k}={scn.toml_value(v)}" for k, v in point.items()]),
                               start=False)
