@@ -202,43 +202,7 @@ def command_k(prm, x, var_lam: float, t: float) -> tuple[float, float]:
     # cautious part, the bounded feedforward): omega cancels that one, so p still goes where (S4) sends it
     p, q = x[0], guard_q_k(x[1], hs)
     w = w_fb + w_ff + p * q * (vb_fb + vb_ff - lam_hat * v) / (1.0 + p * p)
-    f = step_room_k(prm, x, v, w, a, math.sqrt(max(var_lam, 0.0)))
-    return f * v, f * w
-
-
-STEP_ROOM = 0.5  # the share of the way to the image's edge one frame's command may move the ball, for any 1/h
-
-
-@kernel
-def step_room_k(prm, x, v: float, w: float, a: float, sd: float) -> float:
-    """(S7) The factor (at most 1) on a command so that, for every 1/h of the three-sigma band ``a +- 3 sd``
-    (``a = |lam_hat|``, within the projection set), the image motion it causes in one frame, ``T G(s) [lam v, w]``
-    of (14), covers at most STEP_ROOM of the way to the image's edge (q's horizon side bounded as the funnel's),
-    and the frame's motion stays small enough for (14) taken linearly over the frame (below).
-
-    Without it a follower with no limits, the ball far to the side and 1/h four times its estimate, asked for
-    27 m/s in its first frame and the ball left the image in the next (docs/sampled.md, S7)."""
-    T = prm["frame_period"]
-    hs = prm["h_sign"]
-    lo1, hi1 = horizon_clip_k(prm, -prm["C_lo"][1], prm["C_hi"][1])
-    e0 = x[0] - prm["s_star"][0]
-    e1 = x[1] - prm["s_star"][1]
-    f = 1.0
-    for end in range(2):
-        lam = hs * clip_k(a + (3.0 if end else -3.0) * sd, prm["lam_lo"], prm["lam_hi"])
-        r0, r1 = own_rate_k(x[0], x[1], lam * v, w)
-        for d, room in ((T * r0, prm["C_hi"][0] - e0 if T * r0 > 0 else e0 + prm["C_lo"][0]),
-                        (T * r1, hi1 - e1 if T * r1 > 0 else e1 - lo1)):
-            if abs(d) > 0:
-                f = min(f, STEP_ROOM * max(room, 0.0) / abs(d))
-        # and (14) linearized over the frame stays near the truth: the distance x = h / q changes by at most
-        # STEP_ROOM of itself (|dq / q| = |lam q v| T), the heading by at most STEP_ROOM rad
-        dx = abs(lam * x[1] * v) * T
-        if dx > 0:
-            f = min(f, STEP_ROOM / dx)
-    if abs(w) * T > 0:
-        f = min(f, STEP_ROOM / (abs(w) * T))
-    return f
+    return v, w
 
 
 def default_bandwidth(decay: Array) -> Array:
