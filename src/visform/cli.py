@@ -13,7 +13,9 @@ from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from visform import scenario as scn
+from visform.cli_options import ScenarioArg, SetOption
 from visform.files import OutputError, json_dumps_strict, whole_dir
+from visform.report import metric_columns
 
 app = typer.Typer(
     help="visform: vision-only leader-follower formation control with a prescribed-performance funnel.\n\n"
@@ -43,11 +45,6 @@ def _main(
     """visform: vision-only leader-follower formation control with a prescribed-performance funnel."""
 
 
-SetOption = Annotated[
-    Optional[list[str]],
-    typer.Option("--set", help="Override a scenario key, KEY=VALUE (TOML value), e.g. sim.frame_rate_hz=30. "
-                 "Repeatable."),
-]
 ReportOption = Annotated[bool, typer.Option("--report", help="Also write DIR/report.html (see visform report).")]
 TransformOption = Annotated[
     Optional[str], typer.Option(help="Override [controller] transform for every follower: paper or centered.")
@@ -123,8 +120,7 @@ def _output(out_dir: Path):
 
 @app.command()
 def run(
-    scenario: Annotated[Path, typer.Argument(
-        help="Scenario file (TOML), or the name of a shipped one (visform list).")],
+    scenario: ScenarioArg,
     out_dir: Annotated[Optional[Path], typer.Option("--out", "-o", help="Output folder (default runs/NAME).")] = None,
     transform: TransformOption = None,
     figures: Annotated[bool, typer.Option(help="Write the PNG figures.")] = True,
@@ -227,22 +223,14 @@ def _simulate_and_save(s: scn.Scenario, out_dir: Path, figures: bool, label: str
     return res, files
 
 
-COMPARE_COLUMNS = [
-    ("fov_violated", "FOV violated", "{}"),
-    ("max_funnel_ratio", "funnel ratio", "{:.3g}"),
-    ("max_paper_funnel_ratio", "paper funnel ratio", "{:.3g}"),
-    ("settling_time_s", "settling s", "{:.2f}"),
-    ("steady_state_error_px", "steady px", "{:.2f}"),
-    ("peak_abs_v", "peak v", "{:.3g}"),
-    ("peak_abs_omega", "peak omega", "{:.3g}"),
-    ("saturated_fraction", "saturated", "{:.2f}"),
-    ("lost_frames", "lost frames", "{}"),
-]
+COMPARE_COLUMNS = metric_columns("fov_violated", "max_funnel_ratio", "max_paper_funnel_ratio", "settling_time_s",
+                                 "steady_state_error_px", "peak_abs_v", "peak_abs_omega", "saturated_fraction",
+                                 "lost_frames")
 
 
 @app.command()
 def compare(
-    scenario: Annotated[Path, typer.Argument(help="Scenario file (TOML), or the name of a shipped one.")],
+    scenario: ScenarioArg,
     laws: Annotated[Optional[str], typer.Option(
         help="Comma-separated laws (paper, sampled, ibvs, funnel_sd, cbf), or all: every law the scenario's mode "
         "runs. Default: paper, sampled, ibvs (sampled mode); paper, ibvs (continuous).")] = None,
@@ -486,7 +474,7 @@ app.add_typer(ros1_app, name="ros1")
 
 @app.command()
 def check(
-    scenario: Annotated[Path, typer.Argument(help="Scenario file (TOML), or the name of a shipped one.")],
+    scenario: ScenarioArg,
     full: Annotated[bool, typer.Option("--full", help="Print the whole scenario, every default filled in.")] = False,
     sets: SetOption = None,
 ) -> None:
@@ -504,7 +492,7 @@ def check(
 
 @app.command()
 def certify(
-    scenario: Annotated[Path, typer.Argument(help="Scenario file (TOML), or the name of a shipped one.")],
+    scenario: ScenarioArg,
     as_json: Annotated[bool, typer.Option("--json", help="Print the verdicts as JSON.")] = False,
     sets: SetOption = None,
 ) -> None:

@@ -176,20 +176,31 @@ def _read_json(path: Path) -> Any:
 
 
 # ---- a run ------------------------------------------------------------------------------
-RUN_COLUMNS = [
-    ("max_funnel_ratio", "funnel ratio", "{:.3f}"),
-    ("max_paper_funnel_ratio", "paper funnel ratio", "{:.3f}"),
-    ("settling_time_s", "settling s", "{:.2f}"),
-    ("steady_state_error_px", "steady px", "{:.2f}"),
-    ("max_error_px", "max px", "{:.1f}"),
-    ("lambda_hat_final", "λ̂ final", "{:.3g}"),
-    ("lambda_true", "1/h", "{:.3g}"),
-    ("formation_error_final_m", "formation err m", "{:.3f}"),
-    ("lost_frames", "lost frames", "{:.0f}"),
-    ("saturated_fraction", "saturated", "{:.2f}"),
-    ("peak_abs_v", "peak |v|", "{:.3g}"),
-    ("peak_abs_omega", "peak |ω|", "{:.3g}"),
-]
+METRIC_COLUMNS = {  # a follower's metric -> (column heading, format), for every table of metrics visform writes
+    "fov_violated": ("FOV violated", "{}"),
+    "max_funnel_ratio": ("funnel ratio", "{:.3g}"),
+    "max_paper_funnel_ratio": ("paper funnel ratio", "{:.3g}"),
+    "settling_time_s": ("settling s", "{:.2f}"),
+    "steady_state_error_px": ("steady px", "{:.2f}"),
+    "max_error_px": ("max px", "{:.1f}"),
+    "lambda_hat_final": ("λ̂ final", "{:.3g}"),
+    "lambda_true": ("1/h", "{:.3g}"),
+    "formation_error_final_m": ("formation err m", "{:.3f}"),
+    "lost_frames": ("lost frames", "{:.0f}"),
+    "saturated_fraction": ("saturated", "{:.2f}"),
+    "peak_abs_v": ("peak v", "{:.3g}"),
+    "peak_abs_omega": ("peak omega", "{:.3g}"),
+}
+
+
+def metric_columns(*keys: str) -> list[tuple[str, str, str]]:
+    """``(key, heading, format)`` of the named metrics (:data:`METRIC_COLUMNS`), a table's columns."""
+    return [(k, *METRIC_COLUMNS[k]) for k in keys]
+
+
+RUN_COLUMNS = metric_columns("max_funnel_ratio", "max_paper_funnel_ratio", "settling_time_s", "steady_state_error_px",
+                             "max_error_px", "lambda_hat_final", "lambda_true", "formation_error_final_m",
+                             "lost_frames", "saturated_fraction", "peak_abs_v", "peak_abs_omega")
 
 
 def _sim_words(sim: dict) -> str:

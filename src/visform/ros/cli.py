@@ -13,6 +13,8 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
+from visform.cli_options import SetOption
+
 ros2_app = typer.Typer(help="ROS 2 (rclpy) nodes: the follower and the software-in-the-loop simulator.",
                        no_args_is_help=True, add_completion=False)
 ros1_app = typer.Typer(help="ROS 1 (rospy) follower node.", no_args_is_help=True, add_completion=False)
@@ -37,8 +39,6 @@ def _fail(exc: Exception) -> None:
     raise typer.Exit(2) from None
 
 
-SetOption = Annotated[Optional[list[str]],
-                      typer.Option("--set", help="Override a scenario key, KEY=VALUE. Repeatable.")]
 Robot = Annotated[str, typer.Option("--robot", "-r",
                                     help="The follower this node drives (a robot name of the scenario).")]
 
@@ -52,17 +52,6 @@ def _check_robot(s, robot: str) -> None:
         _fail(exc)
 
 
-@ros2_app.command("follower", context_settings=ROS_ARGS)
-def ros2_follower(
-    ctx: typer.Context,
-    scenario: Annotated[Path, typer.Argument(help="Scenario file (TOML): camera, controller, limits, robot.")],
-    robot: Robot,
-    sets: SetOption = None,
-) -> None:
-    """Run the follower node: camera images in, cmd_vel out (ROS arguments after --ros-args)."""
-    _run_follower("ros2", ctx, scenario, robot, sets)
-
-
 def _run_follower(flavour: str, ctx: typer.Context, scenario: Path, robot: str, sets) -> None:
     """The follower node of ``visform.ros.<flavour>_node`` (ros2 or ros1), or an error naming what to install."""
     import importlib
@@ -73,6 +62,25 @@ def _run_follower(flavour: str, ctx: typer.Context, scenario: Path, robot: str, 
         importlib.import_module(f"visform.ros.{flavour}_node").run_follower(s, robot, list(ctx.args))
     except ImportError as exc:
         _fail(exc)
+
+
+def _follower_command(app: typer.Typer, flavour: str, doc: str) -> None:
+    """``visform <flavour> follower SCENARIO --robot NAME``: the same command for ROS 2 and ROS 1."""
+
+    @app.command("follower", context_settings=ROS_ARGS, help=doc)
+    def follower(
+        ctx: typer.Context,
+        scenario: Annotated[Path, typer.Argument(help="Scenario file (TOML): camera, controller, limits, robot.")],
+        robot: Robot,
+        sets: SetOption = None,
+    ) -> None:
+        _run_follower(flavour, ctx, scenario, robot, sets)
+
+
+_follower_command(ros2_app, "ros2", "Run the follower node: camera images in, cmd_vel out (ROS arguments after "
+                                    "--ros-args).")
+_follower_command(ros1_app, "ros1", "Run the ROS 1 follower node (rospy; ROS_MASTER_URI as usual; remappings "
+                                    "name:=value after the options).")
 
 
 @ros2_app.command("sim", context_settings=ROS_ARGS)
@@ -106,17 +114,6 @@ def _report(res, s, out_dir: Path | None) -> None:
     if out_dir is not None:
         files = res.save(out_dir, resolved_toml=s.resolved_toml(), figures=False)
         out.print(f"wrote {', '.join(str(p) for p in files.values())}")
-
-
-@ros1_app.command("follower", context_settings=ROS_ARGS)
-def ros1_follower(
-    ctx: typer.Context,
-    scenario: Annotated[Path, typer.Argument(help="Scenario file (TOML).")],
-    robot: Robot,
-    sets: SetOption = None,
-) -> None:
-    """Run the ROS 1 follower node (rospy; ROS_MASTER_URI as usual; remappings name:=value after the options)."""
-    _run_follower("ros1", ctx, scenario, robot, sets)
 
 
 def write_bag_cli(res, s, path: Path, console: Console, images: str = "auto") -> Path:
