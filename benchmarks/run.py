@@ -180,25 +180,35 @@ def bench_follower(n: int = 20_000) -> None:
 
 
 def bench_law_kernel(n: int = 1_000_000, repeat: int = 9) -> None:
-    """The paper's law alone, ns per follower-step, all cores: ``ppc_commands`` (the scalar kernel in a
-    parallel compiled loop) with per-follower records, and as a sweep lays a batch out, K = 4 records
-    (Fig. 5's followers) shared by n / 4 formations at one time; against the batch-first ``ppc_law``."""
+    """The paper's law alone, ns per follower-step, all cores: ``ppc_commands`` (the scalar kernels in parallel
+    compiled loops) as a sweep lays a batch out, K = 4 records (Fig. 5's followers) shared by n / 4 formations
+    at one time, record by record (the loop per run, vectorized) and formation by formation (a follower at a
+    time); with per-follower records; against the batch-first ``ppc_law`` with its diagnostics."""
     from visform.control.ppc import ppc_commands, ppc_law
 
     rng = np.random.default_rng(14)
     K = 4
     sets = random_loop("paper", K, rng)
-    kind = np.arange(n) % K
-    P = sets[kind]
+    by_record = np.repeat(np.arange(K), n // K)
+    by_formation = np.arange(n) % K
+    P = sets[by_record]
     s = P.s_star + rng.normal(0, 0.01, (n, 2))
     lam = P.h_sign * 2.0
-    ppc_commands(sets, s[:10], 0.5, lam[:10], kind=kind[:10])  # compile (cached on disk afterwards)
-    t_sets, _ = median_time(lambda: ppc_commands(sets, s, 0.5, lam, kind=kind), repeat)
+    order = np.argsort(by_formation, kind="stable")  # by_record[i] is by_formation[order[i]]: the same followers
+    s2, lam2 = np.empty_like(s), np.empty_like(lam)
+    s2[order], lam2[order] = s, lam
+    for kind, ss, ll in ((by_record, s, lam), (by_formation, s2, lam2)):
+        ppc_commands(sets, ss[:40], 0.5, ll[:40], kind=kind[:40])  # compile (cached on disk afterwards)
+        ppc_commands(sets, ss, 0.5, ll, kind=kind)
+    t_run, _ = median_time(lambda: ppc_commands(sets, s, 0.5, lam, kind=by_record), repeat)
+    t_each, _ = median_time(lambda: ppc_commands(sets, s2, 0.5, lam2, kind=by_formation), repeat)
     t_rec, _ = median_time(lambda: ppc_commands(P, s, 0.5, lam), repeat)
     t_diag, _ = median_time(lambda: ppc_law(P, s, 0.5, lam), 3)
-    print(f"the paper's law alone, {n:.0e} followers, all cores (goal <= 20 ns): {K} shared records "
-          f"{1e9 * t_sets / n:5.1f} ns, per-follower records {1e9 * t_rec / n:5.1f} ns, ppc_law with its "
-          f"diagnostics {1e9 * t_diag / n:5.1f} ns per follower-step; ratios {t_rec / t_sets:.1f}x, {t_diag / t_sets:.1f}x")
+    ns = lambda t: f"{1e9 * t / n:5.1f} ns"  # noqa: E731
+    print(f"the paper's law alone, {n:.0e} followers, all cores (goal <= 20 ns per follower-step): {K} shared "
+          f"records laid out record by record {ns(t_run)}, formation by formation {ns(t_each)}; per-follower "
+          f"records {ns(t_rec)}; ppc_law with its diagnostics {ns(t_diag)}; ratios to the first "
+          f"{t_each / t_run:.2f}x, {t_rec / t_run:.1f}x, {t_diag / t_run:.1f}x")
 
 
 def bench_compile() -> None:

@@ -186,3 +186,30 @@ def test_the_lean_batch_law_with_shared_records_equals_the_law():
     assert ref.diag.clamped.any() and (~ref.diag.valid).any()
     with pytest.raises(ValueError, match="kind"):
         ppc_commands(sets, s, 0.4, lam, kind=np.full(30_000, 5))
+
+
+def test_the_lean_law_gives_the_same_bits_per_follower_and_per_run_of_one_record():
+    # followers laid out record by record take the loop per run (vectorized), shuffled ones the loop per
+    # follower: the same kernels, so the same bits in either order; both within 1e-12 of ppc_k (libm's log)
+    from visform.control.ppc import RUNS_FROM, _runs, ppc_commands
+
+    rng = np.random.default_rng(22)
+    h, s_star = random_case(rng, 3)
+    sets = params_for(s_star, h, "paper", funnel_kind="horizon")
+    n = 3 * 20_000
+    kind = np.repeat(np.arange(3), n // 3)  # runs of 20,000: the loop per run
+    P = sets[kind]
+    s = P.s_star + rng.normal(0, 0.03, (n, 2))
+    s[::89] = np.nan
+    s[5::101] = 10.0  # outside the image
+    lam = P.h_sign * rng.uniform(1, 20, n)
+    runs = ppc_commands(sets, s, 0.7, lam, kind=kind)
+    order = rng.permutation(n)  # runs of about one: the loop per follower
+    assert RUNS_FROM * _runs(kind) <= n < RUNS_FROM * _runs(kind[order])  # the premise: both loops run
+    each = ppc_commands(sets, s[order], 0.7, lam[order], kind=kind[order])
+    ref = ppc_law(P, s, 0.7, lam)
+    for a, b, want in zip(runs, each, (ref.v, ref.omega, ref.lam_hat_rate)):
+        assert np.array_equal(a[order], b)
+        np.testing.assert_allclose(a, want, rtol=1e-12, atol=1e-15)
+    assert (runs[0][~ref.diag.valid] == 0).all() and (~ref.diag.valid).sum() > 800
+    assert np.isfinite(np.concatenate(runs)).all()

@@ -71,16 +71,19 @@ def _stable_record_mangling() -> None:
 _stable_record_mangling()
 
 
-def kernel(fn: Callable | None = None, *, parallel: bool = False, allocates: bool = False) -> Any:
+def kernel(fn: Callable | None = None, *, parallel: bool = False, allocates: bool = False,
+           inline: bool = False) -> Any:
     """``numba.njit`` with visform's options (cache, numpy error model, no fast-math).
 
     Kernels run without numba's reference counting unless they ``allocate`` arrays: with it, every
     array (or view of a record's field) handed from one kernel to another costs two atomic
-    operations, which in the per-frame loops was about half of the run time (measured).
+    operations, which in the per-frame loops was about half of the run time (measured). An ``inline``
+    kernel is always inlined into its callers (LLVM's ``alwaysinline``): a loop that calls it can then be
+    vectorized whatever LLVM's inliner would have decided (a call in a loop stops the vectorizer).
     """
 
     def wrap(f: Callable) -> Any:
-        return numba.njit(parallel=parallel, _nrt=allocates, **_OPTIONS)(f)
+        return numba.njit(parallel=parallel, _nrt=allocates, forceinline=inline, **_OPTIONS)(f)
 
     return wrap if fn is None else wrap(fn)
 

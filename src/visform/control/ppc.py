@@ -120,7 +120,7 @@ def clamped_k(e: float, lower: float, upper: float) -> tuple[float, bool]:
     return c, c != e
 
 
-@kernel
+@kernel(inline=True)
 def command_from_eps_k(prm, s0: float, s1: float, lam_hat: float, c0: float, c1: float, eps0: float, eps1: float,
                        lo0: float, lo1: float, hi0: float, hi1: float):
     """(25)-(27) from the transformed errors ``eps`` (22) at the clamped errors ``c``: ``(v, omega, rate, J0, J1,
@@ -216,34 +216,90 @@ def _funnel_table(prm, t: float, F) -> None:
         F[k, 0], F[k, 1], F[k, 2], F[k, 3], F[k, 4], F[k, 5], F[k, 6], F[k, 7] = funnel_at_k(prm[k], t)
 
 
-@kernel(parallel=True)
-def _lean_args(prm, F, kind, s, A):
-    """Pass 1 of the shared-time lean law: (22)'s log arguments at the clamped errors (NaN: not in the image)."""
-    for i in prange(s.shape[0]):
-        k = kind[i]
-        if not in_image_k(prm[k], s[i, 0], s[i, 1]):
-            A[i, 0] = math.nan
-            continue
-        c0 = clamped_k(s[i, 0] - prm[k]["s_star"][0], F[k, 2], F[k, 4])[0]
-        c1 = clamped_k(s[i, 1] - prm[k]["s_star"][1], F[k, 3], F[k, 5])[0]
-        A[i, 0] = funnel.eps_arg_k(c0, -F[k, 2], F[k, 4])  # (22) up to its logarithm and offset
-        A[i, 1] = funnel.eps_arg_k(c1, -F[k, 3], F[k, 5])
+@kernel(inline=True)
+def lean_arg_k(prm, F, s0: float, s1: float) -> tuple[float, float]:
+    """Pass 1 of the shared-time lean law for one follower: (22)'s log arguments at the clamped errors, with
+    the funnel ``F`` of its record (:func:`funnel_at_k`); NaN where the measurement is not in the image."""
+    c0 = clamped_k(s0 - prm["s_star"][0], F[2], F[4])[0]
+    c1 = clamped_k(s1 - prm["s_star"][1], F[3], F[5])[0]
+    if not in_image_k(prm, s0, s1):
+        return math.nan, math.nan
+    return funnel.eps_arg_k(c0, -F[2], F[4]), funnel.eps_arg_k(c1, -F[3], F[5])  # (22) up to its log and offset
+
+
+@kernel(inline=True)
+def lean_command_k(prm, F, s0: float, s1: float, lam_hat: float, log0: float, log1: float):
+    """Pass 2: ``(v, omega, rate)`` from the logarithms of pass 1's arguments (numpy's, in between); the clamped
+    errors again (cheaper than storing them); zero where pass 1 said NaN."""
+    c0 = clamped_k(s0 - prm["s_star"][0], F[2], F[4])[0]
+    c1 = clamped_k(s1 - prm["s_star"][1], F[3], F[5])[0]
+    r = command_from_eps_k(prm, s0, s1, lam_hat, c0, c1, log0 - F[6], log1 - F[7], F[2], F[3], F[4], F[5])
+    if math.isnan(log0):
+        return 0.0, 0.0, 0.0
+    return r[0], r[1], r[2]
+
+
+# The lean passes run on flat views (s: 2n, A: 2n, out: 3n; 2-D indexing stops the vectorizer), in one of two
+# loops around the same kernels: per follower, reading its record through kind, or per run of followers that
+# share a record (kind constant over the run), where the record is read once and the compiler vectorizes the
+# loop (lean_*_k are inlined, and a select replaces their branches).
+@kernel
+def _args_run(prm, F, s, A) -> None:
+    for i in range(A.shape[0] // 2):
+        A[2 * i], A[2 * i + 1] = lean_arg_k(prm, F, s[2 * i], s[2 * i + 1])
+
+
+@kernel
+def _commands_run(prm, F, s, lam_hat, A, out) -> None:
+    for i in range(lam_hat.shape[0]):
+        out[3 * i], out[3 * i + 1], out[3 * i + 2] = lean_command_k(prm, F, s[2 * i], s[2 * i + 1], lam_hat[i],
+                                                                    A[2 * i], A[2 * i + 1])
 
 
 @kernel(parallel=True)
-def _lean_commands(prm, F, kind, s, lam_hat, A, out):
-    """Pass 2: the command from the logarithms ``A`` (numpy's, in between); the clamped errors again (cheaper
-    than storing them: the passes are bound by memory)."""
-    for i in prange(s.shape[0]):
-        if math.isnan(A[i, 0]):
-            out[i, 0], out[i, 1], out[i, 2] = 0.0, 0.0, 0.0
-            continue
-        k = kind[i]
-        c0 = clamped_k(s[i, 0] - prm[k]["s_star"][0], F[k, 2], F[k, 4])[0]
-        c1 = clamped_k(s[i, 1] - prm[k]["s_star"][1], F[k, 3], F[k, 5])[0]
-        r = command_from_eps_k(prm[k], s[i, 0], s[i, 1], lam_hat[i], c0, c1, A[i, 0] - F[k, 6], A[i, 1] - F[k, 7],
-                               F[k, 2], F[k, 3], F[k, 4], F[k, 5])
-        out[i, 0], out[i, 1], out[i, 2] = r[0], r[1], r[2]
+def _args_each(prm, F, kind, s, A) -> None:
+    """Pass 1 a follower at a time, its record through ``kind``."""
+    for i in prange(kind.shape[0]):
+        A[2 * i], A[2 * i + 1] = lean_arg_k(prm[kind[i]], F[kind[i]], s[2 * i], s[2 * i + 1])
+
+
+@kernel(parallel=True)
+def _commands_each(prm, F, kind, s, lam_hat, A, out) -> None:
+    """Pass 2 a follower at a time."""
+    for i in prange(kind.shape[0]):
+        out[3 * i], out[3 * i + 1], out[3 * i + 2] = lean_command_k(prm[kind[i]], F[kind[i]], s[2 * i], s[2 * i + 1],
+                                                                    lam_hat[i], A[2 * i], A[2 * i + 1])
+
+
+@kernel(parallel=True)
+def _lean_runs(second: bool, prm, F, kind, s, lam_hat, A, out, chunk: int) -> None:
+    """Pass 1 or 2, a run of followers of one record at a time, ``chunk`` followers per parallel task."""
+    n = kind.shape[0]
+    for c in prange((n + chunk - 1) // chunk):
+        a, stop = c * chunk, min(c * chunk + chunk, n)
+        while a < stop:
+            k = kind[a]
+            b = a + 1
+            while b < stop and kind[b] == k:
+                b += 1
+            if second:
+                _commands_run(prm[k], F[k], s[2 * a:2 * b], lam_hat[a:b], A[2 * a:2 * b], out[3 * a:3 * b])
+            else:
+                _args_run(prm[k], F[k], s[2 * a:2 * b], A[2 * a:2 * b])
+            a = b
+
+
+@kernel
+def _runs(kind) -> int:
+    """The number of runs of equal entries in ``kind``."""
+    r = 1 if kind.shape[0] else 0
+    for i in range(1, kind.shape[0]):
+        r += kind[i] != kind[i - 1]
+    return r
+
+
+LEAN_CHUNK = 16_384  # followers per parallel task of the lean passes
+RUNS_FROM = 32  # mean run length of kind from which the lean passes loop per run
 
 
 def ppc_commands(params: np.ndarray, s: ArrayLike, t: ArrayLike, lam_hat: ArrayLike,
@@ -256,9 +312,13 @@ def ppc_commands(params: np.ndarray, s: ArrayLike, t: ArrayLike, lam_hat: ArrayL
 
     With one time for all and at least SHARED_FROM followers per record, the funnel of each record is computed
     once (:func:`funnel_at_k`) and the law runs in two compiled passes around numpy's vectorized logarithm of
-    (22) (:func:`clamped_k` and :func:`visform.funnel.eps_arg_k`, then :func:`command_from_eps_k`: the same
-    functions as :func:`ppc_k`); numpy's logarithm may differ from the C library's in the last bit, so the
-    commands may too (``tests/test_law.py``: within 1e-12).
+    (22) (:func:`lean_arg_k`, then :func:`lean_command_k`: :func:`clamped_k`, :func:`visform.funnel.eps_arg_k`
+    and :func:`command_from_eps_k`, the functions :func:`ppc_k` composes); numpy's logarithm may differ from the
+    C library's in the last bit, so the commands may too (``tests/test_law.py``: within 1e-12).
+
+    Lay the batch out record by record (``kind`` sorted, or runs of at least RUNS_FROM followers on average):
+    the passes then loop over each run with its record read once, a loop the compiler vectorizes (about 1.5x
+    faster, measured in ``make bench``); any other order runs a follower at a time. Both give the same bits.
     """
     P = np.ascontiguousarray(np.asarray(params).view(np.ndarray).reshape(-1))
     s = np.ascontiguousarray(s, float).reshape(-1, 2)
@@ -275,10 +335,16 @@ def ppc_commands(params: np.ndarray, s: ArrayLike, t: ArrayLike, lam_hat: ArrayL
             return out[:, 0], out[:, 1], out[:, 2]
         F = np.empty((P.shape[0], 8))
         _funnel_table(P, max(float(tt[0]), 0.0), F)
-        A = np.empty((n, 2))
-        _lean_args(P, F, kind, s, A)
-        np.log(A, out=A)
-        _lean_commands(P, F, kind, s, lam, A, out)
+        A = np.empty(2 * n)  # pass 1's log arguments, then their logarithms
+        s_flat, out_flat = s.reshape(-1), out.reshape(-1)
+        if RUNS_FROM * _runs(kind) <= n:
+            _lean_runs(False, P, F, kind, s_flat, lam, A, out_flat, LEAN_CHUNK)
+            np.log(A, out=A)
+            _lean_runs(True, P, F, kind, s_flat, lam, A, out_flat, LEAN_CHUNK)
+        else:
+            _args_each(P, F, kind, s_flat, A)
+            np.log(A, out=A)
+            _commands_each(P, F, kind, s_flat, lam, A, out_flat)
     return out[:, 0], out[:, 1], out[:, 2]
 
 
