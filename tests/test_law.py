@@ -191,7 +191,7 @@ def test_the_lean_batch_law_with_shared_records_equals_the_law():
 def test_the_lean_law_gives_the_same_bits_per_follower_and_per_run_of_one_record():
     # followers laid out record by record take the loop per run (vectorized), shuffled ones the loop per
     # follower: the same kernels, so the same bits in either order; both within 1e-12 of ppc_k (libm's log)
-    from visform.control.ppc import RUNS_FROM, _runs, ppc_commands
+    from visform.control.ppc import RUNS_FROM, ppc_commands, runs_at_most
 
     rng = np.random.default_rng(22)
     h, s_star = random_case(rng, 3)
@@ -205,7 +205,8 @@ def test_the_lean_law_gives_the_same_bits_per_follower_and_per_run_of_one_record
     lam = P.h_sign * rng.uniform(1, 20, n)
     runs = ppc_commands(sets, s, 0.7, lam, kind=kind)
     order = rng.permutation(n)  # runs of about one: the loop per follower
-    assert RUNS_FROM * _runs(kind) <= n < RUNS_FROM * _runs(kind[order])  # the premise: both loops run
+    assert runs_at_most(kind, n // RUNS_FROM) and not runs_at_most(kind[order], n // RUNS_FROM)  # both loops run
+    assert runs_at_most(kind, 3) and not runs_at_most(kind, 2) and runs_at_most(kind[:0], 0)
     each = ppc_commands(sets, s[order], 0.7, lam[order], kind=kind[order])
     ref = ppc_law(P, s, 0.7, lam)
     for a, b, want in zip(runs, each, (ref.v, ref.omega, ref.lam_hat_rate)):

@@ -290,12 +290,14 @@ def _lean_runs(second: bool, prm, F, kind, s, lam_hat, A, out, chunk: int) -> No
 
 
 @kernel
-def _runs(kind) -> int:
-    """The number of runs of equal entries in ``kind``."""
+def runs_at_most(kind, limit: int) -> bool:
+    """Whether ``kind`` is at most ``limit`` runs of equal entries (it stops counting past the limit)."""
     r = 1 if kind.shape[0] else 0
     for i in range(1, kind.shape[0]):
         r += kind[i] != kind[i - 1]
-    return r
+        if r > limit:
+            return False
+    return True
 
 
 LEAN_CHUNK = 16_384  # followers per parallel task of the lean passes
@@ -337,7 +339,7 @@ def ppc_commands(params: np.ndarray, s: ArrayLike, t: ArrayLike, lam_hat: ArrayL
         _funnel_table(P, max(float(tt[0]), 0.0), F)
         A = np.empty(2 * n)  # pass 1's log arguments, then their logarithms
         s_flat, out_flat = s.reshape(-1), out.reshape(-1)
-        if RUNS_FROM * _runs(kind) <= n:
+        if runs_at_most(kind, n // RUNS_FROM):
             _lean_runs(False, P, F, kind, s_flat, lam, A, out_flat, LEAN_CHUNK)
             np.log(A, out=A)
             _lean_runs(True, P, F, kind, s_flat, lam, A, out_flat, LEAN_CHUNK)
