@@ -63,3 +63,31 @@ def test_the_defaults_are_the_safe_ones():
     assert ctrl.params.centered[0] == 1  # no steady-state bias unless the paper's transform is asked for
     with pytest.raises(TypeError):
         Follower.from_desired_pixel(CAM, (474.0, 32.1), h_sign=-1)  # the limits are required
+
+
+@pytest.mark.parametrize("law", ["paper", "sampled", "certified"])
+def test_a_restored_state_copy_replays_the_same_commands_and_a_foreign_state_is_refused(law):
+    # update() runs the compiled step without numba's dispatch, resolved for the state array it holds; a new
+    # state array (a saved copy put back) is checked and resolved again, so replaying from it gives the same bits
+    extra = dict(leader_speed=0.5, height_bounds=(0.25, 0.3)) if law == "certified" else {}
+    ctrl = Follower.from_desired_pixel(CAM, (474.0, 32.1), h_sign=-1, law=law, latency_frames=1, v_max=0.5,
+                                       omega_max=1.5, noise_px=0.5, **extra)
+    other = Follower.from_desired_pixel(CAM, (474.0, 32.1), h_sign=-1, law=law, latency_frames=1, v_max=0.5,
+                                        omega_max=1.5, noise_px=0.5, **extra)
+    rng = np.random.default_rng(3)
+    zs = [tuple(z) for z in np.array([440.0, 60.0]) + rng.normal(0, 2.0, (40, 2))]
+    for k, z in enumerate(zs[:20]):
+        ctrl.update(z, 0.02 * k)
+        other.update(z, 0.02 * k)
+    saved = ctrl.state.copy()
+    first = [ctrl.update(z, 0.02 * (20 + k))[:2] for k, z in enumerate(zs[20:])]
+    ctrl.state = saved.copy()
+    again = [ctrl.update(z, 0.02 * (20 + k))[:2] for k, z in enumerate(zs[20:])]
+    twin = [other.update(z, 0.02 * (20 + k))[:2] for k, z in enumerate(zs[20:])]
+    assert first == again == twin and any(v != 0 for v, _ in first)
+    wrong = Follower.from_desired_pixel(CAM, (474.0, 32.1), h_sign=-1, law=law, latency_frames=3, v_max=0.5,
+                                        omega_max=1.5, **extra).state  # another latency: another record layout
+    for bad in (wrong, saved[["t_prev"]], np.concatenate([saved, saved]), saved.view(np.uint8), "state"):
+        ctrl.state = bad
+        with pytest.raises(ValueError, match="state"):
+            ctrl.update(zs[0], 1.0)

@@ -88,6 +88,23 @@ def kernel(fn: Callable | None = None, *, parallel: bool = False, allocates: boo
     return wrap if fn is None else wrap(fn)
 
 
+def entry_point(fn: Any, *args: Any) -> Callable:
+    """The compiled code of kernel ``fn`` for the types of ``args``, callable without numba's dispatch (``fn``
+    itself with ``NUMBA_DISABLE_JIT=1``); compiled now if it was not.
+
+    numba's dispatcher types every argument on every call; for a structured array it looks the dtype up in a
+    dictionary, and a dtype equal to, but not the same object as, the one it saw first costs a full comparison
+    of the ~40 fields: ``Follower.update`` took 4.4 us instead of 1.45 us for every controller after the first
+    (measured). The entry point skips that: only for arguments of exactly these types (the caller keeps that
+    promise; :class:`visform.Follower` re-resolves when its state array is replaced).
+    """
+    if not JIT:
+        return fn
+    sig = tuple(numba.typeof(a) for a in args)
+    fn.compile(sig)  # from the on-disk cache when it is there
+    return fn.overloads[sig].entry_point
+
+
 def batch(fn: Callable, nout: int = 1) -> Callable:
     """The batch-first form of a scalar kernel: its arguments broadcast, one call per element.
 

@@ -21,8 +21,8 @@ from visform.control.loop import (
     step_k,
 )
 from visform.control.ppc import make_params
-from visform.control.records import Law
-from visform.jit import kernel
+from visform.control.records import PARAMS, Law, state_dtype
+from visform.jit import entry_point, kernel
 
 
 class FollowerInfo(NamedTuple):
@@ -92,12 +92,18 @@ class Follower:
     params: np.recarray  # (1,) PARAMS record
     state: np.ndarray  # (1,) state record
     frame_period: float
-    _records: np.ndarray = field(init=False, repr=False)  # params as a plain structured array (fast to pass)
+    _records: np.ndarray = field(init=False, repr=False)  # params as a plain PARAMS array (fast to pass)
     _certified: bool = field(init=False, repr=False)
+    _step: Any = field(init=False, repr=False, default=None)  # _update's entry point for (records, state)
+    _step_state: Any = field(init=False, repr=False, default=None)  # the state array it was resolved for
+    _latency: int = field(init=False, repr=False, default=0)
 
     def __post_init__(self) -> None:
-        self._records = np.asarray(self.params).view(np.ndarray)
+        # the dtype object PARAMS itself: numba's dispatcher types an argument fast by a dtype object it has seen,
+        # and a recarray's record dtype is a new one per controller (measured: 2.5 us more per update)
+        self._records = np.ascontiguousarray(self.params).view(np.ndarray).view(PARAMS)
         self._certified = bool(self._records["law"][0] == Law.CERTIFIED)
+        self._latency = int(self._records["latency"][0])
 
     @classmethod
     def from_desired_feature(
@@ -214,7 +220,14 @@ class Follower:
             t = float(t)
         except (TypeError, ValueError):
             t = math.nan
-        r, f, lost, e, flags = _update(self._records, self.state, z0, z1, t)
+        if self.state is not self._step_state:  # first update, or state replaced (a copy restored): check, resolve
+            S = self.state
+            if not (isinstance(S, np.ndarray) and S.dtype == state_dtype(self._latency)
+                    and S.shape == (1,) and S.flags.c_contiguous and S.flags.writeable and S.flags.aligned):
+                raise ValueError(f"state: a writeable (1,) array of state_dtype({self._latency}) (initial_state), "
+                                 f"got {type(S).__name__} {getattr(S, 'dtype', None)} {getattr(S, 'shape', None)}")
+            self._step, self._step_state = entry_point(_update, self._records, S, z0, z1, t), S
+        r, f, lost, e, flags = self._step(self._records, self.state, z0, z1, t)
         cert = None
         if self._certified:
             cert = bool(self.state[0]["box_on"]) and not flags & UNCERTIFIED

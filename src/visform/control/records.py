@@ -9,6 +9,7 @@ of records, of any shape; a robot's controller is an array of one.
 
 from __future__ import annotations
 
+import functools
 from enum import IntEnum
 
 import numpy as np
@@ -96,8 +97,13 @@ PARAMS = np.dtype([
 ], align=True)
 
 
+@functools.cache
 def state_dtype(latency: int) -> np.dtype:
-    """The record a follower's step carries between frames, for ``latency`` frames of latency."""
+    """The record a follower's step carries between frames, for ``latency`` frames of latency.
+
+    Cached: one dtype object per latency. numba's dispatcher recognizes an argument's record type quickly by
+    the dtype object it has seen; each new (equal) dtype object cost every later call of a kernel on it about
+    3 us of type resolution (measured: ``Follower.update`` of a second controller 4.4 us against 1.45 us)."""
     return np.dtype([
         ("t_prev", "f8"),  # time of the previous step (NaN before the first)
         ("lam_hat", "f8"),  # the paper law's estimate
