@@ -108,6 +108,25 @@ def test_warm_up_compiles_one_run_of_each_latency_before_the_pool(tmp_path):
     assert all(sw.run_chunk(spec, i, i + 1, parallel=False)["status"][0] == "ok" for i in ran)
 
 
+def test_warm_up_compiles_one_run_of_each_latency_and_source_the_sweep_draws(tmp_path):
+    # the source chooses the engine (rendered: the recording path), so its kernels too: one run per combination
+    import tomli_w
+
+    from visform.sweep.backends import warm_up
+
+    d = tomllib.loads(small(tmp_path, runs=36, duration=1.0).read_text())
+    d["random"]["measurement.source"] = {"choice": ["geometric", "rendered"]}
+    (tmp_path / "two_sources.toml").write_text(tomli_w.dumps(d))
+    spec = sw.load_sweep(tmp_path / "two_sources.toml")
+    base = tomllib.loads(spec.base_text)
+    combo = lambda i: (sw.draw_run(spec, i, base)[0]["sim.latency_frames"],  # noqa: E731
+                       sw.draw_run(spec, i, base)[0]["measurement.source"])
+    drawn = {combo(i) for i in range(spec.total)}
+    assert len(drawn) == 6  # the premise: every latency with both sources
+    ran = warm_up(spec, list(range(len(spec.chunks()))))
+    assert sorted(combo(i) for i in ran) == sorted(drawn)
+
+
 def test_soundness_needs_the_certified_column(tmp_path):
     res = sw.run_sweep(sw.load_sweep(small(tmp_path, runs=2, duration=1.0, certify=False)), tmp_path / "o",
                        workers=1)

@@ -21,7 +21,7 @@ from visform.control.loop import (
     step_k,
 )
 from visform.control.ppc import make_params
-from visform.control.records import PARAMS, Law, state_dtype
+from visform.control.records import MAX_LATENCY, PARAMS, Law, state_dtype
 from visform.jit import entry_point, kernel
 
 
@@ -156,8 +156,9 @@ class Follower:
         if not hb[0] < hb[1]:
             raise ValueError(f"height_bounds: need min < max, got {hb}")
         latency = loop.get("latency_frames", 0)
-        if isinstance(latency, bool) or not isinstance(latency, (int, np.integer)) or not 0 <= latency <= 100:
-            raise ValueError(f"latency_frames: an integer in [0, 100], got {latency!r}")
+        if (isinstance(latency, bool) or not isinstance(latency, (int, np.integer))
+                or not 0 <= latency <= MAX_LATENCY):
+            raise ValueError(f"latency_frames: an integer in [0, {MAX_LATENCY}], got {latency!r}")
         s = np.asarray(s_star, dtype=float)
         if s.shape != (2,) or not np.isfinite(s).all():
             raise ValueError(f"desired feature: two finite numbers, got {s_star!r}")

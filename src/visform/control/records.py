@@ -97,6 +97,9 @@ PARAMS = np.dtype([
 ], align=True)
 
 
+MAX_LATENCY = 100  # frames of latency a controller takes at most (its state holds latency + 1 commands)
+
+
 @functools.cache
 def state_dtype(latency: int) -> np.dtype:
     """The record a follower's step carries between frames, for ``latency`` frames of latency.

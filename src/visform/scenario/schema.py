@@ -13,6 +13,7 @@ from typing import Annotated, Any, Literal, Optional, Union
 from pydantic import BaseModel, ConfigDict, Discriminator, Field, Strict, Tag, ValidationError, create_model
 
 from visform.camera import Camera
+from visform.control.records import MAX_LATENCY
 from visform.vision.scene import RGB, DistractorConfig
 
 Fin = Annotated[float, Strict()]  # finite: the models refuse inf and NaN (allow_inf_nan=False)
@@ -65,7 +66,7 @@ class SimConfig(_Model):
     rtol: Pos = 1e-7
     atol: Pos = 1e-9
     frame_rate_hz: Pos = 50.0  # sampled mode: the controller runs once per frame
-    latency_frames: Annotated[int, Field(ge=0, le=100)] = 0
+    latency_frames: Annotated[int, Field(ge=0, le=MAX_LATENCY)] = 0
     seed: Annotated[int, Field(ge=0)] = 0
     # a sweep's run i has spawn_key = [i, 1]: its Generator is SeedSequence(seed, spawn_key) (visform.sim)
     spawn_key: Annotated[list[Annotated[int, Field(ge=0)]], Field(max_length=8)] = []

@@ -7,6 +7,7 @@ Local workers die with their driver: each asks the kernel for SIGKILL when its p
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import sys
@@ -55,11 +56,15 @@ def _worker_chunk(sweep: Sweep, first: int, stop: int, part: Path | None = None)
     return cols if part is None else _write_part(part, cols)
 
 
+KERNEL_KEYS = ("sim.latency_frames", "sim.mode", "measurement.source")  # what changes the kernels a run compiles
+
+
 def warm_up(sweep: Sweep, todo: list[int]) -> list[int]:
     """Compile, in this process, every specialization of the kernels the workers will call: one run of each
-    latency the chunks ``todo`` hold (the state records' layout, and so the kernels' specializations, differ by
-    latency only), with the workers' serial engine. Returns the runs that compiled (one per latency; a refused
-    candidate compiles nothing and the next of its latency is tried).
+    combination of :data:`KERNEL_KEYS` the chunks ``todo`` hold (the latency sets the state records' layout, and
+    so the kernels' specializations; the mode and the source choose the engine and its kernels), with the
+    workers' serial engine. Returns the runs that compiled (one per combination; a refused candidate compiles
+    nothing and the next of its combination is tried).
 
     numba's on-disk cache is not safe for concurrent writes of *different* specializations: two workers that
     compile, say, latency 0 and latency 2 at once can both save theirs as the function's first entry, and the
@@ -71,16 +76,17 @@ def warm_up(sweep: Sweep, todo: list[int]) -> list[int]:
     from visform.sweep.seeding import draw_run
 
     base = tomllib.loads(sweep.base_text)
-    base_latency = base.get("sim", {}).get("latency_frames", 0)
+    base_values = {key: _base_value(base, key) for key in KERNEL_KEYS}
+    possible = [_possible(sweep, key, base_values[key]) for key in KERNEL_KEYS]
+    n_possible = math.prod(len(p) for p in possible) if all(p is not None for p in possible) else math.inf
     chunks = sweep.chunks()
-    n_possible = len(_latencies(sweep, base_latency))
-    wanted: dict[int, list[int]] = {}  # latency: a few runs with it (the first that is not refused compiles)
+    wanted: dict[tuple, list[int]] = {}  # a combination: a few runs with it (the first not refused compiles)
     for k in todo:
         for i in range(*chunks[k]):
             params, _ = draw_run(sweep, i, base)
-            latency = params.get("sim.latency_frames", base_latency)
-            if isinstance(latency, int) and len(wanted.setdefault(latency, [])) < 5:
-                wanted[latency].append(i)
+            combo = tuple(str(params.get(key, base_values[key])) for key in KERNEL_KEYS)
+            if len(wanted.setdefault(combo, [])) < 5:
+                wanted[combo].append(i)
         if len(wanted) >= n_possible and all(len(v) >= 5 for v in wanted.values()):
             break
     ran = []
@@ -92,14 +98,25 @@ def warm_up(sweep: Sweep, todo: list[int]) -> list[int]:
     return ran
 
 
-def _latencies(sweep: Sweep, base_latency) -> set:
-    """The latencies a sweep's runs can have (its grid's or choice's values, else the base's)."""
-    if "sim.latency_frames" in sweep.grid:
-        return set(map(str, sweep.grid["sim.latency_frames"]))
-    dist = sweep.random.get("sim.latency_frames")
+def _base_value(base: dict, key: str):
+    """The base scenario's value of a dotted key (None where the file leaves it to the default)."""
+    node = base
+    for part in key.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return None
+        node = node[part]
+    return node
+
+
+def _possible(sweep: Sweep, key: str, base_value) -> set | None:
+    """The values a sweep's runs can have for ``key`` (its grid's or choice's, else the base's; None: a
+    distribution over numbers, unknown until drawn)."""
+    if key in sweep.grid:
+        return set(map(str, sweep.grid[key]))
+    dist = sweep.random.get(key)
     if dist and "choice" in dist:
         return set(map(str, dist["choice"]))
-    return {str(base_latency)} if not dist else set(map(str, range(101)))  # another draw: scan every chunk
+    return {str(base_value)} if not dist else None
 
 
 def _local(sweep: Sweep, out: Path, todo: list[int], workers: int, tick: Callable[[], None]) -> None:

@@ -57,8 +57,10 @@ def summarize(results: Path, sweep: Sweep) -> list[dict[str, Any]]:
         else:
             x = col.astype(float)
             edges = np.quantile(x, [0, 0.25, 0.5, 0.75, 1.0])
-            for i, (a, b) in enumerate(zip(edges[:-1], edges[1:])):  # each value in one bin: [a, b), the last [a, b]
-                add(key, f"[{a:.3g}, {b:.3g}" + ("]" if i == 3 else ")"), (x >= a) & ((x <= b) if i == 3 else (x < b)))
+            bins = list(zip(edges[:-1], edges[1:]))
+            for i, (a, b) in enumerate(bins):  # each value in one bin: [a, b), the last [a, b]
+                last = i == len(bins) - 1
+                add(key, f"[{a:.3g}, {b:.3g}" + ("]" if last else ")"), (x >= a) & ((x <= b) if last else (x < b)))
     # the grid's joint cells, for two-key grids (frame rate x law; one-value keys do not count)
     multi = [k for k, v in sweep.grid.items() if len(v) > 1]
     if len(multi) == 2:
