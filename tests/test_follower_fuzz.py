@@ -2,6 +2,7 @@
 whatever ``update`` is fed, its command is finite, inside the limits and inside the per-frame rate limit."""
 
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -85,6 +86,9 @@ def test_a_restored_state_copy_replays_the_same_commands_and_a_foreign_state_is_
     again = [ctrl.update(z, 0.02 * (20 + k))[:2] for k, z in enumerate(zs[20:])]
     twin = [other.update(z, 0.02 * (20 + k))[:2] for k, z in enumerate(zs[20:])]
     assert first == again == twin and any(v != 0 for v, _ in first)
+    ctrl.state = saved.copy()
+    revived = pickle.loads(pickle.dumps(ctrl))  # a controller moved to another process (its state with it)
+    assert [revived.update(z, 0.02 * (20 + k))[:2] for k, z in enumerate(zs[20:])] == first
     wrong = Follower.from_desired_pixel(CAM, (474.0, 32.1), h_sign=-1, law=law, latency_frames=3, v_max=0.5,
                                         omega_max=1.5, **extra).state  # another latency: another record layout
     for bad in (wrong, saved[["t_prev"]], np.concatenate([saved, saved]), saved.view(np.uint8), "state"):

@@ -105,6 +105,10 @@ class Follower:
         self._certified = bool(self._records["law"][0] == Law.CERTIFIED)
         self._latency = int(self._records["latency"][0])
 
+    def __getstate__(self) -> dict:
+        """Pickle and copy without the resolved entry point (compiled code does not pickle; resolved again)."""
+        return {**self.__dict__, "_step": None, "_step_state": None}
+
     @classmethod
     def from_desired_feature(
         cls,
