@@ -111,7 +111,9 @@ def test_enclosure_contains_true_trajectories(lag):
         va0 = rng.uniform(-p["v_max"], p["v_max"]) if lag[0] > 0 else v_c
         wa0 = rng.uniform(-p["omega_max"], p["omega_max"]) if lag[1] > 0 else w_c
         vm, wm = max(abs(v_c), abs(va0)), max(abs(w_c), abs(wa0))
-        ok, g00, g01, g10, g11, R0, R1 = cl.frame_reach_k(p, box, va0, wa0, vm, wm, abs(va0 - v_c), abs(wa0 - w_c))
+        lag_t = cl.lag_splits_k(p)
+        ok, g00, g01, g10, g11, R0, R1 = cl.frame_reach_k(p, box, va0, wa0, vm, wm, abs(va0 - v_c), abs(wa0 - w_c),
+                                                          lag_t)
         assert ok
         end = box.copy()
         assert cl.propagate_box_k(p, end, v_c, w_c, va0, wa0)
@@ -123,8 +125,8 @@ def test_enclosure_contains_true_trajectories(lag):
                             args=(lam, v_c, w_c, lag, vl, rng.uniform(-3, 3), rng.uniform(-math.pi, math.pi)))
             for tt in np.linspace(0, T, 21):
                 s = sol.sol(tt)[:2]
-                lin0 = cl.lin_k(p, g00, g01, lam, v_c, w_c, va0, wa0) * tt / T
-                lin1 = cl.lin_k(p, g10, g11, lam, v_c, w_c, va0, wa0) * tt / T
+                lin0 = cl.lin_k(g00, g01, lam, v_c, w_c, va0, wa0, lag_t) * tt / T
+                lin1 = cl.lin_k(g10, g11, lam, v_c, w_c, va0, wa0, lag_t) * tt / T
                 assert box[0, 0] + lin0 - R0 - 1e-12 <= s[0] <= box[0, 1] + lin0 + R0 + 1e-12, (trial, tt)
                 assert box[1, 0] + lin1 - R1 - 1e-12 <= s[1] <= box[1, 1] + lin1 + R1 + 1e-12, (trial, tt)
             s_end = sol.y[:2, -1]

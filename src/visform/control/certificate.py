@@ -29,6 +29,7 @@ from visform.control.certified import (
     TRUST,
     certify_k,
     frame_reach_k,
+    lag_splits_k,
     propagate_box_k,
     rates_k,
     start_ok_k,
@@ -72,7 +73,7 @@ def _frame_start_ok(prm, st, t: float, v: float, w: float, held: bool) -> bool:
         ok, _, _, _, _, vm, wm, dv, dw = velocity_bounds_k(prm, v, w, v, w, TRUST[len(TRUST) - 1])
         if not ok:
             ok, _, _, _, _, vm, wm, dv, dw = velocity_bounds_k(prm, v, w, v, w, 1.0)
-    ok, _, _, _, _, R0, R1 = frame_reach_k(prm, st["box"], v, w, vm, wm, dv, dw)
+    ok, _, _, _, _, R0, R1 = frame_reach_k(prm, st["box"], v, w, vm, wm, dv, dw, lag_splits_k(prm))
     if not ok:
         return False
     d0, d1 = decay_k(prm, t + T)

@@ -59,6 +59,16 @@ def lag_split_k(T: float, tau: float) -> tuple[float, float, float]:
 
 
 @kernel
+def lag_splits_k(prm) -> tuple[float, float, float, float, float, float]:
+    """:func:`lag_split_k` of both channels at the record's frame period, ``(av, bv, phv, aw, bw, phw)``: a frame's
+    kernels take it once (with a lag, each split costs three transcendental calls)."""
+    T = prm["frame_period"]
+    av, bv, phv = lag_split_k(T, prm["lag"][0])
+    aw, bw, phw = lag_split_k(T, prm["lag"][1])
+    return av, bv, phv, aw, bw, phw
+
+
+@kernel
 def lag_end_k(T: float, tau: float, u_c: float, u_a: float) -> float:
     """The lagged velocity at the end of a frame with ``u_c`` held, from ``u_a`` at its start."""
     if not tau > 0:
@@ -97,15 +107,15 @@ def rates_k(prm, plo: float, phi: float, qlo: float, qhi: float, vm: float, wm: 
 
 
 @kernel
-def frame_reach_k(prm, box, va0: float, wa0: float, vm: float, wm: float, dv: float, dw: float):
+def frame_reach_k(prm, box, va0: float, wa0: float, vm: float, wm: float, dv: float, dw: float, lag):
     """(C2) for the feature box ``box`` (2, 2) (``[coordinate, lo/hi]``) at a frame's start.
 
     ``va0, wa0``: the velocity at the start (after the lag), ``vm, wm``: bounds on ``|v|, |omega|``
-    over the frame, ``dv, dw``: bounds on ``|u_a(0) - u_c|``. Returns ``(ok, g00, g01, g10, g11, R0, R1)``:
-    ``G`` at the box's centre and the remainder ``R`` of (C2) per coordinate. ``ok`` is False when no
-    enclosure of the frame was found that stays on the camera's side of the horizon (then nothing is
-    certified). The a-priori enclosure ``B = E + [-r, r]`` is valid once ``T max_B |s'| <= r``
-    (Picard-Lindeloef): ``r`` is grown until it is.
+    over the frame, ``dv, dw``: bounds on ``|u_a(0) - u_c|``, ``lag``: :func:`lag_splits_k`. Returns
+    ``(ok, g00, g01, g10, g11, R0, R1)``: ``G`` at the box's centre and the remainder ``R`` of (C2) per
+    coordinate. ``ok`` is False when no enclosure of the frame was found that stays on the camera's side of the
+    horizon (then nothing is certified). The a-priori enclosure ``B = E + [-r, r]`` is valid once
+    ``T max_B |s'| <= r`` (Picard-Lindeloef): ``r`` is grown until it is.
     """
     T = prm["frame_period"]
     hs = prm["h_sign"]
@@ -132,8 +142,7 @@ def frame_reach_k(prm, box, va0: float, wa0: float, vm: float, wm: float, dv: fl
     lam = prm["lam_hi"]
     vl = prm["leader_speed"]
     qa = max(abs(qb_lo), abs(qb_hi))
-    _, _, phv = lag_split_k(T, prm["lag"][0])
-    _, _, phw = lag_split_k(T, prm["lag"][1])
+    phv, phw = lag[2], lag[5]
     R0 = (T * (rad00 * lam * vm + rad01 * wm + lam * vl * qa * math.sqrt(1.0 + p2_hi))
           + abs(g00) * lam * dv * phv + g01 * dw * phw)
     R1 = (T * (rad10 * lam * vm + rad00 * wm + lam * vl * q2_hi)
@@ -142,13 +151,11 @@ def frame_reach_k(prm, box, va0: float, wa0: float, vm: float, wm: float, dv: fl
 
 
 @kernel
-def lin_k(prm, g0: float, g1: float, lam: float, v: float, w: float, va0: float, wa0: float) -> float:
+def lin_k(g0: float, g1: float, lam: float, v: float, w: float, va0: float, wa0: float, lag) -> float:
     """``Lin`` of (C2) for one coordinate (``g0, g1`` its row of G): the feature's move over the frame
-    with ``(v, omega)`` held, 1/h = ``lam``, the lag's share from the start velocity ``(va0, wa0)``."""
-    T = prm["frame_period"]
-    av, bv, _ = lag_split_k(T, prm["lag"][0])
-    aw, bw, _ = lag_split_k(T, prm["lag"][1])
-    return g0 * lam * (av * v + bv * va0) + g1 * (aw * w + bw * wa0)
+    with ``(v, omega)`` held, 1/h = ``lam``, the lag's share from the start velocity ``(va0, wa0)``
+    (``lag``: :func:`lag_splits_k`)."""
+    return g0 * lam * (lag[0] * v + lag[1] * va0) + g1 * (lag[3] * w + lag[4] * wa0)
 
 
 @kernel
@@ -180,14 +187,15 @@ def propagate_box_k(prm, box, v: float, w: float, va0: float, wa0: float) -> boo
     interval of 1/h, in place. False (box left as it was) when (C2) finds no enclosure."""
     dv = abs(va0 - v)
     dw = abs(wa0 - w)
+    lag = lag_splits_k(prm)
     ok, g00, g01, g10, g11, R0, R1 = frame_reach_k(prm, box, va0, wa0, max(abs(v), abs(va0)),
-                                                   max(abs(w), abs(wa0)), dv, dw)
+                                                   max(abs(w), abs(wa0)), dv, dw, lag)
     if not ok:
         return False
     hs = prm["h_sign"]
     la, lb = hs * prm["lam_lo"], hs * prm["lam_hi"]
-    a0, b0 = lin_k(prm, g00, g01, la, v, w, va0, wa0), lin_k(prm, g00, g01, lb, v, w, va0, wa0)
-    a1, b1 = lin_k(prm, g10, g11, la, v, w, va0, wa0), lin_k(prm, g10, g11, lb, v, w, va0, wa0)
+    a0, b0 = lin_k(g00, g01, la, v, w, va0, wa0, lag), lin_k(g00, g01, lb, v, w, va0, wa0, lag)
+    a1, b1 = lin_k(g10, g11, la, v, w, va0, wa0, lag), lin_k(g10, g11, lb, v, w, va0, wa0, lag)
     box[0, 0] += min(a0, b0) - R0
     box[0, 1] += max(a0, b0) + R0
     box[1, 0] += min(a1, b1) - R1
@@ -268,12 +276,10 @@ def closest_k(lp, n_f: int, n: int, v0: float, w0: float, sv: float, sw: float,
 
 @kernel
 def _funnel_rows(prm, lp, n: int, box, g00: float, g01: float, g10: float, g11: float, R0: float, R1: float,
-                 margin: float, va0: float, wa0: float, lo0: float, lo1: float, hi0: float, hi1: float) -> int:
+                 margin: float, va0: float, wa0: float, lo0: float, lo1: float, hi0: float, hi1: float, lag) -> int:
     """The 8 half-planes of (C3): for both ends of 1/h and both coordinates, ``(E - s*) + Lin +- margin R``
-    inside ``[lo, hi]``."""
-    T = prm["frame_period"]
-    av, bv, _ = lag_split_k(T, prm["lag"][0])
-    aw, bw, _ = lag_split_k(T, prm["lag"][1])
+    inside ``[lo, hi]`` (``lag``: :func:`lag_splits_k`)."""
+    av, bv, aw, bw = lag[0], lag[1], lag[3], lag[4]
     hs = prm["h_sign"]
     e0lo, e0hi = box[0, 0] - prm["s_star"][0], box[0, 1] - prm["s_star"][0]
     e1lo, e1hi = box[1, 0] - prm["s_star"][1], box[1, 1] - prm["s_star"][1]
@@ -317,14 +323,15 @@ def certify_k(prm, st, t: float, v_nom: float, w_nom: float) -> tuple[float, flo
     lo0, lo1, hi0, hi1 = sampled_funnel_d(prm, d0, d1)
     e0, e1 = decay_k(prm, t + 2 * T)
     nlo0, nlo1, nhi0, nhi1 = sampled_funnel_d(prm, e0, e1)
+    lag = lag_splits_k(prm)
     for it in range(len(TRUST)):
         ok, vlo, vhi, wlo, whi, vm, wm, dv, dw = velocity_bounds_k(prm, va0, wa0, st["cmd"][0], st["cmd"][1], TRUST[it])
         if not ok:
             continue
-        ok, g00, g01, g10, g11, R0, R1 = frame_reach_k(prm, box, va0, wa0, vm, wm, dv, dw)
+        ok, g00, g01, g10, g11, R0, R1 = frame_reach_k(prm, box, va0, wa0, vm, wm, dv, dw, lag)
         if not (ok and start_ok_k(prm, box, R0, R1, lo0, lo1, hi0, hi1)):
             continue
-        n_f = _funnel_rows(prm, lp, 0, box, g00, g01, g10, g11, R0, R1, 2.0, va0, wa0, nlo0, nlo1, nhi0, nhi1)
+        n_f = _funnel_rows(prm, lp, 0, box, g00, g01, g10, g11, R0, R1, 2.0, va0, wa0, nlo0, nlo1, nhi0, nhi1, lag)
         n = _row(lp, n_f, 1.0, 0.0, vhi)
         n = _row(lp, n, -1.0, 0.0, -vlo)
         n = _row(lp, n, 0.0, 1.0, whi)
