@@ -132,6 +132,54 @@ def test_ray_backend_on_a_real_local_cluster_equals_the_local_one(tmp_path, monk
         subprocess.run([ray_bin, "stop", "--force"], capture_output=True, timeout=120, env=env)
 
 
+def test_a_ray_task_compiles_its_chunks_kernels_under_the_cache_lock_once_per_process(tmp_path, monkeypatch):
+    # a Ray node with a numba cache of its own: each worker compiles its first chunk's kernels holding a lock on
+    # that cache (concurrent compiles of different specializations corrupt it), and only new combinations later
+    import contextlib
+
+    import visform.jit as jit
+    from visform.sweep import backends
+
+    spec = sw.load_sweep(write_sweep(tmp_path, runs=8, chunk=4, duration=1.0))
+    held = []
+
+    @contextlib.contextmanager
+    def recording_lock():
+        held.append(True)
+        yield
+
+    monkeypatch.setattr(jit, "cache_lock", recording_lock)
+    monkeypatch.setattr(backends, "_WARM", set())
+    first = backends._ray_chunk(spec, 0)
+    base = scn.load(ROOT / "scenarios" / "paper_case1_50hz.toml").spec  # no key of the grid changes the kernels
+    assert held == [True]
+    assert backends._WARM == {(str(base.sim.latency_frames), base.sim.mode, base.measurement.source)}
+    assert first == sw.run_chunk(spec, *spec.chunks()[0], parallel=False)  # the rows of the chunk, as always
+    backends._ray_chunk(spec, 1)
+    assert held == [True]  # nothing new to compile: no lock
+
+
+def test_the_cache_lock_excludes_another_process(tmp_path, monkeypatch):
+    pytest.importorskip("filelock", reason="the ray extra (installed by make test)")
+    from filelock import Timeout
+
+    import visform.jit as jit
+
+    monkeypatch.setattr(jit.numba.config, "CACHE_DIR", str(tmp_path / "cache"))
+    code = "import time, visform.jit as j\nwith j.cache_lock():\n    print('held', flush=True); time.sleep(30)"
+    holder = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True,
+                              env={**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache")})
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(Timeout):
+            jit.cache_lock().acquire(timeout=0.2)
+    finally:
+        holder.kill()
+        holder.wait()
+    with jit.cache_lock().acquire(timeout=5):  # released with its process
+        pass
+
+
 ENGINE_SWEEP = """
 name = "e"
 base = "{base}"

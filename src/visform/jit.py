@@ -71,6 +71,17 @@ def _stable_record_mangling() -> None:
 _stable_record_mangling()
 
 
+def cache_lock() -> Any:
+    """A lock across the processes of this machine on numba's cache folder (``filelock``, the ray extra): hold it
+    while compiling kernels that other processes may be compiling too (numba's cache is not safe for concurrent
+    writes of different specializations of one function: see :func:`visform.sweep.backends.warm_up`)."""
+    from filelock import FileLock
+
+    folder = Path(numba.config.CACHE_DIR)
+    folder.mkdir(parents=True, exist_ok=True)
+    return FileLock(folder / "visform-compile.lock")
+
+
 def kernel(fn: Callable | None = None, *, parallel: bool = False, allocates: bool = False,
            inline: bool = False) -> Any:
     """``numba.njit`` with visform's options (cache, numpy error model, no fast-math).

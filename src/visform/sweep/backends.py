@@ -71,6 +71,11 @@ def warm_up(sweep: Sweep, todo: list[int]) -> list[int]:
     index then names the one's code for the other's types (measured: "can't unbox array" errors, and other
     numbers than a fresh process gives). Compiled here first, the workers only read the cache.
     """
+    return _compile_runs(sweep, _combinations(sweep, todo))
+
+
+def _combinations(sweep: Sweep, todo: list[int]) -> dict[tuple, list[int]]:
+    """Each combination of :data:`KERNEL_KEYS` the chunks ``todo`` draw: a few of its runs (up to 5)."""
     import tomllib
 
     from visform.sweep.seeding import draw_run
@@ -80,7 +85,7 @@ def warm_up(sweep: Sweep, todo: list[int]) -> list[int]:
     possible = [_possible(sweep, key, base_values[key]) for key in KERNEL_KEYS]
     n_possible = math.prod(len(p) for p in possible) if all(p is not None for p in possible) else math.inf
     chunks = sweep.chunks()
-    wanted: dict[tuple, list[int]] = {}  # a combination: a few runs with it (the first not refused compiles)
+    wanted: dict[tuple, list[int]] = {}
     for k in todo:
         for i in range(*chunks[k]):
             params, _ = draw_run(sweep, i, base)
@@ -89,6 +94,11 @@ def warm_up(sweep: Sweep, todo: list[int]) -> list[int]:
                 wanted[combo].append(i)
         if len(wanted) >= n_possible and all(len(v) >= 5 for v in wanted.values()):
             break
+    return wanted
+
+
+def _compile_runs(sweep: Sweep, wanted: dict[tuple, list[int]]) -> list[int]:
+    """For each combination, its first candidate run that is not refused (run here, serially): the runs run."""
     ran = []
     for candidates in wanted.values():
         for i in candidates:
@@ -96,6 +106,26 @@ def warm_up(sweep: Sweep, todo: list[int]) -> list[int]:
                 ran.append(i)
                 break
     return ran
+
+
+_WARM: set[tuple] = set()  # the combinations this process has compiled or loaded (a Ray worker's tasks)
+
+
+def _ray_chunk(sweep: Sweep, k: int) -> dict[str, list]:
+    """A Ray task: chunk ``k``, after compiling (or loading) its kernels under a lock on this node's numba cache.
+
+    The driver's :func:`warm_up` fills the driver's cache; a node of a cluster with a cache of its own would
+    otherwise have its workers compile different specializations at once on their first chunks. A worker takes
+    the lock only for combinations it has not seen yet, so later tasks only pay :func:`_combinations`' draws.
+    """
+    from visform.jit import cache_lock
+
+    wanted = {c: runs for c, runs in _combinations(sweep, [k]).items() if c not in _WARM}
+    if wanted:
+        with cache_lock():
+            _compile_runs(sweep, wanted)
+        _WARM.update(wanted)
+    return _worker_chunk(sweep, *sweep.chunks()[k])
 
 
 def _base_value(base: dict, key: str):
@@ -157,9 +187,8 @@ def _ray(sweep: Sweep, out: Path, todo: list[int], address: str | None, tick: Ca
     except Exception as exc:  # Ray raises ConnectionError, RuntimeError, ... for a cluster it cannot reach
         raise scn.ScenarioError([("--address", f"cannot connect to Ray at {address or '(local)'}: "
                                   f"{str(exc).splitlines()[0] if str(exc) else type(exc).__name__}")]) from None
-    chunks = sweep.chunks()
-    remote = ray.remote(_worker_chunk)
-    pending = {remote.remote(sweep, *chunks[k]): k for k in todo}
+    remote = ray.remote(_ray_chunk)
+    pending = {remote.remote(sweep, k): k for k in todo}
     while pending:
         ready, _ = ray.wait(list(pending), num_returns=1)
         for r in ready:
@@ -194,8 +223,8 @@ def run_sweep(sweep: Sweep, out: Path, *, resume: bool = False, backend: str = "
         progress(done[0], len(chunks))
     n_workers = workers or os.cpu_count() or 1
     if todo and (backend == "ray" or n_workers > 1):
-        warm_up(sweep, todo)  # before any worker: they then only read numba's cache (a Ray cluster's nodes
-        # with caches of their own still compile, and may race, on their first chunks)
+        warm_up(sweep, todo)  # before any worker: they then only read numba's cache (a Ray node with a cache of
+        # its own compiles under a lock: _ray_chunk)
     if backend == "local":
         _local(sweep, out, todo, n_workers, tick)
     else:
