@@ -303,3 +303,24 @@ def test_a_sweep_needs_a_sampled_base_and_the_cli_engine_overrides_the_files(tmp
         sw.load_sweep(p)
     p.write_text(ENGINE_SWEEP.format(base=ROOT / "scenarios" / "paper_fig5_50hz.toml", engine="compiled"))
     assert sw.load_sweep(p, engine="numpy").engine == "numpy"  # the CLI's --engine overrides the file
+
+
+def test_summary_plots_of_a_large_grid_stay_a_readable_size(tmp_path):
+    # 10 frame rates x 6 laws: a line per law over the frame rate, not 60 bars on a 4000-pixel-wide figure
+    import matplotlib.image as mpimg
+
+    from visform.sweep.summary import plot_summary
+
+    rates, laws = [10, 15, 20, 24, 30, 40, 50, 60, 80, 100], ["paper", "sampled", "ibvs", "funnel_sd", "cbf", "x"]
+    row = lambda key, value, k: {"parameter": key, "value": value, "violation_rate": k / 60,  # noqa: E731
+                                 "steady_state_error_px_median": 1.0 + k}
+    rows = [row("sim.frame_rate_hz", str(float(f)), i) for i, f in enumerate(rates)]
+    rows += [row("controller.law", law, i) for i, law in enumerate(laws)]
+    rows += [row("sim.frame_rate_hz x controller.law", f"{float(f)} x {law}", i * 6 + j)
+             for i, f in enumerate(rates) for j, law in enumerate(laws)]
+    paths = plot_summary(rows, tmp_path)
+    assert [p.name for p in paths] == ["summary_sim_frame_rate_hz.png", "summary_controller_law.png",
+                                       "summary_sim_frame_rate_hz_x_controller_law.png"]
+    for p in paths:
+        h, w = mpimg.imread(p).shape[:2]
+        assert w <= 1200 and h <= 500, (p.name, w, h)

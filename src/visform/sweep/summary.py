@@ -70,8 +70,18 @@ def summarize(results: Path, sweep: Sweep) -> list[dict[str, Any]]:
     return rows
 
 
+def _numbers(labels: list[str]) -> list[float] | None:
+    """The labels as numbers, or None when one is not a number."""
+    try:
+        return [float(v) for v in labels]
+    except ValueError:
+        return None
+
+
 def plot_summary(rows: list[dict[str, Any]], out: Path) -> list[Path]:
-    """One PNG per swept key: violation rate and median steady-state error per value."""
+    """One PNG per swept key: violation rate and median steady-state error per value (bars; a line over the
+    values when there are many numbers), and for a two-key grid one line per value of its second key over the
+    first (frame rate x law: a line per law)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -80,18 +90,41 @@ def plot_summary(rows: list[dict[str, Any]], out: Path) -> list[Path]:
     paths = []
     for key in dict.fromkeys(r["parameter"] for r in rows):
         sub = [r for r in rows if r["parameter"] == key]
-        labels = [r["value"] for r in sub]
-        many = len(labels) > 8  # a grid of two keys: upright labels, a wider figure
-        fig, (a1, a2) = plt.subplots(1, 2, figsize=(max(9.0, 0.32 * len(labels) * 2), 4.5 if many else 3.5))
-        a1.bar(labels, [r["violation_rate"] for r in sub], color="tab:red")
+        fig, (a1, a2) = plt.subplots(1, 2, figsize=(10.0, 3.8))
+        if " x " in key:  # the grid's joint cells: "v1 x v2"
+            k1, k2 = key.split(" x ", 1)
+            pairs = [r["value"].split(" x ", 1) for r in sub]
+            xs = list(dict.fromkeys(p[0] for p in pairs))
+            nums = _numbers(xs)
+            for v2 in dict.fromkeys(p[1] for p in pairs):
+                cells = {p[0]: r for p, r in zip(pairs, sub) if p[1] == v2}
+                pos = [nums[i] if nums else i for i, x in enumerate(xs) if x in cells]
+                for ax, col in ((a1, "violation_rate"), (a2, "steady_state_error_px_median")):
+                    ax.plot(pos, [cells[x][col] for x in xs if x in cells], marker="o", ms=4, label=v2)
+            if nums is None:
+                for ax in (a1, a2):
+                    ax.set_xticks(range(len(xs)), xs, rotation=30, fontsize=7)
+            a2.legend(title=k2, fontsize=7, title_fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
+            xlabel = k1
+        else:
+            labels = [r["value"] for r in sub]
+            nums = _numbers(labels)
+            if nums is not None and len(labels) > 8:  # many numbers: a line over them
+                a1.plot(nums, [r["violation_rate"] for r in sub], marker="o", ms=4, color="tab:red")
+                a2.plot(nums, [r["steady_state_error_px_median"] for r in sub], marker="o", ms=4, color="tab:blue")
+            else:
+                a1.bar(labels, [r["violation_rate"] for r in sub], color="tab:red")
+                a2.bar(labels, [r["steady_state_error_px_median"] for r in sub], color="tab:blue")
+                for a in (a1, a2):
+                    a.tick_params(axis="x", rotation=30 if len(labels) > 4 else 0, labelsize=7)
+            xlabel = key
         a1.set_ylabel("violation rate")
         a1.set_ylim(0, 1)
-        a2.bar(labels, [r["steady_state_error_px_median"] for r in sub], color="tab:blue")
         a2.set_ylabel("median steady-state error (px)")
         a2.set_yscale("log")
         for a in (a1, a2):
-            a.tick_params(axis="x", rotation=90 if many else 30, labelsize=7)
-            a.set_xlabel(key)
+            a.set_xlabel(xlabel)
+            a.grid(alpha=0.3)
         fig.tight_layout()
         import io
 
