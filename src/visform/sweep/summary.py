@@ -96,11 +96,13 @@ def plot_summary(rows: list[dict[str, Any]], out: Path) -> list[Path]:
             pairs = [r["value"].split(" x ", 1) for r in sub]
             xs = list(dict.fromkeys(p[0] for p in pairs))
             nums = _numbers(xs)
-            for v2 in dict.fromkeys(p[1] for p in pairs):
+            for j, v2 in enumerate(dict.fromkeys(p[1] for p in pairs)):
                 cells = {p[0]: r for p, r in zip(pairs, sub) if p[1] == v2}
                 pos = [nums[i] if nums else i for i, x in enumerate(xs) if x in cells]
+                # hollow markers of their own shape, the later smaller: lines that coincide stay visible
+                style = dict(marker="os^Dvph*"[j % 8], ms=max(3.0, 9.0 - j), mfc="none", lw=1.2, label=v2)
                 for ax, col in ((a1, "violation_rate"), (a2, "steady_state_error_px_median")):
-                    ax.plot(pos, [cells[x][col] for x in xs if x in cells], marker="o", ms=4, label=v2)
+                    ax.plot(pos, [cells[x][col] for x in xs if x in cells], **style)
             if nums is None:
                 for ax in (a1, a2):
                     ax.set_xticks(range(len(xs)), xs, rotation=30, fontsize=7)
