@@ -95,3 +95,14 @@ def test_a_restored_state_copy_replays_the_same_commands_and_a_foreign_state_is_
         ctrl.state = bad
         with pytest.raises(ValueError, match="state"):
             ctrl.update(zs[0], 1.0)
+    # the same array reshaped or retyped in place (the compiled step would read it as the old layout: a crash)
+    ctrl.state = saved.copy()
+    ctrl.update(zs[0], 1.0)
+    ctrl.state.shape = (1,) * 8
+    with pytest.raises(ValueError, match="state"):
+        ctrl.update(zs[0], 1.02)
+    ctrl.state = saved.copy()
+    ctrl.update(zs[0], 1.0)
+    ctrl.state.dtype = np.dtype([("other", "f8", (saved.dtype.itemsize // 8,))])
+    with pytest.raises(ValueError, match="state"):
+        ctrl.update(zs[0], 1.02)

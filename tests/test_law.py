@@ -214,3 +214,38 @@ def test_the_lean_law_gives_the_same_bits_per_follower_and_per_run_of_one_record
         np.testing.assert_allclose(a, want, rtol=1e-12, atol=1e-15)
     assert (runs[0][~ref.diag.valid] == 0).all() and (~ref.diag.valid).sum() > 800
     assert np.isfinite(np.concatenate(runs)).all()
+
+
+def test_the_lean_law_near_the_centered_set_point_agrees_to_an_ulp_of_the_logarithm():
+    # near s*, the centered eps (22) is log(arg) - log(L/U) of two nearly equal numbers: numpy's log and libm's,
+    # an ulp apart, then differ by about 2e-16 in eps, which the gains carry into the command. Relative agreement
+    # is lost there (the command is ~1e-6); the absolute difference stays near 1e-14 (helper's hostile case: 1.8e-14)
+    from visform.control.ppc import ppc_commands
+
+    rng = np.random.default_rng(23)
+    h, s_star = random_case(rng, 4)
+    sets = params_for(s_star, h, "centered", funnel_kind="horizon")
+    n = 4 * 12_500
+    kind = np.repeat(np.arange(4), n // 4)
+    P = sets[kind]
+    s = P.s_star + rng.normal(0, 1e-9, (n, 2))
+    lam = P.h_sign * rng.uniform(1, 20, n)
+    ref = ppc_law(P, s, 5.0, lam)
+    for got, want in zip(ppc_commands(sets, s, 5.0, lam, kind=kind), (ref.v, ref.omega, ref.lam_hat_rate)):
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-13)
+    assert np.abs(ref.v).max() < 1e-4  # the premise: commands near zero, where only the absolute bound holds
+
+
+def test_ppc_commands_refuses_inputs_of_the_wrong_shape_naming_them():
+    from visform.control.ppc import ppc_commands
+
+    rng = np.random.default_rng(24)
+    h, s_star = random_case(rng, 2)
+    sets = params_for(s_star, h)
+    s = np.tile(sets.s_star, (20, 1))
+    for kw, name in ((dict(s=s.T), "s"), (dict(s=s[:, :1]), "s"), (dict(t=np.zeros(7)), "t"),
+                     (dict(kind=np.zeros(40) + 0.9), "kind"), (dict(kind=np.zeros(39, int)), "kind")):
+        args = dict(params=sets, s=s, t=0.5, lam_hat=1.0, kind=np.arange(40) % 2) | kw
+        with pytest.raises(ValueError, match=f"^{name}"):
+            ppc_commands(**args)
+    assert np.isfinite(np.concatenate(ppc_commands(sets, s, np.full(40, 0.5), 1.0, kind=np.arange(40) % 2))).all()

@@ -92,6 +92,13 @@ def test_sweep_file_errors_name_the_key(tmp_path):
     p.write_text(f'name = "x"\nbase = "{ROOT / "scenarios" / "paper_case1_50hz.toml"}"\n[random]\n"duration" = {{ wide = 1 }}\n')
     with pytest.raises(sw.scn.ScenarioError, match=r"random.duration: give one of"):
         sw.load_sweep(p)
+    head = f'name = "x"\nbase = "{ROOT / "scenarios" / "paper_case1_50hz.toml"}"\n'
+    p.write_text(head + '[grid]\n" sim.latency_frames" = [0, 1]\n')  # the warm-up would not have seen the key
+    with pytest.raises(sw.scn.ScenarioError, match=r"grid. sim.latency_frames: a key with spaces"):
+        sw.load_sweep(p)
+    p.write_text(head + '[grid]\n"sim.latency_frames" = [0]\n[random]\n"sim.latency_frames" = { choice = [0, 2] }\n')
+    with pytest.raises(sw.scn.ScenarioError, match=r"random.sim.latency_frames: also in \[grid\]"):
+        sw.load_sweep(p)
 
 
 def test_shipped_frame_rate_sweep_loads():

@@ -96,6 +96,7 @@ class Follower:
     _certified: bool = field(init=False, repr=False)
     _step: Any = field(init=False, repr=False, default=None)  # _update's entry point for (records, state)
     _step_state: Any = field(init=False, repr=False, default=None)  # the state array it was resolved for
+    _step_dtype: Any = field(init=False, repr=False, default=None)  # and that array's dtype object
     _latency: int = field(init=False, repr=False, default=0)
 
     def __post_init__(self) -> None:
@@ -107,7 +108,7 @@ class Follower:
 
     def __getstate__(self) -> dict:
         """Pickle and copy without the resolved entry point (compiled code does not pickle; resolved again)."""
-        return {**self.__dict__, "_step": None, "_step_state": None}
+        return {**self.__dict__, "_step": None, "_step_state": None, "_step_dtype": None}
 
     @classmethod
     def from_desired_feature(
@@ -225,14 +226,17 @@ class Follower:
             t = float(t)
         except (TypeError, ValueError):
             t = math.nan
-        if self.state is not self._step_state:  # first update, or state replaced (a copy restored): check, resolve
-            S = self.state
+        S = self.state
+        # the compiled step reads S as the array it was resolved for: a replaced state, or one reshaped or
+        # retyped in place, is checked and resolved again (S, not self.state, goes in: another thread may swap it)
+        if S is not self._step_state or S.shape != (1,) or S.dtype is not self._step_dtype:
             if not (isinstance(S, np.ndarray) and S.dtype == state_dtype(self._latency)
                     and S.shape == (1,) and S.flags.c_contiguous and S.flags.writeable and S.flags.aligned):
                 raise ValueError(f"state: a writeable (1,) array of state_dtype({self._latency}) (initial_state), "
                                  f"got {type(S).__name__} {getattr(S, 'dtype', None)} {getattr(S, 'shape', None)}")
-            self._step, self._step_state = entry_point(_update, self._records, S, z0, z1, t), S
-        r, f, lost, e, flags = self._step(self._records, self.state, z0, z1, t)
+            self._step = entry_point(_update, self._records, S, z0, z1, t)
+            self._step_state, self._step_dtype = S, S.dtype
+        r, f, lost, e, flags = self._step(self._records, S, z0, z1, t)
         cert = None
         if self._certified:
             cert = bool(self.state[0]["box_on"]) and not flags & UNCERTIFIED

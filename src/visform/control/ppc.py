@@ -315,21 +315,30 @@ def ppc_commands(params: np.ndarray, s: ArrayLike, t: ArrayLike, lam_hat: ArrayL
     With one time for all and at least SHARED_FROM followers per record, the funnel of each record is computed
     once (:func:`funnel_at_k`) and the law runs in two compiled passes around numpy's vectorized logarithm of
     (22) (:func:`lean_arg_k`, then :func:`lean_command_k`: :func:`clamped_k`, :func:`visform.funnel.eps_arg_k`
-    and :func:`command_from_eps_k`, the functions :func:`ppc_k` composes); numpy's logarithm may differ from the
-    C library's in the last bit, so the commands may too (``tests/test_law.py``: within 1e-12).
+    and :func:`command_from_eps_k`, the functions :func:`ppc_k` composes). numpy's logarithm may differ from the
+    C library's in the last bit, so eps (22) may by an ulp of the logarithm: the commands agree within 1e-12
+    relative, and near the set point of the centered transform, where eps is the difference of two nearly equal
+    logarithms, within an absolute 1e-13 or so (an ulp of the log times the gains; ``tests/test_law.py``).
 
     Lay the batch out record by record (``kind`` sorted, or runs of at least RUNS_FROM followers on average):
     the passes then loop over each run with its record read once, a loop the compiler vectorizes (about 1.5x
     faster, measured in ``make bench``); any other order runs a follower at a time. Both give the same bits.
     """
     P = np.ascontiguousarray(np.asarray(params).view(np.ndarray).reshape(-1))
-    s = np.ascontiguousarray(s, float).reshape(-1, 2)
+    s = np.asarray(s, float)
+    if s.ndim != 2 or s.shape[1] != 2:
+        raise ValueError(f"s: one measurement (p, q) per follower, shape (n, 2), got {s.shape}")
+    s = np.ascontiguousarray(s)
     n = s.shape[0]
+    if kind is not None and np.asarray(kind).dtype.kind not in "iu":
+        raise ValueError(f"kind: integer indices, got {np.asarray(kind).dtype}")
     kind = np.arange(n) if kind is None else np.ascontiguousarray(kind, np.int64).reshape(-1)
     if kind.shape != (n,) or (n and (kind.min() < 0 or kind.max() >= P.shape[0])):
         raise ValueError(f"kind: one index in [0, {P.shape[0]}) per follower")
     out = np.empty((n, 3))
-    tt = np.ascontiguousarray(np.atleast_1d(np.asarray(t, float)))
+    tt = np.ascontiguousarray(np.asarray(t, float).reshape(-1))
+    if tt.shape[0] not in (1, n):
+        raise ValueError(f"t: one time, or one per follower ({n}), got {tt.shape[0]}")
     lam = np.ascontiguousarray(np.broadcast_to(np.asarray(lam_hat, float), (n,)))
     with np.errstate(all="ignore"):
         if tt.shape[0] != 1 or not np.isfinite(tt[0]) or SHARED_FROM * P.shape[0] > n:

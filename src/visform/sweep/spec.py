@@ -166,10 +166,15 @@ def load_sweep(path: str | Path, engine: str | None = None) -> Sweep:
     except scn.ScenarioError as exc:
         raise scn.ScenarioError([("base", exc.problems[0][1])]) from None
     for k in (*f.grid, *f.random):
+        where = f"{'grid' if k in f.grid else 'random'}.{k}"
+        if k != k.strip():
+            raise scn.ScenarioError([(where, "a key with spaces around it (write it without them)")])
         try:
             scn.overrides.check_key(k, "")
         except scn.ScenarioError as exc:
-            raise scn.ScenarioError([(f"{'grid' if k in f.grid else 'random'}.{k}", exc.problems[0][1])]) from None
+            raise scn.ScenarioError([(where, exc.problems[0][1])]) from None
+    if both := sorted(set(f.grid) & set(f.random)):
+        raise scn.ScenarioError([(f"random.{both[0]}", "also in [grid]: a key is swept in one of them")])
     sw = Sweep(f.name, text, base.parent, f.runs, f.seed, f.chunk_size, {k: list(v) for k, v in f.grid.items()},
                {k: {v.kind: v.arg} for k, v in f.random.items()}, engine, f.certify)
     check_sweep(sw)
