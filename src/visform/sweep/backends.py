@@ -86,7 +86,9 @@ def _combinations(sweep: Sweep, todo: list[int]) -> dict[tuple, list[int]]:
     n_possible = math.prod(len(p) for p in possible) if all(p is not None for p in possible) else math.inf
     chunks = sweep.chunks()
     wanted: dict[tuple, list[int]] = {}
-    for k in todo:
+    # every grid point's first chunk, then every second one, ...: a kernel key in the grid shows all its
+    # values early, and the scan stops there (in the chunks' order it reached the last value at the end)
+    for k in sorted(todo, key=lambda k: (chunks[k][0] % sweep.runs, chunks[k][0] // sweep.runs)):
         for i in range(*chunks[k]):
             params, _ = draw_run(sweep, i, base)
             combo = tuple(str(params.get(key, base_values[key])) for key in KERNEL_KEYS)
