@@ -106,3 +106,20 @@ def test_a_restored_state_copy_replays_the_same_commands_and_a_foreign_state_is_
     ctrl.state.dtype = np.dtype([("other", "f8", (saved.dtype.itemsize // 8,))])
     with pytest.raises(ValueError, match="state"):
         ctrl.update(zs[0], 1.02)
+
+
+def test_replaced_params_take_effect_and_wrong_ones_are_refused():
+    # update reads a compiled copy of the records: replacing params must refresh it (it was silently ignored)
+    ctrl = Follower.from_desired_pixel(CAM, (474.0, 32.1), h_sign=-1, v_max=0.5, omega_max=1.5)
+    v, _, _ = ctrl.update((300.0, 100.0), 0.1)
+    assert v == 0.5  # far from the target: saturated at v_max
+    slow = ctrl.params.copy()
+    slow.v_max = 0.05
+    ctrl.params = slow
+    v, _, _ = ctrl.update((300.0, 100.0), 0.12)
+    assert v == 0.05
+    for bad in (np.concatenate([slow, slow]), np.zeros(1, [("v_max", "f8")]), "params"):
+        with pytest.raises(ValueError, match="params"):
+            ctrl.params = bad
+        assert ctrl.params is slow  # refused: nothing changed
+    assert ctrl.update((300.0, 100.0), 0.14)[0] == 0.05

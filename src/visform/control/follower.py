@@ -70,6 +70,20 @@ def _pair(name: str, value: Any) -> tuple[float, float]:
     return _positive(f"{name}[0]", a[0]), _positive(f"{name}[1]", a[1])
 
 
+def _derived(params: Any) -> dict[str, Any]:
+    """What :meth:`Follower.update` reads from ``params``: the records as a plain PARAMS array, the law's flag,
+    the latency; and no resolved step (resolved again at the next update)."""
+    P = np.asarray(params)
+    if P.shape != (1,) or P.dtype != PARAMS:
+        layout = "" if P.dtype == PARAMS else ", another record layout" if P.dtype.names else f", dtype {P.dtype}"
+        raise ValueError(f"params: a (1,) array of PARAMS records (make_loop_params), got shape {P.shape}{layout}")
+    # the dtype object PARAMS itself: numba's dispatcher types an argument fast by a dtype object it has seen,
+    # and a recarray's record dtype is a new one per controller (measured: 2.5 us more per update)
+    records = np.ascontiguousarray(P).view(np.ndarray).view(PARAMS)
+    return {"_records": records, "_certified": bool(records["law"][0] == Law.CERTIFIED),
+            "_latency": int(records["latency"][0]), "_step_state": None}
+
+
 @dataclass
 class Follower:
     """One follower's controller: feed it each camera frame's measurement, get ``(v, omega)``.
@@ -99,12 +113,14 @@ class Follower:
     _step_dtype: Any = field(init=False, repr=False, default=None)  # and that array's dtype object
     _latency: int = field(init=False, repr=False, default=0)
 
-    def __post_init__(self) -> None:
-        # the dtype object PARAMS itself: numba's dispatcher types an argument fast by a dtype object it has seen,
-        # and a recarray's record dtype is a new one per controller (measured: 2.5 us more per update)
-        self._records = np.ascontiguousarray(self.params).view(np.ndarray).view(PARAMS)
-        self._certified = bool(self._records["law"][0] == Law.CERTIFIED)
-        self._latency = int(self._records["latency"][0])
+    def __setattr__(self, name: str, value: Any) -> None:
+        if name == "params":  # at construction and whenever params are replaced: what update reads from them,
+            derived = _derived(value)  # checked before anything is changed
+            object.__setattr__(self, name, value)
+            for k, v in derived.items():
+                object.__setattr__(self, k, v)
+            return
+        object.__setattr__(self, name, value)
 
     def __getstate__(self) -> dict:
         """Pickle and copy without the resolved entry point (compiled code does not pickle; resolved again)."""
