@@ -170,7 +170,9 @@ def _apply_umask(root: Path) -> None:
 
 def _swap_in(tmp: Path, dest: Path) -> None:
     """Rename ``tmp`` to ``dest``; an old ``dest`` is first renamed aside, then removed. SIGTERM and SIGINT
-    wait until both renames are done (a signal between them would leave neither folder in place)."""
+    wait until both renames are done and the old folder is gone (a signal between the renames would leave
+    neither folder in place; one delivered before the removal left the old run in a hidden folder: seen in
+    tests/test_kill.py)."""
     import signal
 
     old = None
@@ -183,8 +185,8 @@ def _swap_in(tmp: Path, dest: Path) -> None:
             old = Path(tempfile.mkdtemp(dir=dest.parent, prefix=f".{dest.name}.partial-{os.getpid()}-old-"))
             os.rename(dest, old / "x")
         os.rename(tmp, dest)
+        if old is not None:  # the swap is done: the old run is garbage (on an error above it is kept)
+            shutil.rmtree(old, ignore_errors=True)
     finally:
         if masked:
             signal.pthread_sigmask(signal.SIG_UNBLOCK, blocked)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
