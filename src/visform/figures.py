@@ -8,6 +8,7 @@ sit outside the data. :func:`save_all` writes every figure that the result has t
 from __future__ import annotations
 
 import io
+import math
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -147,6 +148,17 @@ def violations(res: SimulationResult) -> tuple:
     return ratio, first
 
 
+def _symlog_ticks(ax, lin: float) -> None:
+    """Ticks of a symmetric-log axis at 0 and at the decades outside its linear part ``(-lin, lin)`` (matplotlib's
+    own put +-1 inside it too, where their labels overlapped)."""
+    from matplotlib.ticker import FixedLocator
+
+    lo, hi = ax.get_ylim()
+    top = max(abs(lo), abs(hi), lin)
+    decades = [10.0 ** k for k in range(math.ceil(math.log10(lin)), math.floor(math.log10(top)) + 1)]
+    ax.yaxis.set_major_locator(FixedLocator(sorted([-d for d in decades] + [0.0] + decades)))
+
+
 def image_errors(res: SimulationResult):
     """Fig. 5(d)-(k) in pixels: ``f e_p`` and ``f e_q`` of each follower inside the law's funnel and the paper's.
 
@@ -178,6 +190,7 @@ def image_errors(res: SimulationResult):
                 ax.fill_between(res.t, 0, 1, where=bad, color=VIOLATION, alpha=0.18, lw=0,
                                 transform=ax.get_xaxis_transform())
             ax.set_yscale("symlog", linthresh=lin)
+            _symlog_ticks(ax, lin)
             ax.set_ylabel(f"{'m' if c == 'p' else 'n'} error (px)", fontsize=8)
             ax.grid(alpha=0.3)
             ax.tick_params(labelsize=7)
