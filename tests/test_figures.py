@@ -68,6 +68,11 @@ def test_image_errors_are_in_pixels_one_cell_per_follower_and_mark_the_violation
     ax = cells[4].axes[0]
     ys = [ln.get_ydata() for ln in ax.get_lines() if len(ln.get_ydata()) == len(res.t)]
     assert any(np.allclose(y, 5.0) for y in ys) and any(np.isclose(np.max(y), 10.0) for y in ys)
+    # symmetric-log ticks: 0 and decades, none inside the linear part (there their labels overlapped)
+    lin = ax.yaxis.get_transform().linthresh
+    for a in (c for sf in cells for c in sf.axes):
+        ticks = [v for v in a.get_yticks() if a.get_ylim()[0] <= v <= a.get_ylim()[1]]
+        assert 0.0 in ticks and all(v == 0 or abs(v) >= lin for v in ticks)
     figures.plt.close(fig)
 
 
