@@ -105,9 +105,9 @@ def entry_point(fn: Any, *args: Any) -> Callable:
 
     numba's dispatcher types every argument on every call; for a structured array it looks the dtype up in a
     dictionary, and a dtype equal to, but not the same object as, the one it saw first costs a full comparison
-    of the ~40 fields: ``Follower.update`` took 4.4 us instead of 1.45 us for every controller after the first
-    (measured). The entry point skips that: only for arguments of exactly these types (the caller keeps that
-    promise; :class:`visform.Follower` re-resolves when its state array is replaced).
+    of the ~40 fields: ``Follower.update`` took 4.4 us for every controller after the first in a process, 1.2 us
+    through the entry point (measured). The entry point skips that: only for arguments of exactly these types
+    (the caller keeps that promise; :class:`visform.Follower` re-resolves when its state array is replaced).
     """
     if not JIT:
         return fn

@@ -255,7 +255,7 @@ class Follower:
         r, f, lost, e, flags = self._step(self._records, S, z0, z1, t)
         cert = None
         if self._certified:
-            cert = bool(self.state[0]["box_on"]) and not flags & UNCERTIFIED
+            cert = bool(S[0]["box_on"]) and not flags & UNCERTIFIED
         info = FollowerInfo(r[2], r[3], r[4], r[5], (r[6], r[7]), e, (f[0], f[1]), (f[2], f[3]), lost, (r[8], r[9]),
                             cert)
         return float(r[0]), float(r[1]), info

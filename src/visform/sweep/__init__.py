@@ -19,6 +19,9 @@ A sweep file (TOML)::
     "robots[1].pose" = { perturb = [0.1, 0.1, 0.05] }   # base + U(-a, a) per component
     "robots[1].height" = { uniform = [-0.3, -0.24] }    # also: normal = [mu, sigma], choice = [...]
 
+A key is a scenario key as ``--set`` takes it, written without spaces around it, in ``[grid]`` or in
+``[random]``, not both; each is checked against the base scenario before the first run.
+
 Run ``i`` gets ``SeedSequence(seed).spawn(n)[i]``: one child for its parameters, one for its
 simulation, so the numbers do not depend on the chunking, the backend or the number of
 workers (:mod:`.seeding`). A chunk's runs that share a batch key go through one engine call: the
