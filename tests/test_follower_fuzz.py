@@ -106,6 +106,11 @@ def test_a_restored_state_copy_replays_the_same_commands_and_a_foreign_state_is_
     ctrl.state.dtype = np.dtype([("other", "f8", (saved.dtype.itemsize // 8,))])
     with pytest.raises(ValueError, match="state"):
         ctrl.update(zs[0], 1.02)
+    ctrl.state = saved.copy()
+    ctrl.update(zs[0], 1.0)
+    ctrl.state.flags.writeable = False  # made read-only in place: the step would write it anyway
+    with pytest.raises(ValueError, match="state"):
+        ctrl.update(zs[0], 1.02)
 
 
 def test_replaced_params_take_effect_and_wrong_ones_are_refused():

@@ -245,7 +245,8 @@ class Follower:
         S = self.state
         # the compiled step reads S as the array it was resolved for: a replaced state, or one reshaped or
         # retyped in place, is checked and resolved again (S, not self.state, goes in: another thread may swap it)
-        if S is not self._step_state or S.shape != (1,) or S.dtype is not self._step_dtype:
+        if (S is not self._step_state or S.shape != (1,) or S.dtype is not self._step_dtype
+                or not S.flags.writeable):
             if not (isinstance(S, np.ndarray) and S.dtype == state_dtype(self._latency)
                     and S.shape == (1,) and S.flags.c_contiguous and S.flags.writeable and S.flags.aligned):
                 raise ValueError(f"state: a writeable (1,) array of state_dtype({self._latency}) (initial_state), "

@@ -57,6 +57,7 @@ def _worker_chunk(sweep: Sweep, first: int, stop: int, part: Path | None = None)
 
 
 KERNEL_KEYS = ("sim.latency_frames", "sim.mode", "measurement.source")  # what changes the kernels a run compiles
+CANDIDATES = 20  # runs of a combination the warm-up may try (a refused start compiles nothing: the next is tried)
 
 
 def warm_up(sweep: Sweep, todo: list[int]) -> list[int]:
@@ -75,7 +76,7 @@ def warm_up(sweep: Sweep, todo: list[int]) -> list[int]:
 
 
 def _combinations(sweep: Sweep, todo: list[int]) -> dict[tuple, list[int]]:
-    """Each combination of :data:`KERNEL_KEYS` the chunks ``todo`` draw: a few of its runs (up to 5)."""
+    """Each combination of :data:`KERNEL_KEYS` the chunks ``todo`` draw: a few of its runs (up to CANDIDATES)."""
     import tomllib
 
     from visform.sweep.seeding import draw_run
@@ -92,9 +93,9 @@ def _combinations(sweep: Sweep, todo: list[int]) -> dict[tuple, list[int]]:
         for i in range(*chunks[k]):
             params, _ = draw_run(sweep, i, base)
             combo = tuple(str(params.get(key, base_values[key])) for key in KERNEL_KEYS)
-            if len(wanted.setdefault(combo, [])) < 5:
+            if len(wanted.setdefault(combo, [])) < CANDIDATES:
                 wanted[combo].append(i)
-        if len(wanted) >= n_possible and all(len(v) >= 5 for v in wanted.values()):
+        if len(wanted) >= n_possible and all(len(v) >= CANDIDATES for v in wanted.values()):
             break
     return wanted
 
