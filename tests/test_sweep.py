@@ -61,7 +61,9 @@ def test_a_run_has_the_same_numbers_in_any_chunking(tmp_path):
 
 
 def test_resume_after_kill_9_loses_and_duplicates_nothing(tmp_path):
-    path = write_sweep(tmp_path, runs=8, chunk=1, duration=4.0)
+    # 2 laws x 40 runs, a part each: with numba's cache warm a part takes milliseconds, and the poll below kills
+    # the sweep within ~50 ms of its third part (16 parts were all written in that time once)
+    path = write_sweep(tmp_path, runs=40, chunk=1, duration=4.0)
     out = tmp_path / "killed"
     proc = subprocess.Popen([sys.executable, "-m", "visform.cli", "sweep", str(path), "--out", str(out),
                              "--workers", "1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
@@ -72,14 +74,14 @@ def test_resume_after_kill_9_loses_and_duplicates_nothing(tmp_path):
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     n_before = len(list((out / "parts").glob("part-*.parquet")))
-    assert 3 <= n_before < 16, "the sweep must be interrupted mid-way"
+    assert 3 <= n_before < 80, "the sweep must be interrupted mid-way"
     assert not (out / "results.parquet").exists()
     r = subprocess.run([sys.executable, "-m", "visform.cli", "sweep", str(path), "--out", str(out), "--resume",
                         "--workers", "1"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     got = rows(out / "results.parquet")
     keys = [(x["run"], x["follower"]) for x in got]
-    assert len(keys) == len(set(keys)) == 16
+    assert len(keys) == len(set(keys)) == 80
     ref = rows(sw.run_sweep(sw.load_sweep(path), tmp_path / "ref", workers=2))
     assert got == ref
 
@@ -320,7 +322,7 @@ def test_summary_plots_of_a_large_grid_stay_a_readable_size(tmp_path):
 
     rates, laws = [10, 15, 20, 24, 30, 40, 50, 60, 80, 100], ["paper", "sampled", "ibvs", "funnel_sd", "cbf", "x"]
     row = lambda key, value, k: {"parameter": key, "value": value, "violation_rate": k / 60,  # noqa: E731
-                                 "steady_state_error_px_median": 1.0 + k}
+                                 "steady_state_error_px_median": 1.0 + k, "followers": 100}
     rows = [row("sim.frame_rate_hz", str(float(f)), i) for i, f in enumerate(rates)]
     rows += [row("controller.law", law, i) for i, law in enumerate(laws)]
     rows += [row("sim.frame_rate_hz x controller.law", f"{float(f)} x {law}", i * 6 + j)
@@ -331,3 +333,11 @@ def test_summary_plots_of_a_large_grid_stay_a_readable_size(tmp_path):
     for p in paths:
         h, w = mpimg.imread(p).shape[:2]
         assert w <= 1200 and h <= 500, (p.name, w, h)
+    # and the HTML report's plot of the same cells (visform report), with its Wilson intervals
+    import io
+
+    from visform.report import _violation_plot
+
+    joint = [r for r in rows if " x " in r["parameter"]]
+    h, w = mpimg.imread(io.BytesIO(_violation_plot(joint[0]["parameter"], joint))).shape[:2]
+    assert w <= 1200 and h <= 500, (w, h)

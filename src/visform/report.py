@@ -360,15 +360,14 @@ def _violation_plot(key: str, rows: list[dict]) -> bytes:
     from visform import figures
 
     plt = figures.plt
+    if " x " in key:  # a two-key grid: a line per value of the second key over the first
+        return _joint_violation_plot(key, rows)
     labels = [str(r["value"]) for r in rows]
     n = np.array([int(r["followers"]) for r in rows])
-    rate = np.array([_num(r["violation_rate"]) if _num(r["violation_rate"]) is not None else np.nan for r in rows])
-    k = np.where(np.isfinite(rate), np.round(rate * n), 0).astype(int)
-    ci = np.array([wilson_interval(int(a), int(b)) for a, b in zip(k, n)]).reshape(-1, 2)
+    rate, yerr = _wilson_errors(rows)
     x = np.arange(len(rows))
     fig, ax = plt.subplots(figsize=(max(5.5, 0.9 * len(rows) + 2.5), 3.6), layout="constrained")
     ax.bar(x, rate, color="tab:red", alpha=0.35, width=0.6)
-    yerr = [np.maximum(rate - ci[:, 0], 0), np.maximum(ci[:, 1] - rate, 0)]  # >= 0 to the last bit
     ax.errorbar(x, rate, yerr=yerr, fmt="o", color="tab:red", capsize=5, lw=1.4)
     for xi, nn in zip(x, n):
         ax.annotate(f"n = {nn}", (xi, 0.0), xytext=(0, 3), textcoords="offset points", ha="center", fontsize=7)
@@ -381,6 +380,38 @@ def _violation_plot(key: str, rows: list[dict]) -> bytes:
         fontsize=9,
     )
     ax.grid(alpha=0.3, axis="y")
+    return figures.render(fig)
+
+
+def _wilson_errors(rows: list[dict]):
+    """``(rate, yerr)`` of rows with ``violation_rate`` and ``followers``: the 95 % Wilson interval as error bars."""
+    import numpy as np
+
+    n = np.array([int(r["followers"]) for r in rows])
+    rate = np.array([_num(r["violation_rate"]) if _num(r["violation_rate"]) is not None else np.nan for r in rows])
+    k = np.where(np.isfinite(rate), np.round(rate * n), 0).astype(int)
+    ci = np.array([wilson_interval(int(a), int(b)) for a, b in zip(k, n)]).reshape(-1, 2)
+    return rate, [np.maximum(rate - ci[:, 0], 0), np.maximum(ci[:, 1] - rate, 0)]  # >= 0 to the last bit
+
+
+def _joint_violation_plot(key: str, rows: list[dict]) -> bytes:
+    from visform import figures
+    from visform.sweep.summary import joint_series, series_style
+
+    k1, k2, xs, numeric, series = joint_series(key, rows)
+    fig, ax = figures.plt.subplots(figsize=(7.5, 3.8), layout="constrained")
+    for j, (v2, cells) in enumerate(series.items()):
+        rate, yerr = _wilson_errors([r for _, r in cells])
+        ax.errorbar([x for x, _ in cells], rate, yerr=yerr, capsize=3, label=v2, **series_style(j))
+    if numeric is None:
+        ax.set_xticks(range(len(xs)), xs, rotation=20, fontsize=8)
+    ax.set_ylim(-0.02, 1.05)
+    ax.set_xlabel(k1)
+    ax.set_ylabel("violation rate")
+    ax.set_title(f"{key}: violation rate (FOV lost or funnel ratio >= 1)\n95 % Wilson intervals, followers as trials",
+                 fontsize=9)
+    ax.legend(title=k2, fontsize=7, title_fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
+    ax.grid(alpha=0.3)
     return figures.render(fig)
 
 

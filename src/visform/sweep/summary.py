@@ -78,6 +78,29 @@ def _numbers(labels: list[str]) -> list[float] | None:
         return None
 
 
+def joint_series(key: str, rows: list[dict[str, Any]]):
+    """A two-key grid's cells (``key`` ``"k1 x k2"``, values ``"v1 x v2"``) as lines over ``k1``, one per value
+    of ``k2``: ``(k1, k2, xs, numeric, series)``, ``xs`` the values of ``k1`` in order, ``numeric`` them as
+    numbers (None when one is not), ``series`` ``{v2: [(x, row), ...]}`` with ``x`` the number or the index."""
+    k1, k2 = key.split(" x ", 1)
+    pairs = [str(r["value"]).split(" x ", 1) for r in rows]
+    xs = list(dict.fromkeys(p[0] for p in pairs))
+    numeric = _numbers(xs)
+    at = {x: (numeric[i] if numeric else i) for i, x in enumerate(xs)}
+    series: dict[str, list] = {}
+    for (v1, v2), r in zip(pairs, rows):
+        series.setdefault(v2, []).append((at[v1], r))
+    return k1, k2, xs, numeric, series
+
+
+MARKERS = "os^Dvph*"  # a series' own hollow marker, the later smaller: lines that coincide stay visible
+
+
+def series_style(j: int) -> dict[str, Any]:
+    """The matplotlib style of the ``j``-th line of a joint plot."""
+    return dict(marker=MARKERS[j % len(MARKERS)], ms=max(3.0, 9.0 - j), mfc="none", lw=1.2)
+
+
 def plot_summary(rows: list[dict[str, Any]], out: Path) -> list[Path]:
     """One PNG per swept key: violation rate and median steady-state error per value (bars; a line over the
     values when there are many numbers), and for a two-key grid one line per value of its second key over the
@@ -91,18 +114,11 @@ def plot_summary(rows: list[dict[str, Any]], out: Path) -> list[Path]:
     for key in dict.fromkeys(r["parameter"] for r in rows):
         sub = [r for r in rows if r["parameter"] == key]
         fig, (a1, a2) = plt.subplots(1, 2, figsize=(10.0, 3.8))
-        if " x " in key:  # the grid's joint cells: "v1 x v2"
-            k1, k2 = key.split(" x ", 1)
-            pairs = [r["value"].split(" x ", 1) for r in sub]
-            xs = list(dict.fromkeys(p[0] for p in pairs))
-            nums = _numbers(xs)
-            for j, v2 in enumerate(dict.fromkeys(p[1] for p in pairs)):
-                cells = {p[0]: r for p, r in zip(pairs, sub) if p[1] == v2}
-                pos = [nums[i] if nums else i for i, x in enumerate(xs) if x in cells]
-                # hollow markers of their own shape, the later smaller: lines that coincide stay visible
-                style = dict(marker="os^Dvph*"[j % 8], ms=max(3.0, 9.0 - j), mfc="none", lw=1.2, label=v2)
+        if " x " in key:  # the grid's joint cells: a line per value of the second key
+            k1, k2, xs, nums, series = joint_series(key, sub)
+            for j, (v2, cells) in enumerate(series.items()):
                 for ax, col in ((a1, "violation_rate"), (a2, "steady_state_error_px_median")):
-                    ax.plot(pos, [cells[x][col] for x in xs if x in cells], **style)
+                    ax.plot([x for x, _ in cells], [r[col] for _, r in cells], label=v2, **series_style(j))
             if nums is None:
                 for ax in (a1, a2):
                     ax.set_xticks(range(len(xs)), xs, rotation=30, fontsize=7)
