@@ -211,6 +211,23 @@ def bench_law_kernel(n: int = 1_000_000, repeat: int = 9) -> None:
           f"{t_each / t_run:.2f}x, {t_rec / t_run:.1f}x, {t_diag / t_run:.1f}x")
 
 
+def bench_certify(repeat: int = 5) -> None:
+    """The offline certificate (``visform certify``): per scenario with its searches (the largest frame period and
+    latency, what the CLI prints), and without them (``analyse=False``, what a sweep with ``certify = true`` runs
+    per run); a scenario whose check fails at once (Fig. 5) and one whose check runs through every frame."""
+    from visform.control.certificate import certify
+
+    print(f"visform certify, median of {repeat}:")
+    for name in ("paper_fig5_50hz", "paper_case1_50hz"):
+        s = scn.load(ROOT / "scenarios" / f"{name}.toml")
+        verdicts = certify(s, analyse=False)  # compile (cached on disk afterwards)
+        t_fast, _ = median_time(lambda: certify(s, analyse=False), repeat)
+        t_full, _ = median_time(lambda: certify(s), max(1, repeat // 2))
+        holds = sum(v.holds for v in verdicts)
+        print(f"  {name:17s} ({holds} of {len(verdicts)} followers certified): {1e3 * t_fast:7.1f} ms without the "
+              f"searches, {t_full:6.2f} s with them")
+
+
 def bench_compile() -> None:
     """numba's compile time of a cold cache (a fresh clone) and the load time of a warm one, in fresh processes."""
     import os
@@ -398,6 +415,7 @@ elif __name__ == "__main__":
     bench_follower()
     bench_law_kernel()
     bench_engine()
+    bench_certify()
     bench_sweep_fresh()
     bench_vision()
     bench_mujoco()
