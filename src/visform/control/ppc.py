@@ -219,22 +219,23 @@ def _funnel_table(prm, t: float, F) -> None:
 @kernel(inline=True)
 def lean_arg_k(prm, F, s0: float, s1: float) -> tuple[float, float]:
     """Pass 1 of the shared-time lean law for one follower: (22)'s log arguments at the clamped errors, with
-    the funnel ``F`` of its record (:func:`funnel_at_k`); NaN where the measurement is not in the image."""
+    the funnel ``F`` of its record (:func:`funnel_at_k`); 1 where the measurement is not in the image (a finite
+    placeholder: numpy's logarithm takes a slow path for NaN, 6x slower with half the balls lost, measured)."""
     c0 = clamped_k(s0 - prm["s_star"][0], F[2], F[4])[0]
     c1 = clamped_k(s1 - prm["s_star"][1], F[3], F[5])[0]
     if not in_image_k(prm, s0, s1):
-        return math.nan, math.nan
+        return 1.0, 1.0
     return funnel.eps_arg_k(c0, -F[2], F[4]), funnel.eps_arg_k(c1, -F[3], F[5])  # (22) up to its log and offset
 
 
 @kernel(inline=True)
 def lean_command_k(prm, F, s0: float, s1: float, lam_hat: float, log0: float, log1: float):
     """Pass 2: ``(v, omega, rate)`` from the logarithms of pass 1's arguments (numpy's, in between); the clamped
-    errors again (cheaper than storing them); zero where pass 1 said NaN."""
+    errors again (cheaper than storing them); zero where the measurement is not in the image."""
     c0 = clamped_k(s0 - prm["s_star"][0], F[2], F[4])[0]
     c1 = clamped_k(s1 - prm["s_star"][1], F[3], F[5])[0]
     r = command_from_eps_k(prm, s0, s1, lam_hat, c0, c1, log0 - F[6], log1 - F[7], F[2], F[3], F[4], F[5])
-    if math.isnan(log0):
+    if not in_image_k(prm, s0, s1):
         return 0.0, 0.0, 0.0
     return r[0], r[1], r[2]
 
