@@ -50,12 +50,22 @@ def lag_split_k(T: float, tau: float) -> tuple[float, float, float]:
     """A first-order lag ``u_a' = (u_c - u_a) / tau`` over a frame: ``(a, b, phi)`` with
     ``int_0^T u_a = a u_c + b u_a(0)`` and ``phi`` the largest gap between ``int_0^t u_a`` and its chord
     ``(t/T) int_0^T u_a``, per unit of ``|u_a(0) - u_c|`` (docs/certified.md, C2). ``tau = 0``: ``(T, 0, 0)``."""
+    a, b = lag_mean_k(T, tau)
     if not tau > 0:
-        return T, 0.0, 0.0
-    b = -tau * math.expm1(-T / tau)  # tau (1 - e^{-T/tau})
+        return a, b, 0.0
     ts = -tau * math.log(b / T)  # where the gap's derivative e^{-t/tau} - b/T vanishes
     phi = -tau * math.expm1(-ts / tau) - (ts / T) * b
-    return T - b, b, max(phi, 0.0)
+    return a, b, max(phi, 0.0)
+
+
+@kernel
+def lag_mean_k(T: float, tau: float) -> tuple[float, float]:
+    """``(a, b)`` of :func:`lag_split_k` alone: ``int_0^T u_a = a u_c + b u_a(0)`` (the plant's substeps need no
+    more). ``tau = 0``: ``(T, 0)``."""
+    if not tau > 0:
+        return T, 0.0
+    b = -tau * math.expm1(-T / tau)  # tau (1 - e^{-T/tau})
+    return T - b, b
 
 
 @kernel

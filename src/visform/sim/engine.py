@@ -23,7 +23,7 @@ import math
 import numpy as np
 
 from visform.camera import feature_k, visible_k
-from visform.control.certified import INCONSISTENT, UNCERTIFIED, lag_end_k, lag_split_k
+from visform.control.certified import INCONSISTENT, UNCERTIFIED, lag_end_k, lag_mean_k
 from visform.control.loop import step_k
 from visform.control.ppc import decay_k
 from visform.geometry import arc_turned_k, relative_k, wrap_k
@@ -131,7 +131,7 @@ def lagged_move_k(prm, fol, poses, heading, trig, u, ua, um, dt: float) -> None:
             f = fol[j]
             for c in range(2):  # the lag's exact mean over the substep and its end (the law's own model)
                 tau = prm[j]["lag"][c]
-                a, b, _ = lag_split_k(h, tau)
+                a, b = lag_mean_k(h, tau)
                 um[f, c] = (a * u[f, c] + b * ua[f, c]) / h
                 ua[f, c] = lag_end_k(h, tau, u[f, c], ua[f, c])
         move_k(poses, heading, trig, um, h)
