@@ -1,5 +1,7 @@
 """The detector on rendered frames with known truth; the renderer's geometry."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -131,24 +133,67 @@ def test_compiled_kernels_equal_the_numpy_reference():
 
     rng = np.random.default_rng(22)
     det = BallDetector(CAM)
-    n_ok = 0
+    n_ok = n_frames = 0
     for f in random_frames(CAM, rng, 40):
         contrast = cv2.subtract(f.image[..., 0], f.image[..., 2], dtype=cv2.CV_64F)
         gm, gn = f.truth - 0.5 + rng.normal(0, 1.0, 2)  # rays from near the ball's centre
         r0 = max(f.radius_px - 6.0, 0.5)
-        args = (contrast, gm, gn, r0, 48 + int(0.8 * f.radius_px), det._dirs, 640, 480, 0, 0)
+        nk = 48 + int(0.8 * f.radius_px)
+        # as the detector calls it: a crop around the coarse circle, at its offset in the frame (every third frame
+        # the whole frame), rays in frame coordinates
+        reach = r0 + 0.5 * nk + 2.0
+        c0, c1 = max(int(gm - reach), 0), min(int(gm + reach) + 2, 640)
+        r0_, r1_ = max(int(gn - reach), 0), min(int(gn + reach) + 2, 480)
+        crop = (contrast, 0, 0) if n_frames % 3 == 0 else (np.ascontiguousarray(contrast[r0_:r1_, c0:c1]), c0, r0_)
+        n_frames += 1
+        args = (crop[0], gm, gn, r0, nk, det._dirs, 640, 480, crop[1], crop[2])
         a, b = edge_points_ref(*args), kernels.edge_points(*args)
         assert (a[2] == b[2]).all()
         n_ok += a[2].sum()
         np.testing.assert_allclose(a[0][a[2]], b[0][b[2]], atol=1e-9)
         np.testing.assert_allclose(a[1][a[2]], b[1][b[2]], atol=1e-9)
     assert n_ok > 40 * 64 * 0.5  # most rays found an edge: the comparison is not vacuous
-    ang = np.linspace(0, 6.0, 50)
-    m, n = 300 + 30 * np.cos(ang) + rng.normal(0, 0.2, 50), 200 + 31 * np.sin(ang) + rng.normal(0, 0.2, 50)
-    args = (m, n, 616.0, 616.0, 320.0, 240.0, -0.03, -0.06, 0.998, 4)
-    ra, rb = kernels.sphere_fit.py_func(*args), kernels.sphere_fit(*args)  # plain Python and compiled
-    np.testing.assert_allclose(ra[:3], rb[:3], atol=1e-12)
-    assert (ra[3] == rb[3]).all()
+
+
+def test_sphere_fit_against_least_squares_with_outliers():
+    # step 4 against an independent fit: silhouette rays of a known sphere (a cone about its direction w with
+    # cos(half-angle) c), 0.01 px of noise, 6 of 60 points moved 8-20 px (a distractor's edge). The kernel must
+    # drop exactly those and land on scipy's least squares of d . w(p, q) - c over the others
+    from scipy.optimize import least_squares
+
+    from visform.vision import kernels
+
+    rng = np.random.default_rng(9)
+    fx, fy, cx, cy = 616.0, 610.0, 330.0, 236.0
+    for trial in range(5):
+        p_t, q_t, c_t = rng.uniform(-0.4, 0.4), rng.uniform(-0.3, 0.3), math.cos(rng.uniform(0.02, 0.08))
+        w = np.array([p_t, q_t, 1.0]) / math.sqrt(p_t**2 + q_t**2 + 1)
+        e1 = np.cross(w, [0.0, 1.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(w, e1)
+        phi = rng.uniform(0, 2 * np.pi, 60)
+        d = c_t * w + math.sqrt(1 - c_t**2) * (np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2)
+        m = fx * d[:, 0] / d[:, 2] + cx + rng.normal(0, 0.01, 60)
+        n = fy * d[:, 1] / d[:, 2] + cy + rng.normal(0, 0.01, 60)
+        bad = np.zeros(60, bool)
+        bad[rng.choice(60, 6, replace=False)] = True
+        out = rng.uniform(8, 20, 6)
+        m[bad] += out * np.cos(phi[bad])
+        n[bad] += out * np.sin(phi[bad])
+        # an inexact start (as the detector's circle gives)
+        p0, q0, c0 = p_t + 0.01, q_t - 0.01, math.cos(math.acos(c_t) * 1.1)
+        p, q, c, keep = kernels.sphere_fit(m, n, fx, fy, cx, cy, p0, q0, c0, 8)
+        assert (keep == ~bad).all(), trial
+        ray = np.stack([(m - cx) / fx, (n - cy) / fy, np.ones(60)], axis=1)
+        ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+
+        def resid(x, r=ray[~bad]):
+            k = math.sqrt(x[0] ** 2 + x[1] ** 2 + 1)
+            return r @ np.array([x[0], x[1], 1.0]) / k - x[2]
+
+        ref = least_squares(resid, [p0, q0, c0], xtol=1e-15, ftol=1e-15, gtol=1e-15).x
+        np.testing.assert_allclose([p, q, c], ref, atol=1e-9)
+        np.testing.assert_allclose([p, q], [p_t, q_t], atol=1e-4)  # and near the truth: 0.01 px of noise
 
 
 def test_degenerate_edge_points_do_not_raise():

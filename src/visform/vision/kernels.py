@@ -3,7 +3,8 @@ compiled by numba, plain Python with ``NUMBA_DISABLE_JIT=1``.
 
 :func:`edge_points` (step 3 of :mod:`visform.vision.detect`), :func:`sphere_fit` (step 4) and
 :func:`composite_sphere` (the renderer's sphere). ``tests/test_vision.py`` and ``tests/test_scene.py``
-check them against independent vectorized numpy forms kept in the tests.
+check them against independent references: vectorized numpy forms of steps 3 and the sphere's compositing kept
+in ``tests/vision_reference.py``, and scipy's least squares for step 4 (with outliers to drop).
 """
 
 from __future__ import annotations
