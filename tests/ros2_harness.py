@@ -63,10 +63,11 @@ def publish(frames_path: str, out_path: str, scenario: str, robot: str, t0: floa
         labels[:] = [m.layout.dim[0].label]
         states.append(list(m.data))
     n.create_subscription(Float64MultiArray, f"/{robot}/visform_state", on_state, 50)
-    diags: list[tuple[int, str]] = []
+    diags: list[tuple[int, str, list[str]]] = []
     n.create_subscription(DiagnosticArray, "/diagnostics",
                           lambda m: diags.extend((int.from_bytes(x.level, "little") if isinstance(x.level, bytes)
-                                                  else int(x.level), x.message) for x in m.status), 10)
+                                                  else int(x.level), x.message, [kv.key for kv in x.values])
+                                                 for x in m.status), 10)
     result = {"ok": False}
     try:
         deadline = time.monotonic() + 60

@@ -102,6 +102,9 @@ def test_follower_node_over_dds(tmp_path):
     assert len(res["after_timeout"]) >= 10 and all(x == [0.0, 0.0] for x in res["after_timeout"])
     assert res["diag_after_timeout"] and res["diag_after_timeout"][-1][0] == 2  # ERROR
     assert "no image for more than 0.3 s" in res["diag_after_timeout"][-1][1]
+    # the keys both ROS versions publish (ros.core.diagnostic_values), with the step's timing and the last state
+    assert {"leader", "law", "frames", "step_ms_median", "step_ms_p99", "funnel_ratio", "lambda_hat", "error_px",
+            "lost_frames"} <= set(res["diag_after_timeout"][-1][2])
     # the state (Float64MultiArray without visform_msgs built), one per image: its labels, valid, v, omega
     from visform.ros.core import STATE_ARRAY_FIELDS
 

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from visform.ros import STATE_TYPE, require, state_msg_text
-from visform.ros.core import funnel_ratio
+from visform.ros.core import camera_matrices, funnel_ratio, yaw_quat
 
 
 def typestore():
@@ -91,8 +91,7 @@ def _ns(t: float) -> int:
 def camera_info_msg(ts, camera, t: float, frame: str):
     """sensor_msgs/msg/CameraInfo of the pinhole camera (no distortion)."""
     c = camera
-    K = np.array([c.fx, 0, c.cx, 0, c.fy, c.cy, 0, 0, 1], float)
-    Pm = np.array([c.fx, 0, c.cx, 0, 0, c.fy, c.cy, 0, 0, 0, 1, 0], float)
+    K, Pm = (np.array(m, float) for m in camera_matrices(c))
     return ts.types["sensor_msgs/msg/CameraInfo"](
         header=_header(ts, t, frame), height=c.height, width=c.width, distortion_model="plumb_bob",
         d=np.zeros(5), k=K, r=np.eye(3).ravel(), p=Pm, binning_x=0, binning_y=0,
@@ -107,11 +106,6 @@ def _transform(ts, t: float, parent: str, child: str, x: float, y: float, z: flo
             translation=T["geometry_msgs/msg/Vector3"](x=float(x), y=float(y), z=float(z)),
             rotation=T["geometry_msgs/msg/Quaternion"](x=float(quat[0]), y=float(quat[1]), z=float(quat[2]),
                                                        w=float(quat[3]))))
-
-
-def yaw_quat(theta: float) -> tuple[float, float, float, float]:
-    """The quaternion (x, y, z, w) of a rotation by theta about z."""
-    return (0.0, 0.0, math.sin(theta / 2), math.cos(theta / 2))
 
 
 # base frame (x forward, y left, z up) -> optical frame (z forward, x right, y down), as ROS cameras publish

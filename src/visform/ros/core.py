@@ -27,6 +27,38 @@ STATE_ARRAY_FIELDS = ("valid", "lost_frames", "clamped", "saturated", "pixel_m",
                       "v", "omega")
 
 
+def yaw_quat(theta: float) -> tuple[float, float, float, float]:
+    """The quaternion (x, y, z, w) of a rotation by theta about z."""
+    return (0.0, 0.0, math.sin(theta / 2), math.cos(theta / 2))
+
+
+def camera_matrices(camera: Camera) -> tuple[list[float], list[float]]:
+    """The row-major ``K`` (3 x 3) and ``P`` (3 x 4) of sensor_msgs/CameraInfo for the pinhole camera."""
+    c = camera
+    return ([c.fx, 0.0, c.cx, 0.0, c.fy, c.cy, 0.0, 0.0, 1.0],
+            [c.fx, 0.0, c.cx, 0.0, 0.0, c.fy, c.cy, 0.0, 0.0, 0.0, 1.0, 0.0])
+
+
+def camera_from_info(k, width: int, height: int) -> Camera:
+    """The pinhole camera of a CameraInfo's row-major ``K`` and image size (ROS 1 ``K``, ROS 2 ``k``)."""
+    return Camera(float(k[0]), float(k[4]), float(k[2]), float(k[5]), int(width), int(height))
+
+
+def diagnostic_values(core: FollowerCore, state: dict | None, step_s) -> list[tuple[str, str]]:
+    """The follower node's /diagnostics key/value pairs (both ROS versions): the tree, the step's time
+    (``step_s``: recent image-in to cmd_vel-out seconds) and the last frame's state."""
+    kv = [("leader", core.leader), ("law", core.law), ("frames", str(core.frames))]
+    if len(step_s):
+        ms = 1e3 * np.asarray(step_s)
+        kv += [("step_ms_median", f"{np.median(ms):.3f}"), ("step_ms_p99", f"{np.percentile(ms, 99):.3f}"),
+               ("step_ms_frames", str(len(ms)))]
+    if state is not None:
+        kv += [("funnel_ratio", f"{state['funnel_ratio']:.4g}"), ("lambda_hat", f"{state['lambda_hat']:.4g}"),
+               ("error_px", f"{state['error_px'][0]:.3f}, {state['error_px'][1]:.3f}"),
+               ("lost_frames", str(state["lost_frames"]))]
+    return kv
+
+
 def follower_index(scenario: Scenario, robot: str) -> int:
     """The follower index (into ``scenario.formation.followers``) of robot ``robot``; ValueError naming it."""
     fm = scenario.formation

@@ -16,9 +16,18 @@ import os
 import signal
 import threading
 import time
+from collections import deque
 
 from visform.ros import require, state_msg_text
-from visform.ros.core import FollowerCore, decode_compressed, decode_image, diagnostic, warm_up
+from visform.ros.core import (
+    FollowerCore,
+    camera_from_info,
+    decode_compressed,
+    decode_image,
+    diagnostic,
+    diagnostic_values,
+    warm_up,
+)
 
 ROS1_HINT = "rospy comes from Debian's packages: apt-get install python3-rospy python3-sensor-msgs " \
             "python3-geometry-msgs python3-diagnostic-msgs python3-genpy (then `make ros`, docs/ros.md)"
@@ -43,9 +52,13 @@ class _Follower:
     """The follower's state and callbacks (rospy calls them from its threads; one lock)."""
 
     def __init__(self, rospy, scenario, robot: str, argv: list[str]) -> None:
-        from diagnostic_msgs.msg import DiagnosticArray
+        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
         from geometry_msgs.msg import Twist, TwistStamped
 
+        # the message classes the callbacks make, bound once (not imported per frame)
+        self.Twist, self.TwistStamped = Twist, TwistStamped
+        self.DiagnosticArray, self.DiagnosticStatus, self.KeyValue = DiagnosticArray, DiagnosticStatus, KeyValue
+        self.step_s: deque[float] = deque(maxlen=500)  # image in to cmd_vel out, s (the diagnostics)
         self.rospy, self.robot = rospy, robot
         warm_up(scenario, robot)
         self.core = FollowerCore(scenario, robot)
@@ -61,12 +74,10 @@ class _Follower:
         self.last, self.timed_out, self.state, self.error = time.monotonic(), False, None, None
 
     def publish_cmd(self, v: float, w: float, stamp=None) -> None:
-        from geometry_msgs.msg import Twist, TwistStamped
-
-        tw = Twist()
+        tw = self.Twist()
         tw.linear.x, tw.angular.z = float(v), float(w)
         self.pub_cmd.publish(tw)
-        ts = TwistStamped()
+        ts = self.TwistStamped()
         ts.header.stamp = stamp if stamp is not None else self.rospy.Time.now()
         ts.header.frame_id = self.robot
         ts.twist = tw
@@ -74,6 +85,7 @@ class _Follower:
 
     def step(self, decode, header) -> None:
         with self.lock:
+            t_in = time.perf_counter()
             self.last = time.monotonic()
             self.timed_out = False
             try:
@@ -85,6 +97,7 @@ class _Follower:
                 v, w, s = 0.0, 0.0, None
             self.last = time.monotonic()
             self.publish_cmd(v, w, header.stamp)
+            self.step_s.append(time.perf_counter() - t_in)
             if s is not None:
                 self.state = s
                 m = self.State()
@@ -94,11 +107,8 @@ class _Follower:
                 self.pub_state.publish(m)
 
     def on_info(self, msg) -> None:
-        from visform.camera import Camera
-
         if self.use_info:
-            k = msg.K
-            cam = Camera(float(k[0]), float(k[4]), float(k[2]), float(k[5]), int(msg.width), int(msg.height))
+            cam = camera_from_info(msg.K, msg.width, msg.height)
             with self.lock:
                 try:
                     if self.core.set_camera(cam):
@@ -115,18 +125,12 @@ class _Follower:
                 self.publish_cmd(0.0, 0.0)
 
     def on_diag(self, _event) -> None:
-        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-
-        core = self.core
         with self.lock:
-            s, st = self.state, DiagnosticStatus(name=f"visform: {self.robot}", hardware_id=self.robot)
+            s, st = self.state, self.DiagnosticStatus(name=f"visform: {self.robot}", hardware_id=self.robot)
             level, st.message = diagnostic(s, self.timed_out, self.error, self.image_timeout)
-            st.level = getattr(DiagnosticStatus, level)
-            kv = [("leader", core.leader), ("law", core.law), ("frames", str(core.frames))]
-            if s is not None:
-                kv += [("funnel_ratio", f"{s['funnel_ratio']:.4g}"), ("lambda_hat", f"{s['lambda_hat']:.4g}")]
-            st.values = [KeyValue(key=k, value=v) for k, v in kv]
-        arr = DiagnosticArray(status=[st])
+            st.level = getattr(self.DiagnosticStatus, level)
+            st.values = [self.KeyValue(key=k, value=v) for k, v in diagnostic_values(self.core, s, self.step_s)]
+        arr = self.DiagnosticArray(status=[st])
         arr.header.stamp = self.rospy.Time.now()
         self.pub_diag.publish(arr)
 

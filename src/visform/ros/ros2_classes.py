@@ -13,16 +13,19 @@ from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
-from visform.camera import Camera
 from visform.ros.core import (
     STATE_ARRAY_FIELDS,
     FollowerCore,
     SilPlant,
+    camera_from_info,
+    camera_matrices,
     decode_compressed,
     decode_image,
     diagnostic,
+    diagnostic_values,
     state_array,
     warm_up,
+    yaw_quat,
 )
 from visform.ros.ros2_node import _qos, _stamp_s, _state_type, _to_stamp
 
@@ -68,8 +71,7 @@ class FollowerNode(Node):
     def on_info(self, msg) -> None:
         if not self.use_camera_info:
             return
-        k = msg.k
-        cam = Camera(float(k[0]), float(k[4]), float(k[2]), float(k[5]), int(msg.width), int(msg.height))
+        cam = camera_from_info(msg.k, msg.width, msg.height)
         try:
             if self.core.set_camera(cam):
                 self.get_logger().info(f"camera intrinsics from camera_info: {cam}")
@@ -140,16 +142,7 @@ class FollowerNode(Node):
         s = self.last_state
         level, st.message = diagnostic(s, self.timed_out, self.error, self.image_timeout)
         st.level = getattr(DiagnosticStatus, level)
-        kv = [("leader", self.core.leader), ("law", self.core.law), ("frames", str(self.core.frames))]
-        if self.step_s:
-            ms = 1e3 * np.array(self.step_s)
-            kv += [("step_ms_median", f"{np.median(ms):.3f}"), ("step_ms_p99", f"{np.percentile(ms, 99):.3f}"),
-                   ("step_ms_frames", str(len(ms)))]
-        if s is not None:
-            kv += [("funnel_ratio", f"{s['funnel_ratio']:.4g}"), ("lambda_hat", f"{s['lambda_hat']:.4g}"),
-                   ("error_px", f"{s['error_px'][0]:.3f}, {s['error_px'][1]:.3f}"),
-                   ("lost_frames", str(s["lost_frames"]))]
-        st.values = [KeyValue(key=k, value=v) for k, v in kv]
+        st.values = [KeyValue(key=k, value=v) for k, v in diagnostic_values(self.core, s, self.step_s)]
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()
         arr.status = [st]
@@ -168,8 +161,11 @@ class SimNode(Node):
         fm = plant.formation
         followers = fm.follower_names
         L = int(scenario.loop_params().latency[0])
-        self.fm, self.followers, self.cam = fm, followers, fm.camera
-        self.lockstep = lockstep
+        self.names, self.followers = fm.names, followers
+        cam = fm.camera
+        K, P = camera_matrices(cam)
+        self.info = CameraInfo(height=cam.height, width=cam.width, distortion_model="plumb_bob", k=K, p=P,
+                               r=[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0], d=[0.0] * 5)  # the header per frame
         self.reply_timeout = reply_timeout
         self.pub_img = [self.create_publisher(Image, f"/{r}/camera/image_raw", 10) for r in followers]
         self.pub_info = [self.create_publisher(CameraInfo, f"/{r}/camera/camera_info", 10) for r in followers]
@@ -185,7 +181,7 @@ class SimNode(Node):
             self.create_subscription(Twist, f"/{r}/cmd_vel", lambda m, j=j: self.on_cmd(j, m), 10)
             self.create_subscription(TwistStamped, f"/{r}/cmd_vel_stamped", lambda m, j=j: self.on_cmd_st(j, m), 10)
         self.finished = False
-        self.wall0 = time.perf_counter()
+        self.wall0 = math.nan  # run_sim starts the clock once the follower nodes listen
         self.waiting_since: float | None = None
         self.error: str | None = None
         self.sent = -1
@@ -206,18 +202,13 @@ class SimNode(Node):
     def publish_frame(self) -> None:
         t = self.plant.t()
         imgs = self.plant.images()
-        cam = self.cam
+        info = self.info
         for j, img in enumerate(imgs):  # every follower's view of the whole scene (SilPlant.images)
-            msg = Image(height=cam.height, width=cam.width, encoding="rgb8", is_bigendian=0, step=cam.width * 3)
+            msg = Image(height=info.height, width=info.width, encoding="rgb8", is_bigendian=0, step=info.width * 3)
             _to_stamp(msg.header.stamp, t)
             msg.header.frame_id = f"{self.followers[j]}/camera"
             msg.data = np.ascontiguousarray(img).tobytes()
-            info = CameraInfo(height=self.cam.height, width=self.cam.width, distortion_model="plumb_bob")
             info.header = msg.header
-            info.k = [self.cam.fx, 0.0, self.cam.cx, 0.0, self.cam.fy, self.cam.cy, 0.0, 0.0, 1.0]
-            info.p = [self.cam.fx, 0.0, self.cam.cx, 0.0, 0.0, self.cam.fy, self.cam.cy, 0.0, 0.0, 0.0, 1.0, 0.0]
-            info.r = [1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0]
-            info.d = [0.0] * 5
             self.pub_info[j].publish(info)
             self.pub_img[j].publish(msg)
         self.publish_poses(t)
@@ -226,23 +217,23 @@ class SimNode(Node):
     def publish_poses(self, t: float) -> None:
         if TFMessage is not None:
             out = TFMessage()
-            for i, r in enumerate(self.fm.names):
+            for i, r in enumerate(self.names):
                 tr = TransformStamped()
                 _to_stamp(tr.header.stamp, t)
                 tr.header.frame_id, tr.child_frame_id = "world", r
                 x, y, th = self.plant.poses[0, i]
                 tr.transform.translation.x, tr.transform.translation.y = float(x), float(y)
-                tr.transform.rotation.z, tr.transform.rotation.w = math.sin(th / 2), math.cos(th / 2)
+                _, _, tr.transform.rotation.z, tr.transform.rotation.w = yaw_quat(th)
                 out.transforms.append(tr)
             self.pub_tf.publish(out)
             return
-        for i, _name in enumerate(self.fm.names):
+        for i in range(len(self.names)):
             p = PoseStamped()
             _to_stamp(p.header.stamp, t)
             p.header.frame_id = "world"
             x, y, th = self.plant.poses[0, i]
             p.pose.position.x, p.pose.position.y = float(x), float(y)
-            p.pose.orientation.z, p.pose.orientation.w = math.sin(th / 2), math.cos(th / 2)
+            _, _, p.pose.orientation.z, p.pose.orientation.w = yaw_quat(th)
             self.pub_pose[i].publish(p)
 
     def apply(self, cmd: np.ndarray) -> None:
