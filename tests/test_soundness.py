@@ -195,3 +195,25 @@ def test_a_run_gives_the_same_numbers_whatever_ran_before_it_in_the_process(tmp_
 
     alone = [ratios(i)[0] for i in runs]  # each compiles its latency's specialization
     assert ratios(runs[2], runs[1], runs[0], runs[1]) == [alone[2], alone[1], alone[0], alone[1]]
+
+
+def test_the_summary_counts_the_certificate_over_the_certified_law_alone(tmp_path):
+    # a grid of two laws with certify = true: the paper law's cells get no certificate columns (its rows have no
+    # uncertified frames to count: 'every frame certified' would be vacuous there), the certified law's do,
+    # and they equal the same counts taken by hand from results.parquet
+    import tomli_w
+
+    d = tomllib.loads(small(tmp_path, runs=6, duration=1.0).read_text())
+    d["grid"] = {"controller.law": ["paper", "certified"]}
+    (tmp_path / "two_laws.toml").write_text(tomli_w.dumps(d))
+    spec = sw.load_sweep(tmp_path / "two_laws.toml")
+    res = sw.run_sweep(spec, tmp_path / "o", workers=1)
+    rows = [x for x in pq.read_table(res).to_pylist() if x["status"] == "ok"]
+    assert {x["law"] for x in rows} == {"paper", "certified"}  # the law column, written in every sweep
+    cells = {r["value"]: r for r in sw.summarize(res, spec) if r["parameter"] == "controller.law"}
+    assert np.isnan(cells["paper"]["certified_fraction"]) and np.isnan(cells["paper"]["zero_uncertified_fraction"])
+    mine = [x for x in rows if x["law"] == "certified"]
+    c = cells["certified"]
+    assert c["certified_fraction"] == pytest.approx(np.mean([x["certified"] for x in mine]))
+    assert c["zero_uncertified_fraction"] == pytest.approx(np.mean([x["uncertified_frames"] == 0 for x in mine]))
+    assert c["violations"] == sum(x["fov_violated"] or x["max_funnel_ratio"] >= 1 for x in mine)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import signal
 from contextlib import contextmanager
 from pathlib import Path
@@ -326,7 +327,7 @@ def _print_summary(spec, results: Path, out_dir: Path) -> None:
     rows = sw.summarize(results, spec)
     pngs = sw.plot_summary(rows, out_dir)
     cols = ["parameter", "value", "runs", "followers", "violation_rate", "steady_state_error_px_median", "refused"]
-    if rows and any(r["zero_uncertified_fraction"] < 1 for r in rows if r["followers"]):  # the certified law ran
+    if any(math.isfinite(r["zero_uncertified_fraction"]) for r in rows):  # the certified law ran (NaN elsewhere)
         cols.append("zero_uncertified_fraction")
     if rows and "certified_fraction" in rows[0]:  # certify = true: the offline verdicts
         cols += ["certified_fraction", "violations_certified", "violation_rate_uncertified"]

@@ -23,8 +23,8 @@ METRIC_KEYS = ("fov_violated", "max_funnel_ratio", "max_paper_funnel_ratio", "st
 
 # with ``certify = true``: each follower's offline verdict (visform.control.certificate.certify, analyse=False)
 # for the run's scenario (its drawn keys and start poses): the certified law's guarantee for the declared bounds
-# (``law``: the law the follower runs; the verdict is the certified law's whatever it runs)
-CERTIFY_KEYS = ("law", "certified", "certify_fails_at_s", "certify_reason")
+# (the verdict is the certified law's whatever law the row's follower runs: the ``law`` column, in every sweep)
+CERTIFY_KEYS = ("certified", "certify_fails_at_s", "certify_reason")
 
 _POSE_KEY = re.compile(r"^robots\[(\d+)\]\.pose$")
 
@@ -90,7 +90,7 @@ def offline_verdicts(s: scn.Scenario) -> dict[str, dict[str, Any]]:
     (computed for the certified law with the bounds ``s`` declares, whatever law it runs)."""
     from visform.control.certificate import certify
 
-    return {v.follower: {"law": v.law, "certified": bool(v.holds), "certify_fails_at_s": v.fails_at_s,
+    return {v.follower: {"certified": bool(v.holds), "certify_fails_at_s": v.fails_at_s,
                          "certify_reason": v.reason}
             for v in certify(s, analyse=False)}
 
@@ -170,7 +170,7 @@ def _run_chunk(sweep: Sweep, first: int, stop: int, parallel: bool) -> dict[str,
         else:
             metrics = [r.metrics()["followers"] for r in simulate_batch(runs, rngs=rngs)]
         for n, ((i, flat, *_), m) in enumerate(zip(items, metrics)):
-            rows[i] = [{"run": i, "follower": fname, "status": "ok", "engine": engine, **flat,
+            rows[i] = [{"run": i, "follower": fname, "status": "ok", "engine": engine, "law": fm["law"], **flat,
                         **{k: fm[k] for k in METRIC_KEYS}} for fname, fm in m.items()]
             if sweep.certify:
                 verdicts = offline_verdicts(runs[n])
@@ -178,7 +178,7 @@ def _run_chunk(sweep: Sweep, first: int, stop: int, parallel: bool) -> dict[str,
                     r.update(verdicts[r["follower"]])
     ordered = [r for i in sorted(rows) for r in rows[i]]
     params = sorted({k for r in ordered for k in r if k.startswith("param.")})
-    keys = ["run", "follower", "status", "engine"] + params + list(METRIC_KEYS)
+    keys = ["run", "follower", "status", "engine", "law"] + params + list(METRIC_KEYS)
     if sweep.certify:
         keys += list(CERTIFY_KEYS)
     return {k: [r.get(k, None) for r in ordered] for k in keys}

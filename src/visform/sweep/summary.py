@@ -20,10 +20,13 @@ def summarize(results: Path, sweep: Sweep) -> list[dict[str, Any]]:
     """
     # a one-value grid key (a setting held fixed across the sweep) has nothing to compare
     keys = [k for k, v in sweep.grid.items() if len(v) > 1] + [k for k, d in sweep.random.items() if "perturb" not in d]
-    names = (["run", "status", "fov_violated", "max_funnel_ratio", "steady_state_error_px", "uncertified_frames"]
-             + [f"param.{k}" for k in keys])
+    names = (["run", "status", "law", "fov_violated", "max_funnel_ratio", "steady_state_error_px",
+              "uncertified_frames"] + [f"param.{k}" for k in keys])
     column, have = _columns(results, names + ["certified"])
     ok = column("status", "") == "ok"
+    # the certificate's columns speak of the certified law's rows (a results file from before the law column:
+    # every row, as then)
+    law_cert = column("law", "") == "certified" if "law" in have else np.ones(len(ok), bool)
     viol, _ = _violations(column)
     sse = column("steady_state_error_px", float("nan")).astype(float)
     uncert = column("uncertified_frames", 0).astype(float)  # frames without a certificate (0 but the certified law)
@@ -35,16 +38,18 @@ def summarize(results: Path, sweep: Sweep) -> list[dict[str, Any]]:
     def add(parameter: str, value: str, sel: np.ndarray) -> None:
         s = sel & ok
         nan = float("nan")
+        sc = s & law_cert  # the certified law's follower runs of the cell
         row = {"parameter": parameter, "value": value, "runs": int(len(np.unique(run[sel]))),
-               "followers": int(s.sum()), "violation_rate": float(viol[s].mean()) if s.any() else nan,
+               "followers": int(s.sum()), "violations": int(viol[s].sum()),
+               "violation_rate": float(viol[s].mean()) if s.any() else nan,
                "steady_state_error_px_median": float(np.nanmedian(sse[s])) if s.any() else nan,
                "refused": int((sel & ~ok).sum()),
-               "zero_uncertified_fraction": float((uncert[s] == 0).mean()) if s.any() else nan}
+               "zero_uncertified_fraction": float((uncert[sc] == 0).mean()) if sc.any() else nan}
         if certified is not None:
-            c = s & certified
-            row["certified_fraction"] = float(certified[s].mean()) if s.any() else nan
-            row["violations_certified"] = int(viol[c].sum())
-            row["violation_rate_uncertified"] = float(viol[s & ~certified].mean()) if (s & ~certified).any() else nan
+            row["certified_fraction"] = float(certified[sc].mean()) if sc.any() else nan
+            row["violations_certified"] = int(viol[sc & certified].sum()) if sc.any() else nan
+            u = sc & ~certified
+            row["violation_rate_uncertified"] = float(viol[u].mean()) if u.any() else nan
         rows.append(row)
 
     params = {k: column(f"param.{k}") for k in keys}
