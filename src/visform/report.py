@@ -383,14 +383,20 @@ def _violation_plot(key: str, rows: list[dict]) -> bytes:
     return figures.render(fig)
 
 
+def _violation_count(r: dict) -> tuple[int, int]:
+    """``(violations, followers)`` of a summary row (a summary.json from before the count: from the rate)."""
+    n = int(r["followers"])
+    if "violations" in r:
+        return int(r["violations"]), n
+    return int(round((_num(r["violation_rate"]) or 0.0) * n)), n
+
+
 def _wilson_errors(rows: list[dict]):
-    """``(rate, yerr)`` of rows with ``violation_rate`` and ``followers``: the 95 % Wilson interval as error bars."""
+    """``(rate, yerr)`` of summary rows: the rate and its 95 % Wilson interval as error bars."""
     import numpy as np
 
-    n = np.array([int(r["followers"]) for r in rows])
     rate = np.array([_num(r["violation_rate"]) if _num(r["violation_rate"]) is not None else np.nan for r in rows])
-    k = np.where(np.isfinite(rate), np.round(rate * n), 0).astype(int)
-    ci = np.array([wilson_interval(int(a), int(b)) for a, b in zip(k, n)]).reshape(-1, 2)
+    ci = np.array([wilson_interval(*_violation_count(r)) for r in rows]).reshape(-1, 2)
     return rate, [np.maximum(rate - ci[:, 0], 0), np.maximum(ci[:, 1] - rate, 0)]  # >= 0 to the last bit
 
 
@@ -428,21 +434,6 @@ def rerun_command(base: str, params: dict[str, Any]) -> str:
     return f"visform run {shlex.quote(base)} {sets}".rstrip()
 
 
-def _sweep_table(results: Path):
-    try:
-        import pyarrow.parquet as pq
-    except ImportError as exc:  # pragma: no cover - depends on the environment
-        raise ImportError("a sweep report reads Parquet: pip install 'visform[sweep]'") from exc
-    schema = pq.read_schema(results)
-    params = [n for n in schema.names if n.startswith("param.")]
-    want = [
-        c
-        for c in ("run", "follower", "status", "fov_violated", "max_funnel_ratio", "steady_state_error_px")
-        if c in schema.names
-    ]
-    return pq.read_table(results, columns=want + params), params
-
-
 def _sweep_sources(sweep_file: Path | None) -> tuple[str, str | None, str | None]:
     """The base scenario's path as the rerun commands name it, the sweep file's text and the base's text."""
     base, sweep_text, base_text = "BASE.toml", None, None
@@ -469,9 +460,7 @@ def _followers_section(col: dict, ok, fov, ratio, viol) -> str:
 
     head = ["follower", "verdict", "runs", "violations", "violation rate", "95 % Wilson", "median steady px",
             "worst funnel ratio"]
-    sse = np.array(
-        [_num(x) if _num(x) is not None else np.nan for x in col.get("steady_state_error_px", [None] * len(ok))]
-    )
+    sse = col["steady_state_error_px"]
     fol = np.array(col["follower"])
     trs = []
     for f in [f for f in dict.fromkeys(col["follower"]) if f]:
@@ -503,7 +492,7 @@ def _keys_section(summary: list[dict]) -> str:
         for r in sub:
             n = int(r["followers"])
             rate = _num(r["violation_rate"])
-            lo, hi = wilson_interval(int(round((rate or 0) * n)), n)
+            lo, hi = wilson_interval(*_violation_count(r))
             srows.append(("", "", [html.escape(str(r["value"])), str(r["runs"]), str(n), _fmt(rate),
                                    f"[{lo:.3f}, {hi:.3f}]", _fmt(r.get("steady_state_error_px_median"), "{:.2f}"),
                                    str(r.get("refused", 0))]))
@@ -526,7 +515,8 @@ def _worst_section(col: dict, params: list[str], ok, fov, ratio, runs, base: str
     for r, (sc, i) in sorted(worst.items(), key=lambda kv: -kv[1][0])[:WORST_RUNS]:
         if sc == -np.inf:
             break
-        p = {k[len("param.") :]: col[k][i] for k in params}
+        # numpy cells (a start pose: an array) as Python values, as --set writes them
+        p = {k[len("param.") :]: getattr(col[k][i], "tolist", lambda v=col[k][i]: v)() for k in params}
         cls, words = verdict(fov[i], ratio[i])
         cmd = rerun_command(base, p)
         rerun = (f"<code>{html.escape(cmd)}</code><br><code>visform sweep {html.escape(shlex.quote(str(folder)))} "
@@ -557,14 +547,17 @@ def sweep_report(folder: Path, sweep_file: Path | None = None) -> str:
     results = folder / "results.parquet"
     if not results.exists():
         raise ReportError(f"{folder}: no results.parquet (is this a sweep folder?)")
-    t, params = _sweep_table(results)
-    col = {n: t.column(n).to_pylist() for n in t.column_names}
-    ok = np.array([s == "ok" for s in col["status"]])
-    fov = np.array([_truthy(x) for x in col.get("fov_violated", [None] * len(ok))])
-    ratio = np.array(
-        [_num(x) if _num(x) is not None else np.nan for x in col.get("max_funnel_ratio", [None] * len(ok))]
-    )
-    viol = ok & (fov | (ratio >= 1.0))
+    from visform.sweep.summary import _columns, _violations  # pyarrow when it reads: an error names the extra
+
+    names = ["run", "follower", "status", "fov_violated", "max_funnel_ratio", "steady_state_error_px"]
+    column, have = _columns(results, names, prefix="param.")  # the same reader and violation rule as the summary
+    params = sorted(n for n in have if n.startswith("param."))
+    col = {n: column(n) for n in ["run", "follower", "status", *params]}
+    col["steady_state_error_px"] = column("steady_state_error_px", float("nan")).astype(float)
+    ok = column("status", "") == "ok"
+    fov = column("fov_violated", False).astype(bool)
+    viol, ratio = _violations(column)
+    viol &= ok
     runs = np.array(col["run"])
     base, sweep_text, base_text = _sweep_sources(sweep_file)
     parts = [_followers_section(col, ok, fov, ratio, viol), _keys_section(summary),

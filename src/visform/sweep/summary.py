@@ -160,12 +160,14 @@ def plot_summary(rows: list[dict[str, Any]], out: Path) -> list[Path]:
     return paths
 
 
-def _columns(results: Path, names: list[str]):
-    """Read the columns ``names`` of a results file (those it has); ``column(name, fill)`` gives one as an array,
-    nulls (and a column the file lacks) as ``fill``. Returns ``(column, the names the file has)``."""
+def _columns(results: Path, names: list[str], prefix: str | None = None):
+    """Read the columns ``names`` of a results file (those it has), and every column whose name starts with
+    ``prefix``; ``column(name, fill)`` gives one as an array, nulls (and a column the file lacks) as ``fill``.
+    Returns ``(column, the names the file has)``."""
     _, pq = _require_pyarrow()
     have = set(pq.read_schema(results).names)
-    t = pq.read_table(results, columns=[n for n in dict.fromkeys(names) if n in have])
+    extra = sorted(n for n in have if prefix is not None and n.startswith(prefix))
+    t = pq.read_table(results, columns=[n for n in dict.fromkeys([*names, *extra]) if n in have])
 
     def column(name: str, fill=None) -> np.ndarray:
         if name not in t.column_names:
