@@ -77,12 +77,15 @@ def test_soundness_columns_summary_and_cli(tmp_path):
     sound = json.loads((out / "soundness.json").read_text())
     assert sound == sw.soundness(out / "results.parquet")
     n_cert = sum(verdicts)
+    assert 0 < n_cert < len(rows)  # the premise: both kinds of verdict, so the counts below are not vacuous
     assert sound["certified"] == n_cert and sound["follower_runs"] == len(rows)
     assert sound["uncertified"] == len(rows) - n_cert
     assert math.isclose(sound["certified_fraction"], n_cert / len(rows))
     viol = [x["fov_violated"] or x["max_funnel_ratio"] >= 1 for x in rows]
     assert sound["violations_certified"] == sum(v and c for v, c in zip(viol, verdicts))
     assert sound["violations_certified"] == 0, [x for x, v, c in zip(rows, viol, verdicts) if v and c]
+    z2 = 1.959964**2  # 0 of n: the 95 % Wilson upper bound is z^2 / (n + z^2)
+    assert math.isclose(sound["violation_rate_certified_upper95"], z2 / (n_cert + z2), rel_tol=1e-12)
     assert sound["certified_with_uncertified_frames"] == sum(
         c and x["uncertified_frames"] > 0 for x, c in zip(rows, verdicts))
     summary = json.loads((out / "summary.json").read_text())

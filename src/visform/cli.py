@@ -349,8 +349,9 @@ def _print_summary(spec, results: Path, out_dir: Path) -> None:
     if sound is not None:
         out.print(f"offline certificate: {sound['certified']} of {sound['follower_runs']} follower runs of the "
                   f"certified law certified ({_fmt(sound['certified_fraction'])}), "
-                  f"{sound['violations_certified']} of them violating "
-                  f"(worst funnel ratio {_fmt(sound['max_funnel_ratio_certified'])}), "
+                  f"{sound['violations_certified']} of them violating (95 % upper bound on the rate "
+                  f"{_fmt(sound['violation_rate_certified_upper95'])}; "
+                  f"worst funnel ratio {_fmt(sound['max_funnel_ratio_certified'])}), "
                   f"{sound['certified_with_uncertified_frames']} with uncertified frames; violation rate of the "
                   f"uncertified {_fmt(sound['violation_rate_uncertified'])} ({sound['violations_uncertified']} of "
                   f"{sound['uncertified']})", markup=False, highlight=False)

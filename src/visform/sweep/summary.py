@@ -201,6 +201,8 @@ def soundness(results: Path) -> dict[str, Any]:
     unc = ok & ~cert
     uncert_frames = column("uncertified_frames", 0).astype(int)
     bad = np.flatnonzero(cert & viol)
+    from visform.report import wilson_interval
+
     return {
         "runs": int(len(np.unique(column("run", -1)[ok]))),
         "follower_runs": int(ok.sum()),
@@ -208,6 +210,8 @@ def soundness(results: Path) -> dict[str, Any]:
         "certified": int(cert.sum()),
         "certified_fraction": float(cert.sum() / ok.sum()) if ok.any() else float("nan"),
         "violations_certified": int(bad.size),
+        # "0 violations" out of n is a bound, not a zero: the 95 % Wilson upper end of the violation rate
+        "violation_rate_certified_upper95": wilson_interval(int(bad.size), int(cert.sum()))[1],
         "violating_certified_runs": [int(x) for x in column("run", -1)[bad][:20]],
         "max_funnel_ratio_certified": float(ratio[cert].max()) if cert.any() else float("nan"),
         "uncertified": int(unc.sum()),
