@@ -228,3 +228,21 @@ def test_mujoco_plant_breaks_the_declared_lag():
     assert not v.holds and "limits.velocity_lag_s" in v.reason and "MuJoCo" in v.reason
     (k,) = certify(scn.load("scenarios/mujoco_certified.toml", ['measurement.source="geometric"']))
     assert k.holds, k.reason
+
+
+@pytest.mark.parametrize("tau", [0.0, 0.008, 0.05])
+def test_declared_lag_averaged_over_each_sample_by_quadrature(tau):
+    # what plant_check compares a measured (pose-difference) step response with: the declared lag's mean over
+    # each sample; a plant that follows the declared lag exactly departs from it by nothing, not by the ~1 % a
+    # midpoint value gives at tau = 8 ms
+    from visform.sim.identify import PLANT_TOLERANCE, declared_mean
+
+    dt, step = 0.004, 0.25
+    t = (np.arange(100) + 0.5) * dt
+    got = declared_mean(t, step, tau)
+    u = (lambda s: step) if tau == 0 else (lambda s: step * -math.expm1(-s / tau))
+    want = np.array([quad(u, a - 0.5 * dt, a + 0.5 * dt)[0] / dt for a in t])
+    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
+    if tau == 0.008:  # a fast loop: where the sample's midpoint misleads most
+        midpoint = step * -np.expm1(-t / tau)
+        assert np.abs(midpoint - want).max() / step > 0.3 * PLANT_TOLERANCE  # the bias the mean removes

@@ -26,8 +26,8 @@ class LagFit:
 
 
 def lag_response(t: Array, step: float, tau: float, gain: float = 1.0, delay: float = 0.0) -> Array:
-    """A first-order lag's response to ``step`` from rest: ``gain step (1 - exp(-(t - delay)/tau))``, 0 before
-    ``delay`` (``tau = 0``: the step itself)."""
+    """The fitting model: a first-order lag's response to ``step`` from rest with a gain and a dead time,
+    ``gain step (1 - exp(-(t - delay)/tau))``, 0 before ``delay`` (``tau = 0``: the step itself)."""
     r = np.clip(np.asarray(t, float) - delay, 0.0, None)
     return gain * step * -np.expm1(-r / max(tau, 1e-12))
 
@@ -76,6 +76,22 @@ def mujoco_step_response(scenario, follower: int = 0, v: float = 0.0, omega: flo
     return t, speed, turn
 
 
+def declared_mean(t: Array, step: float, tau: float) -> Array:
+    """The declared lag's velocity after ``step`` from rest, averaged over each sample ``[t - dt/2, t + dt/2]`` (what
+    :func:`mujoco_step_response` measures, a difference of poses): from the law's own model of the lag,
+    ``int_0^t u_a = a step`` with :func:`visform.control.certified.lag_mean_k` (a midpoint value instead is off
+    by up to ~1 % of the step for tau = 8 ms at dt = 4 ms)."""
+    from visform.control.certified import lag_mean_k
+    from visform.jit import batch
+
+    t = np.asarray(t, float)
+    dt = float(t[1] - t[0]) if t.size > 1 else 0.0
+    integral = batch(lag_mean_k, 2)
+    a1, _ = integral(t + 0.5 * dt, tau)
+    a0, _ = integral(t - 0.5 * dt, tau)
+    return step * (a1 - a0) / dt
+
+
 PLANT_TOLERANCE = 0.02  # largest departure from the declared lag, as a fraction of the step, the check accepts
 
 
@@ -89,7 +105,7 @@ def plant_check(scenario, follower: int = 0) -> list[str]:
     for c, (name, step) in enumerate((("v", 0.5 * lim.v_max), ("omega", 0.5 * lim.omega_max))):
         t, sp, tu = mujoco_step_response(scenario, follower, **{name: step})
         y = (sp, tu)[c]
-        declared = lag_response(t, step, tau[c])
+        declared = declared_mean(t, step, tau[c])
         worst = float(np.abs(y - declared).max() / abs(step))
         if worst > PLANT_TOLERANCE:
             fit = fit_first_order_lag(t, y, step)
@@ -101,4 +117,4 @@ def plant_check(scenario, follower: int = 0) -> list[str]:
     return problems
 
 
-__all__ = ["LagFit", "fit_first_order_lag", "lag_response", "mujoco_step_response", "plant_check"]
+__all__ = ["LagFit", "declared_mean", "fit_first_order_lag", "lag_response", "mujoco_step_response", "plant_check"]
