@@ -133,12 +133,10 @@ def _ray_chunk(sweep: Sweep, k: int) -> dict[str, list]:
 
 def _base_value(base: dict, key: str):
     """The base scenario's value of a dotted key (None where the file leaves it to the default)."""
-    node = base
-    for part in key.split("."):
-        if not isinstance(node, dict) or part not in node:
-            return None
-        node = node[part]
-    return node
+    try:
+        return scn.get_key(base, key)
+    except (KeyError, IndexError, TypeError):
+        return None
 
 
 def _possible(sweep: Sweep, key: str, base_value) -> set | None:
