@@ -162,7 +162,7 @@ def test_a_ray_task_compiles_its_chunks_kernels_under_the_cache_lock_once_per_pr
     first = backends._ray_chunk(spec, 0)
     base = scn.load(ROOT / "scenarios" / "paper_case1_50hz.toml").spec  # no key of the grid changes the kernels
     assert held == [True]
-    assert backends._WARM == {(str(base.sim.latency_frames), base.sim.mode, base.measurement.source)}
+    assert backends._WARM == {(str(base.sim.latency_frames), base.measurement.source)}
     assert first == sw.run_chunk(spec, *spec.chunks()[0], parallel=False)  # the rows of the chunk, as always
     backends._ray_chunk(spec, 1)
     assert held == [True]  # nothing new to compile: no lock

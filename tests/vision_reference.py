@@ -5,7 +5,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from visform.vision import kernels
+# the detector's constants, written out (a changed constant in visform.vision.kernels must show as a difference)
+STEP = 0.25  # px between samples along a ray
+N_LEVEL = 8  # samples at each end of a ray for the inside and outside levels
+MIN_CONTRAST = 20.0
 
 
 def _bilinear_ref(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -24,15 +27,15 @@ def edge_points_ref(contrast, gm, gn, r_first, nk, dirs, W, H, ox, oy):
     """Sub-pixel silhouette points along rays (frame coordinates) and which rays gave one.
 
     ``contrast`` is the R - B channel of a crop at offset ``(ox, oy)``; rays start at
-    ``(gm, gn)`` and are sampled at ``r_first + kernels.STEP k``, ``k < nk``. A ray's edge is its last
-    crossing, downwards, of the level half-way between its first and last ``kernels.N_LEVEL`` samples.
+    ``(gm, gn)`` and are sampled at ``r_first + STEP k``, ``k < nk``. A ray's edge is its last
+    crossing, downwards, of the level half-way between its first and last ``N_LEVEL`` samples.
     """
-    radii = r_first + kernels.STEP * np.arange(nk)
+    radii = r_first + STEP * np.arange(nk)
     xs = gm - ox + dirs[:, :1] * radii
     ys = gn - oy + dirs[:, 1:] * radii
     prof = _bilinear_ref(contrast, xs, ys)
-    inside = prof[:, :kernels.N_LEVEL].mean(axis=1)
-    outside = prof[:, -kernels.N_LEVEL:].mean(axis=1)
+    inside = prof[:, :N_LEVEL].mean(axis=1)
+    outside = prof[:, -N_LEVEL:].mean(axis=1)
     level = 0.5 * (inside + outside)
     above = prof > level[:, None]
     cross = above[:, :-1] & ~above[:, 1:]
@@ -41,11 +44,11 @@ def edge_points_ref(contrast, gm, gn, r_first, nk, dirs, W, H, ox, oy):
     rows = np.arange(len(dirs))
     p0, p1 = prof[rows, last], prof[rows, last + 1]
     with np.errstate(divide="ignore", invalid="ignore"):
-        r = radii[last] + (p0 - level) / (p0 - p1) * kernels.STEP
+        r = radii[last] + (p0 - level) / (p0 - p1) * STEP
         ex = gm + dirs[:, 0] * r
         ey = gn + dirs[:, 1] * r
     off = (xs[:, -1] + ox < 0) | (xs[:, -1] + ox > W - 1) | (ys[:, -1] + oy < 0) | (ys[:, -1] + oy > H - 1)
-    ok = has & (inside - outside > kernels.MIN_CONTRAST) & ~off & np.isfinite(r)
+    ok = has & (inside - outside > MIN_CONTRAST) & ~off & np.isfinite(r)
     ok &= (ex > 1.0) & (ex < W - 2.0) & (ey > 1.0) & (ey < H - 2.0)
     return ex, ey, ok
 

@@ -56,14 +56,15 @@ def _worker_chunk(sweep: Sweep, first: int, stop: int, part: Path | None = None)
     return cols if part is None else _write_part(part, cols)
 
 
-KERNEL_KEYS = ("sim.latency_frames", "sim.mode", "measurement.source")  # what changes the kernels a run compiles
+# what changes the kernels a run compiles (sim.mode does not vary: check_sweep refuses a continuous grid point)
+KERNEL_KEYS = ("sim.latency_frames", "measurement.source")
 CANDIDATES = 20  # runs of a combination the warm-up may try (a refused start compiles nothing: the next is tried)
 
 
 def warm_up(sweep: Sweep, todo: list[int]) -> list[int]:
     """Compile, in this process, every specialization of the kernels the workers will call: one run of each
     combination of :data:`KERNEL_KEYS` the chunks ``todo`` hold (the latency sets the state records' layout, and
-    so the kernels' specializations; the mode and the source choose the engine and its kernels), with the
+    so the kernels' specializations; the source chooses the engine and its kernels), with the
     workers' serial engine. Returns the runs that compiled (one per combination; a refused candidate compiles
     nothing and the next of its combination is tried).
 
