@@ -38,7 +38,7 @@ from visform.control.sampled import sampled_funnel_d
 from visform.jit import kernel
 
 # flags a frame of the certified law leaves in the state record ("flags")
-UNCERTIFIED = 1  # no command met (C3) nor the frame's own safety: the fallback was sent
+UNCERTIFIED = 1  # no command met (C3) (or no box yet): the nominal command was sent
 INCONSISTENT = 2  # the measurement's box missed the prediction: a declared bound does not hold
 N_ROWS = 12  # half-planes of (C3): 2 coordinates x 2 sides x 2 ends of 1/h, and the limits' 4
 ENCLOSURE_ITERATIONS = 30

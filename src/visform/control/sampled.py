@@ -195,7 +195,8 @@ def command_k(prm, x, var_lam: float, t: float) -> tuple[float, float]:
     # a leader at speed <= V needs v_ff = v_l (cos th - p sin th), omega_ff = lam v_l q sin th (23): no more
     # (an estimated drift that absorbed a wrong 1/h would otherwise ask for any speed, S6)
     V = prm["leader_speed"]
-    v_ff = clip_k(vb_ff / lam_hat, -V * math.sqrt(1.0 + x[0] * x[0]), V * math.sqrt(1.0 + x[0] * x[0]))
+    v_ff_max = V * math.sqrt(1.0 + x[0] * x[0])
+    v_ff = clip_k(vb_ff / lam_hat, -v_ff_max, v_ff_max)
     w_ff = clip_k(w_ff, -prm["lam_hi"] * V * abs(x[1]), prm["lam_hi"] * V * abs(x[1]))
     v = vb_fb / lam_c + v_ff
     # omega of G^-1 cancels the p-motion of the vbar it assumed; v moves the image by lam_hat v instead (the
