@@ -56,8 +56,10 @@ def side_bound_d(d: float, C: float, rho_inf: float) -> float:
 
     Each side starts at its own distance C to the image edge, as (16)-(19), decays at the same
     rate l and ends at ``rho_inf`` (not at ``C rho_inf / max C``, below a pixel on the side nearer the edge).
+    A side nearer the edge than ``rho_inf`` (``C < rho_inf``) would grow out of the image: it is the image's
+    edge ``C`` instead, so (S1) lies inside the image and never grows (docs/certified.md, section 2).
     """
-    return (C - rho_inf) * d + rho_inf
+    return min((C - rho_inf) * d + rho_inf, C)
 
 
 @kernel

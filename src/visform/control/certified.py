@@ -40,6 +40,7 @@ from visform.jit import kernel
 # flags a frame of the certified law leaves in the state record ("flags")
 UNCERTIFIED = 1  # no command met (C3) (or no box yet): the nominal command was sent
 INCONSISTENT = 2  # the measurement's box missed the prediction: a declared bound does not hold
+UNMEASURED = 4  # before the first valid measurement: no box, so no certificate (counted as UNCERTIFIED too)
 N_ROWS = 12  # half-planes of (C3): 2 coordinates x 2 sides x 2 ends of 1/h, and the limits' 4
 ENCLOSURE_ITERATIONS = 30
 TRUST = (1.0, 0.25, 0.0625)  # the trust regions of the limits' box certify_k tries, largest first
