@@ -1,178 +1,249 @@
-"""The offline certificate (``visform certify``): does the certified law keep every frame certified for the
-bounds a scenario declares? Derived in docs/certified.md, section 4.
+"""The offline certificate (``visform certify``): a proof that the certified law finds a certified command in every
+frame, for the bounds a scenario declares (docs/certified.md, section 4).
 
-For one follower, from its :data:`~visform.control.records.PARAMS` record and its true start feature:
+For one follower, from its :data:`~visform.control.records.PARAMS` record and its true start feature ``s(0)``:
 
 1. the frames before the first measurement arrives (``latency`` of them, zero command): the true feature,
    carried by (C2) with the leader's drift alone, keeps the start condition of (C3);
-2. the first measured frame: the box of the first measurement (``s(0) +- 2 n`` holds every box the detector
-   can give) carried through those frames is certified;
-3. later frames until the funnel has reached its floor (at most MAX_CHECKED_FRAMES of them, evenly spaced),
-   and one on the floor: for a grid of box positions
-   covering the region where the start condition holds (the box as wide as a measurement carried through the
-   latency with full-speed commands) and for the extreme last commands (the rate limits), a certified command
-   exists (:func:`visform.control.certified.certify_k`, the law's own kernel).
+2. the first measured frame: the box of the first measurement (``s(0) +- 2 n``, which holds every box the
+   detector can give) carried through those frames is certified, start condition included;
+3. every later frame, by branch and bound over cells: a cell is a block of frames, a rectangle of box centres and
+   ranges of the start velocity (with a lag) and of the last command (with rate limits). It holds every box the
+   law can have then: a box contains the true feature, is at most ``W`` wide (the measurement's box carried through
+   the latency at any command, :func:`width_k`), lies inside the funnel a frame on (the previous frame's
+   certificate), and its centre is within reach of ``s(0)``. The law's own kernel
+   (:func:`visform.control.certified.certify_box_k`) run on the cell's hull certifies every box inside it, because
+   its rows are isotone in the box and the velocity ranges (section 4 of the docs derives it). A cell that fails is
+   split (its frames, its centres or its velocities) down to the stated resolution; a cell that fails there is the
+   answer "not proved" with that cell. The frames after the funnel's floor time are one block ``[k, inf)`` checked
+   against the floor (every later frame's funnel contains the floor, and its boxes lie in the block's region): an
+   invariance argument, not a sample.
 
-Step 3 is a grid, not a proof over the continuum: the 10,000-run sweep of docs/certified.md tests it.
-The analysis then names the declared bounds whose relaxation alone would make it hold, and the largest frame
-period and latency at which it would.
+"proved" means the cover is complete. The analysis then names the declared bounds whose relaxation alone would make
+it hold, and the largest frame period and latency at which it would.
 """
 
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
 from visform.control.certified import (
-    TRUST,
-    certify_k,
+    cert_funnel_k,
+    certify_box_k,
+    feature_speeds_k,
     frame_reach_k,
     lag_splits_k,
-    propagate_box_k,
+    outward_k,
+    propagate_k,
     rates_k,
+    set_cert_margins_k,
     start_ok_k,
-    velocity_bounds_k,
+    width_k,
 )
 from visform.control.loop import initial_state
-from visform.control.ppc import decay_k
-from visform.control.sampled import sampled_funnel_d
 from visform.jit import kernel
 
-GRID = 7  # box positions per coordinate
-FLOOR_TOL = 0.01  # the funnel is "on its floor" once within 1 % of rho_inf
-MAX_CHECKED_FRAMES = 5000  # frames of step 3 checked (evenly spaced, the last on the floor always)
-# why a check failed (the first failing frame's)
-OK, BEFORE_FIRST, FIRST_FRAME, NARROW, NO_COMMAND = range(5)
+FLOOR_TOL = 0.01  # the transient block ends once every side of the funnel is within 1 % of rho_inf
+WIDTH_GRID = 16  # cells per coordinate over which the box's width bound W is maximized (width_k)
+RESOLUTION_PX = 0.05  # the smallest cell of box centres the proof splits down to (px)
+VEL_SPLITS = 5  # a velocity range is split down to 2 v_max / 2^VEL_SPLITS
+MAX_CELLS = 400_000  # cells evaluated before the proof gives up undecided
+STACK = 4096  # open cells at once (depth-first)
+# why a check failed (the first failing cell's)
+OK, BEFORE_FIRST, FIRST_FRAME, NARROW, NO_COMMAND, UNDECIDED, NO_INVARIANT = range(7)
 REASONS = {
     OK: "",
     BEFORE_FIRST: "before the first measurement arrives (latency), the leader's drift alone leaves the funnel",
     FIRST_FRAME: "the first measurement's box, carried through the latency, leaves no certified command",
-    NARROW: "the funnel is narrower than the uncertainty (measurement box carried through the latency, plus one "
-            "frame's worst case)",
-    NO_COMMAND: "no command within the limits keeps the worst case of the next frame inside the funnel",
+    NARROW: "no enclosure of a frame: the measurement's box carried through the latency (at any command) reaches "
+            "the horizon",
+    NO_COMMAND: "a cell of boxes at the proof's resolution has no certified command",
+    UNDECIDED: f"undecided: the proof gave up after {MAX_CELLS:,} cells",
+    NO_INVARIANT: "no invariant set on the funnel's floor: boxes near the floor have no certified command against it",
 }
+N_CELL = 14  # ka, kb (-1: no end), centre p lo/hi, centre q lo/hi, va lo/hi, wa lo/hi, vp lo/hi, wp lo/hi
 
 
 @kernel
-def _set_box(st, c0: float, c1: float, w0: float, w1: float) -> None:
-    st["box"][0, 0], st["box"][0, 1] = c0 - w0, c0 + w0
-    st["box"][1, 0], st["box"][1, 1] = c1 - w1, c1 + w1
+def _held_frame_ok(prm, box, t: float) -> bool:
+    """Step 1: the start condition of (C3) for the true feature's box ``box`` at ``t`` with the zero command held
+    from rest (the law sends 0 before its first measurement)."""
+    ok, _, _, _, _, R0, R1 = frame_reach_k(prm, box[0], box[1], box[2], box[3], 0.0, 0.0, 0.0, 0.0,
+                                           lag_splits_k(prm))
+    return ok and start_ok_k(prm, box, R0, R1, cert_funnel_k(prm, t + prm["frame_period"]))
 
 
 @kernel
-def _frame_start_ok(prm, st, t: float, v: float, w: float, held: bool) -> bool:
-    """The start condition of (C3) for the box in ``st`` at ``t``, the last command and velocity ``(v, omega)``:
-    with ``held``, that command is held over the frame (before the first measurement); else the frame's command
-    is any in the limits' box, as :func:`visform.control.certified.certify_k` takes it."""
-    T = prm["frame_period"]
-    if held:
-        vm, wm, dv, dw = abs(v), abs(w), 0.0, 0.0
-    else:  # the smallest trust region certify_k tries: the region where some command may be certified
-        ok, _, _, _, _, vm, wm, dv, dw = velocity_bounds_k(prm, v, w, v, w, TRUST[len(TRUST) - 1])
-        if not ok:
-            ok, _, _, _, _, vm, wm, dv, dw = velocity_bounds_k(prm, v, w, v, w, 1.0)
-    ok, _, _, _, _, R0, R1 = frame_reach_k(prm, st["box"], v, w, vm, wm, dv, dw, lag_splits_k(prm))
-    if not ok:
-        return False
-    d0, d1 = decay_k(prm, t + T)
-    lo0, lo1, hi0, hi1 = sampled_funnel_d(prm, d0, d1)
-    return start_ok_k(prm, st["box"], R0, R1, lo0, lo1, hi0, hi1)
-
-
-@kernel
-def _certified_at(prm, st, t: float, v_prev: float, w_prev: float) -> bool:
-    st["ua"][0], st["ua"][1] = v_prev, w_prev
-    st["cmd"][0], st["cmd"][1] = v_prev, w_prev
-    _, _, flags = certify_k(prm, st, t, v_prev, w_prev)
-    return flags == 0
-
-
-OUTSIDE, FEASIBLE, INFEASIBLE = range(3)
-
-
-@kernel
-def _point_k(prm, st, t: float, c0: float, c1: float, w0: float, w1: float, vp: float, wp: float) -> int:
-    """A box centred at ``(c0, c1)``, half-widths ``(w0, w1)``, at ``t`` after the command ``(vp, wp)``: OUTSIDE the
-    region where the start condition holds, else FEASIBLE or INFEASIBLE (a certified command exists or not)."""
-    _set_box(st, c0, c1, w0, w1)
-    if not _frame_start_ok(prm, st, t, vp, wp, False):
-        return OUTSIDE
-    return FEASIBLE if _certified_at(prm, st, t, vp, wp) else INFEASIBLE
-
-
-@kernel
-def check_k(prm, st, s0: float, s1: float, n_check: int) -> tuple[int, int]:
-    """The checks of the module docstring for frames ``0 .. n_check - 1``: ``(first failing frame, reason)``,
-    ``(-1, OK)`` when all hold. ``st`` is a state record used as scratch."""
+def first_frames_k(prm, st, s0: float, s1: float, n_check: int) -> tuple[int, int]:
+    """Steps 1 and 2: ``(first failing frame, reason)``, ``(-1, OK)`` when both hold."""
     T = prm["frame_period"]
     L = st["hist"].shape[0] - 1
-    n0, n1 = prm["noise_bound"][0], prm["noise_bound"][1]
-    # 1. before the first measurement: the true feature, zero command
-    _set_box(st, s0, s1, 0.0, 0.0)
+    zero = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    lag = lag_splits_k(prm)
+    box = (s0, s0, s1, s1)
     for k in range(min(L, n_check)):
-        if not _frame_start_ok(prm, st, k * T, 0.0, 0.0, True):
+        if not _held_frame_ok(prm, box, k * T):
             return k, BEFORE_FIRST
-        propagate_box_k(prm, st["box"], 0.0, 0.0, 0.0, 0.0)
+        ok, a, b, c, d = propagate_k(prm, box[0], box[1], box[2], box[3], zero, lag)
+        if not ok:
+            return k, BEFORE_FIRST
+        box = (a, b, c, d)
     if L >= n_check:
         return -1, OK
-    # 2. the first measured frame
-    _set_box(st, s0, s1, 2 * n0, 2 * n1)
+    n0 = 2 * prm["noise_bound"][0] + outward_k(s0)
+    n1 = 2 * prm["noise_bound"][1] + outward_k(s1)
+    box = (s0 - n0, s0 + n0, s1 - n1, s1 + n1)
     for _ in range(L):
-        if not propagate_box_k(prm, st["box"], 0.0, 0.0, 0.0, 0.0):
+        ok, a, b, c, d = propagate_k(prm, box[0], box[1], box[2], box[3], zero, lag)
+        if not ok:
             return L, FIRST_FRAME
-    if not _certified_at(prm, st, L * T, 0.0, 0.0):
-        return L, FIRST_FRAME
-    # 3. later frames: the box's width from a measurement carried through the latency at full speed
-    vm, wm = prm["v_max"], prm["omega_max"]
-    _set_box(st, prm["s_star"][0], prm["s_star"][1], n0, n1)
-    for _ in range(L):
-        if not propagate_box_k(prm, st["box"], vm, wm, vm, wm):
-            return L + 1, NARROW
-    w0 = 0.5 * (st["box"][0, 1] - st["box"][0, 0])
-    w1 = 0.5 * (st["box"][1, 1] - st["box"][1, 0])
-    # the feature cannot have moved from s(0) faster than the largest feature speed over the funnel at t = 0
-    flo0, flo1, fhi0, fhi1 = sampled_funnel_d(prm, 1.0, 1.0)
-    speed = rates_k(prm, prm["s_star"][0] + flo0, prm["s_star"][0] + fhi0, prm["s_star"][1] + flo1,
-                    prm["s_star"][1] + fhi1, vm, wm)
-    m0, m1 = speed[6], speed[7]
-    rate_v = math.isfinite(prm["a_max"])
-    rate_w = math.isfinite(prm["alpha_max"])
-    stride = max(1, (n_check - L - 1) // MAX_CHECKED_FRAMES)
-    for k in range(L + 1, n_check):
-        if (k - L - 1) % stride != 0 and k != n_check - 1:
+        box = (a, b, c, d)
+    _, _, certified = certify_box_k(prm, st["lp"], box, cert_funnel_k(prm, L * T + T),
+                                    cert_funnel_k(prm, L * T + 2 * T), zero, 0.0, 0.0, True)
+    return (-1, OK) if certified else (L, FIRST_FRAME)
+
+
+@kernel
+def reach_k(prm, s0: float, s1: float, out) -> None:
+    """``out[k]``: a rectangle ``(lo_p, hi_p, lo_q, hi_q)`` that holds the true feature at frame ``k`` (rows of
+    ``out``), from ``s(0)``: each frame the last rectangle's a-priori enclosure (C2) at full speed, any 1/h and the
+    leader's speed bound (Picard-Lindeloef, per coordinate), inside the funnel at ``t = 0`` (the feature stays in
+    the funnel, which never grows). Nested: ``out[k]`` holds ``out[j]`` for ``j <= k``. Where no enclosure exists, the funnel."""
+    vx, wx = prm["v_max"], prm["omega_max"]
+    f = cert_funnel_k(prm, 0.0)
+    sp, sq = prm["s_star"][0], prm["s_star"][1]
+    a0, b0, a1, b1 = s0, s0, s1, s1
+    for k in range(out.shape[0]):
+        out[k, 0], out[k, 1], out[k, 2], out[k, 3] = a0, b0, a1, b1
+        T = prm["frame_period"]
+        out1 = rates_k(prm, a0, b0, a1, b1, vx, wx)
+        r0, r1 = T * out1[6], T * out1[7]
+        for _ in range(60):  # Picard-Lindeloef per coordinate: T max_{rect + r} |s'| <= r
+            out1 = rates_k(prm, a0 - r0, b0 + r0, a1 - r1, b1 + r1, vx, wx)
+            n0, n1 = T * out1[6], T * out1[7]
+            if n0 <= r0 and n1 <= r1:
+                break
+            r0, r1 = 1.25 * n0 + 1e-15, 1.25 * n1 + 1e-15
+        else:
+            r0, r1 = math.inf, math.inf
+        a0, b0 = max(a0 - r0, sp + f[0]), min(b0 + r0, sp + f[2])
+        a1, b1 = max(a1 - r1, sq + f[1]), min(b1 + r1, sq + f[3])
+
+
+@kernel
+def _cell_ok(prm, lp, c, reach, m0: float, m1: float):
+    """One cell of step 3 (``c``: a row of ``N_CELL``, its rectangle the true feature's at the present frame):
+    ``(reachable, certified, f1, f2, rectangle clipped to where the feature can be)``."""
+    T = prm["frame_period"]
+    L = prm["latency"]
+    ka, kb = c[0], c[1]
+    f1 = cert_funnel_k(prm, ka * T + T)
+    f2 = cert_funnel_k(prm, math.inf if kb < 0 else kb * T + 2 * T)
+    # the previous frame's certificate put the law's box (and the feature in it) cert_margin inside f1
+    mu0, mu1 = prm["cert_margin"][0], prm["cert_margin"][1]
+    sp, sq = prm["s_star"][0], prm["s_star"][1]
+    in0, in1, in2, in3 = sp + f1[0] + mu0, sp + f1[2] - mu0, sq + f1[1] + mu1, sq + f1[3] - mu1
+    lo0, hi0 = max(c[2], in0), min(c[3], in1)
+    lo1, hi1 = max(c[4], in2), min(c[5], in3)
+    if kb >= 0:  # within reach of s(0) by the block's last frame
+        r = reach[min(int(kb), reach.shape[0] - 1)]
+        lo0, hi0, lo1, hi1 = max(lo0, r[0]), min(hi0, r[1]), max(lo1, r[2]), min(hi1, r[3])
+    rect = (lo0, hi0, lo1, hi1)
+    if lo0 > hi0 or lo1 > hi1:
+        return False, True, f1, f2, rect
+    W0, W1 = width_k(prm, rect, L, m0, m1)
+    if not math.isfinite(W0 + W1):
+        return True, False, f1, f2, rect
+    # the law's box: inside the carried measurement's box (which holds the feature, half-width <= W), and inside
+    # the funnel a frame on
+    box = (max(lo0 - 2 * W0, in0), min(hi0 + 2 * W0, in1), max(lo1 - 2 * W1, in2), min(hi1 + 2 * W1, in3))
+    if box[0] > box[1] or box[2] > box[3]:
+        return False, True, f1, f2, rect
+    vel = (c[6], c[7], c[8], c[9], c[10], c[11], c[12], c[13])
+    _, _, certified = certify_box_k(prm, lp, box, f1, f2, vel, 0.0, 0.0, False)
+    return True, certified, f1, f2, rect
+
+
+@kernel
+def prove_k(prm, st, reach, m0: float, m1: float, blocks, min_size: float, stack, fail):
+    """Step 3 by branch and bound over the cells of ``blocks`` (rows of ``N_CELL``): ``(reason, cells evaluated,
+    smallest cell reached)``; ``fail`` receives the failing cell. See the module docstring."""
+    lp = st["lp"]
+    T = prm["frame_period"]  # a last command's range must get narrower than its rate limit's step
+    vmin = min(2 * prm["v_max"] / 2 ** VEL_SPLITS, 0.5 * prm["a_max"] * T)
+    wmin = min(2 * prm["omega_max"] / 2 ** VEL_SPLITS, 0.5 * prm["alpha_max"] * T)
+    n = 0
+    for b in range(blocks.shape[0] - 1, -1, -1):  # the earliest block on top: the first failure is the earliest
+        for i in range(N_CELL):
+            stack[n, i] = blocks[b, i]
+        n += 1
+    count = 0
+    smallest = math.inf
+    while n > 0:
+        n -= 1
+        c = stack[n]
+        count += 1
+        if count > MAX_CELLS:
+            for i in range(N_CELL):
+                fail[i] = c[i]
+            return UNDECIDED, count, smallest
+        inside, ok, f1, f2, rect = _cell_ok(prm, lp, c, reach, m0, m1)
+        if not inside or ok:
             continue
-        t = k * T
-        d0, d1 = decay_k(prm, t + T)
-        lo0, lo1, hi0, hi1 = sampled_funnel_d(prm, d0, d1)
-        a0, b0 = prm["s_star"][0] + lo0 + w0, prm["s_star"][0] + hi0 - w0
-        a1, b1 = prm["s_star"][1] + lo1 + w1, prm["s_star"][1] + hi1 - w1
-        if a0 > b0 or a1 > b1:
-            return k, NARROW
-        # ... and the box's centre is within its half-width of the feature, reachable from s(0) in time t
-        a0, b0 = max(a0, s0 - t * m0 - w0), min(b0, s0 + t * m0 + w0)
-        a1, b1 = max(a1, s1 - t * m1 - w1), min(b1, s1 + t * m1 + w1)
-        if a0 > b0 or a1 > b1:
-            continue
-        inside = 0
-        for cv in range(3 if rate_v else 1):
-            for cw in range(3 if rate_w else 1):
-                vp = (cv - 1) * vm if rate_v else 0.0
-                wp = (cw - 1) * wm if rate_w else 0.0
-                for i in range(GRID):
-                    for j in range(GRID):
-                        c0 = a0 + (b0 - a0) * i / (GRID - 1)
-                        c1 = a1 + (b1 - a1) * j / (GRID - 1)
-                        got = _point_k(prm, st, t, c0, c1, w0, w1, vp, wp)
-                        if got == OUTSIDE:
-                            continue
-                        inside += 1
-                        if got == INFEASIBLE:
-                            return k, NO_COMMAND
-        if inside == 0:
-            return k, NARROW
-    return -1, OK
+        size = max(rect[1] - rect[0], rect[3] - rect[2])
+        smallest = min(smallest, size)
+        shrink = 0.0
+        for i in range(4):
+            shrink = max(shrink, abs(f1[i] - f2[i]))
+        multi = c[1] < 0 or c[1] > c[0]
+        if n + 2 > stack.shape[0]:
+            for i in range(N_CELL):
+                fail[i] = c[i]
+            return UNDECIDED, count, smallest
+        for i in range(N_CELL):
+            stack[n, i] = c[i]
+            stack[n + 1, i] = c[i]
+        if multi and (shrink > 0.5 * size or size <= min_size):  # split the frames
+            if c[1] < 0:
+                if not shrink > outward_k(1.0):  # the block already sits on the floor
+                    for i in range(N_CELL):
+                        fail[i] = c[i]
+                    return NO_INVARIANT, count, smallest
+                span = max(1.0, c[0])
+                stack[n + 1, 1] = c[0] + span - 1  # [ka, ka + span - 1] (on top) and [ka + span, inf)
+                stack[n, 0] = c[0] + span
+            else:
+                mid = math.floor(0.5 * (c[0] + c[1]))
+                stack[n + 1, 1] = mid  # the earlier half on top
+                stack[n, 0] = mid + 1
+        elif size > min_size:  # split the centres along the wider side (the clipped rectangle in both halves)
+            d = 2 if rect[1] - rect[0] >= rect[3] - rect[2] else 4
+            m = 0.5 * (rect[d - 2] + rect[d - 1])
+            for i in range(4):
+                stack[n, 2 + i] = rect[i]
+                stack[n + 1, 2 + i] = rect[i]
+            stack[n, d + 1] = m
+            stack[n + 1, d] = m
+        else:  # split the widest velocity range, else give up on this cell
+            best, wide = -1, 1.0
+            for d in range(6, N_CELL, 2):
+                scale = vmin if d in (6, 10) else wmin
+                r = (c[d + 1] - c[d]) / scale
+                if r > wide:
+                    best, wide = d, r
+            if best < 0:
+                for i in range(N_CELL):
+                    fail[i] = c[i]
+                return (NO_INVARIANT if c[1] < 0 else NO_COMMAND), count, smallest
+            m = 0.5 * (c[best] + c[best + 1])
+            stack[n, best + 1] = m
+            stack[n + 1, best] = m
+        n += 2
+    return OK, count, smallest
 
 
 @dataclass
@@ -192,6 +263,10 @@ class Verdict:
     latency_frames: int = 0
     max_latency_frames: int | None = None  # the largest latency (frame period kept) at which it holds
     bounds: dict = field(default_factory=dict)  # the declared bounds it was computed for
+    cells: int = 0  # cells of the proof's step 3 evaluated
+    smallest_cell_px: float | None = None  # the smallest cell of box centres the proof split down to (px)
+    seconds: float = 0.0  # the proof's time (without the analysis)
+    failed_cell: dict | None = None  # the cell it failed on (frames, centres in normalized units, velocities)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -205,21 +280,86 @@ def floor_time(prm) -> float:
     return float(np.max(np.log(np.maximum(C - rho, 1e-300) / (FLOOR_TOL * rho)) / lam))
 
 
-def check(prm: np.ndarray, s0: np.ndarray, duration: float) -> tuple[bool, float | None, str]:
-    """The checks for one record ``prm`` (a 0-d PARAMS array) with true start feature ``s0``: (holds, fails at, why)."""
+@dataclass
+class Proof:
+    """:func:`prove`'s answer for one record: ``holds`` only when the cover of every frame is complete."""
+
+    holds: bool
+    fails_at_s: float | None
+    reason: str
+    cells: int = 0  # cells of step 3 evaluated
+    smallest_cell: float | None = None  # the smallest rectangle of box centres reached (normalized units)
+    seconds: float = 0.0
+    failed_cell: dict | None = None  # the cell it failed on: frames, centres (normalized), velocity ranges
+
+
+def _blocks(prm, s0, duration: float) -> np.ndarray:
+    """The first cells of step 3: the transient's frames, then those from the floor time to the run's end as one
+    block (checked against the funnel at the end: an invariance argument); every centre in the image, every
+    velocity in the limits. The proof covers the scenario's ``duration``."""
+    p = prm[0]
+    T = float(p["frame_period"])
+    L = int(p["latency"])
+    n_dur = int(math.ceil(duration / T))
+    k_floor = max(int(math.ceil(floor_time(p) / T)), L + 1)
+    ranges = []
+    for key, lag, rate in (("v_max", p["lag"][0], p["a_max"]), ("omega_max", p["lag"][1], p["alpha_max"])):
+        x = float(p[key])
+        ranges.append((-x, x) if lag > 0 else (0.0, 0.0))
+        ranges.append((-x, x) if math.isfinite(rate) else (0.0, 0.0))
+    (va, vp, wa, wp) = ranges
+    rest = [p["s_star"][0] - p["C_lo"][0], p["s_star"][0] + p["C_hi"][0], p["s_star"][1] - p["C_lo"][1],
+            p["s_star"][1] + p["C_hi"][1], *va, *wa, *vp, *wp]
+    spans = [(L + 1, min(k_floor, n_dur) - 1), (k_floor, n_dur - 1)]
+    return np.array([[ka, kb, *rest] for ka, kb in spans if kb < 0 or ka <= kb], float).reshape(-1, N_CELL)
+
+
+def prove(prm: np.ndarray, s0: np.ndarray, duration: float, min_size: float) -> Proof:
+    """Steps 1-3 for one record ``prm`` with true start feature ``s0``, cells of box centres split down to
+    ``min_size`` (normalized units)."""
     prm = np.asarray(prm).reshape(1)
     T = float(prm["frame_period"][0])
-    n_check = int(min(math.ceil(duration / T), math.ceil(floor_time(prm[0]) / T) + 2))
+    L = int(prm["latency"][0])
+    n_dur = max(int(math.ceil(duration / T)), 1)
     st = initial_state(prm)
+    p, x = prm[0], st[0]
+    t0 = time.perf_counter()
     with np.errstate(all="ignore"):
-        k, why = check_k(prm[0], st[0], float(s0[0]), float(s0[1]), max(n_check, 1))
-    return k < 0, (None if k < 0 else k * T), REASONS[why]
+        k, why = first_frames_k(p, x, float(s0[0]), float(s0[1]), n_dur)
+        if k >= 0:
+            return Proof(False, k * T, REASONS[why], seconds=time.perf_counter() - t0)
+        if L + 1 >= n_dur:
+            return Proof(True, None, "", seconds=time.perf_counter() - t0)
+        m0, m1 = feature_speeds_k(p)
+        fail = np.zeros(N_CELL)
+        reach = np.empty((n_dur, 4))
+        reach_k(p, float(s0[0]), float(s0[1]), reach)
+        why, cells, smallest = prove_k(p, x, reach, m0, m1,
+                                       _blocks(prm, s0, duration), float(min_size), np.zeros((STACK, N_CELL)), fail)
+    seconds = time.perf_counter() - t0
+    small = None if not math.isfinite(smallest) else float(smallest)
+    if why == OK:
+        return Proof(True, None, "", cells, small, seconds)
+    cell = {"frames": [int(fail[0]), None if fail[1] < 0 else int(fail[1])],
+            "centre_p": [float(fail[2]), float(fail[3])], "centre_q": [float(fail[4]), float(fail[5])],
+            "start_velocity": [float(fail[6]), float(fail[7]), float(fail[8]), float(fail[9])],
+            "last_command": [float(fail[10]), float(fail[11]), float(fail[12]), float(fail[13])]}
+    return Proof(False, float(fail[0]) * T, REASONS[why], cells, small, seconds, cell)
+
+
+def check(prm: np.ndarray, s0: np.ndarray, duration: float,
+          min_size: float = RESOLUTION_PX / 500.0) -> tuple[bool, float | None, str]:
+    """:func:`prove`'s verdict alone: ``(holds, fails at, why)``."""
+    pr = prove(prm, s0, duration, min_size)
+    return pr.holds, pr.fails_at_s, pr.reason
 
 
 def _with(prm: np.ndarray, **fields) -> np.ndarray:
+    """A copy of the record with ``fields`` changed, its ``cert_margin`` recomputed for them."""
     out = np.array(prm, copy=True).reshape(1)
     for k, v in fields.items():
         out[k] = v
+    set_cert_margins_k(out)
     return out
 
 
@@ -236,11 +376,11 @@ def _relaxations(prm: np.ndarray, lam_true: float) -> dict[str, np.ndarray]:
     }
 
 
-def _breaking(prm: np.ndarray, lam_true: float, s0, duration: float) -> tuple[list[str], bool]:
+def _breaking(prm: np.ndarray, lam_true: float, s0, duration: float, min_size: float) -> tuple[list[str], bool]:
     """The declared bounds that break the certificate: those whose relaxation alone makes it hold, ``(names,
     False)``; when none alone does, a greedy set that together does (each step the relaxation that moves the
     first failure latest), ``(names, True)``; ``([], True)`` when not even all of them together do."""
-    single = [k for k, p in _relaxations(prm, lam_true).items() if check(p, s0, duration)[0]]
+    single = [k for k, p in _relaxations(prm, lam_true).items() if check(p, s0, duration, min_size)[0]]
     if single:
         return single, False
     chosen: list[str] = []
@@ -250,7 +390,7 @@ def _breaking(prm: np.ndarray, lam_true: float, s0, duration: float) -> tuple[li
         for k, p in _relaxations(cur, lam_true).items():
             if k in chosen:
                 continue
-            holds, at, _ = check(p, s0, duration)
+            holds, at, _ = check(p, s0, duration, min_size)
             t = math.inf if holds else float(at)
             if t > best_t:
                 best, best_t, best_p = k, t, p
@@ -263,11 +403,11 @@ def _breaking(prm: np.ndarray, lam_true: float, s0, duration: float) -> tuple[li
     return [], True
 
 
-def _largest_period(prm: np.ndarray, s0, duration: float) -> float | None:
+def _largest_period(prm: np.ndarray, s0, duration: float, min_size: float) -> float | None:
     """The largest frame period (latency in frames and everything else kept) at which :func:`check` holds,
     searched on [T/64, 4 T] by bisection (None: not even at T/64)."""
     T = float(np.ravel(prm["frame_period"])[0])
-    holds = lambda t: check(_with(prm, frame_period=t), s0, duration)[0]  # noqa: E731
+    holds = lambda t: check(_with(prm, frame_period=t), s0, duration, min_size)[0]  # noqa: E731
     lo, hi = (T, 4 * T) if holds(T) else (T / 64, T)
     if hi == T and not holds(lo):
         return None
@@ -279,10 +419,10 @@ def _largest_period(prm: np.ndarray, s0, duration: float) -> float | None:
     return lo
 
 
-def _largest_latency(prm: np.ndarray, s0, duration: float, up_to: int = 10) -> int | None:
+def _largest_latency(prm: np.ndarray, s0, duration: float, min_size: float, up_to: int = 10) -> int | None:
     best = None
     for L in range(up_to + 1):
-        if not check(_with(prm, latency=L), s0, duration)[0]:
+        if not check(_with(prm, latency=L), s0, duration, min_size)[0]:
             break
         best = L
     return best
@@ -299,6 +439,7 @@ def certify(scenario, analyse: bool = True) -> list[Verdict]:
     fm = scenario.formation
     _, s0_all = fm.observe(scenario.poses0)
     duration = scenario.spec.duration
+    min_size = RESOLUTION_PX / float(fm.camera.fx)
     out = []
     for j, name in enumerate(fm.follower_names):
         prm = prm_all[j:j + 1]
@@ -331,14 +472,17 @@ def certify(scenario, analyse: bool = True) -> list[Verdict]:
             v.reason = "the plant breaks a declared bound: " + "; ".join(plant)
             out.append(v)
             continue
-        v.holds, v.fails_at_s, v.reason = check(prm, s0, duration)
+        pr = prove(prm, s0, duration, min_size)
+        v.holds, v.fails_at_s, v.reason = pr.holds, pr.fails_at_s, pr.reason
+        v.cells, v.seconds, v.failed_cell = pr.cells, pr.seconds, pr.failed_cell
+        v.smallest_cell_px = None if pr.smallest_cell is None else pr.smallest_cell * fm.camera.fx
         if not analyse:
             out.append(v)
             continue
         if not v.holds:
-            v.breaks, v.breaks_together = _breaking(prm, 1.0 / float(fm.height[j]), s0, duration)
-        v.max_frame_period_s = _largest_period(prm, s0, duration)
-        v.max_latency_frames = _largest_latency(prm, s0, duration)
+            v.breaks, v.breaks_together = _breaking(prm, 1.0 / float(fm.height[j]), s0, duration, min_size)
+        v.max_frame_period_s = _largest_period(prm, s0, duration, min_size)
+        v.max_latency_frames = _largest_latency(prm, s0, duration, min_size)
         out.append(v)
     return out
 
@@ -352,7 +496,10 @@ def verdict_line(v: Verdict) -> str:
     """One line of ``visform certify``'s answer for a follower."""
     head = f"{v.follower} (of {v.leader}): "
     if v.holds:
-        line = head + "certified"
+        line = head + f"proved ({v.cells:,} cells"
+        if v.smallest_cell_px is not None:
+            line += f", smallest {v.smallest_cell_px:.3g} px"
+        line += f", {v.seconds:.2g} s)"
     elif v.fails_at_s is None:
         line = head + f"not certified: {v.reason}"
     else:

@@ -34,15 +34,20 @@ from __future__ import annotations
 import math
 
 from visform.control.ppc import decay_k
+from visform.control.records import Law
 from visform.control.sampled import sampled_funnel_d
 from visform.jit import kernel
+
+LAW_CERTIFIED = int(Law.CERTIFIED)
 
 # flags a frame of the certified law leaves in the state record ("flags")
 UNCERTIFIED = 1  # no command met (C3) (or no box yet): the nominal command was sent
 INCONSISTENT = 2  # the measurement's box missed the prediction: a declared bound does not hold
 UNMEASURED = 4  # before the first valid measurement: no box, so no certificate (counted as UNCERTIFIED too)
 N_ROWS = 12  # half-planes of (C3): 2 coordinates x 2 sides x 2 ends of 1/h, and the limits' 4
-ENCLOSURE_ITERATIONS = 30
+RHO0, GAMMA, J_MAX = 1e-15, 1.25, 200  # the ladder of enclosure radii (enclosure_k): 1e-15 to ~2e4 normalized units
+CLOSEST_TOL = 1e-12  # a row is met by closest_k's candidate up to CLOSEST_TOL (1 + |v| + |omega|)
+ROUND_REL, ROUND_ABS = 1e-9, 1e-13  # outward rounding of every bound (outward_k)
 TRUST = (1.0, 0.25, 0.0625)  # the trust regions of the limits' box certify_k tries, largest first
 
 
@@ -88,6 +93,13 @@ def lag_end_k(T: float, tau: float, u_c: float, u_a: float) -> float:
 
 
 @kernel
+def outward_k(x: float) -> float:
+    """The margin by which a computed bound of size ``|x|`` is widened outward (docs/certified.md, section 2,
+    "Floating point"): ``ROUND_ABS + ROUND_REL |x|``, far above the rounding of the few dozen operations behind it."""
+    return ROUND_ABS + ROUND_REL * abs(x)
+
+
+@kernel
 def sq_range_k(lo: float, hi: float) -> tuple[float, float]:
     """The range of ``x^2`` for ``x`` in ``[lo, hi]``."""
     a, b = lo * lo, hi * hi
@@ -96,7 +108,7 @@ def sq_range_k(lo: float, hi: float) -> tuple[float, float]:
 
 @kernel
 def prod_range_k(alo: float, ahi: float, blo: float, bhi: float) -> tuple[float, float]:
-    """The range of ``x y`` for ``x`` in ``[alo, ahi]``, ``y`` in ``[blo, bhi]``."""
+    """The range of ``x y`` for ``x`` between ``alo`` and ``ahi``, ``y`` between ``blo`` and ``bhi`` (either order)."""
     c1, c2, c3, c4 = alo * blo, alo * bhi, ahi * blo, ahi * bhi
     return min(min(c1, c2), min(c3, c4)), max(max(c1, c2), max(c3, c4))
 
@@ -105,7 +117,8 @@ def prod_range_k(alo: float, ahi: float, blo: float, bhi: float) -> tuple[float,
 def rates_k(prm, plo: float, phi: float, qlo: float, qhi: float, vm: float, wm: float):
     """Over the feature box ``[plo, phi] x [qlo, qhi]``: the ranges of ``pq``, ``p^2``, ``q^2`` (G of (23)),
     and the largest feature speed per coordinate with ``|v| <= vm``, ``|omega| <= wm``, ``|1/h| <= lam_hi``
-    and the leader's image drift ``|lam f v_l|`` of (23) at its speed bound, any heading."""
+    and the leader's image drift ``|lam f v_l|`` of (23) at its speed bound, any heading. Every output is
+    inclusion-isotone: a larger box or larger speeds give ranges that contain these."""
     pq_lo, pq_hi = prod_range_k(plo, phi, qlo, qhi)
     p2_lo, p2_hi = sq_range_k(plo, phi)
     q2_lo, q2_hi = sq_range_k(qlo, qhi)
@@ -118,100 +131,166 @@ def rates_k(prm, plo: float, phi: float, qlo: float, qhi: float, vm: float, wm: 
 
 
 @kernel
-def frame_reach_k(prm, box, va0: float, wa0: float, vm: float, wm: float, dv: float, dw: float, lag):
-    """(C2) for the feature box ``box`` (2, 2) (``[coordinate, lo/hi]``) at a frame's start.
+def enclosure_k(prm, plo: float, phi: float, qlo: float, qhi: float, vm: float, wm: float):
+    """The a-priori enclosure ``B = E + [-r, r]`` of a frame (C2): ``(ok, r0, r1)``.
 
-    ``va0, wa0``: the velocity at the start (after the lag), ``vm, wm``: bounds on ``|v|, |omega|``
-    over the frame, ``dv, dw``: bounds on ``|u_a(0) - u_c|``, ``lag``: :func:`lag_splits_k`. Returns
-    ``(ok, g00, g01, g10, g11, R0, R1)``: ``G`` at the box's centre and the remainder ``R`` of (C2) per
-    coordinate. ``ok`` is False when no enclosure of the frame was found that stays on the camera's side of the
-    horizon (then nothing is certified). The a-priori enclosure ``B = E + [-r, r]`` is valid once
-    ``T max_B |s'| <= r`` (Picard-Lindeloef): ``r`` is grown until it is.
+    ``r`` is the smallest rung ``rho_j w`` of a fixed ladder (``rho_j = RHO0 GAMMA^j``; ``w`` the record's feature
+    speeds on the funnel's floor at full speed, normalized) with ``T max_B |s'| <= r`` (Picard-Lindeloef: a solution
+    that starts in ``E`` cannot leave ``B`` within ``T``) and ``B`` on the camera's side of the horizon; ``ok`` False
+    when there is none. Because the ladder does not depend on ``E`` and the condition only gets harder for a
+    larger box or larger speeds, ``r`` is isotone: ``E`` inside ``E'`` gives ``r(E) <= r(E')`` (section 4 needs it).
     """
     T = prm["frame_period"]
     hs = prm["h_sign"]
-    plo, phi, qlo, qhi = box[0, 0], box[0, 1], box[1, 0], box[1, 1]
-    out = rates_k(prm, plo, phi, qlo, qhi, vm, wm)
-    r0, r1 = 1.05 * T * out[6] + 1e-12, 1.05 * T * out[7] + 1e-12
-    ok = False
-    for _ in range(ENCLOSURE_ITERATIONS):
+    s0, s1 = prm["s_star"][0], prm["s_star"][1]
+    fl = cert_funnel_k(prm, math.inf)  # the weights: the feature's speeds at full speed on the funnel's floor
+    im = rates_k(prm, s0 + fl[0], s0 + fl[2], s1 + fl[1], s1 + fl[3], prm["v_max"], prm["omega_max"])
+    top = max(im[6], im[7])
+    w0, w1 = 1.0, 1.0
+    if math.isfinite(top) and top > 0:
+        w0, w1 = max(im[6] / top, 1e-3), max(im[7] / top, 1e-3)
+    own = rates_k(prm, plo, phi, qlo, qhi, vm, wm)
+    need = max(T * own[6] / w0, T * own[7] / w1)  # every rung below need is too small (B contains E)
+    if not math.isfinite(need):
+        return False, math.inf, math.inf
+    j = 0
+    if need > RHO0:
+        j = max(0, int(math.floor(math.log(need / RHO0) / math.log(GAMMA))) - 1)
+    while j <= J_MAX:
+        rho = RHO0 * GAMMA ** j
+        r0, r1 = rho * w0, rho * w1
+        if not (hs * (qlo - r1) > 0 and hs * (qhi + r1) > 0):
+            break  # B reaches the horizon; every larger rung does too
         out = rates_k(prm, plo - r0, phi + r0, qlo - r1, qhi + r1, vm, wm)
-        n0, n1 = T * out[6], T * out[7]
-        if n0 <= r0 and n1 <= r1:
-            ok = True
-            break
-        r0, r1 = 1.5 * n0 + 1e-12, 1.5 * n1 + 1e-12
-    qb_lo, qb_hi = qlo - r1, qhi + r1
-    if not (ok and hs * qb_lo > 0 and hs * qb_hi > 0 and math.isfinite(r0 + r1)):
+        if T * out[6] <= r0 and T * out[7] <= r1:
+            return True, r0, r1
+        j += 1
+    return False, math.inf, math.inf
+
+
+@kernel
+def frame_reach_k(prm, plo: float, phi: float, qlo: float, qhi: float, vm: float, wm: float, dv: float, dw: float,
+                  lag):
+    """(C2) for the feature box ``[plo, phi] x [qlo, qhi]`` at a frame's start.
+
+    ``vm, wm``: bounds on ``|v_a|, |omega_a|`` over the frame, ``dv, dw``: bounds on ``|u_a(0) - u_c|``, ``lag``:
+    :func:`lag_splits_k`. Returns ``(ok, g00, g01, g10, g11, R0, R1)``: the reference ``G_ref``, the middle of
+    ``G``'s interval over the enclosure ``B`` (:func:`enclosure_k`), and the remainder ``R`` of (C2) per coordinate,
+    widened outward (:func:`outward_k`). ``ok`` False: no enclosure on the camera's side of the horizon.
+
+    With ``G_rad`` the half-width of ``G``'s interval over ``B`` and ``|G|_B`` its largest magnitude there,
+    ``R_i = T (G_rad_i0 lam_2 vm + G_rad_i1 wm + D_i(B)) + |G|_B,i0 lam_2 dv phi_v + |G|_B,i1 dw phi_w``. Built from
+    the interval of ``G`` over ``B`` (not ``G`` at a point), the rows of (C3) are isotone in the box
+    (docs/certified.md, section 4): what holds for a box holds for every box inside it.
+    """
+    ok, r0, r1 = enclosure_k(prm, plo, phi, qlo, qhi, vm, wm)
+    if not ok:
         return False, 0.0, 0.0, 0.0, 0.0, math.inf, math.inf
+    T = prm["frame_period"]
+    qb_lo, qb_hi = qlo - r1, qhi + r1
+    out = rates_k(prm, plo - r0, phi + r0, qb_lo, qb_hi, vm, wm)
     pq_lo, pq_hi, p2_lo, p2_hi, q2_lo, q2_hi = out[0], out[1], out[2], out[3], out[4], out[5]
-    pc, qc = 0.5 * (plo + phi), 0.5 * (qlo + qhi)
-    g00, g01, g10, g11 = pc * qc, 1.0 + pc * pc, qc * qc, pc * qc
-    rad00 = max(pq_hi - g00, g00 - pq_lo)
-    rad01 = max(1.0 + p2_hi - g01, g01 - 1.0 - p2_lo)
-    rad10 = max(q2_hi - g10, g10 - q2_lo)
+    g00, g01, g10 = 0.5 * (pq_lo + pq_hi), 1.0 + 0.5 * (p2_lo + p2_hi), 0.5 * (q2_lo + q2_hi)
+    rad00, rad01, rad10 = 0.5 * (pq_hi - pq_lo), 0.5 * (p2_hi - p2_lo), 0.5 * (q2_hi - q2_lo)
+    a00, a01, a10 = max(abs(pq_lo), abs(pq_hi)), 1.0 + p2_hi, q2_hi
     lam = prm["lam_hi"]
     vl = prm["leader_speed"]
     qa = max(abs(qb_lo), abs(qb_hi))
     phv, phw = lag[2], lag[5]
     R0 = (T * (rad00 * lam * vm + rad01 * wm + lam * vl * qa * math.sqrt(1.0 + p2_hi))
-          + abs(g00) * lam * dv * phv + g01 * dw * phw)
+          + a00 * lam * dv * phv + a01 * dw * phw)
     R1 = (T * (rad10 * lam * vm + rad00 * wm + lam * vl * q2_hi)
-          + g10 * lam * dv * phv + abs(g11) * dw * phw)
-    return True, g00, g01, g10, g11, R0, R1
+          + a10 * lam * dv * phv + a00 * dw * phw)
+    if not math.isfinite(R0 + R1):
+        return False, 0.0, 0.0, 0.0, 0.0, math.inf, math.inf
+    R0 += outward_k(R0) + outward_k(abs(plo) + abs(phi))
+    R1 += outward_k(R1) + outward_k(abs(qlo) + abs(qhi))
+    return True, g00, g01, g10, g00, R0, R1
 
 
 @kernel
 def lin_k(g0: float, g1: float, lam: float, v: float, w: float, va0: float, wa0: float, lag) -> float:
-    """``Lin`` of (C2) for one coordinate (``g0, g1`` its row of G): the feature's move over the frame
+    """``Lin`` of (C2) for one coordinate (``g0, g1`` its row of ``G_ref``): the feature's move over the frame
     with ``(v, omega)`` held, 1/h = ``lam``, the lag's share from the start velocity ``(va0, wa0)``
     (``lag``: :func:`lag_splits_k`)."""
     return g0 * lam * (lag[0] * v + lag[1] * va0) + g1 * (lag[3] * w + lag[4] * wa0)
 
 
 @kernel
-def velocity_bounds_k(prm, va0: float, wa0: float, v_prev: float, w_prev: float, trust: float):
-    """The box of this frame's command (the speed limits times ``trust`` in (0, 1], and the rate limits from the last
-    command) and, from it, the bounds (C2) needs: ``(ok, vlo, vhi, wlo, whi, vm, wm, dv, dw)`` (``ok`` False: the box
-    is empty, the rate limits keep the command out of the trust region). Without a lag the velocity is the command,
-    so ``vm`` bounds the command; with one it also bounds the velocity the frame starts with."""
-    T = prm["frame_period"]
-    vlo = max(-trust * prm["v_max"], v_prev - prm["a_max"] * T)
-    vhi = min(trust * prm["v_max"], v_prev + prm["a_max"] * T)
-    wlo = max(-trust * prm["omega_max"], w_prev - prm["alpha_max"] * T)
-    whi = min(trust * prm["omega_max"], w_prev + prm["alpha_max"] * T)
-    ok = vlo <= vhi and wlo <= whi
-    vm = max(abs(vlo), abs(vhi))
-    wm = max(abs(wlo), abs(whi))
+def lin_range_k(prm, g0: float, g1: float, vel, lag) -> tuple[float, float]:
+    """The range of :func:`lin_k` over both ends of 1/h's interval and the velocity ranges ``vel`` =
+    ``(v_lo, v_hi, va_lo, va_hi, w_lo, w_hi, wa_lo, wa_hi)`` (commands and start velocities): ``lin_k`` is linear in
+    each, so its range is a sum of products of ranges."""
+    hs = prm["h_sign"]
+    xlo, xhi = lag[0] * vel[0] + lag[1] * vel[2], lag[0] * vel[1] + lag[1] * vel[3]
+    plo, phi = prod_range_k(hs * prm["lam_lo"], hs * prm["lam_hi"], xlo, xhi)
+    ylo, yhi = lag[3] * vel[4] + lag[4] * vel[6], lag[3] * vel[5] + lag[4] * vel[7]
+    a, b = g0 * plo, g0 * phi
+    c, d = g1 * ylo, g1 * yhi
+    return min(a, b) + min(c, d), max(a, b) + max(c, d)
+
+
+@kernel
+def speeds_k(prm, vel) -> tuple[float, float, float, float]:
+    """``(vm, wm, dv, dw)`` of (C2) for the velocity ranges ``vel`` (as :func:`lin_range_k`): without a lag the
+    velocity is the command; with one it runs from the start velocity towards the command."""
+    vm = max(abs(vel[0]), abs(vel[1]))
+    wm = max(abs(vel[4]), abs(vel[5]))
     if prm["lag"][0] > 0:
-        vm = max(vm, abs(va0))
+        vm = max(vm, max(abs(vel[2]), abs(vel[3])))
     if prm["lag"][1] > 0:
-        wm = max(wm, abs(wa0))
-    dv = max(abs(va0 - vlo), abs(va0 - vhi))
-    dw = max(abs(wa0 - wlo), abs(wa0 - whi))
-    return ok, vlo, vhi, wlo, whi, vm, wm, dv, dw
+        wm = max(wm, max(abs(vel[6]), abs(vel[7])))
+    dv = max(abs(vel[3] - vel[0]), abs(vel[2] - vel[1]))
+    dw = max(abs(vel[7] - vel[4]), abs(vel[6] - vel[5]))
+    return vm, wm, dv, dw
+
+
+@kernel
+def propagate_k(prm, b0: float, b1: float, b2: float, b3: float, vel, lag):
+    """(C1)'s one frame on: the box ``[b0, b1] x [b2, b3]`` carried over a frame by (C2) for every command and start
+    velocity in the ranges ``vel`` (as :func:`lin_range_k`; a sent command is a range of width 0) and every 1/h:
+    ``(ok, lo_p, hi_p, lo_q, hi_q)``, widened outward. ``ok`` False when (C2) finds no enclosure."""
+    vm, wm, dv, dw = speeds_k(prm, vel)
+    ok, g00, g01, g10, g11, R0, R1 = frame_reach_k(prm, b0, b1, b2, b3, vm, wm, dv, dw, lag)
+    if not ok:
+        return False, b0, b1, b2, b3
+    lo0, hi0 = lin_range_k(prm, g00, g01, vel, lag)
+    lo1, hi1 = lin_range_k(prm, g10, g11, vel, lag)
+    n0, n1 = b0 + lo0 - R0, b1 + hi0 + R0
+    n2, n3 = b2 + lo1 - R1, b3 + hi1 + R1
+    return (True, n0 - outward_k(n0) - outward_k(lo0), n1 + outward_k(n1) + outward_k(hi0),
+            n2 - outward_k(n2) - outward_k(lo1), n3 + outward_k(n3) + outward_k(hi1))
 
 
 @kernel
 def propagate_box_k(prm, box, v: float, w: float, va0: float, wa0: float) -> bool:
-    """The box of the feature one frame on with ``(v, omega)`` held (C1): ``box + Lin +- R`` over the
-    interval of 1/h, in place. False (box left as it was) when (C2) finds no enclosure."""
-    dv = abs(va0 - v)
-    dw = abs(wa0 - w)
-    lag = lag_splits_k(prm)
-    ok, g00, g01, g10, g11, R0, R1 = frame_reach_k(prm, box, va0, wa0, max(abs(v), abs(va0)),
-                                                   max(abs(w), abs(wa0)), dv, dw, lag)
-    if not ok:
-        return False
-    hs = prm["h_sign"]
-    la, lb = hs * prm["lam_lo"], hs * prm["lam_hi"]
-    a0, b0 = lin_k(g00, g01, la, v, w, va0, wa0, lag), lin_k(g00, g01, lb, v, w, va0, wa0, lag)
-    a1, b1 = lin_k(g10, g11, la, v, w, va0, wa0, lag), lin_k(g10, g11, lb, v, w, va0, wa0, lag)
-    box[0, 0] += min(a0, b0) - R0
-    box[0, 1] += max(a0, b0) + R0
-    box[1, 0] += min(a1, b1) - R1
-    box[1, 1] += max(a1, b1) + R1
-    return True
+    """:func:`propagate_k` of the box array ``box`` (2, 2) with the command ``(v, omega)`` sent, from the start
+    velocity ``(va0, wa0)``, in place. False (box left as it was) when (C2) finds no enclosure."""
+    ok, a, b, c, d = propagate_k(prm, box[0, 0], box[0, 1], box[1, 0], box[1, 1],
+                                 (v, v, va0, va0, w, w, wa0, wa0), lag_splits_k(prm))
+    if ok:
+        box[0, 0], box[0, 1], box[1, 0], box[1, 1] = a, b, c, d
+    return ok
+
+
+@kernel
+def velocity_bounds_k(prm, vel, trust: float):
+    """This frame's command box and the bounds (C2) needs, for start velocities and last commands in ranges:
+    ``vel = (va_lo, va_hi, wa_lo, wa_hi, vp_lo, vp_hi, wp_lo, wp_hi)`` (the law: ranges of width 0).
+
+    Returns ``(ok, vlo, vhi, wlo, whi, vm, wm, dv, dw)``: the command box ``[vlo, vhi] x [wlo, whi]`` common to every
+    last command in the range (the speed limits times ``trust`` in (0, 1], the rate limits from the last command),
+    and ``vm, wm, dv, dw`` of :func:`speeds_k` over the union of their boxes. ``ok`` False: the box is empty (the
+    rate limits keep the command out of the trust region)."""
+    T = prm["frame_period"]
+    vx, wx, a, al = trust * prm["v_max"], trust * prm["omega_max"], prm["a_max"] * T, prm["alpha_max"] * T
+    vlo, vhi = max(-vx, vel[5] - a), min(vx, vel[4] + a)
+    wlo, whi = max(-wx, vel[7] - al), min(wx, vel[6] + al)
+    ok = vlo <= vhi and wlo <= whi
+    union = (max(-vx, vel[4] - a), min(vx, vel[5] + a), vel[0], vel[1],
+             max(-wx, vel[6] - al), min(wx, vel[7] + al), vel[2], vel[3])
+    vm, wm, dv, dw = speeds_k(prm, union)
+    return ok, vlo, vhi, wlo, whi, vm, wm, dv, dw
 
 
 @kernel
@@ -242,7 +321,7 @@ def closest_k(lp, n_f: int, n: int, v0: float, w0: float, sv: float, sw: float,
     In 2-D the closest point is the nominal one, a projection onto one constraint line, or a vertex of two:
     every candidate (clipped into the box) is tried, ``n`` rows (the funnel's ``n_f`` then the box's).
     """
-    tol = 1e-12
+    tol = CLOSEST_TOL
     best_d, bv, bw = math.inf, 0.0, 0.0
     fb_viol, fv, fw = math.inf, 0.0, 0.0
     n_c = 1 + n + n * (n - 1) // 2
@@ -286,78 +365,211 @@ def closest_k(lp, n_f: int, n: int, v0: float, w0: float, sv: float, sw: float,
 
 
 @kernel
-def _funnel_rows(prm, lp, n: int, box, g00: float, g01: float, g10: float, g11: float, R0: float, R1: float,
-                 margin: float, va0: float, wa0: float, lo0: float, lo1: float, hi0: float, hi1: float, lag) -> int:
-    """The 8 half-planes of (C3): for both ends of 1/h and both coordinates, ``(E - s*) + Lin +- margin R``
-    inside ``[lo, hi]`` (``lag``: :func:`lag_splits_k`)."""
-    av, bv, aw, bw = lag[0], lag[1], lag[3], lag[4]
+def _share_range(g0: float, g1: float, vel, lag) -> tuple[float, float]:
+    """The range of the start velocity's share of ``Lin`` (``g0 b_v v_a(0) + g1 b_w omega_a(0)``, ``g0`` including
+    1/h) over the start velocities ``vel = (va_lo, va_hi, wa_lo, wa_hi, ...)``."""
+    a, b = g0 * lag[1] * vel[0], g0 * lag[1] * vel[1]
+    c, d = g1 * lag[4] * vel[2], g1 * lag[4] * vel[3]
+    return min(a, b) + min(c, d), max(a, b) + max(c, d)
+
+
+@kernel
+def _funnel_rows(prm, lp, box, g00: float, g01: float, g10: float, g11: float, M0: float, M1: float, vel, fn,
+                 lag) -> int:
+    """The 8 half-planes of (C3) into ``lp``: for both ends of 1/h and both coordinates, the frame's end box
+    ``(E - s*) + Lin +- M`` inside the funnel ``fn = (lo_p, lo_q, hi_p, hi_q)``, for every start velocity in the
+    ranges ``vel`` (as :func:`velocity_bounds_k`), each row tightened outward (:func:`outward_k`)."""
+    av, aw = lag[0], lag[3]
     hs = prm["h_sign"]
-    e0lo, e0hi = box[0, 0] - prm["s_star"][0], box[0, 1] - prm["s_star"][0]
-    e1lo, e1hi = box[1, 0] - prm["s_star"][1], box[1, 1] - prm["s_star"][1]
+    e0lo, e0hi = box[0] - prm["s_star"][0], box[1] - prm["s_star"][0]
+    e1lo, e1hi = box[2] - prm["s_star"][1], box[3] - prm["s_star"][1]
+    n = 0
     for end in range(2):
         lam = hs * (prm["lam_lo"] if end == 0 else prm["lam_hi"])
-        # coordinate 0: a . u + k0
-        a0, a1, k0 = g00 * lam * av, g01 * aw, g00 * lam * bv * va0 + g01 * bw * wa0
-        n = _row(lp, n, a0, a1, hi0 - margin * R0 - e0hi - k0)
-        n = _row(lp, n, -a0, -a1, e0lo + k0 - margin * R0 - lo0)
-        a0, a1, k1 = g10 * lam * av, g11 * aw, g10 * lam * bv * va0 + g11 * bw * wa0
-        n = _row(lp, n, a0, a1, hi1 - margin * R1 - e1hi - k1)
-        n = _row(lp, n, -a0, -a1, e1lo + k1 - margin * R1 - lo1)
+        klo, khi = _share_range(g00 * lam, g01, vel, lag)
+        a0, a1 = g00 * lam * av, g01 * aw
+        n = _row(lp, n, a0, a1, fn[2] - M0 - e0hi - khi - outward_k(abs(fn[2]) + abs(e0hi) + abs(khi)))
+        n = _row(lp, n, -a0, -a1, e0lo + klo - M0 - fn[0] - outward_k(abs(fn[0]) + abs(e0lo) + abs(klo)))
+        klo, khi = _share_range(g10 * lam, g11, vel, lag)
+        a0, a1 = g10 * lam * av, g11 * aw
+        n = _row(lp, n, a0, a1, fn[3] - M1 - e1hi - khi - outward_k(abs(fn[3]) + abs(e1hi) + abs(khi)))
+        n = _row(lp, n, -a0, -a1, e1lo + klo - M1 - fn[1] - outward_k(abs(fn[1]) + abs(e1lo) + abs(klo)))
     return n
 
 
 @kernel
-def start_ok_k(prm, box, R0: float, R1: float, lo0: float, lo1: float, hi0: float, hi1: float) -> bool:
-    """A frame's start condition (C3): ``E - s* +- R`` inside the funnel ``[lo, hi]`` at the frame's end (the
-    funnel does not grow, so then inside it all through the frame, whatever the command)."""
-    return (box[0, 0] - prm["s_star"][0] - R0 >= lo0 and box[0, 1] - prm["s_star"][0] + R0 <= hi0
-            and box[1, 0] - prm["s_star"][1] - R1 >= lo1 and box[1, 1] - prm["s_star"][1] + R1 <= hi1)
+def start_ok_k(prm, box, R0: float, R1: float, fn) -> bool:
+    """A frame's start condition (C3): ``E - s* +- R`` inside the funnel ``fn = (lo_p, lo_q, hi_p, hi_q)`` at the
+    frame's end (the funnel never grows, so then inside it all through the frame, whatever the command)."""
+    return (box[0] - prm["s_star"][0] - R0 >= fn[0] and box[1] - prm["s_star"][0] + R0 <= fn[2]
+            and box[2] - prm["s_star"][1] - R1 >= fn[1] and box[3] - prm["s_star"][1] + R1 <= fn[3])
 
 
 @kernel
-def certify_k(prm, st, t: float, v_nom: float, w_nom: float) -> tuple[float, float, int]:
-    """(C3) on the box ``st["box"]`` at time ``t``: the certified command closest to ``(v_nom, w_nom)`` and the
-    frame's flags (0, or UNCERTIFIED with the nominal command), on the funnel (S1) with its horizon bound.
+def cert_funnel_k(prm, t: float) -> tuple[float, float, float, float]:
+    """The funnel (C3) certifies against at time ``t``: (S1) with its horizon bound (:func:`sampled_funnel_d`),
+    which lies inside the image and never grows (:func:`visform.funnel.side_bound_d`); ``t = inf``: its floor."""
+    if math.isinf(t):
+        return sampled_funnel_d(prm, 0.0, 0.0)
+    d0, d1 = decay_k(prm, t)
+    return sampled_funnel_d(prm, d0, d1)
 
-    The remainder R of (C2) grows with the speeds the frame may command, so the whole limits' box is tried first
-    and then the trust regions ``TRUST`` of it (a smaller R, less authority): the first feasible one is taken.
-    A certified command keeps this frame inside the funnel and the next frame's start condition (margin 2 R
-    at ``t + 2 T``). Without one the nominal command goes out unchanged: a command that only keeps this frame
-    safe (tried once) steered the followers of Fig. 5 far from their targets, frame after frame.
+
+@kernel
+def certify_box_k(prm, lp, box, f1, f2, vel, v_nom: float, w_nom: float, check_start: bool):
+    """(C3) for the feature box ``box = (lo_p, hi_p, lo_q, hi_q)`` at a frame's start, start velocities and last
+    commands in the ranges ``vel`` (:func:`velocity_bounds_k`; the law: ranges of width 0), the funnels ``f1`` at
+    the frame's end and ``f2`` a frame later: ``(v, omega, certified)``, the certified command closest to the
+    nominal one, or the nominal one and False.
+
+    For each trust region ``TRUST`` of the limits' box (a smaller one has a smaller ``R``), largest first:
+    * the start condition ``E - s* +- R`` inside ``f1`` (skipped with ``check_start`` False: the previous frame's
+      certificate implies it, docs/certified.md, section 2);
+    * ``H``, the box the frame can end in for any command of the region (:func:`propagate_k`), and ``N``, the
+      remainder (C2) of any frame that starts inside ``H`` at any speed within the limits: it bounds the next
+      frame's ``R``; at least the record's ``cert_margin`` (:func:`cert_margin_k`);
+    * the rows: ``(E - s*) + Lin +- (R + N)`` inside ``f2`` for both ends of 1/h, with the region's box: the frame
+      ends inside the funnel, the next frame's start condition holds whatever its command, and the next box lies
+      at least ``cert_margin`` inside the funnel (what the offline proof builds on).
+    The first region with a feasible command gives it (:func:`closest_k`).
     """
-    T = prm["frame_period"]
-    box, lp = st["box"], st["lp"]
-    va0, wa0 = st["ua"][0], st["ua"][1]
+    lag = lag_splits_k(prm)
     sv = prm["v_max"] if math.isfinite(prm["v_max"]) else 1.0
     sw = prm["omega_max"] if math.isfinite(prm["omega_max"]) else 1.0
-    d0, d1 = decay_k(prm, t + T)
-    lo0, lo1, hi0, hi1 = sampled_funnel_d(prm, d0, d1)
-    e0, e1 = decay_k(prm, t + 2 * T)
-    nlo0, nlo1, nhi0, nhi1 = sampled_funnel_d(prm, e0, e1)
-    lag = lag_splits_k(prm)
     for it in range(len(TRUST)):
-        ok, vlo, vhi, wlo, whi, vm, wm, dv, dw = velocity_bounds_k(prm, va0, wa0, st["cmd"][0], st["cmd"][1], TRUST[it])
+        ok, vlo, vhi, wlo, whi, vm, wm, dv, dw = velocity_bounds_k(prm, vel, TRUST[it])
         if not ok:
             continue
-        ok, g00, g01, g10, g11, R0, R1 = frame_reach_k(prm, box, va0, wa0, vm, wm, dv, dw, lag)
-        if not (ok and start_ok_k(prm, box, R0, R1, lo0, lo1, hi0, hi1)):
+        ok, g00, g01, g10, g11, R0, R1 = frame_reach_k(prm, box[0], box[1], box[2], box[3], vm, wm, dv, dw, lag)
+        if not ok or (check_start and not start_ok_k(prm, box, R0, R1, f1)):
             continue
-        n_f = _funnel_rows(prm, lp, 0, box, g00, g01, g10, g11, R0, R1, 2.0, va0, wa0, nlo0, nlo1, nhi0, nhi1, lag)
+        cmd = (vlo, vhi, vel[0], vel[1], wlo, whi, vel[2], vel[3])
+        ok, h0, h1, h2, h3 = propagate_k(prm, box[0], box[1], box[2], box[3], cmd, lag)
+        if not ok:
+            continue
+        # the next frame: its last command in this region's box, its start velocity between this frame's
+        # start velocity and its command (the lag), trust at most 1
+        ua = (min(vlo, vel[0]), max(vhi, vel[1]), min(wlo, vel[2]), max(whi, vel[3]))
+        if not prm["lag"][0] > 0:
+            ua = (vlo, vhi, ua[2], ua[3])
+        if not prm["lag"][1] > 0:
+            ua = (ua[0], ua[1], wlo, whi)
+        _, _, _, _, _, nvm, nwm, ndv, ndw = velocity_bounds_k(prm, (ua[0], ua[1], ua[2], ua[3], vlo, vhi, wlo, whi),
+                                                               1.0)
+        ok, _, _, _, _, N0, N1 = frame_reach_k(prm, h0, h1, h2, h3, nvm, nwm, ndv, ndw, lag)
+        if not ok:
+            continue
+        N0, N1 = max(N0, prm["cert_margin"][0]), max(N1, prm["cert_margin"][1])
+        n_f = _funnel_rows(prm, lp, box, g00, g01, g10, g11, R0 + N0, R1 + N1, vel, f2, lag)
+        tol = CLOSEST_TOL * (1.0 + max(abs(vlo), abs(vhi)) + max(abs(wlo), abs(whi)))
+        for i in range(n_f):  # what closest_k accepts as met is met
+            lp[i, 2] -= tol
         n = _row(lp, n_f, 1.0, 0.0, vhi)
         n = _row(lp, n, -1.0, 0.0, -vlo)
         n = _row(lp, n, 0.0, 1.0, whi)
         n = _row(lp, n, 0.0, -1.0, -wlo)
         v, w, feasible = closest_k(lp, n_f, n, v_nom, w_nom, sv, sw, vlo, vhi, wlo, whi)
         if feasible:
-            return v, w, 0
-    return v_nom, w_nom, UNCERTIFIED  # no certificate: the nominal (sampled law's) command
+            return v, w, True
+    return v_nom, w_nom, False
+
+
+@kernel
+def width_k(prm, rect, L: int, m0: float, m1: float) -> tuple[float, float]:
+    """``W``: a bound on the half-width of the measurement's box ``z +- n`` carried through ``L`` frames (at any
+    command and start velocity within the limits, every 1/h) when the true feature at the present frame lies in
+    ``rect = (lo_p, hi_p, lo_q, hi_q)``. The box ``j`` frames after the capture contains the true feature then,
+    at most ``(L - j) T m`` from the present one (``m`` the feature's largest speed), so it lies in ``rect`` widened
+    by that and twice its own half-width: per frame the growth (1/h's spread of ``Lin``, and ``R``) over that box
+    bounds every member's (isotone). ``inf`` when a frame has no enclosure."""
+    T = prm["frame_period"]
+    lag = lag_splits_k(prm)
+    vx, wx = prm["v_max"], prm["omega_max"]
+    vm, wm, dv, dw = speeds_k(prm, (-vx, vx, -vx, vx, -wx, wx, -wx, wx))
+    spread = 0.5 * (prm["lam_hi"] - prm["lam_lo"]) * T * vm  # |G_i0| |lam_2 - lam_1| |int v_a| / 2 per |G_i0|
+    w0 = prm["noise_bound"][0] + outward_k(1.0)
+    w1 = prm["noise_bound"][1] + outward_k(1.0)
+    for j in range(L):
+        d0, d1 = (L - j) * T * m0 + 2 * w0, (L - j) * T * m1 + 2 * w1
+        box = (rect[0] - d0, rect[1] + d0, rect[2] - d1, rect[3] + d1)
+        ok, r0, r1 = enclosure_k(prm, box[0], box[1], box[2], box[3], vm, wm)
+        ok2, _, _, _, _, R0, R1 = frame_reach_k(prm, box[0], box[1], box[2], box[3], vm, wm, dv, dw, lag)
+        if not (ok and ok2):
+            return math.inf, math.inf
+        out = rates_k(prm, box[0] - r0, box[1] + r0, box[2] - r1, box[3] + r1, vm, wm)
+        w0 += max(abs(out[0]), abs(out[1])) * spread + R0 + outward_k(w0)
+        w1 += out[5] * spread + R1 + outward_k(w1)
+    return w0, w1
+
+
+@kernel
+def feature_speeds_k(prm) -> tuple[float, float]:
+    """The feature's largest speed per coordinate anywhere in the funnel at ``t = 0`` (which holds every later one),
+    at full speed and the leader's speed bound: how far the feature can get from ``s(0)`` in a time."""
+    f = cert_funnel_k(prm, 0.0)
+    sp, sq = prm["s_star"][0], prm["s_star"][1]
+    out = rates_k(prm, sp + f[0], sp + f[2], sq + f[1], sq + f[3], prm["v_max"], prm["omega_max"])
+    return out[6], out[7]
+
+
+@kernel
+def set_cert_margins_k(P) -> None:
+    """Each certified record's ``cert_margin`` (:func:`cert_margin_k` for the box width of :func:`width_k` at the
+    target); 0 for the other laws."""
+    for i in range(P.shape[0]):
+        P[i]["cert_margin"][0], P[i]["cert_margin"][1] = 0.0, 0.0
+        if P[i]["law"] == LAW_CERTIFIED and math.isfinite(P[i]["v_max"]) and math.isfinite(P[i]["omega_max"]):
+            m0, m1 = feature_speeds_k(P[i])
+            sp, sq = P[i]["s_star"][0], P[i]["s_star"][1]
+            W0, W1 = width_k(P[i], (sp, sp, sq, sq), P[i]["latency"], m0, m1)
+            if math.isfinite(W0 + W1):
+                P[i]["cert_margin"][0], P[i]["cert_margin"][1] = cert_margin_k(P[i], m0, m1, W0, W1)
+
+
+@kernel
+def cert_margin_k(prm, m0: float, m1: float, W0: float, W1: float) -> tuple[float, float]:
+    """The record's ``cert_margin``: the ``N`` of :func:`certify_box_k` for a box of half-width ``(W0, W1)`` at the
+    target, from rest, at full speed (the margin a frame keeps in the steady state). (C3) keeps at least this
+    much from the funnel a frame on whatever the box, so that the offline proof may take every reachable box that
+    far inside (docs/certified.md, section 4). 0 when there is no enclosure."""
+    sp, sq = prm["s_star"][0], prm["s_star"][1]
+    lag = lag_splits_k(prm)
+    zero = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    ok, vlo, vhi, wlo, whi, vm, wm, dv, dw = velocity_bounds_k(prm, zero, 1.0)
+    ok2, h0, h1, h2, h3 = propagate_k(prm, sp - W0, sp + W0, sq - W1, sq + W1, (vlo, vhi, 0.0, 0.0, wlo, whi, 0.0, 0.0),
+                                      lag)
+    if not (ok and ok2):
+        return 0.0, 0.0
+    # the next frame's start velocity lies between rest and this command; its last command is this one
+    _, _, _, _, _, nvm, nwm, ndv, ndw = velocity_bounds_k(prm, (vlo, vhi, wlo, whi, vlo, vhi, wlo, whi), 1.0)
+    ok, _, _, _, _, N0, N1 = frame_reach_k(prm, h0, h1, h2, h3, nvm, nwm, ndv, ndw, lag)
+    return (N0, N1) if ok else (0.0, 0.0)
+
+
+@kernel
+def certify_k(prm, st, t: float, v_nom: float, w_nom: float) -> tuple[float, float, int]:
+    """(C3) on the law's box ``st["box"]`` at the present frame's time ``t``: the certified command closest to
+    ``(v_nom, w_nom)`` and the frame's flags (0, or UNCERTIFIED with the nominal command) (:func:`certify_box_k`
+    with the law's start velocity and last command, the funnels at ``t + T`` and ``t + 2 T``).
+
+    Without a certified command the nominal command goes out unchanged: a command that only keeps this frame
+    safe (tried once) steered the followers of Fig. 5 far from their targets, frame after frame.
+    """
+    T = prm["frame_period"]
+    b = st["box"]
+    ua, cmd = st["ua"], st["cmd"]
+    vel = (ua[0], ua[0], ua[1], ua[1], cmd[0], cmd[0], cmd[1], cmd[1])
+    v, w, ok = certify_box_k(prm, st["lp"], (b[0, 0], b[0, 1], b[1, 0], b[1, 1]), cert_funnel_k(prm, t + T),
+                             cert_funnel_k(prm, t + 2 * T), vel, v_nom, w_nom, True)
+    return v, w, (0 if ok else UNCERTIFIED)
 
 
 @kernel
 def box_update_k(prm, st, z0: float, z1: float, valid: bool) -> int:
     """(C1) at a frame: the box of the present feature from the last one carried a frame and the
     measurement's box carried from its capture (``latency`` frames ago), and the present velocity after
-    the lag, in the state record. Returns INCONSISTENT when the two boxes do not meet, else 0."""
+    the lag, in the state record. Returns INCONSISTENT when the two boxes do not meet (beyond the outward
+    rounding of both, :func:`outward_k`), else 0."""
     T = prm["frame_period"]
     box, m, hist, uah = st["box"], st["mbox"], st["hist"], st["ua_hist"]
     L = hist.shape[0] - 1
@@ -368,6 +580,9 @@ def box_update_k(prm, st, z0: float, z1: float, valid: bool) -> int:
     if valid:
         m[0, 0], m[0, 1] = z0 - prm["noise_bound"][0], z0 + prm["noise_bound"][0]
         m[1, 0], m[1, 1] = z1 - prm["noise_bound"][1], z1 + prm["noise_bound"][1]
+        for r in range(2):
+            m[r, 0] -= outward_k(m[r, 0])
+            m[r, 1] += outward_k(m[r, 1])
         carried = True
         for j in range(1, L + 1):
             carried = carried and propagate_box_k(prm, m, hist[j, 0], hist[j, 1], uah[j, 0], uah[j, 1])

@@ -94,6 +94,7 @@ PARAMS = np.dtype([
     ("lag", *_F2),  # time constants of the velocity loop's first-order lag (v, omega), s (0: none)
     ("leader_speed", "f8"),  # bound on the leader's speed, m/s
     ("noise_bound", *_F2),  # hard bound on the measurement's error, normalized units
+    ("cert_margin", *_F2),  # the least margin (C3) keeps from the funnel a frame on (certified.cert_margin_k)
 ], align=True)
 
 
