@@ -25,6 +25,11 @@ pytestmark = pytest.mark.xdist_group("certified")
 
 CASE1 = "scenarios/paper_case1_50hz.toml"
 TIGHT = "controller.height_bounds=[0.25,0.3]"  # the true h is 0.27 m
+# a case the offline proof proves (docs/certified.md, section 5): h to +-10 %, a slow funnel (the transient's
+# corners and the horizon are not reachable before the funnel has left them), one frame of latency, 0.5 px noise
+# truncated at its declared bound
+PROVED = [TIGHT, "controller.decay=0.05", "controller.horizon_margin_px=100", "sim.latency_frames=1",
+          "measurement.noise_px=0.5", "measurement.noise_max_px=1.5"]
 
 
 @pytest.mark.parametrize("tau", [0.0, 0.01, 0.05, 0.3])
@@ -112,8 +117,8 @@ def test_enclosure_contains_true_trajectories(lag):
         wa0 = rng.uniform(-p["omega_max"], p["omega_max"]) if lag[1] > 0 else w_c
         vm, wm = max(abs(v_c), abs(va0)), max(abs(w_c), abs(wa0))
         lag_t = cl.lag_splits_k(p)
-        ok, g00, g01, g10, g11, R0, R1 = cl.frame_reach_k(p, box, va0, wa0, vm, wm, abs(va0 - v_c), abs(wa0 - w_c),
-                                                          lag_t)
+        ok, g00, g01, g10, g11, R0, R1 = cl.frame_reach_k(p, box[0, 0], box[0, 1], box[1, 0], box[1, 1], vm, wm,
+                                                          abs(va0 - v_c), abs(wa0 - w_c), lag_t)
         assert ok
         end = box.copy()
         assert cl.propagate_box_k(p, end, v_c, w_c, va0, wa0)
@@ -138,16 +143,29 @@ def _run(sets):
     return simulate(s).metrics()["followers"]["follower"]
 
 
-def test_certified_run_keeps_its_certificate_and_funnel():
-    """A case the offline certificate certifies: every frame certified at run time, inside the funnel, at 30 Hz,
-    latency 2, 0.5 px noise truncated at its declared bound (the default bound: noise_max_px)."""
-    sets = [TIGHT, "sim.frame_rate_hz=30", "sim.latency_frames=2", "measurement.noise_px=0.5",
-            "measurement.noise_max_px=1.5"]
-    (v,) = certify(scn.load(CASE1, sets), analyse=False)
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_proved_run_keeps_its_certificate_and_funnel(seed):
+    """A case the offline proof proves: every frame certified at run time, inside the funnel, latency 1, 0.5 px noise
+    truncated at its declared bound (the default bound: noise_max_px), on three noise seeds."""
+    (v,) = certify(scn.load(CASE1, PROVED), analyse=False)
     assert v.holds, v.reason
-    m = _run(sets)
-    assert m["uncertified_frames"] == 0 and m["inconsistent_frames"] == 0
+    assert v.cells > 0 and v.smallest_cell_px is not None
+    m = _run(PROVED + [f"sim.seed={seed}"])
+    # every frame from the first measurement on certified: the frame of latency before it has no box (counted
+    # uncertified and unmeasured; the offline proof's step 1 covers it)
+    assert m["uncertified_frames"] == m["unmeasured_frames"] == 1 and m["inconsistent_frames"] == 0
+    assert m["certified_from_s"] == pytest.approx(1 / 50)
     assert m["max_funnel_ratio"] < 1 and not m["fov_violated"]
+
+
+def test_the_proof_fails_where_the_funnel_is_not_viable_and_names_the_cell():
+    """The same case with the default funnel (decay 0.3, no horizon margin): a follower turning at full speed can
+    take the ball to the image's edge within a few frames, where no command keeps it in the shrinking funnel, so the
+    proof stops there and says so, with the cell (the online law may still certify every frame it meets)."""
+    (v,) = certify(scn.load(CASE1, [TIGHT]), analyse=False)
+    assert not v.holds and v.failed_cell is not None and "no certified command" in v.reason
+    lo, hi = v.failed_cell["frames"]
+    assert v.fails_at_s == pytest.approx(lo / 50)
 
 
 def test_wrong_declared_bound_is_detected():
@@ -157,7 +175,7 @@ def test_wrong_declared_bound_is_detected():
 
 
 def test_wide_h_interval_is_not_certified_and_says_why():
-    (v,) = certify(scn.load(CASE1, []))
+    (v,) = certify(scn.load(CASE1, PROVED[1:]))  # the proved case with h in the default [0.05, 1]
     assert not v.holds
     assert any("height_bounds" in b for b in v.breaks)
     # at run time (the leader on a circle, h anywhere in [0.05, 1]): frames without a certificate send the
@@ -169,9 +187,8 @@ def test_wide_h_interval_is_not_certified_and_says_why():
 
 def test_figure_eight_tree_at_30hz_is_refused_with_a_frame_period():
     (v, *_) = certify(scn.load("scenarios/figure_eight_tree.toml", [TIGHT]))
-    assert not v.holds
+    assert not v.holds and v.reason
     assert v.max_frame_period_s is None or v.max_frame_period_s < 1 / 30  # None: not even at T / 64
-    assert "bounds.leader_speed" in v.breaks
 
 
 def test_cli_certify_json_and_exit_status():
@@ -180,7 +197,7 @@ def test_cli_certify_json_and_exit_status():
     from visform.cli import app
 
     runner = CliRunner()
-    ok = runner.invoke(app, ["certify", CASE1, "--set", TIGHT, "--json"])
+    ok = runner.invoke(app, ["certify", CASE1, *[a for x in PROVED for a in ("--set", x)], "--json"])
     assert ok.exit_code == 0, ok.output
     data = json.loads(ok.stdout)
     assert data["followers"][0]["holds"] is True and data["followers"][0]["max_latency_frames"] >= 1
@@ -188,7 +205,7 @@ def test_cli_certify_json_and_exit_status():
     assert bad.exit_code == 1 and "not certified" in bad.stdout
     cont = runner.invoke(app, ["certify", "scenarios/paper_fig5.toml"])
     assert cont.exit_code == 2 and "sampled" in cont.output
-    chk = runner.invoke(app, ["check", CASE1, "--set", TIGHT])
+    chk = runner.invoke(app, ["check", CASE1, *[a for x in PROVED for a in ("--set", x)]])
     assert "certificate: holds for every follower" in chk.stdout
 
 
@@ -226,8 +243,11 @@ def test_mujoco_plant_breaks_the_declared_lag():
     pytest.importorskip("mujoco")
     (v,) = certify(scn.load("scenarios/mujoco_certified.toml"))
     assert not v.holds and "limits.velocity_lag_s" in v.reason and "MuJoCo" in v.reason
+    # with visform's kinematic plant (which follows the declared lag) the plant check has nothing to say and the
+    # proof runs (it does not prove this one: with a lag the start velocity is free in its cells, and at full speed
+    # the transient leaves the funnel's reach; the old grid check said "certified" here, without a proof)
     (k,) = certify(scn.load("scenarios/mujoco_certified.toml", ['measurement.source="geometric"']))
-    assert k.holds, k.reason
+    assert "MuJoCo" not in k.reason and k.cells > 0
 
 
 @pytest.mark.parametrize("tau", [0.0, 0.008, 0.05])

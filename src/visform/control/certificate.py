@@ -45,10 +45,11 @@ from visform.control.certified import (
     width_k,
 )
 from visform.control.loop import initial_state
+from visform.control.records import Law
 from visform.jit import kernel
 
 FLOOR_TOL = 0.01  # the transient block ends once every side of the funnel is within 1 % of rho_inf
-WIDTH_GRID = 16  # cells per coordinate over which the box's width bound W is maximized (width_k)
+REACH_GRID = 128  # cells per coordinate of the grid on which reach_k follows where the feature can be
 RESOLUTION_PX = 0.05  # the smallest cell of box centres the proof splits down to (px)
 VEL_SPLITS = 5  # a velocity range is split down to 2 v_max / 2^VEL_SPLITS
 MAX_CELLS = 400_000  # cells evaluated before the proof gives up undecided
@@ -108,30 +109,92 @@ def first_frames_k(prm, st, s0: float, s1: float, n_check: int) -> tuple[int, in
 
 
 @kernel
-def reach_k(prm, s0: float, s1: float, out) -> None:
-    """``out[k]``: a rectangle ``(lo_p, hi_p, lo_q, hi_q)`` that holds the true feature at frame ``k`` (rows of
-    ``out``), from ``s(0)``: each frame the last rectangle's a-priori enclosure (C2) at full speed, any 1/h and the
-    leader's speed bound (Picard-Lindeloef, per coordinate), inside the funnel at ``t = 0`` (the feature stays in
-    the funnel, which never grows). Nested: ``out[k]`` holds ``out[j]`` for ``j <= k``. Where no enclosure exists, the funnel."""
+def _local_reach(prm, a0: float, b0: float, a1: float, b1: float, T: float) -> tuple[float, float]:
+    """How far the feature can move in a time ``T`` from the box ``[a0, b0] x [a1, b1]`` at full speed, any 1/h and
+    the leader's speed bound: ``r`` with ``T max_{box + r} |s'| <= r`` per coordinate (Picard-Lindeloef); inf if
+    none."""
     vx, wx = prm["v_max"], prm["omega_max"]
+    out = rates_k(prm, a0, b0, a1, b1, vx, wx)
+    r0, r1 = T * out[6], T * out[7]
+    for _ in range(60):
+        out = rates_k(prm, a0 - r0, b0 + r0, a1 - r1, b1 + r1, vx, wx)
+        n0, n1 = T * out[6], T * out[7]
+        if n0 <= r0 and n1 <= r1:
+            return r0, r1
+        r0, r1 = 1.25 * n0 + 1e-15, 1.25 * n1 + 1e-15
+    return math.inf, math.inf
+
+
+@kernel
+def reach_k(prm, s0: float, s1: float, first) -> None:
+    """Where the true feature can be, from ``s(0)``: ``first[i, j]`` the first frame at which cell ``(i, j)`` of a grid
+    over the funnel at ``t = 0`` can hold it (``first.shape``: the grid; a large value: never, within the frames
+    looked at). Each frame every cell that can hold it and meets the funnel moves by its own one-frame reach at full
+    speed (:func:`_local_reach`) into the funnel a frame on (the feature stays in the funnel: the earlier frames'
+    certificates). A cell's set grows with time (the set of frame ``k`` holds every earlier one)."""
+    T = prm["frame_period"]
+    G0, G1 = first.shape[0], first.shape[1]
     f = cert_funnel_k(prm, 0.0)
-    sp, sq = prm["s_star"][0], prm["s_star"][1]
-    a0, b0, a1, b1 = s0, s0, s1, s1
-    for k in range(out.shape[0]):
-        out[k, 0], out[k, 1], out[k, 2], out[k, 3] = a0, b0, a1, b1
-        T = prm["frame_period"]
-        out1 = rates_k(prm, a0, b0, a1, b1, vx, wx)
-        r0, r1 = T * out1[6], T * out1[7]
-        for _ in range(60):  # Picard-Lindeloef per coordinate: T max_{rect + r} |s'| <= r
-            out1 = rates_k(prm, a0 - r0, b0 + r0, a1 - r1, b1 + r1, vx, wx)
-            n0, n1 = T * out1[6], T * out1[7]
-            if n0 <= r0 and n1 <= r1:
-                break
-            r0, r1 = 1.25 * n0 + 1e-15, 1.25 * n1 + 1e-15
-        else:
-            r0, r1 = math.inf, math.inf
-        a0, b0 = max(a0 - r0, sp + f[0]), min(b0 + r0, sp + f[2])
-        a1, b1 = max(a1 - r1, sq + f[1]), min(b1 + r1, sq + f[3])
+    x0, y0 = prm["s_star"][0] + f[0], prm["s_star"][1] + f[1]
+    h0, h1 = (f[2] - f[0]) / G0, (f[3] - f[1]) / G1
+    big = 1 << 60
+    for i in range(G0):
+        for j in range(G1):
+            first[i, j] = big
+    i0 = min(max(int((s0 - x0) / h0), 0), G0 - 1)
+    j0 = min(max(int((s1 - y0) / h1), 0), G1 - 1)
+    first[i0, j0] = 0
+    # a step of M frames, M such that a step moves the feature about two cells where it starts (a step of one frame
+    # on a coarse grid would move it a whole cell a frame, however slow it is)
+    q0, q1 = _local_reach(prm, s0, s0, s1, s1, T)
+    M = 1
+    if q0 > 0 and q1 > 0 and math.isfinite(q0 + q1):
+        M = int(min(max(min(2 * h0 / q0, 2 * h1 / q1), 1.0), 50.0))
+    k = 0
+    changed = True
+    while changed and k < big - M:
+        changed = False
+        fk = cert_funnel_k(prm, k * T)
+        fn = cert_funnel_k(prm, k * T + T)  # the funnel never grows: this holds every frame of the step
+        sp, sq = prm["s_star"][0], prm["s_star"][1]
+        for i in range(G0):
+            for j in range(G1):
+                if first[i, j] > k:
+                    continue
+                a0, b0 = max(x0 + i * h0, sp + fk[0]), min(x0 + (i + 1) * h0, sp + fk[2])
+                a1, b1 = max(y0 + j * h1, sq + fk[1]), min(y0 + (j + 1) * h1, sq + fk[3])
+                if i == i0 and j == j0 and k == 0:
+                    a0, b0, a1, b1 = s0, s0, s1, s1
+                if a0 > b0 or a1 > b1:
+                    continue
+                r0, r1 = _local_reach(prm, a0, b0, a1, b1, M * T)
+                c0, d0 = max(a0 - r0, sp + fn[0]), min(b0 + r0, sp + fn[2])
+                c1, d1 = max(a1 - r1, sq + fn[1]), min(b1 + r1, sq + fn[3])
+                if c0 > d0 or c1 > d1:
+                    continue
+                for u in range(max(int((c0 - x0) / h0), 0), min(int((d0 - x0) / h0), G0 - 1) + 1):
+                    for w in range(max(int((c1 - y0) / h1), 0), min(int((d1 - y0) / h1), G1 - 1) + 1):
+                        if first[u, w] > k + 1:
+                            first[u, w] = k + 1  # reachable from the step's first frame on
+                            changed = True
+        k += M
+
+
+@kernel
+def _reach_clip(prm, first, kb: float, lo0: float, hi0: float, lo1: float, hi1: float):
+    """The rectangle ``[lo0, hi0] x [lo1, hi1]`` cut to the bounding box of the grid cells of :func:`reach_k` that can
+    hold the feature by frame ``kb`` (``kb < 0``: ever)."""
+    G0, G1 = first.shape[0], first.shape[1]
+    f = cert_funnel_k(prm, 0.0)
+    x0, y0 = prm["s_star"][0] + f[0], prm["s_star"][1] + f[1]
+    h0, h1 = (f[2] - f[0]) / G0, (f[3] - f[1]) / G1
+    n0, m0, n1, m1 = math.inf, -math.inf, math.inf, -math.inf
+    for u in range(max(int((lo0 - x0) / h0), 0), min(int((hi0 - x0) / h0), G0 - 1) + 1):
+        for w in range(max(int((lo1 - y0) / h1), 0), min(int((hi1 - y0) / h1), G1 - 1) + 1):
+            if kb < 0 or first[u, w] <= kb:
+                n0, m0 = min(n0, x0 + u * h0), max(m0, x0 + (u + 1) * h0)
+                n1, m1 = min(n1, y0 + w * h1), max(m1, y0 + (w + 1) * h1)
+    return max(lo0, n0), min(hi0, m0), max(lo1, n1), min(hi1, m1)
 
 
 @kernel
@@ -149,9 +212,7 @@ def _cell_ok(prm, lp, c, reach, m0: float, m1: float):
     in0, in1, in2, in3 = sp + f1[0] + mu0, sp + f1[2] - mu0, sq + f1[1] + mu1, sq + f1[3] - mu1
     lo0, hi0 = max(c[2], in0), min(c[3], in1)
     lo1, hi1 = max(c[4], in2), min(c[5], in3)
-    if kb >= 0:  # within reach of s(0) by the block's last frame
-        r = reach[min(int(kb), reach.shape[0] - 1)]
-        lo0, hi0, lo1, hi1 = max(lo0, r[0]), min(hi0, r[1]), max(lo1, r[2]), min(hi1, r[3])
+    lo0, hi0, lo1, hi1 = _reach_clip(prm, reach, kb, lo0, hi0, lo1, hi1)  # within reach of s(0) by frame kb
     rect = (lo0, hi0, lo1, hi1)
     if lo0 > hi0 or lo1 > hi1:
         return False, True, f1, f2, rect
@@ -332,7 +393,7 @@ def prove(prm: np.ndarray, s0: np.ndarray, duration: float, min_size: float) -> 
             return Proof(True, None, "", seconds=time.perf_counter() - t0)
         m0, m1 = feature_speeds_k(p)
         fail = np.zeros(N_CELL)
-        reach = np.empty((n_dur, 4))
+        reach = np.empty((REACH_GRID, REACH_GRID), np.int64)
         reach_k(p, float(s0[0]), float(s0[1]), reach)
         why, cells, smallest = prove_k(p, x, reach, m0, m1,
                                        _blocks(prm, s0, duration), float(min_size), np.zeros((STACK, N_CELL)), fail)
@@ -435,7 +496,10 @@ def certify(scenario, analyse: bool = True) -> list[Verdict]:
     if scenario.spec.sim.mode != "sampled":
         raise ValueError("the certificate is for a robot loop: set [sim] mode = \"sampled\" (and a frame rate)")
     plant: list[str] | None = None  # MuJoCo's plant against the declared lag, checked once, when first needed
-    prm_all = np.asarray(scenario.loop_params())  # whatever law the follower runs: the kernels read no law field
+    # whatever law the follower runs, the records of the certified law (its cert_margin)
+    prm_all = np.array(scenario.loop_params(), copy=True).reshape(-1)
+    prm_all["law"] = Law.CERTIFIED
+    set_cert_margins_k(prm_all)
     fm = scenario.formation
     _, s0_all = fm.observe(scenario.poses0)
     duration = scenario.spec.duration
