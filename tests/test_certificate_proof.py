@@ -1,0 +1,169 @@
+"""The offline proof and the per-frame certificate it builds on (docs/certified.md, sections 2 and 4).
+
+What the proof needs of the law's kernels is that they are isotone: what holds for a box (and ranges of start
+velocities and last commands) holds for every box (and velocity) inside it. That is checked here on fresh random
+examples every run (the seed is in the assertion message), then the proof on whole runs it covers.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from visform import scenario as scn
+from visform.control import certified as cl
+from visform.control.certificate import certify
+from visform.control.loop import law_funnel
+from visform.sim import simulate
+
+pytestmark = pytest.mark.xdist_group("certified")
+
+CASE1 = "scenarios/paper_case1_50hz.toml"
+PROVED = ["controller.law=\"certified\"", "controller.height_bounds=[0.25,0.3]", "controller.decay=0.05",
+          "controller.horizon_margin_px=100", "sim.latency_frames=1", "measurement.noise_px=0.5",
+          "measurement.noise_max_px=1.5"]
+
+
+def _seed() -> int:
+    return int(np.random.SeedSequence().entropy % 2**32)
+
+
+def _records(rng: np.random.Generator) -> np.ndarray:
+    """The proved case's record with random declared bounds: lag, leader speed, rate limits, h interval."""
+    sets = list(PROVED)
+    if rng.random() < 0.5:
+        sets.append(f"limits.velocity_lag_s=[{rng.uniform(0, 0.08):.4f}, {rng.uniform(0, 0.03):.4f}]")
+    sets.append(f"bounds.leader_speed={rng.uniform(0, 0.4):.3f}")
+    if rng.random() < 0.5:
+        sets += [f"limits.a_max={rng.uniform(0.5, 4):.3f}", f"limits.alpha_max={rng.uniform(1, 10):.3f}"]
+    sets.append(f"controller.height_bounds=[{rng.uniform(0.2, 0.27):.4f}, {rng.uniform(0.2701, 0.35):.4f}]")
+    return np.asarray(scn.load(CASE1, sets).loop_params())[0]
+
+
+def _sub(rng, lo, hi):
+    a, b = np.sort(rng.uniform(lo, hi, 2))
+    return float(a), float(b)
+
+
+def _ranges(rng, p, lag):
+    """Random ranges of start velocity (where there is a lag) and last command, and a member of each."""
+    vx, wx = float(p["v_max"]), float(p["omega_max"])
+    cell, member = [], []
+    for x, free in ((vx, lag[0] > 0), (wx, lag[1] > 0), (vx, True), (wx, True)):
+        a, b = _sub(rng, -x, x) if free else (0.0, 0.0)
+        cell += [a, b]
+        m = float(rng.uniform(a, b))
+        member += [m, m]
+    return tuple(cell), tuple(member)
+
+
+def test_the_laws_kernels_are_isotone_in_the_box_and_the_velocities():
+    seed = _seed()
+    rng = np.random.default_rng(seed)
+    certified_cells = 0
+    for trial in range(150):
+        p = _records(rng)
+        lag = (float(p["lag"][0]), float(p["lag"][1]))
+        lag_t = cl.lag_splits_k(p)
+        c = p["s_star"] + rng.uniform(-0.08, 0.08, 2)
+        half = rng.uniform(0.0, 0.02, 2)
+        cell = (c[0] - half[0], c[0] + half[0], c[1] - half[1], c[1] + half[1])
+        sub = (*_sub(rng, cell[0], cell[1]), *_sub(rng, cell[2], cell[3]))
+        vel, vel_m = _ranges(rng, p, lag)
+        msg = f"seed {seed}, trial {trial}"
+        ok, vlo, vhi, wlo, whi, vm, wm, dv, dw = cl.velocity_bounds_k(p, vel, (1.0, 1.0))
+        ok_m, *rest_m = cl.velocity_bounds_k(p, vel_m, (1.0, 1.0))
+        vm_m, wm_m, dv_m, dw_m = rest_m[4:]
+        assert vm_m <= vm and wm_m <= wm and dv_m <= dv and dw_m <= dw, msg
+        if ok:
+            assert ok_m and rest_m[0] <= vlo and rest_m[1] >= vhi and rest_m[2] <= wlo and rest_m[3] >= whi, msg
+        e_c = cl.enclosure_k(p, *cell, vm, wm)
+        e_m = cl.enclosure_k(p, *sub, vm_m, wm_m)
+        if e_c[0]:
+            assert e_m[0] and e_m[1] <= e_c[1] and e_m[2] <= e_c[2], msg
+        r_c = cl.frame_reach_k(p, *cell, vm, wm, dv, dw, lag_t)
+        r_m = cl.frame_reach_k(p, *sub, vm_m, wm_m, dv_m, dw_m, lag_t)
+        if r_c[0]:
+            assert r_m[0] and r_m[5] <= r_c[5] and r_m[6] <= r_c[6], msg
+        # a command and start velocity in the ranges: the carried box inside the cell's carried box
+        cmd = (vlo, vhi, vel[0], vel[1], wlo, whi, vel[2], vel[3])
+        if ok:
+            u = (float(rng.uniform(vlo, vhi)), float(rng.uniform(wlo, whi)))
+            one = (u[0], u[0], vel_m[0], vel_m[0], u[1], u[1], vel_m[2], vel_m[2])
+            pc = cl.propagate_k(p, *cell, cmd, lag_t)
+            pm = cl.propagate_k(p, *sub, one, lag_t)
+            if pc[0]:
+                assert pm[0] and pm[1] >= pc[1] and pm[2] <= pc[2] and pm[3] >= pc[3] and pm[4] <= pc[4], msg
+        # the certificate: a cell certified certifies every member, with and without the start condition
+        T = float(p["frame_period"])
+        t = float(rng.uniform(0, 20))
+        f1, f2 = cl.cert_funnel_k(p, t + T), cl.cert_funnel_k(p, t + 2 * T)
+        for start in (False, True):
+            got = cl.certify_box_k(p, np.zeros((12, 3)), cell, f1, f2, vel, 0.0, 0.0, start)[2]
+            if got:
+                certified_cells += 1
+                assert cl.certify_box_k(p, np.zeros((12, 3)), sub, f1, f2, vel_m, 0.3, -0.2, start)[2], msg
+    assert certified_cells > 20, f"seed {seed}: too few certified cells to test anything ({certified_cells})"
+
+
+@pytest.mark.parametrize("side", ["p_lo", "p_hi", "q_lo"])
+def test_a_target_within_rho_inf_of_an_edge_has_its_funnel_inside_the_image(side):
+    # class 1-2 of issue 19: a side whose distance C to the edge is below rho_inf grew from C to rho_inf, out of the
+    # image; now it is the edge: inside the image at every time and never growing
+    s = scn.load(CASE1, ["controller.law=\"certified\""])
+    prm = np.array(s.loop_params(), copy=True)
+    k = 0 if side.startswith("p") else 1
+    fx = s.formation.camera.fx
+    if side.endswith("lo"):
+        prm["C_lo"][0, k] = 8.0 / fx  # the target 8 px from that edge, rho_inf 10 px
+    else:
+        prm["C_hi"][0, k] = 8.0 / fx
+    t = np.linspace(0, 30, 3001)
+    lo, hi = law_funnel(np.broadcast_to(prm, t.shape), t)
+    assert (lo >= -prm["C_lo"][0] - 1e-15).all() and (hi <= prm["C_hi"][0] + 1e-15).all()
+    assert (np.diff(hi, axis=0) <= 1e-15).all() and (np.diff(lo, axis=0) >= -1e-15).all()  # never grows
+
+
+def test_zero_width_bounds_count_no_inconsistent_frame():
+    # class 5: the noise bound 0 (no noise, no quantization), a static leader declared static, h known to 0.1 mm
+    # (validation wants min < max) and no lag: the bounds hold with (almost) no room, and rounding alone must not
+    # make a measurement "inconsistent"
+    sets = ["controller.law=\"certified\"", "measurement.noise_px=0.0", "measurement.noise_max_px=0.0",
+            "measurement.quantize=false", "bounds.leader_speed=0.0", "controller.height_bounds=[0.2699,0.2701]",
+            "sim.latency_frames=1"]
+    m = simulate(scn.load(CASE1, sets)).metrics()["followers"]["follower"]
+    assert m["inconsistent_frames"] == 0, m
+
+
+@pytest.mark.parametrize("run", range(4))
+def test_a_proved_case_keeps_every_frame_with_fresh_admissible_leaders(run):
+    # class 3: what the proof says ("every frame certified") on leaders it was not tuned on: a leader moving at up to
+    # the declared 0.05 m/s, turning, drawn fresh each run, and fresh noise
+    seed = _seed()
+    rng = np.random.default_rng(seed)
+    base = PROVED + ["bounds.leader_speed=0.05"]
+    (v,) = certify(scn.load(CASE1, base), analyse=False)
+    assert v.holds, v.reason
+    sets = base + [f"robots[0].velocity=[{rng.uniform(0, 0.05):.4f}, {rng.uniform(-0.5, 0.5):.4f}]",
+                   f"sim.seed={int(rng.integers(2**31))}", "duration=20"]
+    m = simulate(scn.load(CASE1, sets)).metrics()["followers"]["follower"]
+    msg = f"seed {seed}: {sets}"
+    assert m["uncertified_frames"] == m["unmeasured_frames"] == 1, msg  # the frame before the first measurement
+    assert m["inconsistent_frames"] == 0 and m["max_funnel_ratio"] < 1 and not m["fov_violated"], msg
+
+
+def test_certify_on_every_shipped_scenario_is_a_proof_or_names_where_it_fails():
+    import glob
+
+    for path in sorted(glob.glob("scenarios/*.toml")):
+        s = scn.load(path)
+        if s.spec.sim.mode != "sampled":
+            continue
+        for v in certify(s, analyse=False):
+            assert v.holds or v.reason, (path, v.follower)
+            if v.holds:
+                assert v.cells > 0 and v.smallest_cell_px is not None and math.isfinite(v.seconds)
+            elif v.reason.startswith("a cell of boxes"):
+                assert v.failed_cell is not None and v.fails_at_s is not None
