@@ -48,7 +48,8 @@ N_ROWS = 12  # half-planes of (C3): 2 coordinates x 2 sides x 2 ends of 1/h, and
 RHO0, GAMMA, J_MAX = 1e-15, 1.25, 200  # the ladder of enclosure radii (enclosure_k): 1e-15 to ~2e4 normalized units
 CLOSEST_TOL = 1e-12  # a row is met by closest_k's candidate up to CLOSEST_TOL (1 + |v| + |omega|)
 ROUND_REL, ROUND_ABS = 1e-9, 1e-13  # outward rounding of every bound (outward_k)
-TRUST = (1.0, 0.25, 0.0625)  # the trust regions of the limits' box certify_k tries, largest first
+# the trust regions of the limits' box certify_box_k tries, in order: (share of v_max, share of omega_max)
+TRUST = ((1.0, 1.0), (1.0, 0.25), (0.25, 1.0), (0.25, 0.25), (0.0625, 0.0625))
 
 
 @kernel
@@ -274,16 +275,17 @@ def propagate_box_k(prm, box, v: float, w: float, va0: float, wa0: float) -> boo
 
 
 @kernel
-def velocity_bounds_k(prm, vel, trust: float):
+def velocity_bounds_k(prm, vel, trust):
     """This frame's command box and the bounds (C2) needs, for start velocities and last commands in ranges:
     ``vel = (va_lo, va_hi, wa_lo, wa_hi, vp_lo, vp_hi, wp_lo, wp_hi)`` (the law: ranges of width 0).
 
     Returns ``(ok, vlo, vhi, wlo, whi, vm, wm, dv, dw)``: the command box ``[vlo, vhi] x [wlo, whi]`` common to every
-    last command in the range (the speed limits times ``trust`` in (0, 1], the rate limits from the last command),
+    last command in the range (the speed limits times ``trust = (share of v_max, share of omega_max)``, each in
+    (0, 1], the rate limits from the last command),
     and ``vm, wm, dv, dw`` of :func:`speeds_k` over the union of their boxes. ``ok`` False: the box is empty (the
     rate limits keep the command out of the trust region)."""
     T = prm["frame_period"]
-    vx, wx, a, al = trust * prm["v_max"], trust * prm["omega_max"], prm["a_max"] * T, prm["alpha_max"] * T
+    vx, wx, a, al = trust[0] * prm["v_max"], trust[1] * prm["omega_max"], prm["a_max"] * T, prm["alpha_max"] * T
     vlo, vhi = max(-vx, vel[5] - a), min(vx, vel[4] + a)
     wlo, whi = max(-wx, vel[7] - al), min(wx, vel[6] + al)
     ok = vlo <= vhi and wlo <= whi
@@ -455,7 +457,7 @@ def certify_box_k(prm, lp, box, f1, f2, vel, v_nom: float, w_nom: float, check_s
         if not prm["lag"][1] > 0:
             ua = (ua[0], ua[1], wlo, whi)
         _, _, _, _, _, nvm, nwm, ndv, ndw = velocity_bounds_k(prm, (ua[0], ua[1], ua[2], ua[3], vlo, vhi, wlo, whi),
-                                                               1.0)
+                                                               (1.0, 1.0))
         ok, _, _, _, _, N0, N1 = frame_reach_k(prm, h0, h1, h2, h3, nvm, nwm, ndv, ndw, lag)
         if not ok:
             continue
@@ -535,13 +537,13 @@ def cert_margin_k(prm, m0: float, m1: float, W0: float, W1: float) -> tuple[floa
     sp, sq = prm["s_star"][0], prm["s_star"][1]
     lag = lag_splits_k(prm)
     zero = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-    ok, vlo, vhi, wlo, whi, vm, wm, dv, dw = velocity_bounds_k(prm, zero, 1.0)
+    ok, vlo, vhi, wlo, whi, vm, wm, dv, dw = velocity_bounds_k(prm, zero, (1.0, 1.0))
     ok2, h0, h1, h2, h3 = propagate_k(prm, sp - W0, sp + W0, sq - W1, sq + W1, (vlo, vhi, 0.0, 0.0, wlo, whi, 0.0, 0.0),
                                       lag)
     if not (ok and ok2):
         return 0.0, 0.0
     # the next frame's start velocity lies between rest and this command; its last command is this one
-    _, _, _, _, _, nvm, nwm, ndv, ndw = velocity_bounds_k(prm, (vlo, vhi, wlo, whi, vlo, vhi, wlo, whi), 1.0)
+    _, _, _, _, _, nvm, nwm, ndv, ndw = velocity_bounds_k(prm, (vlo, vhi, wlo, whi, vlo, vhi, wlo, whi), (1.0, 1.0))
     ok, _, _, _, _, N0, N1 = frame_reach_k(prm, h0, h1, h2, h3, nvm, nwm, ndv, ndw, lag)
     return (N0, N1) if ok else (0.0, 0.0)
 
