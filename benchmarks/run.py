@@ -212,20 +212,27 @@ def bench_law_kernel(n: int = 1_000_000, repeat: int = 9) -> None:
 
 
 def bench_certify(repeat: int = 5) -> None:
-    """The offline certificate (``visform certify``): per scenario with its searches (the largest frame period and
-    latency, what the CLI prints), and without them (``analyse=False``, what a sweep with ``certify = true`` runs
-    per run); a scenario whose check fails at once (Fig. 5) and one whose check runs through every frame."""
+    """The offline proof (``visform certify``): per scenario with its searches (the bounds that break it, the largest
+    frame period and latency: what the CLI prints), and without them (``analyse=False``, what a sweep with
+    ``certify = true`` runs per run); scenarios that fail at once (Fig. 5, step 1), after a few dozen cells
+    (paper_case1_50hz) and one proved (its whole cover: docs/certified.md, section 4)."""
     from visform.control.certificate import certify
 
+    proved = ["controller.law=\"certified\"", "controller.height_bounds=[0.25,0.3]", "controller.decay=0.05",
+              "controller.horizon_margin_px=100", "sim.latency_frames=1", "measurement.noise_px=0.5",
+              "measurement.noise_max_px=1.5"]
     print(f"visform certify, median of {repeat}:")
-    for name in ("paper_fig5_50hz", "paper_case1_50hz"):
-        s = scn.load(ROOT / "scenarios" / f"{name}.toml")
+    for name, sets in (("paper_fig5_50hz", []), ("paper_case1_50hz", []), ("paper_case1_50hz", proved)):
+        s = scn.load(ROOT / "scenarios" / f"{name}.toml", sets)
         verdicts = certify(s, analyse=False)  # compile (cached on disk afterwards)
         t_fast, _ = median_time(lambda: certify(s, analyse=False), repeat)
         t_full, _ = median_time(lambda: certify(s), max(1, repeat // 2))
         holds = sum(v.holds for v in verdicts)
-        print(f"  {name:17s} ({holds} of {len(verdicts)} followers certified): {1e3 * t_fast:7.1f} ms without the "
-              f"searches, {t_full:6.2f} s with them")
+        cells = sum(v.cells for v in verdicts)
+        small = min((v.smallest_cell_px for v in verdicts if v.smallest_cell_px is not None), default=float("nan"))
+        label = name + (" (slow funnel)" if sets else "")
+        print(f"  {label:33s} {holds} of {len(verdicts)} proved, {cells:6,d} cells, smallest {small:5.2f} px: "
+              f"{1e3 * t_fast:7.1f} ms without the searches, {t_full:6.2f} s with them")
 
 
 def bench_compile() -> None:
