@@ -52,7 +52,7 @@ import numpy as np
 
 from visform import funnel
 from visform.camera import feature_k, own_rate_k
-from visform.control.certified import INCONSISTENT, UNCERTIFIED, lag_mean_k
+from visform.control.certified import INCONSISTENT, UNCERTIFIED, lag_mean_k, set_cert_margins_k
 from visform.control.loop import init_state_k, initial_state, law_funnel_k, step_k
 from visform.control.records import Law
 from visform.geometry import arc_k, relative_k
@@ -685,6 +685,7 @@ def from_scenario(scenario, follower: int = 0) -> tuple[np.ndarray, np.ndarray, 
     (law ``certified`` whatever the scenario's), its true start feature and the scenario's duration."""
     prm = np.array(np.asarray(scenario.loop_params())[follower:follower + 1], copy=True)
     prm["law"] = Law.CERTIFIED
+    set_cert_margins_k(prm)  # the certified law's own margin (0 in another law's record)
     _, s0 = scenario.formation.observe(scenario.poses0)
     return prm, np.asarray(s0[follower], float), float(scenario.spec.duration)
 
