@@ -167,3 +167,17 @@ def test_certify_on_every_shipped_scenario_is_a_proof_or_names_where_it_fails():
                 assert v.cells > 0 and v.smallest_cell_px is not None and math.isfinite(v.seconds)
             elif v.reason.startswith("a cell of boxes"):
                 assert v.failed_cell is not None and v.fails_at_s is not None
+
+
+@pytest.mark.parametrize("target", [[0.505, -0.3], [-0.505, -0.38], [0.0, -0.38]])
+def test_a_target_within_rho_inf_of_an_edge_certified_and_kept(target):
+    # classes 1-2 rebuilt: the soundness base (a leader at 0.15 m/s, h in [0.22, 0.32], 1.5 px noise bound) with the
+    # target 8-14 px from an edge against a 15 px floor, in visform's own run at 100 Hz: every frame certified (the
+    # funnel there is the image's edge), and the run keeps the funnel and the ball
+    s = scn.load("scenarios/certificate_soundness.toml", [f"robots[1].desired_feature={target}", "sim.frame_rate_hz=100",
+                                                          "sim.latency_frames=0"])
+    prm = s.loop_params()
+    assert (np.minimum(prm["C_lo"], prm["C_hi"]) < prm["rho_inf"]).any()  # a side nearer its edge than rho_inf
+    m = simulate(s).metrics()["followers"]["follower"]
+    assert m["uncertified_frames"] == 0 and m["inconsistent_frames"] == 0, m
+    assert m["max_funnel_ratio"] < 1 and not m["fov_violated"], m
