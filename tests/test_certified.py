@@ -206,7 +206,7 @@ def test_cli_certify_json_and_exit_status():
     cont = runner.invoke(app, ["certify", "scenarios/paper_fig5.toml"])
     assert cont.exit_code == 2 and "sampled" in cont.output
     chk = runner.invoke(app, ["check", CASE1, *[a for x in PROVED for a in ("--set", x)]])
-    assert "certificate: holds for every follower" in chk.stdout
+    assert "certificate: proved for every follower" in chk.stdout
 
 
 def test_follower_api_certified():

@@ -347,14 +347,15 @@ def _print_summary(spec, results: Path, out_dir: Path) -> None:
     atomic_write(out_dir / "summary.json", json_dumps_strict(rows, indent=2) + "\n")
     Console(width=max(out.width, 140 + 24 * (len(cols) - 7))).print(table)
     if sound is not None:
-        out.print(f"offline certificate: {sound['certified']} of {sound['follower_runs']} follower runs of the "
-                  f"certified law certified ({_fmt(sound['certified_fraction'])}), "
+        out.print(f"offline proof: {sound['certified']} of {sound['follower_runs']} follower runs of the "
+                  f"certified law proved ({_fmt(sound['certified_fraction'])}), "
                   f"{sound['violations_certified']} of them violating (95 % upper bound on the rate "
                   f"{_fmt(sound['violation_rate_certified_upper95'])}; "
                   f"worst funnel ratio {_fmt(sound['max_funnel_ratio_certified'])}), "
-                  f"{sound['certified_with_uncertified_frames']} with uncertified frames; violation rate of the "
-                  f"uncertified {_fmt(sound['violation_rate_uncertified'])} ({sound['violations_uncertified']} of "
-                  f"{sound['uncertified']})", markup=False, highlight=False)
+                  f"{sound['certified_with_uncertified_frames']} with uncertified frames; every frame certified "
+                  f"online in {sound['all_frames_certified']}, {sound['violations_all_frames_certified']} of them "
+                  f"violating; violation rate of the unproved {_fmt(sound['violation_rate_uncertified'])} "
+                  f"({sound['violations_uncertified']} of {sound['uncertified']})", markup=False, highlight=False)
     out.print(f"wrote {results}, {out_dir / 'summary.md'} and {len(pngs)} plot(s)", markup=False, highlight=False)
 
 

@@ -25,11 +25,11 @@ def certificate_line(s: scn.Scenario) -> str | None:
     good = [v.follower for v in verdicts if v.holds]
     bad = [v for v in verdicts if not v.holds]
     if not bad:
-        return f"certificate: holds for every follower ({', '.join(good)})"
+        return f"certificate: proved for every follower ({', '.join(good)})"
     first = bad[0]
     why = first.reason + (f" (from t = {first.fails_at_s:.3g} s)" if first.fails_at_s is not None else "")
-    return (f"certificate: not for {', '.join(v.follower for v in bad)}"
-            + (f"; holds for {', '.join(good)}" if good else "") + f"; {first.follower}: {why} (visform certify)")
+    return (f"certificate: not proved for {', '.join(v.follower for v in bad)}"
+            + (f"; proved for {', '.join(good)}" if good else "") + f"; {first.follower}: {why} (visform certify)")
 
 
 def _profile_words(p) -> str:
