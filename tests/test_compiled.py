@@ -34,6 +34,14 @@ def scenarios(*common):
     return [scn.load(SC / "paper_fig5_50hz.toml", ["duration=3.0", TURNING, *common, *r]) for r in RUNS]
 
 
+def certified_scenarios():
+    """A certified-law run with latency 2 and dropouts: unmeasured, uncertified and certified frames."""
+    return [scn.load(SC / "paper_case2_50hz.toml", ["duration=1.0", "controller.law='certified'",
+                                                    "measurement.noise_max_px=1.5", "sim.latency_frames=2",
+                                                    "measurement.dropout_prob=0.1",
+                                                    "measurement.dropout_burst_frames=4"])]
+
+
 def same(a, b) -> bool:
     """Equal metrics rows: every value ==, NaN equal to NaN."""
     return a.keys() == b.keys() and all(a[k] == b[k] or (a[k] != a[k] and b[k] != b[k]) for k in a)
@@ -62,7 +70,7 @@ PLAIN = """
 import json, sys
 import numpy as np
 sys.path.insert(0, {tests!r})
-from test_compiled import scenarios
+from test_compiled import certified_scenarios, scenarios
 from visform import Camera, Follower
 from visform.jit import JIT
 from visform.sim import compiled
@@ -76,6 +84,14 @@ for law in ("paper", "sampled", "ibvs"):
     for k in range(60):
         z = None if k % 17 == 5 else (470.0 + 3 * np.sin(0.3 * k), 40.0 - k * 0.2)
         cmds.append(f.update(z, 0.02 * k)[:2])
+# the certified law: its flags (certified, measured) and counters, the frames before the first measurement included
+f = Follower.from_desired_pixel(cam, (474.0, 32.1), h_sign=-1, law="certified", latency_frames=2, v_max=0.5,
+                                omega_max=1.5, leader_speed=0.2, height_bounds=(0.2, 0.35), transform="paper")
+for k in range(40):
+    z = None if k < 2 or k % 13 == 7 else (470.0 + 3 * np.sin(0.3 * k), 40.0 - k * 0.2)  # k < 2: no image yet
+    v, w, info = f.update(z, capture_time=0.02 * (k - 2))
+    cmds.append([v, w, info.certified, info.measured])
+m += compiled.follower_metrics(certified_scenarios(), [np.random.default_rng(0)], parallel=False)
 print(json.dumps({{"jit": JIT, "metrics": m, "cmds": cmds}}))
 """
 
@@ -99,6 +115,10 @@ def test_plain_python_runs_the_same_kernels_to_the_same_bits():
     for a, b in zip(out["0"]["metrics"], out["1"]["metrics"]):
         for name in a:
             assert same(a[name], b[name]), (name, a[name], b[name])
+    cert = out["0"]["metrics"][-1]["follower"]  # the certified law's counters were exercised
+    assert cert["unmeasured_frames"] >= 2 and cert["uncertified_frames"] >= cert["unmeasured_frames"]
+    flags = [tuple(c[2:]) for c in out["0"]["cmds"][-40:]]
+    assert flags[:2] == [(False, False)] * 2 and (True, True) in flags
 
 
 def test_start_poses_replace_the_scenarios_and_one_scenario_runs_many_starts():

@@ -60,10 +60,13 @@ def test_soundness_columns_summary_and_cli(tmp_path):
     assert r.exit_code == 0, r.output
     assert "offline certificate:" in r.output
     t = pq.read_table(out / "results.parquet")
-    for c in ("certified", "certify_fails_at_s", "certify_reason", "uncertified_frames", "inconsistent_frames"):
+    for c in ("certified", "certify_fails_at_s", "certify_reason", "uncertified_frames", "inconsistent_frames",
+              "unmeasured_frames", "certified_from_s"):
         assert c in t.column_names, c
     rows = [x for x in t.to_pylist() if x["status"] == "ok"]
     assert len(rows) >= 20
+    for x in rows:  # no dropouts: the frames before the first measurement are the latency's, counted uncertified
+        assert x["unmeasured_frames"] == x["param.sim.latency_frames"] <= x["uncertified_frames"]
     verdicts = [x["certified"] for x in rows]
     assert all(isinstance(v, bool) for v in verdicts)
     for x in rows:  # a verdict's reason and failure time only where it does not hold
@@ -86,8 +89,10 @@ def test_soundness_columns_summary_and_cli(tmp_path):
     assert sound["violations_certified"] == 0, [x for x, v, c in zip(rows, viol, verdicts) if v and c]
     z2 = 1.959964**2  # 0 of n: the 95 % Wilson upper bound is z^2 / (n + z^2)
     assert math.isclose(sound["violation_rate_certified_upper95"], z2 / (n_cert + z2), rel_tol=1e-12)
+    # the online law's frames without a certificate from its first measurement on (the unmeasured ones before it
+    # are the offline certificate's step 1)
     assert sound["certified_with_uncertified_frames"] == sum(
-        c and x["uncertified_frames"] > 0 for x, c in zip(rows, verdicts))
+        c and x["uncertified_frames"] - x["unmeasured_frames"] > 0 for x, c in zip(rows, verdicts))
     summary = json.loads((out / "summary.json").read_text())
     assert {"certified_fraction", "violations_certified", "violation_rate_uncertified",
             "zero_uncertified_fraction"} <= set(summary[0])
@@ -218,5 +223,7 @@ def test_the_summary_counts_the_certificate_over_the_certified_law_alone(tmp_pat
     mine = [x for x in rows if x["law"] == "certified"]
     c = cells["certified"]
     assert c["certified_fraction"] == pytest.approx(np.mean([x["certified"] for x in mine]))
-    assert c["zero_uncertified_fraction"] == pytest.approx(np.mean([x["uncertified_frames"] == 0 for x in mine]))
+    # every frame certified from the first measurement on (the latency's frames before it are unmeasured)
+    assert c["zero_uncertified_fraction"] == pytest.approx(
+        np.mean([x["uncertified_frames"] - x["unmeasured_frames"] == 0 for x in mine]))
     assert c["violations"] == sum(x["fov_violated"] or x["max_funnel_ratio"] >= 1 for x in mine)

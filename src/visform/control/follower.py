@@ -10,7 +10,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from visform.camera import Camera, desired_feature
-from visform.control.certified import UNCERTIFIED
+from visform.control.certified import UNCERTIFIED, UNMEASURED
 from visform.control.loop import (
     LAWS,
     filtered_k,
@@ -39,6 +39,7 @@ class FollowerInfo(NamedTuple):
     lost: int  # consecutive frames without a valid measurement
     cmd_raw: tuple[float, float]  # the law's command before the limits
     certified: bool | None = None  # law = "certified": this frame's command carries the certificate (else None)
+    measured: bool | None = None  # law = "certified": a valid measurement has arrived (this frame or before; else None)
 
 
 @kernel
@@ -80,8 +81,9 @@ def _derived(params: Any) -> dict[str, Any]:
     # the dtype object PARAMS itself: numba's dispatcher types an argument fast by a dtype object it has seen,
     # and a recarray's record dtype is a new one per controller (measured: 2.5 us more per update)
     records = np.ascontiguousarray(P).view(np.ndarray).view(PARAMS)
+    latency = int(records["latency"][0])
     return {"_records": records, "_certified": bool(records["law"][0] == Law.CERTIFIED),
-            "_latency": int(records["latency"][0]), "_step_state": None}
+            "_latency": latency, "_latency_s": latency * float(records["frame_period"][0]), "_step_state": None}
 
 
 @dataclass
@@ -94,7 +96,11 @@ class Follower:
                                            frame_rate_hz=50, latency_frames=1, v_max=0.5, omega_max=1.5)
         while True:
             m, n = detect_ball(frame)            # pixels; None when not found
-            v, omega, info = ctrl.update((m, n), t)
+            v, omega, info = ctrl.update((m, n), t)                      # t: now, when (v, omega) goes out
+            # or, with the frame's capture stamp: ctrl.update((m, n), capture_time=stamp)
+
+    ``t`` is the present frame's time, when the command goes out; the pixel was captured ``latency_frames``
+    frames earlier (``t - latency_frames T``), as in the simulators.
 
     Everything at the edges (lost ball, non-finite or out-of-image input, the error outside
     the funnel, the limits, clock jumps) is decided in :func:`~visform.control.loop.step_k`,
@@ -112,6 +118,7 @@ class Follower:
     _step_state: Any = field(init=False, repr=False, default=None)  # the state array it was resolved for
     _step_dtype: Any = field(init=False, repr=False, default=None)  # and that array's dtype object
     _latency: int = field(init=False, repr=False, default=0)
+    _latency_s: float = field(init=False, repr=False, default=0.0)  # latency_frames T (the record's frame period)
 
     def __setattr__(self, name: str, value: Any) -> None:
         if name == "params":  # at construction and whenever params are replaced: what update reads from them,
@@ -224,10 +231,19 @@ class Follower:
         p, q = _predicted(self._records, self.state if state is None else state)
         return float(p), float(q)
 
-    def update(self, measurement: ArrayLike | None, t: float, *, normalized: bool = False
-               ) -> tuple[float, float, FollowerInfo]:
-        """One frame: the ball's pixel ``(m, n)`` (normalized with ``normalized=True``; None if not found),
-        captured at time ``t`` (s). Anything that is not two finite numbers inside the image counts as lost."""
+    def update(self, measurement: ArrayLike | None, t: float | None = None, *, capture_time: float | None = None,
+               normalized: bool = False) -> tuple[float, float, FollowerInfo]:
+        """One frame: the ball's pixel ``(m, n)`` (normalized with ``normalized=True``; None if not found).
+
+        Its time, exactly one of: ``t``, the present frame's time (s), when the command returned goes out (the
+        pixel was captured ``latency_frames`` frames earlier, at ``t - latency_frames T``: the simulators'
+        convention, :func:`visform.control.loop.step_k`); or ``capture_time``, the pixel's capture stamp (s),
+        taken as ``t = capture_time + latency_frames T``. Both or neither: a ValueError naming them.
+        Anything that is not two finite numbers inside the image counts as lost."""
+        if (t is None) == (capture_time is None):
+            raise ValueError("update: give exactly one of t (the present frame's time, when the command goes out) "
+                             "and capture_time (the pixel's capture stamp, t - latency_frames T), got "
+                             + ("both" if t is not None else "neither"))
         z0 = z1 = math.nan
         if measurement is not None:
             try:
@@ -239,7 +255,7 @@ class Follower:
                 cam = self.camera
                 z0, z1 = (z0 - cam.cx) / cam.fx, (z1 - cam.cy) / cam.fy
         try:
-            t = float(t)
+            t = float(t) if capture_time is None else float(capture_time) + self._latency_s
         except (TypeError, ValueError):
             t = math.nan
         S = self.state
@@ -254,11 +270,11 @@ class Follower:
             self._step = entry_point(_update, self._records, S, z0, z1, t)
             self._step_state, self._step_dtype = S, S.dtype
         r, f, lost, e, flags = self._step(self._records, S, z0, z1, t)
-        cert = None
-        if self._certified:
-            cert = bool(S[0]["box_on"]) and not flags & UNCERTIFIED
+        cert = measured = None
+        if self._certified:  # every frame of the certified law is certified or flagged (no box: UNCERTIFIED)
+            cert, measured = not flags & UNCERTIFIED, not flags & UNMEASURED
         info = FollowerInfo(r[2], r[3], r[4], r[5], (r[6], r[7]), e, (f[0], f[1]), (f[2], f[3]), lost, (r[8], r[9]),
-                            cert)
+                            cert, measured)
         return float(r[0]), float(r[1]), info
 
 

@@ -15,8 +15,13 @@
    accelerations over the frame period ``T`` (never a clock difference); any non-finite value
    becomes 0. Commands are always finite and inside the limits.
 
-Time: ``t`` is the capture time of the frame being processed (non-finite or negative: 0, where
-the funnel starts). The paper law's estimate is integrated over ``t - t_prev`` limited to
+Time: ``t`` is the *present* frame's time, the time at which the command computed from this frame
+goes out (non-finite or negative: 0, where the funnel starts); the measurement it is given was
+captured ``latency`` frames earlier, at ``t - latency T`` (``latency`` = ``latency_frames``). The
+simulators pass ``t = k T`` at frame k with the measurement of frame ``k - latency``; a robot loop that
+has capture stamps passes ``capture + latency T`` (:meth:`visform.control.Follower.update` does it with
+``capture_time=``). The sampled law predicts from the capture to ``t``, the certified law checks the
+funnel at ``t + T`` and ``t + 2 T``. The paper law's estimate is integrated over ``t - t_prev`` limited to
 ``[0, MAX_GAP_FRAMES T]``, so a clock jump cannot move it (or a coasting prediction) far.
 
 :func:`loop_step` is the batch-first, pure form (a copy of the state in, the new state out).
@@ -206,22 +211,26 @@ def _sampled_law(prm, st, z0: float, z1: float, valid: bool, t: float):
 @kernel
 def _certified_law(prm, st, z0: float, z1: float, valid: bool, t: float):
     """(C1)-(C3) on this frame: the sampled law's command as the nominal one, then the certified command
-    closest to it; ``st["flags"]`` says how it went. Without a box (before the first measurement, or when (C2)
-    found no enclosure) the nominal command, uncertified once the ball has been seen."""
+    closest to it; ``st["flags"]`` says how it went. Every frame is certified or flagged: without a box (before
+    the first measurement, or when (C2) found no enclosure) the nominal command goes out, ``UNCERTIFIED``, and
+    before the first valid measurement (none of the filter's yet, this frame's included) also ``UNMEASURED``."""
     v, omega, clamped = _sampled_law(prm, st, z0, z1, valid, t)
     flags = cl.box_update_k(prm, st, z0, z1, valid)
     if st["box_on"]:
         v, omega, f = cl.certify_k(prm, st, t, v, omega)
         flags |= f
-    elif st["started"]:
+    else:
         flags |= cl.UNCERTIFIED
+        if not st["started"]:
+            flags |= cl.UNMEASURED
     st["flags"] = flags
     return v, omega, clamped
 
 
 @kernel
 def step_k(prm, st, z0: float, z1: float, t: float):
-    """One camera frame of one follower: measurement ``(z0, z1)`` (normalized, NaN when not detected) at ``t``.
+    """One camera frame of one follower at the present time ``t`` (when its command goes out): the measurement
+    ``(z0, z1)`` (normalized, NaN when not detected) captured ``latency`` frames earlier, at ``t - latency T``.
 
     Updates the state record ``st`` in place; returns
     ``(v, omega, valid, saturated, clamped, lam_hat, s_hat_p, s_hat_q, v_raw, omega_raw)``: the
@@ -466,7 +475,8 @@ def initial_state(params: np.ndarray) -> np.ndarray:
 
 
 def loop_step(params: np.ndarray, state: np.ndarray, z: ArrayLike, t: ArrayLike) -> tuple[Array, np.ndarray, StepInfo]:
-    """:func:`step_k` for a batch: measurement ``z`` (..., 2, NaN when not detected) at times ``t``.
+    """:func:`step_k` for a batch: measurements ``z`` (..., 2, NaN when not detected) at the present times ``t``
+    (when the commands go out; each measurement was captured ``latency`` frames earlier, at ``t - latency T``).
 
     Pure: returns ``(cmd (..., 2), new state, StepInfo)``, the state given is not changed.
     """

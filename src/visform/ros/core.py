@@ -1,10 +1,11 @@
 """What a ROS node does, without the middleware: the follower's per-image step, image conversions,
 and the software-in-the-loop plant. The ROS 2 and ROS 1 nodes are thin shells around these.
 
-Time convention (the simulator's, :mod:`visform.sim.sampled`): the controller runs at
-``t = (stamp - first stamp) + latency_frames / frame_rate_hz``, the time at which the command
-computed from an image captured at ``stamp`` takes effect; before the first image's step it is
-stepped ``latency_frames`` times with no measurement, as the simulator's empty latency buffer does.
+Time convention (the simulator's, :mod:`visform.sim.sampled` and :func:`visform.control.loop.step_k`): the
+controller's ``t`` is the present frame's time, when the command goes out; an image captured at ``stamp`` is
+given as ``capture_time = stamp - first stamp`` (:meth:`visform.control.Follower.update`), so its command goes
+out at ``t = capture_time + latency_frames T``. Before the first image's step the controller is stepped
+``latency_frames`` times with no measurement, at ``t = 0, T, ...``, as the simulator's empty latency buffer does.
 So a node fed the simulator's images gives the simulator's commands, one frame later each.
 """
 
@@ -168,12 +169,12 @@ class FollowerCore:
         T, L = self.frame_period, self.latency
         if self._t0 is None:
             self._t0 = float(stamp)
-            for i in range(L):  # the simulator's empty latency buffer
-                self.follower.update(None, i * T)
+            for i in range(L):  # the simulator's empty latency buffer: the frames at t = 0, T, ... before it
+                self.follower.update(None, t=i * T)
                 self._history.append(self.follower.state.copy())
-        t = float(stamp) - self._t0 + L * T
         found = bool(np.isfinite(pix).all())
-        v, w, info = self.follower.update(pix if found else None, t)
+        # the command goes out at t = capture_time + L T (Follower.update)
+        v, w, info = self.follower.update(pix if found else None, capture_time=float(stamp) - self._t0)
         self._history.append(self.follower.state.copy())
         self.frames += 1
         return v, w, self.state(info, pix, v, w)
@@ -375,7 +376,8 @@ class SilPlant:
                 "wall_s": wall_s, "batch": 1, "noise_px": 0.0, "quantize": False, "dropout_prob": 0.0,
                 "dropout_burst_frames": 1, "source": "rendered (ROS software in the loop)"}
         counters = {"lost": np.zeros(nF, int), "saturated": np.zeros(nF, int), "clamped": np.zeros(nF, int),
-                    "uncertified": np.zeros(nF, int), "inconsistent": np.zeros(nF, int), "frames": self.k}
+                    "uncertified": np.zeros(nF, int), "inconsistent": np.zeros(nF, int),
+                    "unmeasured": np.zeros(nF, int), "certified_from_s": np.full(nF, np.nan), "frames": self.k}
         return SimulationResult(
             name=self.scenario.name, formation=fm, t=t, poses=poses, rel=rel, s=s, e=s - P.s_star,
             lower=lower, upper=upper, lam_hat=self.out_lam[:r], v=self.out_cmd[:r, :, 0], omega=self.out_cmd[:r, :, 1],

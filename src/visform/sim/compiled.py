@@ -84,7 +84,7 @@ def follower_metrics(scenarios, rngs, poses0=None, parallel: bool = True) -> lis
     leaders = [fm.names[i] for i in fm.leaders_of_followers]
     out = []
     for b in range(B):
-        c = counter_dict(counts[b], n_frames)
+        c = counter_dict(counts[b], n_frames, float(prm[b]["frame_period"][0]))
         out.append(follower_rows(acc[b], sh["t_out"], names, leaders, [LAWS[i] for i in prm[b]["law"]],
                                  1.0 / h[b], c))
     return out

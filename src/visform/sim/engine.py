@@ -23,7 +23,7 @@ import math
 import numpy as np
 
 from visform.camera import feature_k, visible_k
-from visform.control.certified import INCONSISTENT, UNCERTIFIED, lag_end_k, lag_mean_k
+from visform.control.certified import INCONSISTENT, UNCERTIFIED, UNMEASURED, lag_end_k, lag_mean_k
 from visform.control.loop import step_k
 from visform.control.ppc import decay_k
 from visform.geometry import arc_turned_k, relative_k, wrap_k
@@ -33,9 +33,12 @@ from visform.sim.metrics import accumulate_k, reset_k
 # columns of a frame's per-follower info: the step's outputs, then the measurement it was given
 (I_V, I_W, I_VALID, I_SAT, I_CLAMPED, I_LAM, I_SP, I_SQ, I_VRAW, I_WRAW, I_ZP, I_ZQ) = range(12)
 N_INFO = 12
-# columns of a run's per-follower frame counts
-(C_LOST, C_SAT, C_CLAMPED, C_UNCERTIFIED, C_INCONSISTENT) = range(5)
-N_COUNTS = 5
+# columns of a run's per-follower frame counts: lost, saturated, clamped frames; the certified law's uncertified,
+# inconsistent and unmeasured (before the first valid measurement, counted in uncertified too) ones; the frames
+# stepped; the index of the frame after the last uncertified one (every frame from it on certified: 0 when none was
+# uncertified, the frames stepped when the last one was not)
+(C_LOST, C_SAT, C_CLAMPED, C_UNCERTIFIED, C_INCONSISTENT, C_UNMEASURED, C_FRAMES, C_CERTIFIED_FROM) = range(8)
+N_COUNTS = 8
 
 
 @kernel
@@ -65,8 +68,9 @@ def dropout_k(bursts: int, u: float, p_start: float, burst_len: int) -> tuple[bo
 @kernel
 def control_frame_k(prm, st, z, t: float, info, counts) -> None:
     """:func:`visform.control.loop.step_k` for every follower on measurements ``z`` (F, 2);
-    ``info`` (F, N_INFO) gets its outputs and ``counts`` (F, N_COUNTS) the lost, saturated, clamped frames and the
-    certified law's uncertified and inconsistent ones (:mod:`visform.control.certified`)."""
+    ``info`` (F, N_INFO) gets its outputs and ``counts`` (F, N_COUNTS) the lost, saturated, clamped frames, the
+    certified law's uncertified, inconsistent and unmeasured ones (:mod:`visform.control.certified`), the frames and
+    the frame from which every frame was certified (the ``C_*`` columns)."""
     for j in range(prm.shape[0]):
         r = step_k(prm[j], st[j], z[j, 0], z[j, 1], t)
         info[j, I_V], info[j, I_W], info[j, I_VALID], info[j, I_SAT], info[j, I_CLAMPED] = r[0], r[1], r[2], r[3], r[4]
@@ -76,8 +80,13 @@ def control_frame_k(prm, st, z, t: float, info, counts) -> None:
         counts[j, 0] += 0 if r[2] else 1
         counts[j, 1] += 1 if r[3] else 0
         counts[j, 2] += 1 if r[4] else 0
-        counts[j, 3] += 1 if st[j]["flags"] & UNCERTIFIED else 0  # flags: written by the certified law alone
-        counts[j, 4] += 1 if st[j]["flags"] & INCONSISTENT else 0
+        flags = st[j]["flags"]  # written by the certified law alone
+        counts[j, C_UNCERTIFIED] += 1 if flags & UNCERTIFIED else 0
+        counts[j, C_INCONSISTENT] += 1 if flags & INCONSISTENT else 0
+        counts[j, C_UNMEASURED] += 1 if flags & UNMEASURED else 0
+        counts[j, C_FRAMES] += 1
+        if flags & UNCERTIFIED:
+            counts[j, C_CERTIFIED_FROM] = counts[j, C_FRAMES]
 
 
 @kernel

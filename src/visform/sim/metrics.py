@@ -12,6 +12,11 @@ error over the last 10 % of the run; ``settling_time_s`` the first sample time a
 error stays at or below ``2 rho_inf_px``; ``lost_at_s`` the first sample time from which the ball
 never comes back into view (None: in view at the end). A follower whose ball is lost for good has
 no steady state: its steady-state error, settling time and final formation error are None.
+
+Frame counts (sampled runs; the law ``certified`` alone has the last four): ``uncertified_frames``, every frame
+from the first command on without a certificate; ``unmeasured_frames``, those before the first valid measurement
+(included in ``uncertified_frames``); ``inconsistent_frames``; ``certified_from_s``, the frame time ``k T`` from
+which every later frame was certified (None when the last frame was not).
 """
 
 from __future__ import annotations
@@ -145,6 +150,10 @@ def follower_rows(acc: np.ndarray, t: np.ndarray, names: list[str], leaders: lis
             "lost_frames": int(counters["lost"][j]) if frames else 0,
             "uncertified_frames": int(counters["uncertified"][j]) if frames else 0,
             "inconsistent_frames": int(counters["inconsistent"][j]) if frames else 0,
+            # the certified law: frames before its first valid measurement (counted in uncertified_frames too), and
+            # the time from which every later frame was certified (None: the last frame was not, or another law)
+            "unmeasured_frames": int(counters["unmeasured"][j]) if frames else 0,
+            "certified_from_s": _finite(counters["certified_from_s"][j]) if frames and laws[j] == "certified" else None,
             "saturated_fraction": float(counters["saturated"][j] / frames) if frames else 0.0,
             "peak_abs_v": _finite(a["peak_v"]),
             "peak_abs_omega": _finite(a["peak_w"]),

@@ -84,11 +84,15 @@ def truncate_noise(noise: Array, noise_px: Array, noise_max_px: Array) -> Array:
     return np.clip(noise, -c, c, out=noise)
 
 
-def counter_dict(counts: Array, n_frames: int) -> dict:
-    """A run's frame counts (F, N_COUNTS) by name, as :func:`visform.sim.metrics.follower_rows` reads them."""
+def counter_dict(counts: Array, n_frames: int, frame_period: float) -> dict:
+    """A run's frame counts (F, N_COUNTS) by name, as :func:`visform.sim.metrics.follower_rows` reads them:
+    ``certified_from_s`` is the time ``k T`` of the frame from which every frame was certified (NaN when the last
+    one was not; 0 for the laws without a certificate too, which follower_rows reports as None)."""
+    start = counts[:, engine.C_CERTIFIED_FROM]
     return {"lost": counts[:, engine.C_LOST], "saturated": counts[:, engine.C_SAT],
             "clamped": counts[:, engine.C_CLAMPED], "uncertified": counts[:, engine.C_UNCERTIFIED],
-            "inconsistent": counts[:, engine.C_INCONSISTENT],
+            "inconsistent": counts[:, engine.C_INCONSISTENT], "unmeasured": counts[:, engine.C_UNMEASURED],
+            "certified_from_s": np.where(start < n_frames, start * frame_period, np.nan),
             "frames": n_frames}
 
 
@@ -174,7 +178,7 @@ class Recording:
     rel: Array  # (T, F, 3) true relative poses
     info: Array  # (T, F, engine.N_INFO) the last frame's step outputs and measurement
     acc: np.ndarray  # (F,) metrics accumulators
-    counts: Array  # (F, 3) lost, saturated, clamped frames
+    counts: Array  # (F, engine.N_COUNTS) frame counts (engine.C_*)
     flags: Array | None = None  # (F, 3) frames of a wrong target, ambiguous, occluded (rendered and MuJoCo sources)
 
     @classmethod
@@ -347,7 +351,7 @@ def _result(fm: Formation, prm: np.ndarray, t_out: Array, rec: Recording, info: 
     lower, upper = law_funnel(prm, t_out[:, None])
     pl, pu = paper_funnel(prm, t_out[:, None])  # the paper's (16)-(19), as max_paper_funnel_ratio measures
     info_ = rec.info
-    counters = counter_dict(rec.counts, n_frames)
+    counters = counter_dict(rec.counts, n_frames, float(prm["frame_period"][0]))
     if rec.flags is not None:
         counters.update(wrong_target=rec.flags[:, 0], ambiguous=rec.flags[:, 1], occluded=rec.flags[:, 2])
     return SimulationResult(

@@ -21,7 +21,7 @@ def summarize(results: Path, sweep: Sweep) -> list[dict[str, Any]]:
     # a one-value grid key (a setting held fixed across the sweep) has nothing to compare
     keys = [k for k, v in sweep.grid.items() if len(v) > 1] + [k for k, d in sweep.random.items() if "perturb" not in d]
     names = (["run", "status", "law", "fov_violated", "max_funnel_ratio", "steady_state_error_px",
-              "uncertified_frames"] + [f"param.{k}" for k in keys])
+              "uncertified_frames", "unmeasured_frames", "certified_from_s"] + [f"param.{k}" for k in keys])
     column, have = _columns(results, names + ["certified"])
     ok = column("status", "") == "ok"
     # the certificate's columns speak of the certified law's rows (a results file from before the law column:
@@ -29,7 +29,7 @@ def summarize(results: Path, sweep: Sweep) -> list[dict[str, Any]]:
     law_cert = column("law", "") == "certified" if "law" in have else np.ones(len(ok), bool)
     viol, _ = _violations(column)
     sse = column("steady_state_error_px", float("nan")).astype(float)
-    uncert = column("uncertified_frames", 0).astype(float)  # frames without a certificate (0 but the certified law)
+    uncert = _measured_uncertified(column).astype(float)  # frames without a certificate (0 but the certified law)
     # a sweep with certify = true: the offline verdict per follower run
     certified = column("certified", False).astype(bool) if "certified" in have else None
     run = column("run", -1)
@@ -178,6 +178,18 @@ def _columns(results: Path, names: list[str], prefix: str | None = None):
     return column, have
 
 
+def _measured_uncertified(column) -> np.ndarray:
+    """Per row: the frames without a certificate from the first valid measurement on, ``uncertified_frames -
+    unmeasured_frames`` (the frames before it have no box, so none online: the offline certificate's step 1
+    covers them); a run that never measured (every frame unmeasured: ``certified_from_s`` null) keeps its whole
+    count, it has no certified frame. A results file from before ``unmeasured_frames`` counted the measured
+    frames alone: nothing subtracted."""
+    unc = column("uncertified_frames", 0).astype(int)
+    measured = unc - column("unmeasured_frames", 0).astype(int)
+    never = (measured == 0) & (unc > 0) & np.isnan(column("certified_from_s").astype(float))  # None: NaN
+    return np.where(never, unc, measured)
+
+
 def _violations(column) -> tuple[np.ndarray, np.ndarray]:
     """Per row: the ball lost or the funnel ratio at or above 1 (a violation), and the funnel ratio."""
     ratio = column("max_funnel_ratio", 0.0).astype(float)
@@ -188,10 +200,10 @@ def soundness(results: Path) -> dict[str, Any]:
     """The certificate's soundness, from a sweep with ``certify = true``, over the follower runs of the certified law
     (the verdict is that law's; other laws' rows and refused runs are left out): how many it certifies, the
     violations (FOV lost or funnel ratio >= 1) among those (0 if it is sound), the violation rate among the others,
-    and the certified follower runs whose law still had frames without a certificate (``uncertified_frames > 0``:
-    the online law disagrees with the offline verdict)."""
+    and the certified follower runs whose law still had frames without a certificate from its first measurement on
+    (``uncertified_frames - unmeasured_frames > 0``: the online law disagrees with the offline verdict)."""
     names = ["run", "follower", "status", "fov_violated", "max_funnel_ratio", "uncertified_frames",
-             "inconsistent_frames", "certified", "law"]
+             "unmeasured_frames", "certified_from_s", "inconsistent_frames", "certified", "law"]
     column, have = _columns(results, names)
     if "certified" not in have:
         raise ValueError(f"{results} has no 'certified' column: run the sweep with certify = true")
@@ -199,7 +211,7 @@ def soundness(results: Path) -> dict[str, Any]:
     viol, ratio = _violations(column)
     cert = column("certified", False).astype(bool) & ok
     unc = ok & ~cert
-    uncert_frames = column("uncertified_frames", 0).astype(int)
+    uncert_frames = _measured_uncertified(column)
     bad = np.flatnonzero(cert & viol)
     from visform.report import wilson_interval
 
