@@ -158,7 +158,7 @@ def enclosure_k(prm, plo: float, phi: float, qlo: float, qhi: float, vm: float, 
     if need > RHO0:
         j = max(0, int(math.floor(math.log(need / RHO0) / math.log(GAMMA))) - 1)
     while j <= J_MAX:
-        rho = RHO0 * GAMMA ** j
+        rho = RHO0 * GAMMA ** float(j)  # a float power: numba and CPython agree to the bit (an int power did not)
         r0, r1 = rho * w0, rho * w1
         if not (hs * (qlo - r1) > 0 and hs * (qhi + r1) > 0):
             break  # B reaches the horizon; every larger rung does too

@@ -461,6 +461,8 @@ def _certified_fields(P: np.recarray, focal, velocity_lag, leader_speed, noise_b
     cert = P.law == Law.CERTIFIED
     if cert.any() and not (np.isfinite(P.v_max[cert]).all() and np.isfinite(P.omega_max[cert]).all()):
         raise ValueError("law 'certified' needs finite v_max and omega_max (its worst case is bounded by them)")
+    if cert.any():
+        cl.set_cert_margins_k(np.asarray(P).reshape(-1))
 
 
 def initial_state(params: np.ndarray) -> np.ndarray:

@@ -57,8 +57,10 @@ def summarize(results: Path, sweep: Sweep) -> list[dict[str, Any]]:
         col = params[key]
         values = sweep.grid.get(key) or sweep.random.get(key, {}).get("choice")
         if values is not None:  # categorical: one group per value
-            for v in values:
-                add(key, str(v), col == v)
+            for v in values:  # a list value (a target pixel, a pose) compares as a whole
+                same = (np.array([np.array_equal(np.asarray(c, float), np.asarray(v, float)) for c in col], bool)
+                        if isinstance(v, (list, tuple)) else col == v)
+                add(key, str(v), same)
         else:
             x = col.astype(float)
             edges = np.quantile(x, [0, 0.25, 0.5, 0.75, 1.0])
@@ -232,4 +234,10 @@ def soundness(results: Path) -> dict[str, Any]:
         "certified_with_uncertified_frames": int((cert & (uncert_frames > 0)).sum()),
         "certified_with_inconsistent_frames": int((cert & (column("inconsistent_frames", 0).astype(int) > 0)).sum()),
         "uncertified_with_zero_uncertified_frames": int((unc & (uncert_frames == 0)).sum()),
+        # the online certificate's claim: a run whose every frame from its first measurement on was certified
+        # keeps its funnel and the ball (0 violations if the law is sound)
+        "all_frames_certified": int((ok & (uncert_frames == 0)).sum()),
+        "violations_all_frames_certified": int((ok & (uncert_frames == 0) & viol).sum()),
+        "violation_rate_all_frames_certified_upper95": wilson_interval(int((ok & (uncert_frames == 0) & viol).sum()),
+                                                                       int((ok & (uncert_frames == 0)).sum()))[1],
     }
