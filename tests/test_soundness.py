@@ -4,10 +4,11 @@ per follower run (certify = true), its summary, and the CLI's soundness.json (do
 import dataclasses
 import json
 import math
-import tomllib
 
 import numpy as np
 import pytest
+
+from visform._compat import tomllib
 
 pq = pytest.importorskip("pyarrow.parquet", reason="the sweep extra (installed by make test)")
 
@@ -19,15 +20,16 @@ from visform.cli import app  # noqa: E402
 from visform.control.certificate import certify  # noqa: E402
 
 SHIPPED = ROOT / "sweeps" / "certificate_soundness.toml"
+PROVED = ROOT / "sweeps" / "certificate_proved.toml"  # around a case the proof proves: both kinds of verdict
 
 
-def small(tmp_path, runs=24, duration=4.0, certify=True):
+def small(tmp_path, runs=24, duration=4.0, certify=True, shipped=SHIPPED):
     """The shipped soundness sweep with fewer and shorter runs (the same draws otherwise), edited as TOML (a
     changed shipped file cannot silently leave 10,000 runs of 20 s here)."""
     import tomli_w
 
-    d = tomllib.loads(SHIPPED.read_text())
-    d.update(runs=runs, chunk_size=12, certify=certify, base=str((SHIPPED.parent / d["base"]).resolve()))
+    d = tomllib.loads(shipped.read_text())
+    d.update(runs=runs, chunk_size=12, certify=certify, base=str((shipped.parent / d["base"]).resolve()))
     d["random"]["duration"] = {"choice": [duration]}
     p = tmp_path / "soundness.toml"
     p.write_text(tomli_w.dumps(d))
@@ -54,11 +56,11 @@ def test_the_shipped_soundness_sweep_draws_inside_its_declared_bounds():
 
 
 def test_soundness_columns_summary_and_cli(tmp_path):
-    path = small(tmp_path)
+    path = small(tmp_path, shipped=PROVED)
     out = tmp_path / "o"
     r = CliRunner().invoke(app, ["sweep", str(path), "--out", str(out), "--workers", "1"])
     assert r.exit_code == 0, r.output
-    assert "offline certificate:" in r.output
+    assert "offline proof:" in r.output
     t = pq.read_table(out / "results.parquet")
     for c in ("certified", "certify_fails_at_s", "certify_reason", "uncertified_frames", "inconsistent_frames",
               "unmeasured_frames", "certified_from_s"):
@@ -78,7 +80,9 @@ def test_soundness_columns_summary_and_cli(tmp_path):
         s, _ = sw.run_scenario(spec, x["run"])
         assert certify(s, analyse=False)[0].holds == x["certified"]
     sound = json.loads((out / "soundness.json").read_text())
-    assert sound == sw.soundness(out / "results.parquet")
+    from visform.files import json_dumps_strict
+
+    assert sound == json.loads(json_dumps_strict(sw.soundness(out / "results.parquet")))  # NaN written as null
     n_cert = sum(verdicts)
     assert 0 < n_cert < len(rows)  # the premise: both kinds of verdict, so the counts below are not vacuous
     assert sound["certified"] == n_cert and sound["follower_runs"] == len(rows)
@@ -188,7 +192,8 @@ def test_a_run_gives_the_same_numbers_whatever_ran_before_it_in_the_process(tmp_
     import os
     import subprocess
     import sys
-    import tomllib
+
+    from visform._compat import tomllib
 
     spec = sw.load_sweep(SHIPPED)
     base = tomllib.loads(spec.base_text)
