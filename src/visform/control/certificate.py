@@ -150,6 +150,8 @@ def reach_k(prm, s0: float, s1: float, first) -> None:
     M = 1
     if q0 > 0 and q1 > 0 and math.isfinite(q0 + q1):
         M = int(min(max(min(2 * h0 / q0, 2 * h1 / q1), 1.0), 50.0))
+    # each cell moves once, at the first step it can hold the feature: a later step moves a part of it (the funnel
+    # only shrinks) by no more, into cells already marked, so only the cells new since the last step move
     k = 0
     changed = True
     while changed and k < big - M:
@@ -159,7 +161,7 @@ def reach_k(prm, s0: float, s1: float, first) -> None:
         sp, sq = prm["s_star"][0], prm["s_star"][1]
         for i in range(G0):
             for j in range(G1):
-                if first[i, j] > k:
+                if first[i, j] > k or (k > 0 and first[i, j] <= k - M):
                     continue
                 a0, b0 = max(x0 + i * h0, sp + fk[0]), min(x0 + (i + 1) * h0, sp + fk[2])
                 a1, b1 = max(y0 + j * h1, sq + fk[1]), min(y0 + (j + 1) * h1, sq + fk[3])
