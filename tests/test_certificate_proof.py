@@ -181,3 +181,21 @@ def test_a_target_within_rho_inf_of_an_edge_certified_and_kept(target):
     m = simulate(s).metrics()["followers"]["follower"]
     assert m["uncertified_frames"] == 0 and m["inconsistent_frames"] == 0, m
     assert m["max_funnel_ratio"] < 1 and not m["fov_violated"], m
+
+
+def test_a_measurement_just_outside_the_image_is_clipped_onto_it_not_lost():
+    # the reviewer's hole: the ball cert_margin (under a pixel) from an edge, an admissible detector error puts z
+    # outside the image; the law dropped it as lost, where the proof assumes a measurement every frame
+    s = scn.load(CASE1, PROVED)
+    prm = np.asarray(s.loop_params())[0]
+    edge = prm["s_star"][1] + prm["C_hi"][1]
+    n = prm["noise_bound"][1]
+    z = (prm["s_star"][0], edge + 0.5 * n)
+    assert cl.image_clip_k(prm, *z) == (z[0], edge)
+    far = (prm["s_star"][0], edge + 2 * n)  # beyond any admissible error: not the ball seen with its error
+    assert cl.image_clip_k(prm, *far) == far
+    from visform.control.loop import initial_state, loop_step
+
+    P = np.asarray(s.loop_params())
+    _, _, info = loop_step(P, initial_state(P), np.array([z]), np.array([0.0]))
+    assert bool(info.valid[0]) and info.lost[0] == 0

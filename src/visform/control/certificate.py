@@ -95,8 +95,8 @@ def first_frames_k(prm, st, s0: float, s1: float, n_check: int) -> tuple[int, in
         box = (a, b, c, d)
     if L >= n_check:
         return -1, OK
-    n0 = 2 * prm["noise_bound"][0] + outward_k(s0)
-    n1 = 2 * prm["noise_bound"][1] + outward_k(s1)
+    n0 = 2 * prm["noise_bound"][0] + outward_k(abs(s0) + 2 * prm["noise_bound"][0])
+    n1 = 2 * prm["noise_bound"][1] + outward_k(abs(s1) + 2 * prm["noise_bound"][1])
     box = (s0 - n0, s0 + n0, s1 - n1, s1 + n1)
     for _ in range(L):
         ok, a, b, c, d = propagate_k(prm, box[0], box[1], box[2], box[3], zero, lag)

@@ -489,8 +489,12 @@ def width_k(prm, rect, L: int, m0: float, m1: float) -> tuple[float, float]:
     vx, wx = prm["v_max"], prm["omega_max"]
     vm, wm, dv, dw = speeds_k(prm, (-vx, vx, -vx, vx, -wx, wx, -wx, wx))
     spread = 0.5 * (prm["lam_hi"] - prm["lam_lo"]) * T * vm  # |G_i0| |lam_2 - lam_1| |int v_a| / 2 per |G_i0|
-    w0 = prm["noise_bound"][0] + outward_k(1.0)
-    w1 = prm["noise_bound"][1] + outward_k(1.0)
+    # the law widens the measurement's box by outward_k of its edges (|z +- n| at most the image's extent E plus n)
+    # and each carried box by outward_k of its edges and of Lin: bounded here by the image's extent and a frame's move
+    E = max(max(abs(prm["s_star"][0] - prm["C_lo"][0]), abs(prm["s_star"][0] + prm["C_hi"][0])),
+            max(abs(prm["s_star"][1] - prm["C_lo"][1]), abs(prm["s_star"][1] + prm["C_hi"][1])))
+    w0 = prm["noise_bound"][0] + outward_k(E + prm["noise_bound"][0])
+    w1 = prm["noise_bound"][1] + outward_k(E + prm["noise_bound"][1])
     for j in range(L):
         d0, d1 = (L - j) * T * m0 + 2 * w0, (L - j) * T * m1 + 2 * w1
         box = (rect[0] - d0, rect[1] + d0, rect[2] - d1, rect[3] + d1)
@@ -499,8 +503,8 @@ def width_k(prm, rect, L: int, m0: float, m1: float) -> tuple[float, float]:
         if not (ok and ok2):
             return math.inf, math.inf
         out = rates_k(prm, box[0] - r0, box[1] + r0, box[2] - r1, box[3] + r1, vm, wm)
-        w0 += max(abs(out[0]), abs(out[1])) * spread + R0 + outward_k(w0)
-        w1 += out[5] * spread + R1 + outward_k(w1)
+        w0 += max(abs(out[0]), abs(out[1])) * spread + R0 + 2 * outward_k(E + d0 + T * m0)
+        w1 += out[5] * spread + R1 + 2 * outward_k(E + d1 + T * m1)
     return w0, w1
 
 
@@ -564,6 +568,20 @@ def certify_k(prm, st, t: float, v_nom: float, w_nom: float) -> tuple[float, flo
     v, w, ok = certify_box_k(prm, st["lp"], (b[0, 0], b[0, 1], b[1, 0], b[1, 1]), cert_funnel_k(prm, t + T),
                              cert_funnel_k(prm, t + 2 * T), vel, v_nom, w_nom, True)
     return v, w, (0 if ok else UNCERTIFIED)
+
+
+@kernel
+def image_clip_k(prm, z0: float, z1: float) -> tuple[float, float]:
+    """A measurement outside the image by no more than the declared error bound, clipped onto the image's edge (else
+    unchanged): the ball is in the image, so the clipped pixel is no farther from it than the measured one, and the
+    measurement's box still holds it; discarded as outside the image, the frame would have had no measurement (the
+    offline proof assumes one every frame)."""
+    lo0, hi0 = prm["s_star"][0] - prm["C_lo"][0], prm["s_star"][0] + prm["C_hi"][0]
+    lo1, hi1 = prm["s_star"][1] - prm["C_lo"][1], prm["s_star"][1] + prm["C_hi"][1]
+    n0, n1 = prm["noise_bound"][0], prm["noise_bound"][1]
+    if lo0 - n0 <= z0 <= hi0 + n0 and lo1 - n1 <= z1 <= hi1 + n1:  # False for NaN
+        return min(max(z0, lo0), hi0), min(max(z1, lo1), hi1)
+    return z0, z1
 
 
 @kernel

@@ -240,10 +240,12 @@ def step_k(prm, st, z0: float, z1: float, t: float):
     """
     T = prm["frame_period"]
     t = max(t, 0.0) if math.isfinite(t) else 0.0
+    law = prm["law"]
+    if law == Law.CERTIFIED:  # a detector's error within its bound may put z just outside the image (docs/certified.md)
+        z0, z1 = cl.image_clip_k(prm, z0, z1)
     valid = in_image_k(prm, z0, z1)
     st["lost"] = 0 if valid else st["lost"] + 1
     within = st["lost"] <= prm["max_lost"]
-    law = prm["law"]
     # the paper law's lam_hat by Euler over the frame, exact projection
     gap = clip_k(t - st["t_prev"], 0.0, MAX_GAP_FRAMES * T) if math.isfinite(st["t_prev"]) else 0.0
     lam_hat = project_k(prm, st["lam_hat"] + gap * st["rate_prev"])
