@@ -247,40 +247,137 @@ def test_a_funnel_across_the_horizon_keeps_the_ball_on_its_side(d):
     _stays_on_its_side_of_the_horizon(d)
 
 
-def _sampled_on_its_side_of_the_horizon(d, law: str, limits: bool):
-    d = dict(d, sim={"mode": "sampled", "frame_rate_hz": 50.0}, controller={"law": law})
-    if limits:
-        d["limits"] = {"v_max": 2.0, "omega_max": 3.0}
+# ---- the same scenarios on a robot loop (docs/sampled.md, S7; docs/certified.md) ----
+# Fresh examples every run, in CI as locally (tests/conftest.py: no derandomize, no example database in CI): a
+# failure prints its scenario and the @reproduce_failure blob (print_blob). `make test` runs HORIZON_FAST examples
+# each, `make test-slow` the *_slow twins with HORIZON_SLOW.
+HORIZON_FAST, HORIZON_SLOW = 150, 2000
+HORIZON_HZ = 50.0  # the robot loop: 50 Hz, no latency, exact pixels (15 Hz, latency, other cameras: docs/sampled.md)
+_horizon = dict(deadline=None, suppress_health_check=[HealthCheck.too_slow], print_blob=True)
+
+
+def _robot_loop(d, law: str, limits: dict | None, height_bounds=None) -> dict:
+    """A horizon scenario on the robot loop with ``law``, the drawn gains dropped (the sampled laws have none)."""
+    d = dict(d, sim={"mode": "sampled", "frame_rate_hz": HORIZON_HZ}, controller={"law": law})
+    if limits is not None:
+        d["limits"] = limits
     d["robots"] = [dict(r, controller={k: v for k, v in r["controller"].items() if k in ("decay", "rho_inf_px")})
                    if "controller" in r else r for r in d["robots"]]
-    s = scn.from_dict(d)
-    res = simulate(s)  # finishes
-    side = res.s[..., 1] * np.sign(s.formation.height)
-    assert (side > 0).all(), side.min(axis=0)
+    for r, hb in zip(d["robots"][1:], height_bounds or []):
+        if hb is not None:
+            r["controller"]["height_bounds"] = hb
+    return d
+
+
+@st.composite
+def sampled_horizon_scenarios(draw):
+    """``(scenario dict, inside)``: a horizon scenario on the robot loop with the sampled law and limits drawn
+    against its precondition (docs/sampled.md, S7): ``v_max T (1 + L) <= min(x0, x*) / 3`` for every follower
+    (``scenario.checks.sampled_speed_bound``). Inside (``inside``, 3 draws in 5): ``v_max`` a fraction in
+    [0.05, 1] of the largest the precondition allows, its boundary included; outside: 1.05 to 30 times that, or
+    no limits. ``omega_max`` in [0.5, 10] rad/s or none: the precondition does not bound it."""
+    from visform.scenario.checks import sampled_speed_bound
+
+    d = draw(horizon_scenarios())
+    bound = float(sampled_speed_bound(scn.from_dict(_robot_loop(d, "sampled", None))).min())
+    kind = draw(st.sampled_from(["inside", "inside", "inside", "outside", "unlimited"]))
+    if kind == "unlimited":
+        return _robot_loop(d, "sampled", None), False
+    frac = draw(st.one_of(st.just(1.0), st.floats(0.05, 1.0))) if kind == "inside" else draw(st.floats(1.05, 30.0))
+    limits = {"v_max": frac * bound}
+    omega_max = draw(st.one_of(st.none(), st.floats(0.5, 10.0)))
+    if omega_max is not None:
+        limits["omega_max"] = omega_max
+    return _robot_loop(d, "sampled", limits), kind == "inside"
+
+
+def _runs_to_the_end(s):
+    """The run finishes with finite commands; ``(result, sgn(h) q)``."""
+    res = simulate(s)
     assert np.isfinite(res.v).all() and np.isfinite(res.omega).all()
-    for name, m in res.metrics()["followers"].items():
-        assert not m["fov_violated"], name
+    return res, res.s[..., 1] * np.sign(s.formation.height)
 
 
-# The robot-loop versions draw the same 200 examples every run (derandomize), in CI as locally: run without a seed,
-# they find cases where the claim does not hold, written down in docs/sampled.md (S6, "Where it stops holding"),
-# e.g. no limits, the ball 66 degrees to the side and 1/h 4x its estimate: a 27 m/s first command. A step bound
-# that kept those (a frame's image motion within half the way to the edge for any 1/h of the filter's band) made
-# Fig. 5 at 15 Hz leave its funnel in every run, and was taken back.
-@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
-@given(horizon_scenarios(), st.booleans())
-def test_a_funnel_across_the_horizon_with_the_sampled_law(d, limits):
-    # the same 200 admissible scenarios on a robot loop (50 Hz, sampled law, with or without limits): every run
-    # finishes, the ball stays in view, sgn(h) q > 0, commands finite. The case the slow test once drew (h = -0.05,
-    # 1/h 20x its first estimate) asked for 130 m/s through the drift's feedforward; it is now bounded by what a
-    # leader at its speed bound can cause (docs/sampled.md, S6)
-    _sampled_on_its_side_of_the_horizon(d, "sampled", limits)
+def _sampled_on_its_side_of_the_horizon(d, inside: bool):
+    # the sampled law's claim (docs/sampled.md, S7): where its precondition holds, the ball stays in view with
+    # sgn(h) q > 0; where it does not, visform check / run warn on limits.v_max and the run still finishes with
+    # finite commands (no claim on the ball: it is lost in about 2.5 % of the followers run without limits)
+    s = scn.from_dict(d)
+    warned = [f for f, _ in scn.warnings(s) if f == "limits.v_max"]
+    assert warned == ([] if inside else ["limits.v_max"])
+    res, side = _runs_to_the_end(s)
+    if inside:
+        assert (side > 0).all(), side.min(axis=0)
+        for name, m in res.metrics()["followers"].items():
+            assert not m["fov_violated"], name
 
 
-@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
-@given(horizon_scenarios())
+@settings(max_examples=HORIZON_FAST, **_horizon)
+@given(sampled_horizon_scenarios())
+def test_a_funnel_across_the_horizon_with_the_sampled_law(case):
+    _sampled_on_its_side_of_the_horizon(*case)
+
+
+@pytest.mark.slow
+@settings(max_examples=HORIZON_SLOW, **_horizon)
+@given(sampled_horizon_scenarios())
+def test_a_funnel_across_the_horizon_with_the_sampled_law_slow(case):
+    _sampled_on_its_side_of_the_horizon(*case)
+
+
+def test_the_sampled_laws_precondition_is_checked_and_names_the_number_to_change(scenarios_dir):
+    # docs/sampled.md, S7: v_max T (1 + L) <= min(x0, x*) / 3 for law = "sampled"; every shipped scenario meets it
+    for f in sorted(scenarios_dir.glob("*.toml")):
+        assert "limits.v_max" not in {k for k, _ in scn.warnings(scn.load(f))}, f.name
+    fig5 = scenarios_dir / "paper_fig5_50hz.toml"
+    [(_, msg)] = [w for w in scn.warnings(scn.load(fig5, ["sim.frame_rate_hz=15"])) if w[0] == "limits.v_max"]
+    assert "R2's min(x0, x*) = 0.8 m" in msg  # 3 m/s x 2 frames of 1/15 s = 0.4 m, half of it
+    assert "lower v_max to 2 m/s or raise sim.frame_rate_hz to 22.5 Hz" in msg
+    [(_, msg)] = [w for w in scn.warnings(scn.load(fig5, ["limits={}"])) if w[0] == "limits.v_max"]
+    assert "without a speed limit" in msg and "set v_max <= 6.67 m/s" in msg
+    assert "limits.v_max" not in {k for k, _ in scn.warnings(scn.load(fig5, ["limits={}", "controller.law='ibvs'"]))}
+
+
+@st.composite
+def certified_horizon_scenarios(draw):
+    """A horizon scenario on the robot loop with the certified law, limits 2 m/s and 3 rad/s, and per follower the
+    default h interval [0.05, 1] or one around its true h (``|h| / a, |h| b``, a, b in [1.05, 2]): with the default
+    about one follower in five runs certified all through, with a narrow interval about two in five."""
+    d = draw(horizon_scenarios())
+    hbs = []
+    for r in d["robots"][1:]:
+        narrow = draw(st.booleans())
+        hbs.append([abs(r["height"]) / draw(st.floats(1.05, 2.0)), abs(r["height"]) * draw(st.floats(1.05, 2.0))]
+                   if narrow else None)
+    return _robot_loop(d, "certified", {"v_max": 2.0, "omega_max": 3.0}, hbs)
+
+
+def _certified_keeps_what_it_certifies(d):
+    # the certified law's claim (docs/certified.md): a follower whose every frame was certified stayed in its funnel
+    # and kept the ball (sgn(h) q > 0); any run finishes with finite commands. With uncertified frames nothing more
+    # is claimed (the nominal sampled command is sent there; the issue drew one starting 0.27 m from a ball at
+    # 64 degrees that lost it)
+    s = scn.from_dict(d)
+    res, side = _runs_to_the_end(s)
+    metrics = res.metrics()["followers"]
+    for j, name in enumerate(s.formation.follower_names):
+        m = metrics[name]
+        if m["uncertified_frames"] == 0:
+            assert not m["fov_violated"] and m["max_funnel_ratio"] < 1, (name, m["max_funnel_ratio"])
+            assert (side[:, j] > 0).all(), (name, side[:, j].min())
+
+
+@settings(max_examples=HORIZON_FAST, **_horizon)
+@given(certified_horizon_scenarios())
 def test_a_funnel_across_the_horizon_with_the_certified_law(d):
-    _sampled_on_its_side_of_the_horizon(d, "certified", True)
+    _certified_keeps_what_it_certifies(d)
+
+
+@pytest.mark.slow
+@settings(max_examples=HORIZON_SLOW, **_horizon)
+@given(certified_horizon_scenarios())
+def test_a_funnel_across_the_horizon_with_the_certified_law_slow(d):
+    _certified_keeps_what_it_certifies(d)
 
 
 def test_the_horizon_counterexample_runs_to_the_end_with_the_horizon_safe_funnel():

@@ -178,7 +178,8 @@ def command_k(prm, x, var_lam: float, t: float) -> tuple[float, float]:
     equivalence, S6; ``var_lam`` the variance of lam): while 1/h is uncertain the law assumes
     the larger |1/h| of its one-sigma band, i.e. a stronger image response to v, and so moves
     less; the feedforward part uses ``lam_hat``, so that the drift is cancelled in full, within what a leader
-    at the declared speed bound (``leader_speed``) can cause.
+    at the declared speed bound (``leader_speed``) can cause. ``v`` is planned inside ``v_max`` and ``omega`` for
+    that ``v``; the law's claims need the speed limit of its precondition (S7, ``scenario.checks``).
     """
     T = prm["frame_period"]
     e0 = x[0] - prm["s_star"][0]
@@ -198,9 +199,12 @@ def command_k(prm, x, var_lam: float, t: float) -> tuple[float, float]:
     v_ff_max = V * math.sqrt(1.0 + x[0] * x[0])
     v_ff = clip_k(vb_ff / lam_hat, -v_ff_max, v_ff_max)
     w_ff = clip_k(w_ff, -prm["lam_hi"] * V * abs(x[1]), prm["lam_hi"] * V * abs(x[1]))
-    v = vb_fb / lam_c + v_ff
+    # the speed the robot will get (S6): a v past v_max would be scaled down with omega (loop.scale_to_limits_k), so
+    # that a slow robot also turned slowly and lost a ball far to the side while it crept towards it
+    v = clip_k(vb_fb / lam_c + v_ff, -prm["v_max"], prm["v_max"])
     # omega of G^-1 cancels the p-motion of the vbar it assumed; v moves the image by lam_hat v instead (the
-    # cautious part, the bounded feedforward): omega cancels that one, so p still goes where (S4) sends it
+    # cautious part, the bounded feedforward, the speed limit): omega cancels that one, so p still goes where (S4)
+    # sends it
     p, q = x[0], guard_q_k(x[1], hs)
     w = w_fb + w_ff + p * q * (vb_fb + vb_ff - lam_hat * v) / (1.0 + p * p)
     return v, w

@@ -332,9 +332,59 @@ def warnings(s: Scenario) -> Problems:
         if latency >= spec.duration:
             out.append(("sim.latency_frames", f"the latency ({latency:g} s) is not shorter than the duration "
                         f"({spec.duration:g} s): no measurement reaches the controller"))
+        else:
+            out += _sampled_travel(s)
         if spec.measurement.source in ("rendered", "mujoco"):
             out += _disc_cut(s)
     return out
+
+
+#: the sampled law's precondition (docs/sampled.md, "(S7) Its precondition"): over the 1 + L frames a command acts
+#: before the frame that measures its effect, a follower travels at most this fraction of the nearest distance to
+#: its leader that the run starts at or is asked to hold, ``v_max T (1 + L) <= min(x0, x*) / 3``
+SAMPLED_TRAVEL_FRACTION = 1 / 3
+
+
+def nearest_distances(s: Scenario) -> np.ndarray:
+    """Per follower (F,): ``min(x0, x*)``, the nearer of the leader's distance ahead at t = 0 (``x_lf`` of (4)) and at
+    the desired pose (``x* = |h / q*|``, (10)), in m; ``x*`` alone where the leader is not ahead at t = 0."""
+    fm = s.formation
+    with np.errstate(all="ignore"):
+        rel = relative_pose(s.poses0[fm.leader[fm.followers]], s.poses0[fm.followers])
+        x_star = np.abs(fm.height / fm.params.s_star[:, 1])
+        x0 = rel[:, 0]
+        return np.where(x0 > 0, np.minimum(x0, x_star), x_star)
+
+
+def sampled_speed_bound(s: Scenario) -> np.ndarray:
+    """Per follower (F,): the largest ``v_max`` (m/s) the sampled law's precondition allows at the scenario's frame
+    rate and latency, ``SAMPLED_TRAVEL_FRACTION min(x0, x*) / (T (1 + L))`` (:data:`SAMPLED_TRAVEL_FRACTION`)."""
+    sim = s.spec.sim
+    return SAMPLED_TRAVEL_FRACTION * nearest_distances(s) * sim.frame_rate_hz / (1 + sim.latency_frames)
+
+
+def _sampled_travel(s: Scenario) -> Problems:
+    """The sampled law's precondition (:data:`SAMPLED_TRAVEL_FRACTION`), for the followers that run it: one warning,
+    naming the follower that needs the smallest ``v_max`` and the ``v_max`` (or frame rate) that would hold."""
+    fm, sim, vmax = s.formation, s.spec.sim, s.spec.limits.v_max
+    js = [j for j, c in enumerate(s.controllers) if c.law == "sampled"]
+    if not js:
+        return []
+    bound = sampled_speed_bound(s)
+    j = min(js, key=lambda k: bound[k])
+    if not np.isfinite(bound[j]) or (vmax is not None and vmax <= bound[j]):
+        return []
+    x, T, L = float(nearest_distances(s)[j]), 1.0 / sim.frame_rate_hz, sim.latency_frames
+    name = fm.follower_names[j]
+    pre = (f"the sampled law's precondition v_max T (1 + L) <= min(x0, x*) / 3 (docs/sampled.md, S7), with {name}'s "
+           f"min(x0, x*) = {x:.3g} m and T (1 + L) = {T * (1 + L):.3g} s")
+    if vmax is None:
+        return [("limits.v_max", f"law 'sampled' without a speed limit: a first command computed with 1/h far from "
+                 f"its estimate can pass the leader or lose the ball within a frame; {pre}: set v_max <= "
+                 f"{bound[j]:.3g} m/s")]
+    rate = vmax * (1 + L) / (SAMPLED_TRAVEL_FRACTION * x)
+    return [("limits.v_max", f"v_max = {vmax:g} m/s breaks {pre}: lower v_max to {bound[j]:.3g} m/s or raise "
+             f"sim.frame_rate_hz to {rate:.3g} Hz")]
 
 
 def _disc_cut(s: Scenario) -> Problems:
