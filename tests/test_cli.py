@@ -4,11 +4,11 @@ import csv
 import json
 import subprocess
 import sys
-import tomllib
 
 import pytest
 from typer.testing import CliRunner
 
+from visform._compat import tomllib
 from visform.cli import app
 
 runner = CliRunner()

@@ -8,7 +8,6 @@ import json
 import math
 import os
 import re
-import tomllib
 from pathlib import Path
 
 import pytest
@@ -19,6 +18,7 @@ from typer.testing import CliRunner
 
 from conftest import ROOT
 from visform import scenario as scn
+from visform._compat import tomllib
 from visform.cli import app
 
 runner = CliRunner()

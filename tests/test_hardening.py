@@ -9,7 +9,6 @@ import os
 import stat
 import subprocess
 import sys
-import tomllib
 import warnings
 
 import pytest
@@ -17,6 +16,7 @@ from typer.testing import CliRunner
 
 from conftest import ROOT
 from visform import scenario as scn
+from visform._compat import tomllib
 from visform.cli import app
 
 runner = CliRunner()

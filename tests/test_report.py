@@ -9,7 +9,6 @@ import json
 import os
 import re
 import shlex
-import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +18,7 @@ from typer.testing import CliRunner
 from browser import can_unshare, chromium, render
 from conftest import ROOT
 from visform import report as rp
+from visform._compat import tomllib
 from visform.cli import app
 
 runner = CliRunner()

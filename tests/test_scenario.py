@@ -1,11 +1,11 @@
 """Scenario files: the shipped ones load; every refused case names its field and the reason."""
 
 import copy
-import tomllib
 
 import pytest
 
 from visform import scenario as scn
+from visform._compat import tomllib
 
 BASE = {
     "name": "t",

@@ -1,10 +1,9 @@
 """`visform check`: a summary by default (under 60 lines for a 40 s scenario with a velocity table), --full the rest."""
 
-import tomllib
-
 from typer.testing import CliRunner
 
 from conftest import ROOT
+from visform._compat import tomllib
 from visform.cli import app
 
 runner = CliRunner()

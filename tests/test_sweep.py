@@ -244,7 +244,7 @@ def test_the_compiled_and_the_numpy_engine_give_the_same_rows_and_a_run_reproduc
 
 
 def test_a_start_checked_alone_is_refused_or_accepted_as_the_full_validation_does():
-    import tomllib
+    from visform._compat import tomllib
 
 
     base = tomllib.loads((ROOT / "scenarios" / "paper_fig5_50hz.toml").read_text())
@@ -281,7 +281,7 @@ def test_an_unknown_engine_is_refused(tmp_path):
 
 
 def test_run_seeds_are_the_children_of_seedsequence_spawn(tmp_path):
-    import tomllib
+    from visform._compat import tomllib
 
     spec = sw.load_sweep(write_sweep(tmp_path, runs=5))
     base = tomllib.loads(spec.base_text)

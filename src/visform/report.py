@@ -438,7 +438,7 @@ def _sweep_sources(sweep_file: Path | None) -> tuple[str, str | None, str | None
     """The base scenario's path as the rerun commands name it, the sweep file's text and the base's text."""
     base, sweep_text, base_text = "BASE.toml", None, None
     if sweep_file is not None:
-        import tomllib
+        from visform._compat import tomllib
 
         sweep_file = Path(sweep_file)
         try:

@@ -7,10 +7,10 @@ geometry, Assumptions 2 and 3, and names the field of every problem. ``--set`` k
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 from typing import Any
 
+from visform._compat import tomllib
 from visform.scenario.checks import MAX_SAMPLES, check, start_problems, start_visible, warnings
 from visform.scenario.model import Scenario
 from visform.scenario.overrides import apply_overrides, get_key, key_path, parse_value, set_key, toml_value

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import copy
 import re
-import tomllib
 from typing import Any
 
+from visform._compat import tomllib
 from visform.scenario.schema import OverrideError
 
 _KEY_RE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\[\d+\])*(\.[A-Za-z_][A-Za-z0-9_]*(\[\d+\])*)*$")

@@ -78,8 +78,7 @@ def warm_up(sweep: Sweep, todo: list[int]) -> list[int]:
 
 def _combinations(sweep: Sweep, todo: list[int]) -> dict[tuple, list[int]]:
     """Each combination of :data:`KERNEL_KEYS` the chunks ``todo`` draw: a few of its runs (up to CANDIDATES)."""
-    import tomllib
-
+    from visform._compat import tomllib
     from visform.sweep.seeding import draw_run
 
     base = tomllib.loads(sweep.base_text)

@@ -6,12 +6,12 @@ import dataclasses
 import gc
 import json
 import re
-import tomllib
 from typing import Any
 
 import numpy as np
 
 from visform import scenario as scn
+from visform._compat import tomllib
 from visform.geometry import Array
 from visform.sweep.seeding import draw_run
 from visform.sweep.spec import Sweep

@@ -9,7 +9,6 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
-import tomllib
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -19,6 +18,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationError, model_validator
 
 from visform import scenario as scn
+from visform._compat import tomllib
 from visform.scenario.schema import SimConfig, did_you_mean, loc_str
 
 ENGINES = ("auto", "compiled", "numpy")
