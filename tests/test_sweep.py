@@ -109,7 +109,7 @@ def test_shipped_frame_rate_sweep_loads():
     assert np.isclose(sorted(spec.grid["sim.frame_rate_hz"]), [15, 30, 50, 100]).all()
 
 
-def test_ray_backend_on_a_real_local_cluster_equals_the_local_one(tmp_path, monkeypatch):
+def test_ray_backend_on_a_real_local_cluster_equals_the_local_one(tmp_path):
     pytest.importorskip("ray", reason="the ray extra (installed by make test)")
     import secrets
     import shutil
@@ -122,22 +122,24 @@ def test_ray_backend_on_a_real_local_cluster_equals_the_local_one(tmp_path, monk
         port = s.getsockname()[1]
     # token authentication (on by default in recent Ray): one shared secret for cluster and driver
     token = secrets.token_hex(16)
-    for k, v in {"RAY_USAGE_STATS_ENABLED": "0", "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": token}.items():
-        monkeypatch.setenv(k, v)
-    env = dict(os.environ)
+    env = dict(os.environ, RAY_USAGE_STATS_ENABLED="0", RAY_AUTH_MODE="token", RAY_AUTH_TOKEN=token)
     start = subprocess.run([ray_bin, "start", "--head", "--node-ip-address=127.0.0.1", f"--port={port}",
                             "--num-cpus=2", "--include-dashboard=false", "--disable-usage-stats"],
                            capture_output=True, text=True, timeout=180, env=env)
     assert start.returncode == 0, start.stderr[-2000:]
     try:
-        spec = sw.load_sweep(write_sweep(tmp_path))
-        got = rows(sw.run_sweep(spec, tmp_path / "ray", backend="ray", address=f"127.0.0.1:{port}"))
+        path = write_sweep(tmp_path)
+        spec = sw.load_sweep(path)
+        # the driver in a process of its own, started with the token as a user's shell starts it: Ray before 2.61
+        # (2.60, the last for Python 3.10) reads RAY_AUTH_* when it is imported, not at ray.init
+        drv = subprocess.run([sys.executable, "-m", "visform.cli", "sweep", str(path), "--out", str(tmp_path / "ray"),
+                              "--backend", "ray", "--address", f"127.0.0.1:{port}"],
+                             capture_output=True, text=True, timeout=600, env=env)
+        assert drv.returncode == 0, drv.stdout[-2000:] + drv.stderr[-2000:]
+        got = rows(tmp_path / "ray" / "results.parquet")
         ref = rows(sw.run_sweep(spec, tmp_path / "local", workers=2))
         assert got == ref and len(got) == spec.total
     finally:
-        import ray
-
-        ray.shutdown()
         subprocess.run([ray_bin, "stop", "--force"], capture_output=True, timeout=120, env=env)
 
 
