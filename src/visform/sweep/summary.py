@@ -175,6 +175,8 @@ def _columns(results: Path, names: list[str], prefix: str | None = None):
         if name not in t.column_names:
             return np.full(t.num_rows, fill)
         c = t.column(name)
+        if fill is not None and c.null_count == len(c):  # all null (type null: no fill of the fill's type)
+            return np.full(t.num_rows, fill)
         return (c if fill is None else c.fill_null(fill)).to_numpy(zero_copy_only=False)
 
     return column, have
