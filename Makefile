@@ -4,6 +4,7 @@
 #   make bench  - benchmarks (medians and ratios against a baseline in the same process)
 #   make lint   - ruff (make test runs it first)
 #   make ros    - the ROS 2 venv (pip wheels) and, where Debian's rospy is installed, the ROS 1 one
+#   make test-py310 - the fast suite on Python 3.10 (ROS 2 Humble's) in its own venv, .venv-py310
 PYTHON ?= python3
 VENV ?= .venv
 BIN = $(VENV)/bin
@@ -20,8 +21,13 @@ ROS1_VENV ?= .venv-ros1
 ROS1_DEBS = python3-rospy python3-rosmaster python3-std-msgs python3-geometry-msgs python3-sensor-msgs \
             python3-diagnostic-msgs python3-tf2-msgs python3-genpy
 SITE = import sysconfig; print(sysconfig.get_paths()['purelib'])
+# Python 3.10 (ROS 2 Humble's): the newest pyenv 3.10.x, else python3.10 on PATH; PYTHON310=... overrides
+PY310_VENV ?= .venv-py310
+PY310_STAMP = $(PY310_VENV)/.installed
+PY310_FIND = { ls -d "$$(pyenv root 2>/dev/null || echo "$${PYENV_ROOT:-$$HOME/.pyenv}")"/versions/3.10*/bin/python3.10 \
+               2>/dev/null | sort -V | tail -n 1; command -v python3.10; } | head -n 1
 
-.PHONY: demo test test-slow bench install lint ros ros1-debian clean
+.PHONY: demo test test-slow test-py310 bench install lint ros ros1-debian clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -63,6 +69,20 @@ ros: $(ROS2_STAMP) $(ROS1_VENV)/.installed
 ros1-debian:
 	apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $(ROS1_DEBS)
 
+# the core and the test extras on 3.10 (no ROS 2 wheels: rclpy on 3.10 is Humble's, from apt); pip upgraded first:
+# 3.10's own pip (23.0) backtracks for minutes over ray's dependencies, a current one resolves them in seconds
+$(PY310_STAMP): pyproject.toml
+	@py="$${PYTHON310:-$$($(PY310_FIND))}"; \
+	if [ -z "$$py" ] || ! "$$py" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 10))' 2>/dev/null; then \
+	  echo "test-py310: no Python 3.10 found (pyenv install 3.10, or put python3.10 on PATH, or PYTHON310=...)" >&2; \
+	  exit 1; \
+	fi; \
+	echo "test-py310: $$py ($$("$$py" -V))"; \
+	"$$py" -m venv $(PY310_VENV) && \
+	$(PY310_VENV)/bin/pip install --quiet --disable-pip-version-check --upgrade pip && \
+	$(PY310_VENV)/bin/pip install --quiet --disable-pip-version-check -e '.[test]' && \
+	touch $(PY310_STAMP)
+
 demo: $(DEMO_STAMP)
 	$(BIN)/visform run paper_fig5 --out runs/paper_fig5
 
@@ -75,8 +95,13 @@ test: $(STAMP) lint ros
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -n 2 -q -m slow
 
+# the fast suite on 3.10; the ROS 1/2 middleware tests run their own venvs' Python (make test runs them)
+test-py310: $(PY310_STAMP)
+	$(PY310_VENV)/bin/python -m pytest -n 2 --dist loadgroup -q -rs \
+	  --ignore=tests/test_ros1.py --ignore=tests/test_ros2.py
+
 bench: $(STAMP)
 	$(BIN)/python benchmarks/run.py
 
 clean:
-	rm -rf $(VENV) $(ROS2_VENV) $(ROS1_VENV) runs .pytest_cache .hypothesis
+	rm -rf $(VENV) $(ROS2_VENV) $(ROS1_VENV) $(PY310_VENV) runs .pytest_cache .hypothesis
