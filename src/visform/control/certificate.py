@@ -410,9 +410,9 @@ def prove(prm: np.ndarray, s0: np.ndarray, duration: float, min_size: float) -> 
     return Proof(False, float(fail[0]) * T, REASONS[why], cells, small, seconds, cell)
 
 
-def check(prm: np.ndarray, s0: np.ndarray, duration: float,
-          min_size: float = RESOLUTION_PX / 500.0) -> tuple[bool, float | None, str]:
-    """:func:`prove`'s verdict alone: ``(holds, fails at, why)``."""
+def check(prm: np.ndarray, s0: np.ndarray, duration: float, min_size: float) -> tuple[bool, float | None, str]:
+    """:func:`prove`'s verdict alone: ``(holds, fails at, why)`` (``min_size``: the resolution, normalized units;
+    :func:`certify` uses ``RESOLUTION_PX`` over the camera's focal length)."""
     pr = prove(prm, s0, duration, min_size)
     return pr.holds, pr.fails_at_s, pr.reason
 

@@ -264,11 +264,12 @@ def propagate_k(prm, b0: float, b1: float, b2: float, b3: float, vel, lag):
 
 
 @kernel
-def propagate_box_k(prm, box, v: float, w: float, va0: float, wa0: float) -> bool:
+def propagate_box_k(prm, box, v: float, w: float, va0: float, wa0: float, lag) -> bool:
     """:func:`propagate_k` of the box array ``box`` (2, 2) with the command ``(v, omega)`` sent, from the start
-    velocity ``(va0, wa0)``, in place. False (box left as it was) when (C2) finds no enclosure."""
+    velocity ``(va0, wa0)``, in place (``lag``: :func:`lag_splits_k`, taken once a frame by the caller). False (box
+    left as it was) when (C2) finds no enclosure."""
     ok, a, b, c, d = propagate_k(prm, box[0, 0], box[0, 1], box[1, 0], box[1, 1],
-                                 (v, v, va0, va0, w, w, wa0, wa0), lag_splits_k(prm))
+                                 (v, v, va0, va0, w, w, wa0, wa0), lag)
     if ok:
         box[0, 0], box[0, 1], box[1, 0], box[1, 1] = a, b, c, d
     return ok
@@ -593,7 +594,8 @@ def box_update_k(prm, st, z0: float, z1: float, valid: bool) -> int:
     T = prm["frame_period"]
     box, m, hist, uah = st["box"], st["mbox"], st["hist"], st["ua_hist"]
     L = hist.shape[0] - 1
-    have = st["box_on"] and propagate_box_k(prm, box, hist[L, 0], hist[L, 1], uah[L, 0], uah[L, 1])
+    lag = lag_splits_k(prm)  # once a frame: with a lag, three transcendental calls per channel
+    have = st["box_on"] and propagate_box_k(prm, box, hist[L, 0], hist[L, 1], uah[L, 0], uah[L, 1], lag)
     st["ua"][0] = lag_end_k(T, prm["lag"][0], hist[L, 0], uah[L, 0])
     st["ua"][1] = lag_end_k(T, prm["lag"][1], hist[L, 1], uah[L, 1])
     flags = 0
@@ -605,7 +607,7 @@ def box_update_k(prm, st, z0: float, z1: float, valid: bool) -> int:
             m[r, 1] += outward_k(m[r, 1])
         carried = True
         for j in range(1, L + 1):
-            carried = carried and propagate_box_k(prm, m, hist[j, 0], hist[j, 1], uah[j, 0], uah[j, 1])
+            carried = carried and propagate_box_k(prm, m, hist[j, 0], hist[j, 1], uah[j, 0], uah[j, 1], lag)
         if carried:
             if have:
                 lo0, hi0 = max(box[0, 0], m[0, 0]), min(box[0, 1], m[0, 1])
