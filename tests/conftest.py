@@ -1,15 +1,13 @@
-import sys
 from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(Path(__file__).parent))
+from paths import SCENARIOS
 
 
 @pytest.fixture
 def scenarios_dir() -> Path:
-    return ROOT / "scenarios"
+    return SCENARIOS
 
 
 PAPER_CAMERA = dict(fx=616.0, fy=616.0, cx=320.0, cy=240.0, width=640, height=480)

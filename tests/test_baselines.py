@@ -12,7 +12,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from conftest import ROOT
+from paths import ROOT
 from test_sampled import CAM, make_loop, wild
 from visform import scenario as scn
 from visform.control.loop import LAWS, initial_state, loop_step, make_loop_params

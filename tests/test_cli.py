@@ -16,7 +16,7 @@ runner = CliRunner()
 
 @pytest.fixture(scope="module")
 def fig5_run(tmp_path_factory):
-    from conftest import ROOT
+    from paths import ROOT
 
     out = tmp_path_factory.mktemp("run") / "fig5"
     result = runner.invoke(app, ["run", str(ROOT / "scenarios" / "paper_fig5.toml"), "--out", str(out)])
@@ -106,7 +106,7 @@ def test_interrupted_write_leaves_no_half_file(tmp_path, monkeypatch):
 def test_compare_runs_each_law_with_the_same_seed_and_writes_the_table(tmp_path):
     import csv as _csv
 
-    from conftest import ROOT
+    from paths import ROOT
 
     out = tmp_path / "cmp"
     r = runner.invoke(app, ["compare", str(ROOT / "scenarios" / "paper_case1_50hz.toml"), "--laws", "paper,sampled,ibvs",
@@ -128,7 +128,7 @@ def test_compare_runs_each_law_with_the_same_seed_and_writes_the_table(tmp_path)
 
 def test_compare_in_continuous_time_runs_each_law_for_what_it_is(tmp_path):
     # issue 13, item 1: continuous mode used to run the paper's law under every label
-    from conftest import ROOT
+    from paths import ROOT
 
     r = runner.invoke(app, ["compare", str(ROOT / "scenarios" / "paper_case1.toml"), "--set", "duration=3.0",
                             "--out", str(tmp_path / "c")])

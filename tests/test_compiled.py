@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from conftest import ROOT
+from paths import ROOT
 from visform import scenario as scn
 from visform.sim import compiled, simulate_batch
 
@@ -49,8 +49,10 @@ def same(a, b) -> bool:
 
 @pytest.mark.parametrize("common", [[], ["sim.latency_frames=0", "measurement.quantize=false"],
                                     ["sim.latency_frames=2", "sim.output_rate_hz=47.0"]])
-def test_the_sweep_engine_gives_the_recorded_runs_metrics_exactly(common):
-    # one compiled loop (sim/engine.py) records for visform run and measures on the fly for sweeps
+def test_the_on_the_fly_accumulator_equals_the_stored_array_accumulator(common):
+    """The sweep engine measures each output sample as it goes (no time series kept); ``SimulationResult.metrics``
+    measures the recorded arrays afterwards (:func:`visform.sim.metrics.accumulate_series_k`): the same rows, bit for
+    bit, on runs that exercise every branch of the step (lost frames, clamped errors, saturated commands)."""
     scns = scenarios(*common)
     ref = [r.metrics()["followers"] for r in simulate_batch(scns)]
     got = compiled.follower_metrics(scns, [np.random.default_rng(s.spec.sim.seed) for s in scns])

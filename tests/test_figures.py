@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from conftest import ROOT
+from paths import ROOT
 from visform import figures
 from visform import scenario as scn
 from visform.results import SimulationResult

@@ -16,7 +16,7 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 from typer.testing import CliRunner
 
-from conftest import ROOT
+from paths import ROOT
 from visform import scenario as scn
 from visform._compat import tomllib
 from visform.cli import app

@@ -14,7 +14,7 @@ import warnings
 import pytest
 from typer.testing import CliRunner
 
-from conftest import ROOT
+from paths import ROOT
 from visform import scenario as scn
 from visform._compat import tomllib
 from visform.cli import app
@@ -50,17 +50,17 @@ def cli(*args):
     ("controller.k1=[true, 0.08]", "controller.k1[0]"), ("sim.latency_frames=true", "sim.latency_frames"),
     ("sim.latency_frames=1.0", "sim.latency_frames"), ('controller.gamma="0.5"', "controller.gamma"),
 ])
-def test_3_non_finite_numbers_and_lax_types_are_refused_by_field(override, field):
+def test_non_finite_numbers_and_lax_types_are_refused_by_field(override, field):
     e = refused([override])
     assert [f for f, _ in e.problems] == [field], e.problems
 
 
-def test_3_a_run_too_big_for_memory_is_refused_before_it_starts():
+def test_a_run_too_big_for_memory_is_refused_before_it_starts():
     e = refused(["sim.output_rate_hz=1e9"])
     assert e.problems[0][0] == "sim.output_rate_hz" and "output samples" in e.problems[0][1]
 
 
-def test_3_strict_json_has_no_bare_nan():
+def test_strict_json_has_no_bare_nan():
     from visform.files import json_dumps_strict
 
     text = json_dumps_strict({"a": float("nan"), "b": [1.0, float("inf"), -float("inf")], "c": {"d": 2.5}})
@@ -68,7 +68,7 @@ def test_3_strict_json_has_no_bare_nan():
     assert "NaN" not in text and "Infinity" not in text
 
 
-def test_3_a_fractional_run_count_is_refused(tmp_path):
+def test_a_fractional_run_count_is_refused(tmp_path):
     from visform import sweep as sw
 
     p = tmp_path / "s.toml"
@@ -88,7 +88,7 @@ def _sweep(tmp_path, runs=2, extra=""):
     return p
 
 
-def test_4_resume_refuses_another_sweep_and_parts_are_kept_without_force(tmp_path):
+def test_resume_refuses_another_sweep_and_parts_are_kept_without_force(tmp_path):
     pytest.importorskip("pyarrow")
     out = tmp_path / "out"
     assert cli("sweep", _sweep(tmp_path), "--out", out, "--workers", 1).exit_code == 0
@@ -104,7 +104,7 @@ def test_4_resume_refuses_another_sweep_and_parts_are_kept_without_force(tmp_pat
     assert pq.read_table(out / "results.parquet").num_rows == 3
 
 
-def test_4_a_random_key_with_a_typo_is_refused_before_the_first_run(tmp_path):
+def test_a_random_key_with_a_typo_is_refused_before_the_first_run(tmp_path):
     from visform import sweep as sw
 
     p = _sweep(tmp_path, extra='"controler.gamma" = { uniform = [0.1, 0.5] }\n')
@@ -113,7 +113,7 @@ def test_4_a_random_key_with_a_typo_is_refused_before_the_first_run(tmp_path):
     assert str(exc.value).startswith("random.controler.gamma: controler: unknown key (did you mean 'controller'?)")
 
 
-def test_4_the_fingerprint_ignores_comments_but_not_values(tmp_path):
+def test_the_fingerprint_ignores_comments_but_not_values(tmp_path):
     from visform import sweep as sw
 
     a = sw.load_sweep(_sweep(tmp_path)).fingerprint
@@ -126,21 +126,21 @@ def test_4_the_fingerprint_ignores_comments_but_not_values(tmp_path):
 # ---- 6: names are plain ------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("name", ["../../escaped", "/tmp/abs", "a/b", "..", ".hidden", "", "x" * 101])
-def test_6_a_scenario_name_that_is_a_path_is_refused(name, tmp_path):
+def test_a_scenario_name_that_is_a_path_is_refused(name, tmp_path):
     e = refused([f"name={json.dumps(name)}"])
     assert e.problems[0][0] == "name"
     r = cli("run", FIG5, "--set", f"name={json.dumps(name)}", "--no-figures")
     assert r.exit_code == 2 and not (tmp_path.parent / "escaped").exists()
 
 
-def test_6_a_robot_name_with_a_separator_is_refused():
+def test_a_robot_name_with_a_separator_is_refused():
     assert refused(['robots[0].name="R/1"']).problems[0][0] == "robots[0].name"
 
 
 # ---- 7: the umask is respected -----------------------------------------------------------------------
 
 @pytest.mark.parametrize("mask", [0o022, 0o027])
-def test_7_run_files_get_the_umask_mode(tmp_path, mask):
+def test_run_files_get_the_umask_mode(tmp_path, mask):
     old = os.umask(mask)
     try:
         r = cli("run", CASE1_50, "--out", tmp_path / "o", "--set", "duration=0.5")
@@ -151,7 +151,7 @@ def test_7_run_files_get_the_umask_mode(tmp_path, mask):
         assert stat.S_IMODE(p.stat().st_mode) == 0o666 & ~mask, p
 
 
-def test_7_atomic_write_respects_the_umask(tmp_path):
+def test_atomic_write_respects_the_umask(tmp_path):
     from visform.files import atomic_write
 
     old = os.umask(0o022)
@@ -164,7 +164,7 @@ def test_7_atomic_write_respects_the_umask(tmp_path):
 
 # ---- 8: a run folder is whole --------------------------------------------------------------------------
 
-def test_8_a_rerun_replaces_the_folder_whole(tmp_path):
+def test_a_rerun_replaces_the_folder_whole(tmp_path):
     out = tmp_path / "o"
     assert cli("run", CASE1_50, "--out", out, "--set", "duration=0.5").exit_code == 0
     assert list(out.glob("fig_*.png"))
@@ -173,14 +173,14 @@ def test_8_a_rerun_replaces_the_folder_whole(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["o"]  # no partial sibling left
 
 
-def test_8_a_folder_that_is_not_a_run_is_never_replaced(tmp_path):
+def test_a_folder_that_is_not_a_run_is_never_replaced(tmp_path):
     (tmp_path / "mine.txt").write_text("precious")
     r = cli("run", CASE1_50, "--out", tmp_path, "--set", "duration=0.5")
     assert r.exit_code == 2 and "not a visform output folder" in r.output
     assert (tmp_path / "mine.txt").read_text() == "precious"
 
 
-def test_8_an_error_while_writing_leaves_no_folder(tmp_path, monkeypatch):
+def test_an_error_while_writing_leaves_no_folder(tmp_path, monkeypatch):
     from visform import files
 
     def boom(*a, **k):
@@ -195,7 +195,7 @@ def test_8_an_error_while_writing_leaves_no_folder(tmp_path, monkeypatch):
 
 # ---- 10: errors, not tracebacks, before simulating --------------------------------------------------------
 
-def test_10_output_paths_that_cannot_be_folders_are_refused(tmp_path):
+def test_output_paths_that_cannot_be_folders_are_refused(tmp_path):
     f = tmp_path / "f"
     f.write_text("")
     for target, msg in ((f, "is not a folder"), (f / "x", "is a file"), ("/dev/null", "is not a folder")):
@@ -205,21 +205,21 @@ def test_10_output_paths_that_cannot_be_folders_are_refused(tmp_path):
 
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
-def test_10_a_read_only_folder_is_refused(tmp_path):
+def test_a_read_only_folder_is_refused(tmp_path):
     ro = tmp_path / "ro"
     ro.mkdir(mode=0o555)
     r = cli("run", FIG5, "--out", ro / "x")
     assert r.exit_code == 2 and "permission denied" in r.output
 
 
-def test_10_a_non_utf8_scenario_is_an_error(tmp_path):
+def test_a_non_utf8_scenario_is_an_error(tmp_path):
     p = tmp_path / "bad.toml"
     p.write_bytes(b'name = "\xff"\n')
     r = cli("check", p)
     assert r.exit_code == 2 and "not UTF-8" in r.output
 
 
-def test_10_mujoco_with_an_off_centre_camera_is_refused_by_check():
+def test_mujoco_with_an_off_centre_camera_is_refused_by_check():
     e = refused(['measurement.source="mujoco"', "camera.cx=300.0"], CASE1_50)
     assert e.problems[0][0] == "camera" and "principal point" in e.problems[0][1]
 
@@ -231,7 +231,7 @@ def test_10_mujoco_with_an_off_centre_camera_is_refused_by_check():
     ('[random]\n"duration" = { normal = [1.0, nan] }', "random.duration.normal[1]"),
     ('[random]\n"robots[1].pose" = { perturb = [0.1] }', "random.robots[1].pose"),
 ])
-def test_10_bad_sweep_files_name_the_key(tmp_path, body, field):
+def test_bad_sweep_files_name_the_key(tmp_path, body, field):
     p = tmp_path / "s.toml"
     p.write_text(f'name = "s"\nbase = "{CASE1_50}"\n{body}\n')
     r = cli("sweep", p, "--out", tmp_path / "o")
@@ -239,14 +239,14 @@ def test_10_bad_sweep_files_name_the_key(tmp_path, body, field):
     assert not (tmp_path / "o").exists()
 
 
-def test_10_negative_workers_are_refused(tmp_path):
+def test_negative_workers_are_refused(tmp_path):
     r = cli("sweep", _sweep(tmp_path), "--workers", -2, "--out", tmp_path / "o")
     assert r.exit_code == 2 and "--workers" in r.output and not (tmp_path / "o").exists()
 
 
 # ---- 11: brackets survive -----------------------------------------------------------------------------------
 
-def test_11_brackets_in_help_and_messages_are_printed(tmp_path):
+def test_brackets_in_help_and_messages_are_printed(tmp_path):
     assert "[controller] transform" in " ".join(cli("run", "--help").output.split())
     p = tmp_path / "s.toml"
     d = tomllib.loads(CASE1_50.read_text())
@@ -260,7 +260,7 @@ def test_11_brackets_in_help_and_messages_are_printed(tmp_path):
 
 # ---- 12: messages that blame the right thing ----------------------------------------------------------------
 
-def test_12_messages_name_the_field_once_and_suggest():
+def test_messages_name_the_field_once_and_suggest():
     assert refused(["camera.cx=nan"]).problems[0][0] == "camera.cx"
     assert refused(["camera.fx=inf"]).problems[0][0] == "camera.fx"
     e = refused(["controller.height_bounds=[1.0, 0.5]"])
@@ -269,7 +269,7 @@ def test_12_messages_name_the_field_once_and_suggest():
     assert "did you mean 'R1'?" in str(refused(['robots[1].leader="R11"']))
 
 
-def test_12_a_bad_set_names_the_option_not_the_file():
+def test_a_bad_set_names_the_option_not_the_file():
     r = cli("run", FIG5, "--set", "robots[9].pose=[0, 0, 0]")
     assert r.exit_code == 2 and "error in --set: robots[9].pose: no list item 9" in r.output
     assert "paper_fig5.toml" not in r.output
@@ -279,7 +279,7 @@ def test_12_a_bad_set_names_the_option_not_the_file():
 
 @pytest.mark.parametrize("override", ["robots[1].pose=[1e308, -1e308, 0.0]", "camera.fx=1e-300",
                                       "controller.rho_inf_px=1e308", "robots[1].desired_position=[1e-308, 0.0]"])
-def test_13_extreme_numbers_are_checked_without_runtime_warnings(override):
+def test_extreme_numbers_are_checked_without_runtime_warnings(override):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         try:
@@ -290,7 +290,7 @@ def test_13_extreme_numbers_are_checked_without_runtime_warnings(override):
 
 # ---- 14: what users expect ----------------------------------------------------------------------------------
 
-def test_14_version_check_set_and_compare_transform(tmp_path):
+def test_version_check_set_and_compare_transform(tmp_path):
     from importlib.metadata import version
 
     assert cli("--version").output.strip() == f"visform {version('visform')}"
@@ -303,7 +303,7 @@ def test_14_version_check_set_and_compare_transform(tmp_path):
     assert resolved["robots"][1]["controller"]["transform"] == "centered"
 
 
-def test_14_shipped_scenarios_by_name_list_and_copy(tmp_path, monkeypatch):
+def test_shipped_scenarios_by_name_list_and_copy(tmp_path, monkeypatch):
     from visform import sweep as sw
 
     monkeypatch.chdir(tmp_path)
@@ -320,7 +320,7 @@ def test_14_shipped_scenarios_by_name_list_and_copy(tmp_path, monkeypatch):
     assert r.exit_code == 2 and "did you mean 'paper_fig5'?" in r.output
 
 
-def test_14_dry_run_rerun_numeric_poses_and_engine_column(tmp_path):
+def test_dry_run_rerun_numeric_poses_and_engine_column(tmp_path):
     pq = pytest.importorskip("pyarrow.parquet")
     p = _sweep(tmp_path, runs=4, extra='"robots[1].pose" = { perturb = [0.02, 0.02, 0.02] }\n')
     r = cli("sweep", p, "--dry-run", "--out", tmp_path / "o")
@@ -341,7 +341,7 @@ def test_14_dry_run_rerun_numeric_poses_and_engine_column(tmp_path):
     assert m["duration"] == pytest.approx(0.3)
 
 
-def test_14_make_demo_installs_the_core_only():
+def test_make_demo_installs_the_core_only():
     text = (ROOT / "Makefile").read_text()
     demo = text.split("\ndemo:", 1)[1].split("\n\n", 1)[0]
     stamp = demo.split()[0]
@@ -351,7 +351,7 @@ def test_14_make_demo_installs_the_core_only():
 
 # ---- 15: warnings, not silence ----------------------------------------------------------------------------------
 
-def test_15_warnings_for_ignored_keys_long_latency_and_a_cut_disc():
+def test_warnings_for_ignored_keys_long_latency_and_a_cut_disc():
     s = scn.load(FIG5, ["sim.frame_rate_hz=30", "measurement.noise_px=1.0"])
     assert {f for f, _ in scn.warnings(s)} == {"sim.frame_rate_hz", "measurement.noise_px"}
     s = scn.load(CASE1_50, ["sim.latency_frames=50", "duration=0.5"])

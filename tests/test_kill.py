@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import ROOT
+from paths import ROOT
 
 FILES = {".visform", "metrics.json", "timeseries.csv", "scenario.resolved.toml", "fig_trajectories.png",
          "fig_formation_error.png", "fig_lambda_hat.png", "fig_image_errors.png", "fig_funnel_ratio.png",
@@ -27,7 +27,7 @@ def complete(out):
     return json.loads((out / "metrics.json").read_text())["scenario"]
 
 
-def test_8_killing_visform_run_at_random_times_never_leaves_a_partial_folder(tmp_path):
+def test_killing_visform_run_at_random_times_never_leaves_a_partial_folder(tmp_path):
     out = tmp_path / "o"
     cmd = [sys.executable, "-m", "visform.cli", "run", str(ROOT / "scenarios" / "paper_case1.toml"),
            "--out", str(out), "--set", "duration=2.0"]
@@ -85,7 +85,7 @@ def _alive(pid):
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
-def test_9_kill_9_of_the_sweep_driver_leaves_no_worker(tmp_path):
+def test_kill_9_of_the_sweep_driver_leaves_no_worker(tmp_path):
     pytest.importorskip("pyarrow")
     p = tmp_path / "s.toml"
     p.write_text(f'name = "k"\nbase = "{ROOT / "scenarios" / "paper_case1_50hz.toml"}"\nruns = 40\nchunk_size = 1\n'

@@ -9,7 +9,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen, before mujoco is importe
 pytest.importorskip("mujoco", reason="the mujoco extra (installed by make test)")
 pytest.importorskip("cv2", reason="the vision extra (installed by make test)")
 
-from conftest import ROOT  # noqa: E402
+from paths import ROOT  # noqa: E402
 from visform import scenario as scn  # noqa: E402
 from visform.sim import simulate  # noqa: E402
 from visform.sim.mujoco_plant import MujocoPlant  # noqa: E402

@@ -16,7 +16,7 @@ import pytest
 from typer.testing import CliRunner
 
 from browser import can_unshare, chromium, render
-from conftest import ROOT
+from paths import ROOT
 from visform import report as rp
 from visform._compat import tomllib
 from visform.cli import app

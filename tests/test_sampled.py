@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from conftest import ROOT
+from paths import ROOT
 from visform import Camera
 from visform import scenario as scn
 from visform.control import Follower

@@ -54,7 +54,7 @@ def test_distractor_and_colour_validation_name_the_field():
         DistractorConfig(shape="sphere", size=(0.1,), position=(1, 0), colour=(255, 0, 0))
     with pytest.raises(ValueError, match="too grey"):
         color_ranges((128, 128, 128))
-    from conftest import ROOT
+    from paths import ROOT
     from visform import scenario as scn
 
     fm = scn.load(ROOT / "scenarios" / "paper_fig5_50hz.toml").formation
@@ -102,7 +102,7 @@ def test_occluded_fraction_is_the_geometric_truth():
     # a box across the line of sight to a ball 2 m ahead at camera height: the ball's cone (angular radius
     # asin(0.04 / 2)) is 2 cm wide at 1 m; a box 1 m ahead hides all of it when centred, none of it when
     # moved sideways by more than its half width + 2 cm, about half when its edge is on the line of sight
-    from conftest import ROOT
+    from paths import ROOT
     from visform import scenario as scn
 
     fm = scn.load(ROOT / "scenarios" / "paper_case1_50hz.toml").formation  # two robots
@@ -136,7 +136,7 @@ def test_ray_hits_match_hand_computed_distances():
 
 
 def test_renderer_with_five_robots_draws_every_ball_and_body():
-    from conftest import ROOT
+    from paths import ROOT
     from visform import scenario as scn
 
     s = scn.load(ROOT / "scenarios" / "paper_fig5_50hz.toml")
@@ -283,7 +283,7 @@ def test_measurement_flags_occlusion_and_a_wrong_target_against_the_truth():
 def test_closed_loop_on_fig5_from_images_of_every_robot():
     # the simulator's frame loop on paper_fig5_50hz from rendered images with every robot's ball and body
     # drawn, all orange; then a distinct colour per robot
-    from conftest import ROOT
+    from paths import ROOT
     from visform import scenario as scn
     from visform.sim import simulate
 
@@ -303,7 +303,7 @@ def test_closed_loop_on_fig5_from_images_of_every_robot():
 def test_a_robot_passing_between_follower_and_leader_is_not_chased():
     # scenarios/occlusion.toml: P's ball (same colour, same height) covers L's ball in F's image for a few
     # frames; the ball is lost and counted as occluded, then re-acquired; F never takes P's ball
-    from conftest import ROOT
+    from paths import ROOT
     from visform import scenario as scn
     from visform.sim import simulate
 
@@ -315,7 +315,7 @@ def test_a_robot_passing_between_follower_and_leader_is_not_chased():
 
 
 def test_scene_video_marks_the_chosen_ball_and_the_rejected_candidates(tmp_path):
-    from conftest import ROOT
+    from paths import ROOT
     from visform import scenario as scn
     from visform.sim import simulate
     from visform.vision.video import CHOSEN, NOT_A_BALL, OTHER_BALL, save_videos, scene_camera_frames
@@ -392,7 +392,7 @@ def test_an_aruco_marker_as_the_leaders_identity():
 
 
 def test_video_writing_reports_its_progress(tmp_path):
-    from conftest import ROOT
+    from paths import ROOT
     from visform import scenario as scn
     from visform.sim import simulate
     from visform.vision.video import save_videos

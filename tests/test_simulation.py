@@ -15,7 +15,7 @@ from visform.sim import simulate, simulate_continuous
 
 @pytest.fixture(scope="module")
 def fig5(request):
-    from conftest import ROOT
+    from paths import ROOT
 
     s = scn.load(ROOT / "scenarios" / "paper_fig5.toml")
     return s, simulate(s)
@@ -384,7 +384,7 @@ def test_the_horizon_counterexample_runs_to_the_end_with_the_horizon_safe_funnel
     # docs/errata.md, 6-7: the scenario the slow property test drew; R1's funnel on q contains q = 0
     import importlib.util
 
-    from conftest import ROOT
+    from paths import ROOT
 
     spec = importlib.util.spec_from_file_location("cx", ROOT / "tests" / "data" / "horizon_counterexample.py")
     mod = importlib.util.module_from_spec(spec)
@@ -405,7 +405,7 @@ def test_a_funnel_across_the_horizon_breaks_the_papers_strict_funnel():
     # fix shows here; the simulator says where it stopped instead of returning garbage.
     import importlib.util
 
-    from conftest import ROOT
+    from paths import ROOT
 
     spec = importlib.util.spec_from_file_location("cx", ROOT / "tests" / "data" / "horizon_counterexample.py")
     mod = importlib.util.module_from_spec(spec)
@@ -420,7 +420,7 @@ def test_a_funnel_across_the_horizon_breaks_the_papers_strict_funnel():
 def test_the_papers_funnel_in_the_result_is_the_one_its_metric_measures_against():
     # the horizon-safe funnel differs from (16)-(19) while it is active (t < 0.38 s on Fig. 5): the result's
     # paper_lower/upper (figures) and max_paper_funnel_ratio (metrics) must both be the strict (16)-(19)
-    from conftest import ROOT
+    from paths import ROOT
     from visform.funnel import funnel_ratio
 
     res = simulate(scn.load(ROOT / "scenarios" / "paper_fig5_50hz.toml", ["duration=1.0"]))

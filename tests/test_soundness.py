@@ -14,7 +14,7 @@ pq = pytest.importorskip("pyarrow.parquet", reason="the sweep extra (installed b
 
 from typer.testing import CliRunner  # noqa: E402
 
-from conftest import ROOT  # noqa: E402
+from paths import ROOT  # noqa: E402
 from visform import sweep as sw  # noqa: E402
 from visform.cli import app  # noqa: E402
 from visform.control.certificate import certify  # noqa: E402

@@ -2,7 +2,7 @@
 
 from typer.testing import CliRunner
 
-from conftest import ROOT
+from paths import ROOT
 from visform._compat import tomllib
 from visform.cli import app
 

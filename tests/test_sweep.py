@@ -13,7 +13,7 @@ from visform import scenario as scn
 
 pq = pytest.importorskip("pyarrow.parquet", reason="the sweep extra (installed by make test)")
 
-from conftest import ROOT  # noqa: E402
+from paths import ROOT  # noqa: E402
 from visform import sweep as sw  # noqa: E402
 
 SWEEP = """

@@ -15,7 +15,7 @@ import math
 import numpy as np
 import pytest
 
-from conftest import ROOT
+from paths import ROOT
 from visform import Camera, Follower
 from visform import scenario as scn
 from visform.control.loop import initial_state

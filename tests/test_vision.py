@@ -90,7 +90,7 @@ def test_renderer_is_deterministic_and_draws_the_ball_where_the_camera_projects_
 
 def test_closed_loop_from_rendered_pixels_matches_the_geometric_run():
     # paper_case2_50hz: the camera image is rendered and the ball detected in it, every frame
-    from conftest import ROOT
+    from paths import ROOT
     from visform import scenario as scn
     from visform.sim import simulate
 
@@ -104,7 +104,7 @@ def test_closed_loop_from_rendered_pixels_matches_the_geometric_run():
 def test_camera_video_shows_the_ball_inside_the_drawn_funnel_box(tmp_path):
     import imageio.v3 as iio
 
-    from conftest import ROOT
+    from paths import ROOT
     from visform import scenario as scn
     from visform.sim import simulate
     from visform.vision.video import camera_frames, save_videos
