@@ -32,7 +32,7 @@ def test_J_is_the_derivative_of_eq22_with_respect_to_e(kind):
 
 
 def test_the_printed_J_of_the_paper_is_wrong_where_C_hi_is_below_C_lo():
-    # NOTES.md section 2: (C_hi - C_lo) in the numerator changes sign; the derivative does not.
+    # docs/errata.md section 1: (C_hi - C_lo) in the numerator changes sign; the derivative does not.
     C_lo, C_hi, rho, xi = np.array([0.769]), np.array([0.269]), np.array([0.5]), np.array([0.0])
     printed = (C_hi - C_lo) / ((xi + C_lo) * (C_hi - xi) * rho)
     assert printed[0] < 0 < funnel.jacobian(xi, rho, C_lo, C_hi)[0]
@@ -92,7 +92,7 @@ def test_T0_is_the_bias_for_paper_and_zero_for_centered():
     np.testing.assert_allclose(T0, (C_hi - C_lo) / 2)
     Tc0 = funnel.transform(0.0, C_lo, C_hi, funnel.transform_offset(C_lo, C_hi, "centered"))
     np.testing.assert_allclose(Tc0, 0.0, atol=1e-15)
-    # the bias (NOTES.md 3): rho_inf (C_hi - C_lo) / (2 max C); for Fig. 5 R2 about 2.8 px in all
+    # the bias (docs/errata.md section 2): rho_inf (C_hi - C_lo) / (2 max C); for Fig. 5 R2 about 2.8 px in all
     rho_inf = 5 / 616
     b = funnel.steady_state_bias(rho_inf, C_lo, C_hi) * 616
     assert 2.7 < np.hypot(*b) < 2.9

@@ -165,7 +165,7 @@ def test_the_sampled_law_keeps_its_funnel_and_the_image(row):
 
 
 def test_the_paper_law_leaves_its_funnel_at_30hz():
-    # Regression test of the finding (NOTES.md 3, docs/sampled.md): not to be 'fixed' away silently.
+    # Regression test of the finding (docs/errata.md section 8, docs/sampled.md): not to be 'fixed' away silently.
     m = run("paper_fig5_30hz", "controller.law='paper'")
     assert max(fm["max_funnel_ratio"] for fm in m.values()) > 1.5
 

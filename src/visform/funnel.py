@@ -82,7 +82,7 @@ def eps_k(xi: float, C_lo: float, C_hi: float, offset: float) -> float:
 
 @kernel
 def jacobian_k(xi: float, rho: float, C_lo: float, C_hi: float) -> float:
-    """``J_k = d eps_k / d e_k = (C_hi + C_lo) / ((xi + C_lo)(C_hi - xi) rho)`` (corrected, NOTES.md 2).
+    """``J_k = d eps_k / d e_k = (C_hi + C_lo) / ((xi + C_lo)(C_hi - xi) rho)`` (corrected, docs/errata.md section 1).
 
     The paper prints ``C_hi - C_lo`` in the numerator; differentiating (22) gives
     the sum, which is positive everywhere inside the funnel.

@@ -124,7 +124,7 @@ def clamped_k(e: float, lower: float, upper: float) -> tuple[float, bool]:
 def command_from_eps_k(prm, s0: float, s1: float, lam_hat: float, c0: float, c1: float, eps0: float, eps1: float,
                        lo0: float, lo1: float, hi0: float, hi1: float):
     """(25)-(27) from the transformed errors ``eps`` (22) at the clamped errors ``c``: ``(v, omega, rate, J0, J1,
-    lam)`` with J of (22) (corrected, NOTES.md 2), ``[vbar, wbar] = -G^-1 (J^-1 K1 + K2 J) eps`` (26),
+    lam)`` with J of (22) (corrected, docs/errata.md section 1), ``[vbar, wbar] = -G^-1 (J^-1 K1 + K2 J) eps`` (26),
     ``v = vbar / lam_hat`` (25) and ``lam_hat' = gamma eps^T J g v`` (27), ``g = [pq, q^2]``, scaled down in
     the projection's boundary layer."""
     J0 = funnel.jacobian_k(c0, 1.0, -lo0, hi0)

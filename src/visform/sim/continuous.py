@@ -5,7 +5,7 @@ The state is every robot's pose and every follower's ``lam_hat``; the right-hand
 (:func:`visform.control.loop.continuous_law_k`: the paper's (25)-(27) or the IBVS baseline,
 within the speed limits) on the true feature of its leader's ball. Forward Euler is not an
 option: near the end of the funnel the loop gain is about ``K2 J^2``, thousands per second for
-Fig. 5 (NOTES.md section 3), so the default is LSODA, which switches to BDF when the problem
+Fig. 5 (docs/errata.md section 8), so the default is LSODA, which switches to BDF when the problem
 turns stiff.
 """
 
