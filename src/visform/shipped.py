@@ -43,7 +43,7 @@ def listing() -> list[tuple[str, str, str]]:
 
 def resolve(arg: str | Path, kind: str = "scenarios") -> Path:
     """``arg`` as a path: the file if it exists, else the shipped file of that name (``paper_fig5``), else
-    a :class:`ScenarioError` naming what exists."""
+    a :class:`~visform.scenario.ScenarioError` naming what exists."""
     p = Path(arg)
     if p.exists() or p.suffix == ".toml" or len(p.parts) > 1:
         return p
