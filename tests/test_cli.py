@@ -126,6 +126,24 @@ def test_compare_runs_each_law_with_the_same_seed_and_writes_the_table(tmp_path)
     assert bad.exit_code == 2
 
 
+def test_compare_all_in_continuous_time_runs_the_laws_with_a_continuous_form_and_names_the_others(
+        tmp_path, scenarios_dir):
+    # compare --laws all used to ask a continuous scenario for the certified law, which the checks refuse: both
+    # read the law table now (control.records.LAW_INFO)
+    from visform.control.records import law_names
+
+    out = tmp_path / "all"
+    r = runner.invoke(app, ["compare", str(scenarios_dir / "paper_case1.toml"), "--laws", "all", "--set",
+                            "duration=0.5", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert sorted(p.name for p in out.iterdir() if p.is_dir()) == sorted(law_names(continuous=True))
+    assert law_names(continuous=True) == ("paper", "ibvs", "cbf")
+    for law in law_names(continuous=False):  # sampled, funnel_sd, certified: each named, with the reason
+        assert f"--laws all leaves out {law}: '{law}' is a sampled-data law" in r.output
+    help_text = runner.invoke(app, ["compare", "--help"]).output
+    assert all(law in help_text for law in law_names())  # every law, certified included, from the table
+
+
 def test_compare_in_continuous_time_runs_each_law_for_what_it_is(tmp_path):
     # issue 13, item 1: continuous mode used to run the paper's law under every label
     from conftest import ROOT

@@ -128,3 +128,38 @@ def test_replaced_params_take_effect_and_wrong_ones_are_refused():
             ctrl.params = bad
         assert ctrl.params is slow  # refused: nothing changed
     assert ctrl.update((300.0, 100.0), 0.14)[0] == 0.05
+
+
+@pytest.mark.parametrize("key, value", [
+    ("max_lost_frames", -1), ("max_lost_frames", 2.5), ("on_lost", "wait"), ("ibvs_gain", 0.0), ("bandwidth", -4.0),
+    ("drift_psd", math.inf), ("sd_threshold", 1.0), ("cbf_alpha", "5"), ("k1", (0.1, -0.1)), ("law", "pid"),
+])
+def test_construction_refuses_what_a_scenario_file_refuses_with_the_same_validator_and_words(key, value):
+    # Follower's scenario keys go through the scenario files' validator (visform.scenario.schema): the same reason,
+    # named by the keyword instead of the [controller] key
+    from visform import scenario as scn
+
+    d = {"name": "t", "duration": 1.0, "controller": {key: value},
+         "robots": [{"name": "a", "velocity": [0.0, 0.0]},
+                    {"name": "b", "leader": "a", "height": -0.27, "desired_position": [0.8, 0.0]}]}
+    with pytest.raises(scn.ScenarioError) as in_file:
+        scn.from_dict(d)
+    with pytest.raises(ValueError) as given:
+        Follower.from_desired_pixel(CAM, (474.0, 32.1), **{**GOOD, key: value})
+    assert str(in_file.value) == "controller." + str(given.value) and str(given.value).startswith(key)
+
+
+def test_the_defaults_are_the_scenario_files_but_the_transform():
+    import inspect
+
+    from visform.control.records import OnLost
+    from visform.scenario import ControllerConfig, SimConfig
+
+    c, sig = ControllerConfig(), inspect.signature(Follower.from_desired_feature).parameters
+    for k in ("k1", "k2", "gamma", "rho_inf_px", "decay", "height_bounds", "funnel", "law"):
+        assert sig[k].default == getattr(c, k)
+    assert sig["frame_rate_hz"].default == SimConfig().frame_rate_hz
+    assert sig["transform"].default == "centered" != c.transform  # on purpose: a robot wants no steady-state bias
+    p = Follower.from_desired_pixel(CAM, (474.0, 32.1), h_sign=-1, v_max=0.5, omega_max=1.5).params[0]
+    assert (p.max_lost, p.on_lost, p.ibvs_gain, p.drift_psd, p.sd_threshold, p.cbf_alpha) == (
+        c.max_lost_frames, OnLost[c.on_lost.upper()], c.ibvs_gain, c.drift_psd, c.sd_threshold, c.cbf_alpha)

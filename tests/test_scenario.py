@@ -118,3 +118,46 @@ def test_toml_syntax_errors_are_reported():
 def test_piecewise_velocity_table_is_accepted():
     s = scn.from_dict(with_(lambda d: d["robots"][0].update(velocity=[[0.0, 1.0, 0.0], [1.5, 0.5, 0.3]])))
     assert list(s.formation.breakpoints(2.0)) == [1.5]
+
+
+@pytest.mark.parametrize("mode", ["continuous", "sampled"])
+@pytest.mark.parametrize("limits", [False, True])
+def test_each_law_loads_where_its_row_of_the_law_table_says(mode, limits):
+    # control.records.LAW_INFO is what the checks, the CLI and the builders read: a law without a continuous form is
+    # refused in continuous mode, one that needs the limits without them, each naming controller.law
+    from visform.control.records import LAW_INFO
+
+    for info in LAW_INFO.values():
+        def mutate(d, info=info):
+            d["controller"]["law"] = info.name
+            d["sim"] = {"mode": mode}
+            if limits:
+                d["limits"] = {"v_max": 0.5, "omega_max": 1.5}
+        d = with_(mutate)
+        if (mode == "sampled" or info.continuous) and (limits or not info.needs_limits):
+            assert scn.from_dict(d).controllers[0].law == info.name
+        else:
+            assert "controller.law: '" + info.name in refused(d)
+
+
+def test_the_law_table_is_the_schema_the_enum_and_the_kernels():
+    from visform.control.loop import LAWS, filtered_k
+    from visform.control.records import LAW_INFO, Law, law_info, law_names
+
+    assert law_names() == LAWS == scn.ControllerConfig.model_fields["law"].annotation.__args__
+    assert tuple(LAW_INFO) == tuple(sorted(Law, key=int))
+    for law, info in LAW_INFO.items():
+        assert info.name == law.name.lower() and law_info(info.name) is info is law_info(int(law))
+        assert bool(filtered_k(int(law))) == info.filtered  # the kernels branch on the values themselves
+    assert law_names(continuous=True) == ("paper", "ibvs", "cbf")
+    assert law_names(needs_true_h=True) == ("ibvs", "cbf") and law_names(needs_limits=True) == ("certified",)
+    with pytest.raises(ValueError, match="law must be one of"):
+        law_info("pid")
+    with pytest.raises(ValueError, match="law must be one of"):
+        law_info(len(Law))
+
+
+def test_the_continuous_refusal_names_the_laws_that_have_a_continuous_form():
+    msg = refused(with_(lambda d: d["controller"].update(law="sampled")))
+    assert ("controller.law: 'sampled' is a sampled-data law: set [sim] mode = \"sampled\" (and a frame rate), or "
+            "law = \"paper\", \"ibvs\" or \"cbf\"") in msg

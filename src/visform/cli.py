@@ -15,8 +15,10 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from visform import scenario as scn
 from visform.cli_options import ScenarioArg, SetOption
+from visform.control.records import law_names
 from visform.files import OutputError, json_dumps_strict, whole_dir
 from visform.report import metric_columns
+from visform.scenario.checks import law_problems
 
 app = typer.Typer(
     help="visform: vision-only leader-follower formation control with a prescribed-performance funnel.\n\n"
@@ -233,8 +235,9 @@ COMPARE_COLUMNS = metric_columns("fov_violated", "max_funnel_ratio", "max_paper_
 def compare(
     scenario: ScenarioArg,
     laws: Annotated[Optional[str], typer.Option(
-        help="Comma-separated laws (paper, sampled, ibvs, funnel_sd, cbf), or all: every law the scenario's mode "
-        "runs. Default: paper, sampled, ibvs (sampled mode); paper, ibvs (continuous).")] = None,
+        help=f"Comma-separated laws ({', '.join(law_names())}), or all: every law the scenario can run (the others "
+        f"are named, with the reason). Default: {', '.join(law_names(compared=True))}, each where the scenario's "
+        "mode runs it.")] = None,
     out_dir: Annotated[Optional[Path], typer.Option(
         "--out", "-o", help="Output folder (default runs/NAME-compare).")] = None,
     figures: Annotated[bool, typer.Option(help="Write the PNG figures of every run.")] = False,
@@ -243,65 +246,88 @@ def compare(
     report: ReportOption = False,
 ) -> None:
     """Run one scenario with each law (same seed); write DIR/LAW/metrics.json, DIR/compare.csv; print the table."""
-    import csv
-    import io
-
-    from rich.table import Table
-
-    from visform.control.loop import LAWS
-    from visform.files import atomic_write
-
     path = _scenario_path(scenario)
     extra = {"transform": transform} if transform else {}
     base = _load(path, sets, **extra)
-    mode = base.spec.sim.mode
-    names = [x.strip() for x in (laws or "").split(",") if x.strip()]
-    if laws is None:
-        names = ["paper", "sampled", "ibvs"] if mode == "sampled" else ["paper", "ibvs"]
-    elif names == ["all"]:
-        names = [x for x in LAWS if mode == "sampled" or x not in ("sampled", "funnel_sd")]
-    bad = [x for x in names if x not in LAWS]
-    if bad or not names:
-        _fail(f"--laws: unknown law(s) {', '.join(bad) or '(none given)'}; choose from {', '.join(LAWS)}"
-              + (scn.did_you_mean(bad[0], list(LAWS)) if bad else ""))
+    names = _compare_laws(laws, base)
     _warn(base)
     runs = {law: _load(path, sets, law=law, **extra) for law in names}
     out_dir = out_dir or Path("runs") / f"{base.name}-compare"
+    info = base.spec.sim
+    title = (f"{base.name}: {info.mode}" + (f", {info.frame_rate_hz:g} Hz, latency {info.latency_frames} frame(s), "
+             f"noise {base.spec.measurement.noise_px:g} px" if info.mode == "sampled" else ""))
+    command = (f"visform compare {scenario.name}" + "".join(f" --set {x}" for x in sets or [])
+               + (f" --transform {transform}" if transform else ""))
     rows = []
     with _output(out_dir) as tmp:
         for law, s in runs.items():
             res, _ = _simulate_and_save(s, tmp / law, figures, label=f" ({law})")
             for name, m in res.metrics()["followers"].items():
                 rows.append({"law": law, "follower": name, **{k: m[k] for k, _, _ in COMPARE_COLUMNS}})
-        buf = io.StringIO()
-        w = csv.DictWriter(buf, fieldnames=["law", "follower"] + [k for k, _, _ in COMPARE_COLUMNS])
-        w.writeheader()
-        w.writerows(rows)
-        atomic_write(tmp / "compare.csv", buf.getvalue())
-        info = base.spec.sim
-        title = (f"{base.name}: {info.mode}" + (f", {info.frame_rate_hz:g} Hz, latency {info.latency_frames} frame(s), "
-                 f"noise {base.spec.measurement.noise_px:g} px" if info.mode == "sampled" else ""))
-        md = [f"**{title}** (`visform compare {scenario.name}" + "".join(f" --set {x}" for x in sets or [])
-              + (f" --transform {transform}" if transform else "") + "`)", "",
-              "| law | follower | " + " | ".join(h for _, h, _ in COMPARE_COLUMNS) + " |",
-              "|---" * (2 + len(COMPARE_COLUMNS)) + "|"]
-        for r in rows:
-            cells = ["never" if r[k] is None else fmt.format(r[k]) for k, _, fmt in COMPARE_COLUMNS]
-            md.append(f"| {r['law']} | {r['follower']} | " + " | ".join(cells) + " |")
-        atomic_write(tmp / "compare.md", "\n".join(md) + "\n")
+        _write_compare(tmp, rows, title, command)
+    _print_compare(rows, title)
+    out.print(f"wrote {out_dir / 'compare.csv'}, {out_dir / 'compare.md'} and "
+              f"{', '.join(str(out_dir / x / 'metrics.json') for x in names)}", markup=False, highlight=False)
+    if report:
+        out.print(f"wrote {_write_report(out_dir)}", markup=False, highlight=False)
+
+
+def _compare_laws(laws: str | None, base: scn.Scenario) -> list[str]:
+    """The laws ``--laws`` names (checked); without it, the compared ones (:data:`visform.control.records.LAW_INFO`)
+    that the scenario can run; ``all``: every law it can run, each one left out named on stderr with the reason."""
+    if laws is None:
+        return [x for x in law_names(compared=True) if not law_problems(x, base.spec)]
+    every = law_names()
+    names = [x.strip() for x in laws.split(",") if x.strip()]
+    if names == ["all"]:
+        problems = {x: law_problems(x, base.spec) for x in every}
+        for x, reasons in problems.items():
+            if reasons:
+                err.print(f"[yellow]note[/yellow]: --laws all leaves out {x}: {escape('; '.join(reasons))}",
+                          soft_wrap=True, highlight=False)
+        return [x for x, reasons in problems.items() if not reasons]
+    bad = [x for x in names if x not in every]
+    if bad or not names:
+        _fail(f"--laws: unknown law(s) {', '.join(bad) or '(none given)'}; choose from {', '.join(every)}"
+              + (scn.did_you_mean(bad[0], list(every)) if bad else ""))
+    return names
+
+
+def _write_compare(folder: Path, rows: list[dict], title: str, command: str) -> None:
+    """DIR/compare.csv and DIR/compare.md: one row per law and follower."""
+    import csv
+    import io
+
+    from visform.files import atomic_write
+
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=["law", "follower"] + [k for k, _, _ in COMPARE_COLUMNS])
+    w.writeheader()
+    w.writerows(rows)
+    atomic_write(folder / "compare.csv", buf.getvalue())
+    md = [f"**{title}** (`{command}`)", "",
+          "| law | follower | " + " | ".join(h for _, h, _ in COMPARE_COLUMNS) + " |",
+          "|---" * (2 + len(COMPARE_COLUMNS)) + "|"]
+    for r in rows:
+        md.append(f"| {r['law']} | {r['follower']} | " + " | ".join(_compare_cells(r)) + " |")
+    atomic_write(folder / "compare.md", "\n".join(md) + "\n")
+
+
+def _compare_cells(row: dict) -> list[str]:
+    return ["never" if row[k] is None else fmt.format(row[k]) for k, _, fmt in COMPARE_COLUMNS]
+
+
+def _print_compare(rows: list[dict], title: str) -> None:
+    from rich.table import Table
+
     table = Table(title=escape(title))
     table.add_column("law")
     table.add_column("follower")
     for _, head, _ in COMPARE_COLUMNS:
         table.add_column(head, justify="right")
     for r in rows:
-        table.add_row(r["law"], r["follower"],
-                      *("never" if r[k] is None else fmt.format(r[k]) for k, _, fmt in COMPARE_COLUMNS))
+        table.add_row(r["law"], r["follower"], *_compare_cells(r))
     Console(width=max(out.width, 160)).print(table)
-    out.print(f"wrote {out_dir / 'compare.csv'}, {out_dir / 'compare.md'} and "
-              f"{', '.join(str(out_dir / x / 'metrics.json') for x in names)}", markup=False, highlight=False)
-    if report:
-        out.print(f"wrote {_write_report(out_dir)}", markup=False, highlight=False)
 
 
 def _sweep_spec(sweep_file: Path, engine: str | None):
@@ -403,6 +429,20 @@ def _rerun(sweep_dir: Path, row: int, figures: bool) -> None:
     out.print(f"wrote {out_dir}/", markup=False, highlight=False)
 
 
+def _prepare_sweep_dir(spec, out_dir: Path, sweep_file: Path, *, resume: bool, force: bool) -> None:
+    """The sweep's output folder, checked and made ready (``visform.sweep.prepare_dir``) before the first run."""
+    from visform import sweep as sw
+    from visform.files import check_output_dir
+
+    try:
+        check_output_dir(out_dir)
+        sw.prepare_dir(spec, out_dir, resume=resume, force=force)
+    except scn.ScenarioError as exc:
+        _fail_scenario(exc, sweep_file)
+    except OSError as exc:
+        _fail(str(exc) if isinstance(exc, OutputError) else f"cannot write {out_dir}: {exc.strerror or exc}")
+
+
 @app.command()
 def sweep(
     sweep_file: Annotated[Path, typer.Argument(help="Sweep file (TOML): a base scenario, [grid] and [random] keys; "
@@ -444,15 +484,7 @@ def sweep(
         _dry_run(spec, workers)
         return
     out_dir = out_dir or Path("runs") / f"{spec.name}-sweep"
-    try:
-        from visform.files import check_output_dir
-
-        check_output_dir(out_dir)
-        sw.prepare_dir(spec, out_dir, resume=resume, force=force)  # refused before the first run
-    except scn.ScenarioError as exc:
-        _fail_scenario(exc, sweep_file)
-    except OSError as exc:
-        _fail(str(exc) if isinstance(exc, OutputError) else f"cannot write {out_dir}: {exc.strerror or exc}")
+    _prepare_sweep_dir(spec, out_dir, sweep_file, resume=resume, force=force)
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   TimeRemainingColumn(), console=err) as bar:
         task = bar.add_task(f"{escape(spec.name)}: {spec.total} runs ({spec.engine} engine)", total=len(spec.chunks()))

@@ -12,8 +12,6 @@ from numpy.typing import ArrayLike
 from visform.camera import Camera, desired_feature
 from visform.control.certified import UNCERTIFIED, UNMEASURED
 from visform.control.loop import (
-    LAWS,
-    filtered_k,
     initial_state,
     law_funnel_k,
     make_loop_params,
@@ -21,8 +19,19 @@ from visform.control.loop import (
     step_k,
 )
 from visform.control.ppc import make_params
-from visform.control.records import MAX_LATENCY, PARAMS, Law, state_dtype
+from visform.control.records import PARAMS, law_info, state_dtype
 from visform.jit import entry_point, kernel
+from visform.scenario.checks import height_bounds_problem, horizon_side_problem, image_problems, rho_inf_problems
+from visform.scenario.schema import ControllerConfig, LimitsConfig, ScenarioError, SimConfig, validate_model
+
+#: the scenario files' defaults ([controller], [sim]): the Follower's too, except ``transform`` (see
+#: :meth:`Follower.from_desired_feature`)
+_CONTROLLER = ControllerConfig()
+_SIM = SimConfig()
+#: the keywords of :func:`~visform.control.loop.make_loop_params` a Follower takes that are [controller] keys:
+#: checked by :class:`~visform.scenario.schema.ControllerConfig`, as a scenario file's are
+_CONTROLLER_LOOP_KEYS = ("on_lost", "max_lost_frames", "bandwidth", "drift_psd", "ibvs_gain", "sd_threshold",
+                         "cbf_alpha")
 
 
 class FollowerInfo(NamedTuple):
@@ -54,21 +63,42 @@ def _update(P, S, z0: float, z1: float, t: float):
     return r, f, S[0]["lost"], (r[6] - P[0]["s_star"][0], r[7] - P[0]["s_star"][1]), S[0]["flags"]
 
 
-def _positive(name: str, value: Any, *, allow_none: bool = False) -> float | None:
-    if value is None and allow_none:
-        return None
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise ValueError(f"{name}: must be a number, got {value!r}")
-    if not (math.isfinite(value) and value > 0):
-        raise ValueError(f"{name}: must be finite and > 0, got {value!r}")
-    return float(value)
+def _plain(value: Any) -> Any:
+    """numpy scalars and arrays as Python numbers and lists (the schema's strict types take no numpy integer)."""
+    if isinstance(value, (np.ndarray, np.generic)):
+        return value.tolist()
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
 
 
-def _pair(name: str, value: Any) -> tuple[float, float]:
-    a = np.asarray(value, dtype=object)
-    if a.shape != (2,):
-        raise ValueError(f"{name}: must be two numbers, got {value!r}")
-    return _positive(f"{name}[0]", a[0]), _positive(f"{name}[1]", a[1])
+def _checked(model: type, **values: Any) -> Any:
+    """``values`` as the scenario files' ``model`` (their one validator); a ValueError naming each wrong keyword."""
+    try:
+        return validate_model(model, {k: _plain(v) for k, v in values.items()})
+    except ScenarioError as exc:
+        raise ValueError(str(exc)) from None
+
+
+def _desired(camera: Camera, s_star: ArrayLike, h_sign: Any, c: ControllerConfig) -> np.ndarray:
+    """``s*`` checked as the scenario checks check a follower's (:mod:`visform.scenario.checks`), with what goes
+    with it: the sign of h, the interval of |h|, and the steady-state bound inside the funnel."""
+    if not isinstance(h_sign, (int, float, np.integer, np.floating)) or h_sign not in (-1, 1):
+        raise ValueError(f"h_sign: the sign of h, -1 (ball above the camera) or +1, got {h_sign!r}")
+    problem = height_bounds_problem(c.height_bounds)
+    if problem:
+        raise ValueError(f"height_bounds: {problem}")
+    s = np.asarray(s_star, dtype=float)
+    if s.shape != (2,) or not np.isfinite(s).all():
+        raise ValueError(f"desired feature: two finite numbers, got {s_star!r}")
+    fov = camera.fov()
+    problems = image_problems(s, fov) + [p for p in (horizon_side_problem(s[1], h_sign),) if p]
+    if problems:
+        raise ValueError("desired feature: " + "; ".join(problems))
+    problems = rho_inf_problems(s, fov, c.rho_inf_px, camera.focal)
+    if problems:
+        raise ValueError("rho_inf_px: " + "; ".join(problems))
+    return s
 
 
 def _derived(params: Any) -> dict[str, Any]:
@@ -82,7 +112,11 @@ def _derived(params: Any) -> dict[str, Any]:
     # and a recarray's record dtype is a new one per controller (measured: 2.5 us more per update)
     records = np.ascontiguousarray(P).view(np.ndarray).view(PARAMS)
     latency = int(records["latency"][0])
-    return {"_records": records, "_certified": bool(records["law"][0] == Law.CERTIFIED),
+    try:
+        certifies = law_info(records["law"][0]).certifies
+    except ValueError as exc:
+        raise ValueError(f"params: {exc}") from None
+    return {"_records": records, "_certified": certifies,
             "_latency": latency, "_latency_s": latency * float(records["frame_period"][0]), "_step_state": None}
 
 
@@ -142,70 +176,54 @@ class Follower:
         h_sign: float,
         v_max: float,
         omega_max: float,
-        k1: ArrayLike = (0.05, 0.08),
-        k2: ArrayLike = (0.005, 0.002),
-        gamma: float = 0.5,
-        rho_inf_px: float = 5.0,
-        decay: float = 2.0,
-        height_bounds: ArrayLike = (0.05, 1.0),
+        k1: ArrayLike = _CONTROLLER.k1,
+        k2: ArrayLike = _CONTROLLER.k2,
+        gamma: float = _CONTROLLER.gamma,
+        rho_inf_px: float = _CONTROLLER.rho_inf_px,
+        decay: float = _CONTROLLER.decay,
+        height_bounds: ArrayLike = _CONTROLLER.height_bounds,
+        # not [controller]'s "paper" on purpose: a scenario file reproduces the paper (its figures, its bias), a
+        # robot wants the bias-free transformation (docs/errata.md, 2)
         transform: str = "centered",
-        funnel: str = "horizon",
-        frame_rate_hz: float = 50.0,
-        law: str = "paper",
+        funnel: str = _CONTROLLER.funnel,
+        frame_rate_hz: float = _SIM.frame_rate_hz,
+        law: str = _CONTROLLER.law,
         **loop: Any,
     ) -> Follower:
         """Controller for the desired normalized feature ``s* = (p*, q*)``.
 
-        Gains default to the paper's simulation parameters; ``loop`` takes the other keywords of
+        The defaults are a scenario file's (:class:`~visform.scenario.schema.ControllerConfig`: the paper's
+        simulation parameters) but ``transform``; ``loop`` takes the other keywords of
         :func:`visform.control.loop.make_loop_params` (``latency_frames``, ``a_max``, ``alpha_max``,
         ``on_lost``, ``max_lost_frames``, ``noise_px``, ``lam_true``, ``leader_speed`` (default ``v_max``; the
-        certified law needs it given), ...). Every argument is checked:
-        a ValueError names the one that is wrong.
+        certified law needs it given), ...). Every argument is checked, by the scenario files' validator where it is
+        a scenario key: a ValueError names the one that is wrong.
         """
-        if not isinstance(h_sign, (int, float, np.integer, np.floating)) or h_sign not in (-1, 1):
-            raise ValueError(f"h_sign: the sign of h, -1 (ball above the camera) or +1, got {h_sign!r}")
-        if law not in LAWS:
-            raise ValueError(f"law: must be one of {', '.join(LAWS)}, got {law!r}")
-        if transform not in ("paper", "centered"):
-            raise ValueError(f"transform: must be 'paper' or 'centered', got {transform!r}")
-        if funnel not in ("horizon", "paper"):
-            raise ValueError(f"funnel: must be 'horizon' (q's funnel bounded by the horizon) or 'paper', "
-                             f"got {funnel!r}")
-        if law == "certified" and loop.get("leader_speed") is None:
-            raise ValueError("leader_speed: law 'certified' needs the bound on the leader's speed (m/s) it certifies")
-        if loop.get("leader_speed") is None:  # a leader faster than the follower could not be followed
-            loop["leader_speed"] = v_max
-        fr = _positive("frame_rate_hz", frame_rate_hz)
-        limits = {k: _positive(k, v) for k, v in (("v_max", v_max), ("omega_max", omega_max))}
-        for k in ("a_max", "alpha_max"):
-            limits[k] = _positive(k, loop.pop(k, None), allow_none=True)
-        k1, k2 = _pair("k1", k1), _pair("k2", k2)
-        hb = _pair("height_bounds", height_bounds)
-        if not hb[0] < hb[1]:
-            raise ValueError(f"height_bounds: need min < max, got {hb}")
-        latency = loop.get("latency_frames", 0)
-        if (isinstance(latency, bool) or not isinstance(latency, (int, np.integer))
-                or not 0 <= latency <= MAX_LATENCY):
-            raise ValueError(f"latency_frames: an integer in [0, {MAX_LATENCY}], got {latency!r}")
-        s = np.asarray(s_star, dtype=float)
-        if s.shape != (2,) or not np.isfinite(s).all():
-            raise ValueError(f"desired feature: two finite numbers, got {s_star!r}")
-        fov = camera.fov()
-        for k, c in enumerate("pq"):
-            if not fov[k, 0] < s[k] < fov[k, 1]:
-                raise ValueError(f"desired feature: {c}* = {s[k]:.4g} puts the ball outside the image "
-                                 f"({fov[k, 0]:.4g}, {fov[k, 1]:.4g})")
-        if np.sign(s[1]) != h_sign:
-            raise ValueError(f"desired feature: q* = {s[1]:.4g} must have the sign of h ({h_sign:+g}): on the other "
-                             "side of the horizon the ball would be behind the camera")
-        rho_inf = _positive("rho_inf_px", rho_inf_px) / camera.focal
-        ppc = make_params(s, fov, k1=k1, k2=k2, gamma=_positive("gamma", gamma), rho_inf=rho_inf,
-                          decay=_positive("decay", decay), height_bounds=hb, h_sign=h_sign, transform=transform,
-                          funnel_kind=funnel)
-        if (rho_inf >= np.maximum(ppc.C_lo, ppc.C_hi)).any():
-            raise ValueError(f"rho_inf_px: {rho_inf_px} px is not smaller than the funnel it bounds")
-        T = 1.0 / fr
-        params = make_loop_params(ppc[None], camera.focal, frame_period=T, law=law, **limits, **loop)
+        c = _checked(ControllerConfig, k1=k1, k2=k2, gamma=gamma, rho_inf_px=rho_inf_px, decay=decay,
+                     height_bounds=height_bounds, transform=transform, funnel=funnel, law=law,
+                     **{k: loop.pop(k) for k in _CONTROLLER_LOOP_KEYS if k in loop})
+        sim = _checked(SimConfig, frame_rate_hz=frame_rate_hz,
+                       latency_frames=loop.pop("latency_frames", _SIM.latency_frames))
+        lim = _checked(LimitsConfig, v_max=v_max, omega_max=omega_max, a_max=loop.pop("a_max", None),
+                       alpha_max=loop.pop("alpha_max", None))
+        for k in ("v_max", "omega_max"):
+            if getattr(lim, k) is None:
+                raise ValueError(f"{k}: a Follower's commands are limited: give a number > 0, got None")
+        s = _desired(camera, s_star, h_sign, c)
+        if loop.get("leader_speed") is None:
+            if law_info(c.law).certifies:
+                raise ValueError(f"leader_speed: law {c.law!r} needs the bound on the leader's speed (m/s) it "
+                                 "certifies")
+            loop["leader_speed"] = lim.v_max  # a leader faster than the follower could not be followed
+        ppc = make_params(s, camera.fov(), k1=c.k1, k2=c.k2, gamma=c.gamma, rho_inf=c.rho_inf_px / camera.focal,
+                          decay=c.decay, height_bounds=c.height_bounds, h_sign=h_sign, transform=c.transform,
+                          funnel_kind=c.funnel)
+        T = 1.0 / sim.frame_rate_hz
+        params = make_loop_params(
+            ppc[None], camera.focal, frame_period=T, law=c.law, latency_frames=sim.latency_frames,
+            v_max=lim.v_max, omega_max=lim.omega_max, a_max=lim.a_max, alpha_max=lim.alpha_max,
+            on_lost=c.on_lost, max_lost_frames=c.max_lost_frames, bandwidth=c.bandwidth, drift_psd=c.drift_psd,
+            ibvs_gain=c.ibvs_gain, sd_threshold=c.sd_threshold, cbf_alpha=c.cbf_alpha, **loop)
         return cls(camera, params, initial_state(params), T)
 
     @classmethod
@@ -222,7 +240,7 @@ class Follower:
     def lam_hat(self) -> float:
         """The current estimate of 1/h."""
         st = self.state[0]
-        return float(st["x"][4] if filtered_k(int(self._records["law"][0])) else st["lam_hat"])
+        return float(st["x"][4] if law_info(self._records["law"][0]).filtered else st["lam_hat"])
 
     def predicted(self, state: np.ndarray | None = None) -> tuple[float, float]:
         """Where the law expects the ball at the next frame's capture, normalized (NaN: no estimate yet):

@@ -39,15 +39,18 @@ from visform import funnel
 from visform.camera import own_rate_k, solve_k
 from visform.control import baselines as bl
 from visform.control import certified as cl
+from visform.control import records as rec
 from visform.control import sampled as sl
 from visform.control.ppc import clip_k, decay_k, in_image_k, law_bounds_k, ppc_k, project_k
 from visform.control.records import PARAMS, Law, OnLost, index_of, names, state_dtype
 from visform.geometry import Array
 from visform.jit import kernel
+from visform.scenario.schema import ControllerConfig
 
 LAWS = names(Law)
 ON_LOST = names(OnLost)
 MAX_GAP_FRAMES = 10.0
+_DEFAULT = ControllerConfig()  # the scenario files' [controller] defaults: make_loop_params' too
 
 
 @kernel
@@ -362,11 +365,11 @@ def make_loop_params(
     focal: Array,
     *,
     frame_period: float,
-    law: str | Array = "paper",
+    law: str | Array = _DEFAULT.law,
     lam_hat0: Array | float | None = None,
     lam_true: Array | float | None = None,
-    on_lost: str | Array = "hold",
-    max_lost_frames: int | Array = 25,
+    on_lost: str | Array = _DEFAULT.on_lost,
+    max_lost_frames: int | Array = _DEFAULT.max_lost_frames,
     v_max: float | Array | None = None,
     omega_max: float | Array | None = None,
     a_max: float | Array | None = None,
@@ -375,12 +378,12 @@ def make_loop_params(
     bandwidth: float | Array | None = None,
     noise_px: float | Array = 0.5,
     quantize: bool = False,
-    drift_psd: float | Array = 0.01,
-    ibvs_gain: float | Array = 2.0,
+    drift_psd: float | Array = _DEFAULT.drift_psd,
+    ibvs_gain: float | Array = _DEFAULT.ibvs_gain,
     funnel_margin: float = 0.8,
-    sd_threshold: float | Array = bl.SD_THRESHOLD,
+    sd_threshold: float | Array = _DEFAULT.sd_threshold,
     sd_beta: Array | None = None,
-    cbf_alpha: float | Array = bl.CBF_ALPHA,
+    cbf_alpha: float | Array = _DEFAULT.cbf_alpha,
     drift_bound: Array | float = 0.0,
     velocity_lag: Array | float = 0.0,
     leader_speed: float | Array | None = None,
@@ -388,9 +391,11 @@ def make_loop_params(
 ) -> np.recarray:
     """The records of :func:`visform.control.ppc.make_params` with the per-frame loop's fields set.
 
-    Names or arrays of names broadcast over the batch. ``bandwidth`` (rad/s) of the sampled law
+    Names or arrays of names broadcast over the batch; the defaults are the scenario files' ``[controller]`` ones
+    (:class:`visform.scenario.schema.ControllerConfig`). ``bandwidth`` (rad/s) of the sampled law
     defaults to ``max(4, 3 l)``; ``noise_px`` is what its filter assumes (plus 1/12 px^2 with
-    ``quantize``, at least 0.1 px). ``lam_true`` (the true 1/h) is needed by the IBVS baseline and ``cbf``.
+    ``quantize``, at least 0.1 px). ``lam_true`` (the true 1/h) is needed by the laws that need the true h
+    (:data:`visform.control.records.LAW_INFO`: the IBVS baseline and ``cbf``).
     The baselines of docs/baselines.md: ``sd_threshold`` (in (0, 1)) and ``sd_beta`` ((..., 2), normalized
     units/s; default from the feasibility condition, :func:`visform.control.baselines.default_sd_beta`) of
     ``funnel_sd``, ``cbf_alpha`` (1/s, > 0) of ``cbf``, ``drift_bound`` ((..., 2), normalized units/s) of both.
@@ -399,17 +404,11 @@ def make_loop_params(
     shape = P.shape
     full = lambda x: np.broadcast_to(np.asarray(np.inf if x is None else x, float), shape)  # noqa: E731
     P.law = np.broadcast_to(index_of(Law, law), shape)
-    if ((P.law == Law.IBVS) | (P.law == Law.CBF)).any() and lam_true is None:
-        raise ValueError("laws 'ibvs' and 'cbf' are the baselines with the true h: give lam_true = 1/h")
-    decay = P.decay[..., 0]
-    bw = sl.default_bandwidth(decay) if bandwidth is None else full(bandwidth)
-    var_px = np.maximum(full(noise_px) ** 2 + (1 / 12 if quantize else 0.0), 0.1**2)
+    if rec.law_mask(P.law, "needs_true_h").any() and lam_true is None:
+        laws = " and ".join(repr(x) for x in rec.law_names(needs_true_h=True))
+        raise ValueError(f"laws {laws} are the baselines with the true h: give lam_true = 1/h")
     P.frame_period = frame_period
-    P.kappa = sl.contraction(bw, frame_period)
-    P.beta = funnel_margin
-    P.meas_var = var_px[..., None] / np.asarray(focal, float) ** 2
-    P.drift_psd = full(drift_psd)
-    P.lam_psd = 1e-2
+    _sampled_fields(P, focal, frame_period, bandwidth, noise_px, quantize, drift_psd, funnel_margin)
     if lam_hat0 is not None:
         P.lam_hat0 = full(lam_hat0)
     P.ibvs_gain = full(ibvs_gain)
@@ -421,6 +420,19 @@ def make_loop_params(
     _baseline_fields(P, sd_threshold, sd_beta, cbf_alpha, drift_bound)
     _certified_fields(P, focal, velocity_lag, leader_speed, noise_bound_px, noise_px, quantize)
     return P
+
+
+def _sampled_fields(P: np.recarray, focal, frame_period, bandwidth, noise_px, quantize, drift_psd,
+                    funnel_margin) -> None:
+    """The sampled law's fields (S1)-(S6): its bandwidth, its filter's noises, its funnel margin."""
+    full = lambda x: np.broadcast_to(np.asarray(np.inf if x is None else x, float), P.shape)  # noqa: E731
+    bw = sl.default_bandwidth(P.decay[..., 0]) if bandwidth is None else full(bandwidth)
+    var_px = np.maximum(full(noise_px) ** 2 + (1 / 12 if quantize else 0.0), 0.1**2)
+    P.kappa = sl.contraction(bw, frame_period)
+    P.beta = funnel_margin
+    P.meas_var = var_px[..., None] / np.asarray(focal, float) ** 2
+    P.drift_psd = full(drift_psd)
+    P.lam_psd = 1e-2
 
 
 def _baseline_fields(P: np.recarray, sd_threshold, sd_beta, cbf_alpha, drift_bound) -> None:
@@ -460,10 +472,11 @@ def _certified_fields(P: np.recarray, focal, velocity_lag, leader_speed, noise_b
     if (np.isnan(nb) | (nb < 0)).any():
         raise ValueError("noise_bound_px must be >= 0 (px)")
     P.noise_bound = (nb + (0.5 if quantize else 0.0))[..., None] / np.asarray(focal, float)
-    cert = P.law == Law.CERTIFIED
-    if cert.any() and not (np.isfinite(P.v_max[cert]).all() and np.isfinite(P.omega_max[cert]).all()):
-        raise ValueError("law 'certified' needs finite v_max and omega_max (its worst case is bounded by them)")
-    if cert.any():
+    lim = rec.law_mask(P.law, "needs_limits")
+    if lim.any() and not (np.isfinite(P.v_max[lim]).all() and np.isfinite(P.omega_max[lim]).all()):
+        laws = " and ".join(repr(x) for x in rec.law_names(needs_limits=True))
+        raise ValueError(f"law {laws} needs finite v_max and omega_max (its worst case is bounded by them)")
+    if rec.law_mask(P.law, "certifies").any():
         cl.set_cert_margins_k(np.asarray(P).reshape(-1))
 
 

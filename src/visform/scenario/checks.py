@@ -10,6 +10,7 @@ import numpy as np
 
 from visform.camera import desired_feature, feature
 from visform.control.ppc import make_params
+from visform.control.records import law_info, law_names
 from visform.formation import Formation, VelocityProfile
 from visform.funnel import funnel_constants
 from visform.geometry import relative_pose
@@ -122,6 +123,59 @@ def _merge(base: ControllerConfig, over) -> ControllerConfig:
     return base.model_copy(update={k: v for k, v in over.model_dump().items() if v is not None})
 
 
+def height_bounds_problem(height_bounds) -> str | None:
+    """Assumption 3's interval ``[h_min, h_max]`` of |h|: why it is not one (None: it is)."""
+    hmin, hmax = height_bounds
+    return None if 0 < hmin < hmax else f"need 0 < min < max, got [{hmin:g}, {hmax:g}]"
+
+
+def horizon_side_problem(q_star: float, h: float) -> str | None:
+    """(10): q* on the side of the horizon that h gives (None: it is), else the ball is behind the camera."""
+    if q_star == 0 or np.sign(q_star) != np.sign(h):
+        return (f"q* = {q_star:.4g} must be non-zero with the sign of h = {h:g}, "
+                "else the ball would be behind the camera")
+    return None
+
+
+def image_problems(s_star, fov) -> list[str]:
+    """The desired feature strictly inside the image (the field of view ``fov`` (2, 2)): one reason per coordinate
+    outside it."""
+    out = []
+    for k, c_ in enumerate("pq"):
+        lo, hi = fov[k]
+        x = s_star[k]
+        if not lo < x < hi:
+            below = x <= lo
+            out.append(f"the ball would be outside the image ({c_} = {x:.4g} {'<' if below else '>'} "
+                       f"{c_}_{'min' if below else 'max'} = {lo if below else hi:.4g})")
+    return out
+
+
+def rho_inf_problems(s_star, fov, rho_inf_px: float, focal, who: str = "") -> list[str]:
+    """(16)-(19): the steady-state bound ``rho_inf`` smaller than the funnel it bounds, ``max(C_lo, C_hi)``, on each
+    coordinate (``who``: the follower, named in the reason)."""
+    C_lo, C_hi = funnel_constants(np.asarray(s_star, float), fov)
+    rho_inf = rho_inf_px / np.asarray(focal, float)
+    return [f"rho_inf = {rho_inf[k]:.4g} is not smaller than the funnel it bounds{who} "
+            f"(max(C_lo, C_hi) = {max(C_lo[k], C_hi[k]):.4g} on {c_})"
+            for k, c_ in enumerate("pq") if rho_inf[k] >= max(C_lo[k], C_hi[k])]
+
+
+def law_problems(law: str, spec: ScenarioFile) -> list[str]:
+    """Why ``spec`` cannot run ``law`` (none: it can), from what the law needs
+    (:data:`visform.control.records.LAW_INFO`): a continuous-time form in continuous mode, the actuator limits where
+    its worst case is bounded by them. :func:`check` refuses a follower's law for these; ``visform compare`` skips
+    the laws it names."""
+    info, out = law_info(law), []
+    if spec.sim.mode == "continuous" and not info.continuous:
+        continuous = [f'"{x}"' for x in law_names(continuous=True)]
+        out.append(f"'{law}' is a sampled-data law: set [sim] mode = \"sampled\" (and a frame rate), or law = "
+                   + ", ".join(continuous[:-1]) + " or " + continuous[-1])
+    if info.needs_limits and (spec.limits.v_max is None or spec.limits.omega_max is None):
+        out.append(f"'{law}' bounds its worst case by the actuator limits: set [limits] v_max and omega_max")
+    return out
+
+
 def _desired_feature(f: str, r: RobotConfig, h: float, cam, bad) -> tuple[str, np.ndarray] | None:
     """``(key, s*)`` of a follower from whichever desired_* key it gives, or None after reporting."""
     given = [k for k in ("desired_position", "desired_feature", "desired_feature_px") if getattr(r, k) is not None]
@@ -137,23 +191,16 @@ def _desired_feature(f: str, r: RobotConfig, h: float, cam, bad) -> tuple[str, n
             return None
         return key, desired_feature(np.array([xd, yd]), h)
     s = np.array(r.desired_feature, float) if key == "desired_feature" else cam.normalize(r.desired_feature_px)
-    if s[1] == 0 or np.sign(s[1]) != np.sign(h):
-        bad((f"{f}.{key}", f"q* = {s[1]:.4g} must be non-zero with the sign of h = {h:g}, "
-             "else the ball would be behind the camera"))
+    side = horizon_side_problem(s[1], h)
+    if side:
+        bad((f"{f}.{key}", side))
         return None
     return key, s
 
 
-def _in_image(f: str, key: str, s: np.ndarray, fov, bad) -> bool:
-    ok = True
-    for k, c_ in enumerate("pq"):
-        lo, hi = fov[k]
-        if not lo < s[k] < hi:
-            rel = (f"{c_} = {s[k]:.4g} {'<' if s[k] <= lo else '>'} {c_}_{'min' if s[k] <= lo else 'max'} = "
-                   f"{lo if s[k] <= lo else hi:.4g}")
-            bad((f"{f}.{key}", f"the ball would be outside the image ({rel})"))
-            ok = False
-    return ok
+def _field(f: str, r: RobotConfig, key: str) -> str:
+    """The key a follower's controller value comes from: its own ``robots[i].controller`` or ``[controller]``."""
+    return f"{f}.controller.{key}" if (r.controller and getattr(r.controller, key) is not None) else f"controller.{key}"
 
 
 def _follower(spec: ScenarioFile, i: int, leader_name: str, leader_pose, cam, start: bool, bad):
@@ -162,11 +209,10 @@ def _follower(spec: ScenarioFile, i: int, leader_name: str, leader_pose, cam, st
     f = f"robots[{i}]"
     fov = cam.fov()
     c = _merge(spec.controller, r.controller)
-    cfield = f"{f}.controller" if (r.controller and r.controller.height_bounds is not None) else "controller"
     hmin, hmax = c.height_bounds
-    hb_ok = 0 < hmin < hmax
-    if not hb_ok:
-        bad((f"{cfield}.height_bounds", f"need 0 < min < max, got [{hmin:g}, {hmax:g}]"))
+    hb_bad = height_bounds_problem(c.height_bounds)
+    if hb_bad:
+        bad((_field(f, r, "height_bounds"), hb_bad))
     if r.height is None:
         bad((f"{f}.height", "a follower needs the true height h of its camera below the leader's ball (m)"))
         return None
@@ -174,33 +220,26 @@ def _follower(spec: ScenarioFile, i: int, leader_name: str, leader_pose, cam, st
     if h == 0:
         bad((f"{f}.height", "h = 0 puts the ball on the horizon line where G is singular (Assumption 3)"))
         return None
-    if hb_ok and not (hmin <= abs(h) <= hmax):
+    if not hb_bad and not (hmin <= abs(h) <= hmax):
         bad((f"{f}.height", f"|h| = {abs(h):g} is outside height_bounds [{hmin:g}, {hmax:g}] (Assumption 3)"))
     got = _desired_feature(f, r, h, cam, bad)
-    if got is None or not _in_image(f, got[0], got[1], fov, bad):
+    outside = [] if got is None else image_problems(got[1], fov)
+    for reason in outside:
+        bad((f"{f}.{got[0]}", reason))
+    if got is None or outside:
         return None
     s = got[1]
-    C_lo, C_hi = funnel_constants(s, fov)
-    rho_inf = c.rho_inf_px / cam.focal
-    rfield = (f"{f}.controller.rho_inf_px" if (r.controller and r.controller.rho_inf_px is not None)
-              else "controller.rho_inf_px")
-    for k, c_ in enumerate("pq"):
-        if rho_inf[k] >= max(C_lo[k], C_hi[k]):
-            bad((rfield, f"rho_inf = {rho_inf[k]:.4g} is not smaller than the funnel it bounds for {r.name} "
-                 f"(max(C_lo, C_hi) = {max(C_lo[k], C_hi[k]):.4g} on {c_})"))
-    if c.funnel == "horizon" and c.horizon_margin_px / cam.fy >= abs(s[1]) - rho_inf[1]:
-        mfield = (f"{f}.controller.horizon_margin_px" if (r.controller and r.controller.horizon_margin_px is not None)
-                  else "controller.horizon_margin_px")
-        bad((mfield, f"the horizon bound |q*| - m = {abs(s[1]) * cam.fy - c.horizon_margin_px:.3g} px must exceed "
-             f"rho_inf ({c.rho_inf_px:g} px): q* = {s[1]:.4g} is too near the horizon (docs/errata.md, 7)"))
-    lfield = f"{f}.controller.law" if (r.controller and r.controller.law is not None) else "controller.law"
-    if spec.sim.mode == "continuous" and c.law in ("sampled", "funnel_sd", "certified"):
-        bad((lfield, f"'{c.law}' is a sampled-data law: set [sim] mode = \"sampled\" (and a frame rate), or law = "
-             "\"paper\", \"ibvs\" or \"cbf\""))
-    if c.law == "certified" and (spec.limits.v_max is None or spec.limits.omega_max is None):
-        bad((lfield, "'certified' bounds its worst case by the actuator limits: set [limits] v_max and omega_max"))
+    for reason in rho_inf_problems(s, fov, c.rho_inf_px, cam.focal, f" for {r.name}"):
+        bad((_field(f, r, "rho_inf_px"), reason))
+    rho_inf_q = c.rho_inf_px / cam.focal[1]
+    if c.funnel == "horizon" and c.horizon_margin_px / cam.fy >= abs(s[1]) - rho_inf_q:
+        bad((_field(f, r, "horizon_margin_px"), f"the horizon bound |q*| - m = "
+             f"{abs(s[1]) * cam.fy - c.horizon_margin_px:.3g} px must exceed rho_inf ({c.rho_inf_px:g} px): "
+             f"q* = {s[1]:.4g} is too near the horizon (docs/errata.md, 7)"))
+    for reason in law_problems(c.law, spec):
+        bad((_field(f, r, "law"), reason))
     lam0 = r.lambda_hat0 if r.lambda_hat0 is not None else np.sign(h) / hmax
-    if hb_ok and not (1 / hmax <= np.sign(h) * lam0 <= 1 / hmin):
+    if not hb_bad and not (1 / hmax <= np.sign(h) * lam0 <= 1 / hmin):
         bad((f"{f}.lambda_hat0", f"sgn(h) lambda_hat0 = {np.sign(h) * lam0:g} is outside the projection set "
              f"[1/h_max, 1/h_min] = [{1 / hmax:g}, {1 / hmin:g}]"))
     if start:

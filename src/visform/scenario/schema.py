@@ -8,12 +8,12 @@ from __future__ import annotations
 
 import difflib
 import re
-from typing import Annotated, Any, Literal, Optional, Union
+from typing import Annotated, Any, Literal, Optional, TypeVar, Union
 
 from pydantic import BaseModel, ConfigDict, Discriminator, Field, Strict, Tag, ValidationError, create_model
 
 from visform.camera import Camera
-from visform.control.records import MAX_LATENCY
+from visform.control.records import MAX_LATENCY, OnLost, law_names, names
 from visform.vision.scene import RGB, DistractorConfig
 
 Fin = Annotated[float, Strict()]  # finite: the models refuse inf and NaN (allow_inf_nan=False)
@@ -127,8 +127,8 @@ class ControllerConfig(_Model):
     transform: Literal["paper", "centered"] = "paper"
     funnel: Literal["horizon", "paper"] = "horizon"  # horizon: q's funnel bounded by the horizon (docs/errata.md, 7)
     horizon_margin_px: NonNeg = 0.0  # m of the horizon bound |q*| - m, in pixels
-    law: Literal["paper", "sampled", "ibvs", "funnel_sd", "cbf", "certified"] = "paper"
-    on_lost: Literal["stop", "hold", "coast"] = "hold"
+    law: Literal[law_names()] = "paper"  # the names of control.records.LAW_INFO, what each law is and needs
+    on_lost: Literal[names(OnLost)] = "hold"
     max_lost_frames: Annotated[int, Field(ge=0)] = 25
     bandwidth: Pos | None = None  # sampled law, rad/s; default max(4, 3 decay)
     measurement_noise_px: Pos | None = None  # sampled law's filter; default from [measurement]
@@ -205,9 +205,9 @@ def loc_str(loc: tuple) -> str:
     return out
 
 
-def _model_at(loc: tuple) -> type[BaseModel] | None:
-    """The model whose keys the location's last part is one of (for "did you mean")."""
-    model: Any = ScenarioFile
+def _model_at(loc: tuple, root: type[BaseModel]) -> type[BaseModel] | None:
+    """The model under ``root`` whose keys the location's last part is one of (for "did you mean")."""
+    model: Any = root
     for part in loc[:-1]:
         if isinstance(part, int) or part in _BRANCHES:
             continue
@@ -234,10 +234,10 @@ def did_you_mean(word: str, choices: list[str]) -> str:
     return f" (did you mean {close[0]!r}?)" if close else ""
 
 
-def _message(err: dict) -> str:
+def _message(err: dict, root: type[BaseModel]) -> str:
     kind, loc = err["type"], err["loc"]
     if kind == "extra_forbidden":
-        model = _model_at(loc)
+        model = _model_at(loc, root)
         return "unknown key" + (did_you_mean(str(loc[-1]), list(model.model_fields)) if model else "")
     msg = err["msg"]
     if kind in ("float_type", "int_type", "bool_type", "string_type", "tuple_type", "list_type"):
@@ -245,14 +245,23 @@ def _message(err: dict) -> str:
     return msg
 
 
+M = TypeVar("M", bound=BaseModel)
+
+
+def validate_model(model: type[M], data: dict[str, Any]) -> M:
+    """``model.model_validate(data)``; raises :class:`ScenarioError` naming each field (``k1[1]: ...``). The one
+    validator of the scenario files' tables, which :class:`visform.control.Follower` runs on its keywords too."""
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        raise ScenarioError([(loc_str(e["loc"]), _message(e, model)) for e in exc.errors()]) from None
+
+
 def validate(data: Any) -> ScenarioFile:
     """The parsed TOML as a :class:`ScenarioFile`; raises :class:`ScenarioError` naming each field."""
     if not isinstance(data, dict):
         raise ScenarioError([("", "a scenario is a TOML table")])
-    try:
-        spec = ScenarioFile.model_validate(data)
-    except ValidationError as exc:
-        raise ScenarioError([(loc_str(e["loc"]), _message(e)) for e in exc.errors()]) from None
+    spec = validate_model(ScenarioFile, data)
     problems = []
     try:
         plain_name(spec.name)
