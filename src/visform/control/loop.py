@@ -45,12 +45,10 @@ from visform.control.ppc import clip_k, decay_k, in_image_k, law_bounds_k, ppc_k
 from visform.control.records import PARAMS, Law, OnLost, index_of, names, state_dtype
 from visform.geometry import Array
 from visform.jit import kernel
-from visform.scenario.schema import ControllerConfig
 
 LAWS = names(Law)
 ON_LOST = names(OnLost)
 MAX_GAP_FRAMES = 10.0
-_DEFAULT = ControllerConfig()  # the scenario files' [controller] defaults: make_loop_params' too
 
 
 @kernel
@@ -365,11 +363,11 @@ def make_loop_params(
     focal: Array,
     *,
     frame_period: float,
-    law: str | Array = _DEFAULT.law,
+    law: str | Array = rec.LOOP_DEFAULTS.law,
     lam_hat0: Array | float | None = None,
     lam_true: Array | float | None = None,
-    on_lost: str | Array = _DEFAULT.on_lost,
-    max_lost_frames: int | Array = _DEFAULT.max_lost_frames,
+    on_lost: str | Array = rec.LOOP_DEFAULTS.on_lost,
+    max_lost_frames: int | Array = rec.LOOP_DEFAULTS.max_lost_frames,
     v_max: float | Array | None = None,
     omega_max: float | Array | None = None,
     a_max: float | Array | None = None,
@@ -378,12 +376,12 @@ def make_loop_params(
     bandwidth: float | Array | None = None,
     noise_px: float | Array = 0.5,
     quantize: bool = False,
-    drift_psd: float | Array = _DEFAULT.drift_psd,
-    ibvs_gain: float | Array = _DEFAULT.ibvs_gain,
+    drift_psd: float | Array = rec.LOOP_DEFAULTS.drift_psd,
+    ibvs_gain: float | Array = rec.LOOP_DEFAULTS.ibvs_gain,
     funnel_margin: float = 0.8,
-    sd_threshold: float | Array = _DEFAULT.sd_threshold,
+    sd_threshold: float | Array = rec.LOOP_DEFAULTS.sd_threshold,
     sd_beta: Array | None = None,
-    cbf_alpha: float | Array = _DEFAULT.cbf_alpha,
+    cbf_alpha: float | Array = rec.LOOP_DEFAULTS.cbf_alpha,
     drift_bound: Array | float = 0.0,
     velocity_lag: Array | float = 0.0,
     leader_speed: float | Array | None = None,
@@ -392,7 +390,7 @@ def make_loop_params(
     """The records of :func:`visform.control.ppc.make_params` with the per-frame loop's fields set.
 
     Names or arrays of names broadcast over the batch; the defaults are the scenario files' ``[controller]`` ones
-    (:class:`visform.scenario.schema.ControllerConfig`). ``bandwidth`` (rad/s) of the sampled law
+    (:data:`visform.control.records.LOOP_DEFAULTS`). ``bandwidth`` (rad/s) of the sampled law
     defaults to ``max(4, 3 l)``; ``noise_px`` is what its filter assumes (plus 1/12 px^2 with
     ``quantize``, at least 0.1 px). ``lam_true`` (the true 1/h) is needed by the laws that need the true h
     (:data:`visform.control.records.LAW_INFO`: the IBVS baseline and ``cbf``).

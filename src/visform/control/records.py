@@ -84,6 +84,25 @@ def law_mask(law, capability: str) -> np.ndarray:
     return np.isin(np.asarray(law), [int(i.law) for i in LAW_INFO.values() if getattr(i, capability)])
 
 
+@dataclass(frozen=True)
+class LoopDefaults:
+    """The per-frame loop's defaults, one set: a scenario file's ``[controller]`` defaults
+    (:class:`visform.scenario.schema.ControllerConfig` takes them from :data:`LOOP_DEFAULTS`), hence
+    :class:`visform.control.Follower`'s, and :func:`visform.control.loop.make_loop_params`'. Declared here, next to
+    the records they fill, since the control modules cannot import the scenario package (it imports them)."""
+
+    law: str = "paper"
+    on_lost: str = "hold"
+    max_lost_frames: int = 25
+    drift_psd: float = 0.01  # the sampled law's random-walk intensity of the leader's image drift
+    ibvs_gain: float = 2.0  # the IBVS baseline's gain, 1/s
+    sd_threshold: float = 0.5  # funnel_sd: activation threshold in (0, 1)
+    cbf_alpha: float = 5.0  # cbf: class-K gain of the barrier, 1/s
+
+
+LOOP_DEFAULTS = LoopDefaults()
+
+
 class OnLost(IntEnum):
     """What a follower does while its ball is lost (``controller.on_lost``)."""
 

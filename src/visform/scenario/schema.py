@@ -13,7 +13,7 @@ from typing import Annotated, Any, Literal, Optional, TypeVar, Union
 from pydantic import BaseModel, ConfigDict, Discriminator, Field, Strict, Tag, ValidationError, create_model
 
 from visform.camera import Camera
-from visform.control.records import MAX_LATENCY, OnLost, law_names, names
+from visform.control.records import LOOP_DEFAULTS, MAX_LATENCY, OnLost, law_names, names
 from visform.vision.scene import RGB, DistractorConfig
 
 Fin = Annotated[float, Strict()]  # finite: the models refuse inf and NaN (allow_inf_nan=False)
@@ -127,17 +127,18 @@ class ControllerConfig(_Model):
     transform: Literal["paper", "centered"] = "paper"
     funnel: Literal["horizon", "paper"] = "horizon"  # horizon: q's funnel bounded by the horizon (docs/errata.md, 7)
     horizon_margin_px: NonNeg = 0.0  # m of the horizon bound |q*| - m, in pixels
-    law: Literal[law_names()] = "paper"  # the names of control.records.LAW_INFO, what each law is and needs
-    on_lost: Literal[names(OnLost)] = "hold"
-    max_lost_frames: Annotated[int, Field(ge=0)] = 25
+    # the loop's defaults: control.records.LOOP_DEFAULTS (make_loop_params' too); the laws: control.records.LAW_INFO
+    law: Literal[law_names()] = LOOP_DEFAULTS.law
+    on_lost: Literal[names(OnLost)] = LOOP_DEFAULTS.on_lost
+    max_lost_frames: Annotated[int, Field(ge=0)] = LOOP_DEFAULTS.max_lost_frames
     bandwidth: Pos | None = None  # sampled law, rad/s; default max(4, 3 decay)
     measurement_noise_px: Pos | None = None  # sampled law's filter; default from [measurement]
-    drift_psd: Pos = 0.01  # sampled law: random-walk intensity of the leader's image drift
-    ibvs_gain: Pos = 2.0  # IBVS baseline, 1/s
+    drift_psd: Pos = LOOP_DEFAULTS.drift_psd  # sampled law: random-walk intensity of the leader's image drift
+    ibvs_gain: Pos = LOOP_DEFAULTS.ibvs_gain  # IBVS baseline, 1/s
     # the literature's baselines (docs/baselines.md)
-    sd_threshold: Annotated[float, Strict(), Field(gt=0, lt=1)] = 0.5  # funnel_sd: activation threshold
+    sd_threshold: Annotated[float, Strict(), Field(gt=0, lt=1)] = LOOP_DEFAULTS.sd_threshold  # funnel_sd
     sd_beta_px_s: PosPair | None = None  # funnel_sd: input bound per coordinate (px/s); default: its feasibility
-    cbf_alpha: Pos = 5.0  # cbf: class-K gain of the barrier, 1/s
+    cbf_alpha: Pos = LOOP_DEFAULTS.cbf_alpha  # cbf: class-K gain of the barrier, 1/s
     drift_bound_px_s: Annotated[tuple[NonNeg, NonNeg], Strict(False)] = (0.0, 0.0)  # cbf, funnel_sd: leader drift
 
 
