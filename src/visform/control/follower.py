@@ -92,7 +92,7 @@ def _desired(camera: Camera, s_star: ArrayLike, h_sign: Any, c: ControllerConfig
     if s.shape != (2,) or not np.isfinite(s).all():
         raise ValueError(f"desired feature: two finite numbers, got {s_star!r}")
     fov = camera.fov()
-    problems = image_problems(s, fov) + [p for p in (horizon_side_problem(s[1], h_sign),) if p]
+    problems = image_problems(s, fov) + [p for p in (horizon_side_problem(s[1], float(h_sign)),) if p]
     if problems:
         raise ValueError("desired feature: " + "; ".join(problems))
     problems = rho_inf_problems(s, fov, c.rho_inf_px, camera.focal)

@@ -223,12 +223,14 @@ def _follower(spec: ScenarioFile, i: int, leader_name: str, leader_pose, cam, st
     if not hb_bad and not (hmin <= abs(h) <= hmax):
         bad((f"{f}.height", f"|h| = {abs(h):g} is outside height_bounds [{hmin:g}, {hmax:g}] (Assumption 3)"))
     got = _desired_feature(f, r, h, cam, bad)
-    outside = [] if got is None else image_problems(got[1], fov)
-    for reason in outside:
-        bad((f"{f}.{got[0]}", reason))
-    if got is None or outside:
+    if got is None:
         return None
-    s = got[1]
+    key, s = got
+    outside = image_problems(s, fov)
+    for reason in outside:
+        bad((f"{f}.{key}", reason))
+    if outside:
+        return None
     for reason in rho_inf_problems(s, fov, c.rho_inf_px, cam.focal, f" for {r.name}"):
         bad((_field(f, r, "rho_inf_px"), reason))
     rho_inf_q = c.rho_inf_px / cam.focal[1]

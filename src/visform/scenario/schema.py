@@ -8,9 +8,10 @@ from __future__ import annotations
 
 import difflib
 import re
-from typing import Annotated, Any, Literal, Optional, TypeVar, Union
+from typing import TYPE_CHECKING, Annotated, Any, Literal, Optional, TypeVar, Union
 
 from pydantic import BaseModel, ConfigDict, Discriminator, Field, Strict, Tag, ValidationError, create_model
+from pydantic_core import ErrorDetails
 
 from visform.camera import Camera
 from visform.control.records import LOOP_DEFAULTS, MAX_LATENCY, OnLost, law_names, names
@@ -22,6 +23,11 @@ NonNeg = Annotated[float, Strict(), Field(ge=0)]
 Vec2 = Annotated[tuple[Fin, Fin], Strict(False)]  # a TOML list of two floats
 Vec3 = Annotated[tuple[Fin, Fin, Fin], Strict(False)]
 PosPair = Annotated[tuple[Pos, Pos], Strict(False)]
+if TYPE_CHECKING:  # a type checker reads no Literal built at run time: plain names to it
+    LawName = OnLostName = str
+else:  # the names of control.records' tables, in value order: what pydantic checks and lists in its errors
+    LawName = Literal[law_names()]
+    OnLostName = Literal[names(OnLost)]
 
 #: a plain name: what a scenario, a sweep or a robot may be called (docs/files.md, "Names")
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,99}$")
@@ -128,8 +134,8 @@ class ControllerConfig(_Model):
     funnel: Literal["horizon", "paper"] = "horizon"  # horizon: q's funnel bounded by the horizon (docs/errata.md, 7)
     horizon_margin_px: NonNeg = 0.0  # m of the horizon bound |q*| - m, in pixels
     # the loop's defaults: control.records.LOOP_DEFAULTS (make_loop_params' too); the laws: control.records.LAW_INFO
-    law: Literal[law_names()] = LOOP_DEFAULTS.law
-    on_lost: Literal[names(OnLost)] = LOOP_DEFAULTS.on_lost
+    law: LawName = LOOP_DEFAULTS.law
+    on_lost: OnLostName = LOOP_DEFAULTS.on_lost
     max_lost_frames: Annotated[int, Field(ge=0)] = LOOP_DEFAULTS.max_lost_frames
     bandwidth: Pos | None = None  # sampled law, rad/s; default max(4, 3 decay)
     measurement_noise_px: Pos | None = None  # sampled law's filter; default from [measurement]
@@ -235,7 +241,7 @@ def did_you_mean(word: str, choices: list[str]) -> str:
     return f" (did you mean {close[0]!r}?)" if close else ""
 
 
-def _message(err: dict, root: type[BaseModel]) -> str:
+def _message(err: ErrorDetails, root: type[BaseModel]) -> str:
     kind, loc = err["type"], err["loc"]
     if kind == "extra_forbidden":
         model = _model_at(loc, root)
