@@ -151,6 +151,24 @@ def test_the_law_table_is_the_schema_the_enum_and_the_kernels():
         assert bool(filtered_k(int(law))) == info.filtered  # the kernels branch on the values themselves
     assert law_names(continuous=True) == ("paper", "ibvs", "cbf")
     assert law_names(needs_true_h=True) == ("ibvs", "cbf") and law_names(needs_limits=True) == ("certified",)
+    # the laws that need the true h are given it (make_loop_params refuses them without) and coast with it
+    import numpy as np
+
+    from visform.camera import Camera
+    from visform.control.baselines import coast_lam_k
+    from visform.control.loop import make_loop_params
+    from visform.control.ppc import make_params
+
+    cam = Camera(616.0, 616.0, 320.0, 240.0, 640, 480)
+    ppc = make_params([0.25, -0.3375], cam.fov(), k1=[0.05, 0.08], k2=[0.005, 0.002], gamma=0.5,
+                      rho_inf=5 / cam.focal, decay=2.0, height_bounds=[0.05, 1.0], h_sign=-1.0)[None]
+    for info in LAW_INFO.values():
+        kw = dict(frame_period=0.02, law=info.name, v_max=0.5, omega_max=1.5)
+        if info.needs_true_h:
+            with pytest.raises(ValueError, match="lam_true"):
+                make_loop_params(ppc, cam.focal, **kw)
+        P = np.asarray(make_loop_params(ppc, cam.focal, lam_true=-3.7, **kw))
+        assert (coast_lam_k(P[0], -1.5) == -3.7) == info.needs_true_h
     with pytest.raises(ValueError, match="law must be one of"):
         law_info("pid")
     with pytest.raises(ValueError, match="law must be one of"):
