@@ -118,3 +118,64 @@ def test_toml_syntax_errors_are_reported():
 def test_piecewise_velocity_table_is_accepted():
     s = scn.from_dict(with_(lambda d: d["robots"][0].update(velocity=[[0.0, 1.0, 0.0], [1.5, 0.5, 0.3]])))
     assert list(s.formation.breakpoints(2.0)) == [1.5]
+
+
+@pytest.mark.parametrize("mode", ["continuous", "sampled"])
+@pytest.mark.parametrize("limits", [False, True])
+def test_each_law_loads_where_its_row_of_the_law_table_says(mode, limits):
+    # control.records.LAW_INFO is what the checks, the CLI and the builders read: a law without a continuous form is
+    # refused in continuous mode, one that needs the limits without them, each naming controller.law
+    from visform.control.records import LAW_INFO
+
+    for info in LAW_INFO.values():
+        def mutate(d, info=info):
+            d["controller"]["law"] = info.name
+            d["sim"] = {"mode": mode}
+            if limits:
+                d["limits"] = {"v_max": 0.5, "omega_max": 1.5}
+        d = with_(mutate)
+        if (mode == "sampled" or info.continuous) and (limits or not info.needs_limits):
+            assert scn.from_dict(d).controllers[0].law == info.name
+        else:
+            assert "controller.law: '" + info.name in refused(d)
+
+
+def test_the_law_table_is_the_schema_the_enum_and_the_kernels():
+    from visform.control.loop import LAWS, filtered_k
+    from visform.control.records import LAW_INFO, Law, law_info, law_names
+
+    assert law_names() == LAWS == scn.ControllerConfig.model_fields["law"].annotation.__args__
+    assert tuple(LAW_INFO) == tuple(sorted(Law, key=int))
+    for law, info in LAW_INFO.items():
+        assert info.name == law.name.lower() and law_info(info.name) is info is law_info(int(law))
+        assert bool(filtered_k(int(law))) == info.filtered  # the kernels branch on the values themselves
+    assert law_names(continuous=True) == ("paper", "ibvs", "cbf")
+    assert law_names(needs_true_h=True) == ("ibvs", "cbf") and law_names(needs_limits=True) == ("certified",)
+    # the laws that need the true h are given it (make_loop_params refuses them without) and coast with it
+    import numpy as np
+
+    from visform.camera import Camera
+    from visform.control.baselines import coast_lam_k
+    from visform.control.loop import make_loop_params
+    from visform.control.ppc import make_params
+
+    cam = Camera(616.0, 616.0, 320.0, 240.0, 640, 480)
+    ppc = make_params([0.25, -0.3375], cam.fov(), k1=[0.05, 0.08], k2=[0.005, 0.002], gamma=0.5,
+                      rho_inf=5 / cam.focal, decay=2.0, height_bounds=[0.05, 1.0], h_sign=-1.0)[None]
+    for info in LAW_INFO.values():
+        kw = dict(frame_period=0.02, law=info.name, v_max=0.5, omega_max=1.5)
+        if info.needs_true_h:
+            with pytest.raises(ValueError, match="lam_true"):
+                make_loop_params(ppc, cam.focal, **kw)
+        P = np.asarray(make_loop_params(ppc, cam.focal, lam_true=-3.7, **kw))
+        assert (coast_lam_k(P[0], -1.5) == -3.7) == info.needs_true_h
+    with pytest.raises(ValueError, match="law must be one of"):
+        law_info("pid")
+    with pytest.raises(ValueError, match="law must be one of"):
+        law_info(len(Law))
+
+
+def test_the_continuous_refusal_names_the_laws_that_have_a_continuous_form():
+    msg = refused(with_(lambda d: d["controller"].update(law="sampled")))
+    assert ("controller.law: 'sampled' is a sampled-data law: set [sim] mode = \"sampled\" (and a frame rate), or "
+            "law = \"paper\", \"ibvs\" or \"cbf\"") in msg

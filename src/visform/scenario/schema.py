@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import difflib
 import re
-from typing import Annotated, Any, Literal, Optional, Union
+from typing import TYPE_CHECKING, Annotated, Any, Literal, Optional, TypeVar, Union
 
 from pydantic import BaseModel, ConfigDict, Discriminator, Field, Strict, Tag, ValidationError, create_model
+from pydantic_core import ErrorDetails
 
 from visform.camera import Camera
-from visform.control.records import MAX_LATENCY
+from visform.control.records import LOOP_DEFAULTS, MAX_LATENCY, OnLost, law_names, names
 from visform.vision.scene import RGB, DistractorConfig
 
 Fin = Annotated[float, Strict()]  # finite: the models refuse inf and NaN (allow_inf_nan=False)
@@ -22,6 +23,11 @@ NonNeg = Annotated[float, Strict(), Field(ge=0)]
 Vec2 = Annotated[tuple[Fin, Fin], Strict(False)]  # a TOML list of two floats
 Vec3 = Annotated[tuple[Fin, Fin, Fin], Strict(False)]
 PosPair = Annotated[tuple[Pos, Pos], Strict(False)]
+if TYPE_CHECKING:  # a type checker reads no Literal built at run time: plain names to it
+    LawName = OnLostName = str
+else:  # the names of control.records' tables, in value order: what pydantic checks and lists in its errors
+    LawName = Literal[law_names()]
+    OnLostName = Literal[names(OnLost)]
 
 #: a plain name: what a scenario, a sweep or a robot may be called (docs/files.md, "Names")
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,99}$")
@@ -127,17 +133,18 @@ class ControllerConfig(_Model):
     transform: Literal["paper", "centered"] = "paper"
     funnel: Literal["horizon", "paper"] = "horizon"  # horizon: q's funnel bounded by the horizon (docs/errata.md, 7)
     horizon_margin_px: NonNeg = 0.0  # m of the horizon bound |q*| - m, in pixels
-    law: Literal["paper", "sampled", "ibvs", "funnel_sd", "cbf", "certified"] = "paper"
-    on_lost: Literal["stop", "hold", "coast"] = "hold"
-    max_lost_frames: Annotated[int, Field(ge=0)] = 25
+    # the loop's defaults: control.records.LOOP_DEFAULTS (make_loop_params' too); the laws: control.records.LAW_INFO
+    law: LawName = LOOP_DEFAULTS.law
+    on_lost: OnLostName = LOOP_DEFAULTS.on_lost
+    max_lost_frames: Annotated[int, Field(ge=0)] = LOOP_DEFAULTS.max_lost_frames
     bandwidth: Pos | None = None  # sampled law, rad/s; default max(4, 3 decay)
     measurement_noise_px: Pos | None = None  # sampled law's filter; default from [measurement]
-    drift_psd: Pos = 0.01  # sampled law: random-walk intensity of the leader's image drift
-    ibvs_gain: Pos = 2.0  # IBVS baseline, 1/s
+    drift_psd: Pos = LOOP_DEFAULTS.drift_psd  # sampled law: random-walk intensity of the leader's image drift
+    ibvs_gain: Pos = LOOP_DEFAULTS.ibvs_gain  # IBVS baseline, 1/s
     # the literature's baselines (docs/baselines.md)
-    sd_threshold: Annotated[float, Strict(), Field(gt=0, lt=1)] = 0.5  # funnel_sd: activation threshold
+    sd_threshold: Annotated[float, Strict(), Field(gt=0, lt=1)] = LOOP_DEFAULTS.sd_threshold  # funnel_sd
     sd_beta_px_s: PosPair | None = None  # funnel_sd: input bound per coordinate (px/s); default: its feasibility
-    cbf_alpha: Pos = 5.0  # cbf: class-K gain of the barrier, 1/s
+    cbf_alpha: Pos = LOOP_DEFAULTS.cbf_alpha  # cbf: class-K gain of the barrier, 1/s
     drift_bound_px_s: Annotated[tuple[NonNeg, NonNeg], Strict(False)] = (0.0, 0.0)  # cbf, funnel_sd: leader drift
 
 
@@ -205,9 +212,9 @@ def loc_str(loc: tuple) -> str:
     return out
 
 
-def _model_at(loc: tuple) -> type[BaseModel] | None:
-    """The model whose keys the location's last part is one of (for "did you mean")."""
-    model: Any = ScenarioFile
+def _model_at(loc: tuple, root: type[BaseModel]) -> type[BaseModel] | None:
+    """The model under ``root`` whose keys the location's last part is one of (for "did you mean")."""
+    model: Any = root
     for part in loc[:-1]:
         if isinstance(part, int) or part in _BRANCHES:
             continue
@@ -234,10 +241,10 @@ def did_you_mean(word: str, choices: list[str]) -> str:
     return f" (did you mean {close[0]!r}?)" if close else ""
 
 
-def _message(err: dict) -> str:
+def _message(err: ErrorDetails, root: type[BaseModel]) -> str:
     kind, loc = err["type"], err["loc"]
     if kind == "extra_forbidden":
-        model = _model_at(loc)
+        model = _model_at(loc, root)
         return "unknown key" + (did_you_mean(str(loc[-1]), list(model.model_fields)) if model else "")
     msg = err["msg"]
     if kind in ("float_type", "int_type", "bool_type", "string_type", "tuple_type", "list_type"):
@@ -245,14 +252,23 @@ def _message(err: dict) -> str:
     return msg
 
 
+M = TypeVar("M", bound=BaseModel)
+
+
+def validate_model(model: type[M], data: dict[str, Any]) -> M:
+    """``model.model_validate(data)``; raises :class:`ScenarioError` naming each field (``k1[1]: ...``). The one
+    validator of the scenario files' tables, which :class:`visform.control.Follower` runs on its keywords too."""
+    try:
+        return model.model_validate(data)
+    except ValidationError as exc:
+        raise ScenarioError([(loc_str(e["loc"]), _message(e, model)) for e in exc.errors()]) from None
+
+
 def validate(data: Any) -> ScenarioFile:
     """The parsed TOML as a :class:`ScenarioFile`; raises :class:`ScenarioError` naming each field."""
     if not isinstance(data, dict):
         raise ScenarioError([("", "a scenario is a TOML table")])
-    try:
-        spec = ScenarioFile.model_validate(data)
-    except ValidationError as exc:
-        raise ScenarioError([(loc_str(e["loc"]), _message(e)) for e in exc.errors()]) from None
+    spec = validate_model(ScenarioFile, data)
     problems = []
     try:
         plain_name(spec.name)
