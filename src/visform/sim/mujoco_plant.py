@@ -23,13 +23,17 @@ import numpy as np
 from visform.camera import Camera
 from visform.formation import Formation
 from visform.geometry import Array
+from visform.vision.scene import SceneConfig, World, ball_heights, camera_height_for
+
+__all__ = ["MujocoPlant", "ball_heights", "camera_height_for", "import_mujoco", "model_xml"]
 
 WHEEL_RADIUS = 0.035
 WHEEL_BASE = 0.18
 TIMESTEP = 0.002
 
 
-def _import_mujoco():
+def import_mujoco():
+    """The ``mujoco`` module (offscreen rendering: ``MUJOCO_GL=egl`` unless set); ImportError naming the extra."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     try:
         import mujoco
@@ -38,28 +42,7 @@ def _import_mujoco():
     return mujoco
 
 
-def ball_heights(formation: Formation, camera_height: float) -> dict[int, float]:
-    """Height of each leader's ball above the floor; ValueError when the pairs' h disagree."""
-    z: dict[int, float] = {}
-    for _f, l, h in zip(formation.followers, formation.leaders_of_followers, formation.height, strict=False):
-        want = camera_height - h
-        if int(l) in z and abs(z[int(l)] - want) > 1e-9:
-            raise ValueError(
-                f"robot {formation.names[l]!r} would need two ball heights ({z[int(l)]:g}, {want:g} m) "
-                "for its followers' h; MuJoCo has one ball per leader"
-            )
-        z[int(l)] = want
-    return z
-
-
-def camera_height_for(formation: Formation, ball_radius: float, minimum: float = 0.35) -> float:
-    """The cameras' height above the floor: ``minimum``, raised so that every ball below a camera
-    clears the robots' chassis (top 0.12 m) by 2 cm."""
-    from visform.vision.scene import CHASSIS
-
-    h = np.asarray(formation.height, float)
-    need = float(h.max()) + ball_radius + CHASSIS[2] + 0.02 if h.size else 0.0
-    return max(minimum, need)
+_import_mujoco = import_mujoco  # the older name (visform.vision.synthetic)
 
 
 def _rgba(color) -> str:
@@ -83,6 +66,34 @@ def _visual_geom(t, origin_z: float = 0.0, name: str = "") -> str:
     return f'<geom{nm} type="cylinder" size="{r} {h / 2}" pos="{x} {y} {z + h / 2 - origin_z}" {common}/>'
 
 
+def _robot_body(i: int, name: str, pose: Array, parts_at_origin, camera_height: float | None, fovy: float) -> str:
+    """The MJCF body of robot ``name`` at ``pose``: chassis, casters, two driven wheels, its visual parts
+    (``parts_at_origin``, scene Things built at the origin), and with ``camera_height`` its camera."""
+    x, y, th = pose
+    parts = [
+        f'<body name="{name}" pos="{x} {y} {WHEEL_RADIUS}" euler="0 0 {np.degrees(th)}">',
+        "<freejoint/>",
+        '<geom type="box" size="0.09 0.07 0.025" pos="0 0 0.03" rgba=".25 .25 .3 1" mass="2"/>',
+        '<geom type="sphere" size="0.015" pos="0.075 0 -0.0190" friction="0 0 0" mass="0.05"/>',
+        '<geom type="sphere" size="0.015" pos="-0.075 0 -0.0190" friction="0 0 0" mass="0.05"/>',
+    ]
+    for side, yy in (("l", WHEEL_BASE / 2), ("r", -WHEEL_BASE / 2)):
+        parts.append(
+            f'<body name="{name}_w{side}" pos="0 {yy} 0"><joint name="{name}_j{side}" type="hinge" '
+            f'axis="0 1 0" damping="0.001"/><geom type="cylinder" size="{WHEEL_RADIUS} 0.012" euler="90 0 0" '
+            f'friction="1.5 0.01 0.0001" rgba=".1 .1 .1 1" mass="0.15"/></body>'
+        )
+    for t in parts_at_origin:
+        parts.append(_visual_geom(t, WHEEL_RADIUS, f"{name}_ball" if t.kind == "ball" else ""))
+    if camera_height is not None:
+        parts.append(
+            f'<camera name="{name}_cam" pos="0 0 {camera_height - WHEEL_RADIUS}" xyaxes="0 -1 0 0 0 1" '
+            f'fovy="{fovy}"/>'
+        )
+    parts.append("</body>")
+    return "\n".join(parts)
+
+
 def model_xml(
     formation: Formation,
     poses0: Array,
@@ -93,8 +104,6 @@ def model_xml(
 ) -> str:
     """The MJCF of the formation at its initial poses: every robot with its body and ball (the scene's
     colours), every follower's camera, the scene's distractors (:class:`visform.vision.scene.SceneConfig`)."""
-    from visform.vision.scene import SceneConfig, World
-
     if abs(camera.cx - camera.width / 2) > 1e-6 or abs(camera.cy - camera.height / 2) > 1e-6 or camera.fx != camera.fy:
         raise ValueError("source = 'mujoco' needs fx = fy and the principal point at the image centre")
     fovy = np.degrees(2 * np.arctan(camera.height / 2 / camera.fy))
@@ -106,32 +115,9 @@ def model_xml(
     followers = set(int(i) for i in formation.followers)
     # every robot's visual parts, built at the origin, in its body frame (origin at the wheel axis)
     at_origin = world.things(np.zeros((len(formation.names), 3)))
-    bodies = []
-    for i, name in enumerate(formation.names):
-        x, y, th = poses0[i]
-        parts = [
-            f'<body name="{name}" pos="{x} {y} {WHEEL_RADIUS}" euler="0 0 {np.degrees(th)}">',
-            "<freejoint/>",
-            '<geom type="box" size="0.09 0.07 0.025" pos="0 0 0.03" rgba=".25 .25 .3 1" mass="2"/>',
-            '<geom type="sphere" size="0.015" pos="0.075 0 -0.0190" friction="0 0 0" mass="0.05"/>',
-            '<geom type="sphere" size="0.015" pos="-0.075 0 -0.0190" friction="0 0 0" mass="0.05"/>',
-        ]
-        for side, yy in (("l", WHEEL_BASE / 2), ("r", -WHEEL_BASE / 2)):
-            parts.append(
-                f'<body name="{name}_w{side}" pos="0 {yy} 0"><joint name="{name}_j{side}" type="hinge" '
-                f'axis="0 1 0" damping="0.001"/><geom type="cylinder" size="{WHEEL_RADIUS} 0.012" euler="90 0 0" '
-                f'friction="1.5 0.01 0.0001" rgba=".1 .1 .1 1" mass="0.15"/></body>'
-            )
-        for t in at_origin:
-            if t.owner == i:
-                parts.append(_visual_geom(t, WHEEL_RADIUS, f"{name}_ball" if t.kind == "ball" else ""))
-        if i in followers:
-            parts.append(
-                f'<camera name="{name}_cam" pos="0 0 {camera_height - WHEEL_RADIUS}" xyaxes="0 -1 0 0 0 1" '
-                f'fovy="{fovy}"/>'
-            )
-        parts.append("</body>")
-        bodies.append("\n".join(parts))
+    bodies = [_robot_body(i, name, poses0[i], [t for t in at_origin if t.owner == i],
+                          camera_height if i in followers else None, fovy)
+              for i, name in enumerate(formation.names)]
     distractors = "\n".join(_visual_geom(t, 0.0, f"distractor{t.index}") for t in world.distractors)
     acts = "\n".join(
         f'<velocity name="{n}_a{s}" joint="{n}_j{s}" kv="0.5" ctrlrange="-60 60" forcerange="-0.25 0.25"/>'
@@ -154,12 +140,14 @@ def model_xml(
 
 
 class MujocoPlant:
-    """The robots in MuJoCo: set unicycle commands, advance, read poses, render a follower's camera."""
+    """The robots in MuJoCo (a :class:`visform.sim.plant.Plant`): set unicycle commands, advance, read poses and
+    MuJoCo's state, render a follower's camera. :meth:`place` puts the robots at given poses instead (MuJoCo's
+    renderer for another plant's robots: ``[sim] plant = "kinematic"`` with ``[measurement] source = "mujoco"``)."""
 
     def __init__(
         self, formation: Formation, poses0: Array, ball_radius: float, camera_height: float | None = None, scene=None
     ):
-        mujoco = _import_mujoco()
+        mujoco = import_mujoco()
         self._mj = mujoco
         self.formation = formation
         cam = formation.camera
@@ -179,6 +167,25 @@ class MujocoPlant:
             R = self.data.xmat[b].reshape(3, 3)
             out[i] = (*self.data.xpos[b][:2], np.arctan2(R[1, 0], R[0, 0]))
         return out
+
+    def heading(self) -> Array:
+        """(N, 2) the cosine and sine of every robot's heading."""
+        th = self.poses()[:, 2]
+        return np.column_stack([np.cos(th), np.sin(th)])
+
+    def state(self) -> dict:
+        """MuJoCo's state: time, joint positions and velocities, actuator controls (copies)."""
+        d = self.data
+        return {"time": float(d.time), "qpos": d.qpos.copy(), "qvel": d.qvel.copy(), "ctrl": d.ctrl.copy()}
+
+    def place(self, poses: Array) -> None:
+        """Every robot's chassis at ``poses`` (N, 3), upright at its initial height, at rest (no physics step)."""
+        for i, name in enumerate(self.formation.names):
+            adr = self.model.jnt_qposadr[self.model.body(name).jntadr[0]]
+            x, y, th = poses[i]
+            self.data.qpos[adr:adr + 7] = (x, y, self.model.qpos0[adr + 2], np.cos(th / 2), 0.0, 0.0, np.sin(th / 2))
+        self.data.qvel[:] = 0.0
+        self._mj.mj_forward(self.model, self.data)
 
     def advance(self, u: Array, dt: float) -> None:
         """Hold wheel speeds for unicycle commands ``u`` (N, 2) during ``dt`` s of physics."""

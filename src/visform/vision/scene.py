@@ -10,7 +10,7 @@ hides what (independent of any renderer).
 
 Heights: a robot's camera is ``camera_height`` above the floor; the ball of leader L is at
 ``camera_height - h`` for its followers (h of (10), positive below the camera), as in
-:func:`visform.sim.mujoco_plant.ball_heights`; a robot nobody follows carries its ball at the
+:func:`ball_heights`; a robot nobody follows carries its ball at the
 median height of the others. The camera frame is that of (10): ``[X, Y, Z] = [-y_lf, z_cam - z, x_lf]``.
 """
 
@@ -67,7 +67,7 @@ class SceneConfig(_Model):
 
     ball_color: dict[str, RGB] = {}  # robot name -> colour; absent robots: ORANGE
     distractors: tuple[DistractorConfig, ...] = ()
-    camera_height: Annotated[float, Field(gt=0)] | None = None  # None: mujoco_plant.camera_height_for
+    camera_height: Annotated[float, Field(gt=0)] | None = None  # None: camera_height_for
     bodies: bool = True  # draw every robot's chassis, mast and camera head (robots occlude balls)
     every_robot_has_a_ball: bool = True  # also the robots nobody follows
 
@@ -102,10 +102,30 @@ def bounding_spheres(things) -> tuple[np.ndarray, np.ndarray]:
     return C, rho
 
 
+def ball_heights(formation: Formation, camera_height: float) -> dict[int, float]:
+    """Height of each leader's ball above the floor; ValueError when the pairs' h disagree."""
+    z: dict[int, float] = {}
+    for _f, l, h in zip(formation.followers, formation.leaders_of_followers, formation.height, strict=False):
+        want = camera_height - h
+        if int(l) in z and abs(z[int(l)] - want) > 1e-9:
+            raise ValueError(
+                f"robot {formation.names[l]!r} would need two ball heights ({z[int(l)]:g}, {want:g} m) "
+                "for its followers' h; MuJoCo has one ball per leader"
+            )
+        z[int(l)] = want
+    return z
+
+
+def camera_height_for(formation: Formation, ball_radius: float, minimum: float = 0.35) -> float:
+    """The cameras' height above the floor: ``minimum``, raised so that every ball below a camera
+    clears the robots' chassis (top 0.12 m) by 2 cm."""
+    h = np.asarray(formation.height, float)
+    need = float(h.max()) + ball_radius + CHASSIS[2] + 0.02 if h.size else 0.0
+    return max(minimum, need)
+
+
 def ball_heights_all(formation: Formation, camera_height: float, every_robot: bool = True) -> dict[int, float]:
     """Ball height above the floor of every robot: its followers' h, else the median of the others."""
-    from visform.sim.mujoco_plant import ball_heights
-
     z = ball_heights(formation, camera_height)
     if every_robot:
         default = float(np.median(list(z.values()))) if z else camera_height
@@ -120,8 +140,6 @@ class World:
     def __init__(
         self, formation: Formation, config: SceneConfig, ball_radius: float, camera_height: float | None = None
     ):
-        from visform.sim.mujoco_plant import camera_height_for
-
         self.camera = formation.camera
         names = list(formation.names)
         for k in config.ball_color:
