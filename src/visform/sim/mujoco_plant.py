@@ -23,6 +23,7 @@ import numpy as np
 from visform.camera import Camera
 from visform.formation import Formation
 from visform.geometry import Array
+from visform.sim.engine import set_heading_k
 from visform.vision.scene import SceneConfig, World, ball_heights, camera_height_for
 
 __all__ = ["MujocoPlant", "ball_heights", "camera_height_for", "import_mujoco", "model_xml"]
@@ -170,8 +171,9 @@ class MujocoPlant:
 
     def heading(self) -> Array:
         """(N, 2) the cosine and sine of every robot's heading."""
-        th = self.poses()[:, 2]
-        return np.column_stack([np.cos(th), np.sin(th)])
+        out = np.empty((len(self._bodies), 2))
+        set_heading_k(self.poses(), out)
+        return out
 
     def state(self) -> dict:
         """MuJoCo's state: time, joint positions and velocities, actuator controls (copies)."""

@@ -19,6 +19,7 @@ rendered and MuJoCo sources run the same per-frame kernels from a Python frame l
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections import deque
 from collections.abc import Callable
@@ -26,13 +27,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from visform.control.loop import LAWS, initial_state, law_funnel, paper_funnel
+from visform.control.loop import LAWS, initial_state, law_funnel, paper_funnel, predicted_many_k
 from visform.formation import Formation
 from visform.geometry import Array
 from visform.results import SimulationResult
 from visform.sim import engine
 from visform.sim.continuous import output_times
 from visform.sim.metrics import ACC, tail_mask
+from visform.sim.plant import Plant, make_plant, plant_kind
+from visform.sim.sources import SOURCES, GeometricSource, Source, scene_measurement
 
 
 @dataclass(frozen=True)
@@ -215,76 +218,146 @@ def _run_geometric(sh: dict, prm: np.ndarray, h: Array, poses0: Array, quantize:
 
 def make_scene_source(formation: Formation, measurement: MeasurementModel, scene, rng: np.random.Generator, plant=None):
     """The :class:`visform.vision.measure.SceneMeasurement` of a rendered or MuJoCo run (its renderer seeded
-    from the run's Generator)."""
-    from visform.vision.measure import SceneMeasurement
-
-    return SceneMeasurement(formation, formation.camera, scene, measurement.ball_radius, rng,
-                            image_noise=measurement.image_noise, blur_px=measurement.blur_px, plant=plant)
+    from the run's Generator; ``plant`` a MuJoCo plant: its renderer, of its own state)."""
+    return scene_measurement(formation, scene, measurement.ball_radius, rng, image_noise=measurement.image_noise,
+                             blur_px=measurement.blur_px, mujoco=plant)
 
 
-def _run_frames(sh: dict, formation: Formation, prm: np.ndarray, poses0: Array, measurement: MeasurementModel,
-                rng: np.random.Generator, progress, scene=None) -> Recording:
-    """The Python frame loop of the rendered and MuJoCo sources around the compiled kernels: every follower's
-    camera sees the whole scene (:class:`visform.vision.measure.SceneMeasurement`), its detector gated
-    on where its law expects the ball (:func:`visform.control.loop.predicted_next_k`)."""
-    from visform.control.loop import predicted_many_k
-    from visform.vision.measure import AMBIGUOUS, OCCLUDED, WRONG
+def make_source(measurement: MeasurementModel, formation: Formation, plant: Plant, rng: np.random.Generator,
+                n_frames: int, scene=None) -> Source:
+    """The source ``measurement.source`` (:data:`visform.sim.sources.SOURCES`) of one run measuring ``plant``'s
+    robots, its random numbers from ``rng`` as the compiled loop draws them (geometric) or the renderer's seed
+    (rendered); MuJoCo's images are the MuJoCo plant's own, or a MuJoCo model placed at another plant's poses."""
+    m = measurement
+    if m.source == "geometric":
+        noise, unif = draw_noise(rng, n_frames, len(formation.followers))
+        truncate_noise(noise, m.noise_px, m.noise_max_px)
+        return GeometricSource(formation, plant.heading, noise, unif, float(m.noise_px), bool(m.quantize),
+                               int(m.dropout_burst_frames), float(m.burst_start_prob()))
+    mujoco = plant if isinstance(plant, _mujoco_plant_class()) else None
+    if m.source == "rendered":
+        return scene_measurement(formation, scene, m.ball_radius, rng, image_noise=m.image_noise, blur_px=m.blur_px,
+                                 camera_height=getattr(mujoco, "camera_height", None))
+    if m.source == "mujoco":
+        if mujoco is None:  # MuJoCo's renderer of the scene, put where the plant's robots are each frame
+            mujoco = make_plant("mujoco", formation, None, plant.poses(), m.ball_radius, scene)
+        return scene_measurement(formation, scene, m.ball_radius, rng, mujoco=mujoco, place=mujoco is not plant)
+    raise ValueError(f"measurement.source: {m.source!r} is not one of {', '.join(SOURCES)}")
 
-    cam = formation.camera
-    fol, lead, driven = sh["fol"], sh["lead"], sh["driven"]
-    F, N = len(fol), poses0.shape[0]
-    rec = Recording.empty(len(sh["t_out"]), N, F)
-    for j in range(F):
-        engine.reset_k(rec.acc[j])
-    st = initial_state(prm)
-    T = float(prm["frame_period"][0])
-    L = int(prm["latency"][0])
-    plant = None
-    if measurement.source == "mujoco":
+
+def _mujoco_plant_class() -> type:
+    """MuJoCo's plant class where the extra is installed (else a class nothing is an instance of)."""
+    try:
         from visform.sim.mujoco_plant import MujocoPlant
+    except ImportError:  # pragma: no cover - depends on the environment
+        return type(None)
+    return MujocoPlant
 
-        plant = MujocoPlant(formation, poses0, measurement.ball_radius, scene=scene)
-    source = make_scene_source(formation, measurement, scene, rng, plant)
-    poses = np.array(poses0, float) if plant is None else plant.poses()
-    heading = np.empty((N, 2))
-    engine.set_heading_k(poses, heading)
-    trig = np.zeros((N, 3))
-    trig[:, 2] = 1.0
-    u = np.zeros((N, 2))
-    ua, um = np.zeros((N, 2)), np.zeros((N, 2))
-    info = np.zeros((F, engine.N_INFO))
-    predicted = np.full((F, 2), np.nan)
-    flag_counts = np.zeros((F, 3), np.int64)
-    buffer: deque = deque([np.full((F, 2), np.nan)] * L, maxlen=L + 1)
-    n_frames = len(sh["start"]) - 1
-    n_out = len(sh["t_out"])
-    for k in range(n_frames):
-        pix, flags = source.measure(poses, predicted)
-        flag_counts += np.stack([(flags & WRONG) > 0, (flags & AMBIGUOUS) > 0, (flags & OCCLUDED) > 0], -1)
-        buffer.append(cam.normalize(pix))
+
+class FrameLoop:
+    """One run's frames in Python, in stepping form: per frame k, :meth:`measure` (the source on the plant's
+    poses, the latency buffer: the measurement of ``latency`` frames ago), :meth:`control` (every follower's
+    :func:`visform.control.loop.step_k`, :func:`visform.sim.engine.control_frame_k`, and the detector's gate for
+    the next frame), :meth:`hold` (the commands held over the frame's pieces of ``schedule`` on the plant, the true
+    state recorded at the output times, :func:`visform.sim.engine.sample_k`). :meth:`step` does the three;
+    :meth:`recording` is what was recorded. The ROS simulator (:class:`visform.ros.core.SilPlant`) holds commands
+    given from outside (:meth:`commanded`) instead of :meth:`control`'s."""
+
+    def __init__(self, formation: Formation, prm: np.ndarray, plant: Plant, source: Source | None,
+                 schedule: Schedule, t_out: Array):
+        self.formation, self.prm, self.plant, self.source = formation, np.ascontiguousarray(prm), plant, source
+        self.schedule, self.t_out, self.tail = schedule, t_out, tail_mask(t_out)
+        cam = formation.camera
+        self.cam = np.array([cam.fx, cam.fy, cam.cx, cam.cy], float)
+        self.fov = np.ascontiguousarray(cam.fov())
+        self.fol = formation.followers.astype(np.int64)
+        self.lead = formation.leaders_of_followers.astype(np.int64)
+        self.driven = formation.driven.astype(np.int64)
+        self.h = np.ascontiguousarray(formation.height, float)
+        F, N = len(self.fol), len(formation.names)
+        self.rec = Recording.empty(len(t_out), N, F)
+        for j in range(F):
+            engine.reset_k(self.rec.acc[j])
+        self.st = initial_state(self.prm)
+        self.T, L = float(self.prm["frame_period"][0]), int(self.prm["latency"][0])
+        self.buffer: deque = deque([np.full((F, 2), np.nan)] * L, maxlen=L + 1)
+        self.u, self.info, self.predicted = np.zeros((N, 2)), np.zeros((F, engine.N_INFO)), np.full((F, 2), np.nan)
+        self.k = 0
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.schedule.start) - 1
+
+    @property
+    def done(self) -> bool:
+        return self.k >= self.n_frames
+
+    def measure(self) -> Array:
+        """Frame k's measurement (source and dropouts), buffered; the normalized ones the controller gets (F, 2)."""
+        from visform.vision.measure import AMBIGUOUS, OCCLUDED, WRONG
+
+        pix, flags = self.source.measure(self.plant.poses(), self.predicted)
+        if self.rec.flags is None and not isinstance(self.source, GeometricSource):  # the scene's truth of them
+            self.rec.flags = np.zeros((len(self.fol), 3), np.int64)
+        if self.rec.flags is not None:
+            self.rec.flags += np.stack([(flags & WRONG) > 0, (flags & AMBIGUOUS) > 0, (flags & OCCLUDED) > 0], -1)
+        self.buffer.append(self.formation.camera.normalize(pix))
+        return np.ascontiguousarray(self.buffer[0])
+
+    def control(self, z: Array) -> Array:
+        """Every follower's step at ``t = k T`` on ``z`` (F, 2); the commands (F, 2)."""
         with np.errstate(all="ignore"):
-            engine.control_frame_k(prm, st, np.ascontiguousarray(buffer[0]), k * T, info, rec.counts)
-            predicted_many_k(prm, st, predicted)
-        u[fol] = info[:, engine.I_V:engine.I_W + 1]
-        for e in range(sh["start"][k], sh["start"][k + 1]):
-            dt = sh["seg_dt"][e]
-            if dt > 0:
-                u[driven] = sh["seg_drv"][e]
-                if plant is None:
-                    engine.lagged_move_k(prm, fol, poses, heading, trig, u, ua, um, dt)
-                else:
-                    plant.advance(u, dt)
-                    poses = plant.poses()
-                    engine.set_heading_k(poses, heading)
-            r = sh["seg_rec"][e]
+            engine.control_frame_k(self.prm, self.st, z, self.k * self.T, self.info, self.rec.counts)
+            predicted_many_k(self.prm, self.st, self.predicted)
+        return self.info[:, engine.I_V:engine.I_W + 1]
+
+    def commanded(self, cmd: Array, lam_hat: Array | None = None) -> Array:
+        """Commands ``cmd`` (F, 2) given from outside (and the ``lam_hat`` (F,) reported, else NaN): what frame k
+        records of its step; nothing else of it is known. Returns ``cmd``."""
+        self.info[:] = np.nan
+        self.info[:, engine.I_V:engine.I_W + 1] = cmd
+        self.info[:, engine.I_LAM] = np.nan if lam_hat is None else lam_hat
+        return cmd
+
+    def hold(self, cmd: Array) -> None:
+        """The followers' commands ``cmd`` (F, 2) held over frame k's pieces on the plant; then frame k + 1."""
+        if self.done:
+            raise RuntimeError("the run is over")
+        sc, u, rec, n_out = self.schedule, self.u, self.rec, len(self.t_out)
+        u[self.fol] = cmd
+        poses, heading = self.plant.poses(), self.plant.heading()
+        for e in range(sc.start[self.k], sc.start[self.k + 1]):
+            if sc.dt[e] > 0:
+                u[self.driven] = sc.driven[e]
+                self.plant.advance(u, sc.dt[e])
+                poses, heading = self.plant.poses(), self.plant.heading()
+            r = sc.record[e]
             if r >= 0:
-                engine.sample_k(prm, formation.height, poses, heading, lead, fol, u, info, sh["t_out"][r],
-                                sh["tail"][r], r == n_out - 1, sh["cam"], sh["fov"], rec.acc, True, r, rec.poses,
-                                rec.cmd, rec.rel, rec.info)
+                engine.sample_k(self.prm, self.h, poses, heading, self.lead, self.fol, u, self.info, self.t_out[r],
+                                self.tail[r], r == n_out - 1, self.cam, self.fov, rec.acc, True, r, rec.poses, rec.cmd,
+                                rec.rel, rec.info)
+        self.k += 1
+
+    def step(self) -> None:
+        """One whole frame: measure, control, hold."""
+        self.hold(self.control(self.measure()))
+
+    def recorded(self) -> int:
+        """How many output samples the frames so far recorded."""
+        sc = self.schedule
+        return int(sc.record[: sc.start[self.k]].max()) + 1 if self.k else 0
+
+    def recording(self) -> Recording:
+        return self.rec
+
+
+def run_frames(loop: FrameLoop, progress: Callable[[float], None] | None = None) -> Recording:
+    """Every frame of ``loop``; its :class:`Recording`."""
+    while not loop.done:
+        loop.step()
         if progress is not None:
-            progress((k + 1) / n_frames)
-    rec.flags = flag_counts
-    return rec
+            progress(loop.k / loop.n_frames)
+    return loop.recording()
 
 
 def simulate_sampled_batch(
@@ -300,63 +373,84 @@ def simulate_sampled_batch(
     names: list[str] | None = None,
     progress: Callable[[float], None] | None = None,
     scene=None,
+    plant: str | None = None,
 ) -> list[SimulationResult]:
     """B independent runs of one formation tree (batch-first: (B, F, ...) everywhere), each recorded.
 
     ``formation`` and ``loop`` carry parameters with a leading batch axis (:func:`formation_batch`),
     ``poses0`` is (B, N, 3), ``rngs`` one Generator per run (its numbers are drawn at once with
-    :func:`draw_noise`, so a run's numbers do not depend on the batch it is in).
+    :func:`draw_noise`, so a run's numbers do not depend on the batch it is in). ``plant``
+    (:func:`visform.sim.plant.plant_kind`; None: MuJoCo's with ``source = "mujoco"``, else the kinematic one):
+    the kinematic plant with the geometric source runs compiled (:func:`visform.sim.engine.run_k`), every other
+    pair through :class:`FrameLoop`, one formation at a time.
     """
     loop = np.asarray(loop)
     B, nF = loop.shape[:2]
+    kind = plant_kind(plant, measurement.source)
+    compiled = kind == "kinematic" and measurement.source == "geometric"
+    if not compiled and B != 1:
+        raise ValueError(f"source = {measurement.source!r} with plant = {kind!r} runs one formation at a time")
     n_frames = n_frames_of(duration, frame_rate_hz)
     sh = _shared(take(formation, 0), duration, frame_rate_hz, output_rate_hz)
-    noise_px = np.broadcast_to(np.asarray(measurement.noise_px, float), (B,))
-    burst_len = np.broadcast_to(np.asarray(measurement.dropout_burst_frames, int), (B,))
-    p_start = np.broadcast_to(measurement.burst_start_prob(), (B,))
+    each = [dataclasses.replace(measurement, **{k: np.broadcast_to(np.asarray(getattr(measurement, k)), (B,))[b]
+                                                for k in _PER_RUN}) for b in range(B)]
     results = []
     wall0 = time.perf_counter()
     for b in range(B):
-        fb = take(formation, b)
+        fb, m = take(formation, b), each[b]
         prm = np.ascontiguousarray(loop[b])
-        if measurement.source in ("rendered", "mujoco"):
-            if B != 1:
-                raise ValueError(f"source = {measurement.source!r} runs one formation at a time")
-            rec = _run_frames(sh, fb, prm, poses0[b], measurement, rngs[b], progress, scene)
-        else:
+        if compiled:
             noise, unif = draw_noise(rngs[b], n_frames, nF)
-            truncate_noise(noise, noise_px[b], np.broadcast_to(measurement.noise_max_px, (B,))[b])
+            truncate_noise(noise, m.noise_px, m.noise_max_px)
             rec = _run_geometric(sh, prm, np.ascontiguousarray(fb.height, float),
-                                 np.ascontiguousarray(poses0[b], float), bool(measurement.quantize), noise, unif,
-                                 float(noise_px[b]), int(burst_len[b]), float(p_start[b]))
+                                 np.ascontiguousarray(poses0[b], float), bool(m.quantize), noise, unif,
+                                 float(m.noise_px), int(m.dropout_burst_frames), float(m.burst_start_prob()))
             if progress is not None:
                 progress((b + 1) / B)
-        info = {"mode": "sampled", "frame_rate_hz": frame_rate_hz, "latency_frames": int(prm["latency"][0]),
-                "frames": n_frames, "wall_s": time.perf_counter() - wall0, "batch": B,
-                "noise_px": float(noise_px[b]), "quantize": bool(measurement.quantize),
-                "dropout_prob": float(np.broadcast_to(measurement.dropout_prob, (B,))[b]),
-                "dropout_burst_frames": int(burst_len[b]), "source": measurement.source}
-        results.append(_result(fb, prm, sh["t_out"], rec, info, (names or [""] * B)[b], n_frames))
+        else:
+            p = make_plant(kind, fb, prm, poses0[b], m.ball_radius, scene)
+            fl = FrameLoop(fb, prm, p, make_source(m, fb, p, rngs[b], n_frames, scene),
+                           frame_schedule(fb, duration, frame_rate_hz, sh["t_out"]), sh["t_out"])
+            rec = run_frames(fl, progress)
+        info = run_info(m, kind, prm, frame_rate_hz, n_frames, time.perf_counter() - wall0, B)
+        results.append(simulation_result(fb, prm, sh["t_out"], rec, info, (names or [""] * B)[b], n_frames))
     return results
 
 
-def _result(fm: Formation, prm: np.ndarray, t_out: Array, rec: Recording, info: dict, name: str,
-            n_frames: int) -> SimulationResult:
+_PER_RUN = ("noise_px", "dropout_prob", "dropout_burst_frames", "noise_max_px")  # a batch's per-run measurement
+
+
+def run_info(m: MeasurementModel, plant: str, prm: np.ndarray, frame_rate_hz: float, n_frames: int, wall_s: float,
+             batch: int) -> dict:
+    """A sampled run's ``SimulationResult.info``: its timing, latency, measurement, plant."""
+    return {"mode": "sampled", "frame_rate_hz": frame_rate_hz, "latency_frames": int(prm["latency"][0]),
+            "frames": n_frames, "wall_s": wall_s, "batch": batch, "noise_px": float(m.noise_px),
+            "quantize": bool(m.quantize), "dropout_prob": float(m.dropout_prob),
+            "dropout_burst_frames": int(m.dropout_burst_frames), "source": m.source, "plant": plant}
+
+
+def simulation_result(fm: Formation, prm: np.ndarray, t_out: Array, rec: Recording, info: dict, name: str,
+                      n_frames: int, measured: bool = True) -> SimulationResult:
+    """The :class:`SimulationResult` of a sampled run's :class:`Recording` (its first ``len(t_out)`` samples):
+    the compiled loop's, :class:`FrameLoop`'s and the ROS simulator's. ``measured``: the recording holds the
+    controller's steps (else commands given from outside: no measurements, validity or raw commands)."""
     from visform.camera import feature
 
-    cmd = rec.cmd.copy()
+    n = len(t_out)
+    cmd = rec.cmd[:n].copy()
     if len(fm.driven):  # the driven robots' commands at the output times themselves
         cmd[:, fm.driven] = np.stack([fm.driven_velocity(t) for t in t_out])
-    s = feature(rec.rel, fm.height)
+    rel, info_ = rec.rel[:n], rec.info[:n]
+    s = feature(rel, fm.height)
     lower, upper = law_funnel(prm, t_out[:, None])
     pl, pu = paper_funnel(prm, t_out[:, None])  # the paper's (16)-(19), as max_paper_funnel_ratio measures
-    info_ = rec.info
     counters = counter_dict(rec.counts, n_frames, float(prm["frame_period"][0]))
     if rec.flags is not None:
         counters.update(wrong_target=rec.flags[:, 0], ambiguous=rec.flags[:, 1], occluded=rec.flags[:, 2])
     return SimulationResult(
-        name=name, formation=fm, t=t_out, poses=rec.poses, rel=rec.rel, s=s, e=s - fm.params.s_star,
+        name=name, formation=fm, t=t_out, poses=rec.poses[:n], rel=rel, s=s, e=s - fm.params.s_star,
         lower=lower, upper=upper, lam_hat=info_[..., engine.I_LAM], v=cmd[..., 0], omega=cmd[..., 1],
         clamped=info_[..., engine.I_CLAMPED] > 0, info=info, paper_lower=pl, paper_upper=pu, counters=counters,
-        laws=tuple(LAWS[i] for i in prm["law"]), z=info_[..., engine.I_ZP:engine.I_ZQ + 1],
-        valid=info_[..., engine.I_VALID] > 0, cmd_raw=info_[..., engine.I_VRAW:engine.I_WRAW + 1], loop=prm)
+        laws=tuple(LAWS[i] for i in prm["law"]), z=info_[..., engine.I_ZP:engine.I_ZQ + 1] if measured else None,
+        valid=info_[..., engine.I_VALID] > 0 if measured else None,
+        cmd_raw=info_[..., engine.I_VRAW:engine.I_WRAW + 1] if measured else None, loop=prm)

@@ -67,7 +67,12 @@ class LeaderTracker:
 
 
 class SceneMeasurement:
-    """Every follower's camera view of the whole scene, and its leader's ball found in it."""
+    """Every follower's camera view of the whole scene, and its leader's ball found in it.
+
+    ``plant``: a :class:`visform.sim.mujoco_plant.MujocoPlant` whose renderer draws the images (None: visform's
+    :class:`visform.vision.render.Renderer`, seeded from ``rng``); with ``place`` it is put at the poses given
+    (MuJoCo's images of robots another plant moves), else it renders its own state. ``camera_height``: the
+    cameras' height above the floor (None: the plant's, else the scene's)."""
 
     def __init__(
         self,
@@ -80,14 +85,18 @@ class SceneMeasurement:
         blur_px: float = 0.0,
         plant=None,
         detector_options: dict | None = None,
+        place: bool = False,
+        camera_height: float | None = None,
     ):
         from visform.vision.render import Renderer
 
         self.formation = formation
         self.camera = camera
         self.config = scene_config or SceneConfig()
-        self.world = World(formation, self.config, ball_radius, camera_height=getattr(plant, "camera_height", None))
-        self.plant = plant
+        camera_height = getattr(plant, "camera_height", None) if camera_height is None else camera_height
+        self.world = World(formation, self.config, ball_radius, camera_height=camera_height)
+        self.plant = plant  # MuJoCo's renderer (visform.sim.mujoco_plant.MujocoPlant); None: visform's
+        self.place = place  # put the MuJoCo model at the poses measured (another plant moves the robots)
         fol, lead = formation.followers, formation.leaders_of_followers
         self.s_star_px = camera.to_pixel(formation.params.s_star)
         self.trackers = []
@@ -122,8 +131,17 @@ class SceneMeasurement:
         self.last_truth = np.full((nF, 2), np.nan)
         self.keep_images = False
 
+    def images(self, poses: Array) -> list[Array]:
+        """Every follower's camera image at the poses (N, 3), in the order and with the renderer's draws of
+        :meth:`measure`."""
+        poses = np.asarray(poses, float)
+        if self.place:
+            self.plant.place(poses)
+        things = self.world.things(poses)
+        return [self.image(j, poses, things) for j in range(len(self.formation.followers))]
+
     def image(self, j: int, poses: Array, things: list[Thing]) -> Array:
-        """Follower j's camera image at the poses."""
+        """Follower j's camera image at the poses (a placed MuJoCo model: where it was last placed)."""
         fi = int(self.formation.followers[j])
         if self.plant is not None:
             return self.plant.render(self.formation.names[fi])
@@ -134,6 +152,8 @@ class SceneMeasurement:
         """``(pix (F, 2), flags (F,))`` for the true poses (N, 3) and the predicted features (F, 2)."""
         poses = np.asarray(poses, float)
         predicted = np.asarray(predicted, float)
+        if self.place:
+            self.plant.place(poses)
         things = self.world.things(poses)
         fol, lead = self.formation.followers, self.formation.leaders_of_followers
         nF = len(fol)
