@@ -11,6 +11,7 @@ So a node fed the simulator's images gives the simulator's commands, one frame l
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections import deque
 from dataclasses import dataclass, field
@@ -281,22 +282,23 @@ def encode_png(rgb: np.ndarray, level: int = 1) -> bytes:
 class SilPlant:
     """The robots of a scenario at camera rate, driven by commands from outside (ROS cmd_vel).
 
-    It does what :func:`visform.sim.sampled.simulate_sampled_batch` does with ``source = "rendered"``,
-    step by step: per frame k, :meth:`images` renders each follower's camera (the same renderer seed,
-    order and poses, so the same images), and :meth:`advance` holds the given commands over the
-    frame on the exact arcs (1), recording the true state at the output rate. :meth:`result` is a
+    The simulator's own frame loop (:class:`visform.sim.sampled.FrameLoop`) on the scenario's plant (``[sim] plant``:
+    the kinematic one with its velocity loops' lag, ``[limits] velocity_lag_s``, or MuJoCo's), its controller
+    step replaced by the commands given: per frame k, :meth:`images` renders each follower's camera as
+    ``visform run`` does (the same source, renderer seed, order and poses, so the same images; a geometric
+    scenario's through visform's renderer), and :meth:`advance` holds the given commands over the frame's pieces
+    on the plant, recording the true state at the output rate. :meth:`result` is a
     :class:`visform.results.SimulationResult` of what happened (``lam_hat`` as reported, else NaN).
     """
 
     def __init__(self, scenario: Scenario) -> None:
+        from visform.sim import measurement_model, run_generator
         from visform.sim.continuous import output_times
-        from visform.sim.sampled import frame_schedule, n_frames_of
+        from visform.sim.plant import make_plant, plant_kind
+        from visform.sim.sampled import FrameLoop, frame_schedule, make_source, n_frames_of
 
         spec = scenario.spec
         m = spec.measurement
-        if m.source == "mujoco":
-            raise ValueError("measurement.source: the ROS simulator renders its images itself; 'mujoco' is not "
-                             "supported there (use 'rendered' or 'geometric')")
         if m.dropout_prob > 0:
             raise ValueError("measurement.dropout_prob: the ROS simulator sends every frame; set it to 0")
         self.scenario = scenario
@@ -304,20 +306,34 @@ class SilPlant:
         self.fr = spec.sim.frame_rate_hz
         self.T = 1.0 / self.fr
         self.duration = spec.duration
-        self.n_frames = n_frames_of(spec.duration, self.fr)
-        self.t_out = output_times(spec.duration, spec.sim.output_rate_hz)
-        self.sched = frame_schedule(fm, spec.duration, self.fr, self.t_out)
         self.radius = m.ball_radius
-        from visform.sim import scene_source
+        self.loop_params = prm = scenario.loop_params()
+        self.plant_kind = plant_kind(spec.sim.plant, m.source)
+        images = dataclasses.replace(measurement_model(scenario), source="rendered" if m.source == "geometric"
+                                     else m.source)  # the nodes are sent images
+        plant = make_plant(self.plant_kind, fm, prm, scenario.poses0, m.ball_radius, scenario.scene())
+        n_frames = n_frames_of(spec.duration, self.fr)
+        source = make_source(images, fm, plant, run_generator(scenario), n_frames, scenario.scene())
+        self.t_out = output_times(spec.duration, spec.sim.output_rate_hz)
+        self.loop = FrameLoop(fm, prm, plant, source, frame_schedule(fm, spec.duration, self.fr, self.t_out),
+                              self.t_out)
+        self.n_frames = self.loop.n_frames
+        self.source_name = images.source
+        self.lam_hat = np.full(len(fm.followers), np.nan)  # as reported by the follower nodes
 
-        self.source = scene_source(scenario)  # the images visform run's detector sees, seeded as the run
-        self.poses = np.asarray(scenario.poses0, float)[None].copy()  # (1, N, 3), as the simulator's batch of one
-        n, nF = len(fm.names), len(fm.followers)
-        self.out_poses = np.empty((len(self.t_out), n, 3))
-        self.out_cmd = np.zeros((len(self.t_out), n, 2))
-        self.out_lam = np.full((len(self.t_out), nF), np.nan)
-        self.lam_hat = np.full(nF, np.nan)
-        self.k = 0
+    @property
+    def k(self) -> int:
+        return self.loop.k
+
+    @property
+    def source(self):
+        """The whole-scene source whose images the nodes get (:class:`visform.vision.measure.SceneMeasurement`)."""
+        return self.loop.source
+
+    @property
+    def poses(self) -> np.ndarray:
+        """(1, N, 3) the robots' true poses now (a batch of one, as the simulator's)."""
+        return np.asarray(self.loop.plant.poses(), float)[None].copy()
 
     def t(self, k: int | None = None) -> float:
         return (self.k if k is None else k) * self.T
@@ -325,65 +341,30 @@ class SilPlant:
     def images(self) -> list[np.ndarray]:
         """Each follower's camera image of the whole scene at the current frame, as the simulator renders
         them (:class:`visform.vision.measure.SceneMeasurement`: the same renderer seed, order and poses)."""
-        src = self.source
-        things = src.world.things(self.poses[0])
-        return [src.image(j, self.poses[0], things) for j in range(len(self.formation.followers))]
+        return self.source.images(self.loop.plant.poses())
 
     def advance(self, cmd) -> None:
         """Hold the followers' commands ``cmd`` (F, 2) over the current frame, then go to the next."""
-        from visform.geometry import unicycle_arc
-
-        if self.k >= self.n_frames:
-            raise RuntimeError("the run is over")
-        fm, sc = self.formation, self.sched
-        u = np.zeros((1, len(fm.names), 2))
-        u[0, fm.followers] = np.asarray(cmd, float)
-        driven = fm.driven
-        for e in range(sc.start[self.k], sc.start[self.k + 1]):
-            if sc.dt[e] > 0:
-                u[:, driven] = sc.driven[e]
-                self.poses = unicycle_arc(self.poses, u[..., 0], u[..., 1], sc.dt[e])
-            r = sc.record[e]
-            if r >= 0:
-                self.out_poses[r] = self.poses[0]
-                uu = u.copy()
-                if len(driven):
-                    uu[:, driven] = fm.driven_velocity(self.t_out[r])
-                self.out_cmd[r] = uu[0]
-                self.out_lam[r] = self.lam_hat
-        self.k += 1
+        self.loop.hold(self.loop.commanded(np.asarray(cmd, float), self.lam_hat))
 
     @property
     def done(self) -> bool:
-        return self.k >= self.n_frames
+        return self.loop.done
 
     def result(self, wall_s: float = 0.0):
-        """The run so far as a :class:`SimulationResult` (the true state at the output rate)."""
-        from visform.control.loop import law_funnel, paper_funnel
-        from visform.results import SimulationResult
+        """The run so far as a :class:`SimulationResult` (the true state at the output rate); the frame counts
+        are the follower nodes' (not known here: zero, ``certified_from_s`` NaN)."""
+        from visform.sim.engine import C_CERTIFIED_FROM
+        from visform.sim.sampled import MeasurementModel, run_info, simulation_result
 
-        fm = self.formation
-        loop = self.scenario.loop_params()
-        r = int(self.sched.record[: self.sched.start[self.k]].max()) + 1 if self.k else 0
-        t = self.t_out[:r]
-        poses = self.out_poses[:r]
-        rel, s = fm.observe(poses)
-        P = fm.params
-        lower, upper = law_funnel(loop, t[:, None])
-        pl, pu = paper_funnel(loop, t[:, None])
-        nF = len(fm.followers)
-        info = {"mode": "sampled", "frame_rate_hz": self.fr, "latency_frames": int(loop.latency[0]), "frames": self.k,
-                "wall_s": wall_s, "batch": 1, "noise_px": 0.0, "quantize": False, "dropout_prob": 0.0,
-                "dropout_burst_frames": 1, "source": "rendered (ROS software in the loop)"}
-        counters = {"lost": np.zeros(nF, int), "saturated": np.zeros(nF, int), "clamped": np.zeros(nF, int),
-                    "uncertified": np.zeros(nF, int), "inconsistent": np.zeros(nF, int),
-                    "unmeasured": np.zeros(nF, int), "certified_from_s": np.full(nF, np.nan), "frames": self.k}
-        return SimulationResult(
-            name=self.scenario.name, formation=fm, t=t, poses=poses, rel=rel, s=s, e=s - P.s_star,
-            lower=lower, upper=upper, lam_hat=self.out_lam[:r], v=self.out_cmd[:r, :, 0], omega=self.out_cmd[:r, :, 1],
-            clamped=np.zeros((r, nF), bool), info=info, paper_lower=pl, paper_upper=pu, counters=counters,
-            laws=tuple(LAWS[i] for i in loop.law), loop=np.asarray(loop),
-        )
+        rec = self.loop.recording()
+        counts = rec.counts.copy()
+        counts[:, C_CERTIFIED_FROM] = self.k  # unknown: NaN
+        info = run_info(MeasurementModel(), self.plant_kind, self.loop_params, self.fr, self.k, wall_s, 1)
+        info["source"] = f"{self.source_name} (ROS software in the loop)"
+        return simulation_result(self.formation, self.loop_params, self.t_out[: self.loop.recorded()],
+                                 dataclasses.replace(rec, counts=counts), info, self.scenario.name, self.k,
+                                 measured=False)
 
 
 def formation_commands(scenario_path: str, scenario: Scenario, *, sim: bool = True, sets: list[str] | None = None,

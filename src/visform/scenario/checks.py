@@ -298,7 +298,7 @@ def _check(spec: ScenarioFile, start: bool) -> Scenario:
     )
     formation = Formation(names=tuple(r.name for r in robots), leader=leader, camera=cam, params=params,
                           height=np.array(heights, float), profiles=tuple(profiles))
-    if spec.measurement.source == "mujoco":
+    if spec.measurement.source == "mujoco" or spec.sim.plant == "mujoco":  # MuJoCo's images or its physics
         _mujoco(spec, formation, bad)
         if problems:
             raise ScenarioError(problems)
@@ -307,7 +307,7 @@ def _check(spec: ScenarioFile, start: bool) -> Scenario:
 
 # keys that only the sampled loop reads (a continuous run ignores them): warned about, not refused
 SAMPLED_ONLY = {
-    "sim": ("frame_rate_hz", "latency_frames"),
+    "sim": ("frame_rate_hz", "latency_frames", "plant"),
     "measurement": ("source", "noise_px", "ball_radius", "image_noise", "blur_px", "quantize", "dropout_prob",
                     "dropout_burst_frames"),
     "controller": ("on_lost", "max_lost_frames", "bandwidth", "measurement_noise_px", "drift_psd"),

@@ -68,11 +68,19 @@ class SimConfig(_Model):
     frame_rate_hz: Pos = 50.0  # sampled mode: the controller runs once per frame
     latency_frames: Annotated[int, Field(ge=0, le=MAX_LATENCY)] = 0
     seed: Annotated[int, Field(ge=0)] = 0
+    # sampled mode: what moves the robots between frames (visform.sim.plant): "kinematic", unicycles behind the
+    # velocity loops' lag ([limits] velocity_lag_s), or "mujoco", MuJoCo's physics (extra mujoco). None (absent):
+    # "mujoco" where measurement.source = "mujoco" (an older file's meaning: MuJoCo's physics and images), else
+    # "kinematic". Any plant runs with any measurement.source (docs/plants.md)
+    plant: Literal["kinematic", "mujoco"] | None = None
     # a sweep's run i has spawn_key = [i, 1]: its Generator is SeedSequence(seed, spawn_key) (visform.sim)
     spawn_key: Annotated[list[Annotated[int, Field(ge=0)]], Field(max_length=8)] = []
 
 
 class MeasurementConfig(_Model):
+    # what each follower's camera gives its detector (visform.sim.sources): "geometric", the detector model;
+    # "rendered", visform's images of the whole scene; "mujoco", MuJoCo's images (with sim.plant absent, MuJoCo's
+    # physics too). The plant is sim.plant's choice
     source: Literal["geometric", "rendered", "mujoco"] = "geometric"
     noise_px: NonNeg = 0.0  # geometric: Gaussian pixel noise
     noise_max_px: NonNeg | None = None  # geometric: the Gaussian truncated at this bound (None: not truncated)

@@ -374,6 +374,7 @@ def simulate_sampled_batch(
     progress: Callable[[float], None] | None = None,
     scene=None,
     plant: str | None = None,
+    compiled: bool | None = None,
 ) -> list[SimulationResult]:
     """B independent runs of one formation tree (batch-first: (B, F, ...) everywhere), each recorded.
 
@@ -381,13 +382,18 @@ def simulate_sampled_batch(
     ``poses0`` is (B, N, 3), ``rngs`` one Generator per run (its numbers are drawn at once with
     :func:`draw_noise`, so a run's numbers do not depend on the batch it is in). ``plant``
     (:func:`visform.sim.plant.plant_kind`; None: MuJoCo's with ``source = "mujoco"``, else the kinematic one):
-    the kinematic plant with the geometric source runs compiled (:func:`visform.sim.engine.run_k`), every other
-    pair through :class:`FrameLoop`, one formation at a time.
+    the kinematic plant with the geometric source runs compiled (:func:`visform.sim.engine.run_k`; ``compiled =
+    False``: through :class:`FrameLoop` too, the same numbers), every other pair through :class:`FrameLoop`, one
+    formation at a time.
     """
     loop = np.asarray(loop)
     B, nF = loop.shape[:2]
     kind = plant_kind(plant, measurement.source)
-    compiled = kind == "kinematic" and measurement.source == "geometric"
+    can = kind == "kinematic" and measurement.source == "geometric"
+    if compiled and not can:
+        raise ValueError(f"the compiled loop runs source = 'geometric' on the kinematic plant, not "
+                         f"source = {measurement.source!r} on plant = {kind!r}")
+    compiled = can if compiled is None else compiled
     if not compiled and B != 1:
         raise ValueError(f"source = {measurement.source!r} with plant = {kind!r} runs one formation at a time")
     n_frames = n_frames_of(duration, frame_rate_hz)
@@ -397,24 +403,29 @@ def simulate_sampled_batch(
     results = []
     wall0 = time.perf_counter()
     for b in range(B):
-        fb, m = take(formation, b), each[b]
-        prm = np.ascontiguousarray(loop[b])
+        fb, prm = take(formation, b), np.ascontiguousarray(loop[b])
         if compiled:
-            noise, unif = draw_noise(rngs[b], n_frames, nF)
-            truncate_noise(noise, m.noise_px, m.noise_max_px)
-            rec = _run_geometric(sh, prm, np.ascontiguousarray(fb.height, float),
-                                 np.ascontiguousarray(poses0[b], float), bool(m.quantize), noise, unif,
-                                 float(m.noise_px), int(m.dropout_burst_frames), float(m.burst_start_prob()))
+            rec = _run_compiled(sh, fb, prm, poses0[b], each[b], rngs[b], n_frames)
             if progress is not None:
                 progress((b + 1) / B)
         else:
-            p = make_plant(kind, fb, prm, poses0[b], m.ball_radius, scene)
-            fl = FrameLoop(fb, prm, p, make_source(m, fb, p, rngs[b], n_frames, scene),
+            p = make_plant(kind, fb, prm, poses0[b], each[b].ball_radius, scene)
+            fl = FrameLoop(fb, prm, p, make_source(each[b], fb, p, rngs[b], n_frames, scene),
                            frame_schedule(fb, duration, frame_rate_hz, sh["t_out"]), sh["t_out"])
             rec = run_frames(fl, progress)
-        info = run_info(m, kind, prm, frame_rate_hz, n_frames, time.perf_counter() - wall0, B)
+        info = run_info(each[b], kind, prm, frame_rate_hz, n_frames, time.perf_counter() - wall0, B)
         results.append(simulation_result(fb, prm, sh["t_out"], rec, info, (names or [""] * B)[b], n_frames))
     return results
+
+
+def _run_compiled(sh: dict, fm: Formation, prm: np.ndarray, poses0: Array, m: MeasurementModel,
+                  rng: np.random.Generator, n_frames: int) -> Recording:
+    """One run of the kinematic plant with the geometric source, compiled, its random numbers drawn at once."""
+    noise, unif = draw_noise(rng, n_frames, len(fm.followers))
+    truncate_noise(noise, m.noise_px, m.noise_max_px)
+    return _run_geometric(sh, prm, np.ascontiguousarray(fm.height, float), np.ascontiguousarray(poses0, float),
+                          bool(m.quantize), noise, unif, float(m.noise_px), int(m.dropout_burst_frames),
+                          float(m.burst_start_prob()))
 
 
 _PER_RUN = ("noise_px", "dropout_prob", "dropout_burst_frames", "noise_max_px")  # a batch's per-run measurement

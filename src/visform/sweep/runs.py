@@ -82,7 +82,8 @@ def _use_compiled(sweep: Sweep, s: scn.Scenario) -> bool:
     ``"compiled"`` always (it refuses, with the reason, what it cannot run)."""
     if sweep.engine != "auto":
         return sweep.engine == "compiled"
-    return s.spec.measurement.source == "geometric" and s.spec.sim.mode == "sampled"
+    return (s.spec.measurement.source == "geometric" and s.spec.sim.mode == "sampled"
+            and s.spec.sim.plant in (None, "kinematic"))
 
 
 def offline_verdicts(s: scn.Scenario) -> dict[str, dict[str, Any]]:
