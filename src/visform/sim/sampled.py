@@ -12,9 +12,13 @@ the output rate, so a violation between frames is seen. Per frame, for each foll
 3. the controller receives the measurement captured ``latency_frames`` frames earlier
    and runs :func:`visform.control.loop.step_k` (law, lost ball, limits).
 
-The loop itself is compiled (:mod:`visform.sim.engine`): one function for ``visform run``, the
-sweeps and every test, so a sweep row and a run of it give the same numbers, bit for bit. The
-rendered and MuJoCo sources run the same per-frame kernels from a Python frame loop here.
+The robots move on a plant (``[sim] plant``, :mod:`visform.sim.plant`: the kinematic one, unicycles behind
+their velocity loops' lag, or MuJoCo's physics) and are measured by a source (``[measurement] source``,
+:mod:`visform.sim.sources`: the detector model above, rendered images, MuJoCo's images), any plant with any
+source. The kinematic plant with the geometric source runs compiled (:mod:`visform.sim.engine`): one function
+for ``visform run``, the sweeps and every test, so a sweep row and a run of it give the same numbers, bit for
+bit. Every pair runs through :class:`FrameLoop`, the Python frame loop around the same per-frame kernels (the
+same numbers as the compiled loop for that pair), which the ROS simulator steps too (docs/plants.md).
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from visform.camera import feature
 from visform.control.loop import LAWS, initial_state, law_funnel, paper_funnel, predicted_many_k
 from visform.formation import Formation
 from visform.geometry import Array
@@ -36,6 +41,7 @@ from visform.sim.continuous import output_times
 from visform.sim.metrics import ACC, tail_mask
 from visform.sim.plant import Plant, make_plant, plant_kind
 from visform.sim.sources import SOURCES, GeometricSource, Source, scene_measurement
+from visform.vision.measure import AMBIGUOUS, OCCLUDED, WRONG
 
 
 @dataclass(frozen=True)
@@ -234,7 +240,7 @@ def make_source(measurement: MeasurementModel, formation: Formation, plant: Plan
         truncate_noise(noise, m.noise_px, m.noise_max_px)
         return GeometricSource(formation, plant.heading, noise, unif, float(m.noise_px), bool(m.quantize),
                                int(m.dropout_burst_frames), float(m.burst_start_prob()))
-    mujoco = plant if isinstance(plant, _mujoco_plant_class()) else None
+    mujoco = plant if callable(getattr(plant, "render", None)) else None  # a plant with cameras: MuJoCo's
     if m.source == "rendered":
         return scene_measurement(formation, scene, m.ball_radius, rng, image_noise=m.image_noise, blur_px=m.blur_px,
                                  camera_height=getattr(mujoco, "camera_height", None))
@@ -243,15 +249,6 @@ def make_source(measurement: MeasurementModel, formation: Formation, plant: Plan
             mujoco = make_plant("mujoco", formation, None, plant.poses(), m.ball_radius, scene)
         return scene_measurement(formation, scene, m.ball_radius, rng, mujoco=mujoco, place=mujoco is not plant)
     raise ValueError(f"measurement.source: {m.source!r} is not one of {', '.join(SOURCES)}")
-
-
-def _mujoco_plant_class() -> type:
-    """MuJoCo's plant class where the extra is installed (else a class nothing is an instance of)."""
-    try:
-        from visform.sim.mujoco_plant import MujocoPlant
-    except ImportError:  # pragma: no cover - depends on the environment
-        return type(None)
-    return MujocoPlant
 
 
 class FrameLoop:
@@ -294,8 +291,6 @@ class FrameLoop:
 
     def measure(self) -> Array:
         """Frame k's measurement (source and dropouts), buffered; the normalized ones the controller gets (F, 2)."""
-        from visform.vision.measure import AMBIGUOUS, OCCLUDED, WRONG
-
         pix, flags = self.source.measure(self.plant.poses(), self.predicted)
         if self.rec.flags is None and not isinstance(self.source, GeometricSource):  # the scene's truth of them
             self.rec.flags = np.zeros((len(self.fol), 3), np.int64)
@@ -445,8 +440,6 @@ def simulation_result(fm: Formation, prm: np.ndarray, t_out: Array, rec: Recordi
     """The :class:`SimulationResult` of a sampled run's :class:`Recording` (its first ``len(t_out)`` samples):
     the compiled loop's, :class:`FrameLoop`'s and the ROS simulator's. ``measured``: the recording holds the
     controller's steps (else commands given from outside: no measurements, validity or raw commands)."""
-    from visform.camera import feature
-
     n = len(t_out)
     cmd = rec.cmd[:n].copy()
     if len(fm.driven):  # the driven robots' commands at the output times themselves
