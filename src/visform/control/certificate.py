@@ -47,6 +47,7 @@ from visform.control.certified import (
 from visform.control.loop import initial_state
 from visform.control.records import Law
 from visform.jit import kernel
+from visform.sim.plant import plant_kind
 
 FLOOR_TOL = 0.01  # the transient block ends once every side of the funnel is within 1 % of rho_inf
 REACH_GRID = 128  # cells per coordinate of the grid on which reach_k follows where the feature can be
@@ -530,7 +531,7 @@ def certify(scenario, analyse: bool = True) -> list[Verdict]:
             continue
         if plant is None:
             plant = []
-            if scenario.spec.measurement.source == "mujoco":  # does MuJoCo follow the declared lag?
+            if plant_kind(scenario.spec.sim.plant, scenario.spec.measurement.source) == "mujoco":  # MuJoCo's lag?
                 from visform.sim.identify import plant_check
 
                 plant = plant_check(scenario)
