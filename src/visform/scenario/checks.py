@@ -270,10 +270,11 @@ def _sizes(spec: ScenarioFile, bad) -> None:
 
 
 def _mujoco(spec: ScenarioFile, formation: Formation, bad) -> None:
-    """What ``source = "mujoco"`` needs of the camera and the heights (checked here, not after simulating)."""
+    """What MuJoCo (``source`` or ``plant = "mujoco"``) needs of the camera and the heights (checked here, not after
+    simulating)."""
     cam = spec.camera
     if cam.fx != cam.fy or abs(cam.cx - cam.width / 2) > 1e-6 or abs(cam.cy - cam.height / 2) > 1e-6:
-        bad(("camera", f"source = 'mujoco' needs fx = fy and the principal point at the image centre "
+        bad(("camera", f"MuJoCo (source or plant = 'mujoco') needs fx = fy and the principal point at the image centre "
              f"(cx = {cam.width / 2:g}, cy = {cam.height / 2:g}); got fx = {cam.fx:g}, fy = {cam.fy:g}, "
              f"cx = {cam.cx:g}, cy = {cam.cy:g}"))
     from visform.sim.mujoco_plant import ball_heights
@@ -339,7 +340,7 @@ def _check(spec: ScenarioFile, start: bool) -> Scenario:
     )
     formation = Formation(names=tuple(r.name for r in robots), leader=leader, camera=cam, params=params,
                           height=np.array(heights, float), profiles=tuple(profiles))
-    if spec.measurement.source == "mujoco":
+    if spec.measurement.source == "mujoco" or spec.sim.plant == "mujoco":  # MuJoCo's images or its physics
         _mujoco(spec, formation, bad)
         if problems:
             raise ScenarioError(problems)
@@ -348,7 +349,7 @@ def _check(spec: ScenarioFile, start: bool) -> Scenario:
 
 # keys that only the sampled loop reads (a continuous run ignores them): warned about, not refused
 SAMPLED_ONLY = {
-    "sim": ("frame_rate_hz", "latency_frames"),
+    "sim": ("frame_rate_hz", "latency_frames", "plant"),
     "measurement": ("source", "noise_px", "ball_radius", "image_noise", "blur_px", "quantize", "dropout_prob",
                     "dropout_burst_frames"),
     "controller": ("on_lost", "max_lost_frames", "bandwidth", "measurement_noise_px", "drift_psd"),
