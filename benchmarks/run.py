@@ -184,7 +184,8 @@ def bench_law_kernel(n: int = 1_000_000, repeat: int = 9) -> None:
     compiled loops) as a sweep lays a batch out, K = 4 records (Fig. 5's followers) shared by n / 4 formations
     at one time, record by record (the loop per run, vectorized) and formation by formation (a follower at a
     time); with per-follower records; against the batch-first ``ppc_law`` with its diagnostics."""
-    from visform.control.ppc import ppc_commands, ppc_law
+    from lean_law import ppc_commands  # benchmarks/: the experimental, benchmark-only law path
+    from visform.control.ppc import ppc_law
 
     rng = np.random.default_rng(14)
     K = 4

@@ -2,6 +2,8 @@
 and its behaviour at the edges (never NaN or infinite)."""
 
 import math
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,6 +16,7 @@ from visform.camera import Camera, image_kinematics
 from visform.control import Follower, make_params, ppc_law
 
 CAM = Camera(616.0, 616.0, 320.0, 240.0, 640, 480)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))  # lean_law: the benchmark-only law path
 
 
 def params_for(s_star, h, transform="paper", **kw):
@@ -165,7 +168,7 @@ def test_follower_wrapper_in_a_hand_written_loop_converges_on_a_static_leader():
 
 def test_the_lean_batch_law_with_shared_records_equals_the_law():
     # ppc_commands: K records shared by n followers (kind), v, omega and the rate only; the same kernel
-    from visform.control.ppc import ppc_commands
+    from lean_law import ppc_commands
 
     rng = np.random.default_rng(21)
     h, s_star = random_case(rng, 5)
@@ -191,7 +194,7 @@ def test_the_lean_batch_law_with_shared_records_equals_the_law():
 def test_the_lean_law_gives_the_same_bits_per_follower_and_per_run_of_one_record():
     # followers laid out record by record take the loop per run (vectorized), shuffled ones the loop per
     # follower: the same kernels, so the same bits in either order; both within 1e-12 of ppc_k (libm's log)
-    from visform.control.ppc import RUNS_FROM, ppc_commands, runs_at_most
+    from lean_law import RUNS_FROM, ppc_commands, runs_at_most
 
     rng = np.random.default_rng(22)
     h, s_star = random_case(rng, 3)
@@ -220,7 +223,7 @@ def test_the_lean_law_near_the_centered_set_point_agrees_to_an_ulp_of_the_logari
     # near s*, the centered eps (22) is log(arg) - log(L/U) of two nearly equal numbers: numpy's log and libm's,
     # an ulp apart, then differ by about 2e-16 in eps, which the gains carry into the command. Relative agreement
     # is lost there (the command is ~1e-6); the absolute difference stays near 1e-14 (helper's hostile case: 1.8e-14)
-    from visform.control.ppc import ppc_commands
+    from lean_law import ppc_commands
 
     rng = np.random.default_rng(23)
     h, s_star = random_case(rng, 4)
@@ -237,7 +240,7 @@ def test_the_lean_law_near_the_centered_set_point_agrees_to_an_ulp_of_the_logari
 
 
 def test_ppc_commands_refuses_inputs_of_the_wrong_shape_naming_them():
-    from visform.control.ppc import ppc_commands
+    from lean_law import ppc_commands
 
     rng = np.random.default_rng(24)
     h, s_star = random_case(rng, 2)

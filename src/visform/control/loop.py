@@ -42,6 +42,7 @@ from visform.control import certified as cl
 from visform.control import sampled as sl
 from visform.control.ppc import clip_k, decay_k, in_image_k, law_bounds_k, ppc_k, project_k
 from visform.control.records import PARAMS, Law, OnLost, index_of, names, state_dtype
+from visform.control.sampled import N_X, X_DP, X_DQ, X_LAM, X_P, X_Q
 from visform.geometry import Array
 from visform.jit import kernel
 
@@ -119,6 +120,37 @@ def ibvs_k(prm, s0: float, s1: float) -> tuple[float, float]:
     return vbar / prm["lam_ibvs"], omega
 
 
+class Step(NamedTuple):
+    """What :func:`step_k` decided in one frame of one follower (numba lowers it as a tuple; read it by name).
+
+    Its fields, in this order, are also the first columns of a frame's info in the simulators (``STEP_COLUMNS``).
+    """
+
+    v: float  # the command sent
+    omega: float
+    valid: bool  # the measurement was used
+    saturated: bool  # the command was limited
+    clamped: bool  # the law's error was outside its funnel
+    lam_hat: float  # the law's estimate of 1/h
+    s_p: float  # the feature the law acted on (normalized)
+    s_q: float
+    v_raw: float  # the law's command before the limits
+    omega_raw: float
+
+
+# the columns of a Step stored as a row of numbers (store_step_k): its fields' order
+STEP_COLUMNS = Step._fields
+N_STEP = len(STEP_COLUMNS)
+(I_V, I_W, I_VALID, I_SAT, I_CLAMPED, I_LAM, I_SP, I_SQ, I_VRAW, I_WRAW) = range(N_STEP)
+
+
+@kernel
+def store_step_k(row, r) -> None:
+    """The Step ``r`` into ``row[:N_STEP]`` (booleans as 0 and 1), in the order of :data:`STEP_COLUMNS`."""
+    row[I_V], row[I_W], row[I_VALID], row[I_SAT], row[I_CLAMPED] = r.v, r.omega, r.valid, r.saturated, r.clamped
+    row[I_LAM], row[I_SP], row[I_SQ], row[I_VRAW], row[I_WRAW] = r.lam_hat, r.s_p, r.s_q, r.v_raw, r.omega_raw
+
+
 @kernel
 def continuous_law_k(prm, s0: float, s1: float, t: float, lam_hat: float) -> tuple[float, float, float, bool]:
     """The follower's law in continuous time on the true feature: ``(v, omega, lam_hat', clamped)``.
@@ -139,8 +171,8 @@ def continuous_law_k(prm, s0: float, s1: float, t: float, lam_hat: float) -> tup
                 v, omega, clamped = bl.funnel_sd_k(prm, s0, s1, max(t, 0.0) if math.isfinite(t) else 0.0)
         rate = 0.0
     else:
-        out = ppc_k(prm, s0, s1, t, lam_hat)
-        v, omega, rate, clamped = out[0], out[1], out[2], out[3]
+        law_out = ppc_k(prm, s0, s1, t, lam_hat)
+        v, omega, rate, clamped = law_out.v, law_out.omega, law_out.rate, law_out.clamped
     v, omega = scale_to_limits_k(prm, v, omega)
     return v, omega, rate, clamped
 
@@ -162,11 +194,24 @@ def init_state_k(prm, st) -> None:
         for r in range(st["hist"].shape[0]):
             st["hist"][r, c] = 0.0
             st["ua_hist"][r, c] = 0.0
-    for r in range(5):
+    for r in range(N_X):
         st["x"][r] = 0.0
         st["x_now"][r] = 0.0
-        for c in range(5):
+        for c in range(N_X):
             st["P"][r, c] = 1.0 if r == c else 0.0
+
+
+@kernel
+def _filter_start(prm, x, P, z0: float, z1: float) -> None:
+    """The sampled law's filter (re-)initialized at a first valid measurement ``z``: no drift, ``lam_hat0``."""
+    x[X_P], x[X_Q], x[X_DP], x[X_DQ], x[X_LAM] = z0, z1, 0.0, 0.0, prm["lam_hat0"]
+    for r in range(N_X):
+        for c in range(N_X):
+            P[r, c] = 0.0
+    P[X_P, X_P] = P[X_Q, X_Q] = max(prm["meas_var"][0], prm["meas_var"][1])
+    P[X_DP, X_DP] = P[X_DQ, X_DQ] = 0.25  # drift: up to ~0.5/s in normalized units
+    half = (prm["lam_hi"] - prm["lam_lo"]) / 2
+    P[X_LAM, X_LAM] = half * half
 
 
 @kernel
@@ -175,35 +220,27 @@ def _sampled_law(prm, st, z0: float, z1: float, valid: bool, t: float):
     x, P, hist = st["x"], st["P"], st["hist"]
     T = prm["frame_period"]
     sl.predict_k(prm, x, P, hist[0, 0], hist[0, 1], T)  # to the capture time, with the command active then
-    fresh = valid and not st["started"]
-    if fresh:  # (re-)initialized at the first valid measurement
-        x[0], x[1], x[2], x[3], x[4] = z0, z1, 0.0, 0.0, prm["lam_hat0"]
-        for r in range(5):
-            for c in range(5):
-                P[r, c] = 0.0
-        P[0, 0] = P[1, 1] = max(prm["meas_var"][0], prm["meas_var"][1])
-        P[2, 2] = P[3, 3] = 0.25  # drift: up to ~0.5/s in normalized units
-        half = (prm["lam_hi"] - prm["lam_lo"]) / 2
-        P[4, 4] = half * half
+    if valid and not st["started"]:  # (re-)initialized at the first valid measurement
+        _filter_start(prm, x, P, z0, z1)
     elif valid and st["started"]:
         sl.update_k(prm, x, P, z0, z1)
-    x[4] = sl.lam_in_set_k(prm, x[4])
+    x[X_LAM] = sl.lam_in_set_k(prm, x[X_LAM])
     st["started"] = st["started"] or valid
     # to the present: F keeps lam's row of the identity, so of the covariance only lam's
     # variance is needed, and it grows by the process noise alone
     now = st["x_now"]
-    for r in range(5):
+    for r in range(N_X):
         now[r] = x[r]
     L = hist.shape[0] - 1
     for j in range(1, L + 1):
         sl.predict_mean_k(now, hist[j, 0], hist[j, 1], T)
     v, omega, clamped = 0.0, 0.0, False
     if st["started"]:
-        v, omega = sl.command_k(prm, now, P[4, 4] + L * prm["lam_psd"] * T, t)
+        v, omega = sl.command_k(prm, now, P[X_LAM, X_LAM] + L * prm["lam_psd"] * T, t)
         d0, d1 = decay_k(prm, t)
         lo0, lo1, hi0, hi1 = law_funnel_d(prm, d0, d1)
-        e0 = now[0] - prm["s_star"][0]
-        e1 = now[1] - prm["s_star"][1]
+        e0 = now[X_P] - prm["s_star"][0]
+        e1 = now[X_Q] - prm["s_star"][1]
         clamped = e0 <= lo0 or e0 >= hi0 or e1 <= lo1 or e1 >= hi1
     return v, omega, clamped
 
@@ -228,28 +265,17 @@ def _certified_law(prm, st, z0: float, z1: float, valid: bool, t: float):
 
 
 @kernel
-def step_k(prm, st, z0: float, z1: float, t: float):
-    """One camera frame of one follower at the present time ``t`` (when its command goes out): the measurement
-    ``(z0, z1)`` (normalized, NaN when not detected) captured ``latency`` frames earlier, at ``t - latency T``.
+def _estimate(prm, st, t: float) -> tuple[float, float]:
+    """The time since the last frame (limited to ``[0, MAX_GAP_FRAMES T]``) and the paper law's lam_hat moved
+    over it by Euler, projected exactly: ``(gap, lam_hat)``."""
+    gap = clip_k(t - st["t_prev"], 0.0, MAX_GAP_FRAMES * prm["frame_period"]) if math.isfinite(st["t_prev"]) else 0.0
+    return gap, project_k(prm, st["lam_hat"] + gap * st["rate_prev"])
 
-    Updates the state record ``st`` in place; returns
-    ``(v, omega, valid, saturated, clamped, lam_hat, s_hat_p, s_hat_q, v_raw, omega_raw)``: the
-    command sent, whether the measurement was used, whether the command was limited, whether
-    the law's error was outside its funnel, its estimate of 1/h, the feature it acted on, and
-    the command before the limits.
-    """
-    T = prm["frame_period"]
-    t = max(t, 0.0) if math.isfinite(t) else 0.0
-    law = prm["law"]
-    if law == Law.CERTIFIED:  # a detector's error within its bound may put z just outside the image (docs/certified.md)
-        z0, z1 = cl.image_clip_k(prm, z0, z1)
-    valid = in_image_k(prm, z0, z1)
-    st["lost"] = 0 if valid else st["lost"] + 1
-    within = st["lost"] <= prm["max_lost"]
-    # the paper law's lam_hat by Euler over the frame, exact projection
-    gap = clip_k(t - st["t_prev"], 0.0, MAX_GAP_FRAMES * T) if math.isfinite(st["t_prev"]) else 0.0
-    lam_hat = project_k(prm, st["lam_hat"] + gap * st["rate_prev"])
-    # coasting paper / ibvs: the last measurement moved by (14) with the last command, no leader term
+
+@kernel
+def _acted_feature(prm, st, z0: float, z1: float, valid: bool, gap: float, lam_hat: float) -> tuple[float, float]:
+    """The feature the unfiltered laws act on: the measurement, or when lost (coasting paper / ibvs) the last
+    measurement moved by (14) with the last command over ``gap``, no leader term; kept in ``st["s_last"]``."""
     s_last = st["s_last"]
     lam_pred = bl.coast_lam_k(prm, lam_hat)
     r0, r1 = own_rate_k(s_last[0], s_last[1], lam_pred * st["cmd"][0], st["cmd"][1])
@@ -257,13 +283,22 @@ def step_k(prm, st, z0: float, z1: float, t: float):
     s0, s1 = (z0, z1) if valid else (c0, c1)
     if valid:
         s_last[0], s_last[1] = z0, z1
-    elif not filtered_k(law):
+    elif not filtered_k(prm["law"]):
         s_last[0], s_last[1] = c0, c1
+    return s0, s1
+
+
+@kernel
+def _law_command(prm, st, s0: float, s1: float, z0: float, z1: float, valid: bool, t: float, lam_hat: float):
+    """The follower's law on this frame (:class:`~visform.control.records.Law`): ``(v, omega, rate, clamped, lam,
+    s0, s1)``, the command, the paper law's adaptation rate, whether its error was outside its funnel, its
+    estimate of 1/h and the feature it acted on (the filtered laws: their present estimate)."""
+    law = prm["law"]
     v, omega, rate, clamped, lam_out = 0.0, 0.0, 0.0, False, 0.0
     if law == Law.PAPER:
-        out = ppc_k(prm, s0, s1, t, lam_hat)
-        v, omega, clamped, lam_out = out[0], out[1], out[3], lam_hat
-        rate = out[2] if valid else 0.0
+        law_out = ppc_k(prm, s0, s1, t, lam_hat)
+        v, omega, clamped, lam_out = law_out.v, law_out.omega, law_out.clamped, lam_hat
+        rate = law_out.rate if valid else 0.0
     elif law == Law.IBVS:
         v, omega = ibvs_k(prm, s0, s1)
         lam_out = prm["lam_ibvs"]
@@ -273,30 +308,68 @@ def step_k(prm, st, z0: float, z1: float, t: float):
     elif law == Law.CBF:
         v, omega, clamped = bl.cbf_k(prm, s0, s1, bl.cbf_horizon_k(prm))  # clamped: the filter changed the IBVS command
         lam_out = prm["lam_ibvs"]
-    elif law == Law.SAMPLED:
-        v, omega, clamped = _sampled_law(prm, st, z0, z1, valid, t)
-        s0, s1, lam_out = st["x_now"][0], st["x_now"][1], st["x_now"][4]
     else:
-        v, omega, clamped = _certified_law(prm, st, z0, z1, valid, t)
-        s0, s1, lam_out = st["x_now"][0], st["x_now"][1], st["x_now"][4]
-    if not valid and law != Law.CERTIFIED:  # the certified law carries its box through lost frames
+        if law == Law.SAMPLED:
+            v, omega, clamped = _sampled_law(prm, st, z0, z1, valid, t)
+        else:
+            v, omega, clamped = _certified_law(prm, st, z0, z1, valid, t)
+        now = st["x_now"]
+        s0, s1, lam_out = now[X_P], now[X_Q], now[X_LAM]
+    return v, omega, rate, clamped, lam_out, s0, s1
+
+
+@kernel
+def _on_lost(prm, st, v: float, omega: float, valid: bool, within: bool) -> tuple[float, float]:
+    """A lost ball's command (``on_lost``, for at most ``max_lost`` frames: ``within``); the certified law carries
+    its box through lost frames and keeps its own command."""
+    if not valid and prm["law"] != Law.CERTIFIED:
         mode = prm["on_lost"]
         if not within or mode == OnLost.STOP:
-            v, omega = 0.0, 0.0
-        elif mode == OnLost.HOLD:
-            v, omega = st["cmd"][0], st["cmd"][1]
-    nv, nw, sat = saturate_k(prm, v, omega, st["cmd"][0], st["cmd"][1])
+            return 0.0, 0.0
+        if mode == OnLost.HOLD:
+            return st["cmd"][0], st["cmd"][1]
+    return v, omega
+
+
+@kernel
+def _push_command(st, v: float, omega: float) -> None:
+    """The command sent this frame into the state: the command history (oldest first, the velocities of the
+    plant's lag with it) and ``st["cmd"]``."""
     hist, uah = st["hist"], st["ua_hist"]
-    for j in range(hist.shape[0] - 1):
+    last = hist.shape[0] - 1
+    for j in range(last):
         hist[j, 0], hist[j, 1] = hist[j + 1, 0], hist[j + 1, 1]
         uah[j, 0], uah[j, 1] = uah[j + 1, 0], uah[j + 1, 1]
-    hist[hist.shape[0] - 1, 0], hist[hist.shape[0] - 1, 1] = nv, nw
-    uah[hist.shape[0] - 1, 0], uah[hist.shape[0] - 1, 1] = st["ua"][0], st["ua"][1]
-    st["cmd"][0], st["cmd"][1] = nv, nw
+    hist[last, 0], hist[last, 1] = v, omega
+    uah[last, 0], uah[last, 1] = st["ua"][0], st["ua"][1]
+    st["cmd"][0], st["cmd"][1] = v, omega
+
+
+@kernel
+def step_k(prm, st, z0: float, z1: float, t: float) -> Step:
+    """One camera frame of one follower at the present time ``t`` (when its command goes out): the measurement
+    ``(z0, z1)`` (normalized, NaN when not detected) captured ``latency`` frames earlier, at ``t - latency T``.
+
+    Updates the state record ``st`` in place; returns the :class:`Step`: the command sent, whether the
+    measurement was used, whether the command was limited, whether the law's error was outside its funnel, its
+    estimate of 1/h, the feature it acted on, and the command before the limits.
+    """
+    t = max(t, 0.0) if math.isfinite(t) else 0.0
+    if prm["law"] == Law.CERTIFIED:  # a detector's error within its bound may put z just outside the image
+        z0, z1 = cl.image_clip_k(prm, z0, z1)  # (docs/certified.md)
+    valid = in_image_k(prm, z0, z1)
+    st["lost"] = 0 if valid else st["lost"] + 1
+    within = st["lost"] <= prm["max_lost"]
+    gap, lam_hat = _estimate(prm, st, t)
+    s0, s1 = _acted_feature(prm, st, z0, z1, valid, gap, lam_hat)
+    v, omega, rate, clamped, lam_out, s0, s1 = _law_command(prm, st, s0, s1, z0, z1, valid, t, lam_hat)
+    v, omega = _on_lost(prm, st, v, omega, valid, within)
+    nv, nw, sat = saturate_k(prm, v, omega, st["cmd"][0], st["cmd"][1])
+    _push_command(st, nv, nw)
     st["t_prev"] = t
     st["lam_hat"] = lam_hat
     st["rate_prev"] = rate
-    return nv, nw, valid, sat, clamped, lam_out, s0, s1, v, omega
+    return Step(nv, nw, valid, sat, clamped, lam_out, s0, s1, v, omega)
 
 
 @kernel
@@ -309,11 +382,11 @@ def predicted_next_k(prm, st) -> tuple[float, float]:
         if not st["started"]:
             return math.nan, math.nan
         now = st["x_now"]  # scratch: step_k refills it from x each frame
-        for r in range(5):
+        for r in range(N_X):
             now[r] = st["x"][r]
         for j in range(st["hist"].shape[0]):
             sl.predict_mean_k(now, st["hist"][j, 0], st["hist"][j, 1], T)
-        return now[0], now[1]
+        return now[X_P], now[X_Q]
     lam = bl.coast_lam_k(prm, st["lam_hat"])
     s = st["s_last"]
     r0, r1 = own_rate_k(s[0], s[1], lam * st["cmd"][0], st["cmd"][1])
@@ -327,15 +400,18 @@ def predicted_many_k(prm, st, out) -> None:
         out[j, 0], out[j, 1] = predicted_next_k(prm[j], st[j])
 
 
+# loop_step's columns: a Step, the frames lost, the law's funnel (lower_p, lower_q, upper_p, upper_q)
+(C_LOST, C_LO_P, C_LO_Q, C_HI_P, C_HI_Q) = range(N_STEP, N_STEP + 5)
+N_STEP_COLS = N_STEP + 5
+
+
 @kernel
 def _step_many(prm, st, z, t, out) -> None:
     for i in range(prm.shape[0]):
-        r = step_k(prm[i], st[i], z[i, 0], z[i, 1], t[i])
-        out[i, 0], out[i, 1], out[i, 2], out[i, 3], out[i, 4] = r[0], r[1], r[2], r[3], r[4]
-        out[i, 5], out[i, 6], out[i, 7], out[i, 8], out[i, 9] = r[5], r[6], r[7], r[8], r[9]
-        out[i, 10] = st[i]["lost"]
+        store_step_k(out[i], step_k(prm[i], st[i], z[i, 0], z[i, 1], t[i]))
+        out[i, C_LOST] = st[i]["lost"]
         lo0, lo1, hi0, hi1 = law_funnel_k(prm[i], max(t[i], 0.0) if math.isfinite(t[i]) else 0.0)
-        out[i, 11], out[i, 12], out[i, 13], out[i, 14] = lo0, lo1, hi0, hi1
+        out[i, C_LO_P], out[i, C_LO_Q], out[i, C_HI_P], out[i, C_HI_Q] = lo0, lo1, hi0, hi1
 
 
 @kernel
@@ -489,14 +565,15 @@ def loop_step(params: np.ndarray, state: np.ndarray, z: ArrayLike, t: ArrayLike)
     st = np.array(state, copy=True)
     zz = np.ascontiguousarray(np.broadcast_to(np.asarray(z, float), shape + (2,))).reshape(-1, 2)
     tt = np.ascontiguousarray(np.broadcast_to(np.asarray(t, float), shape)).reshape(-1)
-    out = np.empty((zz.shape[0], 15))
+    out = np.empty((zz.shape[0], N_STEP_COLS))
     with np.errstate(all="ignore"):
         _step_many(params.reshape(-1), st.reshape(-1), zz, tt, out)
-    out = out.reshape(shape + (15,))
-    s_hat = out[..., 6:8]
-    info = StepInfo(out[..., 2] > 0, out[..., 3] > 0, out[..., 4] > 0, out[..., 5], s_hat, s_hat - params["s_star"],
-                    out[..., 11:13], out[..., 13:15], out[..., 10].astype(int), out[..., 8:10])
-    return out[..., 0:2], st, info
+    out = out.reshape(shape + (N_STEP_COLS,))
+    s_hat = out[..., I_SP:I_SQ + 1]
+    info = StepInfo(out[..., I_VALID] > 0, out[..., I_SAT] > 0, out[..., I_CLAMPED] > 0, out[..., I_LAM], s_hat,
+                    s_hat - params["s_star"], out[..., C_LO_P:C_LO_Q + 1], out[..., C_HI_P:C_HI_Q + 1],
+                    out[..., C_LOST].astype(int), out[..., I_VRAW:I_WRAW + 1])
+    return out[..., I_V:I_W + 1], st, info
 
 
 @kernel
@@ -533,6 +610,5 @@ def _funnel_batch(many, params: np.ndarray, t: ArrayLike) -> tuple[Array, Array]
     return out[..., 0:2], out[..., 2:4]
 
 
-__all__ = ["LAWS", "ON_LOST", "PARAMS", "StepInfo", "initial_state", "law_funnel", "loop_step", "make_loop_params",
-           "paper_funnel",
-           "step_k"]
+__all__ = ["LAWS", "ON_LOST", "PARAMS", "STEP_COLUMNS", "Step", "StepInfo", "initial_state", "law_funnel", "loop_step",
+           "make_loop_params", "paper_funnel", "step_k", "store_step_k"]

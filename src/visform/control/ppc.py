@@ -7,24 +7,19 @@ follower's :data:`~visform.control.records.PARAMS` record; the per-frame control
 
 Edges, handled in the law itself so a robot gets the same behaviour:
 
-* a non-finite measurement or time, or a measurement outside the image: the
-  command is (0, 0), the adaptation rate 0, and ``valid`` is False in the
-  diagnostics (the robot loop treats it as a lost ball); a negative time is
-  taken as 0, where the funnel starts;
-* ``xi`` outside the open funnel ``(-C_lo, C_hi)``, where (22) is a log of a
-  negative number: ``xi`` is clamped to a point ``XI_MARGIN (C_lo + C_hi)``
-  inside the edge, so eps and J are large but finite, and ``clamped`` is set;
-* ``|q|`` below ``Q_MIN`` (G singular, det G = -q^2): q is replaced by
-  ``sgn(h) Q_MIN`` in G^-1 and g;
+* a non-finite measurement or time, or a measurement outside the image: the command is (0, 0), the adaptation
+  rate 0, and ``valid`` is False in the diagnostics (the robot loop treats it as a lost ball); a negative time
+  is taken as 0, where the funnel starts;
+* ``xi`` outside the open funnel ``(-C_lo, C_hi)``, where (22) is a log of a negative number: ``xi`` is clamped
+  to a point ``XI_MARGIN (C_lo + C_hi)`` inside the edge, so eps and J are large but finite, ``clamped`` set;
+* ``|q|`` below ``Q_MIN`` (G singular, det G = -q^2): q is replaced by ``sgn(h) Q_MIN`` in G^-1 and g;
 * ``lam_hat`` is used projected onto ``1/h_max <= sgn(h) lam_hat <= 1/h_min``.
 
-The projection of (27) switches the adaptation off exactly at the bound, which
-makes the closed loop's right-hand side discontinuous; a stiff integrator then
-stalls with steps of 1e-8 s while lam_hat sits on the bound (as it does in
-Fig. 5). The law therefore scales an outward rate by ``dist / layer`` within a
-boundary layer of width ``PROJECTION_LAYER (1/h_min - 1/h_max)`` inside the
-bound: a Lipschitz projection (docs/errata.md) that keeps lam_hat in the set and
-the term ``(gamma eps^T J g v - lam_hat') lam_tilde <= 0`` of the proof whenever
+The projection of (27) switches the adaptation off exactly at the bound: the closed loop's right-hand side is
+discontinuous, and a stiff integrator stalls (steps of 1e-8 s) while lam_hat sits on the bound, as in Fig. 5. The
+law scales an outward rate by ``dist / layer`` within a boundary layer of width
+``PROJECTION_LAYER (1/h_min - 1/h_max)`` inside the bound: a Lipschitz projection (docs/errata.md) that keeps
+lam_hat in the set and the proof's term ``(gamma eps^T J g v - lam_hat') lam_tilde <= 0`` whenever
 the true ``|1/h|`` lies outside that thin layer. ``PROJECTION_LAYER = 0`` gives (27).
 """
 
@@ -112,8 +107,7 @@ def funnel_at_k(prm, t: float) -> tuple[float, float, float, float, float, float
 
 @kernel
 def clamped_k(e: float, lower: float, upper: float) -> tuple[float, bool]:
-    """The error clamped ``XI_MARGIN (L + U)`` inside the open funnel ``lower < e < upper``:
-    ``(e_clamped, clamped)``."""
+    """The error clamped ``XI_MARGIN (L + U)`` inside the open funnel ``lower < e < upper``: ``(e_c, clamped)``."""
     L = -lower
     m = XI_MARGIN * (L + upper)
     c = clip_k(e, m - L, upper - m)
@@ -147,14 +141,28 @@ def command_from_eps_k(prm, s0: float, s1: float, lam_hat: float, c0: float, c1:
     return v, wbar, rate * scale, J0, J1, lam
 
 
+class LawResult(NamedTuple):
+    """What :func:`ppc_k` computed for one follower, pairs per image coordinate (numba lowers it as a tuple)."""
+
+    v: float  # the command (25)
+    omega: float
+    rate: float  # lam_hat' of (27), after the projection
+    clamped: bool  # xi was outside the funnel
+    valid: bool  # the measurement was finite and in the image, the time finite
+    e: tuple[float, float]  # the image error (15)
+    xi: tuple[float, float]  # e / rho, before clamping
+    eps: tuple[float, float]  # the transformed error (22)
+    J: tuple[float, float]  # d eps / d e
+    rho: tuple[float, float]  # the performance function (17)
+    lam: float  # the estimate used (projected)
+
+
 @kernel
-def ppc_k(prm, s0: float, s1: float, t: float, lam_hat: float):
+def ppc_k(prm, s0: float, s1: float, t: float, lam_hat: float) -> LawResult:
     """The adaptive law (25)-(27) for one follower at measurement ``(s0, s1)``, time ``t``, estimate ``lam_hat``.
 
-    The funnel at ``t`` (:func:`funnel_at_k`), the transformed error (22) (:func:`visform.funnel.eps_k`) of the
-    clamped error (:func:`clamped_k`), then :func:`command_from_eps_k`. Returns
-    ``(v, omega, rate, clamped, valid, e0, e1, xi0, xi1, eps0, eps1, J0, J1, rho0, rho1, lam)``.
-    """
+    The funnel (:func:`funnel_at_k`), (22) (:func:`visform.funnel.eps_k`) of the clamped error (:func:`clamped_k`),
+    then :func:`command_from_eps_k`: the :class:`LawResult`."""
     valid = in_image_k(prm, s0, s1) and math.isfinite(t)
     if not valid:
         s0 = prm["s_star"][0]
@@ -171,20 +179,25 @@ def ppc_k(prm, s0: float, s1: float, t: float, lam_hat: float):
     v, wbar, rate, J0, J1, lam = command_from_eps_k(prm, s0, s1, lam_hat, c0, c1, eps0, eps1, lo0, lo1, hi0, hi1)
     if not valid:
         v, wbar, rate = 0.0, 0.0, 0.0
-    return (v, wbar, rate, cl0 or cl1, valid, e0, e1, e0 / rho0, e1 / rho1, eps0, eps1, J0, J1, rho0, rho1, lam)
+    return LawResult(v, wbar, rate, cl0 or cl1, valid, (e0, e1), (e0 / rho0, e1 / rho1), (eps0, eps1), (J0, J1),
+                     (rho0, rho1), lam)
 
 
-def _ppc_into(prm, s, t, lam_hat, out, flags, i):  # pragma: no cover - compiled into the two loops below
+# ppc_law's columns: v, omega, rate, the diagnostics' pairs (e, xi, eps, J, rho), lam, the funnel (lower, upper)
+(O_V, O_W, O_RATE, O_E, O_XI, O_EPS, O_J, O_RHO, O_LAM, O_LOWER, O_UPPER) = (0, 1, 2, 3, 5, 7, 9, 11, 13, 14, 16)
+N_OUT = 18
+PARALLEL_FROM = 20_000  # followers: below, starting the threads costs more than it saves
+
+
+@kernel
+def _ppc_into(prm, s, t, lam_hat, out, flags, i):
     r = ppc_k(prm[i], s[i, 0], s[i, 1], t[i], lam_hat[i])
-    out[i, 0], out[i, 1], out[i, 2] = r[0], r[1], r[2]
-    flags[i, 0], flags[i, 1] = r[3], r[4]
-    out[i, 3], out[i, 4], out[i, 5], out[i, 6], out[i, 7], out[i, 8] = r[5], r[6], r[7], r[8], r[9], r[10]
-    out[i, 9], out[i, 10], out[i, 11], out[i, 12], out[i, 13] = r[11], r[12], r[13], r[14], r[15]
-    d0, d1 = decay_k(prm[i], max(t[i], 0.0) if math.isfinite(t[i]) and r[4] else 0.0)
-    out[i, 14], out[i, 15], out[i, 16], out[i, 17] = law_bounds_k(prm[i], d0, d1)
-
-
-_ppc_into = kernel(_ppc_into)
+    o = out[i]
+    o[O_V], o[O_W], o[O_RATE], flags[i, 0], flags[i, 1], o[O_LAM] = r.v, r.omega, r.rate, r.clamped, r.valid, r.lam
+    for k, pair in ((O_E, r.e), (O_XI, r.xi), (O_EPS, r.eps), (O_J, r.J), (O_RHO, r.rho)):
+        o[k], o[k + 1] = pair
+    d0, d1 = decay_k(prm[i], max(t[i], 0.0) if math.isfinite(t[i]) and r.valid else 0.0)
+    o[O_LOWER], o[O_LOWER + 1], o[O_UPPER], o[O_UPPER + 1] = law_bounds_k(prm[i], d0, d1)
 
 
 @kernel
@@ -197,167 +210,6 @@ def _ppc_many(prm, s, t, lam_hat, out, flags):
 def _ppc_many_parallel(prm, s, t, lam_hat, out, flags):
     for i in prange(prm.shape[0]):
         _ppc_into(prm, s, t, lam_hat, out, flags, i)
-
-
-PARALLEL_FROM = 20_000  # followers: below, starting the threads costs more than it saves
-SHARED_FROM = 8  # followers per record from which ppc_commands takes the two-pass path around numpy's log
-
-
-@kernel(parallel=True)
-def _commands_shared(prm, kind, s, t, lam_hat, out):
-    for i in prange(s.shape[0]):
-        r = ppc_k(prm[kind[i]], s[i, 0], s[i, 1], t[0] if t.shape[0] == 1 else t[i], lam_hat[i])
-        out[i, 0], out[i, 1], out[i, 2] = r[0], r[1], r[2]
-
-
-@kernel(parallel=True)
-def _funnel_table(prm, t: float, F) -> None:
-    for k in prange(prm.shape[0]):
-        F[k, 0], F[k, 1], F[k, 2], F[k, 3], F[k, 4], F[k, 5], F[k, 6], F[k, 7] = funnel_at_k(prm[k], t)
-
-
-@kernel(inline=True)
-def lean_arg_k(prm, F, s0: float, s1: float) -> tuple[float, float]:
-    """Pass 1 of the shared-time lean law for one follower: (22)'s log arguments at the clamped errors, with
-    the funnel ``F`` of its record (:func:`funnel_at_k`); 1 where the measurement is not in the image (a finite
-    placeholder: numpy's logarithm takes a slow path for NaN, 6x slower with half the balls lost, measured)."""
-    c0 = clamped_k(s0 - prm["s_star"][0], F[2], F[4])[0]
-    c1 = clamped_k(s1 - prm["s_star"][1], F[3], F[5])[0]
-    if not in_image_k(prm, s0, s1):
-        return 1.0, 1.0
-    return funnel.eps_arg_k(c0, -F[2], F[4]), funnel.eps_arg_k(c1, -F[3], F[5])  # (22) up to its log and offset
-
-
-@kernel(inline=True)
-def lean_command_k(prm, F, s0: float, s1: float, lam_hat: float, log0: float, log1: float):
-    """Pass 2: ``(v, omega, rate)`` from the logarithms of pass 1's arguments (numpy's, in between); the clamped
-    errors again (cheaper than storing them); zero where the measurement is not in the image."""
-    c0 = clamped_k(s0 - prm["s_star"][0], F[2], F[4])[0]
-    c1 = clamped_k(s1 - prm["s_star"][1], F[3], F[5])[0]
-    r = command_from_eps_k(prm, s0, s1, lam_hat, c0, c1, log0 - F[6], log1 - F[7], F[2], F[3], F[4], F[5])
-    if not in_image_k(prm, s0, s1):
-        return 0.0, 0.0, 0.0
-    return r[0], r[1], r[2]
-
-
-# The lean passes run on flat views (s: 2n, A: 2n, out: 3n; 2-D indexing stops the vectorizer), in one of two
-# loops around the same kernels: per follower, reading its record through kind, or per run of followers that
-# share a record (kind constant over the run), where the record is read once and the compiler vectorizes the
-# loop (lean_*_k are inlined, and a select replaces their branches).
-@kernel
-def _args_run(prm, F, s, A) -> None:
-    for i in range(A.shape[0] // 2):
-        A[2 * i], A[2 * i + 1] = lean_arg_k(prm, F, s[2 * i], s[2 * i + 1])
-
-
-@kernel
-def _commands_run(prm, F, s, lam_hat, A, out) -> None:
-    for i in range(lam_hat.shape[0]):
-        out[3 * i], out[3 * i + 1], out[3 * i + 2] = lean_command_k(prm, F, s[2 * i], s[2 * i + 1], lam_hat[i],
-                                                                    A[2 * i], A[2 * i + 1])
-
-
-@kernel(parallel=True)
-def _args_each(prm, F, kind, s, A) -> None:
-    """Pass 1 a follower at a time, its record through ``kind``."""
-    for i in prange(kind.shape[0]):
-        A[2 * i], A[2 * i + 1] = lean_arg_k(prm[kind[i]], F[kind[i]], s[2 * i], s[2 * i + 1])
-
-
-@kernel(parallel=True)
-def _commands_each(prm, F, kind, s, lam_hat, A, out) -> None:
-    """Pass 2 a follower at a time."""
-    for i in prange(kind.shape[0]):
-        out[3 * i], out[3 * i + 1], out[3 * i + 2] = lean_command_k(prm[kind[i]], F[kind[i]], s[2 * i], s[2 * i + 1],
-                                                                    lam_hat[i], A[2 * i], A[2 * i + 1])
-
-
-@kernel(parallel=True)
-def _lean_runs(second: bool, prm, F, kind, s, lam_hat, A, out, chunk: int) -> None:
-    """Pass 1 or 2, a run of followers of one record at a time, ``chunk`` followers per parallel task."""
-    n = kind.shape[0]
-    for c in prange((n + chunk - 1) // chunk):
-        a, stop = c * chunk, min(c * chunk + chunk, n)
-        while a < stop:
-            k = kind[a]
-            b = a + 1
-            while b < stop and kind[b] == k:
-                b += 1
-            if second:
-                _commands_run(prm[k], F[k], s[2 * a:2 * b], lam_hat[a:b], A[2 * a:2 * b], out[3 * a:3 * b])
-            else:
-                _args_run(prm[k], F[k], s[2 * a:2 * b], A[2 * a:2 * b])
-            a = b
-
-
-@kernel
-def runs_at_most(kind, limit: int) -> bool:
-    """Whether ``kind`` is at most ``limit`` runs of equal entries (it stops counting past the limit)."""
-    r = 1 if kind.shape[0] else 0
-    for i in range(1, kind.shape[0]):
-        r += kind[i] != kind[i - 1]
-        if r > limit:
-            return False
-    return True
-
-
-LEAN_CHUNK = 16_384  # followers per parallel task of the lean passes
-RUNS_FROM = 32  # mean run length of kind from which the lean passes loop per run
-
-
-def ppc_commands(params: np.ndarray, s: ArrayLike, t: ArrayLike, lam_hat: ArrayLike,
-                 kind: ArrayLike | None = None) -> tuple[Array, Array, Array]:
-    """``(v, omega, lam_hat')`` of :func:`ppc_k` for a flat batch of n followers, on all cores, no diagnostics.
-
-    Large batches are mostly many copies of a few followers (a sweep runs one formation from many
-    starts): ``params`` may then be K records and ``kind`` (n,) the index of each follower's, so a step
-    reads its state and one index instead of a ~400-byte record. ``t`` is one time or one per follower.
-
-    With one time for all and at least SHARED_FROM followers per record, the funnel of each record is computed
-    once (:func:`funnel_at_k`) and the law runs in two compiled passes around numpy's vectorized logarithm of
-    (22) (:func:`lean_arg_k`, then :func:`lean_command_k`: :func:`clamped_k`, :func:`visform.funnel.eps_arg_k`
-    and :func:`command_from_eps_k`, the functions :func:`ppc_k` composes). numpy's logarithm may differ from the
-    C library's in the last bit, so eps (22) may by an ulp of the logarithm: the commands agree within 1e-12
-    relative, and near the set point of the centered transform, where eps is the difference of two nearly equal
-    logarithms, within an absolute 1e-13 or so (an ulp of the log times the gains; ``tests/test_law.py``).
-
-    Lay the batch out record by record (``kind`` sorted, or runs of at least RUNS_FROM followers on average):
-    the passes then loop over each run with its record read once, a loop the compiler vectorizes (about 1.5x
-    faster, measured in ``make bench``); any other order runs a follower at a time. Both give the same bits.
-    """
-    P = np.ascontiguousarray(np.asarray(params).view(np.ndarray).reshape(-1))
-    s = np.asarray(s, float)
-    if s.ndim != 2 or s.shape[1] != 2:
-        raise ValueError(f"s: one measurement (p, q) per follower, shape (n, 2), got {s.shape}")
-    s = np.ascontiguousarray(s)
-    n = s.shape[0]
-    if kind is not None and np.asarray(kind).dtype.kind not in "iu":
-        raise ValueError(f"kind: integer indices, got {np.asarray(kind).dtype}")
-    kind = np.arange(n) if kind is None else np.ascontiguousarray(kind, np.int64).reshape(-1)
-    if kind.shape != (n,) or (n and (kind.min() < 0 or kind.max() >= P.shape[0])):
-        raise ValueError(f"kind: one index in [0, {P.shape[0]}) per follower")
-    out = np.empty((n, 3))
-    tt = np.ascontiguousarray(np.asarray(t, float).reshape(-1))
-    if tt.shape[0] not in (1, n):
-        raise ValueError(f"t: one time, or one per follower ({n}), got {tt.shape[0]}")
-    lam = np.ascontiguousarray(np.broadcast_to(np.asarray(lam_hat, float), (n,)))
-    with np.errstate(all="ignore"):
-        if tt.shape[0] != 1 or not np.isfinite(tt[0]) or SHARED_FROM * P.shape[0] > n:
-            _commands_shared(P, kind, s, tt, lam, out)  # one pass: each record read once
-            return out[:, 0], out[:, 1], out[:, 2]
-        F = np.empty((P.shape[0], 8))
-        _funnel_table(P, max(float(tt[0]), 0.0), F)
-        A = np.empty(2 * n)  # pass 1's log arguments, then their logarithms
-        s_flat, out_flat = s.reshape(-1), out.reshape(-1)
-        if runs_at_most(kind, n // RUNS_FROM):
-            _lean_runs(False, P, F, kind, s_flat, lam, A, out_flat, LEAN_CHUNK)
-            np.log(A, out=A)
-            _lean_runs(True, P, F, kind, s_flat, lam, A, out_flat, LEAN_CHUNK)
-        else:
-            _args_each(P, F, kind, s_flat, A)
-            np.log(A, out=A)
-            _commands_each(P, F, kind, s_flat, lam, A, out_flat)
-    return out[:, 0], out[:, 1], out[:, 2]
 
 
 class Diagnostics(NamedTuple):
@@ -389,17 +241,17 @@ def ppc_law(params: np.ndarray, s: ArrayLike, t: ArrayLike, lam_hat: ArrayLike) 
     shape = np.broadcast_shapes(params.shape, s.shape[:-1], np.shape(t), np.shape(lam_hat))
     flat = lambda a, tail=(): np.ascontiguousarray(np.broadcast_to(a, shape + tail)).reshape((-1,) + tail)  # noqa: E731
     P = flat(params)
-    out = np.empty((P.shape[0], 18))
+    out = np.empty((P.shape[0], N_OUT))
     flags = np.empty((P.shape[0], 2), bool)
     with np.errstate(all="ignore"):
         many = _ppc_many_parallel if P.shape[0] >= PARALLEL_FROM else _ppc_many
         many(P, flat(s, (2,)), flat(np.asarray(t, float)), flat(np.asarray(lam_hat, float)), out, flags)
-    out = out.reshape(shape + (18,))
+    out = out.reshape(shape + (N_OUT,))
     flags = flags.reshape(shape + (2,))
     pair = lambda k: out[..., k:k + 2]  # noqa: E731
-    diag = Diagnostics(pair(3), pair(5), pair(7), pair(9), pair(11), pair(14), pair(16), out[..., 13], flags[..., 0],
-                       flags[..., 1])
-    return LawOutput(out[..., 0], out[..., 1], out[..., 2], diag)
+    diag = Diagnostics(pair(O_E), pair(O_XI), pair(O_EPS), pair(O_J), pair(O_RHO), pair(O_LOWER), pair(O_UPPER),
+                       out[..., O_LAM], flags[..., 0], flags[..., 1])
+    return LawOutput(out[..., O_V], out[..., O_W], out[..., O_RATE], diag)
 
 
 def project_lam_hat(params: np.ndarray, lam_hat: ArrayLike) -> Array:
@@ -410,21 +262,10 @@ def project_lam_hat(params: np.ndarray, lam_hat: ArrayLike) -> Array:
     return hs * a
 
 
-def make_params(
-    s_star: ArrayLike,
-    fov: ArrayLike,
-    *,
-    k1: ArrayLike,
-    k2: ArrayLike,
-    gamma: ArrayLike,
-    rho_inf: ArrayLike,
-    decay: ArrayLike,
-    height_bounds: ArrayLike,
-    h_sign: ArrayLike,
-    transform: str | list[str] = "paper",
-    funnel_kind: str | list[str] = "horizon",
-    horizon_margin: ArrayLike = 0.0,
-) -> np.recarray:
+def make_params(s_star: ArrayLike, fov: ArrayLike, *, k1: ArrayLike, k2: ArrayLike, gamma: ArrayLike,
+                rho_inf: ArrayLike, decay: ArrayLike, height_bounds: ArrayLike, h_sign: ArrayLike,
+                transform: str | list[str] = "paper", funnel_kind: str | list[str] = "horizon",
+                horizon_margin: ArrayLike = 0.0) -> np.recarray:
     """:data:`PARAMS` records (the paper's law; loop fields at their defaults) from scenario-level quantities.
 
     Arguments broadcast over the batch ``s_star.shape[:-1]``; per-coordinate ones end in 2.

@@ -31,6 +31,9 @@ from visform.control.ppc import clip_k, decay_k, horizon_clip_k
 from visform.geometry import Array
 from visform.jit import kernel
 
+# the filter's state x (5,): the feature, the leader's image drift d, lam = 1/h (indices of x and of P's rows)
+X_P, X_Q, X_DP, X_DQ, X_LAM = range(5)
+N_X = 5
 N_SUBSTEPS = 4  # Euler substeps of (14) inside one frame for the filter's prediction
 
 
@@ -39,8 +42,8 @@ def predict_mean_k(x, v: float, omega: float, T: float) -> None:
     """The mean of the time update (S2): ``N_SUBSTEPS`` Euler steps of ``s' = G(s) [lam v, omega] + d`` (14)."""
     h = T / N_SUBSTEPS
     for _ in range(N_SUBSTEPS):
-        r0, r1 = own_rate_k(x[0], x[1], x[4] * v, omega)
-        x[0], x[1] = x[0] + h * (r0 + x[2]), x[1] + h * (r1 + x[3])
+        r0, r1 = own_rate_k(x[X_P], x[X_Q], x[X_LAM] * v, omega)
+        x[X_P], x[X_Q] = x[X_P] + h * (r0 + x[X_DP]), x[X_Q] + h * (r1 + x[X_DQ])
 
 
 @kernel
@@ -60,7 +63,7 @@ def predict_k(prm, x, P, v: float, omega: float, T: float) -> None:
     h = T / N_SUBSTEPS
     m00, m01, m02, m03, m04 = 1.0, 0.0, 0.0, 0.0, 0.0
     m10, m11, m12, m13, m14 = 0.0, 1.0, 0.0, 0.0, 0.0
-    p, q, lam = x[0], x[1], x[4]
+    p, q, lam = x[X_P], x[X_Q], x[X_LAM]
     lv = lam * v
     for _ in range(N_SUBSTEPS):
         # rows 0, 1 of A: [q lv + 2 p w, p lv + p w, 1, 0, p q v] and [q w, 2 q lv + p w, 0, 1, q^2 v]
@@ -74,9 +77,9 @@ def predict_k(prm, x, P, v: float, omega: float, T: float) -> None:
         m03, m13 = m03 + b00 * m03 + b01 * m13, m13 + b10 * m03 + b11 * m13 + h
         m04, m14 = m04 + b00 * m04 + b01 * m14 + h * (p * q * v), m14 + b10 * m04 + b11 * m14 + h * (q * q * v)
         r0, r1 = own_rate_k(p, q, lv, omega)
-        p, q = p + h * (r0 + x[2]), q + h * (r1 + x[3])
-    x[0] = p
-    x[1] = q
+        p, q = p + h * (r0 + x[X_DP]), q + h * (r1 + x[X_DQ])
+    x[X_P] = p
+    x[X_Q] = q
     # rows 0, 1 of F P are M P; then columns 0, 1 of (F P) F^T are (F P) M^T (P[2:, 2:] stays)
     a0 = (_row_times(m00, m01, m02, m03, m04, P, 0), _row_times(m00, m01, m02, m03, m04, P, 1),
           _row_times(m00, m01, m02, m03, m04, P, 2), _row_times(m00, m01, m02, m03, m04, P, 3),
@@ -84,7 +87,7 @@ def predict_k(prm, x, P, v: float, omega: float, T: float) -> None:
     a1 = (_row_times(m10, m11, m12, m13, m14, P, 0), _row_times(m10, m11, m12, m13, m14, P, 1),
           _row_times(m10, m11, m12, m13, m14, P, 2), _row_times(m10, m11, m12, m13, m14, P, 3),
           _row_times(m10, m11, m12, m13, m14, P, 4))
-    for r in range(2, 5):
+    for r in range(2, N_X):
         c0 = P[r, 0] * m00 + P[r, 1] * m01 + P[r, 2] * m02 + P[r, 3] * m03 + P[r, 4] * m04
         c1 = P[r, 0] * m10 + P[r, 1] * m11 + P[r, 2] * m12 + P[r, 3] * m13 + P[r, 4] * m14
         P[r, 0] = c0
@@ -93,7 +96,7 @@ def predict_k(prm, x, P, v: float, omega: float, T: float) -> None:
     P[0, 1] = a0[0] * m10 + a0[1] * m11 + a0[2] * m12 + a0[3] * m13 + a0[4] * m14
     P[1, 0] = a1[0] * m00 + a1[1] * m01 + a1[2] * m02 + a1[3] * m03 + a1[4] * m04
     P[1, 1] = a1[0] * m10 + a1[1] * m11 + a1[2] * m12 + a1[3] * m13 + a1[4] * m14
-    for c in range(2, 5):
+    for c in range(2, N_X):
         P[0, c] = a0[c]
         P[1, c] = a1[c]
     qd = prm["drift_psd"] * T
@@ -117,8 +120,8 @@ def update_k(prm, x, P, z0: float, z1: float) -> None:
     s11 = P[1, 1] + prm["meas_var"][1]
     det = s00 * s11 - s01 * s10
     i00, i01, i10, i11 = s11 / det, -s01 / det, -s10 / det, s00 / det
-    n0 = z0 - x[0]
-    n1 = z1 - x[1]
+    n0 = z0 - x[X_P]
+    n1 = z1 - x[X_Q]
     # K = P[:, :2] S^-1, and rows 0, 1 of P before the update (tuples: registers, no allocation)
     k0 = (P[0, 0] * i00 + P[0, 1] * i10, P[1, 0] * i00 + P[1, 1] * i10, P[2, 0] * i00 + P[2, 1] * i10,
           P[3, 0] * i00 + P[3, 1] * i10, P[4, 0] * i00 + P[4, 1] * i10)
@@ -126,10 +129,10 @@ def update_k(prm, x, P, z0: float, z1: float) -> None:
           P[3, 0] * i01 + P[3, 1] * i11, P[4, 0] * i01 + P[4, 1] * i11)
     r0 = (P[0, 0], P[0, 1], P[0, 2], P[0, 3], P[0, 4])
     r1 = (P[1, 0], P[1, 1], P[1, 2], P[1, 3], P[1, 4])
-    for r in range(5):
+    for r in range(N_X):
         x[r] += k0[r] * n0 + k1[r] * n1
-    for r in range(5):
-        for c in range(r, 5):
+    for r in range(N_X):
+        for c in range(r, N_X):
             d_rc = P[r, c] - (k0[r] * r0[c] + k1[r] * r1[c])
             d_cr = P[c, r] - (k0[c] * r0[r] + k1[c] * r1[r])
             P[r, c] = 0.5 * (d_rc + d_cr)
@@ -182,30 +185,30 @@ def command_k(prm, x, var_lam: float, t: float) -> tuple[float, float]:
     that ``v``; the law's claims need the speed limit of its precondition (S7, ``scenario.checks``).
     """
     T = prm["frame_period"]
-    e0 = x[0] - prm["s_star"][0]
-    e1 = x[1] - prm["s_star"][1]
+    e0 = x[X_P] - prm["s_star"][0]
+    e1 = x[X_Q] - prm["s_star"][1]
     d0, d1 = decay_k(prm, t + T)
     k0 = contraction_needed_k(prm, e0, 0, d0)
     k1 = contraction_needed_k(prm, e1, 1, d1)
     hs = prm["h_sign"]
-    vb_fb, w_fb = solve_k(x[0], x[1], -(k0 / T) * e0, -(k1 / T) * e1, hs)  # feedback: contract the error
-    vb_ff, w_ff = solve_k(x[0], x[1], -x[2], -x[3], hs)  # feedforward: cancel the leader's drift
-    a = hs * x[4]
+    vb_fb, w_fb = solve_k(x[X_P], x[X_Q], -(k0 / T) * e0, -(k1 / T) * e1, hs)  # feedback: contract the error
+    vb_ff, w_ff = solve_k(x[X_P], x[X_Q], -x[X_DP], -x[X_DQ], hs)  # feedforward: cancel the leader's drift
+    a = hs * x[X_LAM]
     lam_hat = hs * clip_k(a, prm["lam_lo"], prm["lam_hi"])
     lam_c = hs * clip_k(a + math.sqrt(max(var_lam, 0.0)), prm["lam_lo"], prm["lam_hi"])
     # a leader at speed <= V needs v_ff = v_l (cos th - p sin th), omega_ff = lam v_l q sin th (23): no more
     # (an estimated drift that absorbed a wrong 1/h would otherwise ask for any speed, S6)
     V = prm["leader_speed"]
-    v_ff_max = V * math.sqrt(1.0 + x[0] * x[0])
+    v_ff_max = V * math.sqrt(1.0 + x[X_P] * x[X_P])
     v_ff = clip_k(vb_ff / lam_hat, -v_ff_max, v_ff_max)
-    w_ff = clip_k(w_ff, -prm["lam_hi"] * V * abs(x[1]), prm["lam_hi"] * V * abs(x[1]))
+    w_ff = clip_k(w_ff, -prm["lam_hi"] * V * abs(x[X_Q]), prm["lam_hi"] * V * abs(x[X_Q]))
     # the speed the robot will get (S6): a v past v_max would be scaled down with omega (loop.scale_to_limits_k), so
     # that a slow robot also turned slowly and lost a ball far to the side while it crept towards it
     v = clip_k(vb_fb / lam_c + v_ff, -prm["v_max"], prm["v_max"])
     # omega of G^-1 cancels the p-motion of the vbar it assumed; v moves the image by lam_hat v instead (the
     # cautious part, the bounded feedforward, the speed limit): omega cancels that one, so p still goes where (S4)
     # sends it
-    p, q = x[0], guard_q_k(x[1], hs)
+    p, q = x[X_P], guard_q_k(x[X_Q], hs)
     w = w_fb + w_ff + p * q * (vb_fb + vb_ff - lam_hat * v) / (1.0 + p * p)
     return v, w
 
