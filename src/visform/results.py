@@ -76,16 +76,17 @@ class SimulationResult:
     # ---- metrics ---------------------------------------------------------
     def metrics(self) -> dict:
         """The numbers of metrics.json (see README, 'Metrics'), by :func:`visform.sim.metrics.accumulate_k`."""
-        from visform.sim.metrics import ACC, accumulate_series_k, follower_rows, tail_mask
+        from visform.sim.metrics import ACC, Series, accumulate_series_k, follower_rows, tail_mask
 
         fm = self.formation
         prm = np.asarray(self.loop if self.loop is not None else fm.params)
         cam = fm.camera
         acc = np.zeros(len(fm.followers), ACC)
         with np.errstate(all="ignore"):
-            accumulate_series_k(acc, prm, np.asarray(fm.height, float), self.t, self.rel,
-                                self.v[:, fm.followers], self.omega[:, fm.followers], self.clamped, self.lam_hat,
-                                tail_mask(self.t), cam.fx, cam.fy, np.ascontiguousarray(cam.fov()))
+            series = Series(self.t, self.rel, self.v[:, fm.followers], self.omega[:, fm.followers], self.clamped,
+                            self.lam_hat, tail_mask(self.t))
+            accumulate_series_k(acc, prm, np.asarray(fm.height, float), series, cam.fx, cam.fy,
+                                np.ascontiguousarray(cam.fov()))
         laws = list(self.laws) if self.laws else ["paper"] * len(fm.followers)
         rows = follower_rows(acc, self.t, fm.follower_names, [fm.names[i] for i in fm.leaders_of_followers], laws,
                              1.0 / np.asarray(fm.height, float), self.counters or None)

@@ -114,11 +114,11 @@ def _local_reach(prm, a0: float, b0: float, a1: float, b1: float, T: float) -> t
     the leader's speed bound: ``r`` with ``T max_{box + r} |s'| <= r`` per coordinate (Picard-Lindeloef); inf if
     none."""
     vx, wx = prm["v_max"], prm["omega_max"]
-    out = rates_k(prm, a0, b0, a1, b1, vx, wx)
-    r0, r1 = T * out[6], T * out[7]
+    rates = rates_k(prm, a0, b0, a1, b1, vx, wx)
+    r0, r1 = T * rates.speed_p, T * rates.speed_q
     for _ in range(60):
-        out = rates_k(prm, a0 - r0, b0 + r0, a1 - r1, b1 + r1, vx, wx)
-        n0, n1 = T * out[6], T * out[7]
+        rates = rates_k(prm, a0 - r0, b0 + r0, a1 - r1, b1 + r1, vx, wx)
+        n0, n1 = T * rates.speed_p, T * rates.speed_q
         if n0 <= r0 and n1 <= r1:
             return r0, r1
         r0, r1 = 1.25 * n0 + 1e-15, 1.25 * n1 + 1e-15
@@ -232,6 +232,76 @@ def _cell_ok(prm, lp, c, reach, m0: float, m1: float):
 
 
 @kernel
+def _copy_cell(dst, src) -> None:
+    for i in range(N_CELL):
+        dst[i] = src[i]
+
+
+@kernel
+def _split_frames(stack, n: int, c, shrink: float) -> bool:
+    """Cell ``c``'s frames split, the earlier half into ``stack[n + 1]`` (on top), the later into ``stack[n]``; False
+    when ``c`` is the open block (``kb = -1``) and already sits on the floor."""
+    if c[1] < 0:
+        if not shrink > outward_k(1.0):
+            return False
+        span = max(1.0, c[0])
+        stack[n + 1, 1] = c[0] + span - 1  # [ka, ka + span - 1] (on top) and [ka + span, inf)
+        stack[n, 0] = c[0] + span
+    else:
+        mid = math.floor(0.5 * (c[0] + c[1]))
+        stack[n + 1, 1] = mid  # the earlier half on top
+        stack[n, 0] = mid + 1
+    return True
+
+
+@kernel
+def _split_centres(stack, n: int, rect) -> None:
+    """The cell's centres split along the wider side (the clipped rectangle ``rect`` in both halves)."""
+    d = 2 if rect[1] - rect[0] >= rect[3] - rect[2] else 4
+    m = 0.5 * (rect[d - 2] + rect[d - 1])
+    for i in range(4):
+        stack[n, 2 + i] = rect[i]
+        stack[n + 1, 2 + i] = rect[i]
+    stack[n, d + 1] = m
+    stack[n + 1, d] = m
+
+
+@kernel
+def _split_velocity(stack, n: int, c, vmin: float, wmin: float) -> int:
+    """Cell ``c``'s widest velocity range (relative to ``vmin``, ``wmin``) split; the reason to give up when none is
+    wider."""
+    best, wide = -1, 1.0
+    for d in range(6, N_CELL, 2):
+        scale = vmin if d in (6, 10) else wmin
+        r = (c[d + 1] - c[d]) / scale
+        if r > wide:
+            best, wide = d, r
+    if best < 0:
+        return NO_INVARIANT if c[1] < 0 else NO_COMMAND
+    m = 0.5 * (c[best] + c[best + 1])
+    stack[n, best + 1] = m
+    stack[n + 1, best] = m
+    return OK
+
+
+@kernel
+def _split_cell(stack, n: int, c, shrink: float, rect, size: float, min_size: float, vmin: float, wmin: float) -> int:
+    """A cell ``c`` that failed split in two, into ``stack[n]`` and ``stack[n + 1]`` (on top): its frames when the
+    funnel shrinks by more than half the cell over them (or the cell is as small as the proof goes), else its
+    centres, else its velocities. ``OK``, or the reason it cannot be split."""
+    multi = c[1] < 0 or c[1] > c[0]
+    for i in range(N_CELL):
+        stack[n, i] = c[i]
+        stack[n + 1, i] = c[i]
+    if multi and (shrink > 0.5 * size or size <= min_size):  # split the frames
+        return OK if _split_frames(stack, n, c, shrink) else NO_INVARIANT
+    if size > min_size:
+        _split_centres(stack, n, rect)
+        return OK
+    return _split_velocity(stack, n, c, vmin, wmin)  # else give up on this cell
+
+
+@kernel
 def prove_k(prm, st, reach, m0: float, m1: float, blocks, min_size: float, stack, fail):
     """Step 3 by branch and bound over the cells of ``blocks`` (rows of ``N_CELL``): ``(reason, cells evaluated,
     smallest cell reached)``; ``fail`` receives the failing cell. See the module docstring."""
@@ -241,8 +311,7 @@ def prove_k(prm, st, reach, m0: float, m1: float, blocks, min_size: float, stack
     wmin = min(2 * prm["omega_max"] / 2 ** VEL_SPLITS, 0.5 * prm["alpha_max"] * T)
     n = 0
     for b in range(blocks.shape[0] - 1, -1, -1):  # the earliest block on top: the first failure is the earliest
-        for i in range(N_CELL):
-            stack[n, i] = blocks[b, i]
+        _copy_cell(stack[n], blocks[b])
         n += 1
     count = 0
     smallest = math.inf
@@ -251,8 +320,7 @@ def prove_k(prm, st, reach, m0: float, m1: float, blocks, min_size: float, stack
         c = stack[n]
         count += 1
         if count > MAX_CELLS:
-            for i in range(N_CELL):
-                fail[i] = c[i]
+            _copy_cell(fail, c)
             return UNDECIDED, count, smallest
         inside, ok, f1, f2, rect = _cell_ok(prm, lp, c, reach, m0, m1)
         if not inside or ok:
@@ -262,49 +330,13 @@ def prove_k(prm, st, reach, m0: float, m1: float, blocks, min_size: float, stack
         shrink = 0.0
         for i in range(4):
             shrink = max(shrink, abs(f1[i] - f2[i]))
-        multi = c[1] < 0 or c[1] > c[0]
         if n + 2 > stack.shape[0]:
-            for i in range(N_CELL):
-                fail[i] = c[i]
+            _copy_cell(fail, c)
             return UNDECIDED, count, smallest
-        for i in range(N_CELL):
-            stack[n, i] = c[i]
-            stack[n + 1, i] = c[i]
-        if multi and (shrink > 0.5 * size or size <= min_size):  # split the frames
-            if c[1] < 0:
-                if not shrink > outward_k(1.0):  # the block already sits on the floor
-                    for i in range(N_CELL):
-                        fail[i] = c[i]
-                    return NO_INVARIANT, count, smallest
-                span = max(1.0, c[0])
-                stack[n + 1, 1] = c[0] + span - 1  # [ka, ka + span - 1] (on top) and [ka + span, inf)
-                stack[n, 0] = c[0] + span
-            else:
-                mid = math.floor(0.5 * (c[0] + c[1]))
-                stack[n + 1, 1] = mid  # the earlier half on top
-                stack[n, 0] = mid + 1
-        elif size > min_size:  # split the centres along the wider side (the clipped rectangle in both halves)
-            d = 2 if rect[1] - rect[0] >= rect[3] - rect[2] else 4
-            m = 0.5 * (rect[d - 2] + rect[d - 1])
-            for i in range(4):
-                stack[n, 2 + i] = rect[i]
-                stack[n + 1, 2 + i] = rect[i]
-            stack[n, d + 1] = m
-            stack[n + 1, d] = m
-        else:  # split the widest velocity range, else give up on this cell
-            best, wide = -1, 1.0
-            for d in range(6, N_CELL, 2):
-                scale = vmin if d in (6, 10) else wmin
-                r = (c[d + 1] - c[d]) / scale
-                if r > wide:
-                    best, wide = d, r
-            if best < 0:
-                for i in range(N_CELL):
-                    fail[i] = c[i]
-                return (NO_INVARIANT if c[1] < 0 else NO_COMMAND), count, smallest
-            m = 0.5 * (c[best] + c[best + 1])
-            stack[n, best + 1] = m
-            stack[n + 1, best] = m
+        reason = _split_cell(stack, n, c, shrink, rect, size, min_size, vmin, wmin)
+        if reason != OK:
+            _copy_cell(fail, c)
+            return reason, count, smallest
         n += 2
     return OK, count, smallest
 

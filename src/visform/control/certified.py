@@ -32,6 +32,7 @@ Scalar kernels on one follower's :data:`~visform.control.records.PARAMS` record 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 from visform.control.ppc import decay_k
 from visform.control.records import Law
@@ -114,8 +115,21 @@ def prod_range_k(alo: float, ahi: float, blo: float, bhi: float) -> tuple[float,
     return min(min(c1, c2), min(c3, c4)), max(max(c1, c2), max(c3, c4))
 
 
+class Rates(NamedTuple):
+    """What :func:`rates_k` bounds over a feature box (numba lowers it as a tuple)."""
+
+    pq_lo: float  # the range of p q
+    pq_hi: float
+    p2_lo: float  # of p^2
+    p2_hi: float
+    q2_lo: float  # of q^2
+    q2_hi: float
+    speed_p: float  # the largest feature speed per coordinate
+    speed_q: float
+
+
 @kernel
-def rates_k(prm, plo: float, phi: float, qlo: float, qhi: float, vm: float, wm: float):
+def rates_k(prm, plo: float, phi: float, qlo: float, qhi: float, vm: float, wm: float) -> Rates:
     """Over the feature box ``[plo, phi] x [qlo, qhi]``: the ranges of ``pq``, ``p^2``, ``q^2`` (G of (23)),
     and the largest feature speed per coordinate with ``|v| <= vm``, ``|omega| <= wm``, ``|1/h| <= lam_hi``
     and the leader's image drift ``|lam f v_l|`` of (23) at its speed bound, any heading. Every output is
@@ -128,7 +142,7 @@ def rates_k(prm, plo: float, phi: float, qlo: float, qhi: float, vm: float, wm: 
     qa = max(abs(qlo), abs(qhi))
     m0 = pq * lam * vm + (1.0 + p2_hi) * wm + lam * prm["leader_speed"] * qa * math.sqrt(1.0 + p2_hi)
     m1 = q2_hi * lam * vm + pq * wm + lam * prm["leader_speed"] * q2_hi
-    return pq_lo, pq_hi, p2_lo, p2_hi, q2_lo, q2_hi, m0, m1
+    return Rates(pq_lo, pq_hi, p2_lo, p2_hi, q2_lo, q2_hi, m0, m1)
 
 
 @kernel
@@ -146,12 +160,12 @@ def enclosure_k(prm, plo: float, phi: float, qlo: float, qhi: float, vm: float, 
     s0, s1 = prm["s_star"][0], prm["s_star"][1]
     fl = cert_funnel_k(prm, math.inf)  # the weights: the feature's speeds at full speed on the funnel's floor
     im = rates_k(prm, s0 + fl[0], s0 + fl[2], s1 + fl[1], s1 + fl[3], prm["v_max"], prm["omega_max"])
-    top = max(im[6], im[7])
+    top = max(im.speed_p, im.speed_q)
     w0, w1 = 1.0, 1.0
     if math.isfinite(top) and top > 0:
-        w0, w1 = max(im[6] / top, 1e-3), max(im[7] / top, 1e-3)
+        w0, w1 = max(im.speed_p / top, 1e-3), max(im.speed_q / top, 1e-3)
     own = rates_k(prm, plo, phi, qlo, qhi, vm, wm)
-    need = max(T * own[6] / w0, T * own[7] / w1)  # every rung below need is too small (B contains E)
+    need = max(T * own.speed_p / w0, T * own.speed_q / w1)  # every rung below need is too small (B contains E)
     if not math.isfinite(need):
         return False, math.inf, math.inf
     j = 0
@@ -162,8 +176,8 @@ def enclosure_k(prm, plo: float, phi: float, qlo: float, qhi: float, vm: float, 
         r0, r1 = rho * w0, rho * w1
         if not (hs * (qlo - r1) > 0 and hs * (qhi + r1) > 0):
             break  # B reaches the horizon; every larger rung does too
-        out = rates_k(prm, plo - r0, phi + r0, qlo - r1, qhi + r1, vm, wm)
-        if T * out[6] <= r0 and T * out[7] <= r1:
+        rates = rates_k(prm, plo - r0, phi + r0, qlo - r1, qhi + r1, vm, wm)
+        if T * rates.speed_p <= r0 and T * rates.speed_q <= r1:
             return True, r0, r1
         j += 1
     return False, math.inf, math.inf
@@ -189,8 +203,7 @@ def frame_reach_k(prm, plo: float, phi: float, qlo: float, qhi: float, vm: float
         return False, 0.0, 0.0, 0.0, 0.0, math.inf, math.inf
     T = prm["frame_period"]
     qb_lo, qb_hi = qlo - r1, qhi + r1
-    out = rates_k(prm, plo - r0, phi + r0, qb_lo, qb_hi, vm, wm)
-    pq_lo, pq_hi, p2_lo, p2_hi, q2_lo, q2_hi = out[0], out[1], out[2], out[3], out[4], out[5]
+    pq_lo, pq_hi, p2_lo, p2_hi, q2_lo, q2_hi, _, _ = rates_k(prm, plo - r0, phi + r0, qb_lo, qb_hi, vm, wm)
     g00, g01, g10 = 0.5 * (pq_lo + pq_hi), 1.0 + 0.5 * (p2_lo + p2_hi), 0.5 * (q2_lo + q2_hi)
     rad00, rad01, rad10 = 0.5 * (pq_hi - pq_lo), 0.5 * (p2_hi - p2_lo), 0.5 * (q2_hi - q2_lo)
     a00, a01, a10 = max(abs(pq_lo), abs(pq_hi)), 1.0 + p2_hi, q2_hi
@@ -503,9 +516,9 @@ def width_k(prm, rect, L: int, m0: float, m1: float) -> tuple[float, float]:
         ok2, _, _, _, _, R0, R1 = frame_reach_k(prm, box[0], box[1], box[2], box[3], vm, wm, dv, dw, lag)
         if not (ok and ok2):
             return math.inf, math.inf
-        out = rates_k(prm, box[0] - r0, box[1] + r0, box[2] - r1, box[3] + r1, vm, wm)
-        w0 += max(abs(out[0]), abs(out[1])) * spread + R0 + 2 * outward_k(E + d0 + T * m0)
-        w1 += out[5] * spread + R1 + 2 * outward_k(E + d1 + T * m1)
+        rates = rates_k(prm, box[0] - r0, box[1] + r0, box[2] - r1, box[3] + r1, vm, wm)
+        w0 += max(abs(rates.pq_lo), abs(rates.pq_hi)) * spread + R0 + 2 * outward_k(E + d0 + T * m0)
+        w1 += rates.q2_hi * spread + R1 + 2 * outward_k(E + d1 + T * m1)
     return w0, w1
 
 
@@ -515,8 +528,8 @@ def feature_speeds_k(prm) -> tuple[float, float]:
     at full speed and the leader's speed bound: how far the feature can get from ``s(0)`` in a time."""
     f = cert_funnel_k(prm, 0.0)
     sp, sq = prm["s_star"][0], prm["s_star"][1]
-    out = rates_k(prm, sp + f[0], sp + f[2], sq + f[1], sq + f[3], prm["v_max"], prm["omega_max"])
-    return out[6], out[7]
+    rates = rates_k(prm, sp + f[0], sp + f[2], sq + f[1], sq + f[3], prm["v_max"], prm["omega_max"])
+    return rates.speed_p, rates.speed_q
 
 
 @kernel

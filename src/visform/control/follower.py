@@ -49,9 +49,14 @@ def _predicted(P, S):
 
 @kernel
 def _update(P, S, z0: float, z1: float, t: float):
+    """:func:`step_k` on the follower's records: its command, :class:`FollowerInfo`'s fields up to ``cmd_raw`` and the
+    certified law's flags (plain tuples: numba boxes a named tuple for Python several times slower)."""
     r = step_k(P[0], S[0], z0, z1, t)
-    f = law_funnel_k(P[0], max(t, 0.0) if math.isfinite(t) else 0.0)
-    return r, f, S[0]["lost"], (r[6] - P[0]["s_star"][0], r[7] - P[0]["s_star"][1]), S[0]["flags"]
+    lo0, lo1, hi0, hi1 = law_funnel_k(P[0], max(t, 0.0) if math.isfinite(t) else 0.0)
+    e = (r.s_p - P[0]["s_star"][0], r.s_q - P[0]["s_star"][1])
+    info = (r.valid, r.saturated, r.clamped, r.lam_hat, (r.s_p, r.s_q), e, (lo0, lo1), (hi0, hi1), S[0]["lost"],
+            (r.v_raw, r.omega_raw))
+    return r.v, r.omega, info, S[0]["flags"]
 
 
 def _positive(name: str, value: Any, *, allow_none: bool = False) -> float | None:
@@ -269,13 +274,11 @@ class Follower:
                                  f"got {type(S).__name__} {getattr(S, 'dtype', None)} {getattr(S, 'shape', None)}")
             self._step = entry_point(_update, self._records, S, z0, z1, t)
             self._step_state, self._step_dtype = S, S.dtype
-        r, f, lost, e, flags = self._step(self._records, S, z0, z1, t)
+        v, omega, fields, flags = self._step(self._records, S, z0, z1, t)
         cert = measured = None
         if self._certified:  # every frame of the certified law is certified or flagged (no box: UNCERTIFIED)
             cert, measured = not flags & UNCERTIFIED, not flags & UNMEASURED
-        info = FollowerInfo(r[2], r[3], r[4], r[5], (r[6], r[7]), e, (f[0], f[1]), (f[2], f[3]), lost, (r[8], r[9]),
-                            cert, measured)
-        return float(r[0]), float(r[1]), info
+        return float(v), float(omega), FollowerInfo(*fields, cert, measured)
 
 
 __all__ = ["Follower", "FollowerInfo"]

@@ -85,16 +85,21 @@ def _image_ratio_k(img, s0: float, s1: float, x: float, p: float, q: float) -> f
 
 
 @kernel
-def _leader_velocity_k(mode: int, ang: float, speed: float, x: float, y: float, h: float, e0: float, e1: float,
-                       r0: float, r1: float, own0: float, own1: float, c: float, s: float) -> tuple[float, float]:
-    """The leader's world velocity over a substep: ``speed`` in the direction its mode asks for.
+def _leader_velocity_k(lead, x: float, y: float, h: float, e, r, own, heading) -> tuple[float, float]:
+    """The leader's world velocity over a substep: ``lead = (mode, angle, speed)``, ``speed`` in the direction its
+    mode asks for.
 
     ``x, y`` the leader in the follower's frame, ``e`` the true image error, ``r`` its funnel ratio per coordinate,
-    ``own`` the image velocity of the follower's own motion, ``c, s`` the cosine and sine of the follower's heading.
-    A leader velocity ``(a, b)`` in the follower's frame moves the feature (``p = -y/x``, ``q = h/x``) at
+    ``own`` the image velocity of the follower's own motion, ``heading`` the cosine and sine of the follower's heading
+    (all pairs). A leader velocity ``(a, b)`` in the follower's frame moves the feature (``p = -y/x``, ``q = h/x``) at
     ``p' = (y a / x - b) / x``, ``q' = -h a / x^2``: an image direction ``w`` is pushed along fastest by the velocity
     along ``((w0 y - w1 h) / x^2, -w0 / x)``.
     """
+    mode, ang, speed = lead
+    e0, e1 = e
+    r0, r1 = r
+    own0, own1 = own
+    c, s = heading
     if not speed > 0:
         return 0.0, 0.0
     if mode == HEADING or not x > 0:
@@ -121,135 +126,239 @@ def _leader_velocity_k(mode: int, ang: float, speed: float, x: float, y: float, 
     return c * a - s * b, s * a + c * b
 
 
+class Setup(NamedTuple):
+    """What every run of a batch shares (:class:`World` as numbers): the true image ``(p_min, p_max, q_min, q_max)``,
+    the true start feature, the leader's speed bound, the detector's bound and the lag per coordinate or channel,
+    the latency, the substeps per frame."""
+
+    img: np.ndarray
+    s0: tuple[float, float]
+    speed: float
+    noise: tuple[float, float]
+    lag: tuple[float, float]
+    latency: int
+    n_sub: int
+
+
+class Plan(NamedTuple):
+    """The :class:`Choices` of a batch of runs as arrays (leading axis B)."""
+
+    lam: np.ndarray  # (B,) the true |1/h|
+    lead_mode: np.ndarray  # (B, n)
+    lead_angle: np.ndarray
+    lead_speed: np.ndarray
+    noise_mode: np.ndarray
+    noise: np.ndarray  # (B, n, 2)
+
+
+class Kin(NamedTuple):
+    """The pair's motion in a run, and what the camera would see."""
+
+    fx: float  # the follower's pose
+    fy: float
+    fth: float
+    lx: float  # the leader's position
+    ly: float
+    uav: float  # the follower's velocities (the lag's output)
+    uaw: float
+    c: float  # cos and sin of fth
+    sn: float
+    x: float  # the leader in the follower's frame
+    y: float
+    pp: float  # the true feature (NaN behind the camera)
+    qq: float
+    r0: float  # its funnel ratios
+    r1: float
+
+
+class Stats(NamedTuple):
+    """A run's result as it goes (the ``R_*`` columns)."""
+
+    worst: float
+    worst_img: float
+    cov: float
+    cov_img: float
+    pre: float
+    t_cov: float
+    t_worst: float
+    left: bool
+    left_cov: bool
+    first_unc: int
+    n_unc: int
+    n_inc: int
+    n_lost: int
+
+
 @kernel
-def _runs_k(prm, st, img, lams, s0p: float, s0q: float, V: float, nb0: float, nb1: float, tau_v: float,
-            tau_w: float, L: int, n_sub: int, lmodes, langs, lspds, nmodes, nzs, ring, frames, results) -> None:
-    """Runs (module docstring), one per candidate (leading axis B of ``lams`` and the choices): the law's record
-    ``prm[0]`` and state ``st[0]`` (re-initialized for each), the true image ``img``, ``|1/h|``, the start feature,
-    the leader's speed bound ``V``, the detector's bound ``nb``, the lag ``tau``, the latency ``L`` (``ring``
-    (L + 1, 2) scratch); ``results`` (B, N_RES) is written, ``frames`` (n, N_FRAME_COLS) with the last run's frames.
-    One kernel, not a loop over a kernel of one run: each compiled kernel that calls the law links and optimizes
-    its code again (seconds per latency)."""
-    for b in range(lams.shape[0]):
-        lam_abs = lams[b]
-        lmode, lang, lspd, nmode, nz, res = lmodes[b], langs[b], lspds[b], nmodes[b], nzs[b], results[b]
-        p = prm[0]
-        s = st[0]
-        init_state_k(p, s)
-        T = p["frame_period"]
-        sp, sq = p["s_star"][0], p["s_star"][1]
-        h = p["h_sign"] / lam_abs
-        lam = p["h_sign"] * lam_abs
-        n = lmode.shape[0]
-        fx, fy, fth = 0.0, 0.0, 0.0
-        lx = h / s0q
-        ly = -s0p * lx
-        uav, uaw = 0.0, 0.0
-        dt = T / n_sub
-        av, bv = lag_mean_k(dt, tau_v)
-        aw, bw = lag_mean_k(dt, tau_w)
-        ev = math.exp(-dt / tau_v) if tau_v > 0 else 0.0
-        ew = math.exp(-dt / tau_w) if tau_w > 0 else 0.0
-        for r in range(L + 1):
-            ring[r, 0], ring[r, 1] = math.nan, math.nan
-        worst, worst_img, cov, cov_img, pre = -math.inf, -math.inf, -math.inf, -math.inf, -math.inf
-        t_cov, t_worst = math.nan, math.nan
-        left, left_cov = False, False
-        first_unc, n_unc, n_inc, n_lost = -1, 0, 0, 0
-        # t = 0
-        c, sn = 1.0, 0.0
-        x, y = relative_k(lx, ly, fx, fy, c, sn)
+def _sight_k(p, img, h: float, lx: float, ly: float, fx: float, fy: float, c: float, sn: float, t: float):
+    """The leader seen from the follower at time ``t``: ``(x, y, p, q, r0, r1, image ratio)`` (the funnel's)."""
+    sp, sq = p["s_star"][0], p["s_star"][1]
+    x, y = relative_k(lx, ly, fx, fy, c, sn)
+    pp, qq, r0, r1 = math.nan, math.nan, math.inf, math.inf
+    if x > 0:
         pp, qq = feature_k(x, y, h)
-        lo0, lo1, hi0, hi1 = law_funnel_k(p, 0.0)
+    lo0, lo1, hi0, hi1 = law_funnel_k(p, t)
+    if x > 0:
         r0, r1 = funnel.ratio_k(pp - sp, lo0, hi0), funnel.ratio_k(qq - sq, lo1, hi1)
-        ri = _image_ratio_k(img, sp, sq, x, pp, qq)
-        worst, worst_img, pre, t_worst = max(r0, r1), ri, max(r0, r1), 0.0
-        left = ri >= 1.0
-        for k in range(n):
-            t = k * T
-            # 1. the camera
-            e0, e1 = pp - sp, qq - sq
-            seen = x > 0 and img[0] <= pp <= img[1] and img[2] <= qq <= img[3]
-            m = nmode[k]
-            if m == HIDE:
-                n0 = -nb0 if e0 >= 0 else nb0
-                n1 = -nb1 if e1 >= 0 else nb1
-            elif m == EXAGGERATE:
-                n0 = nb0 if e0 >= 0 else -nb0
-                n1 = nb1 if e1 >= 0 else -nb1
-            else:
-                n0, n1 = nz[k, 0] * nb0, nz[k, 1] * nb1
-            slot = k % (L + 1)
-            if seen:
-                ring[slot, 0] = min(max(pp + n0, img[0]), img[1])
-                ring[slot, 1] = min(max(qq + n1, img[2]), img[3])
-            else:
-                ring[slot, 0], ring[slot, 1] = math.nan, math.nan
-            z0, z1 = math.nan, math.nan
-            if k >= L:
-                z0, z1 = ring[(k + 1) % (L + 1), 0], ring[(k + 1) % (L + 1), 1]
-                if not (math.isfinite(z0) and math.isfinite(z1)):
-                    n_lost += 1
-            # 2. the law
-            out = step_k(p, s, z0, z1, t)
-            v, w = out[0], out[1]
-            flags = s["flags"]
-            if k >= L and (flags & UNCERTIFIED) != 0:
-                n_unc += 1
-                if first_unc < 0:
-                    first_unc = k
-            if (flags & INCONSISTENT) != 0:
-                n_inc += 1
-            covered = k >= L and first_unc < 0
-            frames[k, F_T], frames[k, F_P], frames[k, F_Q] = t, pp, qq
-            frames[k, F_ZP], frames[k, F_ZQ], frames[k, F_V], frames[k, F_W] = z0, z1, v, w
-            frames[k, F_FLAGS] = flags
-            # 3. the frame, in substeps
-            fr, fi = -math.inf, -math.inf
-            spd = V * lspd[k]
-            for i in range(n_sub):
-                own0, own1 = own_rate_k(pp, qq, lam * uav, uaw)
-                vx, vy = _leader_velocity_k(lmode[k], lang[k], spd, x, y, h, pp - sp, qq - sq, r0, r1, own0, own1, c,
-                                            sn)
-                mv = (av * v + bv * uav) / dt
-                mw = (aw * w + bw * uaw) / dt
-                uav = v + (uav - v) * ev
-                uaw = w + (uaw - w) * ew
-                fx, fy, fth = arc_k(fx, fy, fth, mv, mw, dt)
-                lx += vx * dt
-                ly += vy * dt
-                ts = t + (i + 1) * dt
-                c, sn = math.cos(fth), math.sin(fth)
-                x, y = relative_k(lx, ly, fx, fy, c, sn)
-                if x > 0:
-                    pp, qq = feature_k(x, y, h)
-                else:
-                    pp, qq = math.nan, math.nan
-                lo0, lo1, hi0, hi1 = law_funnel_k(p, ts)
-                if x > 0:
-                    r0, r1 = funnel.ratio_k(pp - sp, lo0, hi0), funnel.ratio_k(qq - sq, lo1, hi1)
-                else:
-                    r0, r1 = math.inf, math.inf
-                ri = _image_ratio_k(img, sp, sq, x, pp, qq)
-                rr = max(r0, r1)
-                fr, fi = max(fr, rr), max(fi, ri)
-                if rr > worst:
-                    worst, t_worst = rr, ts
-                worst_img = max(worst_img, ri)
-                out_img = ri >= 1.0
-                left = left or out_img
-                if covered:
-                    if max(rr, ri) > max(cov, cov_img):
-                        t_cov = ts
-                    cov, cov_img = max(cov, rr), max(cov_img, ri)
-                    left_cov = left_cov or out_img
-                elif k < L:
-                    pre = max(pre, rr)
-            frames[k, F_RATIO], frames[k, F_IMAGE] = fr, fi
-        res[R_WORST], res[R_WORST_IMG], res[R_COV], res[R_COV_IMG], res[R_T_COV] = worst, worst_img, cov, cov_img, t_cov
-        res[R_LEFT], res[R_LEFT_COV] = 1.0 if left else 0.0, 1.0 if left_cov else 0.0
-        res[R_FIRST_UNC], res[R_N_UNC], res[R_N_INC], res[R_N_LOST] = first_unc, n_unc, n_inc, n_lost
-        res[R_T_WORST], res[R_PRE] = t_worst, pre
+    return x, y, pp, qq, r0, r1, _image_ratio_k(img, sp, sq, x, pp, qq)
+
+
+@kernel
+def _camera_k(p, setup, ring, k: int, kin, mode: int, frac) -> tuple[float, float, bool]:
+    """Frame ``k``'s camera: the true feature with the adversary's detector error (its ``mode``, ``frac`` of the bound
+    for ``FIXED``) clipped to the true image, into the ring; the measurement of L frames ago ``(z0, z1, lost)``."""
+    img, L = setup.img, setup.latency
+    nb0, nb1 = setup.noise
+    pp, qq = kin.pp, kin.qq
+    e0, e1 = pp - p["s_star"][0], qq - p["s_star"][1]
+    seen = kin.x > 0 and img[0] <= pp <= img[1] and img[2] <= qq <= img[3]
+    if mode == HIDE:
+        n0 = -nb0 if e0 >= 0 else nb0
+        n1 = -nb1 if e1 >= 0 else nb1
+    elif mode == EXAGGERATE:
+        n0 = nb0 if e0 >= 0 else -nb0
+        n1 = nb1 if e1 >= 0 else -nb1
+    else:
+        n0, n1 = frac[0] * nb0, frac[1] * nb1
+    slot = k % (L + 1)
+    if seen:
+        ring[slot, 0] = min(max(pp + n0, img[0]), img[1])
+        ring[slot, 1] = min(max(qq + n1, img[2]), img[3])
+    else:
+        ring[slot, 0], ring[slot, 1] = math.nan, math.nan
+    if k < L:
+        return math.nan, math.nan, False
+    z0, z1 = ring[(k + 1) % (L + 1), 0], ring[(k + 1) % (L + 1), 1]
+    return z0, z1, not (math.isfinite(z0) and math.isfinite(z1))
+
+
+@kernel
+def _substep_k(p, img, kin, lead, cmd, lam_abs: float, lagc, dt: float, ts: float):
+    """One substep to time ``ts``: the follower on the arc of its lagged velocity's exact mean over it
+    (``lagc``: :func:`visform.control.certified.lag_mean_k` and the decay per channel), the leader at the velocity its
+    ``lead`` asks for; ``(Kin, image ratio)`` at its end."""
+    sp, sq = p["s_star"][0], p["s_star"][1]
+    h, lam = p["h_sign"] / lam_abs, p["h_sign"] * lam_abs
+    av, bv, aw, bw, ev, ew = lagc
+    v, w = cmd
+    k = kin
+    own = own_rate_k(k.pp, k.qq, lam * k.uav, k.uaw)
+    vx, vy = _leader_velocity_k(lead, k.x, k.y, h, (k.pp - sp, k.qq - sq), (k.r0, k.r1), own, (k.c, k.sn))
+    mv = (av * v + bv * k.uav) / dt
+    mw = (aw * w + bw * k.uaw) / dt
+    uav = v + (k.uav - v) * ev
+    uaw = w + (k.uaw - w) * ew
+    fx, fy, fth = arc_k(k.fx, k.fy, k.fth, mv, mw, dt)
+    lx = k.lx + vx * dt
+    ly = k.ly + vy * dt
+    c, sn = math.cos(fth), math.sin(fth)
+    x, y, pp, qq, r0, r1, ri = _sight_k(p, img, h, lx, ly, fx, fy, c, sn, ts)
+    return Kin(fx, fy, fth, lx, ly, uav, uaw, c, sn, x, y, pp, qq, r0, r1), ri
+
+
+@kernel
+def _track_k(st, rr: float, ri: float, ts: float, covered: bool, before: bool):
+    """The run's :class:`Stats` after a substep with funnel ratio ``rr`` and image ratio ``ri`` at ``ts``: covered
+    (from L to the first uncertified frame) or ``before`` the first measurement."""
+    worst, t_worst = (rr, ts) if rr > st.worst else (st.worst, st.t_worst)
+    out_img = ri >= 1.0
+    t_cov, cov, cov_img, left_cov, pre = st.t_cov, st.cov, st.cov_img, st.left_cov, st.pre
+    if covered:
+        if max(rr, ri) > max(cov, cov_img):
+            t_cov = ts
+        cov, cov_img = max(cov, rr), max(cov_img, ri)
+        left_cov = left_cov or out_img
+    elif before:
+        pre = max(pre, rr)
+    return Stats(worst, max(st.worst_img, ri), cov, cov_img, pre, t_cov, t_worst, st.left or out_img, left_cov,
+                 st.first_unc, st.n_unc, st.n_inc, st.n_lost)
+
+
+@kernel
+def _count_k(st, k: int, L: int, flags: int, lost: bool):
+    """The run's :class:`Stats` after frame ``k``'s step: its uncertified (from L on), inconsistent, lost frames."""
+    first_unc, n_unc = st.first_unc, st.n_unc
+    if k >= L and (flags & UNCERTIFIED) != 0:
+        n_unc += 1
+        if first_unc < 0:
+            first_unc = k
+    return Stats(st.worst, st.worst_img, st.cov, st.cov_img, st.pre, st.t_cov, st.t_worst, st.left, st.left_cov,
+                 first_unc, n_unc, st.n_inc + (1 if (flags & INCONSISTENT) != 0 else 0), st.n_lost + (1 if lost else 0))
+
+
+@kernel
+def _start_k(p, setup, lam_abs: float):
+    """A run at ``t = 0``: the follower at the origin, heading 0, at rest; the leader where the true start feature
+    and the true h put it. ``(Kin, Stats)``."""
+    h = p["h_sign"] / lam_abs
+    sp, sq = p["s_star"][0], p["s_star"][1]
+    lx = h / setup.s0[1]
+    ly = -setup.s0[0] * lx
+    x, y = relative_k(lx, ly, 0.0, 0.0, 1.0, 0.0)
+    pp, qq = feature_k(x, y, h)  # in front of the camera (sgn(h) q0 > 0)
+    lo0, lo1, hi0, hi1 = law_funnel_k(p, 0.0)
+    r0, r1 = funnel.ratio_k(pp - sp, lo0, hi0), funnel.ratio_k(qq - sq, lo1, hi1)
+    ri = _image_ratio_k(setup.img, sp, sq, x, pp, qq)
+    kin = Kin(0.0, 0.0, 0.0, lx, ly, 0.0, 0.0, 1.0, 0.0, x, y, pp, qq, r0, r1)
+    return kin, Stats(max(r0, r1), ri, -math.inf, -math.inf, max(r0, r1), math.nan, 0.0, ri >= 1.0, False, -1, 0, 0, 0)
+
+
+@kernel
+def _store_result_k(res, st) -> None:
+    res[R_WORST], res[R_WORST_IMG], res[R_COV], res[R_COV_IMG], res[R_T_COV] = (st.worst, st.worst_img, st.cov,
+                                                                                 st.cov_img, st.t_cov)
+    res[R_LEFT], res[R_LEFT_COV] = 1.0 if st.left else 0.0, 1.0 if st.left_cov else 0.0
+    res[R_FIRST_UNC], res[R_N_UNC], res[R_N_INC], res[R_N_LOST] = st.first_unc, st.n_unc, st.n_inc, st.n_lost
+    res[R_T_WORST], res[R_PRE] = st.t_worst, st.pre
+
+
+@kernel
+def _run_k(p, s, setup, plan, b: int, ring, frames, res) -> None:
+    """Run ``b`` of the ``plan`` (module docstring): the law's record ``p`` and state ``s`` (re-initialized)."""
+    lam_abs = plan.lam[b]
+    init_state_k(p, s)
+    T = p["frame_period"]
+    L = setup.latency
+    dt = T / setup.n_sub
+    av, bv = lag_mean_k(dt, setup.lag[0])
+    aw, bw = lag_mean_k(dt, setup.lag[1])
+    ev = math.exp(-dt / setup.lag[0]) if setup.lag[0] > 0 else 0.0
+    ew = math.exp(-dt / setup.lag[1]) if setup.lag[1] > 0 else 0.0
+    lagc = (av, bv, aw, bw, ev, ew)
+    for r in range(L + 1):
+        ring[r, 0], ring[r, 1] = math.nan, math.nan
+    kin, stats = _start_k(p, setup, lam_abs)
+    for k in range(plan.lead_mode.shape[1]):
+        t = k * T
+        z0, z1, lost = _camera_k(p, setup, ring, k, kin, plan.noise_mode[b, k], plan.noise[b, k])  # 1. the camera
+        step = step_k(p, s, z0, z1, t)  # 2. the law
+        flags = s["flags"]
+        stats = _count_k(stats, k, L, flags, lost)
+        covered = k >= L and stats.first_unc < 0
+        frames[k, F_T], frames[k, F_P], frames[k, F_Q] = t, kin.pp, kin.qq
+        frames[k, F_ZP], frames[k, F_ZQ], frames[k, F_V], frames[k, F_W] = z0, z1, step.v, step.omega
+        frames[k, F_FLAGS] = flags
+        lead = (plan.lead_mode[b, k], plan.lead_angle[b, k], setup.speed * plan.lead_speed[b, k])
+        fr, fi = -math.inf, -math.inf
+        for i in range(setup.n_sub):  # 3. the frame, in substeps
+            ts = t + (i + 1) * dt
+            kin, ri = _substep_k(p, setup.img, kin, lead, (step.v, step.omega), lam_abs, lagc, dt, ts)
+            rr = max(kin.r0, kin.r1)
+            fr, fi = max(fr, rr), max(fi, ri)
+            stats = _track_k(stats, rr, ri, ts, covered, k < L)
+        frames[k, F_RATIO], frames[k, F_IMAGE] = fr, fi
+    _store_result_k(res, stats)
+
+
+@kernel
+def _runs_k(prm, st, setup, plan, ring, frames, results) -> None:
+    """Runs (module docstring), one per candidate of the :class:`Plan` (leading axis B): the law's record ``prm[0]``
+    and state ``st[0]`` (re-initialized for each), the :class:`Setup`, ``ring`` (L + 1, 2) scratch; ``results``
+    (B, N_RES) is written, ``frames`` (n, N_FRAME_COLS) with the last run's frames. One kernel, not a loop over a
+    kernel of one run: each compiled kernel that calls the law links and optimizes its code again (seconds per
+    latency)."""
+    for b in range(plan.lam.shape[0]):
+        _run_k(prm[0], st[0], setup, plan, b, ring, frames, results[b])
 
 
 # ---------------------------------------------------------------- what the world is, what the adversary chooses
@@ -418,17 +527,18 @@ class _Runner:
     def run(self, cands: list[Choices], record: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
         n = cands[0].n_frames
         w = self.world
-        lam = np.array([c.lam for c in cands], float)
-        lm = np.ascontiguousarray(np.stack([c.lead_mode for c in cands]).astype(np.int64))
-        la = np.ascontiguousarray(np.stack([c.lead_angle for c in cands]).astype(float))
-        ls = np.ascontiguousarray(np.stack([c.lead_speed for c in cands]).astype(float))
-        nm = np.ascontiguousarray(np.stack([c.noise_mode for c in cands]).astype(np.int64))
-        nz = np.ascontiguousarray(np.stack([c.noise for c in cands]).astype(float))
+        plan = Plan(np.array([c.lam for c in cands], float),
+                    np.ascontiguousarray(np.stack([c.lead_mode for c in cands]).astype(np.int64)),
+                    np.ascontiguousarray(np.stack([c.lead_angle for c in cands]).astype(float)),
+                    np.ascontiguousarray(np.stack([c.lead_speed for c in cands]).astype(float)),
+                    np.ascontiguousarray(np.stack([c.noise_mode for c in cands]).astype(np.int64)),
+                    np.ascontiguousarray(np.stack([c.noise for c in cands]).astype(float)))
         frames = np.empty((n, N_FRAME_COLS))
         res = np.empty((len(cands), N_RES))
-        args = (self.prm, self.st, self.img, lam, float(self.s0[0]), float(self.s0[1]), float(w.leader_speed),
-                float(w.noise_bound[0]), float(w.noise_bound[1]), float(w.lag[0]), float(w.lag[1]), self.L,
-                self.n_sub, lm, la, ls, nm, nz, self.ring, frames, res)
+        setup = Setup(self.img, (float(self.s0[0]), float(self.s0[1])), float(w.leader_speed),
+                      (float(w.noise_bound[0]), float(w.noise_bound[1])), (float(w.lag[0]), float(w.lag[1])), self.L,
+                      self.n_sub)
+        args = (self.prm, self.st, setup, plan, self.ring, frames, res)
         key = self.st.dtype
         with np.errstate(all="ignore"):
             if key in _COMPILED:
@@ -620,41 +730,55 @@ def worst_case(params: np.ndarray, s0, budget: int, rng: np.random.Generator, *,
     n = max(int(n_frames), 1)
     budget = max(int(budget), 1)
     t0 = time.perf_counter()
-    stats = dict(runs=0, cert=0, viol=0, pviol=0, inc=0)
-    keep: dict[str, RunResult | None] = dict(best=None, wc=None, viol=None, pviol=None)
-    history: list[float] = []
+    search = _Search(run, objective)
+    n_random = max(1, min(budget, int(round(random_fraction * budget))))
+    pool = _restarts(search, n, w, rng, n_random, batch, seeds, structured)
+    _climb(search, pool, w, rng, budget, batch, climbers)
+    st, keep = search.stats, search.keep
+    return Result(keep["best"], keep["wc"], keep["viol"], keep["pviol"], st["runs"], st["cert"], st["viol"],
+                  st["pviol"], st["inc"], time.perf_counter() - t0, w, n, run.n_sub, search.history)
 
-    def evaluate(cands: list[Choices]) -> list[RunResult]:
-        res, _ = run.run(cands)
-        out = []
-        for row, ch in zip(res, cands):
-            r = run.result(row, ch, objective)
-            stats["runs"] += 1
-            stats["cert"] += r.all_certified
-            stats["viol"] += r.violation
-            stats["pviol"] += r.prefix_violation
-            stats["inc"] += r.inconsistent_frames > 0
-            if keep["best"] is None or r.score > keep["best"].score:
-                keep["best"] = r
-            c = max(r.covered_ratio, r.covered_image_ratio)
-            if r.all_certified and (keep["wc"] is None or c > max(keep["wc"].covered_ratio,
-                                                                   keep["wc"].covered_image_ratio)):
-                keep["wc"] = r
-            if r.violation and (keep["viol"] is None or c > max(keep["viol"].covered_ratio,
-                                                                keep["viol"].covered_image_ratio)):
-                keep["viol"] = r
-            if r.prefix_violation and (keep["pviol"] is None or c > max(keep["pviol"].covered_ratio,
-                                                                        keep["pviol"].covered_image_ratio)):
-                keep["pviol"] = r
-            out.append(r)
-        history.append(keep["best"].score)
+
+class _Search:
+    """A search's counts and best runs (the best score, the worst all-certified run, the worst violation and prefix
+    violation), kept as the runs are evaluated."""
+
+    def __init__(self, run: _Runner, objective: Callable):
+        self.run, self.objective = run, objective
+        self.stats = dict(runs=0, cert=0, viol=0, pviol=0, inc=0)
+        self.keep: dict[str, RunResult | None] = dict(best=None, wc=None, viol=None, pviol=None)
+        self.history: list[float] = []  # the best score after each batch
+
+    def evaluate(self, cands: list[Choices]) -> list[RunResult]:
+        res, _ = self.run.run(cands)
+        out = [self._tally(self.run.result(row, ch, self.objective)) for row, ch in zip(res, cands)]
+        self.history.append(self.keep["best"].score)
         return out
 
-    # 1. random restarts
-    n_random = max(1, min(budget, int(round(random_fraction * budget))))
+    def _tally(self, r: RunResult) -> RunResult:
+        st, keep = self.stats, self.keep
+        st["runs"] += 1
+        st["cert"] += r.all_certified
+        st["viol"] += r.violation
+        st["pviol"] += r.prefix_violation
+        st["inc"] += r.inconsistent_frames > 0
+        if keep["best"] is None or r.score > keep["best"].score:
+            keep["best"] = r
+        c = max(r.covered_ratio, r.covered_image_ratio)
+        for key, counts in (("wc", r.all_certified), ("viol", r.violation), ("pviol", r.prefix_violation)):
+            kept = keep[key]
+            if counts and (kept is None or c > max(kept.covered_ratio, kept.covered_image_ratio)):
+                keep[key] = r
+        return r
+
+
+def _restarts(search: _Search, n: int, w: World, rng: np.random.Generator, n_random: int, batch: int,
+              seeds: list[Choices] | None, structured: bool) -> list[RunResult]:
+    """Step 1 of :func:`worst_case`: ``n_random`` restarts, the caller's ``seeds`` first, then (``structured``) at
+    most half of them :func:`structured_choices` in a random order, then :func:`random_choices`."""
     pool: list[RunResult] = []
     pending = [c for c in (seeds or []) if c.n_frames == n]
-    if structured:  # at most half of the restarts, in a random order
+    if structured:
         extra = structured_choices(n, w)
         pending += [extra[i] for i in rng.permutation(len(extra))[:max(1, n_random // 2)]]
     pending = pending[:n_random]
@@ -663,21 +787,25 @@ def worst_case(params: np.ndarray, s0, budget: int, rng: np.random.Generator, *,
         cands = pending[:m]
         pending = pending[m:]
         cands += [random_choices(n, w, rng) for _ in range(m - len(cands))]
-        pool += evaluate(cands)
-    # 2. hill climbing from the best few
+        pool += search.evaluate(cands)
+    return pool
+
+
+def _climb(search: _Search, pool: list[RunResult], w: World, rng: np.random.Generator, budget: int, batch: int,
+           climbers: int) -> None:
+    """Step 2 of :func:`worst_case`: hill climbing from the best ``climbers`` of the ``pool`` until the ``budget``
+    is spent, ``batch`` neighbours (:func:`mutate`) of a climber per step, the best replacing it when not worse."""
     pool.sort(key=lambda r: r.score, reverse=True)
     inc = pool[:max(1, climbers)]
     i = 0
-    while stats["runs"] < budget:
+    while search.stats["runs"] < budget:
         j = i % len(inc)
-        m = min(batch, budget - stats["runs"])
-        got = evaluate([mutate(inc[j].choices, w, rng) for _ in range(m)])
+        m = min(batch, budget - search.stats["runs"])
+        got = search.evaluate([mutate(inc[j].choices, w, rng) for _ in range(m)])
         top = max(got, key=lambda r: r.score)
         if top.score >= inc[j].score:
             inc[j] = top
         i += 1
-    return Result(keep["best"], keep["wc"], keep["viol"], keep["pviol"], stats["runs"], stats["cert"], stats["viol"],
-                  stats["pviol"], stats["inc"], time.perf_counter() - t0, w, n, run.n_sub, history)
 
 
 def from_scenario(scenario, follower: int = 0) -> tuple[np.ndarray, np.ndarray, float]:

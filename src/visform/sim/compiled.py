@@ -38,7 +38,7 @@ def follower_metrics(scenarios, rngs, poses0=None, parallel: bool = True) -> lis
     ``parallel``: the runs go over all cores (numba threads); else one after the other.
     """
     from visform.sim import batch_key
-    from visform.sim.engine import N_COUNTS, run_batch_k, run_k, workspace_k
+    from visform.sim.engine import N_COUNTS, NO_RECORD, Draws, Sensor, run_batch_k, run_k, workspace_k
     from visform.sim.sampled import MeasurementModel, counter_dict, draw_noise, n_frames_of, truncate_noise
 
     distinct = {id(s): s for s in scenarios}
@@ -68,18 +68,17 @@ def follower_metrics(scenarios, rngs, poses0=None, parallel: bool = True) -> lis
     st = initial_state(prm)
     acc = np.zeros((B, F), ACC)
     counts = np.zeros((B, F, N_COUNTS), np.int64)
-    args = (sh["fol"], sh["lead"], sh["driven"], sh["cam"], sh["fov"], bool(sp.measurement.quantize), sh["start"],
-            sh["seg_dt"], sh["seg_drv"], sh["seg_rec"], sh["t_out"], sh["tail"])
     poses0 = np.ascontiguousarray(poses0)
+    sensor = Sensor(sh["cam"], sh["fov"], bool(sp.measurement.quantize), noise_px, burst, p_start)
     with np.errstate(all="ignore"):
         if parallel and JIT:
-            run_batch_k(prm, st, h, poses0, *args, noise, unif, noise_px, burst, p_start, acc, counts)
+            run_batch_k(prm, st, h, poses0, sh["tree"], sh["timeline"], sensor, Draws(noise, unif), acc, counts)
         else:
-            e3, e2, ei = np.empty((0, 0, 3)), np.empty((0, 0, 2)), np.empty((0, 0, 12))
+            L = st.dtype["hist"].shape[0] - 1
             for b in range(B):
-                run_k(prm[b], st[b], h[b], poses0[b], *args, noise[b], unif[b], noise_px[b], burst[b], p_start[b],
-                      acc[b], counts[b], False, e3, e2, e3, ei,
-                      workspace_k(F, poses0.shape[1], st.dtype["hist"].shape[0] - 1))
+                sb = Sensor(sh["cam"], sh["fov"], sensor.quantize, noise_px[b], burst[b], p_start[b])
+                run_k(prm[b], st[b], h[b], poses0[b], sh["tree"], sh["timeline"], sb, Draws(noise[b], unif[b]), acc[b],
+                      counts[b], NO_RECORD, workspace_k(F, poses0.shape[1], L))
     names = fm.follower_names
     leaders = [fm.names[i] for i in fm.leaders_of_followers]
     out = []

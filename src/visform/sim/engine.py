@@ -19,26 +19,105 @@ parallel over the cores (a sweep), recording nothing but the metrics.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
 from visform.camera import feature_k, visible_k
 from visform.control.certified import INCONSISTENT, UNCERTIFIED, UNMEASURED, lag_end_k, lag_mean_k
-from visform.control.loop import step_k
+from visform.control.loop import (
+    I_CLAMPED,
+    I_LAM,
+    I_SAT,
+    I_SP,
+    I_SQ,
+    I_V,
+    I_VALID,
+    I_VRAW,
+    I_W,
+    I_WRAW,
+    N_STEP,
+    STEP_COLUMNS,
+    step_k,
+    store_step_k,
+)
 from visform.control.ppc import decay_k
-from visform.geometry import arc_turned_k, relative_k, wrap_k
+from visform.geometry import Array, arc_turned_k, relative_k, wrap_k
 from visform.jit import kernel, prange
-from visform.sim.metrics import accumulate_k, reset_k
+from visform.sim.metrics import Sample, accumulate_k, reset_k
 
-# columns of a frame's per-follower info: the step's outputs, then the measurement it was given
-(I_V, I_W, I_VALID, I_SAT, I_CLAMPED, I_LAM, I_SP, I_SQ, I_VRAW, I_WRAW, I_ZP, I_ZQ) = range(12)
-N_INFO = 12
+# columns of a frame's per-follower info: the step's outputs (visform.control.loop.Step), then the measurement
+INFO_COLUMNS = (*STEP_COLUMNS, "z_p", "z_q")
+N_INFO = len(INFO_COLUMNS)
+I_ZP, I_ZQ = N_STEP, N_STEP + 1
 # columns of a run's per-follower frame counts: lost, saturated, clamped frames; the certified law's uncertified,
 # inconsistent and unmeasured (before the first valid measurement, counted in uncertified too) ones; the frames
 # stepped; the index of the frame after the last uncertified one (every frame from it on certified: 0 when none was
 # uncertified, the frames stepped when the last one was not)
 (C_LOST, C_SAT, C_CLAMPED, C_UNCERTIFIED, C_INCONSISTENT, C_UNMEASURED, C_FRAMES, C_CERTIFIED_FROM) = range(8)
 N_COUNTS = 8
+
+
+class Tree(NamedTuple):
+    """The formation's tree: follower j is robot ``fol[j]``, its leader robot ``lead[j]``; the driven robots."""
+
+    fol: Array  # (F,) int
+    lead: Array  # (F,) int
+    driven: Array  # (R,) int
+
+
+class Timeline(NamedTuple):
+    """A run's frames and output samples: the pieces of :class:`visform.sim.sampled.Schedule` (frame k holds its
+    command over pieces ``start[k] <= e < start[k + 1]``) and the output times."""
+
+    start: Array  # (frames + 1,) int
+    dt: Array  # (E,) each piece's length
+    driven: Array  # (E, R, 2) the driven robots' commands
+    record: Array  # (E,) int: the output sample a piece ends on (-1: none)
+    t_out: Array  # (n_out,) the output times
+    tail: Array  # (n_out,) bool: the steady state's samples
+
+
+class Sensor(NamedTuple):
+    """The camera and the geometric detector model (in a batch, the last three one per run)."""
+
+    cam: Array  # (fx, fy, cx, cy)
+    fov: Array  # (2, 2) the image in normalized coordinates
+    quantize: bool  # rounded to the pixel grid
+    noise_px: float  # the Gaussian pixel noise's standard deviation
+    burst_len: int  # frames of a dropout burst
+    p_start: float  # probability that a burst starts at a frame not in one
+
+
+class Draws(NamedTuple):
+    """A run's random numbers: standard normals of the pixel noise, uniforms of the dropouts."""
+
+    noise: Array  # (frames, F, 2)
+    unif: Array  # (frames, F)
+
+
+class Record(NamedTuple):
+    """What a recorded run stores at its output samples (empty arrays: nothing recorded)."""
+
+    poses: Array  # (n_out, N, 3)
+    cmd: Array  # (n_out, N, 2) the held commands
+    rel: Array  # (n_out, F, 3) the true relative poses
+    info: Array  # (n_out, F, N_INFO) the last frame's info
+
+
+class Workspace(NamedTuple):
+    """The arrays one run works in (:func:`workspace_k`)."""
+
+    poses: Array  # (N, 3)
+    heading: Array  # (N, 2) cosine and sine of the headings
+    trig: Array  # (N, 3) the half turns of move_k
+    u: Array  # (N, 2) the held commands
+    ring: Array  # (F, L + 1, 2) the measurements of the last L + 1 frames
+    bursts: Array  # (F,) dropout frames left
+    z: Array  # (F, 2) the measurements given to the controllers
+    info: Array  # (F, N_INFO)
+    ua: Array  # (N, 2) the lagged velocities
+    um: Array  # (N, 2) scratch
 
 
 @kernel
@@ -66,27 +145,32 @@ def dropout_k(bursts: int, u: float, p_start: float, burst_len: int) -> tuple[bo
 
 
 @kernel
+def count_frame_k(counts, r, flags: int) -> None:
+    """One frame of one follower into its counts (the ``C_*`` columns): the :class:`~visform.control.loop.Step`
+    ``r`` and the certified law's ``flags`` (:mod:`visform.control.certified`)."""
+    counts[C_LOST] += 0 if r.valid else 1
+    counts[C_SAT] += 1 if r.saturated else 0
+    counts[C_CLAMPED] += 1 if r.clamped else 0
+    counts[C_UNCERTIFIED] += 1 if flags & UNCERTIFIED else 0
+    counts[C_INCONSISTENT] += 1 if flags & INCONSISTENT else 0
+    counts[C_UNMEASURED] += 1 if flags & UNMEASURED else 0
+    counts[C_FRAMES] += 1
+    if flags & UNCERTIFIED:
+        counts[C_CERTIFIED_FROM] = counts[C_FRAMES]
+
+
+@kernel
 def control_frame_k(prm, st, z, t: float, info, counts) -> None:
     """:func:`visform.control.loop.step_k` for every follower on measurements ``z`` (F, 2);
-    ``info`` (F, N_INFO) gets its outputs and ``counts`` (F, N_COUNTS) the lost, saturated, clamped frames, the
-    certified law's uncertified, inconsistent and unmeasured ones (:mod:`visform.control.certified`), the frames and
-    the frame from which every frame was certified (the ``C_*`` columns)."""
+    ``info`` (F, N_INFO) gets its outputs and the measurement (the ``I_*`` columns), ``counts`` (F, N_COUNTS) the
+    lost, saturated, clamped frames, the certified law's uncertified, inconsistent and unmeasured ones, the frames
+    and the frame from which every frame was certified (:func:`count_frame_k`)."""
     for j in range(prm.shape[0]):
         r = step_k(prm[j], st[j], z[j, 0], z[j, 1], t)
-        info[j, I_V], info[j, I_W], info[j, I_VALID], info[j, I_SAT], info[j, I_CLAMPED] = r[0], r[1], r[2], r[3], r[4]
-        info[j, I_LAM], info[j, I_SP], info[j, I_SQ], info[j, I_VRAW], info[j, I_WRAW] = r[5], r[6], r[7], r[8], r[9]
+        store_step_k(info[j], r)
         info[j, I_ZP] = z[j, 0]
         info[j, I_ZQ] = z[j, 1]
-        counts[j, 0] += 0 if r[2] else 1
-        counts[j, 1] += 1 if r[3] else 0
-        counts[j, 2] += 1 if r[4] else 0
-        flags = st[j]["flags"]  # written by the certified law alone
-        counts[j, C_UNCERTIFIED] += 1 if flags & UNCERTIFIED else 0
-        counts[j, C_INCONSISTENT] += 1 if flags & INCONSISTENT else 0
-        counts[j, C_UNMEASURED] += 1 if flags & UNMEASURED else 0
-        counts[j, C_FRAMES] += 1
-        if flags & UNCERTIFIED:
-            counts[j, C_CERTIFIED_FROM] = counts[j, C_FRAMES]
+        count_frame_k(counts[j], r, st[j]["flags"])  # the flags: written by the certified law alone
 
 
 @kernel
@@ -147,116 +231,144 @@ def lagged_move_k(prm, fol, poses, heading, trig, u, ua, um, dt: float) -> None:
 
 
 @kernel
-def sample_k(prm, h, poses, heading, lead, fol, u, info, t: float, tail: bool, last: bool, cam, fov, acc, record: bool,
-             rec: int, r_poses, r_cmd, r_rel, r_info) -> None:
-    """An output sample: each follower's true relative pose, measured (:func:`accumulate_k`) and, with
-    ``record``, stored at row ``rec`` (poses (N, 3), held commands (N, 2), relative poses (F, 3), info)."""
+def sample_k(prm, h, tree, timeline, i: int, poses, heading, u, info, sensor, acc, rec) -> None:
+    """Output sample ``i`` of the ``timeline``: each follower's true relative pose, measured (:func:`accumulate_k`)
+    and, when ``rec`` (a :class:`Record`) is not empty, stored at its row ``i`` (poses (N, 3), held commands (N, 2),
+    relative poses (F, 3), info)."""
+    t, tail, last = timeline.t_out[i], timeline.tail[i], i == timeline.t_out.shape[0] - 1
+    lead, fol = tree.lead, tree.fol
     d0 = d1 = 0.0
     for j in range(prm.shape[0]):
         a, f = lead[j], fol[j]
         x, y = relative_k(poses[a, 0], poses[a, 1], poses[f, 0], poses[f, 1], heading[f, 0], heading[f, 1])
         if j == 0 or prm[j]["decay"][0] != prm[j - 1]["decay"][0] or prm[j]["decay"][1] != prm[j - 1]["decay"][1]:
             d0, d1 = decay_k(prm[j], t)  # followers mostly share l: one exponential per sample
-        accumulate_k(acc[j], prm[j], h[j], d0, d1, x, y, u[f, 0], u[f, 1], info[j, I_CLAMPED] > 0, info[j, I_LAM],
-                     tail, last, cam[0], cam[1], fov)
-        if record:
-            r_rel[rec, j, 0] = x
-            r_rel[rec, j, 1] = y
-            r_rel[rec, j, 2] = wrap_k(poses[a, 2] - poses[f, 2])
+        smp = Sample(x, y, u[f, 0], u[f, 1], info[j, I_CLAMPED] > 0, info[j, I_LAM], tail, last)
+        accumulate_k(acc[j], prm[j], h[j], d0, d1, smp, sensor.cam[0], sensor.cam[1], sensor.fov)
+        if rec.poses.shape[0] > 0:
+            rec.rel[i, j, 0] = x
+            rec.rel[i, j, 1] = y
+            rec.rel[i, j, 2] = wrap_k(poses[a, 2] - poses[f, 2])
             for c in range(N_INFO):
-                r_info[rec, j, c] = info[j, c]
-    if record:
-        for i in range(poses.shape[0]):
+                rec.info[i, j, c] = info[j, c]
+    if rec.poses.shape[0] > 0:
+        for n in range(poses.shape[0]):
             for c in range(3):
-                r_poses[rec, i, c] = poses[i, c]
-            r_cmd[rec, i, 0] = u[i, 0]
-            r_cmd[rec, i, 1] = u[i, 1]
+                rec.poses[i, n, c] = poses[n, c]
+            rec.cmd[i, n, 0] = u[n, 0]
+            rec.cmd[i, n, 1] = u[n, 1]
+
+
+NO_RECORD = Record(np.empty((0, 0, 3)), np.empty((0, 0, 2)), np.empty((0, 0, 3)), np.empty((0, 0, N_INFO)))
 
 
 @kernel(allocates=True)
-def workspace_k(F: int, N: int, L: int):
+def workspace_k(F: int, N: int, L: int) -> Workspace:
     """The arrays one run works in (:func:`run_k` allocates nothing itself)."""
-    return (np.empty((N, 3)), np.empty((N, 2)), np.empty((N, 3)), np.empty((N, 2)), np.empty((F, L + 1, 2)),
-            np.empty(F, np.int64), np.empty((F, 2)), np.empty((F, N_INFO)), np.empty((N, 2)), np.empty((N, 2)))
+    return Workspace(np.empty((N, 3)), np.empty((N, 2)), np.empty((N, 3)), np.empty((N, 2)), np.empty((F, L + 1, 2)),
+                     np.empty(F, np.int64), np.empty((F, 2)), np.empty((F, N_INFO)), np.empty((N, 2)),
+                     np.empty((N, 2)))
 
 
 @kernel
-def run_k(prm, st, h, poses0, fol, lead, driven, cam, fov, quantize, start, seg_dt, seg_drv, seg_rec, t_out, tail,
-          noise, unif, noise_px: float, burst_len: int, p_start: float,
-          acc, counts, record: bool, r_poses, r_cmd, r_rel, r_info, ws) -> None:
-    """One run with the geometric detector model through every frame (module docstring).
-
-    ``prm``, ``st`` (F,) parameter and state records, ``h`` (F,) the true heights, ``poses0`` (N, 3),
-    ``cam = (fx, fy, cx, cy)``, the schedule's arrays, ``noise`` (frames, F, 2) standard normals (truncated
-    by :func:`visform.sim.sampled.truncate_noise`) and
-    ``unif`` (frames, F) uniforms of this run; ``acc`` (F,) metrics, ``counts`` (F, N_COUNTS) frame counts;
-    ``ws`` its :func:`workspace_k`.
-    """
-    F, N = fol.shape[0], poses0.shape[0]
-    T = prm[0]["frame_period"]
-    L = st[0]["hist"].shape[0] - 1
-    n_frames = start.shape[0] - 1
-    poses, heading, trig, u, ring, bursts, z, info, ua, um = ws  # ring: the measurements of the last L + 1 frames
-    for i in range(N):
+def _start_run(poses0, acc, counts, ws) -> None:
+    """A run's start: the robots at ``poses0`` at rest, no measurement yet, the metrics and counts reset."""
+    for i in range(poses0.shape[0]):
         for c in range(3):
-            poses[i, c] = poses0[i, c]
-        trig[i, 0], trig[i, 1], trig[i, 2] = 0.0, 0.0, 1.0  # h = 0: sin 0, cos 0
-        u[i, 0], u[i, 1] = 0.0, 0.0
-        ua[i, 0], ua[i, 1] = 0.0, 0.0
-    set_heading_k(poses, heading)
-    for j in range(F):
-        bursts[j] = 0
+            ws.poses[i, c] = poses0[i, c]
+        ws.trig[i, 0], ws.trig[i, 1], ws.trig[i, 2] = 0.0, 0.0, 1.0  # h = 0: sin 0, cos 0
+        ws.u[i, 0], ws.u[i, 1] = 0.0, 0.0
+        ws.ua[i, 0], ws.ua[i, 1] = 0.0, 0.0
+    set_heading_k(ws.poses, ws.heading)
+    for j in range(acc.shape[0]):
+        ws.bursts[j] = 0
         for c in range(N_INFO):
-            info[j, c] = 0.0
-        for r in range(L + 1):
-            ring[j, r, 0], ring[j, r, 1] = math.nan, math.nan
+            ws.info[j, c] = 0.0
+        for r in range(ws.ring.shape[1]):
+            ws.ring[j, r, 0], ws.ring[j, r, 1] = math.nan, math.nan
         reset_k(acc[j])
         for c in range(N_COUNTS):
             counts[j, c] = 0
-    fx, fy, cx, cy = cam[0], cam[1], cam[2], cam[3]
-    n_out = t_out.shape[0]
-    for k in range(n_frames):
-        t = k * T
-        slot = k % (L + 1)
-        oldest = (slot + 1) % (L + 1)  # the measurement taken L frames ago
-        for j in range(F):
-            a, f = lead[j], fol[j]
-            x, y = relative_k(poses[a, 0], poses[a, 1], poses[f, 0], poses[f, 1], heading[f, 0], heading[f, 1])
-            p, q = feature_k(x, y, h[j])
-            seen = visible_k(x, p, q, fov[0, 0], fov[0, 1], fov[1, 0], fov[1, 1])
-            zp, zq = geometric_pixel_k(p, q, seen, noise[k, j, 0], noise[k, j, 1], noise_px, quantize, fx, fy, cx, cy)
-            dropped, bursts[j] = dropout_k(bursts[j], unif[k, j], p_start, burst_len)
-            if seen and not dropped:
-                ring[j, slot, 0], ring[j, slot, 1] = zp, zq
-            else:
-                ring[j, slot, 0], ring[j, slot, 1] = math.nan, math.nan
-            z[j, 0] = ring[j, oldest, 0] if k >= L else math.nan
-            z[j, 1] = ring[j, oldest, 1] if k >= L else math.nan
-        control_frame_k(prm, st, z, t, info, counts)
-        for j in range(F):
-            u[fol[j], 0] = info[j, I_V]
-            u[fol[j], 1] = info[j, I_W]
-        for e in range(start[k], start[k + 1]):
-            if seg_dt[e] > 0:
-                for d in range(driven.shape[0]):
-                    u[driven[d], 0] = seg_drv[e, d, 0]
-                    u[driven[d], 1] = seg_drv[e, d, 1]
-                lagged_move_k(prm, fol, poses, heading, trig, u, ua, um, seg_dt[e])
-            rec = seg_rec[e]
-            if rec >= 0:
-                sample_k(prm, h, poses, heading, lead, fol, u, info, t_out[rec], tail[rec], rec == n_out - 1, cam, fov,
-                         acc, record, rec, r_poses, r_cmd, r_rel, r_info)
+
+
+@kernel
+def camera_frame_k(k: int, h, tree, sensor, draws, ws) -> None:
+    """Frame ``k``'s cameras with the geometric detector model (:func:`geometric_pixel_k`, :func:`dropout_k`): each
+    follower's measurement into the ring of the last L + 1 frames, the one of L frames ago into ``ws.z`` (NaN
+    before the first)."""
+    poses, heading, ring, bursts, z = ws.poses, ws.heading, ws.ring, ws.bursts, ws.z
+    cam, fov = sensor.cam, sensor.fov
+    L = ring.shape[1] - 1
+    slot = k % (L + 1)
+    oldest = (slot + 1) % (L + 1)  # the measurement taken L frames ago
+    for j in range(tree.fol.shape[0]):
+        a, f = tree.lead[j], tree.fol[j]
+        x, y = relative_k(poses[a, 0], poses[a, 1], poses[f, 0], poses[f, 1], heading[f, 0], heading[f, 1])
+        p, q = feature_k(x, y, h[j])
+        seen = visible_k(x, p, q, fov[0, 0], fov[0, 1], fov[1, 0], fov[1, 1])
+        zp, zq = geometric_pixel_k(p, q, seen, draws.noise[k, j, 0], draws.noise[k, j, 1], sensor.noise_px,
+                                   sensor.quantize, cam[0], cam[1], cam[2], cam[3])
+        dropped, bursts[j] = dropout_k(bursts[j], draws.unif[k, j], sensor.p_start, sensor.burst_len)
+        if seen and not dropped:
+            ring[j, slot, 0], ring[j, slot, 1] = zp, zq
+        else:
+            ring[j, slot, 0], ring[j, slot, 1] = math.nan, math.nan
+        z[j, 0] = ring[j, oldest, 0] if k >= L else math.nan
+        z[j, 1] = ring[j, oldest, 1] if k >= L else math.nan
+
+
+@kernel
+def hold_frame_k(prm, h, k: int, tree, timeline, sensor, acc, rec, ws) -> None:
+    """Frame ``k``'s commands held over its pieces: the driven robots' commands set, every robot moved
+    (:func:`lagged_move_k`), the output samples taken (:func:`sample_k`)."""
+    u = ws.u
+    for e in range(timeline.start[k], timeline.start[k + 1]):
+        if timeline.dt[e] > 0:
+            for d in range(tree.driven.shape[0]):
+                u[tree.driven[d], 0] = timeline.driven[e, d, 0]
+                u[tree.driven[d], 1] = timeline.driven[e, d, 1]
+            lagged_move_k(prm, tree.fol, ws.poses, ws.heading, ws.trig, u, ws.ua, ws.um, timeline.dt[e])
+        i = timeline.record[e]
+        if i >= 0:
+            sample_k(prm, h, tree, timeline, i, ws.poses, ws.heading, u, ws.info, sensor, acc, rec)
+
+
+@kernel
+def run_k(prm, st, h, poses0, tree, timeline, sensor, draws, acc, counts, rec, ws) -> None:
+    """One run with the geometric detector model through every frame (module docstring).
+
+    ``prm``, ``st`` (F,) parameter and state records, ``h`` (F,) the true heights, ``poses0`` (N, 3), the
+    :class:`Tree`, :class:`Timeline`, :class:`Sensor` and :class:`Draws` of the run (the noise truncated by
+    :func:`visform.sim.sampled.truncate_noise`); ``acc`` (F,) metrics, ``counts`` (F, N_COUNTS) frame counts,
+    ``rec`` the :class:`Record` to store the output samples in (:data:`NO_RECORD`: none); ``ws`` its
+    :func:`workspace_k`.
+    """
+    T = prm[0]["frame_period"]
+    _start_run(poses0, acc, counts, ws)
+    for k in range(timeline.start.shape[0] - 1):
+        camera_frame_k(k, h, tree, sensor, draws, ws)
+        control_frame_k(prm, st, ws.z, k * T, ws.info, counts)
+        for j in range(tree.fol.shape[0]):
+            ws.u[tree.fol[j], 0] = ws.info[j, I_V]
+            ws.u[tree.fol[j], 1] = ws.info[j, I_W]
+        hold_frame_k(prm, h, k, tree, timeline, sensor, acc, rec, ws)
 
 
 @kernel(parallel=True, allocates=True)
-def run_batch_k(prm, st, h, poses0, fol, lead, driven, cam, fov, quantize, start, seg_dt, seg_drv, seg_rec, t_out,
-                tail, noise, unif, noise_px, burst_len, p_start, acc, counts) -> None:
-    """:func:`run_k` for B independent runs (leading axis B everywhere), in parallel, metrics only."""
+def run_batch_k(prm, st, h, poses0, tree, timeline, sensor, draws, acc, counts) -> None:
+    """:func:`run_k` for B independent runs (leading axis B everywhere, and of the sensor's noise_px, burst_len
+    and p_start), in parallel, metrics only."""
     e3 = np.empty((0, 0, 3))
-    e2 = np.empty((0, 0, 2))
-    ei = np.empty((0, 0, N_INFO))
-    F, N, L = fol.shape[0], poses0.shape[1], st[0, 0]["hist"].shape[0] - 1
+    none = Record(e3, np.empty((0, 0, 2)), e3, np.empty((0, 0, N_INFO)))
+    F, N, L = tree.fol.shape[0], poses0.shape[1], st[0, 0]["hist"].shape[0] - 1
     for b in prange(prm.shape[0]):
-        run_k(prm[b], st[b], h[b], poses0[b], fol, lead, driven, cam, fov, quantize, start, seg_dt, seg_drv, seg_rec,
-              t_out, tail, noise[b], unif[b], noise_px[b], burst_len[b], p_start[b], acc[b], counts[b], False,
-              e3, e2, e3, ei, workspace_k(F, N, L))
+        sb = Sensor(sensor.cam, sensor.fov, sensor.quantize, sensor.noise_px[b], sensor.burst_len[b], sensor.p_start[b])
+        run_k(prm[b], st[b], h[b], poses0[b], tree, timeline, sb, Draws(draws.noise[b], draws.unif[b]), acc[b],
+              counts[b], none, workspace_k(F, N, L))
+
+
+__all__ = ["C_CERTIFIED_FROM", "C_CLAMPED", "C_FRAMES", "C_INCONSISTENT", "C_LOST", "C_SAT", "C_UNCERTIFIED",
+           "C_UNMEASURED", "I_CLAMPED", "I_LAM", "I_SAT", "I_SP", "I_SQ", "I_V", "I_VALID", "I_VRAW", "I_W", "I_WRAW",
+           "I_ZP", "I_ZQ", "INFO_COLUMNS", "N_COUNTS", "N_INFO", "NO_RECORD", "Draws", "Record", "Sensor", "Timeline",
+           "Tree", "Workspace", "control_frame_k", "count_frame_k", "dropout_k", "geometric_pixel_k", "lagged_move_k",
+           "move_k", "run_batch_k", "run_k", "sample_k", "set_heading_k", "workspace_k"]

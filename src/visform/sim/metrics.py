@@ -22,6 +22,7 @@ which every later frame was certified (None when the last frame was not).
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -29,6 +30,7 @@ from visform import funnel
 from visform.camera import feature_k, visible_k
 from visform.control.loop import law_funnel_d, paper_funnel_d
 from visform.control.ppc import decay_k
+from visform.geometry import Array
 from visform.jit import kernel
 
 ACC = np.dtype([
@@ -60,11 +62,36 @@ def reset_k(acc) -> None:
     acc["samples"] = 0
 
 
+class Sample(NamedTuple):
+    """One follower at one output sample, as :func:`accumulate_k` measures it."""
+
+    x_lf: float  # the true relative position of its leader
+    y_lf: float
+    v: float  # the held command
+    omega: float
+    clamped: bool  # the law's error was outside its funnel at the last frame
+    lam_hat: float  # the law's estimate of 1/h
+    tail: bool  # a sample of the steady state (the last 10 %)
+    last: bool  # the run's last sample
+
+
+class Series(NamedTuple):
+    """A run's stored output samples, for :func:`accumulate_series_k`."""
+
+    t: Array  # (T,)
+    rel: Array  # (T, F, 2+) the true relative poses
+    v: Array  # (T, F) the followers' held commands
+    omega: Array
+    clamped: Array  # (T, F) bool
+    lam_hat: Array  # (T, F)
+    tail: Array  # (T,) bool: the steady state's samples (tail_mask)
+
+
 @kernel
-def accumulate_k(acc, prm, h: float, d0: float, d1: float, x_lf: float, y_lf: float, v: float, omega: float,
-                 clamped: bool, lam_hat: float, tail: bool, last: bool, fx: float, fy: float, fov) -> None:
-    """One output sample of one follower: true relative position ``(x_lf, y_lf)``, the held command;
+def accumulate_k(acc, prm, h: float, d0: float, d1: float, smp, fx: float, fy: float, fov) -> None:
+    """One output sample of one follower (a :class:`Sample`: true relative position, the held command, ...);
     ``d0, d1`` the funnel's decay factors at the sample's time (:func:`visform.control.ppc.decay_k`)."""
+    x_lf, y_lf = smp.x_lf, smp.y_lf
     k = acc["samples"]
     acc["samples"] = k + 1
     p, q = feature_k(x_lf, y_lf, h)
@@ -81,17 +108,17 @@ def accumulate_k(acc, prm, h: float, d0: float, d1: float, x_lf: float, y_lf: fl
                                       nanmax_k(funnel.ratio_k(e0, plo0, phi0), funnel.ratio_k(e1, plo1, phi1)))
     err = math.sqrt((e0 * fx) * (e0 * fx) + (e1 * fy) * (e1 * fy))
     acc["max_err"] = nanmax_k(acc["max_err"], err)
-    if tail:
+    if smp.tail:
         acc["steady_sum"] += err
         acc["n_tail"] += 1
     if not err <= 2.0 * max(prm["rho_inf"][0] * fx, prm["rho_inf"][1] * fy):
         acc["last_above"] = k
-    if clamped:
+    if smp.clamped:
         acc["clamped_samples"] += 1
-    acc["peak_v"] = nanmax_k(acc["peak_v"], abs(v))
-    acc["peak_w"] = nanmax_k(acc["peak_w"], abs(omega))
-    if last:
-        acc["lam_final"] = lam_hat
+    acc["peak_v"] = nanmax_k(acc["peak_v"], abs(smp.v))
+    acc["peak_w"] = nanmax_k(acc["peak_w"], abs(smp.omega))
+    if smp.last:
+        acc["lam_final"] = smp.lam_hat
         xd = h / prm["s_star"][1]  # camera.desired_position
         dx = x_lf - xd
         dy = y_lf + prm["s_star"][0] * xd
@@ -99,15 +126,17 @@ def accumulate_k(acc, prm, h: float, d0: float, d1: float, x_lf: float, y_lf: fl
 
 
 @kernel
-def accumulate_series_k(acc, prm, h, t, rel, v, omega, clamped, lam_hat, tail, fx, fy, fov) -> None:
-    """:func:`accumulate_k` over stored arrays: t (T,), rel (T, F, 2+), v, omega, lam_hat (T, F), clamped (T, F)."""
-    n = t.shape[0]
+def accumulate_series_k(acc, prm, h, series, fx: float, fy: float, fov) -> None:
+    """:func:`accumulate_k` over a run's stored samples (a :class:`Series`), every follower."""
+    sr = series
+    n = sr.t.shape[0]
     for j in range(prm.shape[0]):
         reset_k(acc[j])
         for i in range(n):
-            d0, d1 = decay_k(prm[j], t[i])
-            accumulate_k(acc[j], prm[j], h[j], d0, d1, rel[i, j, 0], rel[i, j, 1], v[i, j], omega[i, j],
-                         clamped[i, j], lam_hat[i, j], tail[i], i == n - 1, fx, fy, fov)
+            d0, d1 = decay_k(prm[j], sr.t[i])
+            smp = Sample(sr.rel[i, j, 0], sr.rel[i, j, 1], sr.v[i, j], sr.omega[i, j], sr.clamped[i, j],
+                         sr.lam_hat[i, j], sr.tail[i], i == n - 1)
+            accumulate_k(acc[j], prm[j], h[j], d0, d1, smp, fx, fy, fov)
 
 
 def tail_mask(t: np.ndarray) -> np.ndarray:

@@ -69,8 +69,9 @@ def draw_noise(rng: np.random.Generator, n_frames: int, n_followers: int,
     """
     if out is None:
         return rng.standard_normal((n_frames, n_followers, 2)), rng.random((n_frames, n_followers))
-    rng.standard_normal(out=out[0])
-    rng.random(out=out[1])
+    noise, unif = out
+    rng.standard_normal(out=noise)
+    rng.random(out=unif)
     return out
 
 
@@ -186,30 +187,36 @@ class Recording:
         return cls(np.zeros((n_out, n, 3)), np.zeros((n_out, n, 2)), np.zeros((n_out, f, 3)),
                    np.zeros((n_out, f, engine.N_INFO)), np.zeros(f, ACC), np.zeros((f, engine.N_COUNTS), np.int64))
 
+    def arrays(self) -> engine.Record:
+        """The arrays the compiled run stores its output samples in."""
+        return engine.Record(self.poses, self.cmd, self.rel, self.info)
 
-def _shared(formation: Formation, duration: float, frame_rate_hz: float, output_rate_hz: float):
-    """The arrays every run of a batch shares: the tree, the camera, the schedule, the output times."""
+
+def _shared(formation: Formation, duration: float, frame_rate_hz: float, output_rate_hz: float) -> dict:
+    """The arrays every run of a batch shares: the tree, the camera, the schedule, the output times (by name, and
+    as the engine's :class:`~visform.sim.engine.Tree` and :class:`~visform.sim.engine.Timeline`)."""
     cam = formation.camera
     t_out = output_times(duration, output_rate_hz)
     sched = frame_schedule(formation, duration, frame_rate_hz, t_out)
-    return dict(
+    sh = dict(
         fol=formation.followers.astype(np.int64), lead=formation.leaders_of_followers.astype(np.int64),
         driven=formation.driven.astype(np.int64), cam=np.array([cam.fx, cam.fy, cam.cx, cam.cy], float),
         fov=np.ascontiguousarray(cam.fov()), start=sched.start.astype(np.int64), seg_dt=sched.dt.astype(float),
         seg_drv=np.ascontiguousarray(sched.driven, float), seg_rec=sched.record.astype(np.int64), t_out=t_out,
         tail=tail_mask(t_out))
+    sh["tree"] = engine.Tree(sh["fol"], sh["lead"], sh["driven"])
+    sh["timeline"] = engine.Timeline(sh["start"], sh["seg_dt"], sh["seg_drv"], sh["seg_rec"], sh["t_out"], sh["tail"])
+    return sh
 
 
-def _run_geometric(sh: dict, prm: np.ndarray, h: Array, poses0: Array, quantize: bool, noise: Array, unif: Array,
-                   noise_px: float, burst_len: int, p_start: float) -> Recording:
+def _run_geometric(sh: dict, prm: np.ndarray, h: Array, poses0: Array, sensor: engine.Sensor,
+                   draws: engine.Draws) -> Recording:
     F, N = len(sh["fol"]), poses0.shape[0]
     rec = Recording.empty(len(sh["t_out"]), N, F)
     st = initial_state(prm)
     with np.errstate(all="ignore"):
-        engine.run_k(prm, st, h, poses0, sh["fol"], sh["lead"], sh["driven"], sh["cam"], sh["fov"], quantize,
-                     sh["start"], sh["seg_dt"], sh["seg_drv"], sh["seg_rec"], sh["t_out"], sh["tail"], noise, unif,
-                     noise_px, burst_len, p_start, rec.acc, rec.counts, True, rec.poses, rec.cmd, rec.rel, rec.info,
-                     engine.workspace_k(F, N, int(prm["latency"][0])))
+        engine.run_k(prm, st, h, poses0, sh["tree"], sh["timeline"], sensor, draws, rec.acc, rec.counts,
+                     rec.arrays(), engine.workspace_k(F, N, int(prm["latency"][0])))
     return rec
 
 
@@ -231,7 +238,7 @@ def _run_frames(sh: dict, formation: Formation, prm: np.ndarray, poses0: Array, 
     from visform.vision.measure import AMBIGUOUS, OCCLUDED, WRONG
 
     cam = formation.camera
-    fol, lead, driven = sh["fol"], sh["lead"], sh["driven"]
+    fol, driven = sh["fol"], sh["driven"]
     F, N = len(fol), poses0.shape[0]
     rec = Recording.empty(len(sh["t_out"]), N, F)
     for j in range(F):
@@ -257,7 +264,6 @@ def _run_frames(sh: dict, formation: Formation, prm: np.ndarray, poses0: Array, 
     flag_counts = np.zeros((F, 3), np.int64)
     buffer: deque = deque([np.full((F, 2), np.nan)] * L, maxlen=L + 1)
     n_frames = len(sh["start"]) - 1
-    n_out = len(sh["t_out"])
     for k in range(n_frames):
         pix, flags = source.measure(poses, predicted)
         flag_counts += np.stack([(flags & WRONG) > 0, (flags & AMBIGUOUS) > 0, (flags & OCCLUDED) > 0], -1)
@@ -278,9 +284,8 @@ def _run_frames(sh: dict, formation: Formation, prm: np.ndarray, poses0: Array, 
                     engine.set_heading_k(poses, heading)
             r = sh["seg_rec"][e]
             if r >= 0:
-                engine.sample_k(prm, formation.height, poses, heading, lead, fol, u, info, sh["t_out"][r],
-                                sh["tail"][r], r == n_out - 1, sh["cam"], sh["fov"], rec.acc, True, r, rec.poses,
-                                rec.cmd, rec.rel, rec.info)
+                engine.sample_k(prm, formation.height, sh["tree"], sh["timeline"], r, poses, heading, u, info,
+                                engine.Sensor(sh["cam"], sh["fov"], False, 0.0, 1, 0.0), rec.acc, rec.arrays())
         if progress is not None:
             progress((k + 1) / n_frames)
     rec.flags = flag_counts
@@ -326,9 +331,10 @@ def simulate_sampled_batch(
         else:
             noise, unif = draw_noise(rngs[b], n_frames, nF)
             truncate_noise(noise, noise_px[b], np.broadcast_to(measurement.noise_max_px, (B,))[b])
+            sensor = engine.Sensor(sh["cam"], sh["fov"], bool(measurement.quantize), float(noise_px[b]),
+                                   int(burst_len[b]), float(p_start[b]))
             rec = _run_geometric(sh, prm, np.ascontiguousarray(fb.height, float),
-                                 np.ascontiguousarray(poses0[b], float), bool(measurement.quantize), noise, unif,
-                                 float(noise_px[b]), int(burst_len[b]), float(p_start[b]))
+                                 np.ascontiguousarray(poses0[b], float), sensor, engine.Draws(noise, unif))
             if progress is not None:
                 progress((b + 1) / B)
         info = {"mode": "sampled", "frame_rate_hz": frame_rate_hz, "latency_frames": int(prm["latency"][0]),
