@@ -144,11 +144,12 @@ N_STEP = len(STEP_COLUMNS)
 (I_V, I_W, I_VALID, I_SAT, I_CLAMPED, I_LAM, I_SP, I_SQ, I_VRAW, I_WRAW) = range(N_STEP)
 
 
-@kernel
-def store_step_k(row, r) -> None:
-    """The Step ``r`` into ``row[:N_STEP]`` (booleans as 0 and 1), in the order of :data:`STEP_COLUMNS`."""
-    row[I_V], row[I_W], row[I_VALID], row[I_SAT], row[I_CLAMPED] = r.v, r.omega, r.valid, r.saturated, r.clamped
-    row[I_LAM], row[I_SP], row[I_SQ], row[I_VRAW], row[I_WRAW] = r.lam_hat, r.s_p, r.s_q, r.v_raw, r.omega_raw
+@kernel(inline=True)
+def store_step_k(out, i: int, r) -> None:
+    """The Step ``r`` into ``out[i, :N_STEP]`` (booleans as 0 and 1), in the order of :data:`STEP_COLUMNS`."""
+    out[i, I_V], out[i, I_W], out[i, I_VALID], out[i, I_SAT] = r.v, r.omega, r.valid, r.saturated
+    out[i, I_CLAMPED], out[i, I_LAM], out[i, I_SP], out[i, I_SQ] = r.clamped, r.lam_hat, r.s_p, r.s_q
+    out[i, I_VRAW], out[i, I_WRAW] = r.v_raw, r.omega_raw
 
 
 @kernel
@@ -201,7 +202,7 @@ def init_state_k(prm, st) -> None:
             st["P"][r, c] = 1.0 if r == c else 0.0
 
 
-@kernel
+@kernel(inline=True)
 def _filter_start(prm, x, P, z0: float, z1: float) -> None:
     """The sampled law's filter (re-)initialized at a first valid measurement ``z``: no drift, ``lam_hat0``."""
     x[X_P], x[X_Q], x[X_DP], x[X_DQ], x[X_LAM] = z0, z1, 0.0, 0.0, prm["lam_hat0"]
@@ -264,7 +265,7 @@ def _certified_law(prm, st, z0: float, z1: float, valid: bool, t: float):
     return v, omega, clamped
 
 
-@kernel
+@kernel(inline=True)
 def _estimate(prm, st, t: float) -> tuple[float, float]:
     """The time since the last frame (limited to ``[0, MAX_GAP_FRAMES T]``) and the paper law's lam_hat moved
     over it by Euler, projected exactly: ``(gap, lam_hat)``."""
@@ -272,7 +273,7 @@ def _estimate(prm, st, t: float) -> tuple[float, float]:
     return gap, project_k(prm, st["lam_hat"] + gap * st["rate_prev"])
 
 
-@kernel
+@kernel(inline=True)
 def _acted_feature(prm, st, z0: float, z1: float, valid: bool, gap: float, lam_hat: float) -> tuple[float, float]:
     """The feature the unfiltered laws act on: the measurement, or when lost (coasting paper / ibvs) the last
     measurement moved by (14) with the last command over ``gap``, no leader term; kept in ``st["s_last"]``."""
@@ -288,7 +289,7 @@ def _acted_feature(prm, st, z0: float, z1: float, valid: bool, gap: float, lam_h
     return s0, s1
 
 
-@kernel
+@kernel(inline=True)
 def _law_command(prm, st, s0: float, s1: float, z0: float, z1: float, valid: bool, t: float, lam_hat: float):
     """The follower's law on this frame (:class:`~visform.control.records.Law`): ``(v, omega, rate, clamped, lam,
     s0, s1)``, the command, the paper law's adaptation rate, whether its error was outside its funnel, its
@@ -318,7 +319,7 @@ def _law_command(prm, st, s0: float, s1: float, z0: float, z1: float, valid: boo
     return v, omega, rate, clamped, lam_out, s0, s1
 
 
-@kernel
+@kernel(inline=True)
 def _on_lost(prm, st, v: float, omega: float, valid: bool, within: bool) -> tuple[float, float]:
     """A lost ball's command (``on_lost``, for at most ``max_lost`` frames: ``within``); the certified law carries
     its box through lost frames and keeps its own command."""
@@ -331,7 +332,7 @@ def _on_lost(prm, st, v: float, omega: float, valid: bool, within: bool) -> tupl
     return v, omega
 
 
-@kernel
+@kernel(inline=True)
 def _push_command(st, v: float, omega: float) -> None:
     """The command sent this frame into the state: the command history (oldest first, the velocities of the
     plant's lag with it) and ``st["cmd"]``."""
@@ -408,7 +409,7 @@ N_STEP_COLS = N_STEP + 5
 @kernel
 def _step_many(prm, st, z, t, out) -> None:
     for i in range(prm.shape[0]):
-        store_step_k(out[i], step_k(prm[i], st[i], z[i, 0], z[i, 1], t[i]))
+        store_step_k(out, i, step_k(prm[i], st[i], z[i, 0], z[i, 1], t[i]))
         out[i, C_LOST] = st[i]["lost"]
         lo0, lo1, hi0, hi1 = law_funnel_k(prm[i], max(t[i], 0.0) if math.isfinite(t[i]) else 0.0)
         out[i, C_LO_P], out[i, C_LO_Q], out[i, C_HI_P], out[i, C_HI_Q] = lo0, lo1, hi0, hi1

@@ -144,19 +144,19 @@ def dropout_k(bursts: int, u: float, p_start: float, burst_len: int) -> tuple[bo
     return bursts > 0, max(bursts - 1, 0)
 
 
-@kernel
-def count_frame_k(counts, r, flags: int) -> None:
-    """One frame of one follower into its counts (the ``C_*`` columns): the :class:`~visform.control.loop.Step`
+@kernel(inline=True)
+def count_frame_k(counts, j: int, r, flags: int) -> None:
+    """One frame of follower ``j`` into its counts (the ``C_*`` columns): the :class:`~visform.control.loop.Step`
     ``r`` and the certified law's ``flags`` (:mod:`visform.control.certified`)."""
-    counts[C_LOST] += 0 if r.valid else 1
-    counts[C_SAT] += 1 if r.saturated else 0
-    counts[C_CLAMPED] += 1 if r.clamped else 0
-    counts[C_UNCERTIFIED] += 1 if flags & UNCERTIFIED else 0
-    counts[C_INCONSISTENT] += 1 if flags & INCONSISTENT else 0
-    counts[C_UNMEASURED] += 1 if flags & UNMEASURED else 0
-    counts[C_FRAMES] += 1
+    counts[j, C_LOST] += 0 if r.valid else 1
+    counts[j, C_SAT] += 1 if r.saturated else 0
+    counts[j, C_CLAMPED] += 1 if r.clamped else 0
+    counts[j, C_UNCERTIFIED] += 1 if flags & UNCERTIFIED else 0
+    counts[j, C_INCONSISTENT] += 1 if flags & INCONSISTENT else 0
+    counts[j, C_UNMEASURED] += 1 if flags & UNMEASURED else 0
+    counts[j, C_FRAMES] += 1
     if flags & UNCERTIFIED:
-        counts[C_CERTIFIED_FROM] = counts[C_FRAMES]
+        counts[j, C_CERTIFIED_FROM] = counts[j, C_FRAMES]
 
 
 @kernel
@@ -167,10 +167,10 @@ def control_frame_k(prm, st, z, t: float, info, counts) -> None:
     and the frame from which every frame was certified (:func:`count_frame_k`)."""
     for j in range(prm.shape[0]):
         r = step_k(prm[j], st[j], z[j, 0], z[j, 1], t)
-        store_step_k(info[j], r)
+        store_step_k(info, j, r)
         info[j, I_ZP] = z[j, 0]
         info[j, I_ZQ] = z[j, 1]
-        count_frame_k(counts[j], r, st[j]["flags"])  # the flags: written by the certified law alone
+        count_frame_k(counts, j, r, st[j]["flags"])  # the flags: written by the certified law alone
 
 
 @kernel
