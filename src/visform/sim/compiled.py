@@ -38,7 +38,7 @@ def follower_metrics(scenarios, rngs, poses0=None, parallel: bool = True) -> lis
     ``parallel``: the runs go over all cores (numba threads); else one after the other.
     """
     from visform.sim import batch_key
-    from visform.sim.engine import N_COUNTS, NO_RECORD, Draws, Sensor, run_batch_k, run_k, workspace_k
+    from visform.sim.engine import N_COUNTS, Draws, Sensor, run_batch_k, run_serial_k
     from visform.sim.sampled import MeasurementModel, counter_dict, draw_noise, n_frames_of, truncate_noise
 
     distinct = {id(s): s for s in scenarios}
@@ -71,14 +71,8 @@ def follower_metrics(scenarios, rngs, poses0=None, parallel: bool = True) -> lis
     poses0 = np.ascontiguousarray(poses0)
     sensor = Sensor(sh["cam"], sh["fov"], bool(sp.measurement.quantize), noise_px, burst, p_start)
     with np.errstate(all="ignore"):
-        if parallel and JIT:
-            run_batch_k(prm, st, h, poses0, sh["tree"], sh["timeline"], sensor, Draws(noise, unif), acc, counts)
-        else:
-            L = st.dtype["hist"].shape[0] - 1
-            for b in range(B):
-                sb = Sensor(sh["cam"], sh["fov"], sensor.quantize, noise_px[b], burst[b], p_start[b])
-                run_k(prm[b], st[b], h[b], poses0[b], sh["tree"], sh["timeline"], sb, Draws(noise[b], unif[b]), acc[b],
-                      counts[b], NO_RECORD, workspace_k(F, poses0.shape[1], L))
+        runs = run_batch_k if parallel and JIT else run_serial_k
+        runs(prm, st, h, poses0, sh["tree"], sh["timeline"], sensor, Draws(noise, unif), acc, counts)
     names = fm.follower_names
     leaders = [fm.names[i] for i in fm.leaders_of_followers]
     out = []

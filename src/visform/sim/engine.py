@@ -354,21 +354,35 @@ def run_k(prm, st, h, poses0, tree, timeline, sensor, draws, acc, counts, rec, w
         hold_frame_k(prm, h, k, tree, timeline, sensor, acc, rec, ws)
 
 
+@kernel(allocates=True)
+def _run_of_batch(b: int, prm, st, h, poses0, tree, timeline, sensor, draws, acc, counts) -> None:
+    """Run ``b`` of a batch (:func:`run_batch_k`) through :func:`run_k`, in a workspace of its own."""
+    F, N, L = tree.fol.shape[0], poses0.shape[1], st[0, 0]["hist"].shape[0] - 1
+    sb = Sensor(sensor.cam, sensor.fov, sensor.quantize, sensor.noise_px[b], sensor.burst_len[b], sensor.p_start[b])
+    e3 = np.empty((0, 0, 3))
+    none = Record(e3, np.empty((0, 0, 2)), e3, np.empty((0, 0, N_INFO)))
+    run_k(prm[b], st[b], h[b], poses0[b], tree, timeline, sb, Draws(draws.noise[b], draws.unif[b]), acc[b],
+          counts[b], none, workspace_k(F, N, L))
+
+
 @kernel(parallel=True, allocates=True)
 def run_batch_k(prm, st, h, poses0, tree, timeline, sensor, draws, acc, counts) -> None:
     """:func:`run_k` for B independent runs (leading axis B everywhere, and of the sensor's noise_px, burst_len
     and p_start), in parallel, metrics only."""
-    e3 = np.empty((0, 0, 3))
-    none = Record(e3, np.empty((0, 0, 2)), e3, np.empty((0, 0, N_INFO)))
-    F, N, L = tree.fol.shape[0], poses0.shape[1], st[0, 0]["hist"].shape[0] - 1
     for b in prange(prm.shape[0]):
-        sb = Sensor(sensor.cam, sensor.fov, sensor.quantize, sensor.noise_px[b], sensor.burst_len[b], sensor.p_start[b])
-        run_k(prm[b], st[b], h[b], poses0[b], tree, timeline, sb, Draws(draws.noise[b], draws.unif[b]), acc[b],
-              counts[b], none, workspace_k(F, N, L))
+        _run_of_batch(b, prm, st, h, poses0, tree, timeline, sensor, draws, acc, counts)
+
+
+@kernel(allocates=True)
+def run_serial_k(prm, st, h, poses0, tree, timeline, sensor, draws, acc, counts) -> None:
+    """:func:`run_batch_k` one run after the other (one call from Python: numba's dispatcher types a named tuple's
+    arrays one by one in Python, tens of microseconds a call)."""
+    for b in range(prm.shape[0]):
+        _run_of_batch(b, prm, st, h, poses0, tree, timeline, sensor, draws, acc, counts)
 
 
 __all__ = ["C_CERTIFIED_FROM", "C_CLAMPED", "C_FRAMES", "C_INCONSISTENT", "C_LOST", "C_SAT", "C_UNCERTIFIED",
            "C_UNMEASURED", "I_CLAMPED", "I_LAM", "I_SAT", "I_SP", "I_SQ", "I_V", "I_VALID", "I_VRAW", "I_W", "I_WRAW",
            "I_ZP", "I_ZQ", "INFO_COLUMNS", "N_COUNTS", "N_INFO", "NO_RECORD", "Draws", "Record", "Sensor", "Timeline",
            "Tree", "Workspace", "control_frame_k", "count_frame_k", "dropout_k", "geometric_pixel_k", "lagged_move_k",
-           "move_k", "run_batch_k", "run_k", "sample_k", "set_heading_k", "workspace_k"]
+           "move_k", "run_batch_k", "run_k", "run_serial_k", "sample_k", "set_heading_k", "workspace_k"]
