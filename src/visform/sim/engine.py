@@ -230,7 +230,7 @@ def lagged_move_k(prm, fol, poses, heading, trig, u, ua, um, dt: float) -> None:
         move_k(poses, heading, trig, um, h)
 
 
-@kernel
+@kernel(inline=True)
 def sample_k(prm, h, tree, timeline, i: int, poses, heading, u, info, sensor, acc, rec) -> None:
     """Output sample ``i`` of the ``timeline``: each follower's true relative pose, measured (:func:`accumulate_k`)
     and, when ``rec`` (a :class:`Record`) is not empty, stored at its row ``i`` (poses (N, 3), held commands (N, 2),
@@ -291,7 +291,7 @@ def _start_run(poses0, acc, counts, ws) -> None:
             counts[j, c] = 0
 
 
-@kernel
+@kernel(inline=True)
 def camera_frame_k(k: int, h, tree, sensor, draws, ws) -> None:
     """Frame ``k``'s cameras with the geometric detector model (:func:`geometric_pixel_k`, :func:`dropout_k`): each
     follower's measurement into the ring of the last L + 1 frames, the one of L frames ago into ``ws.z`` (NaN
@@ -317,7 +317,7 @@ def camera_frame_k(k: int, h, tree, sensor, draws, ws) -> None:
         z[j, 1] = ring[j, oldest, 1] if k >= L else math.nan
 
 
-@kernel
+@kernel(inline=True)
 def hold_frame_k(prm, h, k: int, tree, timeline, sensor, acc, rec, ws) -> None:
     """Frame ``k``'s commands held over its pieces: the driven robots' commands set, every robot moved
     (:func:`lagged_move_k`), the output samples taken (:func:`sample_k`)."""

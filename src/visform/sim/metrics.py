@@ -87,7 +87,7 @@ class Series(NamedTuple):
     tail: Array  # (T,) bool: the steady state's samples (tail_mask)
 
 
-@kernel
+@kernel(inline=True)
 def accumulate_k(acc, prm, h: float, d0: float, d1: float, smp, fx: float, fy: float, fov) -> None:
     """One output sample of one follower (a :class:`Sample`: true relative position, the held command, ...);
     ``d0, d1`` the funnel's decay factors at the sample's time (:func:`visform.control.ppc.decay_k`)."""
