@@ -18,7 +18,7 @@ _SCHEDULES: dict = {}
 
 def _shared(formation, duration: float, frame_rate_hz: float, output_rate_hz: float) -> dict:
     """The schedule and tree arrays of a sweep's scenario, built once per sweep (not per chunk)."""
-    from visform.sim.sampled import _shared as build
+    from visform.sim.sampled import shared_arrays as build
 
     profiles = tuple((p.times.tobytes(), p.values.tobytes()) for p in formation.profiles)
     key = (formation.names, tuple(formation.leader.tolist()), duration, frame_rate_hz, output_rate_hz, profiles)

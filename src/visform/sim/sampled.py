@@ -192,7 +192,7 @@ class Recording:
         return engine.Record(self.poses, self.cmd, self.rel, self.info)
 
 
-def _shared(formation: Formation, duration: float, frame_rate_hz: float, output_rate_hz: float) -> dict:
+def shared_arrays(formation: Formation, duration: float, frame_rate_hz: float, output_rate_hz: float) -> dict:
     """The arrays every run of a batch shares: the tree, the camera, the schedule, the output times (by name, and
     as the engine's :class:`~visform.sim.engine.Tree` and :class:`~visform.sim.engine.Timeline`)."""
     cam = formation.camera
@@ -315,7 +315,7 @@ def simulate_sampled_batch(
     loop = np.asarray(loop)
     B, nF = loop.shape[:2]
     n_frames = n_frames_of(duration, frame_rate_hz)
-    sh = _shared(take(formation, 0), duration, frame_rate_hz, output_rate_hz)
+    sh = shared_arrays(take(formation, 0), duration, frame_rate_hz, output_rate_hz)
     noise_px = np.broadcast_to(np.asarray(measurement.noise_px, float), (B,))
     burst_len = np.broadcast_to(np.asarray(measurement.dropout_burst_frames, int), (B,))
     p_start = np.broadcast_to(measurement.burst_start_prob(), (B,))
