@@ -18,7 +18,7 @@ _SCHEDULES: dict = {}
 
 def _shared(formation, duration: float, frame_rate_hz: float, output_rate_hz: float) -> dict:
     """The schedule and tree arrays of a sweep's scenario, built once per sweep (not per chunk)."""
-    from visform.sim.sampled import _shared as build
+    from visform.sim.sampled import shared_arrays as build
 
     profiles = tuple((p.times.tobytes(), p.values.tobytes()) for p in formation.profiles)
     key = (formation.names, tuple(formation.leader.tolist()), duration, frame_rate_hz, output_rate_hz, profiles)
@@ -38,7 +38,7 @@ def follower_metrics(scenarios, rngs, poses0=None, parallel: bool = True) -> lis
     ``parallel``: the runs go over all cores (numba threads); else one after the other.
     """
     from visform.sim import batch_key
-    from visform.sim.engine import N_COUNTS, run_batch_k, run_k, workspace_k
+    from visform.sim.engine import N_COUNTS, Draws, Sensor, run_batch_k, run_serial_k
     from visform.sim.sampled import MeasurementModel, counter_dict, draw_noise, n_frames_of, truncate_noise
 
     distinct = {id(s): s for s in scenarios}
@@ -68,18 +68,11 @@ def follower_metrics(scenarios, rngs, poses0=None, parallel: bool = True) -> lis
     st = initial_state(prm)
     acc = np.zeros((B, F), ACC)
     counts = np.zeros((B, F, N_COUNTS), np.int64)
-    args = (sh["fol"], sh["lead"], sh["driven"], sh["cam"], sh["fov"], bool(sp.measurement.quantize), sh["start"],
-            sh["seg_dt"], sh["seg_drv"], sh["seg_rec"], sh["t_out"], sh["tail"])
     poses0 = np.ascontiguousarray(poses0)
+    sensor = Sensor(sh["cam"], sh["fov"], bool(sp.measurement.quantize), noise_px, burst, p_start)
     with np.errstate(all="ignore"):
-        if parallel and JIT:
-            run_batch_k(prm, st, h, poses0, *args, noise, unif, noise_px, burst, p_start, acc, counts)
-        else:
-            e3, e2, ei = np.empty((0, 0, 3)), np.empty((0, 0, 2)), np.empty((0, 0, 12))
-            for b in range(B):
-                run_k(prm[b], st[b], h[b], poses0[b], *args, noise[b], unif[b], noise_px[b], burst[b], p_start[b],
-                      acc[b], counts[b], False, e3, e2, e3, ei,
-                      workspace_k(F, poses0.shape[1], st.dtype["hist"].shape[0] - 1))
+        runs = run_batch_k if parallel and JIT else run_serial_k
+        runs(prm, st, h, poses0, sh["tree"], sh["timeline"], sensor, Draws(noise, unif), acc, counts)
     names = fm.follower_names
     leaders = [fm.names[i] for i in fm.leaders_of_followers]
     out = []

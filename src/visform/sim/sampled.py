@@ -78,8 +78,9 @@ def draw_noise(rng: np.random.Generator, n_frames: int, n_followers: int,
     """
     if out is None:
         return rng.standard_normal((n_frames, n_followers, 2)), rng.random((n_frames, n_followers))
-    rng.standard_normal(out=out[0])
-    rng.random(out=out[1])
+    noise, unif = out
+    rng.standard_normal(out=noise)
+    rng.random(out=unif)
     return out
 
 
@@ -195,30 +196,36 @@ class Recording:
         return cls(np.zeros((n_out, n, 3)), np.zeros((n_out, n, 2)), np.zeros((n_out, f, 3)),
                    np.zeros((n_out, f, engine.N_INFO)), np.zeros(f, ACC), np.zeros((f, engine.N_COUNTS), np.int64))
 
+    def arrays(self) -> engine.Record:
+        """The arrays the compiled run stores its output samples in."""
+        return engine.Record(self.poses, self.cmd, self.rel, self.info)
 
-def _shared(formation: Formation, duration: float, frame_rate_hz: float, output_rate_hz: float):
-    """The arrays every run of a batch shares: the tree, the camera, the schedule, the output times."""
+
+def shared_arrays(formation: Formation, duration: float, frame_rate_hz: float, output_rate_hz: float) -> dict:
+    """The arrays every run of a batch shares: the tree, the camera, the schedule, the output times (by name, and
+    as the engine's :class:`~visform.sim.engine.Tree` and :class:`~visform.sim.engine.Timeline`)."""
     cam = formation.camera
     t_out = output_times(duration, output_rate_hz)
     sched = frame_schedule(formation, duration, frame_rate_hz, t_out)
-    return dict(
+    sh = dict(
         fol=formation.followers.astype(np.int64), lead=formation.leaders_of_followers.astype(np.int64),
         driven=formation.driven.astype(np.int64), cam=np.array([cam.fx, cam.fy, cam.cx, cam.cy], float),
         fov=np.ascontiguousarray(cam.fov()), start=sched.start.astype(np.int64), seg_dt=sched.dt.astype(float),
         seg_drv=np.ascontiguousarray(sched.driven, float), seg_rec=sched.record.astype(np.int64), t_out=t_out,
         tail=tail_mask(t_out))
+    sh["tree"] = engine.Tree(sh["fol"], sh["lead"], sh["driven"])
+    sh["timeline"] = engine.Timeline(sh["start"], sh["seg_dt"], sh["seg_drv"], sh["seg_rec"], sh["t_out"], sh["tail"])
+    return sh
 
 
-def _run_geometric(sh: dict, prm: np.ndarray, h: Array, poses0: Array, quantize: bool, noise: Array, unif: Array,
-                   noise_px: float, burst_len: int, p_start: float) -> Recording:
+def _run_geometric(sh: dict, prm: np.ndarray, h: Array, poses0: Array, sensor: engine.Sensor,
+                   draws: engine.Draws) -> Recording:
     F, N = len(sh["fol"]), poses0.shape[0]
     rec = Recording.empty(len(sh["t_out"]), N, F)
     st = initial_state(prm)
     with np.errstate(all="ignore"):
-        engine.run_k(prm, st, h, poses0, sh["fol"], sh["lead"], sh["driven"], sh["cam"], sh["fov"], quantize,
-                     sh["start"], sh["seg_dt"], sh["seg_drv"], sh["seg_rec"], sh["t_out"], sh["tail"], noise, unif,
-                     noise_px, burst_len, p_start, rec.acc, rec.counts, True, rec.poses, rec.cmd, rec.rel, rec.info,
-                     engine.workspace_k(F, N, int(prm["latency"][0])))
+        engine.run_k(prm, st, h, poses0, sh["tree"], sh["timeline"], sensor, draws, rec.acc, rec.counts,
+                     rec.arrays(), engine.workspace_k(F, N, int(prm["latency"][0])))
     return rec
 
 
@@ -270,6 +277,11 @@ class FrameLoop:
         self.fol = formation.followers.astype(np.int64)
         self.lead = formation.leaders_of_followers.astype(np.int64)
         self.driven = formation.driven.astype(np.int64)
+        self.tree = engine.Tree(self.fol, self.lead, self.driven)
+        self.timeline = engine.Timeline(schedule.start.astype(np.int64), schedule.dt.astype(float),
+                                        np.ascontiguousarray(schedule.driven, float), schedule.record.astype(np.int64),
+                                        t_out, self.tail)
+        self.sensor = engine.Sensor(self.cam, self.fov, False, 0.0, 1, 0.0)  # sample_k reads the camera alone
         self.h = np.ascontiguousarray(formation.height, float)
         F, N = len(self.fol), len(formation.names)
         self.rec = Recording.empty(len(t_out), N, F)
@@ -318,7 +330,7 @@ class FrameLoop:
         """The followers' commands ``cmd`` (F, 2) held over frame k's pieces on the plant; then frame k + 1."""
         if self.done:
             raise RuntimeError("the run is over")
-        sc, u, rec, n_out = self.schedule, self.u, self.rec, len(self.t_out)
+        sc, u, rec = self.schedule, self.u, self.rec
         u[self.fol] = cmd
         poses, heading = self.plant.poses(), self.plant.heading()
         for e in range(sc.start[self.k], sc.start[self.k + 1]):
@@ -328,9 +340,8 @@ class FrameLoop:
                 poses, heading = self.plant.poses(), self.plant.heading()
             r = sc.record[e]
             if r >= 0:
-                engine.sample_k(self.prm, self.h, poses, heading, self.lead, self.fol, u, self.info, self.t_out[r],
-                                self.tail[r], r == n_out - 1, self.cam, self.fov, rec.acc, True, r, rec.poses, rec.cmd,
-                                rec.rel, rec.info)
+                engine.sample_k(self.prm, self.h, self.tree, self.timeline, r, poses, heading, u, self.info,
+                                self.sensor, rec.acc, rec.arrays())
         self.k += 1
 
     def step(self) -> None:
@@ -392,7 +403,7 @@ def simulate_sampled_batch(
     if not compiled and B != 1:
         raise ValueError(f"source = {measurement.source!r} with plant = {kind!r} runs one formation at a time")
     n_frames = n_frames_of(duration, frame_rate_hz)
-    sh = _shared(take(formation, 0), duration, frame_rate_hz, output_rate_hz)
+    sh = shared_arrays(take(formation, 0), duration, frame_rate_hz, output_rate_hz)
     each = [dataclasses.replace(measurement, **{k: np.broadcast_to(np.asarray(getattr(measurement, k)), (B,))[b]
                                                 for k in _PER_RUN}) for b in range(B)]
     results = []
@@ -418,9 +429,10 @@ def _run_compiled(sh: dict, fm: Formation, prm: np.ndarray, poses0: Array, m: Me
     """One run of the kinematic plant with the geometric source, compiled, its random numbers drawn at once."""
     noise, unif = draw_noise(rng, n_frames, len(fm.followers))
     truncate_noise(noise, m.noise_px, m.noise_max_px)
+    sensor = engine.Sensor(sh["cam"], sh["fov"], bool(m.quantize), float(m.noise_px), int(m.dropout_burst_frames),
+                           float(m.burst_start_prob()))
     return _run_geometric(sh, prm, np.ascontiguousarray(fm.height, float), np.ascontiguousarray(poses0, float),
-                          bool(m.quantize), noise, unif, float(m.noise_px), int(m.dropout_burst_frames),
-                          float(m.burst_start_prob()))
+                          sensor, engine.Draws(noise, unif))
 
 
 _PER_RUN = ("noise_px", "dropout_prob", "dropout_burst_frames", "noise_max_px")  # a batch's per-run measurement
