@@ -10,7 +10,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # offscreen, before mujoco is importe
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from conftest import ROOT  # noqa: E402
+from paths import ROOT  # noqa: E402
 from visform import scenario as scn  # noqa: E402
 from visform.sim import simulate  # noqa: E402
 
