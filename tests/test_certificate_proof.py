@@ -65,7 +65,7 @@ def test_the_laws_kernels_are_isotone_in_the_box_and_the_velocities():
     certified_cells = 0
     for trial in range(150):
         p = _records(rng)
-        lag = (float(p["lag"][0]), float(p["lag"][1]))
+        lag = (float(p["velocity_lag"][0]), float(p["velocity_lag"][1]))
         lag_t = cl.lag_splits_k(p)
         c = p["s_star"] + rng.uniform(-0.08, 0.08, 2)
         half = rng.uniform(0.0, 0.02, 2)

@@ -104,7 +104,7 @@ def _rhs(t, y, lam, v_c, w_c, tau, vl, th_rate, th0):
 def test_enclosure_contains_true_trajectories(lag):
     """(C2): every trajectory from the box, for any 1/h in its interval, any leader heading and speed up to the
     bound and the lag, stays in (E - s*) + (t/T) Lin +- R, and ends inside the propagated box."""
-    _, prm = _case_records(lag=lag, leader_speed=0.4)
+    _, prm = _case_records(velocity_lag=lag, leader_speed=0.4)
     p = prm[0]
     T = p["frame_period"]
     rng = np.random.default_rng(5)

@@ -399,7 +399,8 @@ def _blocks(prm, s0, duration: float) -> np.ndarray:
     n_dur = int(math.ceil(duration / T))
     k_floor = max(int(math.ceil(floor_time(p) / T)), L + 1)
     ranges = []
-    for key, lag, rate in (("v_max", p["lag"][0], p["a_max"]), ("omega_max", p["lag"][1], p["alpha_max"])):
+    lag_v, lag_w = p["velocity_lag"]
+    for key, lag, rate in (("v_max", lag_v, p["a_max"]), ("omega_max", lag_w, p["alpha_max"])):
         x = float(p[key])
         ranges.append((-x, x) if lag > 0 else (0.0, 0.0))
         ranges.append((-x, x) if math.isfinite(rate) else (0.0, 0.0))
@@ -467,7 +468,7 @@ def _relaxations(prm: np.ndarray, lam_true: float) -> dict[str, np.ndarray]:
         "sim.latency_frames": _with(prm, latency=0),
         "bounds.leader_speed": _with(prm, leader_speed=0.0),
         "controller.height_bounds (h known exactly)": _with(prm, lam_lo=lam, lam_hi=lam),
-        "limits.velocity_lag_s": _with(prm, lag=0.0),
+        "limits.velocity_lag_s": _with(prm, velocity_lag=0.0),
         "limits.a_max, limits.alpha_max (the rate limits)": _with(prm, a_max=np.inf, alpha_max=np.inf),
     }
 
@@ -551,7 +552,7 @@ def certify(scenario, analyse: bool = True) -> list[Verdict]:
             "latency_frames": int(prm["latency"][0]),
             "v_max": _json_float(prm["v_max"][0]), "omega_max": _json_float(prm["omega_max"][0]),
             "a_max": _json_float(prm["a_max"][0]), "alpha_max": _json_float(prm["alpha_max"][0]),
-            "velocity_lag_s": [float(x) for x in prm["lag"][0]],
+            "velocity_lag_s": [float(x) for x in prm["velocity_lag"][0]],
         }
         v = Verdict(name, leader, scenario.controllers[j].law, False, frame_period_s=float(prm["frame_period"][0]),
                     latency_frames=int(prm["latency"][0]), bounds=bounds)

@@ -81,8 +81,8 @@ def lag_splits_k(prm) -> tuple[float, float, float, float, float, float]:
     """:func:`lag_split_k` of both channels at the record's frame period, ``(av, bv, phv, aw, bw, phw)``: a frame's
     kernels take it once (with a lag, each split costs three transcendental calls)."""
     T = prm["frame_period"]
-    av, bv, phv = lag_split_k(T, prm["lag"][0])
-    aw, bw, phw = lag_split_k(T, prm["lag"][1])
+    av, bv, phv = lag_split_k(T, prm["velocity_lag"][0])
+    aw, bw, phw = lag_split_k(T, prm["velocity_lag"][1])
     return av, bv, phv, aw, bw, phw
 
 
@@ -250,9 +250,9 @@ def speeds_k(prm, vel) -> tuple[float, float, float, float]:
     velocity is the command; with one it runs from the start velocity towards the command."""
     vm = max(abs(vel[0]), abs(vel[1]))
     wm = max(abs(vel[4]), abs(vel[5]))
-    if prm["lag"][0] > 0:
+    if prm["velocity_lag"][0] > 0:
         vm = max(vm, max(abs(vel[2]), abs(vel[3])))
-    if prm["lag"][1] > 0:
+    if prm["velocity_lag"][1] > 0:
         wm = max(wm, max(abs(vel[6]), abs(vel[7])))
     dv = max(abs(vel[3] - vel[0]), abs(vel[2] - vel[1]))
     dw = max(abs(vel[7] - vel[4]), abs(vel[6] - vel[5]))
@@ -466,9 +466,9 @@ def certify_box_k(prm, lp, box, f1, f2, vel, v_nom: float, w_nom: float, check_s
         # the next frame: its last command in this region's box, its start velocity between this frame's
         # start velocity and its command (the lag), trust at most 1
         ua = (min(vlo, vel[0]), max(vhi, vel[1]), min(wlo, vel[2]), max(whi, vel[3]))
-        if not prm["lag"][0] > 0:
+        if not prm["velocity_lag"][0] > 0:
             ua = (vlo, vhi, ua[2], ua[3])
-        if not prm["lag"][1] > 0:
+        if not prm["velocity_lag"][1] > 0:
             ua = (ua[0], ua[1], wlo, whi)
         _, _, _, _, _, nvm, nwm, ndv, ndw = velocity_bounds_k(prm, (ua[0], ua[1], ua[2], ua[3], vlo, vhi, wlo, whi),
                                                                (1.0, 1.0))
@@ -609,8 +609,8 @@ def box_update_k(prm, st, z0: float, z1: float, valid: bool) -> int:
     L = hist.shape[0] - 1
     lag = lag_splits_k(prm)  # once a frame: with a lag, three transcendental calls per channel
     have = st["box_on"] and propagate_box_k(prm, box, hist[L, 0], hist[L, 1], uah[L, 0], uah[L, 1], lag)
-    st["ua"][0] = lag_end_k(T, prm["lag"][0], hist[L, 0], uah[L, 0])
-    st["ua"][1] = lag_end_k(T, prm["lag"][1], hist[L, 1], uah[L, 1])
+    st["ua"][0] = lag_end_k(T, prm["velocity_lag"][0], hist[L, 0], uah[L, 0])
+    st["ua"][1] = lag_end_k(T, prm["velocity_lag"][1], hist[L, 1], uah[L, 1])
     flags = 0
     if valid:
         m[0, 0], m[0, 1] = z0 - prm["noise_bound"][0], z0 + prm["noise_bound"][0]

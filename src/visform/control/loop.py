@@ -504,7 +504,7 @@ def _sampled_fields(P: np.recarray, focal, frame_period, bandwidth, noise_px, qu
     bw = sl.default_bandwidth(P.decay[..., 0]) if bandwidth is None else full(bandwidth)
     var_px = np.maximum(full(noise_px) ** 2 + (1 / 12 if quantize else 0.0), 0.1**2)
     P.kappa = sl.contraction(bw, frame_period)
-    P.beta = funnel_margin
+    P.funnel_margin = funnel_margin
     P.meas_var = var_px[..., None] / np.asarray(focal, float) ** 2
     P.drift_psd = full(drift_psd)
     P.lam_psd = 1e-2
@@ -538,7 +538,7 @@ def _certified_fields(P: np.recarray, focal, velocity_lag, leader_speed, noise_b
     lag = np.broadcast_to(np.asarray(velocity_lag, float), shape + (2,))
     if not (np.isfinite(lag) & (lag >= 0)).all():
         raise ValueError("velocity_lag must be finite and >= 0 (s)")
-    P.lag = lag
+    P.velocity_lag = lag
     speed = full(leader_speed)
     if (np.isnan(speed) | (speed < 0)).any():
         raise ValueError("leader_speed must be >= 0 (m/s)")

@@ -295,5 +295,5 @@ def make_params(s_star: ArrayLike, fov: ArrayLike, *, k1: ArrayLike, k2: ArrayLi
     P.lam_hat0 = P.h_sign * P.lam_lo
     P.ibvs_gain, P.lam_ibvs = 2.0, np.nan
     P.v_max = P.omega_max = P.a_max = P.alpha_max = np.inf
-    P.beta = 0.8
+    P.funnel_margin = 0.8
     return P

@@ -158,7 +158,7 @@ PARAMS = np.dtype([
     ("alpha_max", "f8"),
     # the sampled law (S1)-(S6)
     ("kappa", "f8"),  # per-frame contraction 1 - exp(-w_c T)
-    ("beta", "f8"),  # the next predicted error is kept within beta times the funnel (S5)
+    ("funnel_margin", "f8"),  # the next predicted error is kept within this fraction of the funnel (S5)
     ("meas_var", *_F2),  # measurement noise variance, normalized units^2
     ("drift_psd", "f8"),  # random-walk intensity of the image drift d
     ("lam_psd", "f8"),  # random-walk intensity of lam = 1/h
@@ -168,7 +168,7 @@ PARAMS = np.dtype([
     ("cbf_alpha", "f8"),  # cbf: the class-K function alpha(b) = cbf_alpha b, 1/s
     ("drift_bound", *_F2),  # both: bound on the image velocity the law does not command (leader, model), 1/s
     # the certified law's declared bounds (docs/certified.md); lag: the kinematic plant follows it too
-    ("lag", *_F2),  # time constants of the velocity loop's first-order lag (v, omega), s (0: none)
+    ("velocity_lag", *_F2),  # time constants of the velocity loop's first-order lag (v, omega), s (0: none)
     ("leader_speed", "f8"),  # bound on the leader's speed, m/s
     ("noise_bound", *_F2),  # hard bound on the measurement's error, normalized units
     ("cert_margin", *_F2),  # the least margin (C3) keeps from the funnel a frame on (certified.cert_margin_k)

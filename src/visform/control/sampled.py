@@ -158,8 +158,8 @@ def sampled_funnel_d(prm, d0: float, d1: float) -> tuple[float, float, float, fl
 
 @kernel
 def contraction_needed_k(prm, e: float, k: int, d_next: float) -> float:
-    """Contraction of coordinate k that brings ``e`` within ``beta`` of the per-side funnel at the next frame (S5)
-    (``d_next`` its decay factor there).
+    """Contraction of coordinate k that brings ``e`` within ``beta`` (the record's ``funnel_margin``) of the per-side
+    funnel at the next frame (S5) (``d_next`` its decay factor there).
 
     ``kappa_k = max(kappa, 1 - beta b_k(t_next) / |e_k|)``, capped at 1 (dead-beat):
     the gain grows as the error nears the funnel, the discrete-time counterpart of
@@ -169,7 +169,7 @@ def contraction_needed_k(prm, e: float, k: int, d_next: float) -> float:
     b = funnel.side_bound_d(d_next, C, prm["rho_inf"][k])
     if k == 1 and (e < 0) == (prm["h_sign"] > 0):  # the side that faces the horizon (docs/errata.md, 7)
         b = min(b, prm["hor_bound"])
-    need = 1.0 - prm["beta"] * b / abs(e) if abs(e) > 0 else 0.0
+    need = 1.0 - prm["funnel_margin"] * b / abs(e) if abs(e) > 0 else 0.0
     return min(max(prm["kappa"], need), 1.0)
 
 

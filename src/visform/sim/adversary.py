@@ -135,7 +135,7 @@ class Setup(NamedTuple):
     s0: tuple[float, float]
     speed: float
     noise: tuple[float, float]
-    lag: tuple[float, float]
+    velocity_lag: tuple[float, float]
     latency: int
     n_sub: int
 
@@ -320,10 +320,10 @@ def _run_k(p, s, setup, plan, b: int, ring, frames, res) -> None:
     T = p["frame_period"]
     L = setup.latency
     dt = T / setup.n_sub
-    av, bv = lag_mean_k(dt, setup.lag[0])
-    aw, bw = lag_mean_k(dt, setup.lag[1])
-    ev = math.exp(-dt / setup.lag[0]) if setup.lag[0] > 0 else 0.0
-    ew = math.exp(-dt / setup.lag[1]) if setup.lag[1] > 0 else 0.0
+    av, bv = lag_mean_k(dt, setup.velocity_lag[0])
+    aw, bw = lag_mean_k(dt, setup.velocity_lag[1])
+    ev = math.exp(-dt / setup.velocity_lag[0]) if setup.velocity_lag[0] > 0 else 0.0
+    ew = math.exp(-dt / setup.velocity_lag[1]) if setup.velocity_lag[1] > 0 else 0.0
     lagc = (av, bv, aw, bw, ev, ew)
     for r in range(L + 1):
         ring[r, 0], ring[r, 1] = math.nan, math.nan
@@ -368,13 +368,13 @@ class World:
 
     ``image``: the true image ``(p_min, p_max, q_min, q_max)`` in normalized coordinates; ``noise_bound``: the
     detector's error bound per coordinate (normalized); ``leader_speed`` (m/s); ``lam_range``: the interval of
-    ``|1/h|``; ``lag``: the plant's velocity lag (s, per channel); ``latency`` (frames)."""
+    ``|1/h|``; ``velocity_lag``: the plant's velocity lag (s, per channel); ``latency`` (frames)."""
 
     image: tuple[float, float, float, float]
     noise_bound: tuple[float, float]
     leader_speed: float
     lam_range: tuple[float, float]
-    lag: tuple[float, float]
+    velocity_lag: tuple[float, float]
     latency: int
 
     @classmethod
@@ -385,7 +385,7 @@ class World:
         w = dict(image=(float(s[0] - lo[0]), float(s[0] + hi[0]), float(s[1] - lo[1]), float(s[1] + hi[1])),
                  noise_bound=(float(p["noise_bound"][0]), float(p["noise_bound"][1])),
                  leader_speed=float(p["leader_speed"]), lam_range=(float(p["lam_lo"]), float(p["lam_hi"])),
-                 lag=(float(p["lag"][0]), float(p["lag"][1])), latency=int(p["latency"]))
+                 velocity_lag=(float(p["velocity_lag"][0]), float(p["velocity_lag"][1])), latency=int(p["latency"]))
         w.update(changes)
         return cls(**w)
 
@@ -536,8 +536,8 @@ class _Runner:
         frames = np.empty((n, N_FRAME_COLS))
         res = np.empty((len(cands), N_RES))
         setup = Setup(self.img, (float(self.s0[0]), float(self.s0[1])), float(w.leader_speed),
-                      (float(w.noise_bound[0]), float(w.noise_bound[1])), (float(w.lag[0]), float(w.lag[1])), self.L,
-                      self.n_sub)
+                      (float(w.noise_bound[0]), float(w.noise_bound[1])),
+                      (float(w.velocity_lag[0]), float(w.velocity_lag[1])), self.L, self.n_sub)
         args = (self.prm, self.st, setup, plan, self.ring, frames, res)
         key = self.st.dtype
         with np.errstate(all="ignore"):

@@ -204,12 +204,12 @@ LAG_SUBSTEP_S = 0.002  # a lagged follower's piece is moved in substeps no longe
 
 @kernel
 def lagged_move_k(prm, fol, poses, heading, trig, u, ua, um, dt: float) -> None:
-    """:func:`move_k` with every follower's velocity loop a first-order lag (``prm[j]["lag"]``, s per channel)
+    """:func:`move_k` with every follower's velocity loop a first-order lag (``prm[j]["velocity_lag"]``, s per channel)
     from its held command ``u``; ``ua`` (N, 2) the velocities (updated), ``um`` scratch. Each substep moves on
     the arc of the substep's exact mean velocity. With no lag anywhere: :func:`move_k` on ``u`` itself."""
     lagged = False
     for j in range(fol.shape[0]):
-        lagged = lagged or prm[j]["lag"][0] > 0 or prm[j]["lag"][1] > 0
+        lagged = lagged or prm[j]["velocity_lag"][0] > 0 or prm[j]["velocity_lag"][1] > 0
     if not lagged:
         move_k(poses, heading, trig, u, dt)
         for j in range(fol.shape[0]):
@@ -223,7 +223,7 @@ def lagged_move_k(prm, fol, poses, heading, trig, u, ua, um, dt: float) -> None:
         for j in range(fol.shape[0]):
             f = fol[j]
             for c in range(2):  # the lag's exact mean over the substep and its end (the law's own model)
-                tau = prm[j]["lag"][c]
+                tau = prm[j]["velocity_lag"][c]
                 a, b = lag_mean_k(h, tau)
                 um[f, c] = (a * u[f, c] + b * ua[f, c]) / h
                 ua[f, c] = lag_end_k(h, tau, u[f, c], ua[f, c])
