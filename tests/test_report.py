@@ -20,6 +20,7 @@ from paths import ROOT
 from visform import report as rp
 from visform._compat import tomllib
 from visform.cli import app
+from visform.sweep.summary import wilson_interval
 
 runner = CliRunner()
 FIG8 = ROOT / "scenarios" / "figure_eight_tree.toml"
@@ -164,10 +165,10 @@ def test_the_browser_check_sees_errors_and_fetches(tmp_path):
 # ---- the sweep page's content -----------------------------------------------------------
 def test_wilson_interval_against_published_values():
     # Wilson (1927) / Newcombe (1998), 95 %: 0/10 -> [0, 0.2775], 5/10 -> [0.2366, 0.7634], 81/263 -> [0.2553, 0.3662]
-    assert rp.wilson_interval(0, 10) == pytest.approx((0.0, 0.2775), abs=1e-4)
-    assert rp.wilson_interval(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)
-    assert rp.wilson_interval(81, 263) == pytest.approx((0.2553, 0.3662), abs=1e-4)
-    assert all(np.isnan(rp.wilson_interval(0, 0)))
+    assert wilson_interval(0, 10) == pytest.approx((0.0, 0.2775), abs=1e-4)
+    assert wilson_interval(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)
+    assert wilson_interval(81, 263) == pytest.approx((0.2553, 0.3662), abs=1e-4)
+    assert all(np.isnan(wilson_interval(0, 0)))
 
 
 def test_sweep_report_reruns_reproduce_the_drawn_parameters(sweep_dir):

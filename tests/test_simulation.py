@@ -41,7 +41,7 @@ def test_fig5_stays_in_its_funnel_and_reaches_about_3px(fig5):
 
 def test_fig5_with_the_centered_transform_has_no_bias(fig5):
     s, _ = fig5
-    res = simulate(s.with_overrides(transform="centered"))
+    res = simulate(scn.with_overrides(s, transform="centered"))
     for name, m in res.metrics()["followers"].items():
         assert m["max_funnel_ratio"] < 1 and not m["fov_violated"]
         assert m["steady_state_error_px"] < 0.5, name
@@ -76,7 +76,7 @@ def test_steady_state_bias_of_the_paper_transform_matches_the_derivation(s_star,
     e_end = res.e[-1, 0]
     np.testing.assert_allclose(e_end, expected, rtol=1e-3, atol=1e-7)
     # and the centered transform removes it
-    res_c = simulate(s.with_overrides(transform="centered"))
+    res_c = simulate(scn.with_overrides(s, transform="centered"))
     assert np.abs(res_c.e[-1, 0]).max() < 1e-3 * np.abs(expected).max()
 
 

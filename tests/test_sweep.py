@@ -257,10 +257,10 @@ def test_a_start_checked_alone_is_refused_or_accepted_as_the_full_validation_doe
         params = {"robots[1].pose": (np.array(base["robots"][1]["pose"]) + rng.uniform(-0.4, 0.4, 3)).tolist(),
                   "robots[4].pose": (np.array(base["robots"][4]["pose"]) + rng.uniform(-0.4, 0.4, 3)).tolist(),
                   "controller.gamma": float(rng.choice([0.5, 1.0]))}
-        full = [f"{k}={sw._toml(v)}" for k, v in params.items()]
-        s, poses0, check = sw._scenario(base, params, cache)
-        assert check  # the starts are left to _refuse_bad_starts
-        problems = sw._refuse_bad_starts(s, poses0[None])[0]
+        full = [f"{k}={scn.toml_value(v)}" for k, v in params.items()]
+        s, poses0, check = sw.run_scenario_of(base, params, cache)
+        assert check  # the starts are left to refuse_bad_starts
+        problems = sw.refuse_bad_starts(s, poses0[None])[0]
         try:
             want = scn.from_dict(scn.apply_overrides(base, full))
         except scn.ScenarioError as exc:

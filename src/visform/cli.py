@@ -86,7 +86,7 @@ def _scenario_path(arg: Path, kind: str = "scenarios") -> Path:
 def _load(path: Path, sets: list[str] | None = None, **overrides) -> scn.Scenario:
     try:
         s = scn.load(path, sets)
-        return s.with_overrides(**overrides) if overrides else s
+        return scn.with_overrides(s, **overrides) if overrides else s
     except scn.ScenarioError as exc:
         _fail_scenario(exc, path)
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import io
 import math
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import matplotlib
 
@@ -18,8 +18,34 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-if TYPE_CHECKING:
-    from visform.results import SimulationResult
+from visform.files import atomic_write  # noqa: E402
+from visform.formation import Formation  # noqa: E402
+from visform.funnel import funnel_ratio as _funnel_ratio  # noqa: E402
+from visform.geometry import Array  # noqa: E402
+
+
+class Run(Protocol):
+    """What a figure reads of a run (:class:`visform.results.SimulationResult` is one): its arrays at the output
+    times, shapes as there (T samples, N robots, F followers); the sampled run's ``z``, ``valid``, ``cmd_raw``
+    (None in a continuous one) and the paper's funnel where the law uses another (else None)."""
+
+    formation: Formation
+    t: Array  # (T,)
+    poses: Array  # (T, N, 3)
+    s: Array  # (T, F, 2)
+    e: Array  # (T, F, 2)
+    lower: Array  # (T, F, 2)
+    upper: Array
+    lam_hat: Array  # (T, F)
+    v: Array  # (T, N)
+    omega: Array
+    paper_lower: Array | None
+    paper_upper: Array | None
+    z: Array | None
+    valid: Array | None
+    cmd_raw: Array | None
+
+    def formation_error(self) -> Array: ...
 
 NCOLS = 4  # panels per row of a per-follower grid
 VIOLATION = "#d62728"
@@ -54,7 +80,7 @@ def _robot_patch(ax, pose, color, size=0.12):
     ax.add_patch(plt.Polygon(pts, closed=True, facecolor=color, edgecolor="k", lw=0.6, alpha=0.9, zorder=3))
 
 
-def _legend_right(fig_or_ax, handles=None, labels=None, **kw):
+def legend_right(fig_or_ax, handles=None, labels=None, **kw):
     """A legend outside the data, to the right (figure legends need a constrained layout)."""
     if handles is None:
         axes = fig_or_ax.axes if hasattr(fig_or_ax, "get_layout_engine") else [fig_or_ax]
@@ -72,7 +98,7 @@ def snapshot_period(duration: float) -> float:
     return float(max(1, round(duration / 8.0)))
 
 
-def trajectories(res: SimulationResult, snapshot_every_s: float | None = None):
+def trajectories(res: Run, snapshot_every_s: float | None = None):
     """Fig. 5(a): paths in the plane, robots drawn every ``snapshot_every_s``, pairs linked."""
     fm = res.formation
     every = snapshot_every_s or snapshot_period(float(res.t[-1] - res.t[0]))
@@ -92,11 +118,11 @@ def trajectories(res: SimulationResult, snapshot_every_s: float | None = None):
     ax.set_ylabel("y (m)")
     ax.set_title(f"Trajectories, snapshots every {every:g} s (dotted: leader-follower pairs)")
     ax.grid(alpha=0.3)
-    _legend_right(fig)
+    legend_right(fig)
     return fig
 
 
-def formation_error(res: SimulationResult):
+def formation_error(res: Run):
     """Fig. 5(b): ``||r_ij - r_ij^d||`` per pair."""
     fig, ax = plt.subplots(figsize=(9, 3.8), layout="constrained")
     err = res.formation_error()
@@ -106,11 +132,11 @@ def formation_error(res: SimulationResult):
     ax.set_ylabel(r"$\|r_{ij} - r_{ij}^d\|$ (m)")
     ax.set_title("Formation error")
     ax.grid(alpha=0.3)
-    _legend_right(fig)
+    legend_right(fig)
     return fig
 
 
-def lambda_hat(res: SimulationResult):
+def lambda_hat(res: Run):
     """Fig. 5(c): the estimate of ``lambda = 1/h`` per follower, the true value and the projection bounds."""
     fm = res.formation
     p = fm.params
@@ -137,12 +163,10 @@ def lambda_hat(res: SimulationResult):
     return fig
 
 
-def violations(res: SimulationResult) -> tuple:
+def violations(res: Run) -> tuple:
     """Funnel ratio of the law's funnel per coordinate (T, F, 2) and each follower's first sample at or above 1
     (index, or -1 when it never leaves)."""
-    from visform.funnel import funnel_ratio
-
-    ratio = funnel_ratio(res.e, res.lower, res.upper)
+    ratio = _funnel_ratio(res.e, res.lower, res.upper)
     out = ratio.max(axis=-1) >= 1.0
     first = np.where(out.any(axis=0), out.argmax(axis=0), -1)
     return ratio, first
@@ -159,7 +183,7 @@ def _symlog_ticks(ax, lin: float) -> None:
     ax.yaxis.set_major_locator(FixedLocator(sorted([-d for d in decades] + [0.0] + decades)))
 
 
-def image_errors(res: SimulationResult):
+def image_errors(res: Run):
     """Fig. 5(d)-(k) in pixels: ``f e_p`` and ``f e_q`` of each follower inside the law's funnel and the paper's.
 
     Symmetric-log vertical axis, linear within two steady-state half-widths, so that both the
@@ -220,7 +244,7 @@ def image_errors(res: SimulationResult):
     return fig
 
 
-def funnel_ratio(res: SimulationResult):
+def funnel_ratio(res: Run):
     """Every follower's funnel ratio (the larger of p and q, against the law's funnel) on one plot; 1 is the edge."""
     fm = res.formation
     ratio, first = violations(res)
@@ -242,7 +266,7 @@ def funnel_ratio(res: SimulationResult):
     ax.set_ylabel("funnel ratio")
     ax.set_title("Funnel ratio e / bound of every follower (circles: first sample outside)")
     ax.grid(alpha=0.3)
-    _legend_right(fig)
+    legend_right(fig)
     return fig
 
 
@@ -253,7 +277,7 @@ def _limit(limits: Any, key: str) -> float | None:
     return None if v is None else float(v)
 
 
-def commands(res: SimulationResult, limits: Any = None):
+def commands(res: Run, limits: Any = None):
     """Every robot's ``v`` and ``omega`` against the actuator limits (``limits``: an object or a dict with
     ``v_max``, ``omega_max``, e.g. ``scenario.spec.limits``); the law's command before saturation dotted
     where the result has it (``cmd_raw``)."""
@@ -281,11 +305,11 @@ def commands(res: SimulationResult, limits: Any = None):
     extra = "; dotted: before saturation" if raw is not None else ""
     axes[0].set_title(("Commands against their limits" if limits is not None else "Commands (no limits given)")
                       + extra)
-    _legend_right(fig)
+    legend_right(fig)
     return fig
 
 
-def measured(res: SimulationResult):
+def measured(res: Run):
     """The measured pixel the controller used against the true one, per follower (needs ``res.z``):
     top the pixel coordinates, bottom measured - true (noise, quantization, latency); lost frames shaded."""
     z = getattr(res, "z", None)
@@ -339,7 +363,7 @@ FIGURES = {
 }
 
 
-def available(res: SimulationResult) -> list[str]:
+def available(res: Run) -> list[str]:
     """The figures this result has the data for (``fig_measured`` needs ``res.z``)."""
     return [n for n in FIGURES if n != "fig_measured" or getattr(res, "z", None) is not None]
 
@@ -352,14 +376,12 @@ def render(fig, dpi: int = 100) -> bytes:
     return buf.getvalue()
 
 
-def save_all(res: SimulationResult, out_dir: Path, limits: Any = None) -> dict[str, Path]:
+def save_all(res: Run, out_dir: Path, limits: Any = None) -> dict[str, Path]:
     """Render every available figure to ``out_dir/NAME.png`` (atomically); returns the paths by name.
 
     ``limits`` (``v_max``, ``omega_max``: an object such as ``scenario.spec.limits``, or a dict) are drawn
     on the commands; without them, ``res.limits`` where the result carries it.
     """
-    from visform.files import atomic_write
-
     limits = limits if limits is not None else getattr(res, "limits", None)
     paths = {}
     for name in available(res):

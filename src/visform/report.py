@@ -19,7 +19,13 @@ import shlex
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from visform._compat import tomllib
 from visform.files import atomic_write
+
+# imported where they draw or read: visform.figures (matplotlib) and visform.sweep.summary (the sweep package, its
+# statistics and its Parquet reader; about 50 ms, and visform.cli imports this module when it starts)
 
 FIGURE_ORDER = (
     "fig_image_errors",
@@ -70,20 +76,6 @@ def verdict(fov_violated: Any, max_funnel_ratio: Any) -> tuple[str, str]:
     if r >= 1.0:
         return "funnel", "left its funnel"
     return "ok", "inside its funnel"
-
-
-def wilson_interval(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion ``k / n`` (95 % for z = 1.96).
-
-    ``(p + z^2/2n -+ z sqrt(p(1-p)/n + z^2/4n^2)) / (1 + z^2/n)``, Wilson (1927).
-    """
-    if n <= 0:
-        return float("nan"), float("nan")
-    p = k / n
-    den = 1.0 + z * z / n
-    mid = (p + z * z / (2 * n)) / den
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return max(0.0, mid - half), min(1.0, mid + half)
 
 
 def _truthy(x: Any) -> bool:
@@ -276,8 +268,6 @@ def run_report(folder: Path) -> str:
 # ---- a comparison -----------------------------------------------------------------------
 def _compare_plot(rows: list[dict]) -> bytes:
     """Max funnel ratio per follower, one bar per law; the funnel edge at 1."""
-    import numpy as np
-
     from visform import figures
 
     plt = figures.plt
@@ -299,7 +289,7 @@ def _compare_plot(rows: list[dict]) -> bytes:
     ax.set_ylabel("max funnel ratio")
     ax.set_title("Max funnel ratio per follower and law (1: the funnel's edge)")
     ax.grid(alpha=0.3, axis="y")
-    figures._legend_right(fig)
+    figures.legend_right(fig)
     return figures.render(fig)
 
 
@@ -355,8 +345,6 @@ def compare_report(folder: Path) -> str:
 # ---- a sweep ----------------------------------------------------------------------------
 def _violation_plot(key: str, rows: list[dict]) -> bytes:
     """Violation rate per value of one swept key with its 95 % Wilson interval (followers as trials)."""
-    import numpy as np
-
     from visform import figures
 
     plt = figures.plt
@@ -393,9 +381,9 @@ def _violation_count(r: dict) -> tuple[int, int]:
 
 def _wilson_errors(rows: list[dict]):
     """``(rate, yerr)`` of summary rows: the rate and its 95 % Wilson interval as error bars."""
-    import numpy as np
-
     rate = np.array([_num(r["violation_rate"]) if _num(r["violation_rate"]) is not None else np.nan for r in rows])
+    from visform.sweep.summary import wilson_interval
+
     ci = np.array([wilson_interval(*_violation_count(r)) for r in rows]).reshape(-1, 2)
     return rate, [np.maximum(rate - ci[:, 0], 0), np.maximum(ci[:, 1] - rate, 0)]  # >= 0 to the last bit
 
@@ -438,8 +426,6 @@ def _sweep_sources(sweep_file: Path | None) -> tuple[str, str | None, str | None
     """The base scenario's path as the rerun commands name it, the sweep file's text and the base's text."""
     base, sweep_text, base_text = "BASE.toml", None, None
     if sweep_file is not None:
-        from visform._compat import tomllib
-
         sweep_file = Path(sweep_file)
         try:
             sweep_text = sweep_file.read_text()
@@ -456,7 +442,7 @@ def _sweep_sources(sweep_file: Path | None) -> tuple[str, str | None, str | None
 
 def _followers_section(col: dict, ok, fov, ratio, viol) -> str:
     """Per follower over all runs: verdict, violations with their Wilson interval, median steady state, worst ratio."""
-    import numpy as np
+    from visform.sweep.summary import wilson_interval
 
     head = ["follower", "verdict", "runs", "violations", "violation rate", "95 % Wilson", "median steady px",
             "worst funnel ratio"]
@@ -481,6 +467,8 @@ def _followers_section(col: dict, ok, fov, ratio, viol) -> str:
 
 def _keys_section(summary: list[dict]) -> str:
     """The violation rate against each swept key: a plot and its table."""
+    from visform.sweep.summary import wilson_interval
+
     keys = list(dict.fromkeys(r["parameter"] for r in summary))
     if not keys:
         return ""
@@ -504,8 +492,6 @@ def _keys_section(summary: list[dict]) -> str:
 
 def _worst_section(col: dict, params: list[str], ok, fov, ratio, runs, base: str, folder: Path) -> str:
     """The WORST_RUNS worst runs, each with the commands that rerun it."""
-    import numpy as np
-
     score = np.where(ok, np.where(fov, np.inf, np.nan_to_num(ratio, nan=-np.inf)), -np.inf)
     worst: dict[int, tuple[float, int]] = {}
     for i, (r, sc) in enumerate(zip(runs.tolist(), score.tolist())):
@@ -540,23 +526,22 @@ def _worst_section(col: dict, params: list[str], ok, fov, ratio, runs, base: str
 
 def sweep_report(folder: Path, sweep_file: Path | None = None) -> str:
     """The page of a sweep folder: per follower, per swept key, the worst runs, and the files it came from."""
-    import numpy as np
-
     folder = Path(folder)
     summary = _read_json(folder / "summary.json") if (folder / "summary.json").exists() else []
     results = folder / "results.parquet"
     if not results.exists():
         raise ReportError(f"{folder}: no results.parquet (is this a sweep folder?)")
-    from visform.sweep.summary import _columns, _violations  # pyarrow when it reads: an error names the extra
+    # the same reader and violation rule as the summary (pyarrow when it reads: an error names the extra)
+    from visform.sweep.summary import read_columns, violations
 
     names = ["run", "follower", "status", "fov_violated", "max_funnel_ratio", "steady_state_error_px"]
-    column, have = _columns(results, names, prefix="param.")  # the same reader and violation rule as the summary
+    column, have = read_columns(results, names, prefix="param.")
     params = sorted(n for n in have if n.startswith("param."))
     col = {n: column(n) for n in ["run", "follower", "status", *params]}
     col["steady_state_error_px"] = column("steady_state_error_px", float("nan")).astype(float)
     ok = column("status", "") == "ok"
     fov = column("fov_violated", False).astype(bool)
-    viol, ratio = _violations(column)
+    viol, ratio = violations(column)
     viol &= ok
     runs = np.array(col["run"])
     base, sweep_text, base_text = _sweep_sources(sweep_file)

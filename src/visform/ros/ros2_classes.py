@@ -10,6 +10,7 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped, Twist, TwistStamped
 from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 
@@ -27,13 +28,41 @@ from visform.ros.core import (
     warm_up,
     yaw_quat,
 )
-from visform.ros.ros2_node import _qos, _stamp_s, _state_type, _to_stamp
 
 try:
     from geometry_msgs.msg import TransformStamped
     from tf2_msgs.msg import TFMessage  # type: ignore[import-not-found]
 except ImportError:
     TFMessage = None
+
+
+def _stamp_s(stamp) -> float:
+    """A ROS time stamp in seconds."""
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+def _to_stamp(msg_stamp, t: float) -> None:
+    """Set a message's stamp to ``t`` seconds (nanoseconds rounded, below a whole second)."""
+    sec = math.floor(t + 1e-12)
+    msg_stamp.sec = int(sec)
+    msg_stamp.nanosec = min(int(round((t - sec) * 1e9)), 999_999_999)
+
+
+def _state_type():
+    """visform_msgs/VisformState when that ROS package is built and sourced, else None."""
+    try:
+        from visform_msgs.msg import VisformState  # type: ignore[import-not-found]
+    except ImportError:
+        return None
+    return VisformState
+
+
+def _qos(kind: str, depth: int = 10) -> QoSProfile:
+    """The images' QoS: ``reliable`` or ``best_effort`` (the ``image_qos`` parameter)."""
+    if kind not in ("reliable", "best_effort"):
+        raise ValueError(f"image_qos: must be reliable or best_effort, got {kind!r}")
+    rel = ReliabilityPolicy.RELIABLE if kind == "reliable" else ReliabilityPolicy.BEST_EFFORT
+    return QoSProfile(depth=depth, reliability=rel)
 
 
 class FollowerNode(Node):

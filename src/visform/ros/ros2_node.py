@@ -18,7 +18,6 @@ Follower node ``visform_follower`` in namespace ``/R`` (R: the robot's name; rem
 
 from __future__ import annotations
 
-import math
 import signal
 import threading
 import time
@@ -30,34 +29,6 @@ ROS2_HINT = "rclpy for ROS 2 (on x86_64 the pip wheels; else your ROS 2 distribu
 
 def _rclpy():
     return require("rclpy", "ros2", ROS2_HINT)
-
-
-def _stamp_s(stamp) -> float:
-    return stamp.sec + stamp.nanosec * 1e-9
-
-
-def _to_stamp(msg_stamp, t: float) -> None:
-    sec = math.floor(t + 1e-12)
-    msg_stamp.sec = int(sec)
-    msg_stamp.nanosec = min(int(round((t - sec) * 1e9)), 999_999_999)
-
-
-def _state_type():
-    """visform_msgs/VisformState when that ROS package is built and sourced, else None."""
-    try:
-        from visform_msgs.msg import VisformState  # type: ignore[import-not-found]
-    except ImportError:
-        return None
-    return VisformState
-
-
-def _qos(kind: str, depth: int = 10):
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
-
-    if kind not in ("reliable", "best_effort"):
-        raise ValueError(f"image_qos: must be reliable or best_effort, got {kind!r}")
-    rel = ReliabilityPolicy.RELIABLE if kind == "reliable" else ReliabilityPolicy.BEST_EFFORT
-    return QoSProfile(depth=depth, reliability=rel)
 
 
 def make_follower_node(scenario, robot: str, *, node_name: str = "visform_follower", namespace: str | None = None):

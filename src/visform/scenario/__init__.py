@@ -29,13 +29,13 @@ from visform.scenario.schema import (
     plain_name,
     validate,
 )
-from visform.scenario.schema import loc_str as _loc
 
 __all__ = [
     "MAX_SAMPLES", "CameraConfig", "ControllerConfig", "ControllerOverride", "LimitsConfig", "MeasurementConfig",
     "OverrideError", "RobotConfig", "Scenario", "ScenarioError", "ScenarioFile", "SimConfig", "apply_overrides",
     "check", "did_you_mean", "from_dict", "get_key", "key_path", "load", "loads", "parse_value", "plain_name",
-    "read_text", "set_key", "start_problems", "start_visible", "toml_value", "validate", "warnings", "_loc",
+    "read_text", "set_key", "start_problems", "start_visible", "toml_value", "validate", "warnings",
+    "with_overrides",
 ]
 
 
@@ -71,3 +71,13 @@ def loads(text: str, overrides: list[str] | None = None) -> Scenario:
 def from_dict(data: dict[str, Any], *, start: bool = True) -> Scenario:
     """Validate a scenario given as a dict (the parsed TOML); ``start`` as in :func:`check`."""
     return check(validate(data), start=start)
+
+
+def with_overrides(s: Scenario, **controller: Any) -> Scenario:
+    """The scenario ``s`` with ``[controller]`` keys replaced for every follower (e.g. transform), validated again."""
+    d = s.spec.model_dump(mode="json", exclude_none=True)
+    d["controller"].update(controller)
+    for r in d["robots"]:
+        for k in controller:
+            r.get("controller", {}).pop(k, None)
+    return from_dict(d)

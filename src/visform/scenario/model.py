@@ -8,8 +8,11 @@ from typing import Any
 import numpy as np
 import tomli_w
 
+from visform.control.loop import make_loop_params
+from visform.control.sampled import default_bandwidth
 from visform.formation import Formation
 from visform.scenario.schema import ControllerConfig, ScenarioFile
+from visform.vision.scene import SceneConfig
 
 
 @dataclass(frozen=True)
@@ -29,8 +32,6 @@ class Scenario:
     @staticmethod
     def bandwidth(c: ControllerConfig) -> float:
         """The sampled law's closed-loop bandwidth w_c (rad/s): as given, else the default of (S4)."""
-        from visform.control.sampled import default_bandwidth
-
         return float(c.bandwidth) if c.bandwidth is not None else float(default_bandwidth(c.decay))
 
     def measurement_noise_px(self, c: ControllerConfig) -> float:
@@ -62,8 +63,6 @@ class Scenario:
 
     def loop_params(self):
         """The per-frame controller of every follower: its record (:data:`visform.control.records.PARAMS`), (F,)."""
-        from visform.control.loop import make_loop_params
-
         fm, spec, cs = self.formation, self.spec, self.controllers
         lim = spec.limits
         return make_loop_params(
@@ -93,8 +92,6 @@ class Scenario:
     def scene(self):
         """What the rendered and MuJoCo cameras see besides the formation (:class:`visform.vision.scene.SceneConfig`:
         ball colours, distractors)."""
-        from visform.vision.scene import SceneConfig
-
         return SceneConfig(ball_color={r.name: r.ball_color for r in self.spec.robots if r.ball_color is not None},
                            distractors=tuple(self.spec.distractors))
 
@@ -114,14 +111,3 @@ class Scenario:
 
     def resolved_toml(self) -> str:
         return tomli_w.dumps(self.resolved())
-
-    def with_overrides(self, **controller: Any) -> Scenario:
-        """The same scenario with ``[controller]`` keys replaced for every follower (e.g. transform)."""
-        from visform.scenario import from_dict
-
-        d = self.spec.model_dump(mode="json", exclude_none=True)
-        d["controller"].update(controller)
-        for r in d["robots"]:
-            for k in controller:
-                r.get("controller", {}).pop(k, None)
-        return from_dict(d)

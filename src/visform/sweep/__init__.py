@@ -36,27 +36,23 @@ per run and follower: the sampled parameters, the metrics of metrics.json, the `
 from __future__ import annotations
 
 from visform import scenario as scn
-from visform.sweep.backends import _worker_chunk, run_sweep
+from visform.sweep.backends import run_sweep
 from visform.sweep.runs import (
     METRIC_KEYS,
-    _refuse_bad_starts,
-    _scenario,
-    _toml,
-    _use_compiled,
     dry_run,
     estimate_seconds,
+    refuse_bad_starts,
     run_chunk,
     run_scenario,
+    run_scenario_of,
 )
 from visform.sweep.seeding import draw_run, draw_value
 from visform.sweep.spec import ENGINES, Sweep, check_sweep, load_sweep
-from visform.sweep.store import _part, _require_pyarrow, _write_part, gather, load_dir, prepare_dir, read_manifest
+from visform.sweep.store import gather, load_dir, prepare_dir, read_manifest
 from visform.sweep.summary import plot_summary, soundness, summarize
 
 __all__ = [
     "ENGINES", "METRIC_KEYS", "Sweep", "check_sweep", "draw_run", "draw_value", "dry_run", "estimate_seconds",
-    "gather", "load_dir", "load_sweep", "plot_summary", "prepare_dir", "read_manifest", "run_chunk",
-    "run_scenario", "run_sweep", "scn", "soundness", "summarize",
-    "_part", "_refuse_bad_starts", "_require_pyarrow", "_scenario", "_toml", "_use_compiled", "_worker_chunk",
-    "_write_part",
+    "gather", "load_dir", "load_sweep", "plot_summary", "prepare_dir", "read_manifest", "refuse_bad_starts",
+    "run_chunk", "run_scenario", "run_scenario_of", "run_sweep", "scn", "soundness", "summarize",
 ]

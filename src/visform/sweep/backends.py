@@ -17,10 +17,13 @@ from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 
+from visform import jit
 from visform import scenario as scn
+from visform._compat import tomllib
 from visform.sweep.runs import run_chunk
+from visform.sweep.seeding import draw_run
 from visform.sweep.spec import Sweep
-from visform.sweep.store import _part, _write_part, gather, prepare_dir
+from visform.sweep.store import gather, part_path, prepare_dir, write_part
 
 
 def _die_with(parent: int) -> None:
@@ -53,7 +56,7 @@ def _worker_chunk(sweep: Sweep, first: int, stop: int, part: Path | None = None)
     system) the worker writes the part itself and returns its row count; else the rows.
     """
     cols = run_chunk(sweep, first, stop, parallel=False)
-    return cols if part is None else _write_part(part, cols)
+    return cols if part is None else write_part(part, cols)
 
 
 # what changes the kernels a run compiles (sim.mode does not vary: check_sweep refuses a continuous grid point)
@@ -78,9 +81,6 @@ def warm_up(sweep: Sweep, todo: list[int]) -> list[int]:
 
 def _combinations(sweep: Sweep, todo: list[int]) -> dict[tuple, list[int]]:
     """Each combination of :data:`KERNEL_KEYS` the chunks ``todo`` draw: a few of its runs (up to CANDIDATES)."""
-    from visform._compat import tomllib
-    from visform.sweep.seeding import draw_run
-
     base = tomllib.loads(sweep.base_text)
     base_values = {key: _base_value(base, key) for key in KERNEL_KEYS}
     possible = [_possible(sweep, key, base_values[key]) for key in KERNEL_KEYS]
@@ -121,11 +121,9 @@ def _ray_chunk(sweep: Sweep, k: int) -> dict[str, list]:
     otherwise have its workers compile different specializations at once on their first chunks. A worker takes
     the lock only for combinations it has not seen yet, so later tasks only pay :func:`_combinations`' draws.
     """
-    from visform.jit import cache_lock
-
     wanted = {c: runs for c, runs in _combinations(sweep, [k]).items() if c not in _WARM}
     if wanted:
-        with cache_lock():
+        with jit.cache_lock():  # looked up at the call: a test may replace it
             _compile_runs(sweep, wanted)
         _WARM.update(wanted)
     return _worker_chunk(sweep, *sweep.chunks()[k])
@@ -154,7 +152,7 @@ def _local(sweep: Sweep, out: Path, todo: list[int], workers: int, tick: Callabl
     chunks = sweep.chunks()
     if workers == 1:
         for k in todo:
-            _write_part(_part(out, k), run_chunk(sweep, *chunks[k]))
+            write_part(part_path(out, k), run_chunk(sweep, *chunks[k]))
             tick()
         return
     # the workers write their parts (atomically); at most two chunks per worker in flight
@@ -164,7 +162,7 @@ def _local(sweep: Sweep, out: Path, todo: list[int], workers: int, tick: Callabl
             while queue or futs:
                 while queue and len(futs) < 2 * workers:
                     k = queue.pop(0)
-                    futs[ex.submit(_worker_chunk, sweep, *chunks[k], _part(out, k))] = k
+                    futs[ex.submit(_worker_chunk, sweep, *chunks[k], part_path(out, k))] = k
                 finished, _ = wait(futs, return_when=FIRST_COMPLETED)
                 for f in finished:
                     futs.pop(f)
@@ -193,7 +191,7 @@ def _ray(sweep: Sweep, out: Path, todo: list[int], address: str | None, tick: Ca
     while pending:
         ready, _ = ray.wait(list(pending), num_returns=1)
         for r in ready:
-            _write_part(_part(out, pending.pop(r)), ray.get(r))
+            write_part(part_path(out, pending.pop(r)), ray.get(r))
             tick()
 
 
@@ -212,7 +210,7 @@ def run_sweep(sweep: Sweep, out: Path, *, resume: bool = False, backend: str = "
     out = Path(out)
     prepare_dir(sweep, out, resume=resume, force=force)
     chunks = sweep.chunks()
-    todo = [k for k in range(len(chunks)) if not _part(out, k).exists()]
+    todo = [k for k in range(len(chunks)) if not part_path(out, k).exists()]
     done = [len(chunks) - len(todo)]
 
     def tick() -> None:

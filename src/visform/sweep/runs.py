@@ -29,13 +29,9 @@ CERTIFY_KEYS = ("certified", "certify_fails_at_s", "certify_reason")
 _POSE_KEY = re.compile(r"^robots\[(\d+)\]\.pose$")
 
 
-def _toml(v: Any) -> str:
-    return scn.toml_value(v)
-
-
-def _scenario(base_data: dict, params: dict[str, Any], cache: dict) -> tuple[scn.Scenario, Array, bool]:
+def run_scenario_of(base_data: dict, params: dict[str, Any], cache: dict) -> tuple[scn.Scenario, Array, bool]:
     """The validated scenario of one run's parameters, its start poses (N, 3), and whether those
-    still need :func:`_refuse_bad_starts`; raises ScenarioError.
+    still need :func:`refuse_bad_starts`; raises ScenarioError.
 
     Start poses (``robots[i].pose``) are what random sweeps vary most, and they change nothing
     but ``poses0`` and Assumption 2: the scenario of the other keys is validated once per chunk
@@ -48,7 +44,7 @@ def _scenario(base_data: dict, params: dict[str, Any], cache: dict) -> tuple[scn
     s = cache.get(key)
     if s is None:
         try:
-            s = scn.from_dict(scn.apply_overrides(base_data, [f"{k}={_toml(v)}" for k, v in other.items()]),
+            s = scn.from_dict(scn.apply_overrides(base_data, [f"{k}={scn.toml_value(v)}" for k, v in other.items()]),
                               start=not poses)
         except scn.ScenarioError as exc:
             s = exc
@@ -60,13 +56,13 @@ def _scenario(base_data: dict, params: dict[str, Any], cache: dict) -> tuple[scn
         a = np.asarray(v, float) if isinstance(v, (list, tuple)) else None
         if i >= len(p0) or a is None or a.shape != (3,) or not np.isfinite(a).all():
             # unusual: let the full validation say what is wrong
-            s = scn.from_dict(scn.apply_overrides(base_data, [f"{k}={_toml(v)}" for k, v in params.items()]))
+            s = scn.from_dict(scn.apply_overrides(base_data, [f"{k}={scn.toml_value(v)}" for k, v in params.items()]))
             return s, s.poses0, False
         p0[i] = a
     return s, p0, bool(poses)
 
 
-def _refuse_bad_starts(s: scn.Scenario, poses0: Array) -> list[list[tuple[str, str]]]:
+def refuse_bad_starts(s: scn.Scenario, poses0: Array) -> list[list[tuple[str, str]]]:
     """Assumption 2 for B starts (B, N, 3) of scenario ``s``, at once: per start, its problems ([]: none)."""
     fm = s.formation
     fol, lead = fm.followers, fm.leaders_of_followers
@@ -77,7 +73,7 @@ def _refuse_bad_starts(s: scn.Scenario, poses0: Array) -> list[list[tuple[str, s
             for p, good in zip(poses0, ok)]
 
 
-def _use_compiled(sweep: Sweep, s: scn.Scenario) -> bool:
+def use_compiled(sweep: Sweep, s: scn.Scenario) -> bool:
     """Whether the metrics-only engine runs ``s``: ``"auto"`` where it can (sampled, geometric);
     ``"compiled"`` always (it refuses, with the reason, what it cannot run)."""
     if sweep.engine != "auto":
@@ -137,7 +133,7 @@ def prepare(sweep: Sweep, first: int, stop: int) -> tuple[dict[int, list], dict[
         params, rng = draw_run(sweep, i, base_data)
         flat = {f"param.{k}": param_value(v) for k, v in params.items()}
         try:
-            s, poses0, check = _scenario(base_data, params, cache)
+            s, poses0, check = run_scenario_of(base_data, params, cache)
         except scn.ScenarioError as exc:
             rows[i] = _refused(i, flat, exc)
             continue
@@ -148,7 +144,7 @@ def prepare(sweep: Sweep, first: int, stop: int) -> tuple[dict[int, list], dict[
             groups.setdefault(batch_key(s), []).append(item)
     for items in unchecked.values():
         s = items[0][2]
-        for item, problems in zip(items, _refuse_bad_starts(s, np.stack([it[3] for it in items]))):
+        for item, problems in zip(items, refuse_bad_starts(s, np.stack([it[3] for it in items]))):
             if problems:
                 rows[item[0]] = _refused(item[0], item[1], scn.ScenarioError(problems))
             else:
@@ -162,7 +158,7 @@ def _run_chunk(sweep: Sweep, first: int, stop: int, parallel: bool) -> dict[str,
     rows, groups = prepare(sweep, first, stop)
     for items in groups.values():
         scns, rngs, poses0 = [it[2] for it in items], [it[4] for it in items], np.stack([it[3] for it in items])
-        engine = "compiled" if _use_compiled(sweep, scns[0]) else "numpy"
+        engine = "compiled" if use_compiled(sweep, scns[0]) else "numpy"
         # each run's scenario with its start poses (its spec keeps the base's: the engines read poses0 only)
         runs = [dataclasses.replace(s, poses0=p) for s, p in zip(scns, poses0)] if engine == "numpy" or sweep.certify \
             else None
@@ -192,7 +188,7 @@ def run_scenario(sweep: Sweep, index: int) -> tuple[scn.Scenario, np.random.Gene
         raise scn.ScenarioError([("--rerun", f"no run {index}: the sweep has runs 0..{sweep.total - 1}")])
     base_data = tomllib.loads(sweep.base_text)
     params, rng = draw_run(sweep, index, base_data)
-    s = scn.from_dict(scn.apply_overrides(base_data, [f"{k}={_toml(v)}" for k, v in params.items()]))
+    s = scn.from_dict(scn.apply_overrides(base_data, [f"{k}={scn.toml_value(v)}" for k, v in params.items()]))
     return s, rng
 
 

@@ -3,12 +3,25 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from visform import scenario as scn
-from visform.sweep.spec import Sweep
+
+
+class Seeded(Protocol):
+    """What a run's numbers depend on (a :class:`visform.sweep.spec.Sweep` is one): the sweep's seed, its runs per
+    grid point, its grid points and its ``[random]`` distributions."""
+
+    @property
+    def seed(self) -> int: ...
+    @property
+    def runs(self) -> int: ...
+    @property
+    def grid_points(self) -> list[dict[str, Any]]: ...
+    @property
+    def random(self) -> dict[str, dict]: ...
 
 
 def draw_value(key: str, dist: dict[str, Any], base_data: dict, rng: np.random.Generator) -> Any:
@@ -34,7 +47,7 @@ def draw_value(key: str, dist: dict[str, Any], base_data: dict, rng: np.random.G
     return out.tolist() if out.ndim else float(out)
 
 
-def draw_run(sweep: Sweep, index: int, base_data: dict) -> tuple[dict[str, Any], np.random.Generator]:
+def draw_run(sweep: Seeded, index: int, base_data: dict) -> tuple[dict[str, Any], np.random.Generator]:
     """The parameters of run ``index`` and the Generator of its simulation."""
     # the index-th child of SeedSequence(seed) (= SeedSequence(seed).spawn(n)[index]) has two children of
     # its own, one for the parameters and one for the simulation: spawn keys (index, 0) and (index, 1)

@@ -15,11 +15,13 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
+import tomli_w
 from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationError, model_validator
 
 from visform import scenario as scn
 from visform._compat import tomllib
 from visform.scenario.schema import SimConfig, did_you_mean, loc_str
+from visform.sweep.seeding import draw_value
 
 ENGINES = ("auto", "compiled", "numpy")
 Fin = Annotated[float, Strict()]
@@ -118,8 +120,6 @@ class Sweep:
 
     @classmethod
     def from_manifest(cls, m: dict[str, Any], base_dir: Path) -> Sweep:
-        import tomli_w
-
         return cls(m["name"], tomli_w.dumps(m["base"]), Path(base_dir), m["runs"], m["seed"], m["chunk_size"],
                    m["grid"], m["random"], m["engine"], bool(m.get("certify", False)))
 
@@ -188,8 +188,6 @@ def _fail(where: str, exc: scn.ScenarioError) -> scn.ScenarioError:
 def check_sweep(sw: Sweep) -> None:
     """Every grid point and every ``[random]`` key (with a value drawn for it) against the base scenario,
     before the first run; raises :class:`~visform.scenario.ScenarioError` naming the sweep key and the scenario's reason."""
-    from visform.sweep.seeding import draw_value
-
     try:
         base_data = tomllib.loads(sw.base_text)
     except tomllib.TOMLDecodeError as exc:

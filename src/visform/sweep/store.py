@@ -15,7 +15,8 @@ from visform.sweep.spec import Sweep
 MANIFEST = "sweep.json"
 
 
-def _require_pyarrow():
+def require_pyarrow():
+    """``(pyarrow, pyarrow.parquet)``, or an ImportError naming the extra that installs them."""
     try:
         import pyarrow as pa
         import pyarrow.parquet as pq
@@ -24,12 +25,14 @@ def _require_pyarrow():
     return pa, pq
 
 
-def _part(out: Path, k: int) -> Path:
+def part_path(out: Path, k: int) -> Path:
+    """Where chunk ``k`` of the sweep in ``out`` is written."""
     return out / "parts" / f"part-{k:05d}.parquet"
 
 
-def _write_part(path: Path, cols: dict[str, list]) -> int:
-    pa, pq = _require_pyarrow()
+def write_part(path: Path, cols: dict[str, list]) -> int:
+    """Write a chunk's rows (columns) to the Parquet part ``path`` atomically; returns the row count."""
+    pa, pq = require_pyarrow()
     table = pa.table(cols)
     buf = pa.BufferOutputStream()
     pq.write_table(table, buf)
@@ -88,8 +91,8 @@ def load_dir(out: Path) -> Sweep:
 
 def gather(out: Path, n_parts: int) -> Path:
     """Concatenate the parts (in run order) into ``results.parquet``, atomically, one part in memory at a time."""
-    pa, pq = _require_pyarrow()
-    parts = [_part(out, k) for k in range(n_parts)]
+    pa, pq = require_pyarrow()
+    parts = [part_path(out, k) for k in range(n_parts)]
     # one schema for all: a part of refused runs only has null metric columns
     schema = pa.unify_schemas([pq.read_schema(p) for p in parts], promote_options="default")
     dest = out / "results.parquet"

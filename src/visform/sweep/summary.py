@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import io
 import itertools
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -10,7 +14,21 @@ import numpy as np
 
 from visform.files import atomic_write
 from visform.sweep.spec import Sweep
-from visform.sweep.store import _require_pyarrow
+from visform.sweep.store import require_pyarrow
+
+
+def wilson_interval(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion ``k / n`` (95 % for z = 1.96).
+
+    ``(p + z^2/2n -+ z sqrt(p(1-p)/n + z^2/4n^2)) / (1 + z^2/n)``, Wilson (1927).
+    """
+    if n <= 0:
+        return float("nan"), float("nan")
+    p = k / n
+    den = 1.0 + z * z / n
+    mid = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return max(0.0, mid - half), min(1.0, mid + half)
 
 
 def summarize(results: Path, sweep: Sweep) -> list[dict[str, Any]]:
@@ -18,63 +36,88 @@ def summarize(results: Path, sweep: Sweep) -> list[dict[str, Any]]:
 
     Reads only the columns it needs, as arrays (a 100,000-run sweep has 400,000 rows).
     """
-    # a one-value grid key (a setting held fixed across the sweep) has nothing to compare
-    keys = [k for k, v in sweep.grid.items() if len(v) > 1] + [k for k, d in sweep.random.items() if "perturb" not in d]
+    keys = _compared_keys(sweep)
     names = (["run", "status", "law", "fov_violated", "max_funnel_ratio", "steady_state_error_px",
               "uncertified_frames", "unmeasured_frames", "certified_from_s"] + [f"param.{k}" for k in keys])
-    column, have = _columns(results, names + ["certified"])
-    ok = column("status", "") == "ok"
-    # the certificate's columns speak of the certified law's rows (a results file from before the law column:
-    # every row, as then)
-    law_cert = column("law", "") == "certified" if "law" in have else np.ones(len(ok), bool)
-    viol, _ = _violations(column)
-    sse = column("steady_state_error_px", float("nan")).astype(float)
-    uncert = _measured_uncertified(column).astype(float)  # frames without a certificate (0 but the certified law)
-    # a sweep with certify = true: the offline verdict per follower run
-    certified = column("certified", False).astype(bool) if "certified" in have else None
-    run = column("run", -1)
+    column, have = read_columns(results, names + ["certified"])
+    cells = _Cells.of(column, have)
+    params = {k: column(f"param.{k}") for k in keys}
     rows = []
+    for key in keys:
+        for value, sel in _key_groups(sweep, key, params[key]):
+            rows.append(cells.row(key, value, sel))
+    # the grid's joint cells, for two-key grids (frame rate x law; one-value keys do not count)
+    multi = [k for k, v in sweep.grid.items() if len(v) > 1]
+    if len(multi) == 2:
+        k1, k2 = multi
+        for v1, v2 in itertools.product(sweep.grid[k1], sweep.grid[k2]):
+            rows.append(cells.row(f"{k1} x {k2}", f"{v1} x {v2}", (params[k1] == v1) & (params[k2] == v2)))
+    return rows
 
-    def add(parameter: str, value: str, sel: np.ndarray) -> None:
-        s = sel & ok
+
+def _compared_keys(sweep: Sweep) -> list[str]:
+    """The swept keys a summary compares: a one-value grid key (a setting held fixed across the sweep) has nothing
+    to compare, nor has a perturbation (of a start pose, say)."""
+    return [k for k, v in sweep.grid.items() if len(v) > 1] + [k for k, d in sweep.random.items() if "perturb" not in d]
+
+
+def _key_groups(sweep: Sweep, key: str, col: np.ndarray) -> Iterator[tuple[str, np.ndarray]]:
+    """``(value label, rows)`` of each group of one swept key: one per value of a categorical key (a grid or a
+    choice), else the quartile bins of the drawn numbers."""
+    values = sweep.grid.get(key) or sweep.random.get(key, {}).get("choice")
+    if values is not None:  # categorical: one group per value
+        for v in values:  # a list value (a target pixel, a pose) compares as a whole
+            same = (np.array([np.array_equal(np.asarray(c, float), np.asarray(v, float)) for c in col], bool)
+                    if isinstance(v, (list, tuple)) else col == v)
+            yield str(v), same
+        return
+    x = col.astype(float)
+    edges = np.quantile(x, [0, 0.25, 0.5, 0.75, 1.0])
+    bins = list(zip(edges[:-1], edges[1:]))
+    for i, (a, b) in enumerate(bins):  # each value in one bin: [a, b), the last [a, b]
+        last = i == len(bins) - 1
+        yield f"[{a:.3g}, {b:.3g}" + ("]" if last else ")"), (x >= a) & ((x <= b) if last else (x < b))
+
+
+@dataclass(frozen=True)
+class _Cells:
+    """The per-row arrays a summary row is counted on."""
+
+    ok: np.ndarray  # the run was not refused
+    law_cert: np.ndarray  # the certified law's row (the certificate's columns speak of it)
+    viol: np.ndarray  # a violation
+    sse: np.ndarray  # steady-state error (px)
+    uncert: np.ndarray  # frames without a certificate (0 but the certified law)
+    certified: np.ndarray | None  # a sweep with certify = true: the offline verdict per follower run
+    run: np.ndarray
+
+    @classmethod
+    def of(cls, column, have: set[str]) -> _Cells:
+        ok = column("status", "") == "ok"
+        # a results file from before the law column: every row, as then
+        law_cert = column("law", "") == "certified" if "law" in have else np.ones(len(ok), bool)
+        certified = column("certified", False).astype(bool) if "certified" in have else None
+        return cls(ok, law_cert, violations(column)[0], column("steady_state_error_px", float("nan")).astype(float),
+                   _measured_uncertified(column).astype(float), certified, column("run", -1))
+
+    def row(self, parameter: str, value: str, sel: np.ndarray) -> dict[str, Any]:
+        """The summary row of the rows ``sel`` (the refused ones counted apart)."""
+        s = sel & self.ok
         nan = float("nan")
-        sc = s & law_cert  # the certified law's follower runs of the cell
-        row = {"parameter": parameter, "value": value, "runs": int(len(np.unique(run[sel]))),
+        viol, sse, uncert, certified = self.viol, self.sse, self.uncert, self.certified
+        sc = s & self.law_cert  # the certified law's follower runs of the cell
+        row = {"parameter": parameter, "value": value, "runs": int(len(np.unique(self.run[sel]))),
                "followers": int(s.sum()), "violations": int(viol[s].sum()),
                "violation_rate": float(viol[s].mean()) if s.any() else nan,
                "steady_state_error_px_median": float(np.nanmedian(sse[s])) if s.any() else nan,
-               "refused": int((sel & ~ok).sum()),
+               "refused": int((sel & ~self.ok).sum()),
                "zero_uncertified_fraction": float((uncert[sc] == 0).mean()) if sc.any() else nan}
         if certified is not None:
             row["certified_fraction"] = float(certified[sc].mean()) if sc.any() else nan
             row["violations_certified"] = int(viol[sc & certified].sum()) if sc.any() else nan
             u = sc & ~certified
             row["violation_rate_uncertified"] = float(viol[u].mean()) if u.any() else nan
-        rows.append(row)
-
-    params = {k: column(f"param.{k}") for k in keys}
-    for key in keys:
-        col = params[key]
-        values = sweep.grid.get(key) or sweep.random.get(key, {}).get("choice")
-        if values is not None:  # categorical: one group per value
-            for v in values:  # a list value (a target pixel, a pose) compares as a whole
-                same = (np.array([np.array_equal(np.asarray(c, float), np.asarray(v, float)) for c in col], bool)
-                        if isinstance(v, (list, tuple)) else col == v)
-                add(key, str(v), same)
-        else:
-            x = col.astype(float)
-            edges = np.quantile(x, [0, 0.25, 0.5, 0.75, 1.0])
-            bins = list(zip(edges[:-1], edges[1:]))
-            for i, (a, b) in enumerate(bins):  # each value in one bin: [a, b), the last [a, b]
-                last = i == len(bins) - 1
-                add(key, f"[{a:.3g}, {b:.3g}" + ("]" if last else ")"), (x >= a) & ((x <= b) if last else (x < b)))
-    # the grid's joint cells, for two-key grids (frame rate x law; one-value keys do not count)
-    multi = [k for k, v in sweep.grid.items() if len(v) > 1]
-    if len(multi) == 2:
-        k1, k2 = multi
-        for v1, v2 in itertools.product(sweep.grid[k1], sweep.grid[k2]):
-            add(f"{k1} x {k2}", f"{v1} x {v2}", (params[k1] == v1) & (params[k2] == v2))
-    return rows
+        return row
 
 
 def _numbers(labels: list[str]) -> list[float] | None:
@@ -151,8 +194,6 @@ def plot_summary(rows: list[dict[str, Any]], out: Path) -> list[Path]:
             a.set_xlabel(xlabel)
             a.grid(alpha=0.3)
         fig.tight_layout()
-        import io
-
         buf = io.BytesIO()
         fig.savefig(buf, format="png", dpi=110)
         plt.close(fig)
@@ -162,11 +203,11 @@ def plot_summary(rows: list[dict[str, Any]], out: Path) -> list[Path]:
     return paths
 
 
-def _columns(results: Path, names: list[str], prefix: str | None = None):
+def read_columns(results: Path, names: list[str], prefix: str | None = None):
     """Read the columns ``names`` of a results file (those it has), and every column whose name starts with
     ``prefix``; ``column(name, fill)`` gives one as an array, nulls (and a column the file lacks) as ``fill``.
     Returns ``(column, the names the file has)``."""
-    _, pq = _require_pyarrow()
+    _, pq = require_pyarrow()
     have = set(pq.read_schema(results).names)
     extra = sorted(n for n in have if prefix is not None and n.startswith(prefix))
     t = pq.read_table(results, columns=[n for n in dict.fromkeys([*names, *extra]) if n in have])
@@ -194,7 +235,7 @@ def _measured_uncertified(column) -> np.ndarray:
     return np.where(never, unc, measured)
 
 
-def _violations(column) -> tuple[np.ndarray, np.ndarray]:
+def violations(column) -> tuple[np.ndarray, np.ndarray]:
     """Per row: the ball lost or the funnel ratio at or above 1 (a violation), and the funnel ratio."""
     ratio = column("max_funnel_ratio", 0.0).astype(float)
     return column("fov_violated", False).astype(bool) | (ratio >= 1), ratio
@@ -208,16 +249,15 @@ def soundness(results: Path) -> dict[str, Any]:
     (``uncertified_frames - unmeasured_frames > 0``: the online law disagrees with the offline verdict)."""
     names = ["run", "follower", "status", "fov_violated", "max_funnel_ratio", "uncertified_frames",
              "unmeasured_frames", "certified_from_s", "inconsistent_frames", "certified", "law"]
-    column, have = _columns(results, names)
+    column, have = read_columns(results, names)
     if "certified" not in have:
         raise ValueError(f"{results} has no 'certified' column: run the sweep with certify = true")
     ok = (column("status", "") == "ok") & (column("law", "") == "certified")  # certify = true writes law
-    viol, ratio = _violations(column)
+    viol, ratio = violations(column)
     cert = column("certified", False).astype(bool) & ok
     unc = ok & ~cert
     uncert_frames = _measured_uncertified(column)
     bad = np.flatnonzero(cert & viol)
-    from visform.report import wilson_interval
 
     return {
         "runs": int(len(np.unique(column("run", -1)[ok]))),

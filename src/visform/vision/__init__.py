@@ -5,6 +5,8 @@ Needs the ``vision`` extra (OpenCV): ``pip install 'visform[vision]'``.
 
 from __future__ import annotations
 
+import os
+
 
 def require_cv2():
     """Import OpenCV or say which extra installs it."""
@@ -13,3 +15,13 @@ def require_cv2():
     except ImportError as exc:  # pragma: no cover - depends on the environment
         raise ImportError("visform.vision needs OpenCV: pip install 'visform[vision]'") from exc
     return cv2
+
+
+def require_mujoco():
+    """Import MuJoCo (offscreen rendering by EGL unless ``MUJOCO_GL`` says otherwise) or say which extra installs it."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        import mujoco
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        raise ImportError("MuJoCo's camera needs MuJoCo: pip install 'visform[mujoco]'") from exc
+    return mujoco

@@ -230,42 +230,56 @@ class BallDetector:
             return det
         self.candidates = []
         if self.tracking and self._last is not None:
-            # first the edge search around the last circle itself (no segmentation), moved to the prediction
-            m, n, r = self._last
-            if predicted is not None:
-                m, n = predicted
-                r = predicted_radius or r
-            det = self._refine(rgb, m - 0.5, n - 0.5, r, np.pi * r * r)
-            if det.found and np.hypot(*(det.center_fit - (m, n))) > 2.0:  # moved: search again from there
-                m2, n2 = det.center_fit
-                det = self._refine(rgb, m2 - 0.5, n2 - 0.5, det.radius, np.pi * det.radius**2)
-            if (
-                det.found
-                and det.sphere_like
-                and det.confidence > 0.8
-                and abs(det.radius - r) < 0.2 * r + 2
-                and (not gate or self._in_gate(det, predicted, predicted_radius))
-            ):
-                self._last = (*det.center_fit, det.radius)
+            det = self._track(rgb, self._last, predicted, predicted_radius, gate)
+            if det is not None:
                 return det
-            half = 2.0 * r + 12 + (min(self._gate_now, 100.0) if gate else 0.0)
-            j0, j1 = max(int(m - half), 0), min(int(m + half) + 1, W)
-            i0, i1 = max(int(n - half), 0), min(int(n + half) + 1, H)
-            if j1 - j0 > 8 and i1 - i0 > 8:
-                cands = self._candidates_in(rgb, j0, i0, j1, i1, predicted if gate else None)
-                det = self.choose(
-                    [c for c in cands if self._inside_window(c, j0, i0, j1, i1, W, H)],
-                    predicted if gate else None,
-                    predicted_radius if gate else None,
-                )
-                if det.found:
-                    self.candidates = cands
-                    self._last = (*det.center_fit, det.radius)
-                    return det
         cands = self._candidates_in(rgb, 0, 0, W, H, predicted if gate else None)
         self.candidates = cands
         det = self.choose(cands, predicted if gate else None, predicted_radius if gate else None)
         self._last = (*det.center_fit, det.radius) if det.found else None
+        return det
+
+    def _track(self, rgb: Array, last: tuple, predicted, predicted_radius, gate: bool) -> Detection | None:
+        """The tracked ball: first the edge search around the last circle ``last`` itself (no segmentation), moved
+        to the prediction; else the candidates of a window around it. None when neither finds it."""
+        H, W = rgb.shape[:2]
+        m, n, r = last
+        if predicted is not None:
+            m, n = predicted
+            r = predicted_radius or r
+        det = self._refine_near(rgb, m, n, r)
+        if (
+            det.found
+            and det.sphere_like
+            and det.confidence > 0.8
+            and abs(det.radius - r) < 0.2 * r + 2
+            and (not gate or self._in_gate(det, predicted, predicted_radius))
+        ):
+            self._last = (*det.center_fit, det.radius)
+            return det
+        half = 2.0 * r + 12 + (min(self._gate_now, 100.0) if gate else 0.0)
+        j0, j1 = max(int(m - half), 0), min(int(m + half) + 1, W)
+        i0, i1 = max(int(n - half), 0), min(int(n + half) + 1, H)
+        if j1 - j0 > 8 and i1 - i0 > 8:
+            cands = self._candidates_in(rgb, j0, i0, j1, i1, predicted if gate else None)
+            det = self.choose(
+                [c for c in cands if self._inside_window(c, j0, i0, j1, i1, W, H)],
+                predicted if gate else None,
+                predicted_radius if gate else None,
+            )
+            if det.found:
+                self.candidates = cands
+                self._last = (*det.center_fit, det.radius)
+                return det
+        return None
+
+    def _refine_near(self, rgb: Array, m: float, n: float, r: float) -> Detection:
+        """The edge search around the circle (m, n, r) px; where it finds the ball moved by more than 2 px, again
+        from there."""
+        det = self._refine(rgb, m - 0.5, n - 0.5, r, np.pi * r * r)
+        if det.found and np.hypot(*(det.center_fit - (m, n))) > 2.0:  # moved: search again from there
+            m2, n2 = det.center_fit
+            det = self._refine(rgb, m2 - 0.5, n2 - 0.5, det.radius, np.pi * det.radius**2)
         return det
 
     def _in_gate(self, det: Detection, predicted, predicted_radius) -> bool:

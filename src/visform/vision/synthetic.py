@@ -8,6 +8,7 @@ import numpy as np
 
 from visform.camera import Camera
 from visform.geometry import Array
+from visform.vision import require_mujoco
 from visform.vision.render import DISTRACTOR_COLORS, Renderer, Sphere, conic_value, sphere_conic
 
 
@@ -140,9 +141,7 @@ def mujoco_clutter_frames(
     MuJoCo's segmentation of the ball with and without the distractors agrees), else the fraction of its
     pixels left. Needs the ``mujoco`` extra and an offscreen GL (``MUJOCO_GL=egl``).
     """
-    from visform.sim.mujoco_plant import _import_mujoco
-
-    mujoco = _import_mujoco()
+    mujoco = require_mujoco()
     model = mujoco.MjModel.from_xml_string(_clutter_xml(camera, ball_radius, camera_height, max_distractors))
     data = mujoco.MjData(model)
     rgb = mujoco.Renderer(model, camera.height, camera.width)
@@ -153,7 +152,6 @@ def mujoco_clutter_frames(
         name: model.body(name).mocapid[0]
         for name in ["ball"] + [f"{s}{k}" for k in range(max_distractors) for s in ("box", "cyl")]
     }
-    away = np.array([0.0, 0.0, -5.0])
 
     def draw(renderer):
         mujoco.mj_forward(model, data)
@@ -163,7 +161,7 @@ def mujoco_clutter_frames(
     out = []
     for _ in range(n):
         for k in mocap.values():
-            data.mocap_pos[k] = away
+            data.mocap_pos[k] = _AWAY
         # the ball: 0.6 to 2.5 m ahead, anywhere across the image, on the floor or up to 0.6 m high
         dist = rng.uniform(0.6, 2.5)
         lateral = rng.uniform(-0.45, 0.45) * dist
@@ -174,21 +172,37 @@ def mujoco_clutter_frames(
         truth, r_px, vis = np.array([np.nan, np.nan]), float("nan"), 0.0
         if ball:
             data.mocap_pos[mocap["ball"]] = B
-            P = np.array([-B[1], camera_height - B[2], B[0]])  # camera frame of (10)
-            truth = camera.to_pixel(P[:2] / P[2])
-            r_px = 0.5 * (camera.fx + camera.fy) * ball_radius / np.sqrt(P @ P - ball_radius**2)
-            with_all = (draw(seg)[..., 0] == ball_geom).sum()
-            saved = data.mocap_pos[placed].copy()
-            data.mocap_pos[placed] = away
-            alone = (draw(seg)[..., 0] == ball_geom).sum()
-            data.mocap_pos[placed] = saved
-            inside = (truth - r_px - 2 > 0).all() and (truth + r_px + 2 < [camera.width, camera.height]).all()
-            vis = (
-                1.0
-                if (with_all == alone and inside and alone > 0)
-                else float(with_all / max(alone, 1)) * (0.99 if alone else 0)
-            )
+            truth, r_px = _ball_image(camera, B, ball_radius, camera_height)
+            vis = _ball_visible(lambda: draw(seg)[..., 0] == ball_geom, data, placed, camera, truth, r_px)
         out.append(Frame(np.ascontiguousarray(draw(rgb)), truth, float(r_px), vis))
     rgb.close()
     seg.close()
     return out
+
+
+_AWAY = np.array([0.0, 0.0, -5.0])  # where a clutter frame's unused bodies wait, under the floor
+
+
+def _ball_image(camera: Camera, B: Array, ball_radius: float, camera_height: float) -> tuple[Array, float]:
+    """The pixel of the centre of the ball at ``B`` (world, the camera at the origin looking along x) and its
+    apparent radius (px)."""
+    P = np.array([-B[1], camera_height - B[2], B[0]])  # camera frame of (10)
+    truth = camera.to_pixel(P[:2] / P[2])
+    r_px = 0.5 * (camera.fx + camera.fy) * ball_radius / np.sqrt(P @ P - ball_radius**2)
+    return truth, r_px
+
+
+def _ball_visible(ball_mask, data, placed: list[int], camera: Camera, truth: Array, r_px: float) -> float:
+    """The clutter frame's ``visible_fraction``: the ball's segmented pixels (``ball_mask()``) with the distractors
+    ``placed`` and without them; 1 when they agree and the ball is inside the frame."""
+    with_all = ball_mask().sum()
+    saved = data.mocap_pos[placed].copy()
+    data.mocap_pos[placed] = _AWAY
+    alone = ball_mask().sum()
+    data.mocap_pos[placed] = saved
+    inside = (truth - r_px - 2 > 0).all() and (truth + r_px + 2 < [camera.width, camera.height]).all()
+    return (
+        1.0
+        if (with_all == alone and inside and alone > 0)
+        else float(with_all / max(alone, 1)) * (0.99 if alone else 0)
+    )
