@@ -8,6 +8,6 @@ errors, a conditional dependency in pyproject.toml), stands in. Import it from h
 try:
     import tomllib
 except ModuleNotFoundError:  # Python 3.10 (ROS 2 Humble's)
-    import tomli as tomllib
+    import tomli as tomllib  # pyright: ignore[reportMissingImports]  (installed on 3.10 only)
 
 __all__ = ["tomllib"]

@@ -17,6 +17,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
+from matplotlib.patches import Polygon, Rectangle  # noqa: E402
 
 from visform.files import atomic_write  # noqa: E402
 from visform.formation import Formation  # noqa: E402
@@ -77,7 +79,7 @@ def _robot_patch(ax, pose, color, size=0.12):
     pts = np.array([[1.0, 0.0], [-0.6, 0.5], [-0.6, -0.5]]) * size
     c, s = np.cos(th), np.sin(th)
     pts = pts @ np.array([[c, s], [-s, c]]) + [x, y]
-    ax.add_patch(plt.Polygon(pts, closed=True, facecolor=color, edgecolor="k", lw=0.6, alpha=0.9, zorder=3))
+    ax.add_patch(Polygon(pts, closed=True, facecolor=color, edgecolor="k", lw=0.6, alpha=0.9, zorder=3))
 
 
 def legend_right(fig_or_ax, handles=None, labels=None, **kw):
@@ -155,8 +157,8 @@ def lambda_hat(res: Run):
         ax.tick_params(labelsize=8)
         pad = 0.05 * (hi - lo)
         ax.set_ylim(lo - pad, hi + pad)
-    handles = [plt.Line2D([], [], color="tab:blue", lw=1.3), plt.Line2D([], [], color="k", ls="--"),
-               plt.Line2D([], [], color="0.5", ls="-.")]
+    handles = [Line2D([], [], color="tab:blue", lw=1.3), Line2D([], [], color="k", ls="--"),
+               Line2D([], [], color="0.5", ls="-.")]
     fig.legend(handles, [r"estimate $\hat\lambda$", r"true $1/h$", r"bounds sgn(h) [1/h_max, 1/h_min]"],
                loc="outside lower center", ncols=3, fontsize=9)
     fig.suptitle(r"Estimate of $\lambda = 1/h$ (1/m)")
@@ -193,8 +195,8 @@ def image_errors(res: Run):
     fm = res.formation
     f = np.asarray(fm.camera.focal, float)
     e, lo, hi = res.e * f, res.lower * f, res.upper * f
-    paper = res.paper_lower is not None and not (np.allclose(res.paper_lower, res.lower)
-                                                  and np.allclose(res.paper_upper, res.upper))
+    pl, pu = res.paper_lower, res.paper_upper  # both or neither
+    paper = pl is not None and pu is not None and not (np.allclose(pl, res.lower) and np.allclose(pu, res.upper))
     if paper:
         plo, phi = res.paper_lower * f, res.paper_upper * f
     ratio, first = violations(res)
@@ -230,13 +232,13 @@ def image_errors(res: Run):
         else:
             sf.suptitle(f"{title}\ninside its funnel (max ratio {ratio[:, j].max():.3f})", fontsize=9)
         axes[-1].set_xlabel("t (s)", fontsize=8)
-    handles = [plt.Line2D([], [], color="tab:blue"), plt.Line2D([], [], color="tab:red")]
+    handles = [Line2D([], [], color="tab:blue"), Line2D([], [], color="tab:red")]
     labels = ["image error (true)", "law's funnel"]
     if paper:
-        handles.append(plt.Line2D([], [], color="tab:purple", ls="--"))
+        handles.append(Line2D([], [], color="tab:purple", ls="--"))
         labels.append("paper's funnel (16)-(19)")
-    handles += [plt.Rectangle((0, 0), 1, 1, color=VIOLATION, alpha=0.18),
-                plt.Line2D([], [], marker="o", ls=":", color=VIOLATION, mfc="none")]
+    handles += [Rectangle((0, 0), 1, 1, color=VIOLATION, alpha=0.18),
+                Line2D([], [], marker="o", ls=":", color=VIOLATION, mfc="none")]
     labels += ["outside the law's funnel", "first violation"]
     fig.legend(handles, labels, loc="outside lower center", ncols=len(labels), fontsize=9)
     fig.suptitle(f"Image errors in pixels, per follower (top: m = f_x e_p, bottom: n = f_y e_q; "
@@ -321,7 +323,7 @@ def measured(res: Run):
     c = np.array([cam.cx, cam.cy], float)
     z = np.asarray(z, float)
     valid = getattr(res, "valid", None)
-    valid = np.isfinite(z).all(-1) if valid is None else np.asarray(valid, bool)
+    valid = np.asarray(np.isfinite(z).all(-1) if valid is None else valid, bool)
     true_px, meas_px = res.s * f + c, z * f + c
     fig, cells = _grid(len(fm.follower_names), cell_w=3.7, cell_h=3.9, rows_per_cell=2)
     for j, (sf, (a1, a2)) in enumerate(cells):
@@ -345,8 +347,8 @@ def measured(res: Run):
         a2.set_ylabel("measured - true (px)", fontsize=8)
         a2.set_xlabel("t (s)", fontsize=8)
         sf.suptitle(f"{fm.follower_names[j]}: {int(lost.sum())} lost samples", fontsize=9)
-    handles = [plt.Line2D([], [], color="tab:blue"), plt.Line2D([], [], color="tab:orange"),
-               plt.Line2D([], [], marker=".", ls="", color="k"), plt.Rectangle((0, 0), 1, 1, color="0.5", alpha=0.3)]
+    handles = [Line2D([], [], color="tab:blue"), Line2D([], [], color="tab:orange"),
+               Line2D([], [], marker=".", ls="", color="k"), Rectangle((0, 0), 1, 1, color="0.5", alpha=0.3)]
     fig.legend(handles, ["m (true)", "n (true)", "measured", "lost"], loc="outside lower center", ncols=4, fontsize=9)
     fig.suptitle("Measured pixel (as the controller used it) against the true one")
     return fig

@@ -176,7 +176,7 @@ def transform(eps: ArrayLike, C_lo: ArrayLike, C_hi: ArrayLike, offset: ArrayLik
     With ``offset`` the argument is ``eps + offset`` (``"centered"``: T(0) = 0).
     Written with a logistic so that it is finite for any finite ``eps``.
     """
-    z = np.asarray(eps, float) + offset
+    z = np.asarray(eps, float) + np.asarray(offset, float)
     sig = 0.5 * (1.0 + np.tanh(0.5 * z))  # e^z / (e^z + 1)
     return sig * (np.asarray(C_hi) + np.asarray(C_lo)) - np.asarray(C_lo)
 

@@ -7,13 +7,15 @@ is an array of shape ``(..., 3)`` holding ``(x, y, theta)``, velocities broadcas
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from visform.jit import batch, kernel
 
-Array = NDArray[np.float64]
+# a numpy array; its dtype (floats, a bool mask, indices) and shape are said where one is declared
+Array = NDArray[Any]
 
 
 # ---------------------------------------------------------------- scalar kernels

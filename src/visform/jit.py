@@ -22,7 +22,8 @@ from typing import Any
 import numba
 import numpy as np
 
-JIT = not numba.config.DISABLE_JIT
+# numba.config's settings are set at run time (numba has no type information for them): the ignores below
+JIT = not numba.config.DISABLE_JIT  # pyright: ignore[reportPrivateImportUsage, reportAttributeAccessIssue]
 _OPTIONS = dict(cache=True, error_model="numpy")
 
 
@@ -44,7 +45,7 @@ def cache_dir() -> Path:
 
 
 if not os.environ.get("NUMBA_CACHE_DIR"):  # before any kernel is decorated (numba reads it then)
-    numba.config.CACHE_DIR = str(cache_dir())
+    numba.config.CACHE_DIR = str(cache_dir())  # pyright: ignore[reportPrivateImportUsage, reportAttributeAccessIssue]
 
 
 def _stable_record_mangling() -> None:
@@ -65,7 +66,7 @@ def _stable_record_mangling() -> None:
     def mangling_args(self):
         return type(self).__name__, ("r" + hashlib.sha256(self.name.encode()).hexdigest()[:20],)
 
-    npytypes.Record.mangling_args = property(mangling_args)
+    npytypes.Record.mangling_args = property(mangling_args)  # pyright: ignore[reportAttributeAccessIssue]
 
 
 _stable_record_mangling()
@@ -77,7 +78,7 @@ def cache_lock() -> Any:
     writes of different specializations of one function: see :func:`visform.sweep.backends.warm_up`)."""
     from filelock import FileLock
 
-    folder = Path(numba.config.CACHE_DIR)
+    folder = Path(numba.config.CACHE_DIR)  # pyright: ignore[reportPrivateImportUsage, reportAttributeAccessIssue]
     folder.mkdir(parents=True, exist_ok=True)
     return FileLock(folder / "visform-compile.lock")
 
@@ -94,7 +95,8 @@ def kernel(fn: Callable | None = None, *, parallel: bool = False, allocates: boo
     """
 
     def wrap(f: Callable) -> Any:
-        return numba.njit(parallel=parallel, _nrt=allocates, forceinline=inline, **_OPTIONS)(f)
+        # _nrt: numba's own switch of reference counting, not in its typed signature
+        return numba.njit(parallel=parallel, _nrt=allocates, forceinline=inline, **_OPTIONS)(f)  # pyright: ignore[reportCallIssue]
 
     return wrap if fn is None else wrap(fn)
 

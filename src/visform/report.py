@@ -547,7 +547,7 @@ def sweep_report(folder: Path, sweep_file: Path | None = None) -> str:
     base, sweep_text, base_text = _sweep_sources(sweep_file)
     parts = [_followers_section(col, ok, fov, ratio, viol), _keys_section(summary),
              _worst_section(col, params, ok, fov, ratio, runs, base, folder)]
-    if sweep_text is not None:
+    if sweep_file is not None and sweep_text is not None:
         parts.append(_details(f"Sweep file ({Path(sweep_file).name})", _pre(sweep_text)))
     if base_text is not None:
         parts.append(_details(f"Base scenario ({Path(base).name})", _pre(base_text)))

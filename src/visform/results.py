@@ -115,6 +115,7 @@ class SimulationResult:
             names += [f"{r}.lambda_hat", f"{r}.formation_error"]
             cols += [self.lam_hat[:, j], self.formation_error()[:, j]]
             if self.z is not None:
+                assert self.valid is not None and self.cmd_raw is not None  # a sampled run records the three
                 pix = self.z[:, j] * fm.camera.focal + np.array([fm.camera.cx, fm.camera.cy])
                 names += [f"{r}.measured_m", f"{r}.measured_n", f"{r}.valid", f"{r}.v_raw", f"{r}.omega_raw"]
                 cols += [pix[:, 0], pix[:, 1], self.valid[:, j].astype(float), self.cmd_raw[:, j, 0],
@@ -130,7 +131,7 @@ class SimulationResult:
     def to_pandas(self):
         """The time series as a pandas DataFrame (pandas must be installed)."""
         try:
-            import pandas as pd
+            import pandas as pd  # pyright: ignore[reportMissingImports]
         except ImportError as exc:  # pragma: no cover - depends on the environment
             raise ImportError("to_pandas needs pandas: pip install pandas") from exc
         names, table = self.timeseries_columns()

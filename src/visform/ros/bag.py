@@ -180,7 +180,8 @@ def _write_samples(w, ts, res, c_tf, c_cmd, c_state, leaders: list[str]) -> None
     for r_, t in enumerate(res.t):
         t = float(t)
         tf = T["tf2_msgs/msg/TFMessage"](transforms=[
-            _transform(ts, t, "world", name, *res.poses[r_, i, :2], 0.0, yaw_quat(res.poses[r_, i, 2]))
+            _transform(ts, t, "world", name, res.poses[r_, i, 0], res.poses[r_, i, 1], 0.0,
+                       yaw_quat(res.poses[r_, i, 2]))
             for i, name in enumerate(fm.names)])
         w.write(c_tf, _ns(t), ts.serialize_cdr(tf, "tf2_msgs/msg/TFMessage"))
         for j, i in enumerate(fm.followers):

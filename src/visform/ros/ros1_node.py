@@ -42,7 +42,7 @@ def _rospy():
 def state_class():
     """visform_msgs/VisformState as a genpy message class, generated from ``msg/VisformState.msg``."""
     require("genpy", "ros1", ROS1_HINT)
-    from genpy.dynamic import generate_dynamic
+    from genpy.dynamic import generate_dynamic  # pyright: ignore[reportMissingImports]
 
     text = state_msg_text() + "\n" + "=" * 80 + "\nMSG: std_msgs/Header\n" + ROS1_HEADER
     return generate_dynamic("visform_msgs/VisformState", text)["visform_msgs/VisformState"]
@@ -52,8 +52,8 @@ class _Follower:
     """The follower's state and callbacks (rospy calls them from its threads; one lock)."""
 
     def __init__(self, rospy, scenario, robot: str, argv: list[str]) -> None:
-        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-        from geometry_msgs.msg import Twist, TwistStamped
+        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue  # pyright: ignore[reportMissingImports]
+        from geometry_msgs.msg import Twist, TwistStamped  # pyright: ignore[reportMissingImports]
 
         # the message classes the callbacks make, bound once (not imported per frame)
         self.Twist, self.TwistStamped = Twist, TwistStamped
@@ -135,7 +135,7 @@ class _Follower:
         self.pub_diag.publish(arr)
 
     def subscribe(self) -> None:
-        from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+        from sensor_msgs.msg import CameraInfo, CompressedImage, Image  # pyright: ignore[reportMissingImports]
 
         rospy = self.rospy
         big = 1 << 24  # rospy's receive buffer: a whole image, so that frames do not queue behind each other

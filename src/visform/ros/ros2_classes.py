@@ -7,12 +7,12 @@ import time
 from collections import deque
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import PoseStamped, Twist, TwistStamped
-from rclpy.node import Node
-from rclpy.qos import QoSProfile, ReliabilityPolicy
-from sensor_msgs.msg import CameraInfo, CompressedImage, Image
-from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue  # pyright: ignore[reportMissingImports]
+from geometry_msgs.msg import PoseStamped, Twist, TwistStamped  # pyright: ignore[reportMissingImports]
+from rclpy.node import Node  # pyright: ignore[reportMissingImports]
+from rclpy.qos import QoSProfile, ReliabilityPolicy  # pyright: ignore[reportMissingImports]
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image  # pyright: ignore[reportMissingImports]
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension  # pyright: ignore[reportMissingImports]
 
 from visform.ros.core import (
     STATE_ARRAY_FIELDS,
@@ -30,7 +30,7 @@ from visform.ros.core import (
 )
 
 try:
-    from geometry_msgs.msg import TransformStamped
+    from geometry_msgs.msg import TransformStamped  # pyright: ignore[reportMissingImports]
     from tf2_msgs.msg import TFMessage  # type: ignore[import-not-found]
 except ImportError:
     TFMessage = None
@@ -287,7 +287,7 @@ class SimNode(Node):
         if all(k in r for r in self.replies):
             cmd = np.stack([r.pop(k) for r in self.replies])
             self.apply(cmd)
-        elif time.monotonic() - self.waiting_since > self.reply_timeout:
+        elif time.monotonic() - (self.waiting_since or 0.0) > self.reply_timeout:  # set when frame k was sent
             missing = [self.followers[j] for j, r in enumerate(self.replies) if k not in r]
             self.error = (f"no cmd_vel_stamped from {', '.join(missing)} for frame {k} within {self.reply_timeout:g} s "
                           "(is the follower node running?)")

@@ -56,7 +56,7 @@ def _spin_until_signal(node, rclpy, on_exit=None) -> None:
 def run_follower(scenario, robot: str, ros_args: list[str] | None = None) -> None:
     """``visform ros2 follower``: run the follower node until SIGINT/SIGTERM; zero command on the way out."""
     rclpy = _rclpy()
-    from rclpy.signals import SignalHandlerOptions
+    from rclpy.signals import SignalHandlerOptions  # pyright: ignore[reportMissingImports]
 
     rclpy.init(args=["visform", *(ros_args or [])], signal_handler_options=SignalHandlerOptions.NO)
     node = make_follower_node(scenario, robot)
@@ -94,7 +94,7 @@ def run_sim(scenario, *, lockstep: bool = True, reply_timeout: float = 5.0, ros_
     held one frame more). Returns the :class:`SimulationResult`; raises RuntimeError on a timeout.
     """
     rclpy = _rclpy()
-    from rclpy.signals import SignalHandlerOptions
+    from rclpy.signals import SignalHandlerOptions  # pyright: ignore[reportMissingImports]
 
     rclpy.init(args=["visform", *(ros_args or [])], signal_handler_options=SignalHandlerOptions.NO)
     node = make_sim_node(scenario, lockstep=lockstep, reply_timeout=reply_timeout)

@@ -32,7 +32,8 @@ class Scenario:
     @staticmethod
     def bandwidth(c: ControllerConfig) -> float:
         """The sampled law's closed-loop bandwidth w_c (rad/s): as given, else the default of (S4)."""
-        return float(c.bandwidth) if c.bandwidth is not None else float(default_bandwidth(c.decay))
+        # default_bandwidth takes a number as well as an array (control/sampled.py annotates Array)
+        return float(c.bandwidth) if c.bandwidth is not None else float(default_bandwidth(c.decay))  # pyright: ignore[reportArgumentType]
 
     def measurement_noise_px(self, c: ControllerConfig) -> float:
         """The noise the sampled law's filter assumes: as given, else [measurement] noise_px."""

@@ -84,7 +84,8 @@ def _combinations(sweep: Sweep, todo: list[int]) -> dict[tuple, list[int]]:
     base = tomllib.loads(sweep.base_text)
     base_values = {key: _base_value(base, key) for key in KERNEL_KEYS}
     possible = [_possible(sweep, key, base_values[key]) for key in KERNEL_KEYS]
-    n_possible = math.prod(len(p) for p in possible) if all(p is not None for p in possible) else math.inf
+    sizes = [len(p) for p in possible if p is not None]
+    n_possible = math.prod(sizes) if len(sizes) == len(possible) else math.inf
     chunks = sweep.chunks()
     wanted: dict[tuple, list[int]] = {}
     # every grid point's first chunk, then every second one, ...: a kernel key in the grid shows all its
@@ -126,7 +127,7 @@ def _ray_chunk(sweep: Sweep, k: int) -> dict[str, list]:
         with jit.cache_lock():  # looked up at the call: a test may replace it
             _compile_runs(sweep, wanted)
         _WARM.update(wanted)
-    return _worker_chunk(sweep, *sweep.chunks()[k])
+    return run_chunk(sweep, *sweep.chunks()[k], parallel=False)  # serial, as in _worker_chunk
 
 
 def _base_value(base: dict, key: str):

@@ -67,7 +67,7 @@ def refuse_bad_starts(s: scn.Scenario, poses0: Array) -> list[list[tuple[str, st
     fm = s.formation
     fol, lead = fm.followers, fm.leaders_of_followers
     fov = fm.camera.fov()
-    ok = scn.start_visible(poses0[:, lead], poses0[:, fol], fm.height, fov)[2].all(-1)
+    ok = np.asarray(scn.start_visible(poses0[:, lead], poses0[:, fol], fm.height, fov)[2].all(-1))
     fields, names = [f"robots[{i}]" for i in fol], [fm.names[i] for i in lead]
     return [[] if good else scn.start_problems(fields, names, p[lead], p[fol], fm.height, fov)
             for p, good in zip(poses0, ok)]
@@ -170,6 +170,7 @@ def _run_chunk(sweep: Sweep, first: int, stop: int, parallel: bool) -> dict[str,
             rows[i] = [{"run": i, "follower": fname, "status": "ok", "engine": engine, "law": fm["law"], **flat,
                         **{k: fm[k] for k in METRIC_KEYS}} for fname, fm in m.items()]
             if sweep.certify:
+                assert runs is not None  # made where the sweep certifies
                 verdicts = offline_verdicts(runs[n])
                 for r in rows[i]:
                     r.update(verdicts[r["follower"]])

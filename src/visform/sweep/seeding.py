@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+from functools import cached_property
 from typing import Any, Protocol
 
 import numpy as np
@@ -18,7 +19,7 @@ class Seeded(Protocol):
     def seed(self) -> int: ...
     @property
     def runs(self) -> int: ...
-    @property
+    @cached_property
     def grid_points(self) -> list[dict[str, Any]]: ...
     @property
     def random(self) -> dict[str, dict]: ...

@@ -20,6 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationError, mode
 
 from visform import scenario as scn
 from visform._compat import tomllib
+from visform.scenario.overrides import check_key
 from visform.scenario.schema import SimConfig, did_you_mean, loc_str
 from visform.sweep.seeding import draw_value
 
@@ -137,8 +138,8 @@ def _spec(d: dict[str, Any]) -> SweepFile:
                                  f"choice = [...], perturb = [a, ...]{hint}"))
                 continue
             if e["type"] == "extra_forbidden":
-                model = Distribution if len(e["loc"]) > 1 and e["loc"][0] == "random" else SweepFile
-                msg = "unknown key in a sweep file" + did_you_mean(str(e["loc"][-1]), list(model.model_fields))
+                model = Distribution if len(loc) > 1 and loc[0] == "random" else SweepFile
+                msg = "unknown key in a sweep file" + did_you_mean(str(loc[-1]), list(model.model_fields))
             elif e["type"] in ("float_type", "int_type", "string_type", "list_type"):
                 msg += f", got {type(e['input']).__name__} {e['input']!r}"[:120]
             problems.append((loc_str(e["loc"]), msg))
@@ -170,7 +171,7 @@ def load_sweep(path: str | Path, engine: str | None = None) -> Sweep:
         if k != k.strip():
             raise scn.ScenarioError([(where, "a key with spaces around it (write it without them)")])
         try:
-            scn.overrides.check_key(k, "")
+            check_key(k, "")
         except scn.ScenarioError as exc:
             raise scn.ScenarioError([(where, exc.problems[0][1])]) from None
     if both := sorted(set(f.grid) & set(f.random)):
@@ -216,6 +217,7 @@ def check_sweep(sw: Sweep) -> None:
         except scn.ScenarioError as exc:
             raise _fail(f"random.{key}", exc) from None
     if sw.engine == "compiled":
+        assert first is not None  # a sweep has at least one grid point
         if first.spec.measurement.source != "geometric":
             raise scn.ScenarioError([("engine", "'compiled' runs sampled-mode scenarios with source = 'geometric'; "
                                       "use 'auto' or 'numpy'")])

@@ -6,6 +6,7 @@ Needs the ``vision`` extra (OpenCV): ``pip install 'visform[vision]'``.
 from __future__ import annotations
 
 import os
+from typing import Any
 
 
 def require_cv2():
@@ -17,7 +18,7 @@ def require_cv2():
     return cv2
 
 
-def require_mujoco():
+def require_mujoco() -> Any:  # Any: mujoco's bindings have no type information
     """Import MuJoCo (offscreen rendering by EGL unless ``MUJOCO_GL`` says otherwise) or say which extra installs it."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     try:

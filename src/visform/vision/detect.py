@@ -56,7 +56,8 @@ NOT_FOUND = Detection(False, np.array([np.nan, np.nan]), float("nan"), 0.0, np.a
 def rgb_to_hsv(rgb) -> tuple[int, int, int]:
     """One RGB colour (0-255) in OpenCV's HSV (H 0-179, S and V 0-255)."""
     cv2 = require_cv2()
-    return tuple(int(x) for x in cv2.cvtColor(np.array([[rgb]], np.uint8), cv2.COLOR_RGB2HSV)[0, 0])
+    h, s, v = cv2.cvtColor(np.array([[rgb]], np.uint8), cv2.COLOR_RGB2HSV)[0, 0]
+    return int(h), int(s), int(v)
 
 
 HUE_HALF_WIDTH = 8  # OpenCV hue units (2 degrees each)
@@ -96,7 +97,7 @@ def _median(x: Array) -> float:
 def _solve3(A: Array, b: Array) -> Array:
     """Solve a 3x3 system by Cramer's rule (numpy's solve costs ~50 us here); lstsq if singular."""
     with np.errstate(divide="ignore", invalid="ignore"):
-        x = np.array(kernels._cramer3(*A.ravel().tolist(), *b.tolist()))
+        x = np.array(kernels.cramer3(*A.ravel().tolist(), *b.tolist()))
     return x if np.isfinite(x).all() else np.linalg.lstsq(A, b, rcond=None)[0]
 
 
@@ -233,7 +234,7 @@ class BallDetector:
             det = self._track(rgb, self._last, predicted, predicted_radius, gate)
             if det is not None:
                 return det
-        cands = self._candidates_in(rgb, 0, 0, W, H, predicted if gate else None)
+        cands = self.candidates_in(rgb, 0, 0, W, H, predicted if gate else None)
         self.candidates = cands
         det = self.choose(cands, predicted if gate else None, predicted_radius if gate else None)
         self._last = (*det.center_fit, det.radius) if det.found else None
@@ -261,7 +262,7 @@ class BallDetector:
         j0, j1 = max(int(m - half), 0), min(int(m + half) + 1, W)
         i0, i1 = max(int(n - half), 0), min(int(n + half) + 1, H)
         if j1 - j0 > 8 and i1 - i0 > 8:
-            cands = self._candidates_in(rgb, j0, i0, j1, i1, predicted if gate else None)
+            cands = self.candidates_in(rgb, j0, i0, j1, i1, predicted if gate else None)
             det = self.choose(
                 [c for c in cands if self._inside_window(c, j0, i0, j1, i1, W, H)],
                 predicted if gate else None,
@@ -324,15 +325,16 @@ class BallDetector:
         for lo, hi in self._ranges:
             m = cv2.inRange(hsv, lo, hi)
             mask = m if mask is None else cv2.bitwise_or(mask, m)
+        assert mask is not None  # a colour has one or two ranges
         return mask
 
     def _detect_in(self, rgb: Array, j0: int, i0: int, j1: int, i1: int) -> Detection:
         """The chosen candidate of a window, without a gate (the largest sphere-like blob)."""
         if self.method == "hough":
             return self._hough(self._mask(rgb[i0:i1, j0:j1]), j0, i0)
-        return self.choose(self._candidates_in(rgb, j0, i0, j1, i1))
+        return self.choose(self.candidates_in(rgb, j0, i0, j1, i1))
 
-    def _candidates_in(
+    def candidates_in(
         self, rgb: Array, j0: int, i0: int, j1: int, i1: int, near: Array | None = None
     ) -> list[Detection]:
         """Every blob of the ball's colour in the window, refined and shape-tested (largest first).
@@ -416,7 +418,7 @@ class BallDetector:
         py, px = np.nonzero(peaks)
         order = np.argsort(-dist[py, px])
         out: list[Detection] = []
-        tried: list[tuple[float, float, float]] = []
+        tried: list[tuple] = []  # (m, n, r) px of the circles tried
         for k in order:
             if len(out) >= n or len(tried) >= 2 * n:
                 break

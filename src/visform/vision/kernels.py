@@ -19,7 +19,8 @@ MIN_CONTRAST = 20.0
 
 
 @kernel
-def _cramer3(a, b_, c, d, e, f, g, h, i, x, y, z):
+def cramer3(a, b_, c, d, e, f, g, h, i, x, y, z):
+    """The solution of ``[[a, b_, c], [d, e, f], [g, h, i]] u = (x, y, z)`` by Cramer's rule (inf/NaN if singular)."""
     det = a * (e * i - f * h) - b_ * (d * i - f * g) + c * (d * h - e * g)
     return (
         (x * (e * i - f * h) - b_ * (y * i - f * z) + c * (y * h - e * z)) / det,
@@ -55,7 +56,7 @@ def sphere_fit(m, n, fx, fy, cx, cy, p, q, c, iterations):
         a11, a12, a13 = (Jp * Jp).sum(), (Jp * Jq).sum(), -Jp.sum()
         a22, a23, a33 = (Jq * Jq).sum(), -Jq.sum(), float(len(res))
         b1, b2, b3 = -(Jp * res).sum(), -(Jq * res).sum(), res.sum()
-        s1, s2, s3 = _cramer3(a11, a12, a13, a12, a22, a23, a13, a23, a33, b1, b2, b3)
+        s1, s2, s3 = cramer3(a11, a12, a13, a12, a22, a23, a13, a23, a33, b1, b2, b3)
         p, q, c = p + s1, q + s2, min(max(c + s3, -1.0), 1.0 - 1e-12)
         if abs(s1) + abs(s2) < 1e-10:
             break

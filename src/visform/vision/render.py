@@ -302,7 +302,7 @@ class Renderer:
             [cam.fx * outer[:, 0] / outer[:, 2] + cam.cx - 0.5, cam.fy * outer[:, 1] / outer[:, 2] + cam.cy - 0.5]
         ).astype(np.float32)
         n = tex.shape[0]
-        src = np.float32([[-0.5, -0.5], [n - 0.5, -0.5], [n - 0.5, n - 0.5], [-0.5, n - 0.5]])
+        src = np.array([[-0.5, -0.5], [n - 0.5, -0.5], [n - 0.5, n - 0.5], [-0.5, n - 0.5]], np.float32)
         H = cv2.getPerspectiveTransform(src, uv)
         h, w = img.shape[:2]
         warped = cv2.warpPerspective(tex, H, (w, h), flags=cv2.INTER_LINEAR)

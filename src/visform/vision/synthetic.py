@@ -189,7 +189,7 @@ def _ball_image(camera: Camera, B: Array, ball_radius: float, camera_height: flo
     P = np.array([-B[1], camera_height - B[2], B[0]])  # camera frame of (10)
     truth = camera.to_pixel(P[:2] / P[2])
     r_px = 0.5 * (camera.fx + camera.fy) * ball_radius / np.sqrt(P @ P - ball_radius**2)
-    return truth, r_px
+    return truth, float(r_px)
 
 
 def _ball_visible(ball_mask, data, placed: list[int], camera: Camera, truth: Array, r_px: float) -> float:

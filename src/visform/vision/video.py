@@ -43,7 +43,7 @@ def write_mp4(path: Path, frames, fps: float, on_frame=None) -> Path:
             tmp, format="FFMPEG", fps=fps, codec="libx264", quality=7, macro_block_size=1, pixelformat="yuv420p"
         ) as w:
             for f in frames:
-                w.append_data(f)
+                w.append_data(f)  # pyright: ignore[reportAttributeAccessIssue]  (imageio's writer, typed as its base)
                 if on_frame is not None:
                     on_frame()
         os.replace(tmp, path)
@@ -157,7 +157,7 @@ def scene_camera_frames(
         img = np.ascontiguousarray(src.last_images[j])
         # every candidate of the frame (the tracked detector examines only the gate): a full search to draw
         ann = BallDetector(cam, ball_color=src.detectors[j].ball_color, tracking=False)
-        ann.candidates = ann._candidates_in(img, 0, 0, cam.width, cam.height)
+        ann.candidates = ann.candidates_in(img, 0, 0, cam.width, cam.height)
         _funnel_box(cv2, img, cam, s_star, res.lower[k, j], res.upper[k, j])
         cv2.drawMarker(img, (int(round(star_px[0])), int(round(star_px[1]))), (255, 255, 0), cv2.MARKER_CROSS, 12, 1)
 
