@@ -2,7 +2,7 @@
 #   make demo   - the paper's Fig. 5 scenario into runs/paper_fig5/, printing where the figures are
 #   make test   - lint, then the test suite (default: fast suite; `make test-slow` adds the long property tests)
 #   make bench  - benchmarks (medians and ratios against a baseline in the same process)
-#   make lint   - ruff (make test runs it first)
+#   make lint   - ruff and the type checker, basedpyright (make test runs it first)
 #   make ros    - the ROS 2 venv (pip wheels) and, where Debian's rospy is installed, the ROS 1 one
 #   make test-py310 - the fast suite on Python 3.10 (ROS 2 Humble's) in its own venv, .venv-py310
 PYTHON ?= python3
@@ -88,6 +88,7 @@ demo: $(DEMO_STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/basedpyright --pythonpath $(BIN)/python
 
 test: $(STAMP) lint ros
 	$(BIN)/python -m pytest -n 2 --dist loadgroup -q -rs

@@ -76,6 +76,7 @@ class SimulationResult:
     # ---- metrics ---------------------------------------------------------
     def metrics(self) -> dict:
         """The numbers of metrics.json (see README, 'Metrics'), by :func:`visform.sim.metrics.accumulate_k`."""
+        # here: visform.sim's package imports this module (through sim.continuous), and its kernels load with it
         from visform.sim.metrics import ACC, accumulate_series_k, follower_rows, tail_mask
 
         fm = self.formation
@@ -159,6 +160,6 @@ class SimulationResult:
     # ---- figures ---------------------------------------------------------
     def plot(self, out_dir: Path) -> dict[str, Path]:
         """PNG figures mirroring Fig. 5 of the paper; returns their paths by name."""
-        from visform import figures
+        from visform import figures  # matplotlib, where a figure is drawn
 
         return figures.save_all(self, Path(out_dir))

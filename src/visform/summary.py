@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from visform import scenario as scn
+from visform.control.certificate import certify
 from visform.control.loop import law_funnel
 from visform.funnel import funnel_ratio
 
@@ -19,8 +20,6 @@ START_RATIO_WARN = 0.8  # a start this close to the funnel's edge is worth a war
 def certificate_line(s: scn.Scenario) -> str | None:
     """The offline certificate's verdict (docs/certified.md) for the bounds the scenario declares, in one line
     (``visform certify`` gives the bounds that break it and the largest frame period and latency)."""
-    from visform.control.certificate import certify
-
     verdicts = certify(s, analyse=False)
     good = [v.follower for v in verdicts if v.holds]
     bad = [v for v in verdicts if not v.holds]

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from visform.ros import STATE_TYPE, require, state_msg_text
-from visform.ros.core import camera_matrices, funnel_ratio, yaw_quat
+from visform.ros.core import camera_matrices, encode_png, funnel_ratio, yaw_quat
 
 
 def typestore():
@@ -59,7 +59,7 @@ def follower_images(scenario, poses_at_frames: np.ndarray, progress: Callable[[f
     """Yield ``(k, j, rgb)``: follower j's camera at frame k from poses (frames, N, 3), rendered as the
     simulator renders them (its whole-scene source, :func:`visform.sim.scene_source`, seeded as the run,
     frame by frame, follower by follower)."""
-    from visform.sim import scene_source
+    from visform.sim import scene_source  # the simulator where images are rendered (visform.cli loads this module)
 
     src = scene_source(scenario)
     n = len(poses_at_frames)
@@ -134,7 +134,7 @@ def write_bag(res, scenario, path: str | Path, *, images: str = "auto", camera_h
     fm = res.formation
     src = res.info.get("source", "geometric")
     if camera_height is None:
-        from visform.sim.mujoco_plant import camera_height_for
+        from visform.sim.mujoco_plant import camera_height_for  # as scene_source: the simulator where it renders
 
         camera_height = scenario.scene().camera_height or camera_height_for(fm, scenario.spec.measurement.ball_radius)
     height = camera_height
@@ -208,8 +208,6 @@ def _write_samples(w, ts, res, c_tf, c_cmd, c_state, leaders: list[str]) -> None
 
 def _write_images(w, ts, res, scenario, c_img, c_info, progress) -> None:
     """Each follower's camera image (PNG) and camera_info at every frame, rendered from the recorded poses."""
-    from visform.ros.core import encode_png
-
     T = ts.types
     cam = res.formation.camera
     followers = res.formation.follower_names

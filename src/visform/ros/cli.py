@@ -13,7 +13,12 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
+from visform import scenario as scn
 from visform.cli_options import SetOption
+from visform.ros.ros2_node import run_sim
+
+# visform.ros.core and .bag (the controller core, the bag writer: about 40 ms) are imported where a command needs
+# them: visform.cli imports this module when it starts
 
 ros2_app = typer.Typer(help="ROS 2 (rclpy) nodes: the follower and the software-in-the-loop simulator.",
                        no_args_is_help=True, add_completion=False)
@@ -25,8 +30,6 @@ ROS_ARGS = {"allow_extra_args": True, "ignore_unknown_options": True}
 
 
 def _scenario(path: Path, sets: list[str] | None):
-    from visform import scenario as scn
-
     try:
         return scn.load(path, sets)
     except scn.ScenarioError as exc:
@@ -97,7 +100,6 @@ def ros2_sim(
     """Software in the loop: publish each follower's camera and the poses, integrate the cmd_vel received."""
     s = _scenario(scenario, sets)
     try:
-        from visform.ros.ros2_node import run_sim
         res = run_sim(s, lockstep=lockstep, reply_timeout=reply_timeout, ros_args=list(ctx.args))
     except (ImportError, ValueError, RuntimeError) as exc:
         _fail(exc)
@@ -122,6 +124,7 @@ def write_bag_cli(res, s, path: Path, console: Console, images: str = "auto") ->
 
     try:
         from visform.ros.bag import write_bag
+
         with Progress(TextColumn("[bold]writing bag"), BarColumn(), TimeElapsedColumn(), console=console,
                       transient=True) as bar:
             task = bar.add_task("bag", total=1.0)

@@ -58,11 +58,11 @@ def set_key(data: dict[str, Any], key: str, value: Any) -> None:
         elif not isinstance(node, dict) or isinstance(idx, int):
             raise OverrideError([(key, f"{'.'.join(map(str, parts[:i])) or 'the scenario'} is not a table")])
         if i == len(parts) - 1:
-            node[idx] = value
+            node[idx] = value  # pyright: ignore[reportCallIssue, reportArgumentType]  (idx: an int where node is a list, checked above)
         elif isinstance(node, dict):
             node = node.setdefault(idx, {})
         else:
-            node = node[idx]
+            node = node[idx]  # pyright: ignore[reportCallIssue, reportArgumentType]  (idx: an int where node is a list, checked above)
 
 
 def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:

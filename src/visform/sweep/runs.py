@@ -26,6 +26,8 @@ METRIC_KEYS = ("fov_violated", "max_funnel_ratio", "max_paper_funnel_ratio", "st
 # (the verdict is the certified law's whatever law the row's follower runs: the ``law`` column, in every sweep)
 CERTIFY_KEYS = ("certified", "certify_fails_at_s", "certify_reason")
 
+# the simulator (visform.sim, its kernels) and the certificate are imported where a chunk runs: the sweep package
+# is imported to read a sweep's files too (visform report)
 _POSE_KEY = re.compile(r"^robots\[(\d+)\]\.pose$")
 
 

@@ -132,14 +132,15 @@ def _spec(d: dict[str, Any]) -> SweepFile:
         problems = []
         for e in exc.errors():
             msg, loc = e["msg"].removeprefix("Value error, "), e["loc"]
+            last = str(loc[-1]) if loc else ""
             if loc[0] == "random" and len(loc) >= 2 and e["type"] in ("extra_forbidden", "model_type", "dict_type"):
-                hint = did_you_mean(str(loc[-1]), list(Distribution.model_fields)) if len(loc) > 2 else ""
+                hint = did_you_mean(last, list(Distribution.model_fields)) if len(loc) > 2 else ""
                 problems.append((loc_str(loc[:2]), "give one of uniform = [lo, hi], normal = [mu, sigma], "
                                  f"choice = [...], perturb = [a, ...]{hint}"))
                 continue
             if e["type"] == "extra_forbidden":
                 model = Distribution if len(loc) > 1 and loc[0] == "random" else SweepFile
-                msg = "unknown key in a sweep file" + did_you_mean(str(loc[-1]), list(model.model_fields))
+                msg = "unknown key in a sweep file" + did_you_mean(last, list(model.model_fields))
             elif e["type"] in ("float_type", "int_type", "string_type", "list_type"):
                 msg += f", got {type(e['input']).__name__} {e['input']!r}"[:120]
             problems.append((loc_str(e["loc"]), msg))

@@ -18,6 +18,9 @@ import numpy as np
 
 from visform.camera import camera_point
 from visform.vision import require_cv2
+from visform.vision.detect import NOT_FOUND, BallDetector, Detection
+from visform.vision.measure import AMBIGUOUS, OCCLUDED, WRONG, SceneMeasurement
+from visform.vision.render import Renderer, Sphere
 
 if TYPE_CHECKING:
     from visform.results import SimulationResult
@@ -69,8 +72,6 @@ def _funnel_box(cv2, img, cam, s_star, lower, upper) -> None:
 def camera_frames(res: SimulationResult, follower: int, fps: float = 25.0, ball_radius: float = 0.04):
     """Annotated camera-view frames (RGB uint8) of follower ``follower`` (index among followers)."""
     cv2 = require_cv2()
-    from visform.vision.detect import BallDetector
-    from visform.vision.render import Renderer, Sphere
 
     fm = res.formation
     cam = fm.camera
@@ -139,8 +140,6 @@ def scene_camera_frames(
     distractor), with the gated detector's candidates marked (:func:`annotate_candidates`), the law's
     funnel box, the desired point and the frame's flags (wrong target, ambiguous, occluded)."""
     cv2 = require_cv2()
-    from visform.vision.detect import NOT_FOUND, BallDetector, Detection
-    from visform.vision.measure import AMBIGUOUS, OCCLUDED, WRONG, SceneMeasurement
 
     fm = res.formation
     cam = fm.camera
