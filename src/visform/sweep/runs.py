@@ -186,7 +186,8 @@ def _run_chunk(sweep: Sweep, first: int, stop: int, parallel: bool) -> dict[str,
 
 def run_scenario(sweep: Sweep, index: int) -> tuple[scn.Scenario, np.random.Generator]:
     """Run ``index`` as a full scenario (its drawn keys applied, start poses included) and its Generator:
-    what ``visform sweep DIR --rerun ROW`` simulates. Raises :class:`~visform.scenario.ScenarioError` for a refused run."""
+    what ``visform sweep DIR --rerun ROW`` simulates. Raises :class:`~visform.scenario.ScenarioError` for a
+    refused run."""
     if not 0 <= index < sweep.total:
         raise scn.ScenarioError([("--rerun", f"no run {index}: the sweep has runs 0..{sweep.total - 1}")])
     base_data = tomllib.loads(sweep.base_text)

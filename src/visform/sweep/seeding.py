@@ -26,8 +26,9 @@ class Seeded(Protocol):
 
 
 def draw_value(key: str, dist: dict[str, Any], base_data: dict, rng: np.random.Generator) -> Any:
-    """One value of ``key`` drawn from ``dist`` (``{kind: arg}``); raises :class:`~visform.scenario.ScenarioError` where the
-    distribution does not fit the key (a perturbation of a key the base does not have or of another shape)."""
+    """One value of ``key`` drawn from ``dist`` (``{kind: arg}``); raises :class:`~visform.scenario.ScenarioError`
+    where the distribution does not fit the key (a perturbation of a key the base does not have or of another
+    shape)."""
     kind, arg = next(iter(dist.items()))
     if kind == "uniform":
         return float(rng.uniform(arg[0], arg[1]))

@@ -189,7 +189,8 @@ def _fail(where: str, exc: scn.ScenarioError) -> scn.ScenarioError:
 
 def check_sweep(sw: Sweep) -> None:
     """Every grid point and every ``[random]`` key (with a value drawn for it) against the base scenario,
-    before the first run; raises :class:`~visform.scenario.ScenarioError` naming the sweep key and the scenario's reason."""
+    before the first run; raises :class:`~visform.scenario.ScenarioError` naming the sweep key and the scenario's
+    reason."""
     try:
         base_data = tomllib.loads(sw.base_text)
     except tomllib.TOMLDecodeError as exc:

@@ -51,7 +51,8 @@ def read_manifest(out: Path) -> dict[str, Any] | None:
 
 
 def prepare_dir(sweep: Sweep, out: Path, *, resume: bool = False, force: bool = False) -> None:
-    """Make ``out`` ready for ``sweep``; raises :class:`~visform.scenario.ScenarioError` (field ``--out``) rather than mix sweeps.
+    """Make ``out`` ready for ``sweep``; raises :class:`~visform.scenario.ScenarioError` (field ``--out``) rather
+    than mix sweeps.
 
     * a new or empty folder: the manifest is written;
     * parts there and ``--resume``: kept if the manifest's fingerprint is this sweep's, else refused;
