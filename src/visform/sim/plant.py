@@ -29,15 +29,18 @@ class Plant(Protocol):
 
     def poses(self) -> Array:
         """(N, 3) every robot's ``x, y, theta`` now (the caller does not modify it)."""
+        ...
 
     def heading(self) -> Array:
         """(N, 2) the cosine and sine of every robot's heading now (as the plant carries them)."""
+        ...
 
     def advance(self, u: Array, dt: float) -> None:
         """Every robot for ``dt`` s with its command ``u`` (N, 2) held (one piece of a frame)."""
 
     def state(self) -> dict:
         """The plant's own state beyond the poses (the velocity loops', MuJoCo's), for inspection."""
+        ...
 
 
 class KinematicPlant:

@@ -35,6 +35,7 @@ class Source(Protocol):
 
     def measure(self, poses: Array, predicted: Array) -> tuple[Array, Array]:
         """``(pix (F, 2), flags (F,))`` of one frame (module docstring)."""
+        ...
 
 
 class GeometricSource:
