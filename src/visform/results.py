@@ -76,6 +76,7 @@ class SimulationResult:
     # ---- metrics ---------------------------------------------------------
     def metrics(self) -> dict:
         """The numbers of metrics.json (see README, 'Metrics'), by :func:`visform.sim.metrics.accumulate_k`."""
+        # here: visform.sim's package imports this module (through sim.continuous), and its kernels load with it
         from visform.sim.metrics import ACC, Series, accumulate_series_k, follower_rows, tail_mask
 
         fm = self.formation
@@ -116,6 +117,7 @@ class SimulationResult:
             names += [f"{r}.lambda_hat", f"{r}.formation_error"]
             cols += [self.lam_hat[:, j], self.formation_error()[:, j]]
             if self.z is not None:
+                assert self.valid is not None and self.cmd_raw is not None  # a sampled run records the three
                 pix = self.z[:, j] * fm.camera.focal + np.array([fm.camera.cx, fm.camera.cy])
                 names += [f"{r}.measured_m", f"{r}.measured_n", f"{r}.valid", f"{r}.v_raw", f"{r}.omega_raw"]
                 cols += [pix[:, 0], pix[:, 1], self.valid[:, j].astype(float), self.cmd_raw[:, j, 0],
@@ -131,7 +133,7 @@ class SimulationResult:
     def to_pandas(self):
         """The time series as a pandas DataFrame (pandas must be installed)."""
         try:
-            import pandas as pd
+            import pandas as pd  # pyright: ignore[reportMissingImports]
         except ImportError as exc:  # pragma: no cover - depends on the environment
             raise ImportError("to_pandas needs pandas: pip install pandas") from exc
         names, table = self.timeseries_columns()
@@ -159,6 +161,6 @@ class SimulationResult:
     # ---- figures ---------------------------------------------------------
     def plot(self, out_dir: Path) -> dict[str, Path]:
         """PNG figures mirroring Fig. 5 of the paper; returns their paths by name."""
-        from visform import figures
+        from visform import figures  # matplotlib, where a figure is drawn
 
         return figures.save_all(self, Path(out_dir))

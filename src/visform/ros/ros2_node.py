@@ -18,7 +18,6 @@ Follower node ``visform_follower`` in namespace ``/R`` (R: the robot's name; rem
 
 from __future__ import annotations
 
-import math
 import signal
 import threading
 import time
@@ -30,34 +29,6 @@ ROS2_HINT = "rclpy for ROS 2 (on x86_64 the pip wheels; else your ROS 2 distribu
 
 def _rclpy():
     return require("rclpy", "ros2", ROS2_HINT)
-
-
-def _stamp_s(stamp) -> float:
-    return stamp.sec + stamp.nanosec * 1e-9
-
-
-def _to_stamp(msg_stamp, t: float) -> None:
-    sec = math.floor(t + 1e-12)
-    msg_stamp.sec = int(sec)
-    msg_stamp.nanosec = min(int(round((t - sec) * 1e9)), 999_999_999)
-
-
-def _state_type():
-    """visform_msgs/VisformState when that ROS package is built and sourced, else None."""
-    try:
-        from visform_msgs.msg import VisformState  # type: ignore[import-not-found]
-    except ImportError:
-        return None
-    return VisformState
-
-
-def _qos(kind: str, depth: int = 10):
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
-
-    if kind not in ("reliable", "best_effort"):
-        raise ValueError(f"image_qos: must be reliable or best_effort, got {kind!r}")
-    rel = ReliabilityPolicy.RELIABLE if kind == "reliable" else ReliabilityPolicy.BEST_EFFORT
-    return QoSProfile(depth=depth, reliability=rel)
 
 
 def make_follower_node(scenario, robot: str, *, node_name: str = "visform_follower", namespace: str | None = None):
@@ -85,7 +56,7 @@ def _spin_until_signal(node, rclpy, on_exit=None) -> None:
 def run_follower(scenario, robot: str, ros_args: list[str] | None = None) -> None:
     """``visform ros2 follower``: run the follower node until SIGINT/SIGTERM; zero command on the way out."""
     rclpy = _rclpy()
-    from rclpy.signals import SignalHandlerOptions
+    from rclpy.signals import SignalHandlerOptions  # pyright: ignore[reportMissingImports]
 
     rclpy.init(args=["visform", *(ros_args or [])], signal_handler_options=SignalHandlerOptions.NO)
     node = make_follower_node(scenario, robot)
@@ -123,7 +94,7 @@ def run_sim(scenario, *, lockstep: bool = True, reply_timeout: float = 5.0, ros_
     held one frame more). Returns the :class:`SimulationResult`; raises RuntimeError on a timeout.
     """
     rclpy = _rclpy()
-    from rclpy.signals import SignalHandlerOptions
+    from rclpy.signals import SignalHandlerOptions  # pyright: ignore[reportMissingImports]
 
     rclpy.init(args=["visform", *(ros_args or [])], signal_handler_options=SignalHandlerOptions.NO)
     node = make_sim_node(scenario, lockstep=lockstep, reply_timeout=reply_timeout)

@@ -3,17 +3,32 @@
 
 from __future__ import annotations
 
-from typing import Any
+from functools import cached_property
+from typing import Any, Protocol
 
 import numpy as np
 
 from visform import scenario as scn
-from visform.sweep.spec import Sweep
+
+
+class Seeded(Protocol):
+    """What a run's numbers depend on (a :class:`visform.sweep.spec.Sweep` is one): the sweep's seed, its runs per
+    grid point, its grid points and its ``[random]`` distributions."""
+
+    @property
+    def seed(self) -> int: ...
+    @property
+    def runs(self) -> int: ...
+    @cached_property
+    def grid_points(self) -> list[dict[str, Any]]: ...
+    @property
+    def random(self) -> dict[str, dict]: ...
 
 
 def draw_value(key: str, dist: dict[str, Any], base_data: dict, rng: np.random.Generator) -> Any:
-    """One value of ``key`` drawn from ``dist`` (``{kind: arg}``); raises :class:`~visform.scenario.ScenarioError` where the
-    distribution does not fit the key (a perturbation of a key the base does not have or of another shape)."""
+    """One value of ``key`` drawn from ``dist`` (``{kind: arg}``); raises :class:`~visform.scenario.ScenarioError`
+    where the distribution does not fit the key (a perturbation of a key the base does not have or of another
+    shape)."""
     kind, arg = next(iter(dist.items()))
     if kind == "uniform":
         return float(rng.uniform(arg[0], arg[1]))
@@ -34,7 +49,7 @@ def draw_value(key: str, dist: dict[str, Any], base_data: dict, rng: np.random.G
     return out.tolist() if out.ndim else float(out)
 
 
-def draw_run(sweep: Sweep, index: int, base_data: dict) -> tuple[dict[str, Any], np.random.Generator]:
+def draw_run(sweep: Seeded, index: int, base_data: dict) -> tuple[dict[str, Any], np.random.Generator]:
     """The parameters of run ``index`` and the Generator of its simulation."""
     # the index-th child of SeedSequence(seed) (= SeedSequence(seed).spawn(n)[index]) has two children of
     # its own, one for the parameters and one for the simulation: spawn keys (index, 0) and (index, 1)

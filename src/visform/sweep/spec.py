@@ -15,11 +15,14 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
+import tomli_w
 from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationError, model_validator
 
 from visform import scenario as scn
 from visform._compat import tomllib
+from visform.scenario.overrides import check_key
 from visform.scenario.schema import SimConfig, did_you_mean, loc_str
+from visform.sweep.seeding import draw_value
 
 ENGINES = ("auto", "compiled", "numpy")
 Fin = Annotated[float, Strict()]
@@ -118,8 +121,6 @@ class Sweep:
 
     @classmethod
     def from_manifest(cls, m: dict[str, Any], base_dir: Path) -> Sweep:
-        import tomli_w
-
         return cls(m["name"], tomli_w.dumps(m["base"]), Path(base_dir), m["runs"], m["seed"], m["chunk_size"],
                    m["grid"], m["random"], m["engine"], bool(m.get("certify", False)))
 
@@ -131,14 +132,15 @@ def _spec(d: dict[str, Any]) -> SweepFile:
         problems = []
         for e in exc.errors():
             msg, loc = e["msg"].removeprefix("Value error, "), e["loc"]
+            last = str(loc[-1]) if loc else ""
             if loc[0] == "random" and len(loc) >= 2 and e["type"] in ("extra_forbidden", "model_type", "dict_type"):
-                hint = did_you_mean(str(loc[-1]), list(Distribution.model_fields)) if len(loc) > 2 else ""
+                hint = did_you_mean(last, list(Distribution.model_fields)) if len(loc) > 2 else ""
                 problems.append((loc_str(loc[:2]), "give one of uniform = [lo, hi], normal = [mu, sigma], "
                                  f"choice = [...], perturb = [a, ...]{hint}"))
                 continue
             if e["type"] == "extra_forbidden":
-                model = Distribution if len(e["loc"]) > 1 and e["loc"][0] == "random" else SweepFile
-                msg = "unknown key in a sweep file" + did_you_mean(str(e["loc"][-1]), list(model.model_fields))
+                model = Distribution if len(loc) > 1 and loc[0] == "random" else SweepFile
+                msg = "unknown key in a sweep file" + did_you_mean(last, list(model.model_fields))
             elif e["type"] in ("float_type", "int_type", "string_type", "list_type"):
                 msg += f", got {type(e['input']).__name__} {e['input']!r}"[:120]
             problems.append((loc_str(e["loc"]), msg))
@@ -170,7 +172,7 @@ def load_sweep(path: str | Path, engine: str | None = None) -> Sweep:
         if k != k.strip():
             raise scn.ScenarioError([(where, "a key with spaces around it (write it without them)")])
         try:
-            scn.overrides.check_key(k, "")
+            check_key(k, "")
         except scn.ScenarioError as exc:
             raise scn.ScenarioError([(where, exc.problems[0][1])]) from None
     if both := sorted(set(f.grid) & set(f.random)):
@@ -187,9 +189,8 @@ def _fail(where: str, exc: scn.ScenarioError) -> scn.ScenarioError:
 
 def check_sweep(sw: Sweep) -> None:
     """Every grid point and every ``[random]`` key (with a value drawn for it) against the base scenario,
-    before the first run; raises :class:`~visform.scenario.ScenarioError` naming the sweep key and the scenario's reason."""
-    from visform.sweep.seeding import draw_value
-
+    before the first run; raises :class:`~visform.scenario.ScenarioError` naming the sweep key and the scenario's
+    reason."""
     try:
         base_data = tomllib.loads(sw.base_text)
     except tomllib.TOMLDecodeError as exc:
@@ -218,6 +219,7 @@ def check_sweep(sw: Sweep) -> None:
         except scn.ScenarioError as exc:
             raise _fail(f"random.{key}", exc) from None
     if sw.engine == "compiled":
+        assert first is not None  # a sweep has at least one grid point
         if first.spec.measurement.source != "geometric":
             raise scn.ScenarioError([("engine", "'compiled' runs sampled-mode scenarios with source = 'geometric'; "
                                       "use 'auto' or 'numpy'")])

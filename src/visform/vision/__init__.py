@@ -5,6 +5,9 @@ Needs the ``vision`` extra (OpenCV): ``pip install 'visform[vision]'``.
 
 from __future__ import annotations
 
+import os
+from typing import Any
+
 
 def require_cv2():
     """Import OpenCV or say which extra installs it."""
@@ -13,3 +16,13 @@ def require_cv2():
     except ImportError as exc:  # pragma: no cover - depends on the environment
         raise ImportError("visform.vision needs OpenCV: pip install 'visform[vision]'") from exc
     return cv2
+
+
+def require_mujoco() -> Any:  # Any: mujoco's bindings have no type information
+    """Import MuJoCo (offscreen rendering by EGL unless ``MUJOCO_GL`` says otherwise) or say which extra installs it."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        import mujoco
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        raise ImportError("MuJoCo's camera needs MuJoCo: pip install 'visform[mujoco]'") from exc
+    return mujoco

@@ -18,6 +18,9 @@ import numpy as np
 
 from visform.camera import camera_point
 from visform.vision import require_cv2
+from visform.vision.detect import NOT_FOUND, BallDetector, Detection
+from visform.vision.measure import AMBIGUOUS, OCCLUDED, WRONG, SceneMeasurement
+from visform.vision.render import Renderer, Sphere
 
 if TYPE_CHECKING:
     from visform.results import SimulationResult
@@ -43,7 +46,7 @@ def write_mp4(path: Path, frames, fps: float, on_frame=None) -> Path:
             tmp, format="FFMPEG", fps=fps, codec="libx264", quality=7, macro_block_size=1, pixelformat="yuv420p"
         ) as w:
             for f in frames:
-                w.append_data(f)
+                w.append_data(f)  # pyright: ignore[reportAttributeAccessIssue]  (imageio's writer, typed as its base)
                 if on_frame is not None:
                     on_frame()
         os.replace(tmp, path)
@@ -69,8 +72,6 @@ def _funnel_box(cv2, img, cam, s_star, lower, upper) -> None:
 def camera_frames(res: SimulationResult, follower: int, fps: float = 25.0, ball_radius: float = 0.04):
     """Annotated camera-view frames (RGB uint8) of follower ``follower`` (index among followers)."""
     cv2 = require_cv2()
-    from visform.vision.detect import BallDetector
-    from visform.vision.render import Renderer, Sphere
 
     fm = res.formation
     cam = fm.camera
@@ -139,8 +140,6 @@ def scene_camera_frames(
     distractor), with the gated detector's candidates marked (:func:`annotate_candidates`), the law's
     funnel box, the desired point and the frame's flags (wrong target, ambiguous, occluded)."""
     cv2 = require_cv2()
-    from visform.vision.detect import NOT_FOUND, BallDetector, Detection
-    from visform.vision.measure import AMBIGUOUS, OCCLUDED, WRONG, SceneMeasurement
 
     fm = res.formation
     cam = fm.camera
@@ -157,7 +156,7 @@ def scene_camera_frames(
         img = np.ascontiguousarray(src.last_images[j])
         # every candidate of the frame (the tracked detector examines only the gate): a full search to draw
         ann = BallDetector(cam, ball_color=src.detectors[j].ball_color, tracking=False)
-        ann.candidates = ann._candidates_in(img, 0, 0, cam.width, cam.height)
+        ann.candidates = ann.candidates_in(img, 0, 0, cam.width, cam.height)
         _funnel_box(cv2, img, cam, s_star, res.lower[k, j], res.upper[k, j])
         cv2.drawMarker(img, (int(round(star_px[0])), int(round(star_px[1]))), (255, 255, 0), cv2.MARKER_CROSS, 12, 1)
 
