@@ -48,8 +48,9 @@ def arc_turned_k(x: float, y: float, theta: float, c: float, s: float, v: float,
 def arc_k(x: float, y: float, theta: float, v: float, omega: float, dt: float) -> tuple[float, float, float]:
     """:func:`arc_turned_k` from a pose alone."""
     half = 0.5 * omega * dt
-    out = arc_turned_k(x, y, theta, math.cos(theta), math.sin(theta), v, omega, dt, math.sin(half), math.cos(half))
-    return out[0], out[1], out[2]
+    x1, y1, theta1, _, _ = arc_turned_k(x, y, theta, math.cos(theta), math.sin(theta), v, omega, dt, math.sin(half),
+                                        math.cos(half))
+    return x1, y1, theta1
 
 
 @kernel

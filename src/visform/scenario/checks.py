@@ -41,12 +41,12 @@ def start_problems(fields: list[str], leader_names: list[str], leader_poses, pos
     problems, as :class:`ScenarioError` lists them (none: [])."""
     rel, s0, ok = start_visible(leader_poses, poses, h, fov)
     out = []
-    for field, name, r, s, good in zip(fields, leader_names, rel.tolist(), s0.tolist(), ok.tolist()):
+    for field, name, (x_lf, *_), s, good in zip(fields, leader_names, rel.tolist(), s0.tolist(), ok.tolist()):
         if good:
             continue
-        if not r[0] > 0:
+        if not x_lf > 0:
             out.append((f"{field}.pose", f"the leader {name} is behind the camera at t = 0 "
-                        f"(x_lf = {r[0]:.3g} m; Assumption 2)"))
+                        f"(x_lf = {x_lf:.3g} m; Assumption 2)"))
             continue
         for k, c_ in enumerate("pq"):
             lo, hi = fov[k]

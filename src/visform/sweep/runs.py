@@ -202,8 +202,8 @@ def dry_run(sweep: Sweep) -> dict[str, Any]:
     for first, stop in sweep.chunks():
         rows, groups = prepare(sweep, first, stop)
         ok += sum(len(g) for g in groups.values())
-        for r in rows.values():
-            reasons[r[0]["status"]] = reasons.get(r[0]["status"], 0) + 1
+        for first_row, *_ in rows.values():  # a run's rows share its status
+            reasons[first_row["status"]] = reasons.get(first_row["status"], 0) + 1
     return {"runs": sweep.total, "ok": ok, "refused": sweep.total - ok,
             "reasons": dict(sorted(reasons.items(), key=lambda kv: -kv[1]))}
 
