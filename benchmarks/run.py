@@ -217,7 +217,7 @@ def bench_certify(repeat: int = 5) -> None:
     frame period and latency: what the CLI prints), and without them (``analyse=False``, what a sweep with
     ``certify = true`` runs per run); scenarios that fail at once (Fig. 5, step 1), after a few dozen cells
     (paper_case1_50hz) and one proved (its whole cover: docs/certified.md, section 4)."""
-    from visform.control.certificate import certify
+    from visform.control.proof import certify
 
     proved = ["controller.law=\"certified\"", "controller.height_bounds=[0.25,0.3]", "controller.decay=0.05",
               "controller.horizon_margin_px=100", "sim.latency_frames=1", "measurement.noise_px=0.5",

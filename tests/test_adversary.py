@@ -225,7 +225,7 @@ def test_no_violation_among_certified_runs():
 def test_no_violation_and_no_uncertified_frame_in_a_proved_scenario():
     """A scenario `visform certify` proves (docs/certified.md, section 4): whatever the adversary does within the
     declared bounds, every frame from the first measurement on is certified and the ball stays in its funnel."""
-    from visform.control.certificate import certify
+    from visform.control.proof import certify
 
     seed, rng = _rng(4)
     sets = ["controller.law=\"certified\"", "controller.height_bounds=[0.25,0.3]", "controller.decay=0.05",

@@ -17,7 +17,7 @@ from test_sampled import CAM, make_loop, wild
 from visform import scenario as scn
 from visform.control.loop import LAWS, initial_state, loop_step, make_loop_params
 from visform.control.records import OnLost, names
-from visform.sim import compiled, simulate
+from visform.sim import batch, simulate
 
 SC = ROOT / "scenarios"
 
@@ -202,7 +202,7 @@ def test_the_sweep_engine_gives_the_recorded_runs_metrics_for_the_baselines_exac
     laws = [["funnel_sd"] * 4, ["cbf"] * 4, ["funnel_sd", "cbf", "ibvs", "paper"]]
     scns = [load("paper_fig5_50hz", np.array(lw), *sets, drift_bound=0.01) for lw in laws]
     ref = [simulate(s).metrics()["followers"] for s in scns]
-    got = compiled.follower_metrics(scns, [np.random.default_rng(s.spec.sim.seed) for s in scns])
+    got = batch.follower_metrics(scns, [np.random.default_rng(s.spec.sim.seed) for s in scns])
     for r, g in zip(ref, got):
         assert r.keys() == g.keys()
         for name in r:

@@ -14,8 +14,8 @@ import pytest
 
 from visform import scenario as scn
 from visform.control import certified as cl
-from visform.control.certificate import certify
 from visform.control.loop import law_funnel
+from visform.control.proof import certify
 from visform.sim import simulate
 
 pytestmark = pytest.mark.xdist_group("certified")

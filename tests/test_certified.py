@@ -17,7 +17,7 @@ from scipy.optimize import minimize
 
 from visform import scenario as scn
 from visform.control import certified as cl
-from visform.control.certificate import certify
+from visform.control.proof import certify
 from visform.control.records import Law
 from visform.sim import simulate
 

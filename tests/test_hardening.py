@@ -331,7 +331,7 @@ def test_dry_run_rerun_numeric_poses_and_engine_column(tmp_path):
     import pyarrow as pa
 
     assert t.schema.field("param.robots[1].pose").type == pa.list_(pa.float64())
-    assert set(t.column("engine").to_pylist()) <= {"compiled", "numpy"}
+    assert set(t.column("engine").to_pylist()) <= {"metrics", "recorded"}
     r = cli("sweep", tmp_path / "o", "--rerun", 2)
     assert r.exit_code == 0, r.output
     m = json.loads((tmp_path / "o" / "rerun-2" / "metrics.json").read_text())

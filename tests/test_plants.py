@@ -1,4 +1,4 @@
-"""Plants and measurement sources: any plant with any source through one frame loop (visform.sim.sampled.FrameLoop),
+"""Plants and measurement sources: any plant with any source through one frame loop (visform.sim.frames.FrameLoop),
 the Python loop equal to the compiled one, and the ROS simulator (SilPlant) equal to `visform run` with a lag."""
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ def _load(*sets: str) -> scn.Scenario:
 def _python_loop(s: scn.Scenario):
     """The scenario through the Python frame loop, whatever its plant and source."""
     from visform.sim import measurement_model, run_generator
-    from visform.sim.sampled import simulate_sampled
+    from visform.sim.frames import simulate_sampled
 
     cfg = s.spec.sim
     return simulate_sampled(s.formation, s.loop_params(), s.poses0, s.spec.duration, frame_rate_hz=cfg.frame_rate_hz,
@@ -102,7 +102,7 @@ def test_plant_key_is_checked():
         _load("sim.plant='unicycle'")
     with pytest.raises(scn.ScenarioError, match="principal point"):  # MuJoCo's physics needs its camera too
         _load("sim.plant='mujoco'", "camera.cx=300.0")
-    from visform.sim.sampled import simulate_sampled_batch
+    from visform.sim.frames import simulate_sampled_batch
 
     s = _load("sim.plant='mujoco'")
     with pytest.raises(ValueError, match="compiled loop"):

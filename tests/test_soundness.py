@@ -17,7 +17,7 @@ from typer.testing import CliRunner  # noqa: E402
 from paths import ROOT  # noqa: E402
 from visform import sweep as sw  # noqa: E402
 from visform.cli import app  # noqa: E402
-from visform.control.certificate import certify  # noqa: E402
+from visform.control.proof import certify  # noqa: E402
 
 SHIPPED = ROOT / "sweeps" / "certificate_soundness.toml"
 PROVED = ROOT / "sweeps" / "certificate_proved.toml"  # around a case the proof proves: both kinds of verdict

@@ -211,7 +211,7 @@ engine = "{engine}"
 """
 
 
-def test_the_compiled_and_the_numpy_engine_give_the_same_rows_and_a_run_reproduces_a_row(tmp_path):
+def test_the_recorded_and_the_metrics_engine_give_the_same_rows_and_a_run_reproduces_a_row(tmp_path):
     # random frame rates put runs with different batch keys in one chunk; wide start perturbations
     # make some starts break Assumption 2 (refused, with the full validation's reason). Quantized
     # pixels, noise, dropouts and latency: the engines are one loop (sim/engine.py), so the rows are
@@ -220,18 +220,18 @@ def test_the_compiled_and_the_numpy_engine_give_the_same_rows_and_a_run_reproduc
     from visform.sim import simulate_batch
 
     out = {}
-    for engine in ("numpy", "compiled"):
+    for engine in ("recorded", "metrics"):
         p = tmp_path / f"{engine}.toml"
         p.write_text(ENGINE_SWEEP.format(base=ROOT / "scenarios" / "paper_fig5_50hz.toml", engine=engine))
         spec = sw.load_sweep(p)
         out[engine] = rows(sw.run_sweep(spec, tmp_path / engine, workers=1))
-    a, b = out["numpy"], out["compiled"]
+    a, b = out["recorded"], out["metrics"]
     assert len(a) == len(b)
     statuses = {r["status"] for r in a}
     assert "ok" in statuses and any(s.startswith("refused") and "Assumption 2" in s for s in statuses)
     for ra, rb in zip(a, b):
-        assert ra["engine"] == ("numpy" if ra["status"] == "ok" else "")  # the engine column names who ran it
-        assert rb["engine"] == ("compiled" if rb["status"] == "ok" else "")
+        assert ra["engine"] == ("recorded" if ra["status"] == "ok" else "")  # the engine column names who ran it
+        assert rb["engine"] == ("metrics" if rb["status"] == "ok" else "")
         ra, rb = {k: v for k, v in ra.items() if k != "engine"}, {k: v for k, v in rb.items() if k != "engine"}
         assert ra == rb or all(ra[k] == rb[k] or (ra[k] != ra[k] and rb[k] != rb[k]) for k in ra)  # NaN == NaN
     assert {r["param.sim.frame_rate_hz"] for r in a} == {30.0, 50.0}
@@ -313,7 +313,9 @@ def test_a_sweep_needs_a_sampled_base_and_the_cli_engine_overrides_the_files(tmp
     with pytest.raises(Exception, match="base.*sampled-mode"):
         sw.load_sweep(p)
     p.write_text(ENGINE_SWEEP.format(base=ROOT / "scenarios" / "paper_fig5_50hz.toml", engine="compiled"))
-    assert sw.load_sweep(p, engine="numpy").engine == "numpy"  # the CLI's --engine overrides the file
+    assert sw.load_sweep(p, engine="recorded").engine == "recorded"  # the CLI's --engine overrides the file
+    assert sw.load_sweep(p, engine="numpy").engine == "recorded"  # the old names still read
+    assert sw.load_sweep(p).engine == "metrics"
 
 
 def test_summary_plots_of_a_large_grid_stay_a_readable_size(tmp_path):

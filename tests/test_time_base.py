@@ -19,7 +19,7 @@ from paths import ROOT
 from visform import Camera, Follower
 from visform import scenario as scn
 from visform.control.loop import initial_state
-from visform.sim import compiled, simulate
+from visform.sim import batch, simulate
 
 pytestmark = pytest.mark.xdist_group("certified")
 
@@ -101,7 +101,7 @@ def test_capture_time_and_present_time_loops_give_the_simulators_commands_and_co
     else:
         assert m["uncertified_frames"] > m["unmeasured_frames"]
     # the sweep engine counts the same
-    (got,) = compiled.follower_metrics([s], [np.random.default_rng(s.spec.sim.seed)])
+    (got,) = batch.follower_metrics([s], [np.random.default_rng(s.spec.sim.seed)])
     for k in ("uncertified_frames", "unmeasured_frames", "certified_from_s", "inconsistent_frames"):
         assert got["follower"][k] == m[k], k
 
@@ -116,7 +116,7 @@ def test_a_follower_that_never_measures_reports_every_frame_uncertified_and_unme
     assert n == 50 and m["lost_frames"] == n
     assert m["uncertified_frames"] == n and m["unmeasured_frames"] == n
     assert m["certified_from_s"] is None
-    (got,) = compiled.follower_metrics([s], [np.random.default_rng(s.spec.sim.seed)])
+    (got,) = batch.follower_metrics([s], [np.random.default_rng(s.spec.sim.seed)])
     assert {k: got["follower"][k] for k in ("uncertified_frames", "unmeasured_frames", "certified_from_s")} == {
         "uncertified_frames": n, "unmeasured_frames": n, "certified_from_s": None}
     # and a robot loop's Follower, fed nothing, flags every frame

@@ -462,7 +462,9 @@ def sweep(
         help="Ray cluster address (backend ray), e.g. 127.0.0.1:6379.")] = None,
     workers: Annotated[Optional[int], typer.Option(help="Local processes (default: all cores).")] = None,
     engine: Annotated[Optional[str], typer.Option(
-        help="auto (compiled where it runs the scenario), compiled or numpy; default: the sweep file's.")] = None,
+        help="auto (metrics where it runs the scenario, else recorded), metrics (runs measured as they go, no time "
+             "series) or recorded (each run recorded, then measured); compiled and numpy: the old names. Default: "
+             "the sweep file's.")] = None,
     report: ReportOption = False,
 ) -> None:
     """Run a Monte Carlo sweep into DIR/results.parquet (resumable) and summarize it."""
@@ -519,7 +521,7 @@ def check(
     if full:
         out.print(s.resolved_toml(), highlight=False, markup=False)
         return
-    from visform.summary import summary_lines
+    from visform.scenario_summary import summary_lines
 
     for line in summary_lines(s):
         out.print(line, highlight=False, markup=False)
@@ -534,8 +536,8 @@ def certify(
     """Say per follower whether the certified law's guarantee holds for the bounds the scenario declares; if not,
     which bound breaks it and the largest frame period and latency at which it would (docs/certified.md).
     Exit status 1 when some follower is not certified."""
-    from visform.control.certificate import certify as run_certify
-    from visform.control.certificate import verdict_line
+    from visform.control.proof import certify as run_certify
+    from visform.control.proof import verdict_line
 
     s = _load(_scenario_path(scenario), sets)
     _warn(s)

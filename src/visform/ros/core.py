@@ -1,7 +1,7 @@
 """What a ROS node does, without the middleware: the follower's per-image step, image conversions,
 and the software-in-the-loop plant. The ROS 2 and ROS 1 nodes are thin shells around these.
 
-Time convention (the simulator's, :mod:`visform.sim.sampled` and :func:`visform.control.loop.step_k`): the
+Time convention (the simulator's, :mod:`visform.sim.frames` and :func:`visform.control.loop.step_k`): the
 controller's ``t`` is the present frame's time, when the command goes out; an image captured at ``stamp`` is
 given as ``capture_time = stamp - first stamp`` (:meth:`visform.control.Follower.update`), so its command goes
 out at ``t = capture_time + latency_frames T``. Before the first image's step the controller is stepped
@@ -282,7 +282,7 @@ def encode_png(rgb: np.ndarray, level: int = 1) -> bytes:
 class SilPlant:
     """The robots of a scenario at camera rate, driven by commands from outside (ROS cmd_vel).
 
-    The simulator's own frame loop (:class:`visform.sim.sampled.FrameLoop`) on the scenario's plant (``[sim] plant``:
+    The simulator's own frame loop (:class:`visform.sim.frames.FrameLoop`) on the scenario's plant (``[sim] plant``:
     the kinematic one with its velocity loops' lag, ``[limits] velocity_lag_s``, or MuJoCo's), its controller
     step replaced by the commands given: per frame k, :meth:`images` renders each follower's camera as
     ``visform run`` does (the same source, renderer seed, order and poses, so the same images; a geometric
@@ -294,8 +294,8 @@ class SilPlant:
     def __init__(self, scenario: Scenario) -> None:
         from visform.sim import measurement_model, run_generator
         from visform.sim.continuous import output_times
+        from visform.sim.frames import FrameLoop, frame_schedule, make_source, n_frames_of
         from visform.sim.plant import make_plant, plant_kind
-        from visform.sim.sampled import FrameLoop, frame_schedule, make_source, n_frames_of
 
         spec = scenario.spec
         m = spec.measurement
@@ -355,7 +355,7 @@ class SilPlant:
         """The run so far as a :class:`SimulationResult` (the true state at the output rate); the frame counts
         are the follower nodes' (not known here: zero, ``certified_from_s`` NaN)."""
         from visform.sim.engine import C_CERTIFIED_FROM
-        from visform.sim.sampled import MeasurementModel, run_info, simulation_result
+        from visform.sim.frames import MeasurementModel, run_info, simulation_result
 
         rec = self.loop.recording()
         counts = rec.counts.copy()

@@ -1,6 +1,6 @@
 """Simulators: how time advances, nothing else.
 
-:mod:`visform.sim.continuous` integrates the closed loop in continuous time; :mod:`visform.sim.sampled` runs it at
+:mod:`visform.sim.continuous` integrates the closed loop in continuous time; :mod:`visform.sim.frames` runs it at
 camera rate (compiled, :mod:`visform.sim.engine`, or frame by frame on any plant, :mod:`visform.sim.plant`, with any
 measurement source, :mod:`visform.sim.sources`). :mod:`visform.sim.scenarios` runs a scenario in the mode it names;
 its functions are re-exported here.

@@ -6,13 +6,13 @@ One run of a formation at camera rate (docs/sampled.md, section 1): per frame k 
    to the pixel grid, dropouts in bursts (:func:`geometric_pixel_k`, :func:`dropout_k`), and the
    measurement of ``latency`` frames ago handed to the controller;
 2. the controller, :func:`visform.control.loop.step_k` per follower (:func:`control_frame_k`);
-3. the command held over the frame's pieces (:class:`visform.sim.sampled.Schedule`): every robot on
+3. the command held over the frame's pieces (:class:`visform.sim.frames.Schedule`): every robot on
    its exact arc (1) (:func:`move_k`), the true state recorded and measured at the output times
    (:func:`sample_k`, :func:`visform.sim.metrics.accumulate_k`).
 
 :func:`run_k` does all of it for the geometric detector model; the rendered and MuJoCo sources run
 the same :func:`control_frame_k` and :func:`sample_k` from a Python frame loop
-(:func:`visform.sim.sampled.simulate_sampled_batch`). :func:`run_batch_k` runs independent runs in
+(:func:`visform.sim.frames.simulate_sampled_batch`). :func:`run_batch_k` runs independent runs in
 parallel over the cores (a sweep), recording nothing but the metrics.
 """
 
@@ -67,7 +67,7 @@ class Tree(NamedTuple):
 
 
 class Timeline(NamedTuple):
-    """A run's frames and output samples: the pieces of :class:`visform.sim.sampled.Schedule` (frame k holds its
+    """A run's frames and output samples: the pieces of :class:`visform.sim.frames.Schedule` (frame k holds its
     command over pieces ``start[k] <= e < start[k + 1]``) and the output times."""
 
     start: Array  # (frames + 1,) int
@@ -339,7 +339,7 @@ def run_k(prm, st, h, poses0, tree, timeline, sensor, draws, acc, counts, rec, w
 
     ``prm``, ``st`` (F,) parameter and state records, ``h`` (F,) the true heights, ``poses0`` (N, 3), the
     :class:`Tree`, :class:`Timeline`, :class:`Sensor` and :class:`Draws` of the run (the noise truncated by
-    :func:`visform.sim.sampled.truncate_noise`); ``acc`` (F,) metrics, ``counts`` (F, N_COUNTS) frame counts,
+    :func:`visform.sim.frames.truncate_noise`); ``acc`` (F,) metrics, ``counts`` (F, N_COUNTS) frame counts,
     ``rec`` the :class:`Record` to store the output samples in (:data:`NO_RECORD`: none); ``ws`` its
     :func:`workspace_k`.
     """

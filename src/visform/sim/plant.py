@@ -1,7 +1,7 @@
 """The plants of the sampled loop: what moves the robots between frames (``[sim] plant``).
 
 A :class:`Plant` holds every robot's command over one piece of a frame at a time (the pieces of
-:class:`visform.sim.sampled.Schedule`) and gives the robots' poses after it:
+:class:`visform.sim.frames.Schedule`) and gives the robots' poses after it:
 
 - :class:`KinematicPlant` (``plant = "kinematic"``, the default): every robot on its exact unicycle arc (1),
   each follower's velocity loop the first-order lag of its ``[limits] velocity_lag_s``

@@ -3,7 +3,7 @@ tables name (:func:`simulate`, :func:`simulate_batch`), and the pieces of a samp
 (:func:`measurement_model`, :func:`scene_source`, :func:`run_generator`).
 
 The simulators themselves are elsewhere: :mod:`visform.sim.continuous` (continuous time) and
-:mod:`visform.sim.sampled` (camera rate; its plants :mod:`visform.sim.plant`, its sources :mod:`visform.sim.sources`).
+:mod:`visform.sim.frames` (camera rate; its plants :mod:`visform.sim.plant`, its sources :mod:`visform.sim.sources`).
 They are imported when first used: importing this module costs nothing.
 """
 
@@ -30,7 +30,7 @@ def simulate(scenario, progress=None):
             name=scenario.name, progress=progress,
         )
     if cfg.mode == "sampled":
-        from visform.sim.sampled import simulate_sampled
+        from visform.sim.frames import simulate_sampled
 
         return simulate_sampled(
             scenario.formation, scenario.loop_params(), scenario.poses0, scenario.spec.duration,
@@ -42,8 +42,8 @@ def simulate(scenario, progress=None):
 
 
 def measurement_model(scenario):
-    """The :class:`visform.sim.sampled.MeasurementModel` of a scenario's ``[measurement]``."""
-    from visform.sim.sampled import MeasurementModel
+    """The :class:`visform.sim.frames.MeasurementModel` of a scenario's ``[measurement]``."""
+    from visform.sim.frames import MeasurementModel
 
     m = scenario.spec.measurement
     return MeasurementModel(m.noise_px, m.quantize, m.dropout_prob, m.dropout_burst_frames,
@@ -54,7 +54,7 @@ def measurement_model(scenario):
 def scene_source(scenario, plant=None):
     """The whole-scene measurement source a rendered (or MuJoCo) run of ``scenario`` uses, seeded as the run:
     the images and detections of ``visform run``, for a robot's node or a bag to reproduce."""
-    from visform.sim.sampled import make_scene_source
+    from visform.sim.frames import make_scene_source
 
     return make_scene_source(scenario.formation, measurement_model(scenario), scenario.scene(), run_generator(scenario),
                              plant)
@@ -80,8 +80,8 @@ def batch_key(scenario) -> tuple:
 
 
 def _batch_measurement(scenarios):
-    """One :class:`visform.sim.sampled.MeasurementModel` for a batch: the per-run numbers as arrays."""
-    from visform.sim.sampled import MeasurementModel
+    """One :class:`visform.sim.frames.MeasurementModel` for a batch: the per-run numbers as arrays."""
+    from visform.sim.frames import MeasurementModel
 
     m = scenarios[0].spec.measurement
     each = [s.spec.measurement for s in scenarios]
@@ -99,7 +99,7 @@ def simulate_batch(scenarios, rngs=None, progress=None):
     Each run's numbers come from its own Generator (default: its scenario's ``seed``), so a
     run gives the same numbers alone or in any batch.
     """
-    from visform.sim.sampled import formation_batch, simulate_sampled_batch
+    from visform.sim.frames import formation_batch, simulate_sampled_batch
 
     if not scenarios:
         return []

@@ -40,7 +40,7 @@ class Source(Protocol):
 
 class GeometricSource:
     """The geometric detector model on a run's random numbers ``noise`` (frames, F, 2) standard normals (truncated:
-    :func:`visform.sim.sampled.truncate_noise`) and ``unif`` (frames, F) uniforms, frame k's at the k-th call.
+    :func:`visform.sim.frames.truncate_noise`) and ``unif`` (frames, F) uniforms, frame k's at the k-th call.
 
     ``heading`` gives the plant's (N, 2) cosine and sine of the headings, as the compiled loop carries them.
     """

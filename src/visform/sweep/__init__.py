@@ -7,7 +7,7 @@ A sweep file (TOML)::
     runs = 100                                   # random draws per grid point
     seed = 0
     chunk_size = 50                              # runs per task and per Parquet part
-    engine = "auto"                              # "compiled" (numba, sampled + geometric), "numpy", or auto
+    engine = "auto"                              # "metrics" (no time series; sampled + geometric), "recorded", or auto
     certify = false                              # true: each follower run's offline verdict (visform certify):
                                                  # columns certified, certify_fails_at_s, certify_reason
 
@@ -25,7 +25,7 @@ A key is a scenario key as ``--set`` takes it, written without spaces around it,
 Run ``i`` gets ``SeedSequence(seed).spawn(n)[i]``: one child for its parameters, one for its
 simulation, so the numbers do not depend on the chunking, the backend or the number of
 workers (:mod:`.seeding`). A chunk's runs that share a batch key go through one engine call: the
-compiled engine (``visform.sim.compiled``, metrics only) where it runs the scenario, else the numpy
+compiled engine (``visform.sim.batch``, metrics only) where it runs the scenario, else the numpy
 engine (``visform.sim.simulate_batch``, the reference) (:mod:`.runs`); where they run: :mod:`.backends`.
 Each chunk is written to ``DIR/parts/part-NNNNN.parquet`` atomically; ``--resume`` skips the parts that
 exist, after checking ``DIR/sweep.json``'s fingerprint (:mod:`.store`). ``DIR/results.parquet`` is one row

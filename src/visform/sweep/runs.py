@@ -21,7 +21,7 @@ METRIC_KEYS = ("fov_violated", "max_funnel_ratio", "max_paper_funnel_ratio", "st
                "lost_frames", "funnel_clamped_frames", "uncertified_frames", "inconsistent_frames",
                "unmeasured_frames", "certified_from_s", "peak_abs_v", "peak_abs_omega")
 
-# with ``certify = true``: each follower's offline verdict (visform.control.certificate.certify, analyse=False)
+# with ``certify = true``: each follower's offline verdict (visform.control.proof.certify, analyse=False)
 # for the run's scenario (its drawn keys and start poses): the certified law's guarantee for the declared bounds
 # (the verdict is the certified law's whatever law the row's follower runs: the ``law`` column, in every sweep)
 CERTIFY_KEYS = ("certified", "certify_fails_at_s", "certify_reason")
@@ -75,11 +75,11 @@ def refuse_bad_starts(s: scn.Scenario, poses0: Array) -> list[list[tuple[str, st
             for p, good in zip(poses0, ok)]
 
 
-def use_compiled(sweep: Sweep, s: scn.Scenario) -> bool:
-    """Whether the metrics-only engine runs ``s``: ``"auto"`` where it can (sampled, geometric);
-    ``"compiled"`` always (it refuses, with the reason, what it cannot run)."""
+def use_metrics_engine(sweep: Sweep, s: scn.Scenario) -> bool:
+    """Whether the metrics-only engine runs ``s``: ``"auto"`` where it can (sampled, geometric, kinematic plant);
+    ``"metrics"`` always (it refuses, with the reason, what it cannot run)."""
     if sweep.engine != "auto":
-        return sweep.engine == "compiled"
+        return sweep.engine == "metrics"
     return (s.spec.measurement.source == "geometric" and s.spec.sim.mode == "sampled"
             and s.spec.sim.plant in (None, "kinematic"))
 
@@ -87,7 +87,7 @@ def use_compiled(sweep: Sweep, s: scn.Scenario) -> bool:
 def offline_verdicts(s: scn.Scenario) -> dict[str, dict[str, Any]]:
     """``{follower: {certified, certify_fails_at_s, certify_reason}}``: the offline certificate of scenario ``s``
     (computed for the certified law with the bounds ``s`` declares, whatever law it runs)."""
-    from visform.control.certificate import certify
+    from visform.control.proof import certify
 
     return {v.follower: {"certified": bool(v.holds), "certify_fails_at_s": v.fails_at_s,
                          "certify_reason": v.reason}
@@ -155,17 +155,17 @@ def prepare(sweep: Sweep, first: int, stop: int) -> tuple[dict[int, list], dict[
 
 
 def _run_chunk(sweep: Sweep, first: int, stop: int, parallel: bool) -> dict[str, list]:
-    from visform.sim import compiled, simulate_batch
+    from visform.sim import batch, simulate_batch
 
     rows, groups = prepare(sweep, first, stop)
     for items in groups.values():
         scns, rngs, poses0 = [it[2] for it in items], [it[4] for it in items], np.stack([it[3] for it in items])
-        engine = "compiled" if use_compiled(sweep, scns[0]) else "numpy"
+        engine = "metrics" if use_metrics_engine(sweep, scns[0]) else "recorded"
         # each run's scenario with its start poses (its spec keeps the base's: the engines read poses0 only)
-        runs = [dataclasses.replace(s, poses0=p) for s, p in zip(scns, poses0)] if engine == "numpy" or sweep.certify \
-            else None
-        if engine == "compiled":
-            metrics = compiled.follower_metrics(scns, rngs, poses0=poses0, parallel=parallel)
+        needed = engine == "recorded" or sweep.certify
+        runs = [dataclasses.replace(s, poses0=p) for s, p in zip(scns, poses0)] if needed else None
+        if engine == "metrics":
+            metrics = batch.follower_metrics(scns, rngs, poses0=poses0, parallel=parallel)
         else:
             metrics = [r.metrics()["followers"] for r in simulate_batch(runs, rngs=rngs)]
         for n, ((i, flat, *_), m) in enumerate(zip(items, metrics)):

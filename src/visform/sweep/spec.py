@@ -24,7 +24,11 @@ from visform.scenario.overrides import check_key
 from visform.scenario.schema import SimConfig, did_you_mean, loc_str
 from visform.sweep.seeding import draw_value
 
-ENGINES = ("auto", "compiled", "numpy")
+ENGINES = ("auto", "metrics", "recorded")
+# "metrics": many runs advanced together, measured as they go, no time series kept (visform.sim.batch);
+# "recorded": each run recorded as `visform run` records it, then measured (visform.sim.simulate_batch).
+# The names before issue 20 are still read: both engines ran the same compiled loop, so they said nothing.
+ENGINE_ALIASES = {"compiled": "metrics", "numpy": "recorded"}
 Fin = Annotated[float, Strict()]
 NonNeg = Annotated[float, Strict(), Field(ge=0)]
 Value = Any  # a grid or choice value: whatever the scenario key takes (checked against the scenario)
@@ -67,7 +71,7 @@ class SweepFile(_Model):
     runs: Annotated[int, Field(ge=1, le=100_000_000)] = 1
     seed: Annotated[int, Field(ge=0)] = 0
     chunk_size: Annotated[int, Field(ge=1, le=1_000_000)] = 64
-    engine: Literal["auto", "compiled", "numpy"] = "auto"
+    engine: Literal["auto", "metrics", "recorded", "compiled", "numpy"] = "auto"  # the last two: old names
     certify: bool = False  # add each follower's offline verdict (visform certify) per run: columns certified, ...
     grid: dict[str, Annotated[list[Value], Field(min_length=1)]] = {}
     random: dict[str, Distribution] = {}
@@ -83,7 +87,7 @@ class Sweep:
     chunk_size: int
     grid: dict[str, list]
     random: dict[str, dict]
-    engine: str = "auto"  # "auto": compiled where it runs the scenario, else numpy; or "compiled", "numpy"
+    engine: str = "auto"  # "auto": "metrics" where it runs the scenario, else "recorded"; or either
     certify: bool = False  # each run's offline certificate per follower (``certified``, ``certify_reason``)
 
     @cached_property
@@ -122,7 +126,7 @@ class Sweep:
     @classmethod
     def from_manifest(cls, m: dict[str, Any], base_dir: Path) -> Sweep:
         return cls(m["name"], tomli_w.dumps(m["base"]), Path(base_dir), m["runs"], m["seed"], m["chunk_size"],
-                   m["grid"], m["random"], m["engine"], bool(m.get("certify", False)))
+                   m["grid"], m["random"], ENGINE_ALIASES.get(m["engine"], m["engine"]), bool(m.get("certify", False)))
 
 
 def _spec(d: dict[str, Any]) -> SweepFile:
@@ -159,9 +163,9 @@ def load_sweep(path: str | Path, engine: str | None = None) -> Sweep:
         scn.plain_name(f.name)
     except ValueError as exc:
         raise scn.ScenarioError([("name", str(exc))]) from None
-    if engine is not None and engine not in ENGINES:
+    if engine is not None and ENGINE_ALIASES.get(engine, engine) not in ENGINES:
         raise scn.ScenarioError([("engine", f"must be one of {', '.join(ENGINES)}, got {engine!r}")])
-    engine = engine or f.engine
+    engine = ENGINE_ALIASES.get(engine or f.engine, engine or f.engine)
     base = (path.parent / f.base).resolve()
     try:
         text = scn.read_text(base, "base scenario")
@@ -218,8 +222,8 @@ def check_sweep(sw: Sweep) -> None:
             scn.from_dict(scn.apply_overrides(data0, [f"{key}={scn.toml_value(value)}"]), start=False)
         except scn.ScenarioError as exc:
             raise _fail(f"random.{key}", exc) from None
-    if sw.engine == "compiled":
+    if sw.engine == "metrics":
         assert first is not None  # a sweep has at least one grid point
         if first.spec.measurement.source != "geometric":
-            raise scn.ScenarioError([("engine", "'compiled' runs sampled-mode scenarios with source = 'geometric'; "
-                                      "use 'auto' or 'numpy'")])
+            raise scn.ScenarioError([("engine", "'metrics' runs sampled-mode scenarios with source = 'geometric'; "
+                                      "use 'auto' or 'recorded'")])

@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 
 from visform import scenario as scn
-from visform.control.certificate import certify
 from visform.control.loop import law_funnel
+from visform.control.proof import certify
 from visform.funnel import funnel_ratio
 
 START_RATIO_WARN = 0.8  # a start this close to the funnel's edge is worth a warning

@@ -1,7 +1,7 @@
 """Sweeps of sampled-mode runs with the geometric detector model: metrics only, in parallel.
 
 The runs go through :func:`visform.sim.engine.run_batch_k`, the same compiled loop that
-``visform run`` records from (:func:`visform.sim.sampled.simulate_sampled_batch`), without the
+``visform run`` records from (:func:`visform.sim.frames.simulate_sampled_batch`), without the
 time series: a sweep row and ``visform run`` of its scenario give the same metrics, bit for bit.
 """
 
@@ -18,7 +18,7 @@ _SCHEDULES: dict = {}
 
 def _shared(formation, duration: float, frame_rate_hz: float, output_rate_hz: float) -> dict:
     """The schedule and tree arrays of a sweep's scenario, built once per sweep (not per chunk)."""
-    from visform.sim.sampled import shared_arrays as build
+    from visform.sim.frames import shared_arrays as build
 
     profiles = tuple((p.times.tobytes(), p.values.tobytes()) for p in formation.profiles)
     key = (formation.names, tuple(formation.leader.tolist()), duration, frame_rate_hz, output_rate_hz, profiles)
@@ -32,14 +32,14 @@ def follower_metrics(scenarios, rngs, poses0=None, parallel: bool = True) -> lis
     """``SimulationResult.metrics()["followers"]`` of sampled-mode scenarios, without recording them.
 
     The scenarios must share :func:`visform.sim.batch_key` and use the geometric detector model;
-    ``rngs`` holds one Generator per run (drawn as :func:`visform.sim.sampled.simulate_sampled_batch`
+    ``rngs`` holds one Generator per run (drawn as :func:`visform.sim.frames.simulate_sampled_batch`
     draws them) and ``poses0`` (B, N, 3), if given, replaces the scenarios' start poses. A scenario
     object given several times (a sweep's runs that differ only in their start) is packed once.
     ``parallel``: the runs go over all cores (numba threads); else one after the other.
     """
     from visform.sim import batch_key
     from visform.sim.engine import N_COUNTS, Draws, Sensor, run_batch_k, run_serial_k
-    from visform.sim.sampled import MeasurementModel, counter_dict, draw_noise, n_frames_of, truncate_noise
+    from visform.sim.frames import MeasurementModel, counter_dict, draw_noise, n_frames_of, truncate_noise
 
     distinct = {id(s): s for s in scenarios}
     if len({batch_key(s) for s in distinct.values()}) > 1:

@@ -1,11 +1,11 @@
-"""The sweep engine (sim/compiled.py) against the recording path, and the kernels compiled against plain Python."""
+"""The sweep engine (sim/batch.py) against the recording path, and the kernels compiled against plain Python."""
 
 import numpy as np
 import pytest
 
 from paths import ROOT
 from visform import scenario as scn
-from visform.sim import compiled, simulate_batch
+from visform.sim import batch, simulate_batch
 
 SC = ROOT / "scenarios"
 # the leader turns at times that are not frame times: the arcs split at the profile's breakpoints
@@ -55,7 +55,7 @@ def test_the_on_the_fly_accumulator_equals_the_stored_array_accumulator(common):
     bit, on runs that exercise every branch of the step (lost frames, clamped errors, saturated commands)."""
     scns = scenarios(*common)
     ref = [r.metrics()["followers"] for r in simulate_batch(scns)]
-    got = compiled.follower_metrics(scns, [np.random.default_rng(s.spec.sim.seed) for s in scns])
+    got = batch.follower_metrics(scns, [np.random.default_rng(s.spec.sim.seed) for s in scns])
     lost = clamped = saturated = 0
     for r, g in zip(ref, got):
         assert r.keys() == g.keys()
@@ -72,12 +72,12 @@ PLAIN = """
 import json, sys
 import numpy as np
 sys.path.insert(0, {tests!r})
-from test_compiled import certified_scenarios, scenarios
+from test_batch import certified_scenarios, scenarios
 from visform import Camera, Follower
 from visform.jit import JIT
-from visform.sim import compiled
+from visform.sim import batch
 scns = scenarios("duration=1.0")
-m = compiled.follower_metrics(scns, [np.random.default_rng(s.spec.sim.seed) for s in scns], parallel=False)
+m = batch.follower_metrics(scns, [np.random.default_rng(s.spec.sim.seed) for s in scns], parallel=False)
 cam = Camera(616.0, 616.0, 320.0, 240.0, 640, 480)
 cmds = []
 for law in ("paper", "sampled", "ibvs"):
@@ -93,7 +93,7 @@ for k in range(40):
     z = None if k < 2 or k % 13 == 7 else (470.0 + 3 * np.sin(0.3 * k), 40.0 - k * 0.2)  # k < 2: no image yet
     v, w, info = f.update(z, capture_time=0.02 * (k - 2))
     cmds.append([v, w, info.certified, info.measured])
-m += compiled.follower_metrics(certified_scenarios(), [np.random.default_rng(0)], parallel=False)
+m += batch.follower_metrics(certified_scenarios(), [np.random.default_rng(0)], parallel=False)
 print(json.dumps({{"jit": JIT, "metrics": m, "cmds": cmds}}))
 """
 
@@ -131,7 +131,7 @@ def test_start_poses_replace_the_scenarios_and_one_scenario_runs_many_starts():
                       ["duration=1.0"] + [f"robots[{i}].pose={list(map(float, p[i]))}" for i in range(len(p))])
              for p in poses]
     ref = [r.metrics()["followers"] for r in simulate_batch(moved, rngs=[np.random.default_rng(i) for i in range(3)])]
-    got = compiled.follower_metrics([s] * 3, [np.random.default_rng(i) for i in range(3)], poses0=poses)
+    got = batch.follower_metrics([s] * 3, [np.random.default_rng(i) for i in range(3)], poses0=poses)
     for r, g in zip(ref, got):
         for name in r:
             assert same(r[name], g[name])
@@ -141,8 +141,8 @@ def test_start_poses_replace_the_scenarios_and_one_scenario_runs_many_starts():
 def test_the_compiled_engine_refuses_what_it_does_not_run():
     s = scn.load(SC / "paper_fig5_50hz.toml", ["duration=0.5"])
     with pytest.raises(ValueError, match="share"):
-        compiled.follower_metrics([s, scn.load(SC / "paper_fig5_50hz.toml", ["duration=0.4"])],
+        batch.follower_metrics([s, scn.load(SC / "paper_fig5_50hz.toml", ["duration=0.4"])],
                                   [np.random.default_rng(0)] * 2)
     with pytest.raises(ValueError, match="geometric"):
-        compiled.follower_metrics([scn.load(SC / "paper_fig5_50hz.toml", ["measurement.source='rendered'"])],
+        batch.follower_metrics([scn.load(SC / "paper_fig5_50hz.toml", ["measurement.source='rendered'"])],
                                   [np.random.default_rng(0)])
