@@ -251,14 +251,79 @@ def equation_index() -> dict[str, str]:
     return dict(rows)
 
 
+def find(target: str):
+    """An object by its dotted path: the longest importable module, then attributes."""
+    parts = target.split(".")
+    for i in range(len(parts), 0, -1):
+        try:
+            obj = importlib.import_module(".".join(parts[:i]))
+        except ImportError:
+            continue
+        for a in parts[i:]:
+            obj = getattr(obj, a)
+        return obj
+    raise ImportError(target)
+
+
+def cited(text: str) -> set[str]:
+    """The labels a text cites, ranges ``(16)-(19)`` and ``(S2)-(S6)`` expanded."""
+    out = set(re.findall(r"\((?:[0-9]+|S[0-9]|C[0-9])\)", text))
+    for kind, a, b in re.findall(r"\(([SC]?)([0-9]+)\)-\(\1([0-9]+)\)", text):
+        out |= {f"({kind}{i})" for i in range(int(a), int(b) + 1)}
+    return out
+
+
+def test_a_range_of_labels_cites_each_label_in_it():
+    assert cited("the funnel (16)-(19), the law (S2)-(S4)") == {"(16)", "(17)", "(18)", "(19)", "(S2)", "(S3)", "(S4)"}
+
+
 def test_the_equation_index_names_one_existing_function_per_label_whose_docstring_has_it():
     idx = equation_index()
-    assert {f"(S{i})" for i in range(1, 7)} | {f"(C{i})" for i in range(1, 4)} <= set(idx)
+    assert {f"(S{i})" for i in range(1, 8)} | {f"(C{i})" for i in range(1, 4)} <= set(idx)
     for label, target in idx.items():
-        mod, _, fn = target.rpartition(".")
-        f = getattr(importlib.import_module(mod), fn)
+        f = find(target)
         f = getattr(f, "py_func", f)  # a compiled kernel: its Python function
-        assert label in (f.__doc__ or ""), (label, target)
+        assert label in cited(f.__doc__ or ""), (label, target)
+
+
+def test_every_equation_the_code_cites_has_its_function_in_the_index():
+    idx = equation_index()
+    paper = {f"({i})" for i in range(1, 36)}  # the paper's equations are (1)-(35)
+    missing = set()
+    for p in modules().values():
+        for node in ast.walk(tree(p)):
+            if isinstance(node, (ast.FunctionDef, ast.ClassDef, ast.Module)):
+                doc = ast.get_docstring(node) or ""
+                labels = cited(doc)
+                missing |= {x for x in labels if (x in paper or x[1] in "SC") and x not in idx}
+    assert missing <= EQUATIONS_CITED_ONLY, sorted(missing - EQUATIONS_CITED_ONLY)
+
+
+# equations the code cites without computing them itself (a relation used, not evaluated)
+EQUATIONS_CITED_ONLY = {"(3)", "(11)", "(12)", "(15)", "(20)", "(28)", "(29)", "(30)", "(31)"}
+
+
+LAYER_ROW = re.compile(r"^\| *([0-9]+)\. [^|]*\| *(.*?) *\|$", re.M)
+
+
+def layers() -> dict[str, int]:
+    """docs/architecture.md's layers: each module's number."""
+    out = {}
+    for num, cell in LAYER_ROW.findall((DOCS / "architecture.md").read_text(encoding="utf-8")):
+        for name in re.findall(r"`([\w.]+)`(?! ?\))", cell):  # a module, not what it holds: `loop` (`step_k`)
+            if not name[0].isupper():
+                out["visform" if name == "visform" else f"visform.{name}"] = int(num)
+    return out
+
+
+def test_every_module_has_a_layer_and_imports_only_its_own_or_earlier_layers():
+    layer = layers()
+    known = modules()
+    assert sorted(set(known) - set(layer)) == [], "modules missing from docs/architecture.md's layers"
+    assert sorted(set(layer) - set(known)) == [], "docs/architecture.md names modules that do not exist"
+    bad = [f"{m} (layer {layer[m]}) imports {t} (layer {layer[t]})" for m, ts in import_graph().items() for t in ts
+           if layer[t] > layer[m]]
+    assert bad == []
 
 
 @pytest.mark.parametrize("label", [f"(S{i})" for i in range(1, 8)] + [f"(C{i})" for i in range(1, 4)])

@@ -178,7 +178,7 @@ def command_k(prm, x, var_lam: float, t: float) -> tuple[float, float]:
     """(S4): ``[vbar, omega] = G(s)^-1 (-(kappa/T) e - d)``, ``v = vbar / lam_c``, on the present estimate ``x``.
 
     The feedback part uses ``lam_c = sgn(h) (|lam_hat| + sigma_lam)`` (cautious certainty
-    equivalence, S6; ``var_lam`` the variance of lam): while 1/h is uncertain the law assumes
+    equivalence, (S6); ``var_lam`` the variance of lam): while 1/h is uncertain the law assumes
     the larger |1/h| of its one-sigma band, i.e. a stronger image response to v, and so moves
     less; the feedforward part uses ``lam_hat``, so that the drift is cancelled in full, within what a leader
     at the declared speed bound (``leader_speed``) can cause. ``v`` is planned inside ``v_max`` and ``omega`` for

@@ -399,8 +399,8 @@ def nearest_distances(s: Scenario) -> np.ndarray:
 
 
 def sampled_speed_bound(s: Scenario) -> np.ndarray:
-    """Per follower (F,): the largest ``v_max`` (m/s) the sampled law's precondition allows at the scenario's frame
-    rate and latency, ``SAMPLED_TRAVEL_FRACTION min(x0, x*) / (T (1 + L))`` (:data:`SAMPLED_TRAVEL_FRACTION`)."""
+    """Per follower (F,): the largest ``v_max`` (m/s) the sampled law's precondition (S7) allows at the scenario's
+    frame rate and latency, ``SAMPLED_TRAVEL_FRACTION min(x0, x*) / (T (1 + L))`` (:data:`SAMPLED_TRAVEL_FRACTION`)."""
     sim = s.spec.sim
     return SAMPLED_TRAVEL_FRACTION * nearest_distances(s) * sim.frame_rate_hz / (1 + sim.latency_frames)
 
