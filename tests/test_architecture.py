@@ -336,3 +336,25 @@ def test_every_sampled_or_certified_label_cited_in_the_code_is_defined():
     cited = {f"({m})" for p in modules().values() for m in LABEL.findall(p.read_text(encoding="utf-8"))}
     defined = {f"(S{i})" for i in range(1, 8)} | {f"(C{i})" for i in range(1, 4)}
     assert cited <= defined, cited - defined
+
+
+# ---------------------------------------------------------------- one step's output, one layout
+
+def test_the_steps_layouts_agree_field_for_field():
+    """The step's result (``loop.Step``) is the one field list: the engine's info columns are generated from it;
+    ``StepInfo`` (batch), ``FollowerInfo`` (robot) and the ROS state message carry the same fields, under the names a
+    robot's node publishes (the message is a published layout, so it is checked rather than generated)."""
+    from visform.control.follower import FollowerInfo
+    from visform.control.loop import STEP_COLUMNS, StepInfo
+    from visform.ros import state_msg_text
+    from visform.ros.core import STATE_ARRAY_FIELDS
+    from visform.sim import engine
+
+    assert engine.INFO_COLUMNS == (*STEP_COLUMNS, "z_p", "z_q") and engine.N_INFO == len(engine.INFO_COLUMNS)
+    assert FollowerInfo._fields[: len(StepInfo._fields)] == StepInfo._fields
+    msg = {line.split()[1] for line in state_msg_text().splitlines() if line and not line.startswith("#")}
+    ros_name = {"valid": "valid", "saturated": "saturated", "clamped": "clamped", "lam_hat": "lambda_hat",
+                "s_hat": "feature", "e": "error", "lower": "lower", "upper": "upper", "lost": "lost_frames"}
+    assert {f for f in StepInfo._fields if f != "cmd_raw"} == set(ros_name)  # cmd_raw: not published
+    assert set(ros_name.values()) <= msg
+    assert {"valid", "lost_frames", "clamped", "saturated", "lambda_hat", "v", "omega"} <= set(STATE_ARRAY_FIELDS)
