@@ -29,6 +29,11 @@ ENGINES = ("auto", "metrics", "recorded")
 # "recorded": each run recorded as `visform run` records it, then measured (visform.sim.simulate_batch).
 # The names before issue 20 are still read: both engines ran the same compiled loop, so they said nothing.
 ENGINE_ALIASES = {"compiled": "metrics", "numpy": "recorded"}
+
+
+def engine_name(name: str) -> str:
+    """An engine's name, an old one (:data:`ENGINE_ALIASES`) read as its new one."""
+    return ENGINE_ALIASES.get(name, name)
 Fin = Annotated[float, Strict()]
 NonNeg = Annotated[float, Strict(), Field(ge=0)]
 Value = Any  # a grid or choice value: whatever the scenario key takes (checked against the scenario)
@@ -126,7 +131,7 @@ class Sweep:
     @classmethod
     def from_manifest(cls, m: dict[str, Any], base_dir: Path) -> Sweep:
         return cls(m["name"], tomli_w.dumps(m["base"]), Path(base_dir), m["runs"], m["seed"], m["chunk_size"],
-                   m["grid"], m["random"], ENGINE_ALIASES.get(m["engine"], m["engine"]), bool(m.get("certify", False)))
+                   m["grid"], m["random"], engine_name(m["engine"]), bool(m.get("certify", False)))
 
 
 def _spec(d: dict[str, Any]) -> SweepFile:
@@ -163,9 +168,9 @@ def load_sweep(path: str | Path, engine: str | None = None) -> Sweep:
         scn.plain_name(f.name)
     except ValueError as exc:
         raise scn.ScenarioError([("name", str(exc))]) from None
-    if engine is not None and ENGINE_ALIASES.get(engine, engine) not in ENGINES:
+    if engine is not None and engine_name(engine) not in ENGINES:
         raise scn.ScenarioError([("engine", f"must be one of {', '.join(ENGINES)}, got {engine!r}")])
-    engine = ENGINE_ALIASES.get(engine or f.engine, engine or f.engine)
+    engine = engine_name(engine or f.engine)
     base = (path.parent / f.base).resolve()
     try:
         text = scn.read_text(base, "base scenario")
