@@ -84,9 +84,9 @@ class Sensor(NamedTuple):
     cam: Array  # (fx, fy, cx, cy)
     fov: Array  # (2, 2) the image in normalized coordinates
     quantize: bool  # rounded to the pixel grid
-    noise_px: float  # the Gaussian pixel noise's standard deviation
-    burst_len: int  # frames of a dropout burst
-    p_start: float  # probability that a burst starts at a frame not in one
+    noise_px: float | Array  # the Gaussian pixel noise's standard deviation
+    burst_len: int | Array  # frames of a dropout burst
+    p_start: float | Array  # probability that a burst starts at a frame not in one
 
 
 class Draws(NamedTuple):
