@@ -147,7 +147,8 @@ def tail_mask(t: np.ndarray) -> np.ndarray:
 def follower_rows(acc: np.ndarray, t: np.ndarray, names: list[str], leaders: list[str], laws: list[str],
                   lam_true: np.ndarray, counters: dict | None) -> dict[str, dict]:
     """metrics.json's ``followers`` from the accumulators (F,) of a run with output times ``t``."""
-    frames = (counters or {}).get("frames", 0)
+    c = counters or {}
+    frames = c.get("frames", 0)
     out = {}
     for j, name in enumerate(names):
         a = acc[j]
@@ -175,21 +176,21 @@ def follower_rows(acc: np.ndarray, t: np.ndarray, names: list[str], leaders: lis
             "formation_error_final_m": None if lost else _finite(a["ferr_final"]),
             "lost_at_s": float(t[seen + 1]) if lost else None,
             "funnel_clamped_samples": int(a["clamped_samples"]),
-            "funnel_clamped_frames": int(counters["clamped"][j]) if frames else 0,
-            "lost_frames": int(counters["lost"][j]) if frames else 0,
-            "uncertified_frames": int(counters["uncertified"][j]) if frames else 0,
-            "inconsistent_frames": int(counters["inconsistent"][j]) if frames else 0,
+            "funnel_clamped_frames": int(c["clamped"][j]) if frames else 0,
+            "lost_frames": int(c["lost"][j]) if frames else 0,
+            "uncertified_frames": int(c["uncertified"][j]) if frames else 0,
+            "inconsistent_frames": int(c["inconsistent"][j]) if frames else 0,
             # the certified law: frames before its first valid measurement (counted in uncertified_frames too), and
             # the time from which every later frame was certified (None: the last frame was not, or another law)
-            "unmeasured_frames": int(counters["unmeasured"][j]) if frames else 0,
-            "certified_from_s": _finite(counters["certified_from_s"][j]) if frames and laws[j] == "certified" else None,
-            "saturated_fraction": float(counters["saturated"][j] / frames) if frames else 0.0,
+            "unmeasured_frames": int(c["unmeasured"][j]) if frames else 0,
+            "certified_from_s": _finite(c["certified_from_s"][j]) if frames and laws[j] == "certified" else None,
+            "saturated_fraction": float(c["saturated"][j] / frames) if frames else 0.0,
             "peak_abs_v": _finite(a["peak_v"]),
             "peak_abs_omega": _finite(a["peak_w"]),
         }
         for key in ("wrong_target", "ambiguous", "occluded"):  # rendered and MuJoCo sources: the detector's truth
-            if counters and key in counters:
-                row[f"{key}_frames"] = int(counters[key][j])
+            if key in c:
+                row[f"{key}_frames"] = int(c[key][j])
         out[name] = row
     return out
 
