@@ -28,6 +28,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -84,7 +85,7 @@ def draw_noise(rng: np.random.Generator, n_frames: int, n_followers: int,
     return out
 
 
-def truncate_noise(noise: Array, noise_px: Array, noise_max_px: Array) -> Array:
+def truncate_noise(noise: Array, noise_px: float | Array, noise_max_px: float | Array) -> Array:
     """The standard normals of a run's pixel noise clipped at ``noise_max_px / noise_px`` (in place): the
     detector's error then never exceeds ``noise_max_px``. Leading axes of ``noise`` match the arrays'."""
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -207,7 +208,7 @@ def shared_arrays(formation: Formation, duration: float, frame_rate_hz: float, o
     cam = formation.camera
     t_out = output_times(duration, output_rate_hz)
     sched = frame_schedule(formation, duration, frame_rate_hz, t_out)
-    sh = dict(
+    sh: dict[str, Any] = dict(
         fol=formation.followers.astype(np.int64), lead=formation.leaders_of_followers.astype(np.int64),
         driven=formation.driven.astype(np.int64), cam=np.array([cam.fx, cam.fy, cam.cx, cam.cy], float),
         fov=np.ascontiguousarray(cam.fov()), start=sched.start.astype(np.int64), seg_dt=sched.dt.astype(float),
@@ -303,6 +304,8 @@ class FrameLoop:
 
     def measure(self) -> Array:
         """Frame k's measurement (source and dropouts), buffered; the normalized ones the controller gets (F, 2)."""
+        if self.source is None:
+            raise RuntimeError("FrameLoop.measure: this loop has no source (its commands are given from outside)")
         pix, flags = self.source.measure(self.plant.poses(), self.predicted)
         if self.rec.flags is None and not isinstance(self.source, GeometricSource):  # the scene's truth of them
             self.rec.flags = np.zeros((len(self.fol), 3), np.int64)

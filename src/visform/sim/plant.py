@@ -85,9 +85,12 @@ def plant_kind(plant: str | None, source: str) -> str:
     return plant
 
 
-def make_plant(kind: str, formation, prm: np.ndarray, poses0: Array, ball_radius: float, scene=None) -> Plant:
-    """The plant ``kind`` (:data:`PLANTS`) of a run of ``formation`` from ``poses0``."""
+def make_plant(kind: str, formation, prm: np.ndarray | None, poses0: Array, ball_radius: float, scene=None) -> Plant:
+    """The plant ``kind`` (:data:`PLANTS`) of a run of ``formation`` from ``poses0`` (``prm``: the runs' loop
+    parameters, which the kinematic plant integrates with; MuJoCo's does without)."""
     if kind == "kinematic":
+        if prm is None:
+            raise ValueError("the kinematic plant needs the loop parameters (prm)")
         return KinematicPlant(prm, formation.followers, poses0)
     if kind == "mujoco":
         from visform.sim.mujoco_plant import MujocoPlant  # the optional extra, imported when asked for
