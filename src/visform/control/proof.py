@@ -488,11 +488,16 @@ def _breaking(prm: np.ndarray, lam_true: float, s0, duration: float, min_size: f
             if k in chosen:
                 continue
             holds, at, _ = check(p, s0, duration, min_size)
-            t = math.inf if holds else float(at)
+            if holds:
+                t = math.inf
+            else:
+                assert at is not None  # a proof that fails says when (Proof.fails_at_s)
+                t = float(at)
             if t > best_t:
                 best, best_t, best_p = k, t, p
         if best is None:
             break
+        assert best_p is not None  # set with best
         chosen.append(best)
         cur = best_p
         if best_t == math.inf:
