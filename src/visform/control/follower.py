@@ -270,7 +270,8 @@ class Follower:
         z0 = z1 = math.nan
         if measurement is not None:
             try:
-                m, n = measurement  # exactly two items: a scalar or a 1- or 3-tuple is not a pixel
+                items: Any = measurement  # anything: the unpacking and float() below check it
+                m, n = items  # exactly two items: a scalar or a 1- or 3-tuple is not a pixel
                 z0, z1 = float(m), float(n)
             except (TypeError, ValueError):
                 z0 = z1 = math.nan
@@ -278,7 +279,11 @@ class Follower:
                 cam = self.camera
                 z0, z1 = (z0 - cam.cx) / cam.fx, (z1 - cam.cy) / cam.fy
         try:
-            t = float(t) if capture_time is None else float(capture_time) + self._latency_s
+            if capture_time is None:
+                assert t is not None  # exactly one of t and capture_time (checked above)
+                t = float(t)
+            else:
+                t = float(capture_time) + self._latency_s
         except (TypeError, ValueError):
             t = math.nan
         S = self.state
@@ -296,7 +301,7 @@ class Follower:
         cert = measured = None
         if self._certified:  # every frame of the certified law is certified or flagged (no box: UNCERTIFIED)
             cert, measured = not flags & UNCERTIFIED, not flags & UNMEASURED
-        return float(v), float(omega), FollowerInfo(*fields, cert, measured)
+        return float(v), float(omega), FollowerInfo(*fields, certified=cert, measured=measured)
 
 
 __all__ = ["Follower", "FollowerInfo"]
