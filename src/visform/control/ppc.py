@@ -264,7 +264,7 @@ def project_lam_hat(params: np.ndarray, lam_hat: ArrayLike) -> Array:
 
 def make_params(s_star: ArrayLike, fov: ArrayLike, *, k1: ArrayLike, k2: ArrayLike, gamma: ArrayLike,
                 rho_inf: ArrayLike, decay: ArrayLike, height_bounds: ArrayLike, h_sign: ArrayLike,
-                transform: str | list[str] = "paper", funnel_kind: str | list[str] = "horizon",
+                transform: str | ArrayLike = "paper", funnel_kind: str | ArrayLike = "horizon",
                 horizon_margin: ArrayLike = 0.0) -> np.recarray:
     """:data:`PARAMS` records (the paper's law; loop fields at their defaults) from scenario-level quantities.
 

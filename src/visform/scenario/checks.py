@@ -82,10 +82,10 @@ def _leaders(robots: list[RobotConfig]) -> np.ndarray:
         elif names:
             leader[i] = index[names[0]]
     for i in range(len(robots)):
-        chain, j = [i], leader[i]
+        chain, j = [i], int(leader[i])
         while j >= 0 and j not in chain:
             chain.append(j)
-            j = leader[j]
+            j = int(leader[j])
         if j >= 0 and j == i:
             cyc = " -> ".join(robots[k].name for k in chain + [i])
             bad((f"robots[{i}].leader", f"the leaders form a cycle ({cyc})"))
@@ -185,6 +185,7 @@ def _desired_feature(f: str, r: RobotConfig, h: float, cam, bad) -> tuple[str, n
         return None
     key = given[0]
     if key == "desired_position":
+        assert r.desired_position is not None  # given: the key that is not None
         xd, yd = r.desired_position
         if xd <= 0:
             bad((f"{f}.desired_position", f"the leader must be in front of the camera (x = {xd:g} <= 0)"))
