@@ -156,13 +156,12 @@ class ControllerConfig(_Model):
     drift_bound_px_s: Annotated[tuple[NonNeg, NonNeg], Strict(False)] = (0.0, 0.0)  # cbf, funnel_sd: leader drift
 
 
-# [robots.controller]: any [controller] key, each optional (None: take the [controller] value)
-ControllerOverride = create_model(
-    "ControllerOverride",
-    __base__=_Model,
-    **{k: (Optional[Annotated[(f.annotation, *f.metadata)] if f.metadata else f.annotation], None)
-       for k, f in ControllerConfig.model_fields.items()},
-)
+# [robots.controller]: any [controller] key, each optional (None: take the [controller] value); the fields'
+# (type, default) pairs are built at run time, which create_model's field_definitions take as Any
+_OVERRIDE_FIELDS: dict[str, Any] = {
+    k: (Optional[Annotated[(f.annotation, *f.metadata)] if f.metadata else f.annotation], None)
+    for k, f in ControllerConfig.model_fields.items()}
+ControllerOverride = create_model("ControllerOverride", __base__=_Model, **_OVERRIDE_FIELDS)
 
 
 def _velocity_kind(v: Any) -> str:
