@@ -46,7 +46,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -382,10 +382,11 @@ class World:
         """The world the law's record declares (its image from ``s* -+ C``), with ``changes`` (fields of World)."""
         p = np.asarray(params).reshape(-1)[0]
         s, lo, hi = p["s_star"], p["C_lo"], p["C_hi"]
-        w = dict(image=(float(s[0] - lo[0]), float(s[0] + hi[0]), float(s[1] - lo[1]), float(s[1] + hi[1])),
-                 noise_bound=(float(p["noise_bound"][0]), float(p["noise_bound"][1])),
-                 leader_speed=float(p["leader_speed"]), lam_range=(float(p["lam_lo"]), float(p["lam_hi"])),
-                 velocity_lag=(float(p["velocity_lag"][0]), float(p["velocity_lag"][1])), latency=int(p["latency"]))
+        w: dict[str, Any] = dict(
+            image=(float(s[0] - lo[0]), float(s[0] + hi[0]), float(s[1] - lo[1]), float(s[1] + hi[1])),
+            noise_bound=(float(p["noise_bound"][0]), float(p["noise_bound"][1])),
+            leader_speed=float(p["leader_speed"]), lam_range=(float(p["lam_lo"]), float(p["lam_hi"])),
+            velocity_lag=(float(p["velocity_lag"][0]), float(p["velocity_lag"][1])), latency=int(p["latency"]))
         w.update(changes)
         return cls(**w)
 
@@ -735,7 +736,7 @@ def worst_case(params: np.ndarray, s0, budget: int, rng: np.random.Generator, *,
     pool = _restarts(search, n, w, rng, n_random, batch, seeds, structured)
     _climb(search, pool, w, rng, budget, batch, climbers)
     st, keep = search.stats, search.keep
-    return Result(keep["best"], keep["wc"], keep["viol"], keep["pviol"], st["runs"], st["cert"], st["viol"],
+    return Result(search.best, keep["wc"], keep["viol"], keep["pviol"], st["runs"], st["cert"], st["viol"],
                   st["pviol"], st["inc"], time.perf_counter() - t0, w, n, run.n_sub, search.history)
 
 
@@ -752,8 +753,16 @@ class _Search:
     def evaluate(self, cands: list[Choices]) -> list[RunResult]:
         res, _ = self.run.run(cands)
         out = [self._tally(self.run.result(row, ch, self.objective)) for row, ch in zip(res, cands)]
-        self.history.append(self.keep["best"].score)
+        self.history.append(self.best.score)
         return out
+
+    @property
+    def best(self) -> RunResult:
+        """The run of the highest score so far (once a run was evaluated)."""
+        best = self.keep["best"]
+        if best is None:
+            raise RuntimeError("the search has evaluated no run yet")
+        return best
 
     def _tally(self, r: RunResult) -> RunResult:
         st, keep = self.stats, self.keep
