@@ -15,6 +15,7 @@ import dataclasses
 import math
 from collections import deque
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
 
@@ -22,6 +23,9 @@ from visform.camera import Camera
 from visform.control.follower import Follower
 from visform.control.loop import LAWS, initial_state
 from visform.scenario import Scenario
+
+if TYPE_CHECKING:
+    from visform.vision.measure import LeaderTracker, SceneMeasurement
 
 # the order of the state's numbers where a node publishes them as std_msgs/Float64MultiArray
 STATE_ARRAY_FIELDS = ("valid", "lost_frames", "clamped", "saturated", "pixel_m", "pixel_n", "p", "q", "e_p", "e_q",
@@ -106,7 +110,7 @@ class FollowerCore:
     scenario: Scenario
     robot: str
     follower: Follower = field(init=False)
-    tracker: object = field(init=False)
+    tracker: LeaderTracker = field(init=False)
     _t0: float | None = field(default=None, init=False)
     frames: int = field(default=0, init=False)
 
@@ -326,9 +330,10 @@ class SilPlant:
         return self.loop.k
 
     @property
-    def source(self):
+    def source(self) -> SceneMeasurement:
         """The whole-scene source whose images the nodes get (:class:`visform.vision.measure.SceneMeasurement`)."""
-        return self.loop.source
+        # make_source of a rendered or MuJoCo measurement (__init__ sends the nodes images) is scene_measurement's
+        return cast("SceneMeasurement", self.loop.source)
 
     @property
     def poses(self) -> np.ndarray:

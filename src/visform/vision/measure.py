@@ -20,6 +20,7 @@ Which object a detection came from (the visible object whose image centre is nea
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from visform.camera import Camera
 from visform.formation import Formation
@@ -46,7 +47,7 @@ class LeaderTracker:
         self.radius = np.nan  # the last detected radius, px
         self.age = 10**9  # frames since the last detection
 
-    def find(self, img: Array, predicted: Array) -> Detection:
+    def find(self, img: Array, predicted: ArrayLike) -> Detection:
         """The leader's ball in ``img``; ``predicted`` the normalized feature the law expects (NaN: none)."""
         det = self.detector
         r = self.radius if self.age <= RADIUS_MEMORY else None
