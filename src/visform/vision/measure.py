@@ -91,6 +91,8 @@ class SceneMeasurement:
     ):
         from visform.vision.render import Renderer
 
+        if place and plant is None:
+            raise ValueError("place: a MuJoCo plant to put at the poses measured (plant is None)")
         self.formation = formation
         self.camera = camera
         self.config = scene_config or SceneConfig()
@@ -137,6 +139,7 @@ class SceneMeasurement:
         :meth:`measure`."""
         poses = np.asarray(poses, float)
         if self.place:
+            assert self.plant is not None  # place comes with a plant (__init__)
             self.plant.place(poses)
         things = self.world.things(poses)
         return [self.image(j, poses, things) for j in range(len(self.formation.followers))]
@@ -146,6 +149,7 @@ class SceneMeasurement:
         fi = int(self.formation.followers[j])
         if self.plant is not None:
             return self.plant.render(self.formation.names[fi])
+        assert self.renderer is not None  # visform's renderer where there is no plant (__init__)
         objs, _ = camera_objects(self.world, poses[fi], things, viewer=fi)
         return self.renderer.render_scene(objs, poses[fi])
 
@@ -154,6 +158,7 @@ class SceneMeasurement:
         poses = np.asarray(poses, float)
         predicted = np.asarray(predicted, float)
         if self.place:
+            assert self.plant is not None  # place comes with a plant (__init__)
             self.plant.place(poses)
         things = self.world.things(poses)
         fol, lead = self.formation.followers, self.formation.leaders_of_followers
