@@ -94,6 +94,12 @@ class Thing:
     color: tuple[int, int, int]
 
 
+def rgb(color: tuple[int, ...]) -> tuple[int, int, int]:
+    """A colour (r, g, b), 0-255 each, as a :class:`Thing` holds it."""
+    r, g, b = color
+    return (r, g, b)
+
+
 def bounding_spheres(things) -> tuple[np.ndarray, np.ndarray]:
     """Centres (n, 3) and radii (n,) of spheres that contain each object (a cylinder's centre at mid-height)."""
     C = np.array([t.center if t.shape != "cylinder" else t.center + [0.0, 0.0, t.size[1] / 2] for t in things])
@@ -150,7 +156,7 @@ class World:
         self.ball_radius = float(ball_radius)
         self.camera_height = float(camera_height or config.camera_height or camera_height_for(formation, ball_radius))
         self.ball_z = ball_heights_all(formation, self.camera_height, config.every_robot_has_a_ball)
-        self.colors = [tuple(config.ball_color.get(n, ORANGE)) for n in names]
+        self.colors = [rgb(config.ball_color.get(n, ORANGE)) for n in names]
         self.has_camera = set(int(i) for i in formation.followers)
         self.distractors = [
             Thing(
@@ -169,7 +175,7 @@ class World:
                 ),
                 tuple(d.size),
                 d.yaw,
-                tuple(d.color),
+                rgb(d.color),
             )
             for k, d in enumerate(config.distractors)
         ]
