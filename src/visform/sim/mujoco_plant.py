@@ -17,6 +17,7 @@ pair's h must agree with one ball height per leader.
 from __future__ import annotations
 
 import os
+from typing import Any
 
 import numpy as np
 
@@ -33,8 +34,10 @@ WHEEL_BASE = 0.18
 TIMESTEP = 0.002
 
 
-def import_mujoco():
-    """The ``mujoco`` module (offscreen rendering: ``MUJOCO_GL=egl`` unless set); ImportError naming the extra."""
+def import_mujoco() -> Any:
+    """The ``mujoco`` module (offscreen rendering: ``MUJOCO_GL=egl`` unless set); ImportError naming the extra.
+
+    Typed Any: the module is a compiled extension whose stubs do not declare its functions and classes."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     try:
         import mujoco
