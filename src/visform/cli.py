@@ -422,7 +422,8 @@ def _rerun(sweep_dir: Path, row: int, figures: bool) -> None:
         import pyarrow.parquet as pq
 
         t = pq.read_table(results, columns=["run", "follower", "engine", "max_funnel_ratio", "steady_state_error_px"])
-        for r in t.filter(pc.equal(t["run"], row)).to_pylist():
+        # pyarrow.compute makes its functions at import time: its stubs lack them
+        for r in t.filter(pc.equal(t["run"], row)).to_pylist():  # pyright: ignore[reportAttributeAccessIssue]
             out.print(f"  sweep row ({r['engine']} engine): {r['follower']}: max funnel ratio "
                       f"{r['max_funnel_ratio']}, steady-state error {r['steady_state_error_px']} px",
                       markup=False, highlight=False)
