@@ -47,7 +47,7 @@ def follower_metrics(scenarios, rngs, poses0=None, parallel: bool = True) -> lis
     s0 = scenarios[0]
     sp = s0.spec
     if sp.sim.mode != "sampled" or sp.measurement.source != "geometric" or sp.sim.plant not in (None, "kinematic"):
-        raise ValueError("the compiled engine runs sampled-mode scenarios with source = 'geometric', plant kinematic")
+        raise ValueError("the metrics engine runs sampled-mode scenarios with source = 'geometric', plant kinematic")
     packed = {k: np.asarray(s.loop_params()) for k, s in distinct.items()}
     prm = np.stack([packed[id(s)] for s in scenarios])
     fm = s0.formation

@@ -25,8 +25,8 @@ A key is a scenario key as ``--set`` takes it, written without spaces around it,
 Run ``i`` gets ``SeedSequence(seed).spawn(n)[i]``: one child for its parameters, one for its
 simulation, so the numbers do not depend on the chunking, the backend or the number of
 workers (:mod:`.seeding`). A chunk's runs that share a batch key go through one engine call: the
-compiled engine (``visform.sim.batch``, metrics only) where it runs the scenario, else the numpy
-engine (``visform.sim.simulate_batch``, the reference) (:mod:`.runs`); where they run: :mod:`.backends`.
+metrics engine (``visform.sim.batch``, measured as they go, no time series) where it runs the scenario, else the
+recorded engine (``visform.sim.simulate_batch``, each run recorded as ``visform run`` records it) (:mod:`.runs`); where they run: :mod:`.backends`.
 Each chunk is written to ``DIR/parts/part-NNNNN.parquet`` atomically; ``--resume`` skips the parts that
 exist, after checking ``DIR/sweep.json``'s fingerprint (:mod:`.store`). ``DIR/results.parquet`` is one row
 per run and follower: the sampled parameters, the metrics of metrics.json, the ``engine`` and ``status``

@@ -106,7 +106,7 @@ def param_value(v: Any) -> Any:
 def run_chunk(sweep: Sweep, first: int, stop: int, parallel: bool = True) -> dict[str, list]:
     """Simulate runs ``first..stop-1`` (lock-step batches of runs that share a batch key); their rows as columns.
 
-    ``parallel``: the compiled engine spreads the runs over the cores (one worker, no pool).
+    ``parallel``: the metrics engine spreads the runs over the cores (one worker, no pool).
     """
     gc_was_on = gc.isenabled()
     gc.disable()  # the chunk's many small dicts would trigger collections that find nothing to free
