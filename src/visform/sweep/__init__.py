@@ -26,7 +26,8 @@ Run ``i`` gets ``SeedSequence(seed).spawn(n)[i]``: one child for its parameters,
 simulation, so the numbers do not depend on the chunking, the backend or the number of
 workers (:mod:`.seeding`). A chunk's runs that share a batch key go through one engine call: the
 metrics engine (``visform.sim.batch``, measured as they go, no time series) where it runs the scenario, else the
-recorded engine (``visform.sim.simulate_batch``, each run recorded as ``visform run`` records it) (:mod:`.runs`); where they run: :mod:`.backends`.
+recorded engine (``visform.sim.simulate_batch``, each run recorded as ``visform run`` records it) (:mod:`.runs`);
+where they run: :mod:`.backends`.
 Each chunk is written to ``DIR/parts/part-NNNNN.parquet`` atomically; ``--resume`` skips the parts that
 exist, after checking ``DIR/sweep.json``'s fingerprint (:mod:`.store`). ``DIR/results.parquet`` is one row
 per run and follower: the sampled parameters, the metrics of metrics.json, the ``engine`` and ``status``
