@@ -26,11 +26,11 @@ import numpy as np
 
 from visform.camera import own_rate_k, solve_k
 from visform.control.ppc import clip_k, decay_k, law_bounds_k
-from visform.control.records import Law
+from visform.control.records import LOOP_DEFAULTS, Law
 from visform.jit import kernel
 
-SD_THRESHOLD = 0.5  # default activation threshold lambda of funnel_sd
-CBF_ALPHA = 5.0  # default cbf_alpha, 1/s
+SD_THRESHOLD = LOOP_DEFAULTS.sd_threshold  # default activation threshold lambda of funnel_sd (the one set of defaults)
+CBF_ALPHA = LOOP_DEFAULTS.cbf_alpha  # default cbf_alpha, 1/s
 
 
 @kernel

@@ -16,15 +16,13 @@ pair's h must agree with one ball height per leader.
 
 from __future__ import annotations
 
-import os
-from typing import Any
-
 import numpy as np
 
 from visform.camera import Camera
 from visform.formation import Formation
 from visform.geometry import Array
 from visform.sim.engine import set_heading_k
+from visform.vision import require_mujoco
 from visform.vision.scene import SceneConfig, World, ball_heights, camera_height_for
 
 __all__ = ["MujocoPlant", "ball_heights", "camera_height_for", "import_mujoco", "model_xml"]
@@ -34,19 +32,7 @@ WHEEL_BASE = 0.18
 TIMESTEP = 0.002
 
 
-def import_mujoco() -> Any:
-    """The ``mujoco`` module (offscreen rendering: ``MUJOCO_GL=egl`` unless set); ImportError naming the extra.
-
-    Typed Any: the module is a compiled extension whose stubs do not declare its functions and classes."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    try:
-        import mujoco
-    except ImportError as exc:  # pragma: no cover - depends on the environment
-        raise ImportError("source = 'mujoco' needs MuJoCo: pip install 'visform[mujoco]'") from exc
-    return mujoco
-
-
-_import_mujoco = import_mujoco  # the older name (visform.vision.synthetic)
+import_mujoco = require_mujoco  # the plant's name for it (offscreen rendering by EGL; ImportError naming the extra)
 
 
 def _rgba(color) -> str:

@@ -24,5 +24,5 @@ def require_mujoco() -> Any:  # Any: mujoco's bindings have no type information
     try:
         import mujoco
     except ImportError as exc:  # pragma: no cover - depends on the environment
-        raise ImportError("MuJoCo's camera needs MuJoCo: pip install 'visform[mujoco]'") from exc
+        raise ImportError("MuJoCo's plant and camera need MuJoCo: pip install 'visform[mujoco]'") from exc
     return mujoco
