@@ -30,8 +30,11 @@ from visform import funnel
 from visform.camera import feature_k, visible_k
 from visform.control.loop import law_funnel_d, paper_funnel_d
 from visform.control.ppc import decay_k
+from visform.control.records import law_names
 from visform.geometry import Array
 from visform.jit import kernel
+
+CERTIFYING = law_names(certifies=True)  # the laws whose frames carry a certificate (control.records.LAW_INFO)
 
 ACC = np.dtype([
     ("fov_violated", "?"), ("max_ratio", "f8"), ("max_paper_ratio", "f8"), ("steady_sum", "f8"),
@@ -183,7 +186,7 @@ def follower_rows(acc: np.ndarray, t: np.ndarray, names: list[str], leaders: lis
             # the certified law: frames before its first valid measurement (counted in uncertified_frames too), and
             # the time from which every later frame was certified (None: the last frame was not, or another law)
             "unmeasured_frames": int(c["unmeasured"][j]) if frames else 0,
-            "certified_from_s": _finite(c["certified_from_s"][j]) if frames and laws[j] == "certified" else None,
+            "certified_from_s": _finite(c["certified_from_s"][j]) if frames and laws[j] in CERTIFYING else None,
             "saturated_fraction": float(c["saturated"][j] / frames) if frames else 0.0,
             "peak_abs_v": _finite(a["peak_v"]),
             "peak_abs_omega": _finite(a["peak_w"]),

@@ -12,9 +12,12 @@ from typing import Any
 
 import numpy as np
 
+from visform.control.records import law_names
 from visform.files import atomic_write
 from visform.sweep.spec import Sweep
 from visform.sweep.store import require_pyarrow
+
+CERTIFYING = law_names(certifies=True)  # the laws whose frames carry a certificate (control.records.LAW_INFO)
 
 
 def wilson_interval(k: int, n: int, z: float = 1.959964) -> tuple[float, float]:
@@ -95,7 +98,7 @@ class _Cells:
     def of(cls, column, have: set[str]) -> _Cells:
         ok = column("status", "") == "ok"
         # a results file from before the law column: every row, as then
-        law_cert = column("law", "") == "certified" if "law" in have else np.ones(len(ok), bool)
+        law_cert = np.isin(column("law", ""), CERTIFYING) if "law" in have else np.ones(len(ok), bool)
         certified = column("certified", False).astype(bool) if "certified" in have else None
         return cls(ok, law_cert, violations(column)[0], column("steady_state_error_px", float("nan")).astype(float),
                    _measured_uncertified(column).astype(float), certified, column("run", -1))
@@ -252,7 +255,7 @@ def soundness(results: Path) -> dict[str, Any]:
     column, have = read_columns(results, names)
     if "certified" not in have:
         raise ValueError(f"{results} has no 'certified' column: run the sweep with certify = true")
-    ok = (column("status", "") == "ok") & (column("law", "") == "certified")  # certify = true writes law
+    ok = (column("status", "") == "ok") & np.isin(column("law", ""), CERTIFYING)  # certify = true writes law
     viol, ratio = violations(column)
     cert = column("certified", False).astype(bool) & ok
     unc = ok & ~cert
