@@ -33,7 +33,7 @@ from numpy.typing import ArrayLike
 
 from visform import funnel
 from visform.camera import guard_q_k, solve_k
-from visform.control.records import PARAMS, Law
+from visform.control.records import LOOP_DEFAULTS, PARAMS, Law, OnLost
 from visform.geometry import Array
 from visform.jit import kernel, prange
 
@@ -290,10 +290,10 @@ def make_params(s_star: ArrayLike, fov: ArrayLike, *, k1: ArrayLike, k2: ArrayLi
     P.k1, P.k2, P.gamma = k1, k2, gamma
     P.h_sign = np.sign(h_sign)
     P.lam_lo, P.lam_hi = 1.0 / hb[..., 1], 1.0 / hb[..., 0]
-    # the loop's fields (control.loop.make_loop_params sets them)
-    P.law, P.on_lost, P.max_lost, P.latency, P.frame_period = Law.PAPER, 1, 25, 0, 0.02
-    P.lam_hat0 = P.h_sign * P.lam_lo
-    P.ibvs_gain, P.lam_ibvs = 2.0, np.nan
+    d = LOOP_DEFAULTS  # the loop's fields: the one set of defaults (control.loop.make_loop_params sets them)
+    P.law, P.on_lost, P.max_lost, P.latency, P.frame_period = Law[d.law.upper()], OnLost[d.on_lost.upper()], \
+        d.max_lost_frames, 0, 0.02
+    P.lam_hat0, P.ibvs_gain, P.lam_ibvs = P.h_sign * P.lam_lo, d.ibvs_gain, np.nan
     P.v_max = P.omega_max = P.a_max = P.alpha_max = np.inf
     P.funnel_margin = 0.8
     return P

@@ -216,6 +216,7 @@ def shared_arrays(formation: Formation, duration: float, frame_rate_hz: float, o
         tail=tail_mask(t_out))
     sh["tree"] = engine.Tree(sh["fol"], sh["lead"], sh["driven"])
     sh["timeline"] = engine.Timeline(sh["start"], sh["seg_dt"], sh["seg_drv"], sh["seg_rec"], sh["t_out"], sh["tail"])
+    sh["schedule"] = sched  # the frame loop's, the same for every run of the batch (one tree, one driven motion)
     return sh
 
 
@@ -420,7 +421,7 @@ def simulate_sampled_batch(
         else:
             p = make_plant(kind, fb, prm, poses0[b], each[b].ball_radius, scene)
             fl = FrameLoop(fb, prm, p, make_source(each[b], fb, p, rngs[b], n_frames, scene),
-                           frame_schedule(fb, duration, frame_rate_hz, sh["t_out"]), sh["t_out"])
+                           sh["schedule"], sh["t_out"])
             rec = run_frames(fl, progress)
         info = run_info(each[b], kind, prm, frame_rate_hz, n_frames, time.perf_counter() - wall0, B)
         results.append(simulation_result(fb, prm, sh["t_out"], rec, info, (names or [""] * B)[b], n_frames))
