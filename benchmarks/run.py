@@ -165,10 +165,17 @@ def bench_follower(n: int = 20_000) -> None:
     print(f"Follower.update per call from Python (goal: paper <= 5 us, sampled <= 20 us, certified << 1 ms: a 50 Hz "
           f"frame is 20 ms), median of 3 x {n}:")
     print(f"  pure-Python reference law (tests/reference.py, the law alone): {1e6 * t_ref / n:6.2f} us")
-    for law in ("paper", "sampled", "ibvs", "certified"):
-        extra = dict(leader_speed=0.5, height_bounds=(0.25, 0.3)) if law == "certified" else {}
-        ctrl = Follower.from_desired_pixel(cam, (474.0, 32.1), h_sign=-1, law=law, latency_frames=1, v_max=0.5,
-                                           omega_max=1.5, noise_px=0.5, lam_true=-1 / 0.27, **extra)
+    from visform.control.records import LeaderMotion
+
+    cert = dict(leader_speed=0.5, height_bounds=(0.25, 0.3))
+    # "observer": the certified law with the leader's acceleration and turn rate bounded (docs/certified.md, 2a)
+    laws = {"paper": {}, "sampled": {}, "ibvs": {}, "certified": cert,
+            "observer": dict(cert, law="certified", leader_motion=LeaderMotion(1.0, 1.0, 0.02))}
+    for law, extra in laws.items():
+        extra = dict(extra)
+        ctrl = Follower.from_desired_pixel(cam, (474.0, 32.1), h_sign=-1, law=extra.pop("law", law),
+                                           latency_frames=1, v_max=0.5, omega_max=1.5, noise_px=0.5,
+                                           lam_true=-1 / 0.27, **extra)
 
         def loop(c=ctrl):
             for k, z in enumerate(zs):

@@ -90,6 +90,9 @@ def draw_config(rng: np.random.Generator, latency: int | None = None, start_px: 
     if rng.random() < 0.5:
         cfg["limits.a_max"] = float(rng.uniform(1.5, 4.0))
         cfg["limits.alpha_max"] = float(rng.uniform(4.0, 10.0))
+    if moving and rng.random() < 0.5:  # a leader that is a robot: the law's observer on (docs/certified.md, 2a)
+        cfg["bounds.leader_accel"] = float(rng.uniform(0.2, 3.0))
+        cfg["bounds.leader_turn_rate"] = float(rng.uniform(0.2, 2.0))
     # the start: within 2-start_px px of the target, inside the image
     off = rng.uniform(-1, 1, 2) * rng.uniform(2.0, start_px) / FX
     s0 = np.array([p_star, q_star]) + off
@@ -220,6 +223,25 @@ def test_no_violation_among_certified_runs():
         assert res.inconsistent_runs == 0, msg  # the world keeps the declared bounds: no frame may say otherwise
         certified += res.certified_runs
     assert certified > 0, f"seed {seed}: no searched run had every frame certified"
+
+
+def test_a_bounded_leader_observed_and_a_leader_that_breaks_its_bounds():
+    """A leader bounded in acceleration and turn rate (the law's observer on): the adversary, driving it as hard as
+    the bounds allow, finds no violation and no inconsistent frame; a world whose leader turns and accelerates
+    twenty times faster than declared is caught (inconsistent frames: the observer's windows or boxes do not meet)
+    or breaks the claim, every time (the observer is not vacuous)."""
+    seed, rng = _rng(6)
+    cfg = draw_config(rng, latency=LATENCY)
+    cfg["bounds.leader_speed"] = float(rng.uniform(0.15, 0.3))
+    cfg["bounds.leader_accel"] = float(rng.uniform(0.2, 1.0))
+    cfg["bounds.leader_turn_rate"] = float(rng.uniform(0.2, 0.8))
+    cfg["measurement.noise_max_px"] = 0.5
+    res = _search(cfg, int(rng.integers(2**31)), budget=120, duration=2.0)
+    msg = _describe(cfg, seed, res)
+    assert res.violations == 0 and res.prefix_violations == 0 and res.inconsistent_runs == 0, msg
+    fast = (20 * cfg["bounds.leader_accel"], 20 * cfg["bounds.leader_turn_rate"])
+    bad = _search(cfg, int(rng.integers(2**31)), budget=120, duration=2.0, world_changes={"leader_motion": fast})
+    assert bad.inconsistent_runs > 0 or bad.violations > 0 or bad.prefix_violations > 0, _describe(cfg, seed, bad)
 
 
 def test_no_violation_and_no_uncertified_frame_in_a_proved_scenario():

@@ -79,8 +79,8 @@ def test_the_laws_kernels_are_isotone_in_the_box_and_the_velocities():
         assert vm_m <= vm and wm_m <= wm and dv_m <= dv and dw_m <= dw, msg
         if ok:
             assert ok_m and rest_m[0] <= vlo and rest_m[1] >= vhi and rest_m[2] <= wlo and rest_m[3] >= whi, msg
-        e_c = cl.enclosure_k(p, *cell, vm, wm)
-        e_m = cl.enclosure_k(p, *sub, vm_m, wm_m)
+        e_c = cl.enclosure_k(p, *cell, vm, wm, cl.prior_u_k(p))
+        e_m = cl.enclosure_k(p, *sub, vm_m, wm_m, cl.prior_u_k(p))
         if e_c[0]:
             assert e_m[0] and e_m[1] <= e_c[1] and e_m[2] <= e_c[2], msg
         r_c = cl.frame_reach_k(p, *cell, vm, wm, dv, dw, lag_t)
@@ -92,8 +92,8 @@ def test_the_laws_kernels_are_isotone_in_the_box_and_the_velocities():
         if ok:
             u = (float(rng.uniform(vlo, vhi)), float(rng.uniform(wlo, whi)))
             one = (u[0], u[0], vel_m[0], vel_m[0], u[1], u[1], vel_m[2], vel_m[2])
-            pc = cl.propagate_k(p, *cell, cmd, lag_t)
-            pm = cl.propagate_k(p, *sub, one, lag_t)
+            pc = cl.propagate_k(p, *cell, cmd, lag_t, cl.prior_u_k(p))
+            pm = cl.propagate_k(p, *sub, one, lag_t, cl.prior_u_k(p))
             if pc[0]:
                 assert pm[0] and pm[1] >= pc[1] and pm[2] <= pc[2] and pm[3] >= pc[3] and pm[4] <= pc[4], msg
         # the certificate: a cell certified certifies every member, with and without the start condition
@@ -101,10 +101,10 @@ def test_the_laws_kernels_are_isotone_in_the_box_and_the_velocities():
         t = float(rng.uniform(0, 20))
         f1, f2 = cl.cert_funnel_k(p, t + T), cl.cert_funnel_k(p, t + 2 * T)
         for start in (False, True):
-            got = cl.certify_box_k(p, np.zeros((12, 3)), cell, f1, f2, vel, 0.0, 0.0, start)[2]
+            got = cl.certify_box_k(p, np.zeros((12, 3)), cell, f1, f2, vel, 0.0, 0.0, start, cl.prior_u_k(p))[2]
             if got:
                 certified_cells += 1
-                assert cl.certify_box_k(p, np.zeros((12, 3)), sub, f1, f2, vel_m, 0.3, -0.2, start)[2], msg
+                assert cl.certify_box_k(p, np.zeros((12, 3)), sub, f1, f2, vel_m, 0.3, -0.2, start, cl.prior_u_k(p))[2], msg
     assert certified_cells > 20, f"seed {seed}: too few certified cells to test anything ({certified_cells})"
 
 

@@ -121,7 +121,7 @@ def test_enclosure_contains_true_trajectories(lag):
                                                           abs(va0 - v_c), abs(wa0 - w_c), lag_t)
         assert ok
         end = box.copy()
-        assert cl.propagate_box_k(p, end, v_c, w_c, va0, wa0, lag_t)
+        assert cl.propagate_box_k(p, end, v_c, w_c, va0, wa0, lag_t, cl.prior_u_k(p))
         for _ in range(6):
             s0 = rng.uniform(box[:, 0], box[:, 1])
             lam = p["h_sign"] * rng.uniform(p["lam_lo"], p["lam_hi"])

@@ -38,6 +38,17 @@ class VelocityProfile:
         """Times where the command jumps (the integrator restarts there)."""
         return self.times[1:]
 
+    def speed_jump(self, span: float) -> float:
+        """The largest sum of the jumps of ``v`` within any closed interval of length ``span`` (m/s): how far the
+        stepped speed can change in that time (the certified law's ``leader_jump``, docs/certified.md 2a)."""
+        dv = np.abs(np.diff(self.values[:, 0]))
+        t = self.times[1:]
+        return max((float(dv[(t >= a) & (t <= a + span)].sum()) for a in t), default=0.0)
+
+    def largest_turn_rate(self) -> float:
+        """The largest ``|omega|`` of the profile (rad/s)."""
+        return float(np.abs(self.values[:, 1]).max(initial=0.0))
+
 
 @dataclass(frozen=True)
 class Formation:

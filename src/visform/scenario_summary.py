@@ -168,7 +168,7 @@ def summary_lines(s: scn.Scenario) -> list[str]:
     lines += ["", "tree:"] + ["  " + x for x in tree_lines(s)] + [""]
     rows, warn = follower_rows(s)
     lines += rows
-    warn = warnings(s) + warn
+    warn = [f"{field}: {reason}" for field, reason in scn.warnings(s)] + warnings(s) + warn
     lines += ["", "warnings:" if warn else "warnings: none"] + [f"  - {w}" for w in warn]
     lines.append("(the whole resolved scenario: visform check --full)")
     return lines

@@ -34,6 +34,8 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+from visform.control import leader as ld
+from visform.control.leader import drift_range_k, outward_k, prior_u_k, prod_range_k, sq_range_k
 from visform.control.ppc import decay_k
 from visform.control.records import Law
 from visform.control.sampled import sampled_funnel_d
@@ -48,7 +50,6 @@ UNMEASURED = 4  # before the first valid measurement: no box, so no certificate 
 N_ROWS = 12  # half-planes of (C3): 2 coordinates x 2 sides x 2 ends of 1/h, and the limits' 4
 RHO0, GAMMA, J_MAX = 1e-15, 1.25, 200  # the ladder of enclosure radii (enclosure_k): 1e-15 to ~2e4 normalized units
 CLOSEST_TOL = 1e-12  # a row is met by closest_k's candidate up to CLOSEST_TOL (1 + |v| + |omega|)
-ROUND_REL, ROUND_ABS = 1e-9, 1e-13  # outward rounding of every bound (outward_k)
 # the trust regions of the limits' box certify_box_k tries, in order: (share of v_max, share of omega_max)
 TRUST = ((1.0, 1.0), (1.0, 0.25), (0.25, 1.0), (0.25, 0.25), (0.0625, 0.0625))
 
@@ -94,27 +95,6 @@ def lag_end_k(T: float, tau: float, u_c: float, u_a: float) -> float:
     return u_c + (u_a - u_c) * math.exp(-T / tau)
 
 
-@kernel
-def outward_k(x: float) -> float:
-    """The margin by which a computed bound of size ``|x|`` is widened outward (docs/certified.md, section 2,
-    "Floating point"): ``ROUND_ABS + ROUND_REL |x|``, far above the rounding of the few dozen operations behind it."""
-    return ROUND_ABS + ROUND_REL * abs(x)
-
-
-@kernel
-def sq_range_k(lo: float, hi: float) -> tuple[float, float]:
-    """The range of ``x^2`` for ``x`` in ``[lo, hi]``."""
-    a, b = lo * lo, hi * hi
-    return (0.0 if lo <= 0.0 <= hi else min(a, b)), max(a, b)
-
-
-@kernel
-def prod_range_k(alo: float, ahi: float, blo: float, bhi: float) -> tuple[float, float]:
-    """The range of ``x y`` for ``x`` between ``alo`` and ``ahi``, ``y`` between ``blo`` and ``bhi`` (either order)."""
-    c1, c2, c3, c4 = alo * blo, alo * bhi, ahi * blo, ahi * bhi
-    return min(min(c1, c2), min(c3, c4)), max(max(c1, c2), max(c3, c4))
-
-
 class Rates(NamedTuple):
     """What :func:`rates_k` bounds over a feature box (numba lowers it as a tuple)."""
 
@@ -129,25 +109,26 @@ class Rates(NamedTuple):
 
 
 @kernel
-def rates_k(prm, plo: float, phi: float, qlo: float, qhi: float, vm: float, wm: float) -> Rates:
+def rates_k(prm, plo: float, phi: float, qlo: float, qhi: float, vm: float, wm: float, ub) -> Rates:
     """Over the feature box ``[plo, phi] x [qlo, qhi]``: the ranges of ``pq``, ``p^2``, ``q^2`` (G of (23)),
     and the largest feature speed per coordinate with ``|v| <= vm``, ``|omega| <= wm``, ``|1/h| <= lam_hi``
-    and the leader's image drift ``|lam f v_l|`` of (23) at its speed bound, any heading. Every output is
-    inclusion-isotone: a larger box or larger speeds give ranges that contain these."""
+    and the leader's image drift (L1) for ``u`` in ``ub`` (:func:`drift_range_k`). Every output is
+    inclusion-isotone: a larger box, larger speeds or a larger ``ub`` give ranges that contain these."""
     pq_lo, pq_hi = prod_range_k(plo, phi, qlo, qhi)
     p2_lo, p2_hi = sq_range_k(plo, phi)
     q2_lo, q2_hi = sq_range_k(qlo, qhi)
     lam = prm["lam_hi"]
     pq = max(abs(pq_lo), abs(pq_hi))
-    qa = max(abs(qlo), abs(qhi))
-    m0 = pq * lam * vm + (1.0 + p2_hi) * wm + lam * prm["leader_speed"] * qa * math.sqrt(1.0 + p2_hi)
-    m1 = q2_hi * lam * vm + pq * wm + lam * prm["leader_speed"] * q2_hi
+    d = drift_range_k(prm, plo, phi, qlo, qhi, ub)
+    m0 = pq * lam * vm + (1.0 + p2_hi) * wm + max(abs(d[0]), abs(d[1]))
+    m1 = q2_hi * lam * vm + pq * wm + max(abs(d[2]), abs(d[3]))
     return Rates(pq_lo, pq_hi, p2_lo, p2_hi, q2_lo, q2_hi, m0, m1)
 
 
 @kernel
-def enclosure_k(prm, plo: float, phi: float, qlo: float, qhi: float, vm: float, wm: float):
-    """The a-priori enclosure ``B = E + [-r, r]`` of a frame (C2): ``(ok, r0, r1)``.
+def enclosure_k(prm, plo: float, phi: float, qlo: float, qhi: float, vm: float, wm: float, ub):
+    """The a-priori enclosure ``B = E + [-r, r]`` of a frame (C2) for ``u`` in ``ub`` (:func:`drift_range_k`):
+    ``(ok, r0, r1)``.
 
     ``r`` is the smallest rung ``rho_j w`` of a fixed ladder (``rho_j = RHO0 GAMMA^j``; ``w`` the record's feature
     speeds on the funnel's floor at full speed, normalized) with ``T max_B |s'| <= r`` (Picard-Lindeloef: a solution
@@ -159,12 +140,12 @@ def enclosure_k(prm, plo: float, phi: float, qlo: float, qhi: float, vm: float, 
     hs = prm["h_sign"]
     s0, s1 = prm["s_star"][0], prm["s_star"][1]
     fl = cert_funnel_k(prm, math.inf)  # the weights: the feature's speeds at full speed on the funnel's floor
-    im = rates_k(prm, s0 + fl[0], s0 + fl[2], s1 + fl[1], s1 + fl[3], prm["v_max"], prm["omega_max"])
+    im = rates_k(prm, s0 + fl[0], s0 + fl[2], s1 + fl[1], s1 + fl[3], prm["v_max"], prm["omega_max"], prior_u_k(prm))
     top = max(im.speed_p, im.speed_q)
     w0, w1 = 1.0, 1.0
     if math.isfinite(top) and top > 0:
         w0, w1 = max(im.speed_p / top, 1e-3), max(im.speed_q / top, 1e-3)
-    own = rates_k(prm, plo, phi, qlo, qhi, vm, wm)
+    own = rates_k(prm, plo, phi, qlo, qhi, vm, wm, ub)
     need = max(T * own.speed_p / w0, T * own.speed_q / w1)  # every rung below need is too small (B contains E)
     if not math.isfinite(need):
         return False, math.inf, math.inf
@@ -176,50 +157,143 @@ def enclosure_k(prm, plo: float, phi: float, qlo: float, qhi: float, vm: float, 
         r0, r1 = rho * w0, rho * w1
         if not (hs * (qlo - r1) > 0 and hs * (qhi + r1) > 0):
             break  # B reaches the horizon; every larger rung does too
-        rates = rates_k(prm, plo - r0, phi + r0, qlo - r1, qhi + r1, vm, wm)
+        rates = rates_k(prm, plo - r0, phi + r0, qlo - r1, qhi + r1, vm, wm, ub)
         if T * rates.speed_p <= r0 and T * rates.speed_q <= r1:
             return True, r0, r1
         j += 1
     return False, math.inf, math.inf
 
 
+class Reach(NamedTuple):
+    """(C2) of one frame (:func:`frame_terms_k`; numba lowers it as a tuple)."""
+
+    ok: bool  # an enclosure exists on the camera's side of the horizon
+    g00: float  # G_ref, the middle of G's interval over the enclosure B
+    g01: float
+    g10: float
+    g11: float
+    R0: float  # the remainder R of (C2) per coordinate (the drift's half-width included)
+    R1: float
+    c0: float  # the leader drift's middle times T: (C2)'s Lin gains T c, a shift independent of the command
+    c1: float
+    Ro0: float  # the part of R from the follower's own motion (G's spread, the lag's chord), drift excluded
+    Ro1: float
+    b0: float  # the enclosure B = [b0, b1] x [b2, b3]: the frame's trajectory stays in it
+    b1: float
+    b2: float
+    b3: float
+
+
 @kernel
-def frame_reach_k(prm, plo: float, phi: float, qlo: float, qhi: float, vm: float, wm: float, dv: float, dw: float,
-                  lag):
-    """(C2) for the feature box ``[plo, phi] x [qlo, qhi]`` at a frame's start.
+def frame_terms_k(prm, plo: float, phi: float, qlo: float, qhi: float, vm: float, wm: float, dv: float, dw: float,
+                  lag, ub) -> Reach:
+    """(C2) for the feature box ``[plo, phi] x [qlo, qhi]`` at a frame's start, the leader's ``u = w / h`` in ``ub``
+    all through the frame (:func:`drift_range_k`).
 
     ``vm, wm``: bounds on ``|v_a|, |omega_a|`` over the frame, ``dv, dw``: bounds on ``|u_a(0) - u_c|``, ``lag``:
-    :func:`lag_splits_k`. Returns ``(ok, g00, g01, g10, g11, R0, R1)``: the reference ``G_ref``, the middle of
-    ``G``'s interval over the enclosure ``B`` (:func:`enclosure_k`), and the remainder ``R`` of (C2) per coordinate,
-    widened outward (:func:`outward_k`). ``ok`` False: no enclosure on the camera's side of the horizon.
+    :func:`lag_splits_k`. Returns the :class:`Reach`: the reference ``G_ref``, the middle of ``G``'s interval over
+    the enclosure ``B`` (:func:`enclosure_k`), the remainder ``R`` of (C2) per coordinate, the drift's shift
+    ``T c`` and ``B``, widened outward (:func:`outward_k`). ``ok`` False: no enclosure on the camera's side of the
+    horizon.
 
-    With ``G_rad`` the half-width of ``G``'s interval over ``B`` and ``|G|_B`` its largest magnitude there,
-    ``R_i = T (G_rad_i0 lam_2 vm + G_rad_i1 wm + D_i(B)) + |G|_B,i0 lam_2 dv phi_v + |G|_B,i1 dw phi_w``. Built from
-    the interval of ``G`` over ``B`` (not ``G`` at a point), the rows of (C3) are isotone in the box
-    (docs/certified.md, section 4): what holds for a box holds for every box inside it.
+    With ``G_rad`` the half-width of ``G``'s interval over ``B``, ``|G|_B`` its largest magnitude there and the
+    drift (L1) in ``c +- D`` over ``B``,
+    ``R_i = T (G_rad_i0 lam_2 vm + G_rad_i1 wm + D_i) + |G|_B,i0 lam_2 dv phi_v + |G|_B,i1 dw phi_w``, and ``Lin``
+    gains ``T c_i``. Built from intervals over ``B`` (not ``G`` at a point), the rows of (C3) are isotone in the box
+    and in ``ub`` (docs/certified.md, section 4): what holds for a box holds for every box inside it.
     """
-    ok, r0, r1 = enclosure_k(prm, plo, phi, qlo, qhi, vm, wm)
+    ok, r0, r1 = enclosure_k(prm, plo, phi, qlo, qhi, vm, wm, ub)
+    inf = math.inf
     if not ok:
-        return False, 0.0, 0.0, 0.0, 0.0, math.inf, math.inf
+        return Reach(False, 0.0, 0.0, 0.0, 0.0, inf, inf, 0.0, 0.0, inf, inf, -inf, inf, -inf, inf)
+    return terms_over_k(prm, (plo, phi, qlo, qhi), (plo - r0, phi + r0, qlo - r1, qhi + r1), vm, wm, dv, dw, lag, ub)
+
+
+@kernel
+def terms_over_k(prm, box, enc, vm: float, wm: float, dv: float, dw: float, lag, ub) -> Reach:
+    """:func:`frame_terms_k` for the frame from the box ``box`` whose trajectories stay in the enclosure ``enc``
+    (both ``(p_lo, p_hi, q_lo, q_hi)``): the ranges of ``G`` and of the drift over ``enc``."""
+    inf = math.inf
     T = prm["frame_period"]
-    qb_lo, qb_hi = qlo - r1, qhi + r1
-    pq_lo, pq_hi, p2_lo, p2_hi, q2_lo, q2_hi, _, _ = rates_k(prm, plo - r0, phi + r0, qb_lo, qb_hi, vm, wm)
+    pb_lo, pb_hi, qb_lo, qb_hi = enc[0], enc[1], enc[2], enc[3]
+    pq_lo, pq_hi, p2_lo, p2_hi, q2_lo, q2_hi, _, _ = rates_k(prm, pb_lo, pb_hi, qb_lo, qb_hi, vm, wm, ub)
     g00, g01, g10 = 0.5 * (pq_lo + pq_hi), 1.0 + 0.5 * (p2_lo + p2_hi), 0.5 * (q2_lo + q2_hi)
     rad00, rad01, rad10 = 0.5 * (pq_hi - pq_lo), 0.5 * (p2_hi - p2_lo), 0.5 * (q2_hi - q2_lo)
     a00, a01, a10 = max(abs(pq_lo), abs(pq_hi)), 1.0 + p2_hi, q2_hi
     lam = prm["lam_hi"]
-    vl = prm["leader_speed"]
-    qa = max(abs(qb_lo), abs(qb_hi))
+    d = drift_range_k(prm, pb_lo, pb_hi, qb_lo, qb_hi, ub)
+    c0, c1 = 0.5 * (d[0] + d[1]), 0.5 * (d[2] + d[3])
+    D0, D1 = 0.5 * (d[1] - d[0]), 0.5 * (d[3] - d[2])
     phv, phw = lag[2], lag[5]
-    R0 = (T * (rad00 * lam * vm + rad01 * wm + lam * vl * qa * math.sqrt(1.0 + p2_hi))
-          + a00 * lam * dv * phv + a01 * dw * phw)
-    R1 = (T * (rad10 * lam * vm + rad00 * wm + lam * vl * q2_hi)
-          + a10 * lam * dv * phv + a00 * dw * phw)
-    if not math.isfinite(R0 + R1):
+    Ro0 = T * (rad00 * lam * vm + rad01 * wm) + a00 * lam * dv * phv + a01 * dw * phw
+    Ro1 = T * (rad10 * lam * vm + rad00 * wm) + a10 * lam * dv * phv + a00 * dw * phw
+    R0 = (T * (rad00 * lam * vm + rad01 * wm + D0) + a00 * lam * dv * phv + a01 * dw * phw)
+    R1 = (T * (rad10 * lam * vm + rad00 * wm + D1) + a10 * lam * dv * phv + a00 * dw * phw)
+    if not math.isfinite(R0 + R1 + c0 + c1):
+        return Reach(False, 0.0, 0.0, 0.0, 0.0, inf, inf, 0.0, 0.0, inf, inf, -inf, inf, -inf, inf)
+    eb0, eb1 = outward_k(abs(box[0]) + abs(box[1])), outward_k(abs(box[2]) + abs(box[3]))
+    R0 += outward_k(R0) + eb0
+    R1 += outward_k(R1) + eb1
+    Ro0 += outward_k(Ro0) + eb0
+    Ro1 += outward_k(Ro1) + eb1
+    return Reach(True, g00, g01, g10, g00, R0, R1, T * c0, T * c1, Ro0, Ro1, pb_lo, pb_hi, qb_lo, qb_hi)
+
+
+@kernel(inline=True)
+def _lens_side(lo: float, hi: float, blo: float, bhi: float, S: float, elo: float, ehi: float) -> tuple[float, float]:
+    """:func:`lens_k` of one coordinate: a box ``[lo, hi]`` at the start, ``[blo, bhi]`` at the end, ``S`` the
+    frame's largest move, ``[elo, ehi]`` the enclosure."""
+    top = min(0.5 * (hi + bhi + S), min(hi, bhi) + S)
+    bot = max(0.5 * (lo + blo - S), max(lo, blo) - S)
+    return max(elo, bot - outward_k(bot) - outward_k(S)), min(ehi, top + outward_k(top) + outward_k(S))
+
+
+@kernel
+def lens_k(prm, a, b, enc, sp: float, sq: float) -> tuple[float, float, float, float]:
+    """The part of the enclosure ``enc`` a frame's trajectory can reach when it starts in the box ``a`` and ends in
+    the box ``b`` (all ``(p_lo, p_hi, q_lo, q_hi)``) with the feature's speed at most ``sp, sq``: at ``t`` it lies
+    within ``t s`` of ``a`` and ``(T - t) s`` of ``b``, so above ``a``'s and ``b``'s tops by at most
+    ``min((a_hi + b_hi + T s) / 2, a_hi + T s, b_hi + T s)``, and the same below. Widened outward."""
+    T = prm["frame_period"]
+    p_lo, p_hi = _lens_side(a[0], a[1], b[0], b[1], T * sp, enc[0], enc[1])
+    q_lo, q_hi = _lens_side(a[2], a[3], b[2], b[3], T * sq, enc[2], enc[3])
+    return p_lo, p_hi, q_lo, q_hi
+
+
+@kernel
+def own_move_k(prm, box, end, vel, lag, ub) -> tuple[float, float, float, float, float, float, float, float]:
+    """The range of a frame's own move ``int G(s) [lam v_a, omega_a] dt`` (the follower's motion alone: what the
+    leader's observer subtracts, control/leader.py) for a frame that starts in ``box`` and ends in ``end`` (both
+    ``(p_lo, p_hi, q_lo, q_hi)``) with the velocities ``vel`` (as :func:`lin_range_k`), over the enclosure of
+    :func:`enclosure_k` narrowed to what a trajectory from ``box`` to ``end`` can reach (:func:`lens_k`):
+    ``(own_p_lo, own_p_hi, own_q_lo, own_q_hi)`` and that enclosure, widened outward; an infinite range when
+    (C2) finds no enclosure. ``Lin`` ends exactly at ``int_0^T``, so ``Lin +- R_own`` holds it."""
+    inf = math.inf
+    vm, wm, dv, dw = speeds_k(prm, vel)
+    ok, r0, r1 = enclosure_k(prm, box[0], box[1], box[2], box[3], vm, wm, ub)
+    if not ok:
+        return -inf, inf, -inf, inf, -inf, inf, -inf, inf
+    enc = (box[0] - r0, box[1] + r0, box[2] - r1, box[3] + r1)
+    rates = rates_k(prm, enc[0], enc[1], enc[2], enc[3], vm, wm, ub)
+    e = lens_k(prm, box, end, enc, rates.speed_p, rates.speed_q)
+    r = terms_over_k(prm, box, e, vm, wm, dv, dw, lag, ub)
+    if not r.ok:
+        return -inf, inf, -inf, inf, -inf, inf, -inf, inf
+    lo0, hi0 = lin_range_k(prm, r.g00, r.g01, vel, lag)
+    lo1, hi1 = lin_range_k(prm, r.g10, r.g11, vel, lag)
+    o0, o1, o2, o3 = lo0 - r.Ro0, hi0 + r.Ro0, lo1 - r.Ro1, hi1 + r.Ro1
+    return (o0 - outward_k(o0), o1 + outward_k(o1), o2 - outward_k(o2), o3 + outward_k(o3), e[0], e[1], e[2], e[3])
+
+
+@kernel
+def frame_reach_k(prm, plo: float, phi: float, qlo: float, qhi: float, vm: float, wm: float, dv: float, dw: float,
+                  lag):
+    """:func:`frame_terms_k` with the leader's speed bound alone (:func:`prior_u_k`, no shift):
+    ``(ok, g00, g01, g10, g11, R0, R1)``."""
+    r = frame_terms_k(prm, plo, phi, qlo, qhi, vm, wm, dv, dw, lag, prior_u_k(prm))
+    if not r.ok:
         return False, 0.0, 0.0, 0.0, 0.0, math.inf, math.inf
-    R0 += outward_k(R0) + outward_k(abs(plo) + abs(phi))
-    R1 += outward_k(R1) + outward_k(abs(qlo) + abs(qhi))
-    return True, g00, g01, g10, g00, R0, R1
+    return True, r.g00, r.g01, r.g10, r.g11, r.R0, r.R1
 
 
 @kernel
@@ -259,30 +333,61 @@ def speeds_k(prm, vel) -> tuple[float, float, float, float]:
     return vm, wm, dv, dw
 
 
+class Carried(NamedTuple):
+    """A box carried over a frame (:func:`carry_k`; numba lowers it as a tuple)."""
+
+    ok: bool  # (C2) found an enclosure
+    p_lo: float  # the carried box
+    p_hi: float
+    q_lo: float
+    q_hi: float
+    own_p_lo: float  # the range of the feature's own move over the frame, int G(s) [lam v_a, omega_a] dt
+    own_p_hi: float
+    own_q_lo: float
+    own_q_hi: float
+    b0: float  # the frame's enclosure B (Reach.b0 ...)
+    b1: float
+    b2: float
+    b3: float
+
+
 @kernel
-def propagate_k(prm, b0: float, b1: float, b2: float, b3: float, vel, lag):
+def carry_k(prm, b0: float, b1: float, b2: float, b3: float, vel, lag, ub) -> Carried:
     """(C1)'s one frame on: the box ``[b0, b1] x [b2, b3]`` carried over a frame by (C2) for every command and start
-    velocity in the ranges ``vel`` (as :func:`lin_range_k`; a sent command is a range of width 0) and every 1/h:
-    ``(ok, lo_p, hi_p, lo_q, hi_q)``, widened outward. ``ok`` False when (C2) finds no enclosure."""
+    velocity in the ranges ``vel`` (as :func:`lin_range_k`; a sent command is a range of width 0), every 1/h and
+    the leader's ``u`` in ``ub``; with it the range of the frame's own move (``Lin +- R_own``: what the follower's
+    motion alone did, the observer's input, control/observer.py) and the enclosure. Widened outward."""
     vm, wm, dv, dw = speeds_k(prm, vel)
-    ok, g00, g01, g10, g11, R0, R1 = frame_reach_k(prm, b0, b1, b2, b3, vm, wm, dv, dw, lag)
-    if not ok:
-        return False, b0, b1, b2, b3
-    lo0, hi0 = lin_range_k(prm, g00, g01, vel, lag)
-    lo1, hi1 = lin_range_k(prm, g10, g11, vel, lag)
-    n0, n1 = b0 + lo0 - R0, b1 + hi0 + R0
-    n2, n3 = b2 + lo1 - R1, b3 + hi1 + R1
-    return (True, n0 - outward_k(n0) - outward_k(lo0), n1 + outward_k(n1) + outward_k(hi0),
-            n2 - outward_k(n2) - outward_k(lo1), n3 + outward_k(n3) + outward_k(hi1))
+    r = frame_terms_k(prm, b0, b1, b2, b3, vm, wm, dv, dw, lag, ub)
+    if not r.ok:
+        return Carried(False, b0, b1, b2, b3, -math.inf, math.inf, -math.inf, math.inf, r.b0, r.b1, r.b2, r.b3)
+    lo0, hi0 = lin_range_k(prm, r.g00, r.g01, vel, lag)
+    lo1, hi1 = lin_range_k(prm, r.g10, r.g11, vel, lag)
+    n0, n1 = b0 + lo0 + r.c0 - r.R0, b1 + hi0 + r.c0 + r.R0
+    n2, n3 = b2 + lo1 + r.c1 - r.R1, b3 + hi1 + r.c1 + r.R1
+    o0, o1, o2, o3 = lo0 - r.Ro0, hi0 + r.Ro0, lo1 - r.Ro1, hi1 + r.Ro1
+    w0 = outward_k(r.c0) if r.c0 != 0.0 else 0.0  # no shift (the speed bound alone): the same bits as without it
+    w1 = outward_k(r.c1) if r.c1 != 0.0 else 0.0
+    return Carried(True, n0 - outward_k(n0) - outward_k(lo0) - w0, n1 + outward_k(n1) + outward_k(hi0) + w0,
+                   n2 - outward_k(n2) - outward_k(lo1) - w1, n3 + outward_k(n3) + outward_k(hi1) + w1,
+                   o0 - outward_k(o0), o1 + outward_k(o1), o2 - outward_k(o2), o3 + outward_k(o3),
+                   r.b0, r.b1, r.b2, r.b3)
 
 
 @kernel
-def propagate_box_k(prm, box, v: float, w: float, va0: float, wa0: float, lag) -> bool:
+def propagate_k(prm, b0: float, b1: float, b2: float, b3: float, vel, lag, ub):
+    """:func:`carry_k`'s box alone: ``(ok, lo_p, hi_p, lo_q, hi_q)``. ``ok`` False when (C2) finds no enclosure."""
+    c = carry_k(prm, b0, b1, b2, b3, vel, lag, ub)
+    return c.ok, c.p_lo, c.p_hi, c.q_lo, c.q_hi
+
+
+@kernel
+def propagate_box_k(prm, box, v: float, w: float, va0: float, wa0: float, lag, ub) -> bool:
     """:func:`propagate_k` of the box array ``box`` (2, 2) with the command ``(v, omega)`` sent, from the start
-    velocity ``(va0, wa0)``, in place (``lag``: :func:`lag_splits_k`, taken once a frame by the caller). False (box
-    left as it was) when (C2) finds no enclosure."""
+    velocity ``(va0, wa0)``, the leader's ``u`` in ``ub``, in place (``lag``: :func:`lag_splits_k`, taken once a
+    frame by the caller). False (box left as it was) when (C2) finds no enclosure."""
     ok, a, b, c, d = propagate_k(prm, box[0, 0], box[0, 1], box[1, 0], box[1, 1],
-                                 (v, v, va0, va0, w, w, wa0, wa0), lag)
+                                 (v, v, va0, va0, w, w, wa0, wa0), lag, ub)
     if ok:
         box[0, 0], box[0, 1], box[1, 0], box[1, 1] = a, b, c, d
     return ok
@@ -431,12 +536,45 @@ def cert_funnel_k(prm, t: float) -> tuple[float, float, float, float]:
     return sampled_funnel_d(prm, d0, d1)
 
 
+@kernel(inline=True)
+def _shifted(box, c0: float, c1: float):
+    """The box moved by the drift's shift ``(c0, c1)`` (:class:`Reach`), widened outward; itself when there is none."""
+    if c0 == 0.0 and c1 == 0.0:
+        return box
+    a, b, c, d = box[0] + c0, box[1] + c0, box[2] + c1, box[3] + c1
+    return (a - outward_k(a) - outward_k(c0), b + outward_k(b) + outward_k(c0),
+            c - outward_k(c) - outward_k(c1), d + outward_k(d) + outward_k(c1))
+
+
 @kernel
-def certify_box_k(prm, lp, box, f1, f2, vel, v_nom: float, w_nom: float, check_start: bool):
+def _next_remainder_k(prm, box, vel, cmd, lag, ub) -> tuple[bool, float, float]:
+    """(C3)'s ``N`` for a trust region's command box ``cmd = (vlo, vhi, wlo, whi)``: ``H``, the box the frame can end
+    in for any command of the region (:func:`propagate_k`), and the remainder (C2) of any frame that starts inside
+    ``H`` at any speed within the limits: ``(ok, N0, N1)``."""
+    vlo, vhi, wlo, whi = cmd
+    ok, h0, h1, h2, h3 = propagate_k(prm, box[0], box[1], box[2], box[3],
+                                     (vlo, vhi, vel[0], vel[1], wlo, whi, vel[2], vel[3]), lag, ub)
+    if not ok:
+        return False, math.inf, math.inf
+    # the next frame: its last command in this region's box, its start velocity between this frame's
+    # start velocity and its command (the lag), trust at most 1
+    ua = (min(vlo, vel[0]), max(vhi, vel[1]), min(wlo, vel[2]), max(whi, vel[3]))
+    if not prm["velocity_lag"][0] > 0:
+        ua = (vlo, vhi, ua[2], ua[3])
+    if not prm["velocity_lag"][1] > 0:
+        ua = (ua[0], ua[1], wlo, whi)
+    _, _, _, _, _, nvm, nwm, ndv, ndw = velocity_bounds_k(prm, (ua[0], ua[1], ua[2], ua[3], vlo, vhi, wlo, whi),
+                                                           (1.0, 1.0))
+    r = frame_terms_k(prm, h0, h1, h2, h3, nvm, nwm, ndv, ndw, lag, ub)
+    return r.ok, r.R0, r.R1
+
+
+@kernel
+def certify_box_k(prm, lp, box, f1, f2, vel, v_nom: float, w_nom: float, check_start: bool, ub):
     """(C3) for the feature box ``box = (lo_p, hi_p, lo_q, hi_q)`` at a frame's start, start velocities and last
     commands in the ranges ``vel`` (:func:`velocity_bounds_k`; the law: ranges of width 0), the funnels ``f1`` at
-    the frame's end and ``f2`` a frame later: ``(v, omega, certified)``, the certified command closest to the
-    nominal one, or the nominal one and False.
+    the frame's end and ``f2`` a frame later, the leader's ``u`` in ``ub`` over both frames (:func:`drift_range_k`):
+    ``(v, omega, certified)``, the certified command closest to the nominal one, or the nominal one and False.
 
     For each trust region ``TRUST`` of the limits' box (a smaller one has a smaller ``R``), largest first:
     * the start condition ``E - s* +- R`` inside ``f1`` (skipped with ``check_start`` False: the previous frame's
@@ -444,7 +582,7 @@ def certify_box_k(prm, lp, box, f1, f2, vel, v_nom: float, w_nom: float, check_s
     * ``H``, the box the frame can end in for any command of the region (:func:`propagate_k`), and ``N``, the
       remainder (C2) of any frame that starts inside ``H`` at any speed within the limits: it bounds the next
       frame's ``R``; at least the record's ``cert_margin`` (:func:`cert_margin_k`);
-    * the rows: ``(E - s*) + Lin +- (R + N)`` inside ``f2`` for both ends of 1/h, with the region's box: the frame
+    * the rows: ``(E - s*) + Lin + T c +- (R + N)`` inside ``f2`` for both ends of 1/h, with the region's box: the frame
       ends inside the funnel, the next frame's start condition holds whatever its command, and the next box lies
       at least ``cert_margin`` inside the funnel (what the offline proof builds on).
     The first region with a feasible command gives it (:func:`closest_k`).
@@ -456,27 +594,15 @@ def certify_box_k(prm, lp, box, f1, f2, vel, v_nom: float, w_nom: float, check_s
         ok, vlo, vhi, wlo, whi, vm, wm, dv, dw = velocity_bounds_k(prm, vel, TRUST[it])
         if not ok:
             continue
-        ok, g00, g01, g10, g11, R0, R1 = frame_reach_k(prm, box[0], box[1], box[2], box[3], vm, wm, dv, dw, lag)
-        if not ok or (check_start and not start_ok_k(prm, box, R0, R1, f1)):
+        r = frame_terms_k(prm, box[0], box[1], box[2], box[3], vm, wm, dv, dw, lag, ub)
+        if not r.ok or (check_start and not start_ok_k(prm, box, r.R0, r.R1, f1)):
             continue
-        cmd = (vlo, vhi, vel[0], vel[1], wlo, whi, vel[2], vel[3])
-        ok, h0, h1, h2, h3 = propagate_k(prm, box[0], box[1], box[2], box[3], cmd, lag)
-        if not ok:
-            continue
-        # the next frame: its last command in this region's box, its start velocity between this frame's
-        # start velocity and its command (the lag), trust at most 1
-        ua = (min(vlo, vel[0]), max(vhi, vel[1]), min(wlo, vel[2]), max(whi, vel[3]))
-        if not prm["velocity_lag"][0] > 0:
-            ua = (vlo, vhi, ua[2], ua[3])
-        if not prm["velocity_lag"][1] > 0:
-            ua = (ua[0], ua[1], wlo, whi)
-        _, _, _, _, _, nvm, nwm, ndv, ndw = velocity_bounds_k(prm, (ua[0], ua[1], ua[2], ua[3], vlo, vhi, wlo, whi),
-                                                               (1.0, 1.0))
-        ok, _, _, _, _, N0, N1 = frame_reach_k(prm, h0, h1, h2, h3, nvm, nwm, ndv, ndw, lag)
+        ok, N0, N1 = _next_remainder_k(prm, box, vel, (vlo, vhi, wlo, whi), lag, ub)
         if not ok:
             continue
         N0, N1 = max(N0, prm["cert_margin"][0]), max(N1, prm["cert_margin"][1])
-        n_f = _funnel_rows(prm, lp, box, g00, g01, g10, g11, R0 + N0, R1 + N1, vel, f2, lag)
+        n_f = _funnel_rows(prm, lp, _shifted(box, r.c0, r.c1), r.g00, r.g01, r.g10, r.g11, r.R0 + N0, r.R1 + N1,
+                           vel, f2, lag)
         tol = CLOSEST_TOL * (1.0 + max(abs(vlo), abs(vhi)) + max(abs(wlo), abs(whi)))
         for i in range(n_f):  # what closest_k accepts as met is met
             lp[i, 2] -= tol
@@ -500,6 +626,7 @@ def width_k(prm, rect, L: int, m0: float, m1: float) -> tuple[float, float]:
     bounds every member's (isotone). ``inf`` when a frame has no enclosure."""
     T = prm["frame_period"]
     lag = lag_splits_k(prm)
+    prior = prior_u_k(prm)
     vx, wx = prm["v_max"], prm["omega_max"]
     vm, wm, dv, dw = speeds_k(prm, (-vx, vx, -vx, vx, -wx, wx, -wx, wx))
     spread = 0.5 * (prm["lam_hi"] - prm["lam_lo"]) * T * vm  # |G_i0| |lam_2 - lam_1| |int v_a| / 2 per |G_i0|
@@ -512,11 +639,11 @@ def width_k(prm, rect, L: int, m0: float, m1: float) -> tuple[float, float]:
     for j in range(L):
         d0, d1 = (L - j) * T * m0 + 2 * w0, (L - j) * T * m1 + 2 * w1
         box = (rect[0] - d0, rect[1] + d0, rect[2] - d1, rect[3] + d1)
-        ok, r0, r1 = enclosure_k(prm, box[0], box[1], box[2], box[3], vm, wm)
+        ok, r0, r1 = enclosure_k(prm, box[0], box[1], box[2], box[3], vm, wm, prior)
         ok2, _, _, _, _, R0, R1 = frame_reach_k(prm, box[0], box[1], box[2], box[3], vm, wm, dv, dw, lag)
         if not (ok and ok2):
             return math.inf, math.inf
-        rates = rates_k(prm, box[0] - r0, box[1] + r0, box[2] - r1, box[3] + r1, vm, wm)
+        rates = rates_k(prm, box[0] - r0, box[1] + r0, box[2] - r1, box[3] + r1, vm, wm, prior)
         w0 += max(abs(rates.pq_lo), abs(rates.pq_hi)) * spread + R0 + 2 * outward_k(E + d0 + T * m0)
         w1 += rates.q2_hi * spread + R1 + 2 * outward_k(E + d1 + T * m1)
     return w0, w1
@@ -528,7 +655,7 @@ def feature_speeds_k(prm) -> tuple[float, float]:
     at full speed and the leader's speed bound: how far the feature can get from ``s(0)`` in a time."""
     f = cert_funnel_k(prm, 0.0)
     sp, sq = prm["s_star"][0], prm["s_star"][1]
-    rates = rates_k(prm, sp + f[0], sp + f[2], sq + f[1], sq + f[3], prm["v_max"], prm["omega_max"])
+    rates = rates_k(prm, sp + f[0], sp + f[2], sq + f[1], sq + f[3], prm["v_max"], prm["omega_max"], prior_u_k(prm))
     return rates.speed_p, rates.speed_q
 
 
@@ -557,7 +684,7 @@ def cert_margin_k(prm, m0: float, m1: float, W0: float, W1: float) -> tuple[floa
     zero = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     ok, vlo, vhi, wlo, whi, vm, wm, dv, dw = velocity_bounds_k(prm, zero, (1.0, 1.0))
     ok2, h0, h1, h2, h3 = propagate_k(prm, sp - W0, sp + W0, sq - W1, sq + W1, (vlo, vhi, 0.0, 0.0, wlo, whi, 0.0, 0.0),
-                                      lag)
+                                      lag, prior_u_k(prm))
     if not (ok and ok2):
         return 0.0, 0.0
     # the next frame's start velocity lies between rest and this command; its last command is this one
@@ -570,7 +697,8 @@ def cert_margin_k(prm, m0: float, m1: float, W0: float, W1: float) -> tuple[floa
 def certify_k(prm, st, t: float, v_nom: float, w_nom: float) -> tuple[float, float, int]:
     """(C3) on the law's box ``st["box"]`` at the present frame's time ``t``: the certified command closest to
     ``(v_nom, w_nom)`` and the frame's flags (0, or UNCERTIFIED with the nominal command) (:func:`certify_box_k`
-    with the law's start velocity and last command, the funnels at ``t + T`` and ``t + 2 T``).
+    with the law's start velocity and last command, the funnels at ``t + T`` and ``t + 2 T``, the leader's ``u``
+    from the observer over both frames, :func:`visform.control.leader.u_now_k`).
 
     Without a certified command the nominal command goes out unchanged: a command that only keeps this frame
     safe (tried once) steered the followers of Fig. 5 far from their targets, frame after frame.
@@ -580,7 +708,8 @@ def certify_k(prm, st, t: float, v_nom: float, w_nom: float) -> tuple[float, flo
     ua, cmd = st["ua"], st["cmd"]
     vel = (ua[0], ua[0], ua[1], ua[1], cmd[0], cmd[0], cmd[1], cmd[1])
     v, w, ok = certify_box_k(prm, st["lp"], (b[0, 0], b[0, 1], b[1, 0], b[1, 1]), cert_funnel_k(prm, t + T),
-                             cert_funnel_k(prm, t + 2 * T), vel, v_nom, w_nom, True)
+                             cert_funnel_k(prm, t + 2 * T), vel, v_nom, w_nom, True,
+                             ld.u_now_k(prm, st, (st["hist"].shape[0] + 1) * T))
     return v, w, (0 if ok else UNCERTIFIED)
 
 
@@ -600,37 +729,95 @@ def image_clip_k(prm, z0: float, z1: float) -> tuple[float, float]:
 
 @kernel
 def box_update_k(prm, st, z0: float, z1: float, valid: bool) -> int:
-    """(C1) at a frame: the box of the present feature from the last one carried a frame and the
-    measurement's box carried from its capture (``latency`` frames ago), and the present velocity after
-    the lag, in the state record. Returns INCONSISTENT when the two boxes do not meet (beyond the outward
-    rounding of both, :func:`outward_k`), else 0."""
+    """(C1) at a frame: the leader's observer on the measurement (:func:`observe_capture_k`), then the box of the
+    present feature from the last one carried a frame and the measurement's box carried from its capture
+    (``latency`` frames ago), and the present velocity after the lag, in the state record. Returns INCONSISTENT
+    when the two boxes do not meet (beyond the outward rounding of both, :func:`outward_k`) or the observer's
+    do not (a declared bound does not hold), else 0."""
     T = prm["frame_period"]
-    box, m, hist, uah = st["box"], st["mbox"], st["hist"], st["ua_hist"]
+    box, hist, uah = st["box"], st["hist"], st["ua_hist"]
     L = hist.shape[0] - 1
     lag = lag_splits_k(prm)  # once a frame: with a lag, three transcendental calls per channel
-    have = st["box_on"] and propagate_box_k(prm, box, hist[L, 0], hist[L, 1], uah[L, 0], uah[L, 1], lag)
+    flags = observe_capture_k(prm, st, z0, z1, valid, lag)
+    ub = ld.u_now_k(prm, st, max(L, 1) * T)  # u over the last frame and since the capture
+    have = st["box_on"] and propagate_box_k(prm, box, hist[L, 0], hist[L, 1], uah[L, 0], uah[L, 1], lag, ub)
     st["ua"][0] = lag_end_k(T, prm["velocity_lag"][0], hist[L, 0], uah[L, 0])
     st["ua"][1] = lag_end_k(T, prm["velocity_lag"][1], hist[L, 1], uah[L, 1])
-    flags = 0
     if valid:
-        m[0, 0], m[0, 1] = z0 - prm["noise_bound"][0], z0 + prm["noise_bound"][0]
-        m[1, 0], m[1, 1] = z1 - prm["noise_bound"][1], z1 + prm["noise_bound"][1]
-        for r in range(2):
-            m[r, 0] -= outward_k(m[r, 0])
-            m[r, 1] += outward_k(m[r, 1])
-        carried = True
-        for j in range(1, L + 1):
-            carried = carried and propagate_box_k(prm, m, hist[j, 0], hist[j, 1], uah[j, 0], uah[j, 1], lag)
-        if carried:
-            if have:
-                lo0, hi0 = max(box[0, 0], m[0, 0]), min(box[0, 1], m[0, 1])
-                lo1, hi1 = max(box[1, 0], m[1, 0]), min(box[1, 1], m[1, 1])
-                if lo0 <= hi0 and lo1 <= hi1:
-                    m[0, 0], m[0, 1], m[1, 0], m[1, 1] = lo0, hi0, lo1, hi1
-                else:
-                    flags = INCONSISTENT
-            for r in range(2):
-                box[r, 0], box[r, 1] = m[r, 0], m[r, 1]
-            have = True
+        f, ok = _measured_box_k(prm, st, z0, z1, have, lag, ub)
+        flags |= f
+        have = have or ok
     st["box_on"] = have
     return flags
+
+
+@kernel
+def observe_capture_k(prm, st, z0: float, z1: float, valid: bool, lag) -> int:
+    """The leader's observer (L3)-(L4) on this frame's measurement, at its capture time: the box ``z +- n``
+    intersected with the last capture's box carried a frame (the command active then, ``hist[0]``), or that
+    carried box alone when the ball is lost, into the observer's window with the frame's own move
+    (:func:`carry_k`). INCONSISTENT when the boxes or the windows do not meet (the window restarts), else 0.
+    Nothing to do when the leader's motion is unbounded (:func:`visform.control.leader.observer_on_k`)."""
+    if not ld.observer_on_k(prm):
+        return 0
+    hist, uah, ob = st["hist"], st["ua_hist"], st["obs_box"]
+    M = ob.shape[0] - 1
+    n0, n1 = prm["noise_bound"][0], prm["noise_bound"][1]
+    zb = (z0 - n0, z0 + n0, z1 - n1, z1 + n1)
+    zb = (zb[0] - outward_k(zb[0]), zb[1] + outward_k(zb[1]), zb[2] - outward_k(zb[2]), zb[3] + outward_k(zb[3]))
+    vel = (hist[0, 0], hist[0, 0], uah[0, 0], uah[0, 0], hist[0, 1], hist[0, 1], uah[0, 1], uah[0, 1])
+    c = Carried(False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    if st["obs_n"] > 0:
+        c = carry_k(prm, ob[M, 0], ob[M, 1], ob[M, 2], ob[M, 3], vel, lag,
+                    ld.u_now_k(prm, st, prm["frame_period"]))
+    flags = 0
+    if c.ok and valid:
+        b = (max(c.p_lo, zb[0]), min(c.p_hi, zb[1]), max(c.q_lo, zb[2]), min(c.q_hi, zb[3]))
+        if not (b[0] <= b[1] and b[2] <= b[3]):
+            flags, b = INCONSISTENT, zb
+    elif c.ok:
+        b = (c.p_lo, c.p_hi, c.q_lo, c.q_hi)
+    else:
+        b = zb
+    if not c.ok or flags:
+        ld.reset_k(prm, st)  # a new window: this box did not come from the last one's
+        if not valid:
+            return flags
+        own = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    else:
+        own = own_move_k(prm, (ob[M, 0], ob[M, 1], ob[M, 2], ob[M, 3]), b, vel, lag,
+                         ld.u_now_k(prm, st, prm["frame_period"]))
+    ld.record_k(st, b, (own[0], own[1], own[2], own[3]), (own[4], own[5], own[6], own[7]), speeds_k(prm, vel)[1])
+    if not ld.observe_k(prm, st):
+        flags |= INCONSISTENT
+    return flags
+
+
+@kernel
+def _measured_box_k(prm, st, z0: float, z1: float, have: bool, lag, ub) -> tuple[int, bool]:
+    """(C1)'s measurement: the box ``z +- n`` carried from its capture through the latency's commands, intersected
+    with the carried box ``st["box"]`` when there is one (``have``), into ``st["box"]``: ``(flags, ok)``, INCONSISTENT
+    when they do not meet (the measurement's box is kept), else 0, and ``ok`` False when (C2) could not carry the
+    measurement's box (``st["box"]`` left as it was)."""
+    box, m, hist, uah = st["box"], st["mbox"], st["hist"], st["ua_hist"]
+    L = hist.shape[0] - 1
+    m[0, 0], m[0, 1] = z0 - prm["noise_bound"][0], z0 + prm["noise_bound"][0]
+    m[1, 0], m[1, 1] = z1 - prm["noise_bound"][1], z1 + prm["noise_bound"][1]
+    for r in range(2):
+        m[r, 0] -= outward_k(m[r, 0])
+        m[r, 1] += outward_k(m[r, 1])
+    carried = True
+    for j in range(1, L + 1):
+        carried = carried and propagate_box_k(prm, m, hist[j, 0], hist[j, 1], uah[j, 0], uah[j, 1], lag, ub)
+    flags = 0
+    if carried:
+        if have:
+            lo0, hi0 = max(box[0, 0], m[0, 0]), min(box[0, 1], m[0, 1])
+            lo1, hi1 = max(box[1, 0], m[1, 0]), min(box[1, 1], m[1, 1])
+            if lo0 <= hi0 and lo1 <= hi1:
+                m[0, 0], m[0, 1], m[1, 0], m[1, 1] = lo0, hi0, lo1, hi1
+            else:
+                flags = INCONSISTENT
+        for r in range(2):
+            box[r, 0], box[r, 1] = m[r, 0], m[r, 1]
+    return flags, carried

@@ -39,6 +39,7 @@ from visform import funnel
 from visform.camera import own_rate_k, solve_k
 from visform.control import baselines as bl
 from visform.control import certified as cl
+from visform.control import leader as ld
 from visform.control import records as rec
 from visform.control import sampled as sl
 from visform.control.ppc import clip_k, decay_k, in_image_k, law_bounds_k, ppc_k, project_k
@@ -189,6 +190,7 @@ def init_state_k(prm, st) -> None:
     st["started"] = False
     st["box_on"] = False
     st["flags"] = 0
+    ld.reset_k(prm, st)
     for c in range(2):
         st["cmd"][c] = 0.0
         st["ua"][c] = 0.0
@@ -462,6 +464,7 @@ def make_loop_params(
     drift_bound: Array | float = 0.0,
     velocity_lag: Array | float = 0.0,
     leader_speed: float | Array | None = None,
+    leader_motion: rec.LeaderMotion = rec.LeaderMotion(),
     noise_bound_px: float | Array | None = None,
 ) -> np.recarray:
     """The records of :func:`visform.control.ppc.make_params` with the per-frame loop's fields set.
@@ -474,26 +477,25 @@ def make_loop_params(
     The baselines of docs/baselines.md: ``sd_threshold`` (in (0, 1)) and ``sd_beta`` ((..., 2), normalized
     units/s; default from the feasibility condition, :func:`visform.control.baselines.default_sd_beta`) of
     ``funnel_sd``, ``cbf_alpha`` (1/s, > 0) of ``cbf``, ``drift_bound`` ((..., 2), normalized units/s) of both.
+    The certified law's leader (docs/certified.md, section 2a): ``leader_speed`` (m/s, None: unbounded) and
+    ``leader_motion`` (:class:`visform.control.records.LeaderMotion`) bound it.
     """
     P = np.array(ppc, copy=True).view(np.recarray)
     shape = P.shape
     full = lambda x: np.broadcast_to(np.asarray(np.inf if x is None else x, float), shape)  # noqa: E731
     P.law = np.broadcast_to(index_of(Law, law), shape)
-    if rec.law_mask(P.law, "needs_true_h").any() and lam_true is None:
-        laws = " and ".join(repr(x) for x in rec.law_names(needs_true_h=True))
-        raise ValueError(f"laws {laws} are the baselines with the true h: give lam_true = 1/h")
+    _check_true_h(P, lam_true)
     P.frame_period = frame_period
     _sampled_fields(P, focal, frame_period, bandwidth, noise_px, quantize, drift_psd, funnel_margin)
-    if lam_hat0 is not None:
-        P.lam_hat0 = full(lam_hat0)
-    P.ibvs_gain = full(ibvs_gain)
-    P.lam_ibvs = full(np.nan if lam_true is None else lam_true)
+    P.lam_hat0 = P.lam_hat0 if lam_hat0 is None else full(lam_hat0)
+    P.ibvs_gain, P.lam_ibvs = full(ibvs_gain), full(np.nan if lam_true is None else lam_true)
     P.on_lost = np.broadcast_to(index_of(OnLost, on_lost), shape)
     P.max_lost = np.broadcast_to(np.asarray(max_lost_frames, np.int64), shape)
     P.v_max, P.omega_max, P.a_max, P.alpha_max = full(v_max), full(omega_max), full(a_max), full(alpha_max)
     P.latency = int(latency_frames)
     _baseline_fields(P, sd_threshold, sd_beta, cbf_alpha, drift_bound)
-    _certified_fields(P, focal, velocity_lag, leader_speed, noise_bound_px, noise_px, quantize)
+    _leader_fields(P, leader_speed, leader_motion)
+    _certified_fields(P, focal, velocity_lag, noise_bound_px, noise_px, quantize)
     return P
 
 
@@ -531,7 +533,25 @@ def _baseline_fields(P: np.recarray, sd_threshold, sd_beta, cbf_alpha, drift_bou
     P.drift_bound = drift
 
 
-def _certified_fields(P: np.recarray, focal, velocity_lag, leader_speed, noise_bound_px, noise_px, quantize) -> None:
+def _check_true_h(P: np.recarray, lam_true) -> None:
+    """The laws that need the true h (:data:`visform.control.records.LAW_INFO`) are given it."""
+    if rec.law_mask(P.law, "needs_true_h").any() and lam_true is None:
+        laws = " and ".join(repr(x) for x in rec.law_names(needs_true_h=True))
+        raise ValueError(f"laws {laws} are the baselines with the true h: give lam_true = 1/h")
+
+
+def _leader_fields(P: np.recarray, leader_speed, motion: rec.LeaderMotion) -> None:
+    """The certified law's bounds on the leader's motion (docs/certified.md, section 2a), checked."""
+    full = lambda x: np.broadcast_to(np.asarray(np.inf if x is None else x, float), P.shape)  # noqa: E731
+    for name, value, unit in (("leader_speed", leader_speed, "m/s"), ("leader_accel", motion.accel, "m/s^2"),
+                              ("leader_turn_rate", motion.turn_rate, "rad/s"), ("leader_jump", motion.jump, "m/s")):
+        x = full(value)
+        if (np.isnan(x) | (x < 0)).any():
+            raise ValueError(f"{name} must be >= 0 ({unit})")
+        setattr(P, name, x)
+
+
+def _certified_fields(P: np.recarray, focal, velocity_lag, noise_bound_px, noise_px, quantize) -> None:
     """The certified law's declared bounds (docs/certified.md), checked."""
     shape = P.shape
     full = lambda x: np.broadcast_to(np.asarray(np.inf if x is None else x, float), shape)  # noqa: E731
@@ -539,10 +559,6 @@ def _certified_fields(P: np.recarray, focal, velocity_lag, leader_speed, noise_b
     if not (np.isfinite(lag) & (lag >= 0)).all():
         raise ValueError("velocity_lag must be finite and >= 0 (s)")
     P.velocity_lag = lag
-    speed = full(leader_speed)
-    if (np.isnan(speed) | (speed < 0)).any():
-        raise ValueError("leader_speed must be >= 0 (m/s)")
-    P.leader_speed = speed
     nb = 4.0 * full(noise_px) if noise_bound_px is None else full(noise_bound_px)
     if (np.isnan(nb) | (nb < 0)).any():
         raise ValueError("noise_bound_px must be >= 0 (px)")

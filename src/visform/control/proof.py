@@ -38,6 +38,7 @@ from visform.control.certified import (
     frame_reach_k,
     lag_splits_k,
     outward_k,
+    prior_u_k,
     propagate_k,
     rates_k,
     set_cert_margins_k,
@@ -90,7 +91,7 @@ def first_frames_k(prm, st, s0: float, s1: float, n_check: int) -> tuple[int, in
     for k in range(min(L, n_check)):
         if not _held_frame_ok(prm, box, k * T):
             return k, BEFORE_FIRST
-        ok, a, b, c, d = propagate_k(prm, box[0], box[1], box[2], box[3], zero, lag)
+        ok, a, b, c, d = propagate_k(prm, box[0], box[1], box[2], box[3], zero, lag, prior_u_k(prm))
         if not ok:
             return k, BEFORE_FIRST
         box = (a, b, c, d)
@@ -100,12 +101,12 @@ def first_frames_k(prm, st, s0: float, s1: float, n_check: int) -> tuple[int, in
     n1 = 2 * prm["noise_bound"][1] + outward_k(abs(s1) + 2 * prm["noise_bound"][1])
     box = (s0 - n0, s0 + n0, s1 - n1, s1 + n1)
     for _ in range(L):
-        ok, a, b, c, d = propagate_k(prm, box[0], box[1], box[2], box[3], zero, lag)
+        ok, a, b, c, d = propagate_k(prm, box[0], box[1], box[2], box[3], zero, lag, prior_u_k(prm))
         if not ok:
             return L, FIRST_FRAME
         box = (a, b, c, d)
     _, _, certified = certify_box_k(prm, st["lp"], box, cert_funnel_k(prm, L * T + T),
-                                    cert_funnel_k(prm, L * T + 2 * T), zero, 0.0, 0.0, True)
+                                    cert_funnel_k(prm, L * T + 2 * T), zero, 0.0, 0.0, True, prior_u_k(prm))
     return (-1, OK) if certified else (L, FIRST_FRAME)
 
 
@@ -115,10 +116,10 @@ def _local_reach(prm, a0: float, b0: float, a1: float, b1: float, T: float) -> t
     the leader's speed bound: ``r`` with ``T max_{box + r} |s'| <= r`` per coordinate (Picard-Lindeloef); inf if
     none."""
     vx, wx = prm["v_max"], prm["omega_max"]
-    rates = rates_k(prm, a0, b0, a1, b1, vx, wx)
+    rates = rates_k(prm, a0, b0, a1, b1, vx, wx, prior_u_k(prm))
     r0, r1 = T * rates.speed_p, T * rates.speed_q
     for _ in range(60):
-        rates = rates_k(prm, a0 - r0, b0 + r0, a1 - r1, b1 + r1, vx, wx)
+        rates = rates_k(prm, a0 - r0, b0 + r0, a1 - r1, b1 + r1, vx, wx, prior_u_k(prm))
         n0, n1 = T * rates.speed_p, T * rates.speed_q
         if n0 <= r0 and n1 <= r1:
             return r0, r1
@@ -228,7 +229,7 @@ def _cell_ok(prm, lp, c, reach, m0: float, m1: float):
     if box[0] > box[1] or box[2] > box[3]:
         return False, True, f1, f2, rect
     vel = (c[6], c[7], c[8], c[9], c[10], c[11], c[12], c[13])
-    _, _, certified = certify_box_k(prm, lp, box, f1, f2, vel, 0.0, 0.0, False)
+    _, _, certified = certify_box_k(prm, lp, box, f1, f2, vel, 0.0, 0.0, False, prior_u_k(prm))
     return True, certified, f1, f2, rect
 
 

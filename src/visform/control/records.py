@@ -12,6 +12,7 @@ from __future__ import annotations
 import functools
 from dataclasses import dataclass
 from enum import IntEnum
+from typing import NamedTuple
 
 import numpy as np
 
@@ -103,6 +104,15 @@ class LoopDefaults:
 LOOP_DEFAULTS = LoopDefaults()
 
 
+class LeaderMotion(NamedTuple):
+    """How a certified follower's leader may move besides its speed (docs/certified.md, section 2a), per follower or
+    for all; None: unbounded (the observer is then off)."""
+
+    accel: float | np.ndarray | None = None  # m/s^2
+    turn_rate: float | np.ndarray | None = None  # rad/s
+    jump: float | np.ndarray = 0.0  # m/s: the largest jump of its speed within the observer's span (steps)
+
+
 class OnLost(IntEnum):
     """What a follower does while its ball is lost (``controller.on_lost``)."""
 
@@ -170,11 +180,15 @@ PARAMS = np.dtype([
     # the certified law's declared bounds (docs/certified.md); lag: the kinematic plant follows it too
     ("velocity_lag", *_F2),  # time constants of the velocity loop's first-order lag (v, omega), s (0: none)
     ("leader_speed", "f8"),  # bound on the leader's speed, m/s
+    ("leader_accel", "f8"),  # bound on the leader's acceleration, m/s^2 (inf: none; control/leader.py)
+    ("leader_turn_rate", "f8"),  # bound on the leader's turn rate, rad/s (inf: none)
+    ("leader_jump", "f8"),  # the largest jump of the leader's speed within the observer's span, m/s
     ("noise_bound", *_F2),  # hard bound on the measurement's error, normalized units
     ("cert_margin", *_F2),  # the least margin (C3) keeps from the funnel a frame on (certified.cert_margin_k)
 ], align=True)
 
 
+N_OBS = 8  # frames the leader's observer keeps (control/leader.py)
 MAX_LATENCY = 100  # frames of latency a controller takes at most (its state holds latency + 1 commands)
 
 
@@ -205,4 +219,11 @@ def state_dtype(latency: int) -> np.dtype:
         ("box_on", "?"),  # the box exists
         ("flags", "i8"),  # this frame's certificate flags (control.certified)
         ("lp", "f8", (12, 3)),  # scratch: the half-planes of (C3)
+        # the leader's observer (L3)-(L4), control/leader.py: the last N_OBS + 1 boxes, newest last
+        ("ubox", "f8", (4,)),  # the box of u = w / h at the present frame (ux_lo, ux_hi, uy_lo, uy_hi)
+        ("obs_n", "i8"),  # boxes kept (0: none, the prior)
+        ("obs_box", "f8", (N_OBS + 1, 4)),  # the (C1) boxes of the present feature, (p_lo, p_hi, q_lo, q_hi)
+        ("obs_own", "f8", (N_OBS, 4)),  # each frame's own move between them
+        ("obs_enc", "f8", (N_OBS, 4)),  # each frame's enclosure
+        ("obs_wm", "f8", (N_OBS,)),  # each frame's bound on |omega_a|
     ], align=True)

@@ -379,6 +379,35 @@ def warnings(s: Scenario) -> Problems:
             out += _sampled_travel(s)
         if spec.measurement.source in ("rendered", "mujoco"):
             out += _disc_cut(s)
+        out += _leader_motion(s)
+    return out
+
+
+def _leader_motion(s: Scenario) -> Problems:
+    """For the followers whose law certifies: a leader whose acceleration or turn rate is unbounded (the observer of
+    docs/certified.md, section 2a, then cannot narrow its drift), and a declared bound a following leader's own
+    limits allow it to break."""
+    fm, b, lim = s.formation, s.spec.bounds, s.spec.limits
+    cert = [j for j, c in enumerate(s.controllers) if law_info(c.law).certifies]
+    if not cert:
+        return []
+    m = s.leader_motion()
+    accel, turn = np.asarray(m.accel, float), np.asarray(m.turn_rate, float)
+    out: Problems = []
+    open_ = [fm.follower_names[j] for j in cert if not (np.isfinite(accel[j]) and np.isfinite(turn[j]))]
+    if open_:
+        out.append(("bounds.leader_accel", f"{', '.join(open_)}: the leader's acceleration or turn rate is unbounded "
+                    "(a following leader without limits.a_max, or a declared leader_speed without them), so the "
+                    "certified law bounds the leader's drift by its speed alone, every frame (docs/certified.md, "
+                    "section 2a): declare [bounds] leader_accel and leader_turn_rate (or limits.a_max)"))
+    following = [j for j in cert if int(fm.leaders_of_followers[j]) not in {int(i) for i in fm.driven}]
+    if following and b.leader_accel is not None and lim.a_max is not None and b.leader_accel < lim.a_max:
+        out.append(("bounds.leader_accel", f"{b.leader_accel:g} m/s^2 is below limits.a_max = {lim.a_max:g} m/s^2, "
+                    "which a following leader may use: its followers' certificates assume the smaller bound"))
+    if following and b.leader_turn_rate is not None and lim.omega_max is not None and (
+            b.leader_turn_rate < lim.omega_max):
+        out.append(("bounds.leader_turn_rate", f"{b.leader_turn_rate:g} rad/s is below limits.omega_max = "
+                    f"{lim.omega_max:g} rad/s, which a following leader may use"))
     return out
 
 

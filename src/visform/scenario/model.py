@@ -9,6 +9,7 @@ import numpy as np
 import tomli_w
 
 from visform.control.loop import make_loop_params
+from visform.control.records import N_OBS, LeaderMotion
 from visform.control.sampled import default_bandwidth
 from visform.formation import Formation
 from visform.scenario.schema import ControllerConfig, ScenarioFile
@@ -54,6 +55,40 @@ class Scenario:
                 out.append(np.inf if spec.limits.v_max is None else float(spec.limits.v_max))
         return np.array(out)
 
+    def leader_motion(self) -> LeaderMotion:
+        """The bounds on each follower's leader's motion the certified law's observer assumes (docs/certified.md,
+        section 2a), per follower. ``[bounds] leader_accel`` / ``leader_turn_rate``,
+        else a driven leader's profile when ``[bounds] leader_speed`` is not declared (no acceleration but its steps:
+        the jump is the most its speed steps within the observer's span; its largest ``|omega|``; with a declared
+        speed the profile is one run of a leader that may do more: unbounded) and a following leader's own
+        ``limits.a_max`` (its held commands step by ``a_max T`` a frame: the jump) and ``limits.omega_max`` (inf
+        when it has none)."""
+        fm, spec = self.formation, self.spec
+        b, lim = spec.bounds, spec.limits
+        T = 1.0 / spec.sim.frame_rate_hz
+        span = (N_OBS + spec.sim.latency_frames + 3) * T
+        driven = [int(i) for i in fm.driven]
+        inf = float("inf")
+        acc, turn, jump = [], [], []
+        for a in fm.leaders_of_followers:
+            if int(a) in driven and b.leader_speed is None:  # the profile is the leader's model
+                prof = fm.profiles[driven.index(int(a))]
+                acc.append(0.0 if b.leader_accel is None else float(b.leader_accel))
+                turn.append(prof.largest_turn_rate())
+                jump.append(prof.speed_jump(span))
+            elif int(a) in driven:  # a declared speed bound: the profile is one run of a leader that may do more
+                acc.append(inf if b.leader_accel is None else float(b.leader_accel))
+                turn.append(inf)
+                jump.append(acc[-1] * T)
+            else:
+                a_max = inf if lim.a_max is None else float(lim.a_max)
+                acc.append(a_max if b.leader_accel is None else float(b.leader_accel))
+                turn.append(inf if lim.omega_max is None else float(lim.omega_max))
+                jump.append(acc[-1] * T)
+            if b.leader_turn_rate is not None:
+                turn[-1] = float(b.leader_turn_rate)
+        return LeaderMotion(np.array(acc), np.array(turn), np.array(jump))
+
     def noise_bound_px(self) -> float:
         """The hard bound on the detector's error the certified law assumes (px, before quantization's half pixel):
         ``[bounds] noise_px``, else ``measurement.noise_max_px``, else 4 ``measurement.noise_px``."""
@@ -87,6 +122,7 @@ class Scenario:
             drift_bound=np.array([c.drift_bound_px_s for c in cs]) / fm.camera.focal,
             velocity_lag=np.array(lim.velocity_lag_s, float),
             leader_speed=self.leader_speed(),
+            leader_motion=self.leader_motion(),
             noise_bound_px=self.noise_bound_px(),
         )
 

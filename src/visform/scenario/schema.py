@@ -116,6 +116,10 @@ class BoundsConfig(_Model):
     the velocity loop's lag ``[limits]``."""
 
     leader_speed: NonNeg | None = None  # m/s, every leader; None: a driven leader's largest speed, else v_max
+    # the leader's motion (docs/certified.md, section 2a): None: a driven leader's profile (no acceleration besides
+    # its steps, its largest |omega|), a following leader's own limits.a_max and limits.omega_max
+    leader_accel: NonNeg | None = None  # m/s^2, every leader
+    leader_turn_rate: NonNeg | None = None  # rad/s, every leader
     noise_px: NonNeg | None = None  # hard bound on the detector's error, px; None: noise_max_px, else 4 noise_px
 
 

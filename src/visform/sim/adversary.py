@@ -16,7 +16,9 @@ camera on its axle, starting at the origin with heading 0; the leader's ball sit
    the state (``st["flags"]``);
 3. the frame is integrated in ``n_sub`` substeps: the follower's velocity loop is the first-order lag per channel
    (exact: :func:`visform.control.certified.lag_mean_k` over each substep, the arc of that mean velocity), the
-   leader moves at the adversary's velocity (``|v_l| <= leader_speed``, any heading, re-chosen every substep),
+   leader moves at the adversary's velocity (``|v_l| <= leader_speed``, any heading, re-chosen every substep;
+   with the leader's acceleration and turn rate bounded, a unicycle that turns and speeds up towards it as fast
+   as they allow, :func:`_bounded_leader_k`),
    and after each substep the true feature is measured against the law's funnel
    (:func:`visform.control.loop.law_funnel_k` at that time) and against the true image.
 
@@ -134,6 +136,7 @@ class Setup(NamedTuple):
     img: np.ndarray
     s0: tuple[float, float]
     speed: float
+    motion: tuple[float, float]  # the leader's acceleration (m/s^2) and turn-rate (rad/s) bounds; inf: free
     noise: tuple[float, float]
     velocity_lag: tuple[float, float]
     latency: int
@@ -169,6 +172,9 @@ class Kin(NamedTuple):
     qq: float
     r0: float  # its funnel ratios
     r1: float
+    lsp: float  # the leader's signed speed and heading (a unicycle, when its motion is bounded)
+    lth: float
+    lon: bool  # its velocity has been set (the first substep chooses it freely)
 
 
 class Stats(NamedTuple):
@@ -233,10 +239,30 @@ def _camera_k(p, setup, ring, k: int, kin, mode: int, frac) -> tuple[float, floa
 
 
 @kernel
-def _substep_k(p, img, kin, lead, cmd, lam_abs: float, lagc, dt: float, ts: float):
+def _bounded_leader_k(kin, vx: float, vy: float, motion, dt: float) -> tuple[float, float, float, float]:
+    """The leader as a unicycle within its bounds ``motion = (accel, turn rate)``: the velocity ``(vx, vy)`` the
+    adversary asks for, reached as far as a substep ``dt`` allows from the present speed and heading (forwards or
+    backwards, whichever turns less): ``(vx, vy, speed, heading)``. Free (the first substep, or no bounds): the
+    velocity asked for."""
+    want = math.sqrt(vx * vx + vy * vy)
+    th = math.atan2(vy, vx) if want > 0 else kin.lth
+    if not kin.lon or not (math.isfinite(motion[0]) and math.isfinite(motion[1])):
+        return vx, vy, want, th
+    d = (th - kin.lth + math.pi) % (2 * math.pi) - math.pi
+    sgn = 1.0
+    if abs(d) > 0.5 * math.pi:  # backwards turns less
+        d, sgn = d - math.copysign(math.pi, d), -1.0
+    heading = kin.lth + min(max(d, -motion[1] * dt), motion[1] * dt)
+    speed = min(max(sgn * want, kin.lsp - motion[0] * dt), kin.lsp + motion[0] * dt)
+    return speed * math.cos(heading), speed * math.sin(heading), speed, heading
+
+
+@kernel
+def _substep_k(p, img, kin, lead, cmd, lam_abs: float, lagc, dt: float, ts: float, motion):
     """One substep to time ``ts``: the follower on the arc of its lagged velocity's exact mean over it
     (``lagc``: :func:`visform.control.certified.lag_mean_k` and the decay per channel), the leader at the velocity its
-    ``lead`` asks for; ``(Kin, image ratio)`` at its end."""
+    ``lead`` asks for, within its ``motion`` bounds (:func:`_bounded_leader_k`); ``(Kin, image ratio)`` at its
+    end."""
     sp, sq = p["s_star"][0], p["s_star"][1]
     h, lam = p["h_sign"] / lam_abs, p["h_sign"] * lam_abs
     av, bv, aw, bw, ev, ew = lagc
@@ -244,6 +270,7 @@ def _substep_k(p, img, kin, lead, cmd, lam_abs: float, lagc, dt: float, ts: floa
     k = kin
     own = own_rate_k(k.pp, k.qq, lam * k.uav, k.uaw)
     vx, vy = _leader_velocity_k(lead, k.x, k.y, h, (k.pp - sp, k.qq - sq), (k.r0, k.r1), own, (k.c, k.sn))
+    vx, vy, lsp, lth = _bounded_leader_k(k, vx, vy, motion, dt)
     mv = (av * v + bv * k.uav) / dt
     mw = (aw * w + bw * k.uaw) / dt
     uav = v + (k.uav - v) * ev
@@ -253,7 +280,7 @@ def _substep_k(p, img, kin, lead, cmd, lam_abs: float, lagc, dt: float, ts: floa
     ly = k.ly + vy * dt
     c, sn = math.cos(fth), math.sin(fth)
     x, y, pp, qq, r0, r1, ri = _sight_k(p, img, h, lx, ly, fx, fy, c, sn, ts)
-    return Kin(fx, fy, fth, lx, ly, uav, uaw, c, sn, x, y, pp, qq, r0, r1), ri
+    return Kin(fx, fy, fth, lx, ly, uav, uaw, c, sn, x, y, pp, qq, r0, r1, lsp, lth, True), ri
 
 
 @kernel
@@ -299,7 +326,7 @@ def _start_k(p, setup, lam_abs: float):
     lo0, lo1, hi0, hi1 = law_funnel_k(p, 0.0)
     r0, r1 = funnel.ratio_k(pp - sp, lo0, hi0), funnel.ratio_k(qq - sq, lo1, hi1)
     ri = _image_ratio_k(setup.img, sp, sq, x, pp, qq)
-    kin = Kin(0.0, 0.0, 0.0, lx, ly, 0.0, 0.0, 1.0, 0.0, x, y, pp, qq, r0, r1)
+    kin = Kin(0.0, 0.0, 0.0, lx, ly, 0.0, 0.0, 1.0, 0.0, x, y, pp, qq, r0, r1, 0.0, 0.0, False)
     return kin, Stats(max(r0, r1), ri, -math.inf, -math.inf, max(r0, r1), math.nan, 0.0, ri >= 1.0, False, -1, 0, 0, 0)
 
 
@@ -342,7 +369,7 @@ def _run_k(p, s, setup, plan, b: int, ring, frames, res) -> None:
         fr, fi = -math.inf, -math.inf
         for i in range(setup.n_sub):  # 3. the frame, in substeps
             ts = t + (i + 1) * dt
-            kin, ri = _substep_k(p, setup.img, kin, lead, (step.v, step.omega), lam_abs, lagc, dt, ts)
+            kin, ri = _substep_k(p, setup.img, kin, lead, (step.v, step.omega), lam_abs, lagc, dt, ts, setup.motion)
             rr = max(kin.r0, kin.r1)
             fr, fi = max(fr, rr), max(fi, ri)
             stats = _track_k(stats, rr, ri, ts, covered, k < L)
@@ -367,12 +394,15 @@ class World:
     """What is true (the declared bounds by default; a mutant's world breaks one of them).
 
     ``image``: the true image ``(p_min, p_max, q_min, q_max)`` in normalized coordinates; ``noise_bound``: the
-    detector's error bound per coordinate (normalized); ``leader_speed`` (m/s); ``lam_range``: the interval of
-    ``|1/h|``; ``velocity_lag``: the plant's velocity lag (s, per channel); ``latency`` (frames)."""
+    detector's error bound per coordinate (normalized); ``leader_speed`` (m/s); ``leader_motion``: the leader's
+    acceleration (m/s^2) and turn-rate (rad/s) bounds (inf: it turns and changes speed at will; docs/certified.md,
+    section 2a); ``lam_range``: the interval of ``|1/h|``; ``velocity_lag``: the plant's velocity lag (s, per
+    channel); ``latency`` (frames)."""
 
     image: tuple[float, float, float, float]
     noise_bound: tuple[float, float]
     leader_speed: float
+    leader_motion: tuple[float, float]
     lam_range: tuple[float, float]
     velocity_lag: tuple[float, float]
     latency: int
@@ -385,7 +415,9 @@ class World:
         w: dict[str, Any] = dict(
             image=(float(s[0] - lo[0]), float(s[0] + hi[0]), float(s[1] - lo[1]), float(s[1] + hi[1])),
             noise_bound=(float(p["noise_bound"][0]), float(p["noise_bound"][1])),
-            leader_speed=float(p["leader_speed"]), lam_range=(float(p["lam_lo"]), float(p["lam_hi"])),
+            leader_speed=float(p["leader_speed"]),
+            leader_motion=(float(p["leader_accel"]), float(p["leader_turn_rate"])),
+            lam_range=(float(p["lam_lo"]), float(p["lam_hi"])),
             velocity_lag=(float(p["velocity_lag"][0]), float(p["velocity_lag"][1])), latency=int(p["latency"]))
         w.update(changes)
         return cls(**w)
@@ -537,6 +569,7 @@ class _Runner:
         frames = np.empty((n, N_FRAME_COLS))
         res = np.empty((len(cands), N_RES))
         setup = Setup(self.img, (float(self.s0[0]), float(self.s0[1])), float(w.leader_speed),
+                      (float(w.leader_motion[0]), float(w.leader_motion[1])),
                       (float(w.noise_bound[0]), float(w.noise_bound[1])),
                       (float(w.velocity_lag[0]), float(w.velocity_lag[1])), self.L, self.n_sub)
         args = (self.prm, self.st, setup, plan, self.ring, frames, res)
