@@ -89,9 +89,11 @@ class Formation:
         pairs = zip(self.followers, self.leaders_of_followers, strict=True)
         return [f"{self.names[j]}-{self.names[i]}" for i, j in pairs]
 
-    def driven_velocity(self, t: float) -> Array:
-        """``(v, omega)`` of the driven robots at time t, (R, 2)."""
-        return np.stack([p.at(t) for p in self.profiles]) if self.profiles else np.zeros((0, 2))
+    def driven_velocity(self, t: ArrayLike) -> Array:
+        """``(v, omega)`` of the driven robots at time t, (R, 2); at times t (...,): (..., R, 2)."""
+        if not self.profiles:
+            return np.zeros(np.shape(t) + (0, 2))
+        return np.stack([p.at(t) for p in self.profiles], axis=-2)
 
     def breakpoints(self, duration: float) -> Array:
         """Sorted times in ``(0, duration)`` where a driven robot's command jumps."""

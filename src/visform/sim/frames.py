@@ -133,7 +133,7 @@ def frame_schedule(formation: Formation, duration: float, frame_rate_hz: float, 
     n_frames = n_frames_of(duration, frame_rate_hz)
     breaks = formation.breakpoints(duration)
     R = len(formation.driven)
-    start, dts, drv, rec = [0], [], [], []
+    start, dts, mids, rec = [0], [], [], []  # mids: each moving piece's midpoint (NaN: no motion)
     k_out = 0
     for k in range(n_frames):
         t0 = k * T
@@ -143,7 +143,7 @@ def frame_schedule(formation: Formation, duration: float, frame_rate_hz: float, 
         tc = t0
         for tm in marks:
             dt = tm - tc if tm > tc else 0.0
-            drv.append(formation.driven_velocity(0.5 * (tc + tm)) if dt > 0 and R else np.zeros((R, 2)))
+            mids.append(0.5 * (tc + tm) if dt > 0 and R else np.nan)
             tc = tm if dt > 0 else tc
             dts.append(dt)
             if k_out < len(t_out) and abs(tm - t_out[k_out]) < 1e-9:
@@ -152,7 +152,11 @@ def frame_schedule(formation: Formation, duration: float, frame_rate_hz: float, 
             else:
                 rec.append(-1)
         start.append(len(dts))
-    return Schedule(np.array(start), np.array(dts), np.array(drv).reshape(len(dts), R, 2), np.array(rec))
+    mid = np.array(mids, float)
+    drv = np.zeros((len(dts), R, 2))
+    moving = ~np.isnan(mid)
+    drv[moving] = formation.driven_velocity(mid[moving])  # the profiles at every moving piece's midpoint at once
+    return Schedule(np.array(start), np.array(dts), drv, np.array(rec))
 
 
 def simulate_sampled(formation: Formation, loop: np.ndarray, poses0: Array, duration: float, *,
@@ -294,6 +298,9 @@ class FrameLoop:
         self.buffer: deque = deque([np.full((F, 2), np.nan)] * L, maxlen=L + 1)
         self.u, self.info, self.predicted = np.zeros((N, 2)), np.zeros((F, engine.N_INFO)), np.full((F, 2), np.nan)
         self.k = 0
+        # the schedule as Python numbers and the record's arrays, once (hold's per-piece overhead: a fast plant's)
+        self._pieces = (schedule.start.tolist(), schedule.dt.tolist(), schedule.record.tolist())
+        self._arrays = self.rec.arrays()
 
     @property
     def n_frames(self) -> int:
@@ -334,18 +341,19 @@ class FrameLoop:
         """The followers' commands ``cmd`` (F, 2) held over frame k's pieces on the plant; then frame k + 1."""
         if self.done:
             raise RuntimeError("the run is over")
-        sc, u, rec = self.schedule, self.u, self.rec
+        (start, dts, records), u, plant = self._pieces, self.u, self.plant
         u[self.fol] = cmd
-        poses, heading = self.plant.poses(), self.plant.heading()
-        for e in range(sc.start[self.k], sc.start[self.k + 1]):
-            if sc.dt[e] > 0:
-                u[self.driven] = sc.driven[e]
-                self.plant.advance(u, sc.dt[e])
-                poses, heading = self.plant.poses(), self.plant.heading()
-            r = sc.record[e]
+        poses, heading = plant.poses(), plant.heading()
+        for e in range(start[self.k], start[self.k + 1]):
+            if dts[e] > 0:
+                if len(self.driven):
+                    u[self.driven] = self.schedule.driven[e]
+                plant.advance(u, dts[e])
+                poses, heading = plant.poses(), plant.heading()
+            r = records[e]
             if r >= 0:
                 engine.sample_k(self.prm, self.h, self.tree, self.timeline, r, poses, heading, u, self.info,
-                                self.sensor, rec.acc, rec.arrays())
+                                self.sensor, self.rec.acc, self._arrays)
         self.k += 1
 
     def step(self) -> None:
@@ -459,7 +467,7 @@ def simulation_result(fm: Formation, prm: np.ndarray, t_out: Array, rec: Recordi
     n = len(t_out)
     cmd = rec.cmd[:n].copy()
     if len(fm.driven):  # the driven robots' commands at the output times themselves
-        cmd[:, fm.driven] = np.stack([fm.driven_velocity(t) for t in t_out])
+        cmd[:, fm.driven] = fm.driven_velocity(t_out)
     rel, info_ = rec.rel[:n], rec.info[:n]
     s = feature(rel, fm.height)
     lower, upper = law_funnel(prm, t_out[:, None])

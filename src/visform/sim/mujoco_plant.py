@@ -132,7 +132,12 @@ def model_xml(
 class MujocoPlant:
     """The robots in MuJoCo (a :class:`visform.sim.plant.Plant`): set unicycle commands, advance, read poses and
     MuJoCo's state, render a follower's camera. :meth:`place` puts the robots at given poses instead (MuJoCo's
-    renderer for another plant's robots: ``[sim] plant = "kinematic"`` with ``[measurement] source = "mujoco"``)."""
+    renderer for another plant's robots: ``[sim] plant = "kinematic"`` with ``[measurement] source = "mujoco"``).
+
+    The physics keeps the time it is given: :meth:`advance` steps ``TIMESTEP`` until MuJoCo's time is the sum of
+    the pieces held, to the nearest step (a piece of 3.3 ms, at 30 Hz, is not rounded up to 4 ms each time), in one
+    ``mj_step`` call per piece; the poses are read once per piece, into a new array (a caller may keep it). MuJoCo's
+    renderer is made on the first :meth:`render` (never for the geometric and rendered sources)."""
 
     def __init__(
         self, formation: Formation, poses0: Array, ball_radius: float, camera_height: float | None = None, scene=None
@@ -147,22 +152,37 @@ class MujocoPlant:
         )
         self.data = mujoco.MjData(self.model)
         mujoco.mj_forward(self.model, self.data)
-        self._bodies = [self.model.body(n).id for n in formation.names]
+        self._bodies = np.array([self.model.body(n).id for n in formation.names], np.intp)
+        self._ctrl = self.data.ctrl.reshape(len(formation.names), 2)  # a view: (left, right) per robot
+        self._ids: dict[tuple[str, str], int] = {}  # geom and camera ids by (kind, name)
+        self._held = 0.0  # the time held so far (s), which MuJoCo's steps follow
+        self._steps = 0
         self._renderer = None
+        self._read()
+
+    def _read(self) -> None:
+        """The poses and headings of the state now, into new arrays."""
+        R = self.data.xmat[self._bodies]  # (N, 9) rows of the chassis' rotation
+        poses = np.empty((len(self._bodies), 3))
+        poses[:, :2] = self.data.xpos[self._bodies, :2]
+        poses[:, 2] = np.arctan2(R[:, 3], R[:, 0])
+        heading = np.empty((len(self._bodies), 2))
+        set_heading_k(poses, heading)
+        self._poses, self._heading = poses, heading
+
+    def _id(self, kind: str, name: str) -> int:
+        key = (kind, name)
+        if key not in self._ids:
+            self._ids[key] = int(self.model.geom(name).id if kind == "geom" else self.model.camera(name).id)
+        return self._ids[key]
 
     def poses(self) -> Array:
         """(N, 3) ``x, y, theta`` of every robot's chassis."""
-        out = np.empty((len(self._bodies), 3))
-        for i, b in enumerate(self._bodies):
-            R = self.data.xmat[b].reshape(3, 3)
-            out[i] = (*self.data.xpos[b][:2], np.arctan2(R[1, 0], R[0, 0]))
-        return out
+        return self._poses
 
     def heading(self) -> Array:
         """(N, 2) the cosine and sine of every robot's heading."""
-        out = np.empty((len(self._bodies), 2))
-        set_heading_k(self.poses(), out)
-        return out
+        return self._heading
 
     def state(self) -> dict:
         """MuJoCo's state: time, joint positions and velocities, actuator controls (copies)."""
@@ -177,21 +197,25 @@ class MujocoPlant:
             self.data.qpos[adr:adr + 7] = (x, y, self.model.qpos0[adr + 2], np.cos(th / 2), 0.0, 0.0, np.sin(th / 2))
         self.data.qvel[:] = 0.0
         self._mj.mj_forward(self.model, self.data)
+        self._read()
 
     def advance(self, u: Array, dt: float) -> None:
         """Hold wheel speeds for unicycle commands ``u`` (N, 2) during ``dt`` s of physics."""
         v, w = u[:, 0], u[:, 1]
-        wl = (v - w * WHEEL_BASE / 2) / WHEEL_RADIUS
-        wr = (v + w * WHEEL_BASE / 2) / WHEEL_RADIUS
-        self.data.ctrl[:] = np.column_stack([wl, wr]).ravel()
-        for _ in range(max(int(round(dt / TIMESTEP)), 0)):
-            self._mj.mj_step(self.model, self.data)
+        self._ctrl[:, 0] = (v - w * WHEEL_BASE / 2) / WHEEL_RADIUS
+        self._ctrl[:, 1] = (v + w * WHEEL_BASE / 2) / WHEEL_RADIUS
+        self._held += max(float(dt), 0.0)
+        n = int(round(self._held / TIMESTEP)) - self._steps
+        if n > 0:
+            self._mj.mj_step(self.model, self.data, nstep=n)
+            self._steps += n
+            self._read()
 
     def ball_in_camera(self, follower_name: str, leader_name: str) -> Array:
         """The leader's ball centre in the follower's camera frame of (10) (X right, Y down, Z forward),
         from MuJoCo's state (the chassis' pitch and roll included)."""
-        b = self.data.geom_xpos[self.model.geom(f"{leader_name}_ball").id]
-        c = self.model.camera(f"{follower_name}_cam").id
+        b = self.data.geom_xpos[self._id("geom", f"{leader_name}_ball")]
+        c = self._id("camera", f"{follower_name}_cam")
         R = self.data.cam_xmat[c].reshape(3, 3)  # columns: camera x (right), y (up), z (backwards)
         p = R.T @ (b - self.data.cam_xpos[c])
         return np.array([p[0], -p[1], -p[2]])
@@ -201,5 +225,5 @@ class MujocoPlant:
         if self._renderer is None:
             cam = self.formation.camera
             self._renderer = self._mj.Renderer(self.model, cam.height, cam.width)
-        self._renderer.update_scene(self.data, camera=f"{follower_name}_cam")
+        self._renderer.update_scene(self.data, camera=self._id("camera", f"{follower_name}_cam"))
         return self._renderer.render()

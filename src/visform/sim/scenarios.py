@@ -79,6 +79,14 @@ def batch_key(scenario) -> tuple:
             plant_kind(sp.sim.plant, sp.measurement.source))
 
 
+def _compiled_pair(scenario) -> bool:
+    """Whether the scenario's plant and source run compiled (the kinematic plant, the geometric source)."""
+    from visform.sim.plant import plant_kind
+
+    sp = scenario.spec
+    return sp.measurement.source == "geometric" and plant_kind(sp.sim.plant, sp.measurement.source) == "kinematic"
+
+
 def _batch_measurement(scenarios):
     """One :class:`visform.sim.frames.MeasurementModel` for a batch: the per-run numbers as arrays."""
     from visform.sim.frames import MeasurementModel
@@ -110,6 +118,12 @@ def simulate_batch(scenarios, rngs=None, progress=None):
         raise ValueError("simulate_batch runs sampled-mode scenarios")
     s0 = scenarios[0]
     rngs = rngs or [run_generator(s) for s in scenarios]
+    if len(scenarios) > 1 and not _compiled_pair(s0):  # the frame loop: one run at a time, each with its own scene
+        done = []
+        for k, (s, g) in enumerate(zip(scenarios, rngs)):
+            part = None if progress is None else (lambda f, k=k: progress((k + f) / len(scenarios)))
+            done.extend(simulate_batch([s], [g], part))
+        return done
     return simulate_sampled_batch(
         formation_batch([s.formation for s in scenarios]), np.stack([s.loop_params() for s in scenarios]),
         np.stack([s.poses0 for s in scenarios]), s0.spec.duration, frame_rate_hz=s0.spec.sim.frame_rate_hz,

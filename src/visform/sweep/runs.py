@@ -192,7 +192,9 @@ def run_scenario(sweep: Sweep, index: int) -> tuple[scn.Scenario, np.random.Gene
         raise scn.ScenarioError([("--rerun", f"no run {index}: the sweep has runs 0..{sweep.total - 1}")])
     base_data = tomllib.loads(sweep.base_text)
     params, rng = draw_run(sweep, index, base_data)
-    s = scn.from_dict(scn.apply_overrides(base_data, [f"{k}={scn.toml_value(v)}" for k, v in params.items()]))
+    # the run's own seed in the scenario (visform.sim.run_generator gives ``rng``): its resolved file is the run
+    seeded = [f"sim.seed={sweep.seed}", f"sim.spawn_key=[{index}, 1]"]
+    s = scn.from_dict(scn.apply_overrides(base_data, [f"{k}={scn.toml_value(v)}" for k, v in params.items()] + seeded))
     return s, rng
 
 

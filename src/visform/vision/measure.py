@@ -209,16 +209,19 @@ class SceneMeasurement:
         return px, float(r), bool(inside)
 
     def source_of(self, pose: Array, viewer: int, center: Array, things: list[Thing]) -> tuple[str, int]:
-        """``(kind, owner or distractor index)`` of the object whose image centre is nearest ``center``."""
-        best, dist = ("none", -1), np.inf
-        for t in things:
-            if t.owner == viewer:
-                continue
-            c = t.center if t.shape != "cylinder" else t.center + [0, 0, t.size[1] / 2]
-            P = self.world.to_camera(pose, c)
-            if P[2] <= 0:
-                continue
-            d = np.hypot(*(self.camera.to_pixel(P[:2] / P[2]) - center))
-            if d < dist:
-                best, dist = (t.kind, t.owner if t.owner >= 0 else t.index), d
-        return best
+        """``(kind, owner or distractor index)`` of the object whose image centre is nearest ``center``
+        (the first of equals; ``("none", -1)`` when nothing is in front of the camera)."""
+        cand = [t for t in things if t.owner != viewer]
+        if not cand:
+            return ("none", -1)
+        C = np.array([t.center if t.shape != "cylinder" else t.center + [0, 0, t.size[1] / 2] for t in cand])
+        P = self.world.to_camera(pose, C)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            px = self.camera.to_pixel(P[:, :2] / P[:, 2:3])
+        d = np.hypot(px[:, 0] - center[0], px[:, 1] - center[1])
+        d = np.where((P[:, 2] > 0) & (d < np.inf), d, np.inf)
+        k = int(np.argmin(d))
+        if not d[k] < np.inf:
+            return ("none", -1)
+        t = cand[k]
+        return (t.kind, t.owner if t.owner >= 0 else t.index)

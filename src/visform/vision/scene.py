@@ -246,23 +246,11 @@ class World:
             return 0.0
         w = P / dist
         alpha = np.arcsin(R / dist)
-        u = np.cross(w, [0.0, 1.0, 0.0] if abs(w[1]) < 0.9 else [1.0, 0.0, 0.0])
-        u /= np.linalg.norm(u)
-        v = np.cross(w, u)
-        rays = [w]
-        k = n_rays // 3
-        for frac in (0.35, 0.65, 0.92):
-            a = frac * alpha
-            ang = np.linspace(0, 2 * np.pi, k, endpoint=False)
-            rays.extend(np.cos(a) * w + np.sin(a) * (np.cos(ang)[:, None] * u + np.sin(ang)[:, None] * v))
-        rays = np.array(rays)
-        o, dirs = self.ray_to_world(pose, rays)
-        t_ball = ray_hits(target, o, dirs)
-        hidden = np.zeros(len(rays), bool)
         others = [th for th in things if th is not target and th.owner != viewer]
         if not others:
             return 0.0
-        # only objects whose bounding sphere reaches into the ball's cone, and not wholly behind the ball
+        # only objects whose bounding sphere reaches into the ball's cone, and not wholly behind the ball (tested
+        # before any ray is made: most frames have none)
         C, rho = bounding_spheres(others)
         Q = self.to_camera(pose, C)
         dq = np.linalg.norm(Q, axis=1)
@@ -270,10 +258,59 @@ class World:
             ang = np.arccos(np.clip(Q @ w / np.maximum(dq, 1e-12), -1.0, 1.0))
             reach = np.where(dq > rho, np.arcsin(np.clip(rho / np.maximum(dq, 1e-12), 0.0, 1.0)), np.pi)
         near = (ang <= alpha + reach + 1e-9) & (dq - rho < dist)
+        for j in np.flatnonzero(near):  # a cylinder (a mast: long and thin) tested against the cone itself
+            t = others[j]
+            if t.shape == "cylinder":
+                A, B = self.to_camera(pose, t.center), self.to_camera(pose, t.center + [0.0, 0.0, t.size[1]])
+                near[j] = segment_may_enter_cone(A, B, t.size[0], w, alpha)
+        if not near.any():
+            return 0.0
+        u = np.cross(w, [0.0, 1.0, 0.0] if abs(w[1]) < 0.9 else [1.0, 0.0, 0.0])
+        u /= np.linalg.norm(u)
+        v = np.cross(w, u)
+        k = n_rays // 3
+        cos_a, sin_a = _ring(k)
+        rays = [w[None]]
+        for frac in (0.35, 0.65, 0.92):
+            a = frac * alpha
+            rays.append(np.cos(a) * w + np.sin(a) * (cos_a * u + sin_a * v))
+        rays = np.concatenate(rays)
+        o, dirs = self.ray_to_world(pose, rays)
+        t_ball = ray_hits(target, o, dirs)
+        hidden = np.zeros(len(rays), bool)
         for th, k in zip(others, near):
             if k:
                 hidden |= ray_hits(th, o, dirs) < t_ball - 1e-9
         return float(hidden.mean())
+
+
+def segment_may_enter_cone(A: Array, B: Array, r: float, w: Array, alpha: float) -> bool:
+    """Whether a cylinder of radius ``r`` around the segment ``A B`` can reach into the cone of half-angle ``alpha``
+    around the unit ``w`` (apex at the origin), conservatively (False only when it cannot).
+
+    A point X makes ``sin angle(X, w) = dist(X, line w) / |X|``; in the cylinder ``dist >= d - r`` with ``d`` the
+    segment's least distance to the line (a quadratic in the segment's parameter, its minimum clipped to [0, 1]) and
+    ``|X| <= max(|A|, |B|) + r``: when ``d - r > sin(alpha) (max(|A|, |B|) + r)`` no point is inside the cone."""
+    D = B - A
+    aw, dw = float(A @ w), float(D @ w)
+    qa = float(D @ D) - dw * dw
+    qb = float(A @ D) - aw * dw
+    s = min(max(-qb / qa, 0.0), 1.0) if qa > 1e-15 else 0.0
+    X = A + s * D
+    d = np.sqrt(max(float(X @ X) - float(X @ w) ** 2, 0.0))
+    far = max(float(np.sqrt(A @ A)), float(np.sqrt(B @ B))) + r
+    return bool(d - r <= np.sin(min(alpha + 1e-9, 0.5 * np.pi)) * far * (1 + 1e-9) + 1e-12)
+
+
+_RINGS: dict[int, tuple[Array, Array]] = {}
+
+
+def _ring(k: int) -> tuple[Array, Array]:
+    """The cosines and sines (k, 1) of k angles evenly around a circle (the rings of rays of occluded_fraction)."""
+    if k not in _RINGS:
+        ang = np.linspace(0, 2 * np.pi, k, endpoint=False)
+        _RINGS[k] = (np.cos(ang)[:, None], np.sin(ang)[:, None])
+    return _RINGS[k]
 
 
 def _subtract(interval: tuple[float, float], holes: list[tuple[float, float]]) -> list[tuple[float, float]]:
