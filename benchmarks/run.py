@@ -321,6 +321,45 @@ def bench_mujoco(n: int = 50) -> None:
           f"{1e3 * t_render / n:.1f} ms per 640 x 480 render")
 
 
+def bench_mujoco_rtf(repeat: int = 3) -> None:
+    """MuJoCo's physics at camera rate: one pair (paper_case1_hw, 50 Hz, its law) on the MuJoCo plant, real-time
+    factors (simulated s per wall s, median of ``repeat``; goals 50x geometric, 10x rendered) for each source, against
+    the kinematic plant with the same source through the same Python frame loop, in this process; MuJoCo's renderer
+    (37 ms a frame with Mesa's software EGL) once, for reference."""
+    import os
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        import mujoco  # noqa: F401
+    except ImportError:
+        print("mujoco real-time factors: skipped (pip install 'visform[mujoco]')")
+        return
+    from visform.sim import measurement_model, run_generator, simulate
+    from visform.sim.frames import simulate_sampled
+
+    def python_loop(s):  # the kinematic plant through FrameLoop (not the compiled loop): the same per-frame path
+        cfg = s.spec.sim
+        return simulate_sampled(s.formation, s.loop_params(), s.poses0, s.spec.duration,
+                                frame_rate_hz=cfg.frame_rate_hz, output_rate_hz=cfg.output_rate_hz,
+                                measurement=measurement_model(s), rng=run_generator(s), scene=s.scene(),
+                                plant=cfg.plant, compiled=False)
+
+    print(f"MuJoCo plant, one pair (paper_case1_hw, 50 Hz), real-time factor (median of {repeat}; goals: geometric "
+          ">= 50x, rendered >= 10x):")
+    for source, duration in (("geometric", 10.0), ("rendered", 2.0)):
+        sets = [f"measurement.source='{source}'", f"duration={duration}"]
+        mj = scn.load(ROOT / "scenarios" / "paper_case1_hw.toml", [*sets, "sim.plant='mujoco'"])
+        kin = scn.load(ROOT / "scenarios" / "paper_case1_hw.toml", [*sets, "sim.plant='kinematic'"])
+        simulate(scn.load(ROOT / "scenarios" / "paper_case1_hw.toml", [*sets[:1], "duration=0.2", "sim.plant='mujoco'"]))
+        t_mj, _ = median_time(lambda s=mj: simulate(s), repeat)
+        t_kin, _ = median_time(lambda s=kin: python_loop(s), repeat)
+        print(f"  {source:9s}: {duration / t_mj:6.1f}x real time on MuJoCo ({1e3 * t_mj / (50 * duration):.2f} ms a "
+              f"frame), kinematic plant {duration / t_kin:6.1f}x; ratio MuJoCo / kinematic {t_mj / t_kin:.2f}x")
+    s = scn.load(ROOT / "scenarios" / "paper_case1_hw.toml", ["measurement.source='mujoco'", "duration=0.5"])
+    t_ref, _ = median_time(lambda: simulate(s), 1)
+    print(f"  mujoco   : {0.5 / t_ref:6.1f}x real time with MuJoCo's renderer (reference, one run of 0.5 s)")
+
+
 def _sweep_file(d: Path, runs: int, engine: str, law: str = "sampled") -> Path:
     """Fig. 5 at 50 Hz (0.5 px noise, quantized, one frame of latency), every follower's start perturbed; ``law``
     for every follower (the certified law: h in [0.05, 1] certifies no frame there, so every frame tries every
@@ -427,6 +466,7 @@ elif __name__ == "__main__":
     bench_sweep_fresh()
     bench_vision()
     bench_mujoco()
+    bench_mujoco_rtf()
     bench_fig5()
     bench_scaling()
     bench_sampled()
