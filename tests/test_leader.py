@@ -144,8 +144,6 @@ law = "certified"
 rho_inf_px = 15.0
 decay = 0.5
 height_bounds = {hb}
-[bounds]
-leader_speed = 0.8
 [[robots]]
 name = "L"
 pose = [0.0, 0.0, 0.0]

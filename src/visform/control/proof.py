@@ -31,6 +31,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from visform import funnel
 from visform.control.certified import (
     cert_funnel_k,
     certify_box_k,
@@ -359,6 +360,8 @@ class Verdict:
     max_frame_period_s: float | None = None  # the largest frame period (latency in frames kept) at which it holds
     latency_frames: int = 0
     max_latency_frames: int | None = None  # the largest latency (frame period kept) at which it holds
+    floor_px: float = 0.0  # the funnel's floor rho_inf (px, the larger coordinate's)
+    min_floor_px: float | None = None  # the smallest floor (px, both coordinates scaled) at which it holds
     bounds: dict = field(default_factory=dict)  # the declared bounds it was computed for
     cells: int = 0  # cells of the proof's step 3 evaluated
     smallest_cell_px: float | None = None  # the smallest cell of box centres the proof split down to (px)
@@ -522,6 +525,30 @@ def _largest_period(prm: np.ndarray, s0, duration: float, min_size: float) -> fl
     return lo
 
 
+def _smallest_floor(prm: np.ndarray, s0, duration: float, min_size: float) -> float | None:
+    """The smallest funnel floor ``rho_inf`` (both coordinates scaled alike, everything else kept) at which
+    :func:`check` holds, searched by bisection between the declared floor and 0.95 of the nearest image edge's
+    distance from the target (normalized units, the larger coordinate; None: not even there)."""
+    rho = np.ravel(prm["rho_inf"]).astype(float)
+    C = np.minimum(np.ravel(prm["C_lo"]), np.ravel(prm["C_hi"])).astype(float)
+
+    def holds(f: float) -> bool:
+        r = rho * f
+        return check(_with(prm, rho_inf=r, rho_floor=funnel.rho_floor(r, prm["C_lo"][0], prm["C_hi"][0])), s0,
+                     duration, min_size)[0]
+
+    top = float(0.95 * np.min(C / rho))
+    if holds(1.0):
+        return float(rho.max())
+    if not top > 1.0 or not holds(top):
+        return None
+    lo, hi = 1.0, top
+    for _ in range(8):
+        mid = math.sqrt(lo * hi)
+        lo, hi = (lo, mid) if holds(mid) else (mid, hi)
+    return float(rho.max() * hi)
+
+
 def _largest_latency(prm: np.ndarray, s0, duration: float, min_size: float, up_to: int = 10) -> int | None:
     best = None
     for L in range(up_to + 1):
@@ -561,7 +588,8 @@ def certify(scenario, analyse: bool = True) -> list[Verdict]:
             "velocity_lag_s": [float(x) for x in prm["velocity_lag"][0]],
         }
         v = Verdict(name, leader, scenario.controllers[j].law, False, frame_period_s=float(prm["frame_period"][0]),
-                    latency_frames=int(prm["latency"][0]), bounds=bounds)
+                    latency_frames=int(prm["latency"][0]), bounds=bounds,
+                    floor_px=float(np.max(prm["rho_inf"][0])) * float(fm.camera.fx))
         unbounded = [k for k, x in (("bounds.leader_speed", prm["leader_speed"][0]), ("limits.v_max", prm["v_max"][0]),
                                     ("limits.omega_max", prm["omega_max"][0])) if not math.isfinite(x)]
         if unbounded:
@@ -585,12 +613,20 @@ def certify(scenario, analyse: bool = True) -> list[Verdict]:
         if not analyse:
             out.append(v)
             continue
-        if not v.holds:
-            v.breaks, v.breaks_together = _breaking(prm, 1.0 / float(fm.height[j]), s0, duration, min_size)
-        v.max_frame_period_s = _largest_period(prm, s0, duration, min_size)
-        v.max_latency_frames = _largest_latency(prm, s0, duration, min_size)
+        _analyse(v, prm, 1.0 / float(fm.height[j]), s0, duration, min_size, float(fm.camera.fx))
         out.append(v)
     return out
+
+
+def _analyse(v: Verdict, prm: np.ndarray, lam_true: float, s0, duration: float, min_size: float, fx: float) -> None:
+    """:func:`certify`'s analysis into ``v``: the bounds that break it, the largest frame period and latency and the
+    smallest funnel floor at which it holds (``fx``: the focal length, px)."""
+    if not v.holds:
+        v.breaks, v.breaks_together = _breaking(prm, lam_true, s0, duration, min_size)
+    v.max_frame_period_s = _largest_period(prm, s0, duration, min_size)
+    v.max_latency_frames = _largest_latency(prm, s0, duration, min_size)
+    floor = _smallest_floor(prm, s0, duration, min_size)
+    v.min_floor_px = None if floor is None else floor * fx
 
 
 def _json_float(x) -> float | None:
@@ -619,6 +655,10 @@ def verdict_line(v: Verdict) -> str:
         line += f"; not at any frame period down to {1e3 * v.frame_period_s / 64:.3g} ms"
     if v.max_latency_frames is not None:
         line += f"; largest latency {v.max_latency_frames} frame(s) (now {v.latency_frames})"
+    if v.min_floor_px is not None and not v.holds:
+        line += f"; holds with a funnel floor of {v.min_floor_px:.3g} px (now {v.floor_px:.3g} px)"
+    elif not v.holds and v.fails_at_s is not None:
+        line += f"; not at any funnel floor up to the image's edge (now {v.floor_px:.3g} px)"
     return line
 
 
