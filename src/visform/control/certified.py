@@ -8,7 +8,7 @@ the velocity loop's first-order lag.
 * (C1) A set-membership estimate: a box that contains the true feature at the present frame, the
   measurement's box ``z +- n`` (``n`` the declared error bound) carried from its capture time to
   the present through the commands sent since (:func:`propagate_box_k`), intersected with the
-  previous frame's box carried one frame (:func:`frame_reach_k` gives both). An empty
+  previous frame's box carried one frame (:func:`frame_terms_k` gives both). An empty
   intersection means a declared bound is wrong: counted (``inconsistent``), the measurement's
   box kept.
 * (C2) A validated one-frame enclosure: for a box ``E`` of the feature at ``t_k`` and any
@@ -18,7 +18,10 @@ the velocity loop's first-order lag.
       e(t) in (E - s*) + (t/T) Lin(u, lam) + [-R, R]                                      (C2)
 
   with ``Lin`` linear in ``u`` and in ``lam``, and ``R`` independent of ``u``
-  (:func:`frame_reach_k`).
+  (:func:`frame_terms_k`).
+* The leader (docs/certified.md, section 2a; control/leader.py): its term of (14) bounded over a box of
+  ``u = w / h`` (L1) that the observer (L3)-(L4) narrows from the track of the ball (:func:`observe_capture_k`)
+  when the leader's acceleration and turn rate are bounded (L2); else the speed bound, in every direction.
 * (C3) The certificate: a command is certified when, for both ends of the ``1/h`` interval,
   the end box widened by ``2 R`` lies in the funnel at ``t_{k+2}`` (so the next frame's start
   condition holds), and the frame's start condition ``E - s* +- R`` in the funnel at ``t_{k+1}``

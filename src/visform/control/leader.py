@@ -10,10 +10,11 @@ jumps ``J`` of a stepped profile or of a rate-limited follower's held commands, 
     u' = lam b - omega (-u_y, u_x),    |b| <= sqrt(A^2 + (V Omega)^2)                                     (L2)
 
 and ``|u_i(t) - u_i(t')| <= rho(|t - t'|) = |t - t'| (lam_hi |b| + |omega| lam_hi V) + lam_hi J``. The observer
-(:func:`observe_k`) bounds ``u`` at the present frame from the (C1) boxes of the last ``N_OBS`` frames and the
-follower's own moves between them: every window of ``m`` frames gives a box (L3), their intersection with the
-last frame's box carried a frame (L4) is the estimate. Every step is an interval enclosure, so the estimate
-contains the true ``u`` whenever the declared bounds hold.
+(:func:`observe_k`) bounds ``u`` at the last capture from the boxes of the feature at the last ``N_OBS + 1``
+captures (the measurement's ``z +- n`` intersected with the last capture's box carried a frame,
+:func:`visform.control.certified.observe_capture_k`) and the follower's own moves between them: every window of
+``m`` frames gives a box (L3), their intersection with the last frame's box carried a frame (L4) is the estimate.
+Every step is an interval enclosure, so the estimate contains the true ``u`` whenever the declared bounds hold.
 
 Scalar kernels on one follower's :data:`~visform.control.records.PARAMS` record and its state.
 """
@@ -25,7 +26,7 @@ import math
 from visform.control.records import N_OBS
 from visform.jit import kernel
 
-__all__ = ["N_OBS"]  # frames of (C1) boxes the observer keeps (records.state_dtype): windows of 1 to N_OBS frames
+__all__ = ["N_OBS"]  # frames of boxes the observer keeps (records.state_dtype): windows of 1 to N_OBS frames
 ROUND_REL, ROUND_ABS = 1e-9, 1e-13  # outward rounding of every bound (outward_k)
 
 
@@ -161,7 +162,7 @@ def record_k(st, box, own, enc, wm: float) -> None:
 
 @kernel
 def window_k(prm, st, m: int, ux, uy) -> tuple[float, float, float, float]:
-    """(L3): the box of ``u`` at the present frame from the window of the last ``m`` frames, intersected with
+    """(L3): the box of ``u`` at the last capture from the window of the last ``m`` frames, intersected with
     ``ux, uy`` (ranges). Over the window, ``s_k - s_{k-m} - own moves = int D(s) u dt`` with ``D = -[[pq, q],
     [q^2, 0]]`` of (L1); ``int D(s(t)) dt = m T Dbar``, ``Dbar`` in ``D``'s ranges over the frames' enclosures, and
     ``|int D (u - u_k)| <= |D|max int rho``. The ``q`` row gives ``u_x``, then the ``p`` row ``u_y``."""
@@ -196,7 +197,7 @@ def window_k(prm, st, m: int, ux, uy) -> tuple[float, float, float, float]:
 
 @kernel
 def observe_k(prm, st) -> bool:
-    """(L4): the observer's box of ``u`` at the present frame into ``st["ubox"]``: the last frame's box carried a
+    """(L4): the observer's box of ``u`` at the last capture into ``st["ubox"]``: the last frame's box carried a
     frame (``rho(T)``), intersected with every window of (L3) the kept frames allow. False when the intersection
     is empty (a declared bound on the leader does not hold): the observer is reset to the prior."""
     n = st["obs_n"]

@@ -219,10 +219,10 @@ def state_dtype(latency: int) -> np.dtype:
         ("box_on", "?"),  # the box exists
         ("flags", "i8"),  # this frame's certificate flags (control.certified)
         ("lp", "f8", (12, 3)),  # scratch: the half-planes of (C3)
-        # the leader's observer (L3)-(L4), control/leader.py: the last N_OBS + 1 boxes, newest last
-        ("ubox", "f8", (4,)),  # the box of u = w / h at the present frame (ux_lo, ux_hi, uy_lo, uy_hi)
+        # the leader's observer (L3)-(L4), control/leader.py: the last N_OBS + 1 captures' boxes, newest last
+        ("ubox", "f8", (4,)),  # the box of u = w / h at the last capture (ux_lo, ux_hi, uy_lo, uy_hi)
         ("obs_n", "i8"),  # boxes kept (0: none, the prior)
-        ("obs_box", "f8", (N_OBS + 1, 4)),  # the (C1) boxes of the present feature, (p_lo, p_hi, q_lo, q_hi)
+        ("obs_box", "f8", (N_OBS + 1, 4)),  # the feature's box at each capture, (p_lo, p_hi, q_lo, q_hi)
         ("obs_own", "f8", (N_OBS, 4)),  # each frame's own move between them
         ("obs_enc", "f8", (N_OBS, 4)),  # each frame's enclosure
         ("obs_wm", "f8", (N_OBS,)),  # each frame's bound on |omega_a|
