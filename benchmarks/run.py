@@ -171,6 +171,7 @@ def bench_follower(n: int = 20_000) -> None:
     # "observer": the certified law with the leader's acceleration and turn rate bounded (docs/certified.md, 2a)
     laws = {"paper": {}, "sampled": {}, "ibvs": {}, "certified": cert,
             "observer": dict(cert, law="certified", leader_motion=LeaderMotion(1.0, 1.0, 0.02))}
+    times: dict[str, float] = {}
     for law, extra in laws.items():
         extra = dict(extra)
         ctrl = Follower.from_desired_pixel(cam, (474.0, 32.1), h_sign=-1, law=extra.pop("law", law),
@@ -183,7 +184,11 @@ def bench_follower(n: int = 20_000) -> None:
 
         loop()
         t, _ = median_time(loop, 3)
+        times[law] = t
         print(f"  {law:8s}: {1e6 * t / n:6.2f} us per call, ratio reference / visform {t_ref / t:5.2f}x")
+    extra_us = 1e6 * (times["observer"] - times["certified"]) / n
+    print(f"  the leader's observer's own cost (observer - certified): {extra_us:+6.2f} us a frame, ratio observer / "
+          f"certified {times['observer'] / times['certified']:5.2f}x")
 
 
 def bench_law_kernel(n: int = 1_000_000, repeat: int = 9) -> None:
