@@ -345,3 +345,37 @@ def test_summary_plots_of_a_large_grid_stay_a_readable_size(tmp_path):
     joint = [r for r in rows if " x " in r["parameter"]]
     h, w = mpimg.imread(io.BytesIO(_violation_plot(joint[0]["parameter"], joint))).shape[:2]
     assert w <= 1200 and h <= 500, (w, h)
+
+
+def test_a_drawn_leader_path_stays_in_its_bounds_and_sets_the_leaders_bounds(tmp_path):
+    """``path = {...}`` (sweeps/leader_observer_soundness.toml): each run's table is a function of its seed, its
+    speeds, steps, holds and turn rates stay within the spec, and the scenario built from it bounds F1's leader by
+    the table (its largest turn rate, its steps: docs/certified.md, section 2a)."""
+    from visform.sweep.seeding import draw_run
+
+    spec = sw.load_sweep(ROOT / "sweeps" / "leader_observer_soundness.toml")
+    path = spec.random["robots[0].velocity"]["path"]
+    from visform._compat import tomllib
+
+    base = tomllib.loads(spec.base_text)
+    for i in np.random.default_rng().integers(0, spec.runs, 5):
+        params, _ = draw_run(spec, int(i), base)
+        again, _ = draw_run(spec, int(i), base)
+        table = np.array(params["robots[0].velocity"])
+        assert params == again
+        t, v, w = table.T
+        hold = np.diff(t)
+        assert t[0] == 0 and t[-1] < path["duration"] and (hold >= 0.2 - 1e-6).all() and (hold <= 0.6 + 1e-6).all()
+        assert (v >= 0.05 - 1e-9).all() and (v <= 0.45 + 1e-9).all() and (np.abs(np.diff(v)) <= 0.05 + 1e-6).all()
+        assert (np.abs(w) <= 0.6 + 1e-9).all()
+        s = scn.from_dict(scn.apply_overrides(base, [f"robots[0].velocity={scn.toml_value(table.tolist())}"]))
+        m = s.leader_motion()
+        assert m.turn_rate[0] == pytest.approx(np.abs(w).max()) and m.accel[0] == 0.0
+        assert 0 < m.jump[0] <= 0.05 * (1 + 0.5 / 0.2) + 1e-6  # at most a step per 0.2 s hold within the span
+        assert m.accel[1] == 2.0 and m.turn_rate[1] == 1.5  # F2's leader F1: its own limits
+    bad = tmp_path / "bad.toml"
+    bad.write_text(f'name = "x"\nbase = "{ROOT / "scenarios" / "leader_observer.toml"}"\n[random]\n'
+                   '"robots[0].velocity" = { path = { duration = 5.0, speed = [0.4, 0.1], speed_step = 0.05, '
+                   'turn_rate = 0.6, hold_s = [0.2, 0.6] } }\n')
+    with pytest.raises(sw.scn.ScenarioError, match=r"speed = \[lo, hi\] needs lo <= hi"):
+        sw.load_sweep(bad)

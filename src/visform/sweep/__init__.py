@@ -18,6 +18,8 @@ A sweep file (TOML)::
     [random]                                     # drawn per run
     "robots[1].pose" = { perturb = [0.1, 0.1, 0.05] }   # base + U(-a, a) per component
     "robots[1].height" = { uniform = [-0.3, -0.24] }    # also: normal = [mu, sigma], choice = [...]
+    "robots[0].velocity" = { path = { duration = 20.0, speed = [0.05, 0.45], speed_step = 0.05,
+                                      turn_rate = 0.6, hold_s = [0.2, 0.6] } }   # a driven robot's random table
 
 A key is a scenario key as ``--set`` takes it, written without spaces around it, in ``[grid]`` or in
 ``[random]``, not both; each is checked against the base scenario before the first run.

@@ -36,6 +36,8 @@ def draw_value(key: str, dist: dict[str, Any], base_data: dict, rng: np.random.G
         return float(rng.normal(arg[0], arg[1]))
     if kind == "choice":
         return arg[int(rng.integers(len(arg)))]
+    if kind == "path":
+        return draw_path(arg, rng)
     try:  # perturb
         base = np.asarray(scn.get_key(base_data, key), float)
     except (KeyError, IndexError, TypeError):
@@ -47,6 +49,19 @@ def draw_value(key: str, dist: dict[str, Any], base_data: dict, rng: np.random.G
         raise scn.ScenarioError([(key, f"perturb has {a.size} amplitude(s) for a value of shape {base.shape}")])
     out = base + rng.uniform(-1, 1, base.shape) * a
     return out.tolist() if out.ndim else float(out)
+
+
+def draw_path(spec: dict[str, Any], rng: np.random.Generator) -> list[list[float]]:
+    """A driven robot's random ``velocity`` table ``[[t, v, omega], ...]`` (:class:`visform.sweep.spec.PathSpec`):
+    from a speed uniform in ``speed``, each row held a time uniform in ``hold_s``, the speed stepping by a uniform
+    ``+-speed_step`` (clipped into ``speed``), the turn rate uniform in ``+-turn_rate``."""
+    lo, hi = spec["speed"]
+    t, v, rows = 0.0, float(rng.uniform(lo, hi)), []
+    while t < spec["duration"]:
+        rows.append([round(t, 6), round(v, 6), round(float(rng.uniform(-1, 1)) * spec["turn_rate"], 6)])
+        t += float(rng.uniform(*spec["hold_s"]))
+        v = float(np.clip(v + rng.uniform(-1, 1) * spec["speed_step"], lo, hi))
+    return rows
 
 
 def draw_run(sweep: Seeded, index: int, base_data: dict) -> tuple[dict[str, Any], np.random.Generator]:

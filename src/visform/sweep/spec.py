@@ -43,20 +43,46 @@ class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
 
+Pos = Annotated[float, Strict(), Field(gt=0)]
+
+
+class PathSpec(_Model):
+    """A driven leader's random path (a ``velocity`` table, :func:`visform.sweep.seeding.draw_path`): speeds in
+    ``speed = [lo, hi]`` (m/s), each held ``hold_s = [lo, hi]`` (s, uniform), stepping by at most ``speed_step``
+    (m/s), turn rates uniform in ``+-turn_rate`` (rad/s), to ``duration`` (s). The certified law's leader bounds
+    then follow from the table (docs/certified.md, section 2a) unless the base declares them."""
+
+    duration: Pos
+    speed: Annotated[tuple[NonNeg, NonNeg], Strict(False)]
+    speed_step: NonNeg
+    turn_rate: NonNeg
+    hold_s: Annotated[tuple[Pos, Pos], Strict(False)]
+
+    @model_validator(mode="after")
+    def _ordered(self) -> PathSpec:
+        for k in ("speed", "hold_s"):
+            lo, hi = getattr(self, k)
+            if not lo <= hi:
+                raise ValueError(f"{k} = [lo, hi] needs lo <= hi, got {[lo, hi]}")
+        return self
+
+
 class Distribution(_Model):
-    """One of ``uniform = [lo, hi]``, ``normal = [mu, sigma]``, ``choice = [...]``, ``perturb = a | [a, ...]``."""
+    """One of ``uniform = [lo, hi]``, ``normal = [mu, sigma]``, ``choice = [...]``, ``perturb = a | [a, ...]``,
+    ``path = {...}`` (:class:`PathSpec`, for a driven robot's ``velocity``)."""
 
     uniform: Annotated[tuple[Fin, Fin], Strict(False)] | None = None
     normal: Annotated[tuple[Fin, NonNeg], Strict(False)] | None = None
     choice: Annotated[list[Value], Field(min_length=1)] | None = None
     perturb: NonNeg | Annotated[list[NonNeg], Field(min_length=1)] | None = None
+    path: PathSpec | None = None
 
     @model_validator(mode="after")
     def _one(self) -> Distribution:
         given = [k for k in type(self).model_fields if getattr(self, k) is not None]
         if len(given) != 1:
             raise ValueError("give exactly one of uniform = [lo, hi], normal = [mu, sigma], choice = [...], "
-                             f"perturb = [a, ...] (got {', '.join(given) or 'none'})")
+                             f"perturb = [a, ...], path = {{...}} (got {', '.join(given) or 'none'})")
         if self.uniform is not None and not self.uniform[0] <= self.uniform[1]:
             raise ValueError(f"uniform = [lo, hi] needs lo <= hi, got {list(self.uniform)}")
         return self
@@ -67,7 +93,8 @@ class Distribution(_Model):
 
     @property
     def arg(self) -> Any:
-        return getattr(self, self.kind)
+        a = getattr(self, self.kind)
+        return a.model_dump() if isinstance(a, BaseModel) else a  # a path as plain data (the manifest is JSON)
 
 
 class SweepFile(_Model):
@@ -145,7 +172,7 @@ def _spec(d: dict[str, Any]) -> SweepFile:
             if loc[0] == "random" and len(loc) >= 2 and e["type"] in ("extra_forbidden", "model_type", "dict_type"):
                 hint = did_you_mean(last, list(Distribution.model_fields)) if len(loc) > 2 else ""
                 problems.append((loc_str(loc[:2]), "give one of uniform = [lo, hi], normal = [mu, sigma], "
-                                 f"choice = [...], perturb = [a, ...]{hint}"))
+                                 f"choice = [...], perturb = [a, ...], path = {{...}}{hint}"))
                 continue
             if e["type"] == "extra_forbidden":
                 model = Distribution if len(loc) > 1 and loc[0] == "random" else SweepFile

@@ -60,8 +60,9 @@ def summarize(results: Path, sweep: Sweep) -> list[dict[str, Any]]:
 
 def _compared_keys(sweep: Sweep) -> list[str]:
     """The swept keys a summary compares: a one-value grid key (a setting held fixed across the sweep) has nothing
-    to compare, nor has a perturbation (of a start pose, say)."""
-    return [k for k, v in sweep.grid.items() if len(v) > 1] + [k for k, d in sweep.random.items() if "perturb" not in d]
+    to compare, nor has a perturbation (of a start pose, say) or a drawn path (a table, not a number)."""
+    return [k for k, v in sweep.grid.items() if len(v) > 1] + [k for k, d in sweep.random.items()
+                                                               if "perturb" not in d and "path" not in d]
 
 
 def _key_groups(sweep: Sweep, key: str, col: np.ndarray) -> Iterator[tuple[str, np.ndarray]]:
