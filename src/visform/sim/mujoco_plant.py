@@ -1,7 +1,8 @@
 """MuJoCo physics for the sampled loop (``[measurement] source = "mujoco"``, extra ``mujoco``).
 
-Every robot is a two-wheeled differential-drive body (chassis, two wheels on hinge joints
-driven by velocity actuators, two frictionless casters) on a checkered floor, with the visual
+Every robot is a two-wheeled differential-drive body (:class:`RobotModel`: a chassis resting on its two
+wheels and a rear ball caster, the wheels on hinge joints driven by torque-limited velocity servos, the
+casters frictionless, a front anti-tip caster just above the floor) on a checkered floor, with the visual
 body of :class:`visform.vision.scene.World` (a box, a mast, a camera head); every robot carries
 its ball (the scene's colour, orange by default), every follower a camera with the scenario's
 intrinsics, and the scene's distractors stand on the floor. The cameras see each other. A unicycle
@@ -16,6 +17,8 @@ pair's h must agree with one ball height per leader.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from visform.camera import Camera
@@ -25,7 +28,8 @@ from visform.sim.engine import set_heading_k
 from visform.vision import require_mujoco
 from visform.vision.scene import SceneConfig, World, ball_heights, camera_height_for
 
-__all__ = ["MujocoPlant", "ball_heights", "camera_height_for", "import_mujoco", "model_xml"]
+__all__ = ["ROBOT", "TIMESTEP", "MujocoPlant", "RobotModel", "ball_heights", "camera_height_for", "import_mujoco",
+           "model_xml"]
 
 WHEEL_RADIUS = 0.035
 WHEEL_BASE = 0.18
@@ -56,23 +60,76 @@ def _visual_geom(t, origin_z: float = 0.0, name: str = "") -> str:
     return f'<geom{nm} type="cylinder" size="{r} {h / 2}" pos="{x} {y} {z + h / 2 - origin_z}" {common}/>'
 
 
-def _robot_body(i: int, name: str, pose: Array, parts_at_origin, camera_height: float | None, fovy: float) -> str:
-    """The MJCF body of robot ``name`` at ``pose``: chassis, casters, two driven wheels, its visual parts
-    (``parts_at_origin``, scene Things built at the origin), and with ``camera_height`` its camera."""
+class RobotModel(NamedTuple):
+    """The physical robot every body is (SI units; docs/plants.md, "The MuJoCo model"): a TurtleBot-like
+    differential drive, two driven wheels on the axle (the body's origin, ``WHEEL_RADIUS`` above the floor,
+    ``WHEEL_BASE`` apart), a rear ball caster on the floor and a front anti-tip caster just above it.
+
+    - ``chassis_mass`` at ``com`` (from the axle's midpoint: behind it, towards the rear caster, as a TurtleBot3
+      Burger's base at 40 % of the way to its caster), ``chassis_inertia`` the principal moments of the chassis box
+      (0.18 x 0.14 x 0.05 m, 2 kg): the robot rests on three points (two wheels, the rear caster), so it stands
+      level and does not rock; it tips forward only under a deceleration above g |com_x| / (r + com_z) = 4.5 m/s^2,
+      which its motors cannot give (3.6 m/s^2 at most), and the front caster (``caster_gap`` above the floor) then
+      catches it.
+    - the casters are frictionless ball casters (a contact with only a normal force, ``condim = 1``, taking
+      precedence over the floor's friction): a free-rolling ball carries weight and no tangential force.
+    - each wheel: ``wheel_mass``; its collision shape is a sphere of the wheel's radius (a single contact point, as
+      a tyre's narrow patch: a cylinder touches the floor along its two rims, which scrub in a turn), drawn as a
+      cylinder; ``wheel_friction`` rubber on a floor; ``wheel_armature`` the gear motor's rotor inertia seen at the
+      wheel (a rotor of 1.6e-7 kg m^2 behind an 80:1 gearbox: J N^2 = 1e-3 kg m^2), ``wheel_damping`` its viscous
+      friction (N m s/rad).
+    - each wheel's motor: a velocity servo of gain ``kv`` (N m s/rad), torque up to ``torque`` (N m), wheel speed
+      command up to ``wheel_speed`` (rad/s)."""
+
+    chassis_mass: float = 2.0
+    com: tuple[float, float, float] = (-0.03, 0.0, 0.03)
+    chassis_inertia: tuple[float, float, float] = (0.0037, 0.0058, 0.0087)
+    wheel_mass: float = 0.15
+    wheel_friction: float = 1.0
+    wheel_armature: float = 1e-3
+    wheel_damping: float = 1e-3
+    caster_x: tuple[float, float] = (-0.075, 0.075)  # rear, front (m, from the axle)
+    caster_gap: tuple[float, float] = (0.0, 0.003)  # each caster's bottom above the floor at rest (m)
+    caster_radius: float = 0.015
+    kv: float = 0.5
+    torque: float = 0.25
+    wheel_speed: float = 60.0
+
+
+ROBOT = RobotModel()
+
+
+def _wheel(name: str, side: str, y: float, m: RobotModel) -> str:
+    """A driven wheel: its hinge (armature, damping), a collision sphere of radius ``WHEEL_RADIUS`` (hidden, group
+    3), the visual cylinder."""
+    return (
+        f'<body name="{name}_w{side}" pos="0 {y} 0"><joint name="{name}_j{side}" type="hinge" axis="0 1 0" '
+        f'damping="{m.wheel_damping}" armature="{m.wheel_armature}"/>'
+        f'<geom type="sphere" size="{WHEEL_RADIUS}" friction="{m.wheel_friction} 0.01 0.0001" mass="{m.wheel_mass}" '
+        f'group="3" rgba=".1 .1 .1 0"/>'
+        f'<geom type="cylinder" size="{WHEEL_RADIUS} 0.012" euler="90 0 0" contype="0" conaffinity="0" mass="0" '
+        f'rgba=".1 .1 .1 1"/></body>'
+    )
+
+
+def _robot_body(i: int, name: str, pose: Array, parts_at_origin, camera_height: float | None, fovy: float,
+                m: RobotModel = ROBOT) -> str:
+    """The MJCF body of robot ``name`` at ``pose``: chassis (``m``'s mass, centre and inertia), casters, two driven
+    wheels, its visual parts (``parts_at_origin``, scene Things built at the origin), and with ``camera_height`` its
+    camera."""
     x, y, th = pose
+    cx, cy, cz = m.com
     parts = [
         f'<body name="{name}" pos="{x} {y} {WHEEL_RADIUS}" euler="0 0 {np.degrees(th)}">',
         "<freejoint/>",
-        '<geom type="box" size="0.09 0.07 0.025" pos="0 0 0.03" rgba=".25 .25 .3 1" mass="2"/>',
-        '<geom type="sphere" size="0.015" pos="0.075 0 -0.0190" friction="0 0 0" mass="0.05"/>',
-        '<geom type="sphere" size="0.015" pos="-0.075 0 -0.0190" friction="0 0 0" mass="0.05"/>',
+        f'<inertial pos="{cx} {cy} {cz}" mass="{m.chassis_mass}" diaginertia="{" ".join(map(str, m.chassis_inertia))}"'
+        "/>",
+        '<geom type="box" size="0.09 0.07 0.025" pos="0 0 0.03" rgba=".25 .25 .3 1"/>',
     ]
-    for side, yy in (("l", WHEEL_BASE / 2), ("r", -WHEEL_BASE / 2)):
-        parts.append(
-            f'<body name="{name}_w{side}" pos="0 {yy} 0"><joint name="{name}_j{side}" type="hinge" '
-            f'axis="0 1 0" damping="0.001"/><geom type="cylinder" size="{WHEEL_RADIUS} 0.012" euler="90 0 0" '
-            f'friction="1.5 0.01 0.0001" rgba=".1 .1 .1 1" mass="0.15"/></body>'
-        )
+    for xc, gap in zip(m.caster_x, m.caster_gap):
+        zc = m.caster_radius + gap - WHEEL_RADIUS
+        parts.append(f'<geom type="sphere" size="{m.caster_radius}" pos="{xc} 0 {zc:.6g}" condim="1" priority="1"/>')
+    parts += [_wheel(name, side, yy, m) for side, yy in (("l", WHEEL_BASE / 2), ("r", -WHEEL_BASE / 2))]
     for t in parts_at_origin:
         parts.append(_visual_geom(t, WHEEL_RADIUS, f"{name}_ball" if t.kind == "ball" else ""))
     if camera_height is not None:
@@ -91,9 +148,12 @@ def model_xml(
     ball_radius: float,
     camera_height: float | None = None,
     scene=None,
+    robot: RobotModel = ROBOT,
+    timestep: float = TIMESTEP,
 ) -> str:
     """The MJCF of the formation at its initial poses: every robot with its body and ball (the scene's
-    colours), every follower's camera, the scene's distractors (:class:`visform.vision.scene.SceneConfig`)."""
+    colours), every follower's camera, the scene's distractors (:class:`visform.vision.scene.SceneConfig`); every
+    robot the physical ``robot``, MuJoCo's time step ``timestep`` (s)."""
     if abs(camera.cx - camera.width / 2) > 1e-6 or abs(camera.cy - camera.height / 2) > 1e-6 or camera.fx != camera.fy:
         raise ValueError("source = 'mujoco' needs fx = fy and the principal point at the image centre")
     fovy = np.degrees(2 * np.arctan(camera.height / 2 / camera.fy))
@@ -106,22 +166,23 @@ def model_xml(
     # every robot's visual parts, built at the origin, in its body frame (origin at the wheel axis)
     at_origin = world.things(np.zeros((len(formation.names), 3)))
     bodies = [_robot_body(i, name, poses0[i], [t for t in at_origin if t.owner == i],
-                          camera_height if i in followers else None, fovy)
+                          camera_height if i in followers else None, fovy, robot)
               for i, name in enumerate(formation.names)]
     distractors = "\n".join(_visual_geom(t, 0.0, f"distractor{t.index}") for t in world.distractors)
     acts = "\n".join(
-        f'<velocity name="{n}_a{s}" joint="{n}_j{s}" kv="0.5" ctrlrange="-60 60" forcerange="-0.25 0.25"/>'
+        f'<velocity name="{n}_a{s}" joint="{n}_j{s}" kv="{robot.kv}" ctrlrange="-{robot.wheel_speed} '
+        f'{robot.wheel_speed}" forcerange="-{robot.torque} {robot.torque}"/>'
         for n in formation.names
         for s in "lr"
     )
     return f"""<mujoco model="visform">
-<option timestep="{TIMESTEP}" integrator="implicitfast"/>
+<option timestep="{timestep}" integrator="implicitfast"/>
 <visual><global offwidth="{camera.width}" offheight="{camera.height}"/><quality shadowsize="0"/>
 <headlight ambient=".45 .45 .45" diffuse=".6 .6 .6"/></visual>
 <asset><texture name="grid" type="2d" builtin="checker" rgb1=".59 .57 .55" rgb2=".37 .36 .35" width="512" height="512"/>
 <texture name="sky" type="skybox" builtin="gradient" rgb1=".55 .69 .82" rgb2=".35 .45 .6" width="64" height="64"/>
 <material name="grid" texture="grid" texrepeat="50 50"/></asset>
-<worldbody><geom name="floor" type="plane" size="50 50 0.1" material="grid" friction="1.5 0.01 0.0001"/>
+<worldbody><geom name="floor" type="plane" size="50 50 0.1" material="grid" friction="1 0.01 0.0001"/>
 {chr(10).join(bodies)}
 {distractors}
 </worldbody>
@@ -134,13 +195,15 @@ class MujocoPlant:
     MuJoCo's state, render a follower's camera. :meth:`place` puts the robots at given poses instead (MuJoCo's
     renderer for another plant's robots: ``[sim] plant = "kinematic"`` with ``[measurement] source = "mujoco"``).
 
-    The physics keeps the time it is given: :meth:`advance` steps ``TIMESTEP`` until MuJoCo's time is the sum of
-    the pieces held, to the nearest step (a piece of 3.3 ms, at 30 Hz, is not rounded up to 4 ms each time), in one
-    ``mj_step`` call per piece; the poses are read once per piece, into a new array (a caller may keep it). MuJoCo's
-    renderer is made on the first :meth:`render` (never for the geometric and rendered sources)."""
+    The physics keeps the time it is given: :meth:`advance` steps ``timestep`` (``TIMESTEP``) until MuJoCo's time is
+    the sum of the pieces held, to the nearest step (a piece of 3.3 ms, at 30 Hz, is not rounded up to 4 ms each
+    time), in one ``mj_step`` call per piece; the poses are read once per piece, into a new array (a caller may keep
+    it). MuJoCo's renderer is made on the first :meth:`render` (never for the geometric and rendered sources). Every
+    robot is ``robot`` (:class:`RobotModel`)."""
 
     def __init__(
-        self, formation: Formation, poses0: Array, ball_radius: float, camera_height: float | None = None, scene=None
+        self, formation: Formation, poses0: Array, ball_radius: float, camera_height: float | None = None, scene=None,
+        robot: RobotModel = ROBOT, timestep: float = TIMESTEP,
     ):
         mujoco = import_mujoco()
         self._mj = mujoco
@@ -148,8 +211,9 @@ class MujocoPlant:
         cam = formation.camera
         self.camera_height = camera_height or camera_height_for(formation, ball_radius)
         self.model = mujoco.MjModel.from_xml_string(
-            model_xml(formation, np.asarray(poses0, float), cam, ball_radius, self.camera_height, scene)
-        )
+            model_xml(formation, np.asarray(poses0, float), cam, ball_radius, self.camera_height, scene, robot,
+                      timestep))
+        self.robot, self.timestep = robot, float(timestep)
         self.data = mujoco.MjData(self.model)
         mujoco.mj_forward(self.model, self.data)
         self._bodies = np.array([self.model.body(n).id for n in formation.names], np.intp)
@@ -205,7 +269,7 @@ class MujocoPlant:
         self._ctrl[:, 0] = (v - w * WHEEL_BASE / 2) / WHEEL_RADIUS
         self._ctrl[:, 1] = (v + w * WHEEL_BASE / 2) / WHEEL_RADIUS
         self._held += max(float(dt), 0.0)
-        n = int(round(self._held / TIMESTEP)) - self._steps
+        n = int(round(self._held / self.timestep)) - self._steps
         if n > 0:
             self._mj.mj_step(self.model, self.data, nstep=n)
             self._steps += n
