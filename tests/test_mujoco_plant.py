@@ -60,20 +60,95 @@ def test_one_call_per_piece_is_the_stepped_physics():
 
 def test_mujoco_with_the_geometric_source_agrees_with_the_kinematic_plant():
     """paper_case1_hw for 6 s, the paper's law, on MuJoCo's physics measured by the detector model and on the exact
-    unicycle: the wheels' velocity loop (a lag of about 60 ms in v, a steady gain of 0.93-0.97) moves the follower
-    behind the kinematic one by at most v_max x 0.1 s = 3 cm (plus the chassis' rocking), the formation ends within
-    2 cm and 0.02 rad, the funnel ratio within 0.05."""
+    unicycle: the wheels' velocity loop (at 0.15 m/s a dead time of about 7 ms and a lag of about 18 ms, a steady
+    gain of 0.99-1.0: docs/plants.md) moves the follower behind the kinematic one by at most v_max x 0.05 s = 1.5 cm
+    (bound: 2 cm; the model before issue 21's fix, rocking on its casters, was 3.9 cm off), the formation ends within
+    1 cm and 0.01 rad, the funnel ratio within 0.02."""
     pytest.importorskip("mujoco", reason="the mujoco extra (installed by make test)")
     sets = ["duration=6.0", "sim.output_rate_hz=50.0"]
     kin = simulate(scn.load(CASE1, sets))
     mj = simulate(scn.load(CASE1, [*sets, "sim.plant='mujoco'"]))
     assert mj.info["plant"] == "mujoco" and mj.info["source"] == "geometric"
     d = np.abs(mj.poses - kin.poses)
-    assert 0.0 < d[..., :2].max() < 0.05 and d[..., 2].max() < 0.05
-    assert d[-1, :, :2].max() < 0.02 and d[-1, :, 2].max() < 0.02
+    assert 0.0 < d[..., :2].max() < 0.02 and d[..., 2].max() < 0.01
+    assert d[-1, :, :2].max() < 0.01 and d[-1, :, 2].max() < 0.01
     rk = kin.metrics()["followers"]["follower"]["max_funnel_ratio"]
     rm = mj.metrics()["followers"]["follower"]["max_funnel_ratio"]
-    assert abs(rk - rm) < 0.05 and rm < 1
+    assert abs(rk - rm) < 0.02 and rm < 1
+
+
+def _alone(timestep=None):
+    """paper_case1_hw's follower alone on the floor (its leader 30 m away, nothing to run into) at the origin, heading
+    +x, MuJoCo's time step ``timestep`` (the plant's by default)."""
+    pytest.importorskip("mujoco", reason="the mujoco extra (installed by make test)")
+    from visform.sim.mujoco_plant import TIMESTEP, MujocoPlant
+
+    s = scn.load(CASE1)
+    poses = np.array([[0.0, 30.0, 0.0], [0.0, 0.0, 0.0]])
+    return MujocoPlant(s.formation, poses, 0.04, timestep=timestep or TIMESTEP)
+
+
+def _drive(plant, commands, dt: float):
+    """Hold the follower's ``commands`` (K, 2) for ``dt`` each: its speed and turn rate over each piece (from the
+    chassis' poses: the displacement along the mid-piece heading), the chassis' pitch (deg) and whether both wheels
+    touched the floor at the end of each piece."""
+    m, d = plant.model, plant.data
+    body, wheels = m.body("follower").id, {m.body(f"follower_w{x}").id for x in "lr"}
+    P, pitch, grip = [plant.poses()[1].copy()], [], []
+    for c in commands:
+        plant.advance(np.array([[0.0, 0.0], c]), dt)
+        P.append(plant.poses()[1].copy())
+        pitch.append(np.degrees(np.arcsin(-d.xmat[body][6])))
+        touching = {int(m.geom_bodyid[g]) for con in d.contact[:d.ncon] for g in (con.geom1, con.geom2)}
+        grip.append(wheels <= touching)
+    P = np.array(P)
+    th = np.unwrap(P[:, 2])
+    turn = np.diff(th)
+    mid = th[:-1] + turn / 2
+    step = np.diff(P[:, :2], axis=0)
+    speed = (step[:, 0] * np.cos(mid) + step[:, 1] * np.sin(mid)) / dt
+    return speed, turn / dt, np.array(pitch), np.array(grip)
+
+
+def test_the_robot_drives_at_its_command_without_stalls(seed=None):
+    """Issue 21: Fig. 5's leader at 1 m/s stalled on MuJoCo about once a second (its casters took the floor's
+    friction, MuJoCo combining a pair's by the larger, and it tripped over the front one). Straight at 1 m/s for
+    5 s, measured every 20 ms frame: from 0.5 s on (1 m/s takes 0.3 s at the motors' 3.6 m/s^2) the speed is within
+    1 % of the command (the loaded tyre's rolling radius and the servo's droop: 0.7 %), both wheels on the floor in
+    every frame, the chassis within 0.5 degrees of level, the path straight within 1 mm. Then random constant
+    commands (|v| + |omega| b/2 <= 1.8 m/s, under the wheels' 2.1 m/s): the realized speed and turn rate within 3 %
+    of the command in steady state (a turn needs the wheels to slip a little: the centre of mass is off the axle),
+    both wheels gripping."""
+    seed = np.random.SeedSequence().entropy if seed is None else seed
+    rng = np.random.default_rng(seed)
+    speed, turn, pitch, grip = _drive(_alone(), np.tile([1.0, 0.0], (250, 1)), 0.02)
+    assert np.abs(speed[25:] - 1.0).max() < 0.01, speed[25:].min()
+    assert grip.all() and np.abs(pitch).max() < 0.5 and np.abs(turn).max() < 1e-3
+    for _ in range(4):
+        w = rng.uniform(-3.0, 3.0)
+        v = rng.choice([-1, 1]) * rng.uniform(0.2, 1.8 - abs(w) * 0.09)
+        speed, turn, pitch, grip = _drive(_alone(), np.tile([v, w], (75, 1)), 0.02)
+        assert grip.all(), f"seed {seed}: ({v:.3f}, {w:.3f})"
+        assert abs(speed[40:].mean() / v - 1) < 0.03 and abs(turn[40:].mean() / w - 1) < 0.03, f"seed {seed}"
+        assert np.ptp(speed[40:]) < 0.01 and np.ptp(turn[40:]) < 0.02, f"seed {seed}: steady, not chattering"
+
+
+def test_the_time_step_is_converged():
+    """MuJoCo's 2 ms step against 0.5 ms: steps from rest in v and omega (small ones, 0.15, and mid-range, 0.5 m/s
+    and 1 rad/s, and both at once), the speed and turn rate over each 10 ms piece (a 100 Hz output's). From 20 ms on
+    the 2 ms response is within 3 % of the step in v and 5 % in omega; over the first two pieces it is later by
+    about one step (the implicit step's own delay: up to 25 % of a 10 ms piece's mean on a 5 ms turn-rate lag). The
+    model before issue 21's fix departed by 15-108 % (a chatter of the chassis on its casters, servo against
+    contact)."""
+    for u in ((0.15, 0.0), (0.0, 0.15), (0.5, 0.0), (0.0, 1.0), (0.5, 1.0)):
+        cmd = np.tile(u, (100, 1))
+        coarse = np.stack(_drive(_alone(0.002), cmd, 0.01)[:2], 1)
+        fine = np.stack(_drive(_alone(0.0005), cmd, 0.01)[:2], 1)
+        err = np.abs(coarse - fine)
+        for c, bound in ((0, 0.03), (1, 0.05)):
+            if u[c]:
+                assert err[2:, c].max() < bound * u[c], (u, c, err[2:, c].max() / u[c])
+                assert err[:, c].max() < 0.25 * u[c], (u, c, err[:, c].max() / u[c])
 
 
 def test_a_mujoco_sweep_is_its_runs(tmp_path):

@@ -65,12 +65,13 @@ class RobotModel(NamedTuple):
     differential drive, two driven wheels on the axle (the body's origin, ``WHEEL_RADIUS`` above the floor,
     ``WHEEL_BASE`` apart), a rear ball caster on the floor and a front anti-tip caster just above it.
 
-    - ``chassis_mass`` at ``com`` (from the axle's midpoint: behind it, towards the rear caster, as a TurtleBot3
-      Burger's base at 40 % of the way to its caster), ``chassis_inertia`` the principal moments of the chassis box
-      (0.18 x 0.14 x 0.05 m, 2 kg): the robot rests on three points (two wheels, the rear caster), so it stands
-      level and does not rock; it tips forward only under a deceleration above g |com_x| / (r + com_z) = 4.5 m/s^2,
-      which its motors cannot give (3.6 m/s^2 at most), and the front caster (``caster_gap`` above the floor) then
-      catches it.
+    - ``chassis_mass`` at ``com`` (from the axle's midpoint: 2 cm behind it, a quarter of the way to the rear
+      caster; a TurtleBot3 Burger's base sits 40 % of the way to its caster), ``chassis_inertia`` the principal
+      moments of the chassis box (0.18 x 0.14 x 0.05 m, 2 kg): the robot rests on three points (two wheels, the
+      rear caster), so it stands level and does not rock. Full braking torque tips it forward onto the front
+      caster (``caster_gap`` above the floor: 2.3 degrees), where it slides; with the centre 3 cm back it would not
+      tip, but full torque from backward motion would then lift the wheels (the moment about the rear caster: the
+      motors' reaction and the inertia against the weight's lever of 4.5 cm).
     - the casters are frictionless ball casters (a contact with only a normal force, ``condim = 1``, taking
       precedence over the floor's friction): a free-rolling ball carries weight and no tangential force.
     - each wheel: ``wheel_mass``; its collision shape is a sphere of the wheel's radius (a single contact point, as
@@ -82,7 +83,7 @@ class RobotModel(NamedTuple):
       command up to ``wheel_speed`` (rad/s)."""
 
     chassis_mass: float = 2.0
-    com: tuple[float, float, float] = (-0.03, 0.0, 0.03)
+    com: tuple[float, float, float] = (-0.02, 0.0, 0.03)
     chassis_inertia: tuple[float, float, float] = (0.0037, 0.0058, 0.0087)
     wheel_mass: float = 0.15
     wheel_friction: float = 1.0
