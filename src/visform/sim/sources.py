@@ -10,14 +10,17 @@ NaN: none); ``pix`` (F, 2) the detected pixel ``(m, n)`` of each follower's lead
   (:func:`visform.sim.engine.run_k`: projection (10), (13), Gaussian pixel noise, rounding, dropouts in bursts)
   on the same random numbers, so that the Python frame loop and the compiled one give the same run;
 - ``"rendered"``: :class:`visform.vision.measure.SceneMeasurement`, visform's renderer of the whole scene and the
-  ball detector;
+  ball detector; the renderer draws only the windows the detector reads (:class:`visform.vision.render.Frame`:
+  the same pixels there, so the same detections and the same run as whole frames, which :func:`whole_frames`
+  brings back for comparison; videos and bags always get whole frames);
 - ``"mujoco"``: the same with MuJoCo's renderer: the MuJoCo plant's own state (its robots pitch and roll), or a
   MuJoCo model of the scene placed at another plant's poses (:meth:`visform.sim.mujoco_plant.MujocoPlant.place`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Protocol
 
 import numpy as np
@@ -77,10 +80,27 @@ class GeometricSource:
         return pix, np.zeros(len(self.fol), int)
 
 
+_WHOLE = [False]  # whole_frames in force
+
+
+@contextmanager
+def whole_frames() -> Iterator[None]:
+    """Within it, the rendered sources made render every frame whole: the reference path that the windowed one
+    (the default) equals, for tests and benchmarks."""
+    before = _WHOLE[0]
+    _WHOLE[0] = True
+    try:
+        yield
+    finally:
+        _WHOLE[0] = before
+
+
 def scene_measurement(formation, scene, ball_radius: float, rng: np.random.Generator, *, image_noise: float = 2.0,
                       blur_px: float = 0.0, mujoco=None, place: bool = False,
                       camera_height: float | None = None) -> SceneMeasurement:
-    """The rendered source (``mujoco`` None: visform's renderer, seeded from ``rng``) or MuJoCo's
-    (``mujoco`` a :class:`visform.sim.mujoco_plant.MujocoPlant`, ``place``: put at the measured poses first)."""
+    """The rendered source (``mujoco`` None: visform's renderer, seeded from ``rng``; the windows the detector reads
+    only, unless in :func:`whole_frames`) or MuJoCo's (``mujoco`` a :class:`visform.sim.mujoco_plant.MujocoPlant`,
+    ``place``: put at the measured poses first)."""
     return SceneMeasurement(formation, formation.camera, scene, ball_radius, rng, image_noise=image_noise,
-                            blur_px=blur_px, plant=mujoco, place=place, camera_height=camera_height)
+                            blur_px=blur_px, plant=mujoco, place=place, camera_height=camera_height,
+                            roi=not _WHOLE[0])

@@ -28,7 +28,7 @@ pixel column j has its centre at ``m = j + 0.5``.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import NamedTuple
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
@@ -37,6 +37,16 @@ from visform.geometry import Array
 from visform.vision import kernels, require_cv2
 
 N_RAYS = 64
+
+
+class Pixels(Protocol):
+    """What the detector reads of a frame (H, W, 3) uint8 RGB: its shape and windows ``rgb[i0:i1, j0:j1]``. An array,
+    or a :class:`visform.vision.render.Frame`, which renders the windows read (the same pixels as the whole frame)."""
+
+    @property
+    def shape(self) -> tuple[int, ...]: ...
+
+    def __getitem__(self, key: Any, /) -> Array: ...
 
 
 class Detection(NamedTuple):
@@ -201,7 +211,7 @@ class BallDetector:
 
     def detect(
         self,
-        rgb: Array,
+        rgb: Pixels,
         predicted: Array | None = None,
         predicted_radius: float | None = None,
         gate: bool = True,
@@ -240,7 +250,7 @@ class BallDetector:
         self._last = (*det.center_fit, det.radius) if det.found else None
         return det
 
-    def _track(self, rgb: Array, last: tuple, predicted, predicted_radius, gate: bool) -> Detection | None:
+    def _track(self, rgb: Pixels, last: tuple, predicted, predicted_radius, gate: bool) -> Detection | None:
         """The tracked ball: first the edge search around the last circle ``last`` itself (no segmentation), moved
         to the prediction; else the candidates of a window around it. None when neither finds it."""
         H, W = rgb.shape[:2]
@@ -274,7 +284,7 @@ class BallDetector:
                 return det
         return None
 
-    def _refine_near(self, rgb: Array, m: float, n: float, r: float) -> Detection:
+    def _refine_near(self, rgb: Pixels, m: float, n: float, r: float) -> Detection:
         """The edge search around the circle (m, n, r) px; where it finds the ball moved by more than 2 px, again
         from there."""
         det = self._refine(rgb, m - 0.5, n - 0.5, r, np.pi * r * r)
@@ -328,14 +338,14 @@ class BallDetector:
         assert mask is not None  # a colour has one or two ranges
         return mask
 
-    def _detect_in(self, rgb: Array, j0: int, i0: int, j1: int, i1: int) -> Detection:
+    def _detect_in(self, rgb: Pixels, j0: int, i0: int, j1: int, i1: int) -> Detection:
         """The chosen candidate of a window, without a gate (the largest sphere-like blob)."""
         if self.method == "hough":
             return self._hough(self._mask(rgb[i0:i1, j0:j1]), j0, i0)
         return self.choose(self.candidates_in(rgb, j0, i0, j1, i1))
 
     def candidates_in(
-        self, rgb: Array, j0: int, i0: int, j1: int, i1: int, near: Array | None = None
+        self, rgb: Pixels, j0: int, i0: int, j1: int, i1: int, near: Array | None = None
     ) -> list[Detection]:
         """Every blob of the ball's colour in the window, refined and shape-tested (largest first).
 
@@ -403,7 +413,7 @@ class BallDetector:
         return max(np.pi * det.radius**2 * f, 1e-9)
 
     def _split(
-        self, rgb: Array, mask: Array, contour: Array, scale: int, j0: int, i0: int, n: int = 3
+        self, rgb: Pixels, mask: Array, contour: Array, scale: int, j0: int, i0: int, n: int = 3
     ) -> list[Detection]:
         """Sphere-like parts of a blob that is not one (a ball touching a box or another ball in the
         image): the blob's largest inscribed circles (the ``n`` highest local maxima of its distance
@@ -438,7 +448,7 @@ class BallDetector:
             return cv2.subtract(crop[..., 0], crop[..., 2], dtype=cv2.CV_64F)  # R - B
         return cv2.transform(crop.astype(np.float64), self._w.reshape(1, 3))
 
-    def _refine(self, rgb, gm, gn, r0, area) -> Detection:
+    def _refine(self, rgb: Pixels, gm, gn, r0, area) -> Detection:
         """Sub-pixel edge points along rays, circle fit, perspective correction, shape test (steps 3-5).
 
         ``(gm, gn, r0)``: the coarse circle in frame coordinates (pixel centres at integers).

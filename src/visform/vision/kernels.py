@@ -1,10 +1,11 @@
 """The detector's and the renderer's hot steps, each written once as a loop kernel (:mod:`visform.jit`):
 compiled by numba, plain Python with ``NUMBA_DISABLE_JIT=1``.
 
-:func:`edge_points` (step 3 of :mod:`visform.vision.detect`), :func:`sphere_fit` (step 4) and
-:func:`composite_sphere` (the renderer's sphere). ``tests/test_vision.py`` and ``tests/test_scene.py``
-check them against independent references: vectorized numpy forms of steps 3 and the sphere's compositing kept
-in ``tests/vision_reference.py``, and scipy's least squares for step 4 (with outliers to drop).
+:func:`edge_points` (step 3 of :mod:`visform.vision.detect`), :func:`sphere_fit` (step 4),
+:func:`composite_sphere` (the renderer's sphere) and :func:`floor_quarter` (the renderer's floor).
+``tests/test_vision.py`` and ``tests/test_scene.py`` check them against independent references: vectorized
+numpy forms of steps 3 and the sphere's compositing kept in ``tests/vision_reference.py``, and scipy's least
+squares for step 4 (with outliers to drop); the floor's windows against the whole floor.
 """
 
 from __future__ import annotations
@@ -146,3 +147,40 @@ def composite_sphere(img, C, P, R, L, color, fx, fy, cx, cy, i0, i1, j0, j1):
             for c in range(3):
                 v = img[i, j, c] + alpha * (shade * color[c] - img[i, j, c]) + 0.5
                 img[i, j, c] = np.uint8(min(max(v, 0.0), 255.0))
+
+
+@kernel
+def floor_quarter(out, Hinv, tex, fade, fog, a0, b0):
+    """The floor at quarter resolution: ``out[b, a]`` (uint8 RGB) is quarter pixel ``(a0 + a, b0 + b)`` of the floor
+    (the renderer's step).
+
+    The quarter pixel's centre maps to the texture by the homography ``Hinv`` (quarter pixels to texels, centres at
+    integers both), sampled bilinearly with the texture wrapped (one period, square), then blended towards the fog
+    colour by the row's ``fade`` (1: fog only, the texture not sampled). Each value is a function of its own
+    quarter pixel alone: any window gives the same numbers as the whole floor.
+    """
+    nb, na = out.shape[0], out.shape[1]
+    nt = tex.shape[0]
+    inv = 1.0 / nt
+    for b in range(nb):
+        B = b0 + b
+        f = fade[B]
+        for a in range(na):
+            A = a0 + a
+            iw = 1.0 / (Hinv[2, 0] * A + Hinv[2, 1] * B + Hinv[2, 2])
+            u = (Hinv[0, 0] * A + Hinv[0, 1] * B + Hinv[0, 2]) * iw
+            v = (Hinv[1, 0] * A + Hinv[1, 1] * B + Hinv[1, 2]) * iw
+            if f >= 1.0 or not (abs(u) < 1e9 and abs(v) < 1e9):
+                for c in range(3):
+                    out[b, a, c] = np.uint8(fog[c] + 0.5)
+                continue
+            u -= nt * np.floor(u * inv)  # wrapped into [0, nt]
+            v -= nt * np.floor(v * inv)
+            iu, iv = min(int(u), nt - 1), min(int(v), nt - 1)
+            tu, tv = u - iu, v - iv
+            ju, jv = iu + 1 if iu + 1 < nt else 0, iv + 1 if iv + 1 < nt else 0
+            for c in range(3):
+                t = (tex[iv, iu, c] * (1.0 - tu) + tex[iv, ju, c] * tu) * (1.0 - tv) + (
+                    tex[jv, iu, c] * (1.0 - tu) + tex[jv, ju, c] * tu
+                ) * tv
+                out[b, a, c] = np.uint8(min(max(t * (1.0 - f) + fog[c] * f + 0.5, 0.0), 255.0))

@@ -25,7 +25,7 @@ from numpy.typing import ArrayLike
 from visform.camera import Camera
 from visform.formation import Formation
 from visform.geometry import Array
-from visform.vision.detect import BallDetector, Detection
+from visform.vision.detect import BallDetector, Detection, Pixels
 from visform.vision.scene import SceneConfig, Thing, World, camera_objects
 
 WRONG, AMBIGUOUS, OCCLUDED = 1, 2, 4
@@ -47,7 +47,7 @@ class LeaderTracker:
         self.radius = np.nan  # the last detected radius, px
         self.age = 10**9  # frames since the last detection
 
-    def find(self, img: Array, predicted: ArrayLike) -> Detection:
+    def find(self, img: Pixels, predicted: ArrayLike) -> Detection:
         """The leader's ball in ``img``; ``predicted`` the normalized feature the law expects (NaN: none)."""
         det = self.detector
         r = self.radius if self.age <= RADIUS_MEMORY else None
@@ -88,6 +88,7 @@ class SceneMeasurement:
         detector_options: dict | None = None,
         place: bool = False,
         camera_height: float | None = None,
+        roi: bool = True,
     ):
         from visform.vision.render import Renderer
 
@@ -132,7 +133,8 @@ class SceneMeasurement:
         self.last_images: list[Array | None] = [None] * nF
         self.last_sources: list[tuple[str, int] | None] = [None] * nF
         self.last_truth = np.full((nF, 2), np.nan)
-        self.keep_images = False
+        self.keep_images = False  # keep each follower's last image (whole) in last_images
+        self.roi = roi  # visform's renderer: render only the windows the detector reads (frame)
 
     def images(self, poses: Array) -> list[Array]:
         """Every follower's camera image at the poses (N, 3), in the order and with the renderer's draws of
@@ -153,6 +155,16 @@ class SceneMeasurement:
         objs, _ = camera_objects(self.world, poses[fi], things, viewer=fi)
         return self.renderer.render_scene(objs, poses[fi])
 
+    def frame(self, j: int, poses: Array, things: list[Thing]) -> Pixels:
+        """Follower j's camera image as the detector reads it: with visform's renderer and ``roi``, a
+        :class:`visform.vision.render.Frame` that renders the windows read (the pixels of :meth:`image` there, the
+        same renderer draws); else :meth:`image`."""
+        if self.renderer is None or not self.roi or self.keep_images:
+            return self.image(j, poses, things)
+        fi = int(self.formation.followers[j])
+        objs, _ = camera_objects(self.world, poses[fi], things, viewer=fi)
+        return self.renderer.frame(objs, poses[fi])
+
     def measure(self, poses: Array, predicted: Array) -> tuple[Array, Array]:
         """``(pix (F, 2), flags (F,))`` for the true poses (N, 3) and the predicted features (F, 2)."""
         poses = np.asarray(poses, float)
@@ -167,9 +179,9 @@ class SceneMeasurement:
         flags = np.zeros(nF, int)
         for j in range(nF):
             fi, li = int(fol[j]), int(lead[j])
-            img = self.image(j, poses, things)
+            img = self.frame(j, poses, things)
             if self.keep_images:
-                self.last_images[j] = img
+                self.last_images[j] = np.asarray(img)
             det = self._detect(j, img, predicted[j])
             target = next(t for t in things if t.kind == "ball" and t.owner == li)
             if self.plant is not None:  # MuJoCo's own state: the chassis' pitch and roll included
@@ -195,7 +207,7 @@ class SceneMeasurement:
         self.counts["lost_frames"] += ~np.isfinite(pix).all(axis=1)
         return pix, flags
 
-    def _detect(self, j: int, img: Array, predicted: Array) -> Detection:
+    def _detect(self, j: int, img: Pixels, predicted: Array) -> Detection:
         return self.trackers[j].find(img, predicted)
 
     def truth(self, P: Array, R: float) -> tuple[Array, float, bool]:

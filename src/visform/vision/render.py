@@ -16,6 +16,7 @@ pixel ``(row i, column j)`` covers ``[j, j+1] x [i, i+1]``, its centre is ``(j +
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -139,9 +140,41 @@ def clip_near(poly: Array, near: float = NEAR) -> Array:
     return np.array(out) if out else np.zeros((0, 3))
 
 
+class DrawOp(NamedTuple):
+    """One draw of a frame, in painter's order: ``kind`` ``"sphere"`` (``args`` the conic C, centre P, radius R, colour:
+    :func:`visform.vision.kernels.composite_sphere`), ``"poly"`` (points in 1/16 px, colour: an anti-aliased
+    ``cv2.fillConvexPoly``) or ``"line"`` (ends in 1/16 px, colour, width: an anti-aliased ``cv2.line``); ``box``
+    ``(i0, i1, j0, j1)`` the pixels it may change (a conservative box inside the image)."""
+
+    kind: str
+    box: tuple[int, int, int, int]
+    args: tuple
+
+
+@dataclass
+class Drawn:
+    """One object of a frame: the pixels its draws may change (``box``, i0, i1, j0, j1), and its draws, made when a
+    window that meets the box is first rendered."""
+
+    box: tuple[int, int, int, int]
+    obj: object
+    ops: list[DrawOp] | None = None
+
+
+def _meets(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> bool:
+    return a[0] < b[1] and b[0] < a[1] and a[2] < b[3] and b[2] < a[3]
+
+
+def _union(boxes: list[tuple[int, int, int, int]]) -> tuple[int, int, int, int]:
+    if not boxes:
+        return (0, 0, 0, 0)
+    return (min(b[0] for b in boxes), max(b[1] for b in boxes), min(b[2] for b in boxes), max(b[3] for b in boxes))
+
+
 @dataclass
 class Renderer:
-    """Renders RGB frames (H, W, 3) uint8 of the scene in front of a follower's camera."""
+    """Renders RGB frames (H, W, 3) uint8 of the scene in front of a follower's camera: whole
+    (:meth:`render_scene`) or where they are read (:meth:`frame`, the same pixels)."""
 
     camera: Camera
     noise_sigma: float = 2.0  # sensor noise, grey levels
@@ -151,7 +184,6 @@ class Renderer:
     light: tuple[float, float, float] = (0.35, -1.0, -0.6)  # towards the light, camera frame
     seed: int = 0
     _bank: tuple | None = field(default=None, repr=False)
-    _rays: tuple | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         cv2 = require_cv2()
@@ -169,32 +201,27 @@ class Renderer:
         self._sky = np.ascontiguousarray(
             np.broadcast_to(sky[: self._row0, None, :], (self._row0, cam.width, 3)).astype(np.uint8)
         )
-        # one period of the checker, 100 texels per metre, tiled by BORDER_WRAP
+        # one period of the checker, 100 texels per metre, sampled wrapped
         self._ppm = 100.0 / self.checker_m
         n = 200
         ii, jj = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
         check = ((ii // 100) + (jj // 100)) % 2
         tex = np.where(check[..., None], 150.0, 95.0) * np.array([1.0, 0.97, 0.92])
-        self._tex = cv2.GaussianBlur(tex.astype(np.uint8), (0, 0), 1.0)
-        # far away the floor fades to a uniform grey (no moire): weights by row
-        yf = np.maximum(y[self._row0 :], 1e-6)
-        fade = np.clip(self.camera_height / yf / 15.0, 0, 1).astype(np.float32)
+        self._tex = np.ascontiguousarray(cv2.GaussianBlur(tex.astype(np.uint8), (0, 0), 1.0))
+        # the floor is drawn at a quarter of the resolution, then upscaled (about 16x cheaper); far away it fades
+        # to a uniform grey (no moire): a weight per quarter row
         nf = cam.height - self._row0
-        # the floor is drawn at a quarter of the resolution, then resized (about 16x cheaper)
-        self._half = ((cam.width + 3) // 4, (nf + 3) // 4)
-        fade = fade[::4][: self._half[1]]
-        self._fade = (
-            np.ascontiguousarray(np.broadcast_to((1 - fade)[:, None], self._half[::-1])),
-            np.ascontiguousarray(np.broadcast_to(fade[:, None], self._half[::-1])),
-        )
-        self._fog = np.full(self._half[::-1] + (3,), (120, 116, 110), np.uint8)
+        self._quarter = ((cam.width + 3) // 4, (nf + 3) // 4)
+        yf = np.maximum(y[self._row0 :: 4][: self._quarter[1]], 1e-6)
+        self._fade = np.ascontiguousarray(np.clip(self.camera_height / yf / 15.0, 0, 1), float)
+        self._fog = np.array([120.0, 116.0, 110.0])
         L = np.asarray(self.light, float)
         self._L = L / np.linalg.norm(L)
 
     # ---- background ----
-    def background(self, pose: Array | None) -> Array:
-        """Sky above the horizon, a checkered floor below seen from ``pose`` (x, y, theta), uint8 (H, W, 3)."""
-        cv2 = require_cv2()
+    def floor_map(self, pose: Array | None) -> Array:
+        """The homography (3, 3) from the floor's quarter-resolution pixels to the checker's texels, seen from
+        ``pose`` (x, y, theta); quarter pixel a's centre is the full image's ``m = 4 a + 2`` (centres at integers)."""
         cam = self.camera
         px, py, th = (0.0, 0.0, 0.0) if pose is None else pose
         c, s = np.cos(th), np.sin(th)
@@ -202,52 +229,87 @@ class Renderer:
         A = np.array([[s, -c, -s * px + c * py], [0, 0, self.camera_height], [c, s, -c * px - s * py]])
         K = np.array([[cam.fx / 4, 0, (cam.cx - 2.0) / 4], [0, cam.fy / 4, (cam.cy - 2.0 - self._row0) / 4], [0, 0, 1]])
         S = np.diag([1 / self._ppm, 1 / self._ppm, 1.0])
-        H = K @ A @ S
-        nf = cam.height - self._row0
+        return np.ascontiguousarray(np.linalg.inv(K @ A @ S))
+
+    def background_into(self, img: Array, Hinv: Array, box: tuple[int, int, int, int]) -> None:
+        """Sky and floor into ``img[i0:i1, j0:j1]`` (``box``), in place: each pixel's value independent of the box."""
+        i0, i1, j0, j1 = box
+        r0 = self._row0
+        if i0 < r0:
+            img[i0 : min(i1, r0), j0:j1] = self._sky[i0 : min(i1, r0), j0:j1]
+        i0 = max(i0, r0)
+        if i0 >= i1 or j0 >= j1:
+            return
+        Wq, Nq = self._quarter
+        # the quarter pixels the box's pixels read: floor((x + 0.5) / 4 - 0.5) = (2 x - 3) // 8, and the next
+        a0, a1 = max((2 * j0 - 3) // 8, 0), min((2 * (j1 - 1) - 3) // 8 + 2, Wq)
+        b0, b1 = max((2 * (i0 - r0) - 3) // 8, 0), min((2 * (i1 - 1 - r0) - 3) // 8 + 2, Nq)
+        q = np.empty((b1 - b0, a1 - a0, 3), np.uint8)
+        kernels.floor_quarter(q, Hinv, self._tex, self._fade, self._fog, a0, b0)
+        # 4x bilinear (pixel centres mapped as the quarter grid's): OpenCV's 8-bit resize at an exact scale is
+        # integer arithmetic of a pixel's phase and its 2 x 2 quarter pixels, the same in any window (tested)
+        up = require_cv2().resize(q, (4 * (a1 - a0), 4 * (b1 - b0)), interpolation=require_cv2().INTER_LINEAR)
+        img[i0:i1, j0:j1] = up[i0 - r0 - 4 * b0 : i1 - r0 - 4 * b0, j0 - 4 * a0 : j1 - 4 * a0]
+
+    def background(self, pose: Array | None) -> Array:
+        """Sky above the horizon, a checkered floor below seen from ``pose`` (x, y, theta), uint8 (H, W, 3)."""
+        cam = self.camera
         img = np.empty((cam.height, cam.width, 3), np.uint8)
-        img[: self._row0] = self._sky
-        if nf > 0:
-            floor = cv2.warpPerspective(self._tex, H, self._half, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
-            floor = cv2.blendLinear(floor, self._fog, self._fade[0], self._fade[1])
-            img[self._row0 :] = cv2.resize(floor, (cam.width, nf), interpolation=cv2.INTER_LINEAR)
+        self.background_into(img, self.floor_map(pose), (0, cam.height, 0, cam.width))
         return img
 
-    # ---- spheres ----
-    def draw_sphere(self, img: Array, s: Sphere) -> None:
-        """Composite one sphere (in front of the camera) into the uint8 image, in place."""
+    # ---- objects: each as draws (DrawOp) ----
+    def _box(self, lo_m: float, hi_m: float, lo_n: float, hi_n: float, margin: float) -> tuple[int, int, int, int]:
+        """The pixel box (i0, i1, j0, j1) of OpenCV coordinates (pixel centres at integers) ``[lo, hi]`` widened by
+        ``margin`` px, clipped to the image."""
+        W, H = self.camera.width, self.camera.height
+        j0 = int(min(max(np.floor(lo_m - margin), 0), W))
+        j1 = int(min(max(np.ceil(hi_m + margin) + 1, 0), W))
+        i0 = int(min(max(np.floor(lo_n - margin), 0), H))
+        i1 = int(min(max(np.ceil(hi_n + margin) + 1, 0), H))
+        return i0, i1, j0, j1
+
+    def _poly(self, pts: Array, color) -> DrawOp:
+        p = np.asarray(pts).reshape(-1, 2) / 16.0
+        lo, hi = p.min(axis=0), p.max(axis=0)
+        return DrawOp("poly", self._box(lo[0], hi[0], lo[1], hi[1], 2.0), (pts, color))
+
+    def sphere_ops(self, s: Sphere) -> list[DrawOp]:
+        """The draw of one sphere (none when it is behind the camera or outside the image)."""
         cam = self.camera
         P = np.asarray(s.center, float)
         if P[2] <= s.radius:
-            return
+            return []
         C = sphere_conic(cam, P, s.radius)
         box = conic_bbox(C)
         if box is None:
-            return
+            return []
         m0, m1, n0, n1 = box
         j0, j1 = max(int(np.floor(m0)) - 2, 0), min(int(np.ceil(m1)) + 2, cam.width)
         i0, i1 = max(int(np.floor(n0)) - 2, 0), min(int(np.ceil(n1)) + 2, cam.height)
         if j0 >= j1 or i0 >= i1:
-            return
-        kernels.composite_sphere(img, np.ascontiguousarray(C, float), np.ascontiguousarray(P, float), float(s.radius),
-                                 np.ascontiguousarray(self._L, float), np.asarray(s.color, float), float(cam.fx),
-                                 float(cam.fy), float(cam.cx), float(cam.cy), i0, i1, j0, j1)
+            return []
+        return [DrawOp("sphere", (i0, i1, j0, j1), (np.ascontiguousarray(C, float), np.ascontiguousarray(P, float),
+                                                    float(s.radius), np.asarray(s.color, float)))]
 
-    def draw_solid(self, img: Array, s: Solid) -> None:
-        """Composite a convex solid into the image in place: its front faces, Lambert-shaded, anti-aliased."""
+    def solid_ops(self, s: Solid) -> list[DrawOp]:
+        """The draws of a convex solid: its front faces, Lambert-shaded, anti-aliased."""
         cv2 = require_cv2()
         cam = self.camera
         V = np.asarray(s.vertices, float)
         if (V[:, 2] < NEAR).all():
-            return
+            return []
         all_front = (V[:, 2] >= NEAR).all()
+        UV = np.zeros((0, 2), np.int32)
         if all_front:  # pixel m -> OpenCV's coordinate m - 0.5 (pixel centres at integers), 4 fractional bits
             uv = np.column_stack([cam.fx * V[:, 0] / V[:, 2] + cam.cx - 0.5, cam.fy * V[:, 1] / V[:, 2] + cam.cy - 0.5])
             lo, hi = uv.min(axis=0), uv.max(axis=0)
             if hi[0] < -1 or hi[1] < -1 or lo[0] > cam.width or lo[1] > cam.height:
-                return  # outside the image
+                return []  # outside the image
             UV = np.round(np.clip(uv, -1e5, 1e5) * 16).astype(np.int32)
         c0 = V.mean(axis=0)
         col = np.asarray(s.color, float)
+        ops = []
         for g, F in enumerate(s.faces):
             P = V[F]  # (nf, k, 3)
             a, b = P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]
@@ -268,10 +330,9 @@ class Renderer:
                 k = np.argmin(
                     np.einsum("ij,ij->i", n, P[:, 0]) / (np.linalg.norm(n, axis=1) * np.linalg.norm(P[:, 0], axis=1))
                 )
-                cv2.fillConvexPoly(img, cv2.convexHull(UV), (shade[k] * col).tolist(), cv2.LINE_AA, 4)
+                ops.append(self._poly(cv2.convexHull(UV), (shade[k] * col).tolist()))
                 continue
             for f in np.flatnonzero(front):
-                color = (shade[f] * col).tolist()
                 if all_front:
                     pts = UV[F[f]]
                 else:
@@ -282,7 +343,100 @@ class Renderer:
                         [cam.fx * Q[:, 0] / Q[:, 2] + cam.cx - 0.5, cam.fy * Q[:, 1] / Q[:, 2] + cam.cy - 0.5]
                     )
                     pts = np.round(np.clip(uv, -1e5, 1e5) * 16).astype(np.int32)
-                cv2.fillConvexPoly(img, pts, color, cv2.LINE_AA, 4)
+                ops.append(self._poly(pts, (shade[f] * col).tolist()))
+        return ops
+
+    def segment_ops(self, s: Segment) -> list[DrawOp]:
+        """The draw of a thin rod (clipped at Z = NEAR), its width its image's."""
+        cam = self.camera
+        P = clip_near(np.array([s.a, s.b, s.b]))  # a degenerate triangle: the clipped segment's ends
+        if len(P) < 2:
+            return []
+        a, b = P[0], P[-1] if np.abs(P[-1] - P[0]).sum() > 0 else P[1]
+        z = max(min(a[2], b[2]), NEAR)
+        width = max(int(round(2 * s.radius * 0.5 * (cam.fx + cam.fy) / z)), 1)
+        pa = (cam.fx * a[0] / a[2] + cam.cx - 0.5, cam.fy * a[1] / a[2] + cam.cy - 0.5)
+        pb = (cam.fx * b[0] / b[2] + cam.cx - 0.5, cam.fy * b[1] / b[2] + cam.cy - 0.5)
+        pa, pb = np.round(np.clip(pa, -1e5, 1e5) * 16).astype(int), np.round(np.clip(pb, -1e5, 1e5) * 16).astype(int)
+        lo, hi = np.minimum(pa, pb) / 16.0, np.maximum(pa, pb) / 16.0
+        box = self._box(lo[0], hi[0], lo[1], hi[1], 0.5 * width + 3.0)
+        color = (0.8 * np.asarray(s.color, float)).tolist()
+        return [DrawOp("line", box, (tuple(pa.tolist()), tuple(pb.tolist()), color, width))]
+
+    def object_ops(self, o) -> list[DrawOp]:
+        """The draws of one object (camera frame): a :class:`Sphere`, :class:`Segment` or :class:`Solid`."""
+        if isinstance(o, Sphere):
+            return self.sphere_ops(o)
+        if isinstance(o, Segment):
+            return self.segment_ops(o)
+        return self.solid_ops(o)
+
+    def object_box(self, o) -> tuple[int, int, int, int]:
+        """The pixels (i0, i1, j0, j1) an object's draws may change, conservatively, at the cost of projecting its
+        vertices (a solid across the near plane: the whole image)."""
+        cam = self.camera
+        if not isinstance(o, Solid):
+            ops = self.object_ops(o)
+            if not ops:
+                return (0, 0, 0, 0)
+            b = np.array([op.box for op in ops])
+            return int(b[:, 0].min()), int(b[:, 1].max()), int(b[:, 2].min()), int(b[:, 3].max())
+        V = np.asarray(o.vertices, float)
+        if (V[:, 2] < NEAR).all():
+            return (0, 0, 0, 0)
+        if not (V[:, 2] >= NEAR).all():
+            return (0, cam.height, 0, cam.width)
+        m = cam.fx * V[:, 0] / V[:, 2] + cam.cx - 0.5
+        n = cam.fy * V[:, 1] / V[:, 2] + cam.cy - 0.5
+        return self._box(float(m.min()), float(m.max()), float(n.min()), float(n.max()), 3.0)
+
+    def items(self, objects: list) -> list[Drawn]:
+        """A scene's objects (camera frame) far to near (painter's order by the distance to each object's centre:
+        exact for convex objects that do not interpenetrate and are not long compared with their gaps), with the
+        pixels each may change; those that change none left out. A sphere's and a segment's draws are made now."""
+        out = []
+        for o in sorted(objects, key=lambda o: -float(np.linalg.norm(o.center))):
+            ops = None if isinstance(o, Solid) else self.object_ops(o)
+            box = self.object_box(o) if ops is None else _union([op.box for op in ops])
+            if box[0] < box[1] and box[2] < box[3]:
+                out.append(Drawn(box, o, ops))
+        return out
+
+    def apply(self, img: Array, op: DrawOp, box: tuple[int, int, int, int]) -> None:
+        """Carry out one draw on the whole image ``img`` in place, correct at least inside ``box`` (i0, i1, j0, j1): a
+        sphere is composited there only, a fill and a line as on the whole image (OpenCV clips them to it)."""
+        cv2 = require_cv2()
+        if op.kind == "sphere":
+            C, P, R, color = op.args
+            i0, i1 = max(op.box[0], box[0]), min(op.box[1], box[1])
+            j0, j1 = max(op.box[2], box[2]), min(op.box[3], box[3])
+            if i0 < i1 and j0 < j1:
+                cam = self.camera
+                kernels.composite_sphere(img, C, P, R, np.ascontiguousarray(self._L, float), color, float(cam.fx),
+                                         float(cam.fy), float(cam.cx), float(cam.cy), i0, i1, j0, j1)
+        elif op.kind == "poly":
+            pts, color = op.args
+            cv2.fillConvexPoly(img, pts, color, cv2.LINE_AA, 4)
+        else:
+            pa, pb, color, width = op.args
+            cv2.line(img, pa, pb, color, width, cv2.LINE_AA, 4)
+
+    def _draw(self, img: Array, ops: list[DrawOp]) -> None:
+        whole = (0, img.shape[0], 0, img.shape[1])
+        for op in ops:
+            self.apply(img, op, whole)
+
+    def draw_sphere(self, img: Array, s: Sphere) -> None:
+        """Composite one sphere (in front of the camera) into the uint8 image, in place."""
+        self._draw(img, self.sphere_ops(s))
+
+    def draw_solid(self, img: Array, s: Solid) -> None:
+        """Composite a convex solid into the image in place: its front faces, Lambert-shaded, anti-aliased."""
+        self._draw(img, self.solid_ops(s))
+
+    def draw_segment(self, img: Array, s: Segment) -> None:
+        """Composite a thin rod into the image in place (clipped at Z = NEAR), its width its image's."""
+        self._draw(img, self.segment_ops(s))
 
     def draw_marker(self, img: Array, corners: Array, pattern: Array) -> None:
         """Composite a flat square marker in place: ``pattern`` (k, k) uint8 warped onto the image of its
@@ -310,28 +464,47 @@ class Renderer:
         a = alpha.astype(np.float32)[..., None] / 255.0
         img[:] = np.clip(img * (1 - a) + warped[..., None].astype(np.float32) * 0.9 * a + 0.5, 0, 255).astype(np.uint8)
 
-    def draw_segment(self, img: Array, s: Segment) -> None:
-        """Composite a thin rod into the image in place (clipped at Z = NEAR), its width its image's."""
-        cv2 = require_cv2()
+    # ---- frames ----
+    def blur_margin(self) -> int:
+        """Pixels around a window that its blur reads (0 without blur): OpenCV's 8-bit Gaussian kernel reaches
+        ``round(3 sigma)`` px; two more."""
+        return int(np.ceil(3.0 * self.blur_sigma_px)) + 2 if self.blur_sigma_px > 0 else 0
+
+    def frame(self, objects: list, pose: Array | None = None) -> Frame:
+        """The frame of a whole scene, rendered where it is read (:class:`Frame`): its pixels those of
+        :meth:`render_scene`; the sensor noise's offset drawn now, as :meth:`render_scene` draws it."""
         cam = self.camera
-        P = clip_near(np.array([s.a, s.b, s.b]))  # a degenerate triangle: the clipped segment's ends
-        if len(P) < 2:
-            return
-        a, b = P[0], P[-1] if np.abs(P[-1] - P[0]).sum() > 0 else P[1]
-        z = max(min(a[2], b[2]), NEAR)
-        width = max(int(round(2 * s.radius * 0.5 * (cam.fx + cam.fy) / z)), 1)
-        pa = (cam.fx * a[0] / a[2] + cam.cx - 0.5, cam.fy * a[1] / a[2] + cam.cy - 0.5)
-        pb = (cam.fx * b[0] / b[2] + cam.cx - 0.5, cam.fy * b[1] / b[2] + cam.cy - 0.5)
-        pa, pb = np.clip(pa, -1e5, 1e5), np.clip(pb, -1e5, 1e5)
-        cv2.line(
-            img,
-            tuple(np.round(pa * 16).astype(int).tolist()),
-            tuple(np.round(pb * 16).astype(int).tolist()),
-            (0.8 * np.asarray(s.color, float)).tolist(),
-            width,
-            cv2.LINE_AA,
-            4,
-        )
+        offset = (0, 0)
+        if self._bank is not None:
+            oi, oj = self._rng.integers(0, 64, 2)
+            offset = (int(oi), int(oj))
+        return Frame(self, self.items(objects), self.floor_map(pose), offset, (cam.height, cam.width, 3))
+
+    def render_window(self, img: Array, items: list[Drawn], Hinv: Array, offset: tuple[int, int],
+                      box: tuple[int, int, int, int]) -> None:
+        """Render the pixels ``box`` (i0, i1, j0, j1) of a frame into the whole image ``img`` in place: background,
+        the draws that reach the box (and its blur's margin; an object's made now if they were not), blur, noise.
+        Every pixel of the box gets the value the whole frame has there (pixels outside it may change to anything)."""
+        cv2 = require_cv2()
+        H, W = img.shape[:2]
+        m = self.blur_margin()
+        i0, i1, j0, j1 = box
+        e = (max(i0 - m, 0), min(i1 + m, H), max(j0 - m, 0), min(j1 + m, W))
+        self.background_into(img, Hinv, e)
+        for it in items:
+            if _meets(it.box, e):
+                if it.ops is None:
+                    it.ops = self.object_ops(it.obj)
+                for op in it.ops:
+                    if _meets(op.box, e):
+                        self.apply(img, op, e)
+        if self.blur_sigma_px > 0:
+            sub = cv2.GaussianBlur(img[e[0] : e[1], e[2] : e[3]], (0, 0), self.blur_sigma_px)
+            img[i0:i1, j0:j1] = sub[i0 - e[0] : i1 - e[0], j0 - e[2] : j1 - e[2]]
+        if self._bank is not None:
+            oi, oj = offset
+            out = cv2.add(img[i0:i1, j0:j1], self._bank[0][oi + i0 : oi + i1, oj + j0 : oj + j1])
+            img[i0:i1, j0:j1] = cv2.subtract(out, self._bank[1][oi + i0 : oi + i1, oj + j0 : oj + j1])
 
     def render(self, spheres: list[Sphere], pose: Array | None = None) -> Array:
         """The frame: background from ``pose``, the spheres far to near, blur, noise."""
@@ -339,23 +512,64 @@ class Renderer:
 
     def render_scene(self, objects: list, pose: Array | None = None) -> Array:
         """The frame of a whole scene: background from ``pose``, spheres and convex solids (camera frame)
-        drawn far to near (painter's order by the distance to each object's centre: exact for convex
-        objects that do not interpenetrate and are not long compared with their gaps), blur, noise."""
-        cv2 = require_cv2()
-        img = self.background(pose)
-        for o in sorted(objects, key=lambda o: -float(np.linalg.norm(o.center))):
-            if isinstance(o, Sphere):
-                self.draw_sphere(img, o)
-            elif isinstance(o, Segment):
-                self.draw_segment(img, o)
-            else:
-                self.draw_solid(img, o)
-        if self.blur_sigma_px > 0:
-            img = cv2.GaussianBlur(img, (0, 0), self.blur_sigma_px)
-        out = img
-        if self._bank is not None:
-            h, w = out.shape[:2]
-            oi, oj = self._rng.integers(0, 64, 2)
-            out = cv2.add(out, self._bank[0][oi : oi + h, oj : oj + w])
-            out = cv2.subtract(out, self._bank[1][oi : oi + h, oj : oj + w])
-        return out
+        drawn far to near (:meth:`ops`), blur, noise."""
+        return self.frame(objects, pose).full()
+
+
+class Frame:
+    """A frame rendered where it is read: indexing it with a window (``frame[i0:i1, j0:j1]``, what the detector
+    reads) renders that window (and a margin of ``pad`` px) and returns the pixels of the whole frame there, bit
+    for bit (:meth:`Renderer.render_window`); any other use (``np.asarray``, :meth:`full`) renders the whole frame.
+
+    Windows read one after another are rendered as the box around all of them (a pixel once rendered keeps its
+    value); past half the image, the whole frame is rendered."""
+
+    pad = 8
+
+    def __init__(self, renderer: Renderer, items: list[Drawn], Hinv: Array, offset: tuple[int, int],
+                 shape: tuple[int, int, int]):
+        self.renderer, self.items, self.Hinv, self.offset = renderer, items, Hinv, offset
+        self.shape = shape
+        self.dtype = np.dtype(np.uint8)
+        self.img = np.empty(shape, np.uint8)
+        self.box: tuple[int, int, int, int] | None = None  # the pixels rendered (i0, i1, j0, j1)
+        self.rendered_px = 0  # pixels rendered so far (windows rendered again counted again)
+
+    def _render(self, box: tuple[int, int, int, int]) -> None:
+        H, W = self.shape[:2]
+        if (box[1] - box[0]) * (box[3] - box[2]) > 0.5 * H * W:
+            box = (0, H, 0, W)
+        self.renderer.render_window(self.img, self.items, self.Hinv, self.offset, box)
+        self.box = box
+        self.rendered_px += (box[1] - box[0]) * (box[3] - box[2])
+
+    def full(self) -> Array:
+        """The whole frame (H, W, 3) uint8."""
+        H, W = self.shape[:2]
+        if self.box != (0, H, 0, W):
+            self._render((0, H, 0, W))
+        return self.img
+
+    def window(self, i0: int, i1: int, j0: int, j1: int) -> Array:
+        """The pixels ``[i0:i1, j0:j1]`` (clipped to the image), rendered if they were not."""
+        H, W = self.shape[:2]
+        i0, i1, j0, j1 = max(i0, 0), min(i1, H), max(j0, 0), min(j1, W)
+        b = self.box
+        if i0 < i1 and j0 < j1 and (b is None or not (b[0] <= i0 and i1 <= b[1] and b[2] <= j0 and j1 <= b[3])):
+            p = self.pad
+            if b is not None:
+                i0, i1, j0, j1 = min(i0, b[0]), max(i1, b[1]), min(j0, b[2]), max(j1, b[3])
+            self._render((max(i0 - p, 0), min(i1 + p, H), max(j0 - p, 0), min(j1 + p, W)))
+        return self.img
+
+    def __getitem__(self, key):
+        H, W = self.shape[:2]
+        if isinstance(key, tuple) and 2 <= len(key) <= 3 and all(isinstance(k, slice) for k in key):
+            (i0, i1, si), (j0, j1, sj) = key[0].indices(H), key[1].indices(W)
+            if si == 1 and sj == 1:
+                return self.window(i0, i1, j0, j1)[key]
+        return self.full()[key]
+
+    def __array__(self, dtype=None, copy=None) -> Array:
+        img = self.full()
+        return img if dtype is None else img.astype(dtype)
