@@ -124,6 +124,39 @@ def test_occluded_fraction_is_the_geometric_truth():
         assert abs(orange[disc].mean() - (1 - want)) < 0.1
 
 
+def test_the_occlusion_kernel_equals_the_numpy_reference():
+    """kernels.occluded (World.occluded_fraction) against the numpy form it replaced (tests/vision_reference.py,
+    scene.ray_hits): random robots, masts, heads and distractors of every shape crowding the line of sight; the
+    same fraction wherever no ray grazes an object (a ray's hit test may then differ in the last bit)."""
+    import secrets
+
+    from paths import ROOT
+    from visform import scenario as scn
+    from vision_reference import occluded_fraction_ref
+
+    seed = secrets.randbits(32)
+    rng = np.random.default_rng(seed)
+    fm = scn.load(ROOT / "scenarios" / "occlusion.toml").formation
+    diffs, hidden = [], 0
+    for _ in range(150):
+        ds = tuple(DistractorConfig(shape=sh, size=sz, position=tuple(rng.uniform([0.2, -0.4], [2.0, 0.4])),
+                                    yaw=float(rng.uniform(-1, 1)), z=float(rng.uniform(0, 0.3)))
+                   for sh, sz in [("box", tuple(rng.uniform(0.02, 0.3, 3))), ("cylinder", tuple(rng.uniform(0.01, 0.2, 2))),
+                                  ("sphere", (float(rng.uniform(0.02, 0.1)),))][: int(rng.integers(0, 4))])
+        world = World(fm, SceneConfig(distractors=ds), 0.04)
+        poses = np.column_stack([rng.uniform([1.0, -0.3], [2.5, 0.3], (3, 2)), rng.uniform(-0.5, 0.5, 3)])
+        poses[1] = [0.0, 0.0, rng.uniform(-0.3, 0.3)]  # F (robot 1) looks at L (robot 0)
+        things = world.things(poses)
+        target = next(t for t in things if t.kind == "ball" and t.owner == 0)
+        got = world.occluded_fraction(poses, 1, target, things)
+        want = occluded_fraction_ref(world, poses, 1, target, things)
+        diffs.append(abs(got - want))
+        hidden += want > 0
+    diffs = np.array(diffs)
+    assert hidden >= 10, f"seed {seed}: only {hidden} scenes hide anything"
+    assert (diffs == 0).mean() >= 0.98 and diffs.max() <= 1 / 49 + 1e-12, f"seed {seed}: {np.sort(diffs)[-5:]}"
+
+
 def test_ray_hits_match_hand_computed_distances():
     o = np.array([0.0, 0.0, 0.45])
     d = np.array([[1.0, 0.0, 0.0]])

@@ -76,3 +76,53 @@ def composite_sphere_ref(img, C, P, R, L, color, fx, fy, cx, cy, i0, i1, j0, j1)
     patch = img[i0:i1, j0:j1].astype(np.float64)
     col = shade[..., None] * color
     img[i0:i1, j0:j1] = np.clip(patch + alpha[..., None] * (col - patch) + 0.5, 0, 255).astype(np.uint8)
+
+
+def occluded_fraction_ref(world, poses, viewer, target, things, n_rays=48):
+    """The occluded fraction as numpy computed it before the kernel (visform 0.x, scene.World.occluded_fraction): the
+    bounding-sphere cull, every ray against every near object with scene.ray_hits."""
+    from visform.vision.scene import bounding_spheres, ray_hits, segment_may_enter_cone
+
+    pose = np.asarray(poses, float)[viewer]
+    P = world.to_camera(pose, target.center)
+    dist = np.linalg.norm(P)
+    R = target.size[0]
+    if P[2] <= 0 or dist <= R:
+        return 0.0
+    w = P / dist
+    alpha = np.arcsin(R / dist)
+    others = [th for th in things if th is not target and th.owner != viewer]
+    if not others:
+        return 0.0
+    C, rho = bounding_spheres(others)
+    Q = world.to_camera(pose, C)
+    dq = np.linalg.norm(Q, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ang = np.arccos(np.clip(Q @ w / np.maximum(dq, 1e-12), -1.0, 1.0))
+        reach = np.where(dq > rho, np.arcsin(np.clip(rho / np.maximum(dq, 1e-12), 0.0, 1.0)), np.pi)
+    near = (ang <= alpha + reach + 1e-9) & (dq - rho < dist)
+    for j in np.flatnonzero(near):
+        t = others[j]
+        if t.shape == "cylinder":
+            A, B = world.to_camera(pose, t.center), world.to_camera(pose, t.center + [0.0, 0.0, t.size[1]])
+            near[j] = segment_may_enter_cone(A, B, t.size[0], w, alpha)
+    if not near.any():
+        return 0.0
+    u = np.cross(w, [0.0, 1.0, 0.0] if abs(w[1]) < 0.9 else [1.0, 0.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(w, u)
+    k = n_rays // 3
+    ang = np.linspace(0, 2 * np.pi, k, endpoint=False)
+    cos_a, sin_a = np.cos(ang)[:, None], np.sin(ang)[:, None]
+    rays = [w[None]]
+    for frac in (0.35, 0.65, 0.92):
+        a = frac * alpha
+        rays.append(np.cos(a) * w + np.sin(a) * (cos_a * u + sin_a * v))
+    rays = np.concatenate(rays)
+    o, dirs = world.ray_to_world(pose, rays)
+    t_ball = ray_hits(target, o, dirs)
+    hidden = np.zeros(len(rays), bool)
+    for th, k in zip(others, near):
+        if k:
+            hidden |= ray_hits(th, o, dirs) < t_ball - 1e-9
+    return float(hidden.mean())

@@ -184,3 +184,148 @@ def floor_quarter(out, Hinv, tex, fade, fog, a0, b0):
                     tex[jv, iu, c] * (1.0 - tu) + tex[jv, ju, c] * tu
                 ) * tv
                 out[b, a, c] = np.uint8(min(max(t * (1.0 - f) + fog[c] * f + 0.5, 0.0), 255.0))
+
+
+SPHERE, BOX, CYLINDER = 0, 1, 2  # the shapes of :func:`ray_hit`
+
+
+@kernel
+def ray_hit(shape, c, size, yaw, o, d):
+    """Distance along the unit ray ``o + t d`` (world frame) to the first hit of an object, inf if missed: a sphere
+    (``SPHERE``, centre ``c``, radius ``size[0]``), a box (``BOX``: centre, sides ``size``, turned by ``yaw``) or a
+    vertical cylinder (``CYLINDER``: ``c`` its bottom disc's centre, radius ``size[0]``, height ``size[1]``)."""
+    o0, o1, o2 = o[0] - c[0], o[1] - c[1], o[2] - c[2]
+    if shape == SPHERE:
+        b = d[0] * o0 + d[1] * o1 + d[2] * o2
+        disc = b * b - (o0 * o0 + o1 * o1 + o2 * o2 - size[0] * size[0])
+        t = -b - np.sqrt(max(disc, 0.0))
+        return t if disc >= 0 and t > 0 else np.inf
+    if shape == BOX:  # slabs in the box's frame
+        cy, sy = np.cos(yaw), np.sin(yaw)
+        ol = (cy * o0 + sy * o1, -sy * o0 + cy * o1, o2)
+        dl = (cy * d[0] + sy * d[1], -sy * d[0] + cy * d[1], d[2])
+        lo, hi = -np.inf, np.inf
+        for k in range(3):
+            h = size[k] / 2
+            if dl[k] == 0.0:
+                if ol[k] < -h or ol[k] > h:
+                    return np.inf
+                continue
+            t1, t2 = (-h - ol[k]) / dl[k], (h - ol[k]) / dl[k]
+            lo, hi = max(lo, min(t1, t2)), min(hi, max(t1, t2))
+        return lo if hi >= lo and lo > 0 else np.inf
+    r, h = size[0], size[1]
+    a = d[0] * d[0] + d[1] * d[1]
+    b = d[0] * o0 + d[1] * o1
+    disc = b * b - a * (o0 * o0 + o1 * o1 - r * r)
+    t = np.inf
+    if disc >= 0 and a > 0:
+        ts = (-b - np.sqrt(disc)) / a
+        zs = o2 + ts * d[2]
+        if ts > 0 and 0 <= zs <= h:
+            t = ts
+    if d[2] != 0.0:
+        for zc in (0.0, h):
+            tc = (zc - o2) / d[2]
+            xc, yc = o0 + tc * d[0], o1 + tc * d[1]
+            if tc > 0 and xc * xc + yc * yc <= r * r:
+                t = min(t, tc)
+    return t
+
+
+@kernel
+def may_enter_cone(A, B, r, w, alpha):
+    """Whether a cylinder of radius ``r`` around the segment ``A B`` (3,) can reach into the cone of half-angle
+    ``alpha`` around the unit ``w`` (apex at the origin), conservatively (``scene.segment_may_enter_cone``)."""
+    D0, D1, D2 = B[0] - A[0], B[1] - A[1], B[2] - A[2]
+    aw, dw = A[0] * w[0] + A[1] * w[1] + A[2] * w[2], D0 * w[0] + D1 * w[1] + D2 * w[2]
+    qa = D0 * D0 + D1 * D1 + D2 * D2 - dw * dw
+    qb = A[0] * D0 + A[1] * D1 + A[2] * D2 - aw * dw
+    s = min(max(-qb / qa, 0.0), 1.0) if qa > 1e-15 else 0.0
+    X0, X1, X2 = A[0] + s * D0, A[1] + s * D1, A[2] + s * D2
+    xw = X0 * w[0] + X1 * w[1] + X2 * w[2]
+    d = np.sqrt(max(X0 * X0 + X1 * X1 + X2 * X2 - xw * xw, 0.0))
+    far = max(np.sqrt(A[0] * A[0] + A[1] * A[1] + A[2] * A[2]), np.sqrt(B[0] * B[0] + B[1] * B[1] + B[2] * B[2])) + r
+    return d - r <= np.sin(min(alpha + 1e-9, 0.5 * np.pi)) * far * (1 + 1e-9) + 1e-12
+
+
+@kernel
+def to_camera(pose, hc, p, out):
+    """World point ``p`` (3,) into the camera frame (10) of a robot at ``pose`` (x, y, theta), cameras ``hc`` high."""
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    dx, dy = p[0] - pose[0], p[1] - pose[1]
+    out[0], out[1], out[2] = s * dx - c * dy, hc - p[2], c * dx + s * dy
+
+
+@kernel(allocates=True)
+def near_cone(pose, hc, w, alpha, dist, shape, c, size):
+    """Whether an object (as :func:`ray_hit`'s) may hide part of the ball seen in the cone (``w``, ``alpha``) at
+    ``dist``: its bounding sphere reaches into the cone and not wholly behind the ball; a cylinder's own cylinder
+    tested against the cone (:func:`may_enter_cone`)."""
+    q = np.empty(3)
+    m = np.empty(3)
+    m[0], m[1], m[2] = c[0], c[1], c[2]
+    if shape == SPHERE:
+        rho = size[0]
+    elif shape == BOX:
+        rho = 0.5 * np.sqrt(size[0] * size[0] + size[1] * size[1] + size[2] * size[2])
+    else:
+        rho = np.sqrt(size[0] * size[0] + 0.25 * size[1] * size[1])
+        m[2] += size[1] / 2
+    to_camera(pose, hc, m, q)
+    dq = np.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2])
+    ang = np.arccos(min(max((q[0] * w[0] + q[1] * w[1] + q[2] * w[2]) / max(dq, 1e-12), -1.0), 1.0))
+    reach = np.arcsin(min(max(rho / max(dq, 1e-12), 0.0), 1.0)) if dq > rho else np.pi
+    if not (ang <= alpha + reach + 1e-9 and dq - rho < dist):
+        return False
+    if shape != CYLINDER:
+        return True
+    A, B = np.empty(3), np.empty(3)
+    to_camera(pose, hc, c, A)
+    m[2] = c[2] + size[1]
+    to_camera(pose, hc, m, B)
+    return may_enter_cone(A, B, size[0], w, alpha)
+
+
+@kernel(allocates=True)
+def occluded(pose, hc, ball, R, shapes, centers, sizes, yaws, n_rays):
+    """Fraction of the ball (centre ``ball``, radius ``R``, world frame) hidden from the camera of the robot at ``pose``
+    by the objects ``shapes``, ``centers``, ``sizes``, ``yaws`` (:func:`ray_hit`'s): rays through its centre and three
+    rings (0.35, 0.65, 0.92 of its angular radius, ``n_rays // 3`` each) hit something before the ball."""
+    P = np.empty(3)
+    to_camera(pose, hc, ball, P)
+    dist = np.sqrt(P[0] * P[0] + P[1] * P[1] + P[2] * P[2])
+    if P[2] <= 0 or dist <= R or len(shapes) == 0:
+        return 0.0
+    w = P / dist
+    alpha = np.arcsin(R / dist)
+    near = np.zeros(len(shapes), np.bool_)
+    for j in range(len(shapes)):
+        near[j] = near_cone(pose, hc, w, alpha, dist, shapes[j], centers[j], sizes[j])
+    if not near.any():
+        return 0.0
+    e1 = 1.0 if abs(w[1]) < 0.9 else 0.0
+    u = np.array([w[1] * 0.0 - w[2] * e1, w[2] * (1.0 - e1) - w[0] * 0.0, w[0] * e1 - w[1] * (1.0 - e1)])
+    u /= np.sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2])
+    v = np.array([w[1] * u[2] - w[2] * u[1], w[2] * u[0] - w[0] * u[2], w[0] * u[1] - w[1] * u[0]])
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    o = np.array([pose[0], pose[1], hc])
+    k = n_rays // 3
+    ray, d, bsz = np.empty(3), np.empty(3), np.array([R, 0.0, 0.0])
+    hidden = 0
+    for i in range(1 + 3 * k):
+        if i == 0:
+            ray[:] = w
+        else:
+            a = (0.35, 0.65, 0.92)[(i - 1) // k] * alpha
+            ang = ((i - 1) % k) * (2 * np.pi / k)
+            ca, sa = np.cos(ang), np.sin(ang)
+            for x in range(3):
+                ray[x] = np.cos(a) * w[x] + np.sin(a) * (ca * u[x] + sa * v[x])
+        d[0], d[1], d[2] = s * ray[0] + c * ray[2], -c * ray[0] + s * ray[2], -ray[1]
+        t_ball = ray_hit(SPHERE, ball, bsz, 0.0, o, d)
+        for j in range(len(shapes)):
+            if near[j] and ray_hit(shapes[j], centers[j], sizes[j], yaws[j], o, d) < t_ball - 1e-9:
+                hidden += 1
+                break
+    return hidden / (1 + 3 * k)

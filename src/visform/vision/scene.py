@@ -24,6 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from visform.formation import Formation
 from visform.geometry import Array
+from visform.vision import kernels
 
 ORANGE = (255, 110, 20)  # the paper's orange ball
 
@@ -235,53 +236,29 @@ class World:
 
         Rays through the ball's image (its centre and three rings inside the cone of angular
         radius alpha) are cast against every other object (exact ray-sphere, ray-box and
-        ray-cylinder intersections); a ray is hidden when something is hit before the ball.
+        ray-cylinder intersections); a ray is hidden when something is hit before the ball. Only objects whose
+        bounding sphere reaches into the ball's cone, and not wholly behind the ball, are tested (a mast: its own
+        cylinder against the cone); most frames have none (:func:`visform.vision.kernels.occluded`).
         """
         things = self.things(poses) if things is None else things
-        pose = np.asarray(poses, float)[viewer]
-        P = self.to_camera(pose, target.center)
-        dist = np.linalg.norm(P)
-        R = target.size[0]
-        if P[2] <= 0 or dist <= R:
-            return 0.0
-        w = P / dist
-        alpha = np.arcsin(R / dist)
-        others = [th for th in things if th is not target and th.owner != viewer]
-        if not others:
-            return 0.0
-        # only objects whose bounding sphere reaches into the ball's cone, and not wholly behind the ball (tested
-        # before any ray is made: most frames have none)
-        C, rho = bounding_spheres(others)
-        Q = self.to_camera(pose, C)
-        dq = np.linalg.norm(Q, axis=1)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            ang = np.arccos(np.clip(Q @ w / np.maximum(dq, 1e-12), -1.0, 1.0))
-            reach = np.where(dq > rho, np.arcsin(np.clip(rho / np.maximum(dq, 1e-12), 0.0, 1.0)), np.pi)
-        near = (ang <= alpha + reach + 1e-9) & (dq - rho < dist)
-        for j in np.flatnonzero(near):  # a cylinder (a mast: long and thin) tested against the cone itself
-            t = others[j]
-            if t.shape == "cylinder":
-                A, B = self.to_camera(pose, t.center), self.to_camera(pose, t.center + [0.0, 0.0, t.size[1]])
-                near[j] = segment_may_enter_cone(A, B, t.size[0], w, alpha)
-        if not near.any():
-            return 0.0
-        u = np.cross(w, [0.0, 1.0, 0.0] if abs(w[1]) < 0.9 else [1.0, 0.0, 0.0])
-        u /= np.linalg.norm(u)
-        v = np.cross(w, u)
-        k = n_rays // 3
-        cos_a, sin_a = _ring(k)
-        rays = [w[None]]
-        for frac in (0.35, 0.65, 0.92):
-            a = frac * alpha
-            rays.append(np.cos(a) * w + np.sin(a) * (cos_a * u + sin_a * v))
-        rays = np.concatenate(rays)
-        o, dirs = self.ray_to_world(pose, rays)
-        t_ball = ray_hits(target, o, dirs)
-        hidden = np.zeros(len(rays), bool)
-        for th, k in zip(others, near):
-            if k:
-                hidden |= ray_hits(th, o, dirs) < t_ball - 1e-9
-        return float(hidden.mean())
+        pose = np.ascontiguousarray(np.asarray(poses, float)[viewer])
+        shapes, C, S, Y = pack([th for th in things if th is not target and th.owner != viewer])
+        return float(kernels.occluded(pose, self.camera_height, np.asarray(target.center, float), float(target.size[0]),
+                                      shapes, C, S, Y, int(n_rays)))
+
+
+_SHAPES = {"sphere": kernels.SPHERE, "box": kernels.BOX, "cylinder": kernels.CYLINDER}
+
+
+def pack(things: list[Thing]) -> tuple[Array, Array, Array, Array]:
+    """Objects as :func:`visform.vision.kernels.ray_hit` takes them: shapes (n,), centres (n, 3), sizes (n, 3: padded
+    with zeros), yaws (n,)."""
+    n = len(things)
+    shapes, C, S, Y = np.empty(n, np.int64), np.empty((n, 3)), np.zeros((n, 3)), np.empty(n)
+    for k, t in enumerate(things):
+        shapes[k], C[k], Y[k] = _SHAPES[t.shape], t.center, t.yaw
+        S[k, : len(t.size)] = t.size
+    return shapes, C, S, Y
 
 
 def segment_may_enter_cone(A: Array, B: Array, r: float, w: Array, alpha: float) -> bool:
@@ -291,26 +268,8 @@ def segment_may_enter_cone(A: Array, B: Array, r: float, w: Array, alpha: float)
     A point X makes ``sin angle(X, w) = dist(X, line w) / |X|``; in the cylinder ``dist >= d - r`` with ``d`` the
     segment's least distance to the line (a quadratic in the segment's parameter, its minimum clipped to [0, 1]) and
     ``|X| <= max(|A|, |B|) + r``: when ``d - r > sin(alpha) (max(|A|, |B|) + r)`` no point is inside the cone."""
-    D = B - A
-    aw, dw = float(A @ w), float(D @ w)
-    qa = float(D @ D) - dw * dw
-    qb = float(A @ D) - aw * dw
-    s = min(max(-qb / qa, 0.0), 1.0) if qa > 1e-15 else 0.0
-    X = A + s * D
-    d = np.sqrt(max(float(X @ X) - float(X @ w) ** 2, 0.0))
-    far = max(float(np.sqrt(A @ A)), float(np.sqrt(B @ B))) + r
-    return bool(d - r <= np.sin(min(alpha + 1e-9, 0.5 * np.pi)) * far * (1 + 1e-9) + 1e-12)
-
-
-_RINGS: dict[int, tuple[Array, Array]] = {}
-
-
-def _ring(k: int) -> tuple[Array, Array]:
-    """The cosines and sines (k, 1) of k angles evenly around a circle (the rings of rays of occluded_fraction)."""
-    if k not in _RINGS:
-        ang = np.linspace(0, 2 * np.pi, k, endpoint=False)
-        _RINGS[k] = (np.cos(ang)[:, None], np.sin(ang)[:, None])
-    return _RINGS[k]
+    return bool(kernels.may_enter_cone(np.asarray(A, float), np.asarray(B, float), float(r), np.asarray(w, float),
+                                       float(alpha)))
 
 
 def _subtract(interval: tuple[float, float], holes: list[tuple[float, float]]) -> list[tuple[float, float]]:
