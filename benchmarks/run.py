@@ -331,8 +331,9 @@ def bench_mujoco(n: int = 50) -> None:
 def bench_mujoco_rtf(repeat: int = 3) -> None:
     """MuJoCo's physics at camera rate: one pair (paper_case1_hw, 50 Hz, its law) on the MuJoCo plant, real-time
     factors (simulated s per wall s, median of ``repeat``; goals 50x geometric, 10x rendered) for each source, against
-    the kinematic plant with the same source through the same Python frame loop, in this process; MuJoCo's renderer
-    (37 ms a frame with Mesa's software EGL) once, for reference."""
+    the kinematic plant with the same source through the same Python frame loop, in this process; the rendered source
+    also with whole frames (:func:`visform.sim.sources.whole_frames`, the same run) against the windows the detector
+    reads (the default); MuJoCo's renderer (37 ms a frame with Mesa's software EGL) once, for reference."""
     import os
 
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -343,6 +344,7 @@ def bench_mujoco_rtf(repeat: int = 3) -> None:
         return
     from visform.sim import measurement_model, run_generator, simulate
     from visform.sim.frames import simulate_sampled
+    from visform.sim.sources import whole_frames
 
     def python_loop(s):  # the kinematic plant through FrameLoop (not the compiled loop): the same per-frame path
         cfg = s.spec.sim
@@ -362,6 +364,13 @@ def bench_mujoco_rtf(repeat: int = 3) -> None:
         t_kin, _ = median_time(lambda s=kin: python_loop(s), repeat)
         print(f"  {source:9s}: {duration / t_mj:6.1f}x real time on MuJoCo ({1e3 * t_mj / (50 * duration):.2f} ms a "
               f"frame), kinematic plant {duration / t_kin:6.1f}x; ratio MuJoCo / kinematic {t_mj / t_kin:.2f}x")
+        if source == "rendered":  # the windows the detector reads (the default) against whole frames, the same run
+            with whole_frames():
+                t_whole, _ = median_time(lambda s=mj: simulate(s), repeat)
+                t_kin_whole, _ = median_time(lambda s=kin: python_loop(s), repeat)
+            print(f"  {'':9s}  rendering only the detector's windows: {duration / t_mj:.1f}x against "
+                  f"{duration / t_whole:.1f}x with whole frames on MuJoCo ({t_whole / t_mj:.2f}x faster), kinematic "
+                  f"{duration / t_kin:.1f}x against {duration / t_kin_whole:.1f}x ({t_kin_whole / t_kin:.2f}x)")
     s = scn.load(ROOT / "scenarios" / "paper_case1_hw.toml", ["measurement.source='mujoco'", "duration=0.5"])
     t_ref, _ = median_time(lambda: simulate(s), 1)
     print(f"  mujoco   : {0.5 / t_ref:6.1f}x real time with MuJoCo's renderer (reference, one run of 0.5 s)")
