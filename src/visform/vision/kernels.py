@@ -250,11 +250,12 @@ def may_enter_cone(A, B, r, w, alpha):
 
 
 @kernel
-def to_camera(pose, hc, p, out):
-    """World point ``p`` (3,) into the camera frame (10) of a robot at ``pose`` (x, y, theta), cameras ``hc`` high."""
+def to_camera(pose, hc, p, cam):
+    """World point ``p`` (3,) into ``cam`` (3,), the camera frame (10) of a robot at ``pose`` (x, y, theta), cameras
+    ``hc`` high."""
     c, s = np.cos(pose[2]), np.sin(pose[2])
     dx, dy = p[0] - pose[0], p[1] - pose[1]
-    out[0], out[1], out[2] = s * dx - c * dy, hc - p[2], c * dx + s * dy
+    cam[0], cam[1], cam[2] = s * dx - c * dy, hc - p[2], c * dx + s * dy
 
 
 @kernel(allocates=True)
