@@ -31,15 +31,29 @@ def _seed() -> int:
 
 
 def _records(rng: np.random.Generator) -> np.ndarray:
-    """The proved case's record with random declared bounds: lag, leader speed, rate limits, h interval."""
+    """The proved case's record with random declared bounds: the velocity loop (an exact lag, or an interval model:
+    gain, dead time below the frame period, lag), leader speed, rate limits, h interval."""
     sets = list(PROVED)
-    if rng.random() < 0.5:
+    kind = rng.integers(3)
+    if kind == 1:
         sets.append(f"limits.velocity_lag_s=[{rng.uniform(0, 0.08):.4f}, {rng.uniform(0, 0.03):.4f}]")
+    elif kind == 2:
+        sets.append(f"limits.velocity_loop={_random_loop(rng)}")
     sets.append(f"bounds.leader_speed={rng.uniform(0, 0.4):.3f}")
     if rng.random() < 0.5:
         sets += [f"limits.a_max={rng.uniform(0.5, 4):.3f}", f"limits.alpha_max={rng.uniform(1, 10):.3f}"]
     sets.append(f"controller.height_bounds=[{rng.uniform(0.2, 0.27):.4f}, {rng.uniform(0.2701, 0.35):.4f}]")
     return np.asarray(scn.load(CASE1, sets).loop_params())[0]
+
+
+def _random_loop(rng) -> str:
+    """A random interval model of the velocity loop, as a TOML inline table (dead times below the 20 ms frame)."""
+    def pair(lo, hi, zero=0.3):
+        a, b = np.sort(rng.uniform(lo, hi, 2))
+        return f"[{0.0 if rng.random() < zero else a:.4f}, {b:.4f}]"
+    gain = [f"[{rng.uniform(0.8, 1.0):.4f}, {rng.uniform(1.0, 1.2):.4f}]" for _ in range(2)]
+    return (f"{{gain = [{gain[0]}, {gain[1]}], dead_time_s = [{pair(0, 0.019)}, {pair(0, 0.019)}], "
+            f"tau_s = [{pair(0, 0.08)}, {pair(0, 0.03)}]}}")
 
 
 def _sub(rng, lo, hi):
@@ -48,10 +62,12 @@ def _sub(rng, lo, hi):
 
 
 def _ranges(rng, p, lag):
-    """Random ranges of start velocity (where there is a lag) and last command, and a member of each."""
+    """Random ranges of start velocity (where there is a lag; up to the largest gain times the limit) and last
+    command, and a member of each."""
     vx, wx = float(p["v_max"]), float(p["omega_max"])
+    gv, gw = vx * float(p["loop_gain"][0, 1]), wx * float(p["loop_gain"][1, 1])
     cell, member = [], []
-    for x, free in ((vx, lag[0] > 0), (wx, lag[1] > 0), (vx, True), (wx, True)):
+    for x, free in ((gv, lag[0] > 0), (gw, lag[1] > 0), (vx, True), (wx, True)):
         a, b = _sub(rng, -x, x) if free else (0.0, 0.0)
         cell += [a, b]
         m = float(rng.uniform(a, b))
@@ -65,7 +81,7 @@ def test_the_laws_kernels_are_isotone_in_the_box_and_the_velocities():
     certified_cells = 0
     for trial in range(150):
         p = _records(rng)
-        lag = (float(p["velocity_lag"][0]), float(p["velocity_lag"][1]))
+        lag = (float(p["loop_tau"][0, 1]), float(p["loop_tau"][1, 1]))
         lag_t = cl.lag_splits_k(p)
         c = p["s_star"] + rng.uniform(-0.08, 0.08, 2)
         half = rng.uniform(0.0, 0.02, 2)
@@ -73,8 +89,8 @@ def test_the_laws_kernels_are_isotone_in_the_box_and_the_velocities():
         sub = (*_sub(rng, cell[0], cell[1]), *_sub(rng, cell[2], cell[3]))
         vel, vel_m = _ranges(rng, p, lag)
         msg = f"seed {seed}, trial {trial}"
-        ok, vlo, vhi, wlo, whi, vm, wm, dv, dw = cl.velocity_bounds_k(p, vel, (1.0, 1.0))
-        ok_m, *rest_m = cl.velocity_bounds_k(p, vel_m, (1.0, 1.0))
+        ok, vlo, vhi, wlo, whi, vm, wm, dv, dw = cl.velocity_bounds_k(p, vel, (1.0, 1.0), lag_t)
+        ok_m, *rest_m = cl.velocity_bounds_k(p, vel_m, (1.0, 1.0), lag_t)
         vm_m, wm_m, dv_m, dw_m = rest_m[4:]
         assert vm_m <= vm and wm_m <= wm and dv_m <= dv and dw_m <= dw, msg
         if ok:
@@ -87,15 +103,19 @@ def test_the_laws_kernels_are_isotone_in_the_box_and_the_velocities():
         r_m = cl.frame_reach_k(p, *sub, vm_m, wm_m, dv_m, dw_m, lag_t)
         if r_c[0]:
             assert r_m[0] and r_m[5] <= r_c[5] and r_m[6] <= r_c[6], msg
-        # a command and start velocity in the ranges: the carried box inside the cell's carried box
-        cmd = (vlo, vhi, vel[0], vel[1], wlo, whi, vel[2], vel[3])
+        # a command, start velocity and previous command in the ranges: the carried box inside the cell's carried
+        # box, the end velocity's range (V3) inside the cell's
+        cmd = (vlo, vhi, vel[0], vel[1], wlo, whi, vel[2], vel[3], vel[4], vel[5], vel[6], vel[7])
         if ok:
             u = (float(rng.uniform(vlo, vhi)), float(rng.uniform(wlo, whi)))
-            one = (u[0], u[0], vel_m[0], vel_m[0], u[1], u[1], vel_m[2], vel_m[2])
+            one = (u[0], u[0], vel_m[0], vel_m[0], u[1], u[1], vel_m[2], vel_m[2], vel_m[4], vel_m[4], vel_m[6],
+                   vel_m[6])
             pc = cl.propagate_k(p, *cell, cmd, lag_t)
             pm = cl.propagate_k(p, *sub, one, lag_t)
             if pc[0]:
                 assert pm[0] and pm[1] >= pc[1] and pm[2] <= pc[2] and pm[3] >= pc[3] and pm[4] <= pc[4], msg
+            ec, em = cl.end_ranges_k(p, lag_t, cmd), cl.end_ranges_k(p, lag_t, one)
+            assert ec[0] <= em[0] <= em[1] <= ec[1] and ec[2] <= em[2] <= em[3] <= ec[3], msg
         # the certificate: a cell certified certifies every member, with and without the start condition
         T = float(p["frame_period"])
         t = float(rng.uniform(0, 20))

@@ -104,7 +104,7 @@ def _rhs(t, y, lam, v_c, w_c, tau, vl, th_rate, th0):
 def test_enclosure_contains_true_trajectories(lag):
     """(C2): every trajectory from the box, for any 1/h in its interval, any leader heading and speed up to the
     bound and the lag, stays in (E - s*) + (t/T) Lin +- R, and ends inside the propagated box."""
-    _, prm = _case_records(velocity_lag=lag, leader_speed=0.4)
+    _, prm = _case_records(loop_tau=np.array([[lag[0], lag[0]], [lag[1], lag[1]]]), leader_speed=0.4)
     p = prm[0]
     T = p["frame_period"]
     rng = np.random.default_rng(5)
@@ -118,10 +118,11 @@ def test_enclosure_contains_true_trajectories(lag):
         vm, wm = max(abs(v_c), abs(va0)), max(abs(w_c), abs(wa0))
         lag_t = cl.lag_splits_k(p)
         ok, g00, g01, g10, g11, R0, R1 = cl.frame_reach_k(p, box[0, 0], box[0, 1], box[1, 0], box[1, 1], vm, wm,
-                                                          abs(va0 - v_c), abs(wa0 - w_c), lag_t)
+                                                          abs(va0 - v_c) * lag_t[2], abs(wa0 - w_c) * lag_t[5], lag_t)
         assert ok
         end = box.copy()
-        assert cl.propagate_box_k(p, end, v_c, w_c, va0, wa0, lag_t)
+        hist, uah = np.array([[v_c, w_c]]), np.array([[[va0, va0], [wa0, wa0]]])
+        assert cl.propagate_box_k(p, end, hist, uah, 0, np.array([v_c, w_c]), lag_t)
         for _ in range(6):
             s0 = rng.uniform(box[:, 0], box[:, 1])
             lam = p["h_sign"] * rng.uniform(p["lam_lo"], p["lam_hi"])

@@ -53,6 +53,27 @@ def test_python_loop_equals_the_compiled_loop(sets):
     assert fast.counters["lost"][0] >= 1 and np.abs(fast.v).max() > 0.1  # it measured, lost, moved
 
 
+@pytest.mark.parametrize("member", ["'worst'", "'random'", "{gain = [0.9, 1.05], dead_time_s = [0.012, 0.004], "
+                                    "tau_s = [0.05, 0.0]}"])
+def test_python_loop_equals_the_compiled_loop_with_a_velocity_loop_member(member):
+    """An interval model of the velocity loop (gain, dead time, lag) and a member of it on the kinematic plant:
+    run_k's numbers through FrameLoop, bit for bit, with the certified law (its ranges of the start velocity)."""
+    loop = ("{gain = [[0.9, 1.0], [0.94, 1.05]], dead_time_s = [[0.0, 0.015], [0.0, 0.006]], "
+            "tau_s = [[0.03, 0.06], [0.0, 0.01]]}")
+    s = scn.load(SCENARIO, ["duration=1.0", "sim.output_rate_hz=50.0", f"limits.velocity_loop={loop}",
+                            f"sim.velocity_loop_member={member}", "controller.law='certified'",
+                            "controller.height_bounds=[0.25, 0.3]"])
+    fast, slow = simulate(s), _python_loop(s)
+    for k in ARRAYS:
+        np.testing.assert_array_equal(getattr(slow, k), getattr(fast, k), err_msg=k)
+    for k, v in fast.counters.items():
+        np.testing.assert_array_equal(slow.counters[k], v, err_msg=k)
+    exact = simulate(scn.load(SCENARIO, ["duration=1.0", "sim.output_rate_hz=50.0", "controller.law='certified'",
+                                         "controller.height_bounds=[0.25, 0.3]"]))
+    assert not np.array_equal(fast.poses, exact.poses)  # the member moved the robot differently
+    assert fast.metrics()["followers"]["follower"]["inconsistent_frames"] == 0  # the law's model covers it
+
+
 def _need(source: str, plant: str) -> None:
     if "mujoco" in (source, plant):
         pytest.importorskip("mujoco", reason="the mujoco extra (installed by make test)")

@@ -37,6 +37,7 @@ from typing import NamedTuple
 from visform.control.ppc import decay_k
 from visform.control.records import Law
 from visform.control.sampled import sampled_funnel_d
+from visform.control.velocity_loop import end_range_k, loop_split_k, remainder_k
 from visform.jit import kernel
 
 LAW_CERTIFIED = int(Law.CERTIFIED)
@@ -77,13 +78,29 @@ def lag_mean_k(T: float, tau: float) -> tuple[float, float]:
 
 
 @kernel
-def lag_splits_k(prm) -> tuple[float, float, float, float, float, float]:
-    """:func:`lag_split_k` of both channels at the record's frame period, ``(av, bv, phv, aw, bw, phw)``: a frame's
-    kernels take it once (with a lag, each split costs three transcendental calls)."""
+def lag_splits_k(prm):
+    """The velocity loop's interval model over a frame, both channels
+    (:func:`visform.control.velocity_loop.loop_split_k` at the record's frame period):
+    ``(av, bv, phv, aw, bw, phw, kgv, kdv, elv, ehv, thv, kgw, kdw, elw, ehw, thw)``; ``int_0^T u_a = a u_c +
+    b u_a(0)`` of the nominal member, ``ph`` the chord gap's factor of (V2), ``kg, kd`` the gain's and the dead
+    time's, ``el, eh, th`` those of the end velocity (V3). A frame's kernels take it once (with a lag, each channel
+    costs a few transcendental calls). The exact lag ``velocity_lag_s``: its ``(a, b, phi)``."""
     T = prm["frame_period"]
-    av, bv, phv = lag_split_k(T, prm["velocity_lag"][0])
-    aw, bw, phw = lag_split_k(T, prm["velocity_lag"][1])
-    return av, bv, phv, aw, bw, phw
+    g, d, tau = prm["loop_gain"], prm["loop_dead_time"], prm["loop_tau"]
+    av, bv, phv, kgv, kdv, elv, ehv, thv = loop_split_k(T, g[0, 0], g[0, 1], d[0, 1], tau[0, 0], tau[0, 1])
+    aw, bw, phw, kgw, kdw, elw, ehw, thw = loop_split_k(T, g[1, 0], g[1, 1], d[1, 1], tau[1, 0], tau[1, 1])
+    return av, bv, phv, aw, bw, phw, kgv, kdv, elv, ehv, thv, kgw, kdw, elw, ehw, thw
+
+
+@kernel
+def end_ranges_k(prm, lag, vel) -> tuple[float, float, float, float]:
+    """(V3) of both channels: the range of the velocity at a frame's end, every member, for the ranges ``vel`` of
+    :func:`speeds_k` (commands, start velocities, previous commands): ``(va_lo, va_hi, wa_lo, wa_hi)``."""
+    g = prm["loop_gain"]
+    v0, v1 = end_range_k(g[0, 0], g[0, 1], lag[8], lag[9], lag[10], vel[2], vel[3], vel[0], vel[1], vel[8], vel[9])
+    w0, w1 = end_range_k(g[1, 0], g[1, 1], lag[13], lag[14], lag[15], vel[6], vel[7], vel[4], vel[5], vel[10],
+                         vel[11])
+    return v0, v1, w0, w1
 
 
 @kernel
@@ -188,13 +205,14 @@ def frame_reach_k(prm, plo: float, phi: float, qlo: float, qhi: float, vm: float
                   lag):
     """(C2) for the feature box ``[plo, phi] x [qlo, qhi]`` at a frame's start.
 
-    ``vm, wm``: bounds on ``|v_a|, |omega_a|`` over the frame, ``dv, dw``: bounds on ``|u_a(0) - u_c|``, ``lag``:
-    :func:`lag_splits_k`. Returns ``(ok, g00, g01, g10, g11, R0, R1)``: the reference ``G_ref``, the middle of
+    ``vm, wm``: bounds on ``|v_a|, |omega_a|`` over the frame, ``dv, dw``: the velocity loop's remainder (V2) per
+    channel (:func:`speeds_k`), ``lag``: :func:`lag_splits_k`.
+    Returns ``(ok, g00, g01, g10, g11, R0, R1)``: the reference ``G_ref``, the middle of
     ``G``'s interval over the enclosure ``B`` (:func:`enclosure_k`), and the remainder ``R`` of (C2) per coordinate,
     widened outward (:func:`outward_k`). ``ok`` False: no enclosure on the camera's side of the horizon.
 
     With ``G_rad`` the half-width of ``G``'s interval over ``B`` and ``|G|_B`` its largest magnitude there,
-    ``R_i = T (G_rad_i0 lam_2 vm + G_rad_i1 wm + D_i(B)) + |G|_B,i0 lam_2 dv phi_v + |G|_B,i1 dw phi_w``. Built from
+    ``R_i = T (G_rad_i0 lam_2 vm + G_rad_i1 wm + D_i(B)) + |G|_B,i0 lam_2 dv + |G|_B,i1 dw``. Built from
     the interval of ``G`` over ``B`` (not ``G`` at a point), the rows of (C3) are isotone in the box
     (docs/certified.md, section 4): what holds for a box holds for every box inside it.
     """
@@ -210,11 +228,10 @@ def frame_reach_k(prm, plo: float, phi: float, qlo: float, qhi: float, vm: float
     lam = prm["lam_hi"]
     vl = prm["leader_speed"]
     qa = max(abs(qb_lo), abs(qb_hi))
-    phv, phw = lag[2], lag[5]
     R0 = (T * (rad00 * lam * vm + rad01 * wm + lam * vl * qa * math.sqrt(1.0 + p2_hi))
-          + a00 * lam * dv * phv + a01 * dw * phw)
+          + a00 * lam * dv + a01 * dw)
     R1 = (T * (rad10 * lam * vm + rad00 * wm + lam * vl * q2_hi)
-          + a10 * lam * dv * phv + a00 * dw * phw)
+          + a10 * lam * dv + a00 * dw)
     if not math.isfinite(R0 + R1):
         return False, 0.0, 0.0, 0.0, 0.0, math.inf, math.inf
     R0 += outward_k(R0) + outward_k(abs(plo) + abs(phi))
@@ -245,26 +262,40 @@ def lin_range_k(prm, g0: float, g1: float, vel, lag) -> tuple[float, float]:
 
 
 @kernel
-def speeds_k(prm, vel) -> tuple[float, float, float, float]:
-    """``(vm, wm, dv, dw)`` of (C2) for the velocity ranges ``vel`` (as :func:`lin_range_k`): without a lag the
-    velocity is the command; with one it runs from the start velocity towards the command."""
-    vm = max(abs(vel[0]), abs(vel[1]))
-    wm = max(abs(vel[4]), abs(vel[5]))
-    if prm["velocity_lag"][0] > 0:
-        vm = max(vm, max(abs(vel[2]), abs(vel[3])))
-    if prm["velocity_lag"][1] > 0:
-        wm = max(wm, max(abs(vel[6]), abs(vel[7])))
-    dv = max(abs(vel[3] - vel[0]), abs(vel[2] - vel[1]))
-    dw = max(abs(vel[7] - vel[4]), abs(vel[6] - vel[5]))
+def _channel_speed(prm, c: int, u_lo: float, u_hi: float, a_lo: float, a_hi: float, p_lo: float,
+                   p_hi: float) -> float:
+    """A bound on one channel's ``|u_a|`` over a frame, every member: between the start velocity and the gains times
+    this frame's and (with a dead time) the previous frame's command (a first-order lag stays in their hull)."""
+    g_hi = prm["loop_gain"][c, 1]
+    m = g_hi * max(abs(u_lo), abs(u_hi))
+    if prm["loop_tau"][c, 1] > 0:
+        m = max(m, max(abs(a_lo), abs(a_hi)))
+    if prm["loop_dead_time"][c, 1] > 0:
+        m = max(m, g_hi * max(abs(p_lo), abs(p_hi)))
+    return m
+
+
+@kernel
+def speeds_k(prm, vel, lag) -> tuple[float, float, float, float]:
+    """``(vm, wm, dv, dw)`` of (C2) for the velocity ranges ``vel = (v_lo, v_hi, va_lo, va_hi, w_lo, w_hi, wa_lo,
+    wa_hi, vp_lo, vp_hi, wp_lo, wp_hi)`` (this frame's commands, the start velocities, the previous frame's
+    commands): ``vm, wm`` bound the velocities over the frame, ``dv, dw`` the velocity loop's remainder (V2)
+    (``lag``: :func:`lag_splits_k`; the exact lag: ``phi max|u_a(0) - u_c|``)."""
+    vm = _channel_speed(prm, 0, vel[0], vel[1], vel[2], vel[3], vel[8], vel[9])
+    wm = _channel_speed(prm, 1, vel[4], vel[5], vel[6], vel[7], vel[10], vel[11])
+    g = prm["loop_gain"]
+    dv = remainder_k(g[0, 0], g[0, 1], lag[6], lag[2], lag[7], vel[0], vel[1], vel[2], vel[3], vel[8], vel[9])
+    dw = remainder_k(g[1, 0], g[1, 1], lag[11], lag[5], lag[12], vel[4], vel[5], vel[6], vel[7], vel[10], vel[11])
     return vm, wm, dv, dw
 
 
 @kernel
 def propagate_k(prm, b0: float, b1: float, b2: float, b3: float, vel, lag):
-    """(C1)'s one frame on: the box ``[b0, b1] x [b2, b3]`` carried over a frame by (C2) for every command and start
-    velocity in the ranges ``vel`` (as :func:`lin_range_k`; a sent command is a range of width 0) and every 1/h:
-    ``(ok, lo_p, hi_p, lo_q, hi_q)``, widened outward. ``ok`` False when (C2) finds no enclosure."""
-    vm, wm, dv, dw = speeds_k(prm, vel)
+    """(C1)'s one frame on: the box ``[b0, b1] x [b2, b3]`` carried over a frame by (C2) for every command, start
+    velocity and previous command in the ranges ``vel`` (as :func:`speeds_k`; a sent command is a range of width 0),
+    every member of the velocity loop's interval and every 1/h: ``(ok, lo_p, hi_p, lo_q, hi_q)``, widened outward.
+    ``ok`` False when (C2) finds no enclosure."""
+    vm, wm, dv, dw = speeds_k(prm, vel, lag)
     ok, g00, g01, g10, g11, R0, R1 = frame_reach_k(prm, b0, b1, b2, b3, vm, wm, dv, dw, lag)
     if not ok:
         return False, b0, b1, b2, b3
@@ -277,26 +308,36 @@ def propagate_k(prm, b0: float, b1: float, b2: float, b3: float, vel, lag):
 
 
 @kernel
-def propagate_box_k(prm, box, v: float, w: float, va0: float, wa0: float, lag) -> bool:
-    """:func:`propagate_k` of the box array ``box`` (2, 2) with the command ``(v, omega)`` sent, from the start
-    velocity ``(va0, wa0)``, in place (``lag``: :func:`lag_splits_k`, taken once a frame by the caller). False (box
-    left as it was) when (C2) finds no enclosure."""
-    ok, a, b, c, d = propagate_k(prm, box[0, 0], box[0, 1], box[1, 0], box[1, 1],
-                                 (v, v, va0, va0, w, w, wa0, wa0), lag)
+def _frame_ranges(hist, uah, j: int, before):
+    """The ranges of :func:`speeds_k` of the history's frame ``j``: its command, the range of its start velocity,
+    the command before it (``before``: the one before ``hist[0]``)."""
+    pv, pw = (hist[j - 1, 0], hist[j - 1, 1]) if j > 0 else (before[0], before[1])
+    v, w = hist[j, 0], hist[j, 1]
+    return (v, v, uah[j, 0, 0], uah[j, 0, 1], w, w, uah[j, 1, 0], uah[j, 1, 1], pv, pv, pw, pw)
+
+
+@kernel
+def propagate_box_k(prm, box, hist, uah, j: int, before, lag) -> bool:
+    """:func:`propagate_k` of the box array ``box`` (2, 2) over the history's frame ``j`` (the law's ``hist``,
+    ``ua_hist``, ``cmd_before``: :func:`_frame_ranges`), in place (``lag``: :func:`lag_splits_k`, taken once a frame
+    by the caller). False (box left as it was) when (C2) finds no enclosure."""
+    ok, a, b, c, d = propagate_k(prm, box[0, 0], box[0, 1], box[1, 0], box[1, 1], _frame_ranges(hist, uah, j, before),
+                                 lag)
     if ok:
         box[0, 0], box[0, 1], box[1, 0], box[1, 1] = a, b, c, d
     return ok
 
 
 @kernel
-def velocity_bounds_k(prm, vel, trust):
+def velocity_bounds_k(prm, vel, trust, lag):
     """This frame's command box and the bounds (C2) needs, for start velocities and last commands in ranges:
     ``vel = (va_lo, va_hi, wa_lo, wa_hi, vp_lo, vp_hi, wp_lo, wp_hi)`` (the law: ranges of width 0).
 
     Returns ``(ok, vlo, vhi, wlo, whi, vm, wm, dv, dw)``: the command box ``[vlo, vhi] x [wlo, whi]`` common to every
     last command in the range (the speed limits times ``trust = (share of v_max, share of omega_max)``, each in
     (0, 1], the rate limits from the last command),
-    and ``vm, wm, dv, dw`` of :func:`speeds_k` over the union of their boxes. ``ok`` False: the box is empty (the
+    and ``vm, wm, dv, dw`` of :func:`speeds_k` over the union of their boxes (the last commands the previous
+    frame's). ``ok`` False: the box is empty (the
     rate limits keep the command out of the trust region)."""
     T = prm["frame_period"]
     vx, wx, a, al = trust[0] * prm["v_max"], trust[1] * prm["omega_max"], prm["a_max"] * T, prm["alpha_max"] * T
@@ -304,8 +345,8 @@ def velocity_bounds_k(prm, vel, trust):
     wlo, whi = max(-wx, vel[7] - al), min(wx, vel[6] + al)
     ok = vlo <= vhi and wlo <= whi
     union = (max(-vx, vel[4] - a), min(vx, vel[5] + a), vel[0], vel[1],
-             max(-wx, vel[6] - al), min(wx, vel[7] + al), vel[2], vel[3])
-    vm, wm, dv, dw = speeds_k(prm, union)
+             max(-wx, vel[6] - al), min(wx, vel[7] + al), vel[2], vel[3], vel[4], vel[5], vel[6], vel[7])
+    vm, wm, dv, dw = speeds_k(prm, union, lag)
     return ok, vlo, vhi, wlo, whi, vm, wm, dv, dw
 
 
@@ -453,25 +494,21 @@ def certify_box_k(prm, lp, box, f1, f2, vel, v_nom: float, w_nom: float, check_s
     sv = prm["v_max"] if math.isfinite(prm["v_max"]) else 1.0
     sw = prm["omega_max"] if math.isfinite(prm["omega_max"]) else 1.0
     for it in range(len(TRUST)):
-        ok, vlo, vhi, wlo, whi, vm, wm, dv, dw = velocity_bounds_k(prm, vel, TRUST[it])
+        ok, vlo, vhi, wlo, whi, vm, wm, dv, dw = velocity_bounds_k(prm, vel, TRUST[it], lag)
         if not ok:
             continue
         ok, g00, g01, g10, g11, R0, R1 = frame_reach_k(prm, box[0], box[1], box[2], box[3], vm, wm, dv, dw, lag)
         if not ok or (check_start and not start_ok_k(prm, box, R0, R1, f1)):
             continue
-        cmd = (vlo, vhi, vel[0], vel[1], wlo, whi, vel[2], vel[3])
+        cmd = (vlo, vhi, vel[0], vel[1], wlo, whi, vel[2], vel[3], vel[4], vel[5], vel[6], vel[7])
         ok, h0, h1, h2, h3 = propagate_k(prm, box[0], box[1], box[2], box[3], cmd, lag)
         if not ok:
             continue
-        # the next frame: its last command in this region's box, its start velocity between this frame's
-        # start velocity and its command (the lag), trust at most 1
-        ua = (min(vlo, vel[0]), max(vhi, vel[1]), min(wlo, vel[2]), max(whi, vel[3]))
-        if not prm["velocity_lag"][0] > 0:
-            ua = (vlo, vhi, ua[2], ua[3])
-        if not prm["velocity_lag"][1] > 0:
-            ua = (ua[0], ua[1], wlo, whi)
+        # the next frame: its last command in this region's box, its start velocity in the range (V3) of this
+        # frame's end over every member, trust at most 1
+        ua = end_ranges_k(prm, lag, cmd)
         _, _, _, _, _, nvm, nwm, ndv, ndw = velocity_bounds_k(prm, (ua[0], ua[1], ua[2], ua[3], vlo, vhi, wlo, whi),
-                                                               (1.0, 1.0))
+                                                               (1.0, 1.0), lag)
         ok, _, _, _, _, N0, N1 = frame_reach_k(prm, h0, h1, h2, h3, nvm, nwm, ndv, ndw, lag)
         if not ok:
             continue
@@ -501,7 +538,8 @@ def width_k(prm, rect, L: int, m0: float, m1: float) -> tuple[float, float]:
     T = prm["frame_period"]
     lag = lag_splits_k(prm)
     vx, wx = prm["v_max"], prm["omega_max"]
-    vm, wm, dv, dw = speeds_k(prm, (-vx, vx, -vx, vx, -wx, wx, -wx, wx))
+    gv, gw = prm["loop_gain"][0, 1] * vx, prm["loop_gain"][1, 1] * wx  # the velocity loops' largest outputs
+    vm, wm, dv, dw = speeds_k(prm, (-vx, vx, -gv, gv, -wx, wx, -gw, gw, -vx, vx, -wx, wx), lag)
     spread = 0.5 * (prm["lam_hi"] - prm["lam_lo"]) * T * vm  # |G_i0| |lam_2 - lam_1| |int v_a| / 2 per |G_i0|
     # the law widens the measurement's box by outward_k of its edges (|z +- n| at most the image's extent E plus n)
     # and each carried box by outward_k of its edges and of Lin: bounded here by the image's extent and a frame's move
@@ -555,13 +593,15 @@ def cert_margin_k(prm, m0: float, m1: float, W0: float, W1: float) -> tuple[floa
     sp, sq = prm["s_star"][0], prm["s_star"][1]
     lag = lag_splits_k(prm)
     zero = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-    ok, vlo, vhi, wlo, whi, vm, wm, dv, dw = velocity_bounds_k(prm, zero, (1.0, 1.0))
-    ok2, h0, h1, h2, h3 = propagate_k(prm, sp - W0, sp + W0, sq - W1, sq + W1, (vlo, vhi, 0.0, 0.0, wlo, whi, 0.0, 0.0),
-                                      lag)
+    ok, vlo, vhi, wlo, whi, vm, wm, dv, dw = velocity_bounds_k(prm, zero, (1.0, 1.0), lag)
+    cmd = (vlo, vhi, 0.0, 0.0, wlo, whi, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    ok2, h0, h1, h2, h3 = propagate_k(prm, sp - W0, sp + W0, sq - W1, sq + W1, cmd, lag)
     if not (ok and ok2):
         return 0.0, 0.0
-    # the next frame's start velocity lies between rest and this command; its last command is this one
-    _, _, _, _, _, nvm, nwm, ndv, ndw = velocity_bounds_k(prm, (vlo, vhi, wlo, whi, vlo, vhi, wlo, whi), (1.0, 1.0))
+    # the next frame's start velocity in the range (V3) from rest towards this command; its last command this one
+    ua = end_ranges_k(prm, lag, cmd)
+    _, _, _, _, _, nvm, nwm, ndv, ndw = velocity_bounds_k(prm, (ua[0], ua[1], ua[2], ua[3], vlo, vhi, wlo, whi),
+                                                           (1.0, 1.0), lag)
     ok, _, _, _, _, N0, N1 = frame_reach_k(prm, h0, h1, h2, h3, nvm, nwm, ndv, ndw, lag)
     return (N0, N1) if ok else (0.0, 0.0)
 
@@ -578,7 +618,7 @@ def certify_k(prm, st, t: float, v_nom: float, w_nom: float) -> tuple[float, flo
     T = prm["frame_period"]
     b = st["box"]
     ua, cmd = st["ua"], st["cmd"]
-    vel = (ua[0], ua[0], ua[1], ua[1], cmd[0], cmd[0], cmd[1], cmd[1])
+    vel = (ua[0, 0], ua[0, 1], ua[1, 0], ua[1, 1], cmd[0], cmd[0], cmd[1], cmd[1])
     v, w, ok = certify_box_k(prm, st["lp"], (b[0, 0], b[0, 1], b[1, 0], b[1, 1]), cert_funnel_k(prm, t + T),
                              cert_funnel_k(prm, t + 2 * T), vel, v_nom, w_nom, True)
     return v, w, (0 if ok else UNCERTIFIED)
@@ -601,16 +641,15 @@ def image_clip_k(prm, z0: float, z1: float) -> tuple[float, float]:
 @kernel
 def box_update_k(prm, st, z0: float, z1: float, valid: bool) -> int:
     """(C1) at a frame: the box of the present feature from the last one carried a frame and the
-    measurement's box carried from its capture (``latency`` frames ago), and the present velocity after
-    the lag, in the state record. Returns INCONSISTENT when the two boxes do not meet (beyond the outward
+    measurement's box carried from its capture (``latency`` frames ago), and the range of the present velocity
+    (V3), in the state record. Returns INCONSISTENT when the two boxes do not meet (beyond the outward
     rounding of both, :func:`outward_k`), else 0."""
-    T = prm["frame_period"]
-    box, m, hist, uah = st["box"], st["mbox"], st["hist"], st["ua_hist"]
+    box, m, hist, uah, before = st["box"], st["mbox"], st["hist"], st["ua_hist"], st["cmd_before"]
     L = hist.shape[0] - 1
-    lag = lag_splits_k(prm)  # once a frame: with a lag, three transcendental calls per channel
-    have = st["box_on"] and propagate_box_k(prm, box, hist[L, 0], hist[L, 1], uah[L, 0], uah[L, 1], lag)
-    st["ua"][0] = lag_end_k(T, prm["velocity_lag"][0], hist[L, 0], uah[L, 0])
-    st["ua"][1] = lag_end_k(T, prm["velocity_lag"][1], hist[L, 1], uah[L, 1])
+    lag = lag_splits_k(prm)  # once a frame: with a lag, a few transcendental calls per channel
+    have = st["box_on"] and propagate_box_k(prm, box, hist, uah, L, before, lag)
+    st["ua"][0, 0], st["ua"][0, 1], st["ua"][1, 0], st["ua"][1, 1] = end_ranges_k(
+        prm, lag, _frame_ranges(hist, uah, L, before))
     flags = 0
     if valid:
         m[0, 0], m[0, 1] = z0 - prm["noise_bound"][0], z0 + prm["noise_bound"][0]
@@ -620,7 +659,7 @@ def box_update_k(prm, st, z0: float, z1: float, valid: bool) -> int:
             m[r, 1] += outward_k(m[r, 1])
         carried = True
         for j in range(1, L + 1):
-            carried = carried and propagate_box_k(prm, m, hist[j, 0], hist[j, 1], uah[j, 0], uah[j, 1], lag)
+            carried = carried and propagate_box_k(prm, m, hist, uah, j, before, lag)
         if carried:
             if have:
                 lo0, hi0 = max(box[0, 0], m[0, 0]), min(box[0, 1], m[0, 1])

@@ -44,6 +44,7 @@ from visform.control import sampled as sl
 from visform.control.ppc import clip_k, decay_k, in_image_k, law_bounds_k, ppc_k, project_k
 from visform.control.records import PARAMS, Law, OnLost, index_of, names, state_dtype
 from visform.control.sampled import N_X, X_DP, X_DQ, X_LAM, X_P, X_Q
+from visform.control.velocity_loop import VelocityLoop
 from visform.geometry import Array
 from visform.jit import kernel
 
@@ -191,11 +192,12 @@ def init_state_k(prm, st) -> None:
     st["flags"] = 0
     for c in range(2):
         st["cmd"][c] = 0.0
-        st["ua"][c] = 0.0
+        st["cmd_before"][c] = 0.0
+        st["ua"][c, 0], st["ua"][c, 1] = 0.0, 0.0
         st["s_last"][c] = math.nan
         for r in range(st["hist"].shape[0]):
             st["hist"][r, c] = 0.0
-            st["ua_hist"][r, c] = 0.0
+            st["ua_hist"][r, c, 0], st["ua_hist"][r, c, 1] = 0.0, 0.0
     for r in range(N_X):
         st["x"][r] = 0.0
         st["x_now"][r] = 0.0
@@ -335,15 +337,18 @@ def _on_lost(prm, st, v: float, omega: float, valid: bool, within: bool) -> tupl
 
 @kernel(inline=True)
 def _push_command(st, v: float, omega: float) -> None:
-    """The command sent this frame into the state: the command history (oldest first, the velocities of the
-    plant's lag with it) and ``st["cmd"]``."""
+    """The command sent this frame into the state: the command history (oldest first, the ranges of the velocity
+    loop's output with it, the command shifted out in ``cmd_before``) and ``st["cmd"]``."""
     hist, uah = st["hist"], st["ua_hist"]
     last = hist.shape[0] - 1
+    st["cmd_before"][0], st["cmd_before"][1] = hist[0, 0], hist[0, 1]
     for j in range(last):
         hist[j, 0], hist[j, 1] = hist[j + 1, 0], hist[j + 1, 1]
-        uah[j, 0], uah[j, 1] = uah[j + 1, 0], uah[j + 1, 1]
+        for c in range(2):
+            uah[j, c, 0], uah[j, c, 1] = uah[j + 1, c, 0], uah[j + 1, c, 1]
     hist[last, 0], hist[last, 1] = v, omega
-    uah[last, 0], uah[last, 1] = st["ua"][0], st["ua"][1]
+    for c in range(2):
+        uah[last, c, 0], uah[last, c, 1] = st["ua"][c, 0], st["ua"][c, 1]
     st["cmd"][0], st["cmd"][1] = v, omega
 
 
@@ -460,21 +465,19 @@ def make_loop_params(
     sd_beta: Array | None = None,
     cbf_alpha: float | Array = rec.LOOP_DEFAULTS.cbf_alpha,
     drift_bound: Array | float = 0.0,
-    velocity_lag: Array | float = 0.0,
+    velocity_lag: Array | float = 0.0, velocity_loop: VelocityLoop | None = None, plant_loop: Array | str = "worst",
     leader_speed: float | Array | None = None,
     noise_bound_px: float | Array | None = None,
 ) -> np.recarray:
     """The records of :func:`visform.control.ppc.make_params` with the per-frame loop's fields set.
 
     Names or arrays of names broadcast over the batch; the defaults are the scenario files' ``[controller]`` ones
-    (:data:`visform.control.records.LOOP_DEFAULTS`). ``bandwidth`` (rad/s) of the sampled law
-    defaults to ``max(4, 3 l)``; ``noise_px`` is what its filter assumes (plus 1/12 px^2 with
-    ``quantize``, at least 0.1 px). ``lam_true`` (the true 1/h) is needed by the laws that need the true h
-    (:data:`visform.control.records.LAW_INFO`: the IBVS baseline and ``cbf``).
-    The baselines of docs/baselines.md: ``sd_threshold`` (in (0, 1)) and ``sd_beta`` ((..., 2), normalized
-    units/s; default from the feasibility condition, :func:`visform.control.baselines.default_sd_beta`) of
+    (``LOOP_DEFAULTS``). ``bandwidth`` (rad/s) of the sampled law defaults to ``max(4, 3 l)``; ``noise_px`` is what
+    its filter assumes (plus 1/12 px^2 with ``quantize``, at least 0.1 px). ``lam_true`` (the true 1/h): the laws
+    that need the true h (``LAW_INFO``). The baselines of docs/baselines.md: ``sd_threshold`` (in (0, 1)) and
+    ``sd_beta`` ((..., 2), normalized units/s; default :func:`visform.control.baselines.default_sd_beta`) of
     ``funnel_sd``, ``cbf_alpha`` (1/s, > 0) of ``cbf``, ``drift_bound`` ((..., 2), normalized units/s) of both.
-    """
+    The velocity loop: :func:`_loop_fields`."""
     P = np.array(ppc, copy=True).view(np.recarray)
     shape = P.shape
     full = lambda x: np.broadcast_to(np.asarray(np.inf if x is None else x, float), shape)  # noqa: E731
@@ -493,7 +496,8 @@ def make_loop_params(
     P.v_max, P.omega_max, P.a_max, P.alpha_max = full(v_max), full(omega_max), full(a_max), full(alpha_max)
     P.latency = int(latency_frames)
     _baseline_fields(P, sd_threshold, sd_beta, cbf_alpha, drift_bound)
-    _certified_fields(P, focal, velocity_lag, leader_speed, noise_bound_px, noise_px, quantize)
+    _loop_fields(P, velocity_lag, velocity_loop, plant_loop)
+    _certified_fields(P, focal, leader_speed, noise_bound_px, noise_px, quantize)
     return P
 
 
@@ -531,14 +535,38 @@ def _baseline_fields(P: np.recarray, sd_threshold, sd_beta, cbf_alpha, drift_bou
     P.drift_bound = drift
 
 
-def _certified_fields(P: np.recarray, focal, velocity_lag, leader_speed, noise_bound_px, noise_px, quantize) -> None:
+def _loop_fields(P: np.recarray, velocity_lag, velocity_loop: VelocityLoop | None, plant_loop) -> None:
+    """The velocity loop's interval model (control/velocity_loop.py; without ``velocity_loop``, ``velocity_lag`` (s,
+    per channel) is the exact lag, its one member) and the member the kinematic plant runs (``plant_loop``: a name of
+    :meth:`VelocityLoop.member`, or a (..., 2, 3) array ``[channel, (gain, dead time, tau)]``), checked."""
+    shape = P.shape
+    T = np.asarray(P.frame_period)[..., None]
+    if velocity_loop is None:
+        lag = np.broadcast_to(np.asarray(velocity_lag, float), shape + (2,))
+        if not (np.isfinite(lag) & (lag >= 0)).all():
+            raise ValueError("velocity_lag must be finite and >= 0 (s)")
+        P.loop_gain, P.loop_dead_time, P.loop_tau = 1.0, 0.0, np.stack([lag, lag], -1)
+        exact = np.stack([np.ones_like(lag), np.zeros_like(lag), lag], -1)
+        member = exact if isinstance(plant_loop, str) else np.asarray(plant_loop, float)
+    else:
+        g, d, tau = velocity_loop.arrays()
+        if (d[:, 1] >= T).any():
+            raise ValueError(f"velocity_loop.dead_time: the longest dead time must be below a frame period "
+                             f"({float(T.min()):g} s), got {d[:, 1].max():g} s")
+        P.loop_gain, P.loop_dead_time, P.loop_tau = g, d, tau
+        member = velocity_loop.member(plant_loop) if isinstance(plant_loop, str) else np.asarray(plant_loop, float)
+    member = np.broadcast_to(member, shape + (2, 3))
+    if not (np.isfinite(member).all() and (member[..., 0] > 0).all() and (member[..., 1:] >= 0).all()):
+        raise ValueError("plant_loop: gains > 0, dead times and time constants >= 0 and finite")
+    if (member[..., 1] >= T).any():
+        raise ValueError("plant_loop: the dead time must be below a frame period")
+    P.plant_loop = member
+
+
+def _certified_fields(P: np.recarray, focal, leader_speed, noise_bound_px, noise_px, quantize) -> None:
     """The certified law's declared bounds (docs/certified.md), checked."""
     shape = P.shape
     full = lambda x: np.broadcast_to(np.asarray(np.inf if x is None else x, float), shape)  # noqa: E731
-    lag = np.broadcast_to(np.asarray(velocity_lag, float), shape + (2,))
-    if not (np.isfinite(lag) & (lag >= 0)).all():
-        raise ValueError("velocity_lag must be finite and >= 0 (s)")
-    P.velocity_lag = lag
     speed = full(leader_speed)
     if (np.isnan(speed) | (speed < 0)).any():
         raise ValueError("leader_speed must be >= 0 (m/s)")

@@ -85,12 +85,13 @@ def first_frames_k(prm, st, s0: float, s1: float, n_check: int) -> tuple[int, in
     T = prm["frame_period"]
     L = st["hist"].shape[0] - 1
     zero = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    rest = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # zero commands from rest (propagate_k)
     lag = lag_splits_k(prm)
     box = (s0, s0, s1, s1)
     for k in range(min(L, n_check)):
         if not _held_frame_ok(prm, box, k * T):
             return k, BEFORE_FIRST
-        ok, a, b, c, d = propagate_k(prm, box[0], box[1], box[2], box[3], zero, lag)
+        ok, a, b, c, d = propagate_k(prm, box[0], box[1], box[2], box[3], rest, lag)
         if not ok:
             return k, BEFORE_FIRST
         box = (a, b, c, d)
@@ -100,7 +101,7 @@ def first_frames_k(prm, st, s0: float, s1: float, n_check: int) -> tuple[int, in
     n1 = 2 * prm["noise_bound"][1] + outward_k(abs(s1) + 2 * prm["noise_bound"][1])
     box = (s0 - n0, s0 + n0, s1 - n1, s1 + n1)
     for _ in range(L):
-        ok, a, b, c, d = propagate_k(prm, box[0], box[1], box[2], box[3], zero, lag)
+        ok, a, b, c, d = propagate_k(prm, box[0], box[1], box[2], box[3], rest, lag)
         if not ok:
             return L, FIRST_FRAME
         box = (a, b, c, d)
@@ -399,11 +400,12 @@ def _blocks(prm, s0, duration: float) -> np.ndarray:
     n_dur = int(math.ceil(duration / T))
     k_floor = max(int(math.ceil(floor_time(p) / T)), L + 1)
     ranges = []
-    lag_v, lag_w = p["velocity_lag"]
-    for key, lag, rate in (("v_max", lag_v, p["a_max"]), ("omega_max", lag_w, p["alpha_max"])):
+    for c, (key, rate) in enumerate((("v_max", p["a_max"]), ("omega_max", p["alpha_max"]))):
         x = float(p[key])
-        ranges.append((-x, x) if lag > 0 else (0.0, 0.0))
-        ranges.append((-x, x) if math.isfinite(rate) else (0.0, 0.0))
+        g = x * float(p["loop_gain"][c, 1])  # the velocity loop's largest output
+        ranges.append((-g, g) if p["loop_tau"][c, 1] > 0 else (0.0, 0.0))  # the start velocity matters with a lag
+        # the last command: with a rate limit, and with a dead time (the frame's first d_hi runs on it)
+        ranges.append((-x, x) if math.isfinite(rate) or p["loop_dead_time"][c, 1] > 0 else (0.0, 0.0))
     (va, vp, wa, wp) = ranges
     rest = [p["s_star"][0] - p["C_lo"][0], p["s_star"][0] + p["C_hi"][0], p["s_star"][1] - p["C_lo"][1],
             p["s_star"][1] + p["C_hi"][1], *va, *wa, *vp, *wp]
@@ -468,7 +470,8 @@ def _relaxations(prm: np.ndarray, lam_true: float) -> dict[str, np.ndarray]:
         "sim.latency_frames": _with(prm, latency=0),
         "bounds.leader_speed": _with(prm, leader_speed=0.0),
         "controller.height_bounds (h known exactly)": _with(prm, lam_lo=lam, lam_hi=lam),
-        "limits.velocity_lag_s": _with(prm, velocity_lag=0.0),
+        "limits.velocity_loop (gain 1, no dead time, no lag)": _with(prm, loop_gain=1.0, loop_dead_time=0.0,
+                                                                      loop_tau=0.0),
         "limits.a_max, limits.alpha_max (the rate limits)": _with(prm, a_max=np.inf, alpha_max=np.inf),
     }
 
@@ -557,7 +560,7 @@ def certify(scenario, analyse: bool = True) -> list[Verdict]:
             "latency_frames": int(prm["latency"][0]),
             "v_max": _json_float(prm["v_max"][0]), "omega_max": _json_float(prm["omega_max"][0]),
             "a_max": _json_float(prm["a_max"][0]), "alpha_max": _json_float(prm["alpha_max"][0]),
-            "velocity_lag_s": [float(x) for x in prm["velocity_lag"][0]],
+            "velocity_loop": _loop_bounds(prm[0]),
         }
         v = Verdict(name, leader, scenario.controllers[j].law, False, frame_period_s=float(prm["frame_period"][0]),
                     latency_frames=int(prm["latency"][0]), bounds=bounds)
@@ -590,6 +593,12 @@ def certify(scenario, analyse: bool = True) -> list[Verdict]:
         v.max_latency_frames = _largest_latency(prm, s0, duration, min_size)
         out.append(v)
     return out
+
+
+def _loop_bounds(p) -> dict:
+    """The record's velocity loop (V1) as ``[limits] velocity_loop`` writes it."""
+    return {"gain": p["loop_gain"].tolist(), "dead_time_s": p["loop_dead_time"].tolist(),
+            "tau_s": p["loop_tau"].tolist()}
 
 
 def _json_float(x) -> float | None:

@@ -167,11 +167,17 @@ PARAMS = np.dtype([
     ("sd_beta", *_F2),  # funnel_sd: magnitude of the safety branch, image velocity (normalized units/s)
     ("cbf_alpha", "f8"),  # cbf: the class-K function alpha(b) = cbf_alpha b, 1/s
     ("drift_bound", *_F2),  # both: bound on the image velocity the law does not command (leader, model), 1/s
-    # the certified law's declared bounds (docs/certified.md); lag: the kinematic plant follows it too
-    ("velocity_lag", *_F2),  # time constants of the velocity loop's first-order lag (v, omega), s (0: none)
+    # the certified law's declared bounds (docs/certified.md); the velocity loop's interval model (V1) of
+    # control.velocity_loop, [channel (v, omega), lo/hi]
+    ("loop_gain", "f8", (2, 2)),  # steady gain
+    ("loop_dead_time", "f8", (2, 2)),  # dead time, s (below a frame period)
+    ("loop_tau", "f8", (2, 2)),  # time constant of the first-order lag, s (0: none)
     ("leader_speed", "f8"),  # bound on the leader's speed, m/s
     ("noise_bound", *_F2),  # hard bound on the measurement's error, normalized units
     ("cert_margin", *_F2),  # the least margin (C3) keeps from the funnel a frame on (certified.cert_margin_k)
+    # the simulator's kinematic plant, read by no law: the member of the velocity loop it runs, [channel, (gain,
+    # dead time s, tau s)] ([sim] velocity_loop_member)
+    ("plant_loop", "f8", (2, 3)),
 ], align=True)
 
 
@@ -198,8 +204,11 @@ def state_dtype(latency: int) -> np.dtype:
         ("started", "?"),  # the filter has been initialized
         ("hist", "f8", (int(latency) + 1, 2)),  # the commands of the last latency + 1 frames, oldest first
         # the certified law (C1)-(C3)
-        ("ua_hist", "f8", (int(latency) + 1, 2)),  # the velocity (after the lag) at the start of each hist frame
-        ("ua", "f8", (2,)),  # the velocity now
+        ("cmd_before", "f8", (2,)),  # the command of the frame before hist[0] (the dead time's)
+        # the range of the velocity (the velocity loop's output, every member of its interval) at the start of each
+        # hist frame, and now: [.., channel, lo/hi]
+        ("ua_hist", "f8", (int(latency) + 1, 2, 2)),
+        ("ua", "f8", (2, 2)),
         ("box", "f8", (2, 2)),  # the box of the present feature, [coordinate, lo/hi]
         ("mbox", "f8", (2, 2)),  # scratch: the measurement's box
         ("box_on", "?"),  # the box exists

@@ -14,6 +14,8 @@ from visform.formation import Formation
 from visform.scenario.schema import ControllerConfig, ScenarioFile
 from visform.vision.scene import SceneConfig
 
+MEMBER_KEY = 86  # a "random" velocity-loop member draws from SeedSequence(sim.seed, spawn_key + [MEMBER_KEY])
+
 
 @dataclass(frozen=True)
 class Scenario:
@@ -85,10 +87,22 @@ class Scenario:
                      if all(c.sd_beta_px_s is not None for c in cs) else None),
             cbf_alpha=np.array([c.cbf_alpha for c in cs]),
             drift_bound=np.array([c.drift_bound_px_s for c in cs]) / fm.camera.focal,
-            velocity_lag=np.array(lim.velocity_lag_s, float),
+            velocity_loop=lim.loop(),
+            plant_loop=self.plant_loop(),
             leader_speed=self.leader_speed(),
             noise_bound_px=self.noise_bound_px(),
         )
+
+    def plant_loop(self) -> np.ndarray:
+        """(F, 2, 3) the member of the velocity loop's interval each follower's kinematic plant runs
+        (``[sim] velocity_loop_member``; "random": uniform per follower from
+        ``SeedSequence(seed, spawn_key + [MEMBER_KEY])``)."""
+        sim, F = self.spec.sim, len(self.formation.followers)
+        which, loop = sim.velocity_loop_member, self.spec.limits.loop()
+        if not isinstance(which, str):
+            return np.broadcast_to(np.array(which.array(), float), (F, 2, 3)).copy()
+        rng = np.random.default_rng(np.random.SeedSequence(sim.seed, spawn_key=(*sim.spawn_key, MEMBER_KEY)))
+        return np.stack([loop.member(which, rng) for _ in range(F)])
 
     def scene(self):
         """What the rendered and MuJoCo cameras see besides the formation (:class:`visform.vision.scene.SceneConfig`:

@@ -10,11 +10,22 @@ import difflib
 import re
 from typing import TYPE_CHECKING, Annotated, Any, Literal, Optional, TypeVar, Union
 
-from pydantic import BaseModel, ConfigDict, Discriminator, Field, Strict, Tag, ValidationError, create_model
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Discriminator,
+    Field,
+    Strict,
+    Tag,
+    ValidationError,
+    create_model,
+    model_validator,
+)
 from pydantic_core import ErrorDetails
 
 from visform.camera import Camera
 from visform.control.records import LOOP_DEFAULTS, MAX_LATENCY, OnLost, law_names, names
+from visform.control.velocity_loop import VelocityLoop
 from visform.vision.scene import RGB, DistractorConfig
 
 Fin = Annotated[float, Strict()]  # finite: the models refuse inf and NaN (allow_inf_nan=False)
@@ -65,6 +76,22 @@ class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
 
+Interval = Annotated[tuple[Fin, Fin], Strict(False)]  # [lo, hi]
+IntervalPair = Annotated[tuple[Interval, Interval], Strict(False)]  # per channel (v, omega)
+
+
+class VelocityLoopMember(_Model):
+    """One member of the velocity loop's model (V1) per channel ``(v, omega)``: what the kinematic plant runs."""
+
+    gain: Annotated[tuple[Pos, Pos], Strict(False)] = (1.0, 1.0)
+    dead_time_s: Annotated[tuple[NonNeg, NonNeg], Strict(False)] = (0.0, 0.0)
+    tau_s: Annotated[tuple[NonNeg, NonNeg], Strict(False)] = (0.0, 0.0)
+
+    def array(self):
+        """(2, 3) ``[channel, (gain, dead time, tau)]``."""
+        return [[self.gain[c], self.dead_time_s[c], self.tau_s[c]] for c in range(2)]
+
+
 class SimConfig(_Model):
     mode: Literal["continuous", "sampled"] = "continuous"
     output_rate_hz: Pos = 100.0
@@ -79,6 +106,11 @@ class SimConfig(_Model):
     # "mujoco" where measurement.source = "mujoco" (an older file's meaning: MuJoCo's physics and images), else
     # "kinematic". Any plant runs with any measurement.source (docs/plants.md)
     plant: Literal["kinematic", "mujoco"] | None = None
+    # the member of the velocity loop's interval ([limits] velocity_loop) the kinematic plant runs: "worst" (the
+    # lowest gain, the longest dead time and lag: the soundness sweeps' default), "nominal" (the middle of each
+    # interval), "random" (uniform in each interval per follower, from SeedSequence(seed, spawn_key + [86])), or
+    # explicit numbers {gain, dead_time_s, tau_s} (inside the interval or not: a plant that breaks it)
+    velocity_loop_member: Literal["worst", "nominal", "random"] | VelocityLoopMember = "worst"
     # a sweep's run i has spawn_key = [i, 1]: its Generator is SeedSequence(seed, spawn_key) (visform.sim)
     spawn_key: Annotated[list[Annotated[int, Field(ge=0)]], Field(max_length=8)] = []
 
@@ -98,6 +130,28 @@ class MeasurementConfig(_Model):
     dropout_burst_frames: Annotated[int, Field(ge=1)] = 1
 
 
+class VelocityLoopConfig(_Model):
+    """``[limits] velocity_loop``: the interval model (V1) per channel ``(v, omega)``, each ``[[lo, hi], [lo, hi]]``;
+    a key left out is the ideal (gain 1, no dead time, no lag)."""
+
+    gain: IntervalPair = ((1.0, 1.0), (1.0, 1.0))
+    dead_time_s: IntervalPair = ((0.0, 0.0), (0.0, 0.0))
+    tau_s: IntervalPair = ((0.0, 0.0), (0.0, 0.0))
+
+    @model_validator(mode="after")
+    def _intervals(self) -> VelocityLoopConfig:
+        for key, least, strict in (("gain", 0.0, True), ("dead_time_s", 0.0, False), ("tau_s", 0.0, False)):
+            for c, (lo, hi) in enumerate(getattr(self, key)):
+                if not lo <= hi:
+                    raise ValueError(f"{key}[{c}]: an interval [lo, hi] needs lo <= hi, got [{lo}, {hi}]")
+                if lo < least or (strict and lo <= least):
+                    raise ValueError(f"{key}[{c}]: must be {'> 0' if strict else '>= 0'}, got [{lo}, {hi}]")
+        return self
+
+    def model(self) -> VelocityLoop:
+        return VelocityLoop(self.gain, self.dead_time_s, self.tau_s)
+
+
 class LimitsConfig(_Model):
     """Actuator limits of every follower (absent: unlimited)."""
 
@@ -105,9 +159,25 @@ class LimitsConfig(_Model):
     omega_max: Pos | None = None  # rad/s
     a_max: Pos | None = None  # m/s^2
     alpha_max: Pos | None = None  # rad/s^2
-    # the velocity loop's response: a first-order lag per channel (v, omega), s. The kinematic plant of the
-    # sampled simulator follows it; the certified law assumes it (docs/certified.md)
-    velocity_lag_s: Annotated[tuple[NonNeg, NonNeg], Strict(False)] = (0.0, 0.0)
+    # the velocity loop's response: a first-order lag per channel (v, omega), s (absent: [0, 0]). The kinematic
+    # plant of the sampled simulator follows it; the certified law assumes it (docs/certified.md)
+    velocity_lag_s: Annotated[tuple[NonNeg, NonNeg], Strict(False)] | None = None
+    # or the interval model of it (docs/certified.md, section 7): gain, dead time and lag per channel, each [lo, hi];
+    # velocity_lag_s = [a, b] is gain [1, 1], dead time [0, 0], tau [a, a] (b); not both
+    velocity_loop: VelocityLoopConfig | None = None
+
+    @model_validator(mode="after")
+    def _one_loop(self) -> LimitsConfig:
+        if self.velocity_lag_s is not None and self.velocity_loop is not None:
+            raise ValueError("give velocity_lag_s (an exact first-order lag) or velocity_loop (its interval model), "
+                             "not both")
+        return self
+
+    def loop(self) -> VelocityLoop:
+        """The declared velocity loop (:class:`visform.control.velocity_loop.VelocityLoop`)."""
+        if self.velocity_loop is not None:
+            return self.velocity_loop.model()
+        return VelocityLoop.exact_lag(*(self.velocity_lag_s or (0.0, 0.0)))
 
 
 class BoundsConfig(_Model):
@@ -286,6 +356,25 @@ def validate(data: Any) -> ScenarioFile:
             _robot_name(r.name)
         except ValueError as exc:
             problems.append((f"robots[{i}].name", str(exc)))
+    problems += _dead_time_problems(spec)
     if problems:
         raise ScenarioError(problems)
     return spec
+
+
+def _dead_time_problems(spec: ScenarioFile) -> list[tuple[str, str]]:
+    """A dead time of a frame period or more: the enclosure (C2) carries one previous command (docs/certified.md,
+    section 7), and so does the kinematic plant."""
+    T = 1.0 / spec.sim.frame_rate_hz
+    out: list[tuple[str, str]] = []
+    if spec.sim.mode != "sampled":
+        return out
+    vl, member = spec.limits.velocity_loop, spec.sim.velocity_loop_member
+    for c in range(2):
+        if vl is not None and vl.dead_time_s[c][1] >= T:
+            out.append((f"limits.velocity_loop.dead_time_s[{c}]", f"must be below a frame period ({T:g} s at "
+                        f"{spec.sim.frame_rate_hz:g} Hz): the enclosure carries one previous command, got "
+                        f"{vl.dead_time_s[c][1]:g} s"))
+        if isinstance(member, VelocityLoopMember) and member.dead_time_s[c] >= T:
+            out.append((f"sim.velocity_loop_member.dead_time_s[{c}]", f"must be below a frame period ({T:g} s)"))
+    return out

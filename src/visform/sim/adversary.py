@@ -381,12 +381,16 @@ class World:
     def declared(cls, params: np.ndarray, **changes) -> World:
         """The world the law's record declares (its image from ``s* -+ C``), with ``changes`` (fields of World)."""
         p = np.asarray(params).reshape(-1)[0]
+        if not ((p["loop_gain"] == 1.0).all() and (p["loop_dead_time"] == 0.0).all()
+                and (p["loop_tau"][:, 0] == p["loop_tau"][:, 1]).all()):
+            raise ValueError("the adversary's plant is an exact first-order lag (limits.velocity_lag_s): it does "
+                             "not search a velocity loop's interval of gains, dead times or time constants")
         s, lo, hi = p["s_star"], p["C_lo"], p["C_hi"]
         w: dict[str, Any] = dict(
             image=(float(s[0] - lo[0]), float(s[0] + hi[0]), float(s[1] - lo[1]), float(s[1] + hi[1])),
             noise_bound=(float(p["noise_bound"][0]), float(p["noise_bound"][1])),
             leader_speed=float(p["leader_speed"]), lam_range=(float(p["lam_lo"]), float(p["lam_hi"])),
-            velocity_lag=(float(p["velocity_lag"][0]), float(p["velocity_lag"][1])), latency=int(p["latency"]))
+            velocity_lag=(float(p["loop_tau"][0, 0]), float(p["loop_tau"][1, 0])), latency=int(p["latency"]))
         w.update(changes)
         return cls(**w)
 

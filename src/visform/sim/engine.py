@@ -118,6 +118,7 @@ class Workspace(NamedTuple):
     info: Array  # (F, N_INFO)
     ua: Array  # (N, 2) the lagged velocities
     um: Array  # (N, 2) scratch
+    dq: Array  # (N, N_DELAY) the dead time's state (lagged_move_k)
 
 
 @kernel
@@ -200,21 +201,52 @@ def move_k(poses, heading, trig, u, dt: float) -> None:
 
 
 LAG_SUBSTEP_S = 0.002  # a lagged follower's piece is moved in substeps no longer than this
+N_DELAY = 6  # columns of a plant's dead-time state: the held command, the one before it, the time since it changed
 
 
 @kernel
-def lagged_move_k(prm, fol, poses, heading, trig, u, ua, um, dt: float) -> None:
-    """:func:`move_k` with every follower's velocity loop a first-order lag (``prm[j]["velocity_lag"]``, s per channel)
-    from its held command ``u``; ``ua`` (N, 2) the velocities (updated), ``um`` scratch. Each substep moves on
-    the arc of the substep's exact mean velocity. With no lag anywhere: :func:`move_k` on ``u`` itself."""
+def loop_piece_k(h: float, g: float, d: float, tau: float, u: float, up: float, el: float,
+                 ua: float) -> tuple[float, float]:
+    """One channel of the velocity loop's member (V1) over a substep of ``h`` with the command ``u`` held since
+    ``el`` s (``up`` before it), from the velocity ``ua``: ``(mean velocity over the substep, velocity at its
+    end)``. The delayed command switches from ``g up`` to ``g u`` at ``d - el``; each part is the lag's exact mean
+    and end (the law's own model, :func:`visform.control.certified.lag_mean_k`)."""
+    s = d - el  # when the delayed command switches, from the substep's start
+    if not s > 0:
+        a, b = lag_mean_k(h, tau)
+        return (a * g * u + b * ua) / h, lag_end_k(h, tau, g * u, ua)
+    if s >= h:
+        a, b = lag_mean_k(h, tau)
+        return (a * g * up + b * ua) / h, lag_end_k(h, tau, g * up, ua)
+    a1, b1 = lag_mean_k(s, tau)
+    mid = lag_end_k(s, tau, g * up, ua)
+    a2, b2 = lag_mean_k(h - s, tau)
+    return (a1 * g * up + b1 * ua + a2 * g * u + b2 * mid) / h, lag_end_k(h - s, tau, g * u, mid)
+
+
+@kernel
+def lagged_move_k(prm, fol, poses, heading, trig, u, ua, um, dq, dt: float) -> None:
+    """:func:`move_k` with every follower's velocity loop the member ``prm[j]["plant_loop"]`` (per channel gain, dead
+    time, time constant) of its interval (V1), from its held command ``u``; ``ua`` (N, 2) the velocities (updated),
+    ``um`` scratch, ``dq`` (N, :data:`N_DELAY`) the dead time's state (the held command, the one before it, the time
+    since each channel's changed; a command that changes is seen at the piece it first appears in). Each substep
+    moves on the arc of the substep's exact mean velocity (:func:`loop_piece_k`). With no lag, dead time or gain
+    other than 1 anywhere: :func:`move_k` on ``u`` itself."""
     lagged = False
     for j in range(fol.shape[0]):
-        lagged = lagged or prm[j]["velocity_lag"][0] > 0 or prm[j]["velocity_lag"][1] > 0
+        m = prm[j]["plant_loop"]
+        for c in range(2):
+            lagged = lagged or m[c, 2] > 0 or m[c, 1] > 0 or m[c, 0] != 1.0
     if not lagged:
         move_k(poses, heading, trig, u, dt)
         for j in range(fol.shape[0]):
             ua[fol[j], 0], ua[fol[j], 1] = u[fol[j], 0], u[fol[j], 1]
         return
+    for j in range(fol.shape[0]):
+        f = fol[j]
+        for c in range(2):
+            if u[f, c] != dq[f, c]:
+                dq[f, 2 + c], dq[f, c], dq[f, 4 + c] = dq[f, c], u[f, c], 0.0
     n = max(1, int(math.ceil(dt / LAG_SUBSTEP_S)))
     h = dt / n
     for i in range(poses.shape[0]):
@@ -222,11 +254,11 @@ def lagged_move_k(prm, fol, poses, heading, trig, u, ua, um, dt: float) -> None:
     for _ in range(n):
         for j in range(fol.shape[0]):
             f = fol[j]
-            for c in range(2):  # the lag's exact mean over the substep and its end (the law's own model)
-                tau = prm[j]["velocity_lag"][c]
-                a, b = lag_mean_k(h, tau)
-                um[f, c] = (a * u[f, c] + b * ua[f, c]) / h
-                ua[f, c] = lag_end_k(h, tau, u[f, c], ua[f, c])
+            m = prm[j]["plant_loop"]
+            for c in range(2):
+                um[f, c], ua[f, c] = loop_piece_k(h, m[c, 0], m[c, 1], m[c, 2], u[f, c], dq[f, 2 + c], dq[f, 4 + c],
+                                                  ua[f, c])
+                dq[f, 4 + c] += h
         move_k(poses, heading, trig, um, h)
 
 
@@ -267,7 +299,14 @@ def workspace_k(F: int, N: int, L: int) -> Workspace:
     """The arrays one run works in (:func:`run_k` allocates nothing itself)."""
     return Workspace(np.empty((N, 3)), np.empty((N, 2)), np.empty((N, 3)), np.empty((N, 2)), np.empty((F, L + 1, 2)),
                      np.empty(F, np.int64), np.empty((F, 2)), np.empty((F, N_INFO)), np.empty((N, 2)),
-                     np.empty((N, 2)))
+                     np.empty((N, 2)), np.empty((N, N_DELAY)))
+
+
+@kernel
+def reset_delay_k(dq, i: int) -> None:
+    """Robot ``i``'s dead-time state at rest: the command 0 held, and 0 before it, since ever."""
+    for c in range(2):
+        dq[i, c], dq[i, 2 + c], dq[i, 4 + c] = 0.0, 0.0, math.inf
 
 
 @kernel
@@ -279,6 +318,7 @@ def _start_run(poses0, acc, counts, ws) -> None:
         ws.trig[i, 0], ws.trig[i, 1], ws.trig[i, 2] = 0.0, 0.0, 1.0  # h = 0: sin 0, cos 0
         ws.u[i, 0], ws.u[i, 1] = 0.0, 0.0
         ws.ua[i, 0], ws.ua[i, 1] = 0.0, 0.0
+        reset_delay_k(ws.dq, i)
     set_heading_k(ws.poses, ws.heading)
     for j in range(acc.shape[0]):
         ws.bursts[j] = 0
@@ -327,7 +367,7 @@ def hold_frame_k(prm, h, k: int, tree, timeline, sensor, acc, rec, ws) -> None:
             for d in range(tree.driven.shape[0]):
                 u[tree.driven[d], 0] = timeline.driven[e, d, 0]
                 u[tree.driven[d], 1] = timeline.driven[e, d, 1]
-            lagged_move_k(prm, tree.fol, ws.poses, ws.heading, ws.trig, u, ws.ua, ws.um, timeline.dt[e])
+            lagged_move_k(prm, tree.fol, ws.poses, ws.heading, ws.trig, u, ws.ua, ws.um, ws.dq, timeline.dt[e])
         i = timeline.record[e]
         if i >= 0:
             sample_k(prm, h, tree, timeline, i, ws.poses, ws.heading, u, ws.info, sensor, acc, rec)
@@ -385,4 +425,5 @@ __all__ = ["C_CERTIFIED_FROM", "C_CLAMPED", "C_FRAMES", "C_INCONSISTENT", "C_LOS
            "C_UNMEASURED", "I_CLAMPED", "I_LAM", "I_SAT", "I_SP", "I_SQ", "I_V", "I_VALID", "I_VRAW", "I_W", "I_WRAW",
            "I_ZP", "I_ZQ", "INFO_COLUMNS", "N_COUNTS", "N_INFO", "NO_RECORD", "Draws", "Record", "Sensor", "Timeline",
            "Tree", "Workspace", "control_frame_k", "count_frame_k", "dropout_k", "geometric_pixel_k", "lagged_move_k",
-           "move_k", "run_batch_k", "run_k", "run_serial_k", "sample_k", "set_heading_k", "workspace_k"]
+           "loop_piece_k", "move_k", "reset_delay_k", "run_batch_k", "run_k", "run_serial_k", "sample_k",
+           "set_heading_k", "workspace_k"]

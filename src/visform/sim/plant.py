@@ -4,8 +4,8 @@ A :class:`Plant` holds every robot's command over one piece of a frame at a time
 :class:`visform.sim.frames.Schedule`) and gives the robots' poses after it:
 
 - :class:`KinematicPlant` (``plant = "kinematic"``, the default): every robot on its exact unicycle arc (1),
-  each follower's velocity loop the first-order lag of its ``[limits] velocity_lag_s``
-  (:func:`visform.sim.engine.lagged_move_k`): the arithmetic of the compiled loop
+  each follower's velocity loop a member of its ``[limits]`` velocity loop (gain, dead time, first-order lag;
+  ``[sim] velocity_loop_member``; :func:`visform.sim.engine.lagged_move_k`): the arithmetic of the compiled loop
   :func:`visform.sim.engine.run_k`, so a run through either gives the same numbers;
 - :class:`visform.sim.mujoco_plant.MujocoPlant` (``plant = "mujoco"``): MuJoCo's physics of two-wheeled robots.
 
@@ -44,8 +44,8 @@ class Plant(Protocol):
 
 
 class KinematicPlant:
-    """Unicycles (1) behind first-order velocity loops: :func:`visform.sim.engine.lagged_move_k` on the records'
-    ``lag`` (``prm`` (F,) the followers' controller records, ``fol`` (F,) their robot indices), from ``poses0``
+    """Unicycles (1) behind velocity loops: :func:`visform.sim.engine.lagged_move_k` on the records'
+    ``plant_loop`` (``prm`` (F,) the followers' controller records, ``fol`` (F,) their robot indices), from ``poses0``
     (N, 3) at rest, with the compiled loop's start (the heading's cosine and sine carried along the arcs)."""
 
     def __init__(self, prm: np.ndarray, fol: Array, poses0: Array):
@@ -59,6 +59,9 @@ class KinematicPlant:
         self._trig[:, 2] = 1.0  # the half turn h = 0: sin 0, cos 0
         self._velocity = np.zeros((n, 2))  # the velocity loops' outputs (the followers')
         self._scratch = np.zeros((n, 2))
+        self._delay = np.empty((n, engine.N_DELAY))  # the dead times' state (engine.lagged_move_k)
+        for i in range(n):
+            engine.reset_delay_k(self._delay, i)
 
     def poses(self) -> Array:
         return self._poses
@@ -68,7 +71,7 @@ class KinematicPlant:
 
     def advance(self, u: Array, dt: float) -> None:
         engine.lagged_move_k(self.prm, self.fol, self._poses, self._heading, self._trig, u, self._velocity,
-                             self._scratch, dt)
+                             self._scratch, self._delay, dt)
 
     def state(self) -> dict:
         """The followers' velocity-loop outputs ``velocity`` (N, 2) (the commands themselves without a lag)."""
