@@ -238,8 +238,8 @@ def test_every_reference_to_code_in_a_docstring_resolves():
 
 # ---------------------------------------------------------------- equations
 
-INDEX_ROW = re.compile(r"^\| *(\((?:[0-9]+|S[0-9]|C[0-9])\)) *\| *`([\w.]+)` *\|", re.M)
-LABEL = re.compile(r"\((S[0-9]|C[0-9])\)")
+INDEX_ROW = re.compile(r"^\| *(\((?:[0-9]+|S[0-9]|C[0-9]|V[0-9])\)) *\| *`([\w.]+)` *\|", re.M)
+LABEL = re.compile(r"\((S[0-9]|C[0-9]|V[0-9])\)")
 
 
 @cache
@@ -267,8 +267,8 @@ def find(target: str):
 
 def cited(text: str) -> set[str]:
     """The labels a text cites, ranges ``(16)-(19)`` and ``(S2)-(S6)`` expanded."""
-    out = set(re.findall(r"\((?:[0-9]+|S[0-9]|C[0-9])\)", text))
-    for kind, a, b in re.findall(r"\(([SC]?)([0-9]+)\)-\(\1([0-9]+)\)", text):
+    out = set(re.findall(r"\((?:[0-9]+|S[0-9]|C[0-9]|V[0-9])\)", text))
+    for kind, a, b in re.findall(r"\(([SCV]?)([0-9]+)\)-\(\1([0-9]+)\)", text):
         out |= {f"({kind}{i})" for i in range(int(a), int(b) + 1)}
     return out
 
@@ -279,7 +279,7 @@ def test_a_range_of_labels_cites_each_label_in_it():
 
 def test_the_equation_index_names_one_existing_function_per_label_whose_docstring_has_it():
     idx = equation_index()
-    assert {f"(S{i})" for i in range(1, 8)} | {f"(C{i})" for i in range(1, 4)} <= set(idx)
+    assert {f"(S{i})" for i in range(1, 8)} | {f"(C{i})" for i in range(1, 4)} | {f"(V{i})" for i in range(1, 4)} <= set(idx)
     for label, target in idx.items():
         f = find(target)
         f = getattr(f, "py_func", f)  # a compiled kernel: its Python function
@@ -295,7 +295,7 @@ def test_every_equation_the_code_cites_has_its_function_in_the_index():
             if isinstance(node, (ast.FunctionDef, ast.ClassDef, ast.Module)):
                 doc = ast.get_docstring(node) or ""
                 labels = cited(doc)
-                missing |= {x for x in labels if (x in paper or x[1] in "SC") and x not in idx}
+                missing |= {x for x in labels if (x in paper or x[1] in "SCV") and x not in idx}
     assert missing <= EQUATIONS_CITED_ONLY, sorted(missing - EQUATIONS_CITED_ONLY)
 
 
@@ -332,9 +332,9 @@ def test_each_sampled_and_certified_label_is_defined_in_its_doc(label):
     assert re.search(rf"\*\*{re.escape(label)}", (DOCS / doc).read_text(encoding="utf-8")), (label, doc)
 
 
-def test_every_sampled_or_certified_label_cited_in_the_code_is_defined():
+def test_every_sampled_certified_or_velocity_loop_label_cited_in_the_code_is_defined():
     cited = {f"({m})" for p in modules().values() for m in LABEL.findall(p.read_text(encoding="utf-8"))}
-    defined = {f"(S{i})" for i in range(1, 8)} | {f"(C{i})" for i in range(1, 4)}
+    defined = {f"(S{i})" for i in range(1, 8)} | {f"(C{i})" for i in range(1, 4)} | {f"(V{i})" for i in range(1, 4)}
     assert cited <= defined, cited - defined
 
 
