@@ -557,6 +557,35 @@ def certify(
 
 
 @app.command()
+def identify(
+    source: Annotated[Path, typer.Argument(help="A step-response log: a CSV (columns t, v_cmd, omega_cmd, v, omega), "
+                                                 "a ROS 2 bag (folder or .mcap), or a scenario (MuJoCo's plant).")],
+    cmd_topic: Annotated[str, typer.Option(help="A bag's geometry_msgs/Twist commands.")] = "/cmd_vel",
+    odom_topic: Annotated[str, typer.Option(help="A bag's nav_msgs/Odometry.")] = "/odom",
+    follower: Annotated[int, typer.Option(help="A scenario's follower (index) whose plant is stepped.")] = 0,
+    sigmas: Annotated[float, typer.Option(help="Each step's fit widened by this many standard errors.")] = 3.0,
+    sets: SetOption = None,
+) -> None:
+    """Fit the velocity loop's interval model (gain, dead time, lag per channel) to step responses and print it as
+    the [limits] table to paste into a scenario (docs/certified.md, section 7)."""
+    from visform.sim import identify as idf
+
+    try:
+        if source.suffix == ".csv":
+            fits = idf.step_fits(idf.read_csv_log(source))
+        elif source.suffix == ".toml":
+            fits = idf.mujoco_fits(_load(_scenario_path(source), sets), follower)
+        else:
+            fits = idf.step_fits(idf.read_bag_log(source, cmd_topic, odom_topic))
+        if not fits:
+            _fail("no step found in the commands (a change held for at least 5 samples)", source)
+        loop = idf.interval_of(fits, sigmas)
+    except (OSError, ValueError, RuntimeError) as exc:
+        _fail(str(exc), source)
+    out.print(idf.loop_toml(loop, fits, sigmas), markup=False, highlight=False, end="")
+
+
+@app.command()
 def report(
     folder: Annotated[Path, typer.Argument(help="A run, visform compare or visform sweep folder.")],
     out_file: Annotated[Optional[Path], typer.Option("--out", "-o", help="HTML file (default DIR/report.html).")

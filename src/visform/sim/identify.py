@@ -8,7 +8,9 @@ scenario given a step in ``v`` or ``omega`` from rest, its chassis velocity meas
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from scipy.optimize import curve_fit
@@ -92,6 +94,167 @@ def declared_mean(t: Array, step: float, tau: float) -> Array:
     return step * (a1 - a0) / dt
 
 
+@dataclass(frozen=True)
+class StepLog:
+    """A step-response log: the commands ``(t_cmd, v_cmd, omega_cmd)`` (each held until the next) and the measured
+    velocities ``(t, v, omega)`` (s, m/s, rad/s)."""
+
+    t_cmd: Array
+    v_cmd: Array
+    omega_cmd: Array
+    t: Array
+    v: Array
+    omega: Array
+
+
+@dataclass(frozen=True)
+class StepFit:
+    """One step's first-order-plus-dead-time fit (V1) and its standard errors (scipy's covariance, scaled by the
+    residual)."""
+
+    channel: int  # 0: v, 1: omega
+    step: float  # the command's jump
+    gain: float
+    dead_time: float  # s
+    tau: float  # s
+    rms: float  # the residual, per unit of the step
+    se: tuple[float, float, float]  # standard errors of gain, dead time, tau
+
+
+CSV_COLUMNS = ("t", "v_cmd", "omega_cmd", "v", "omega")
+SETTLE_S = 0.05  # the baseline before a step: the mean response over this long before it
+
+
+def read_csv_log(path) -> StepLog:
+    """A CSV log with the header ``t, v_cmd, omega_cmd, v, omega`` (s, the commands sent, the velocities measured),
+    one row per sample."""
+    import csv
+
+    with open(path, newline="", encoding="utf-8") as f:
+        rows = list(csv.DictReader(f))
+    missing = [c for c in CSV_COLUMNS if not rows or c not in rows[0]]
+    if missing:
+        raise ValueError(f"{path}: a step log needs the columns {', '.join(CSV_COLUMNS)} "
+                         f"(missing: {', '.join(missing)})")
+    a = {c: np.array([float(r[c]) for r in rows]) for c in CSV_COLUMNS}
+    return StepLog(a["t"], a["v_cmd"], a["omega_cmd"], a["t"], a["v"], a["omega"])
+
+
+def read_bag_log(path, cmd_topic: str = "/cmd_vel", odom_topic: str = "/odom") -> StepLog:
+    """A ROS 2 bag's ``geometry_msgs/msg/Twist`` commands (``linear.x``, ``angular.z``) and ``nav_msgs/msg/Odometry``
+    (``twist.twist``), stamped by the bag's receive times (rosbags, extra ``bag``)."""
+    from visform.ros import require
+
+    require("rosbags", "bag")
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    cmd, odom = [], []
+    with AnyReader([Path(path)], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        conns = [c for c in reader.connections if c.topic in (cmd_topic, odom_topic)]
+        for conn, t_ns, raw in reader.messages(connections=conns):
+            m = reader.deserialize(raw, conn.msgtype)
+            if conn.topic == cmd_topic:
+                cmd.append((t_ns * 1e-9, m.linear.x, m.angular.z))
+            else:
+                odom.append((t_ns * 1e-9, m.twist.twist.linear.x, m.twist.twist.angular.z))
+    if not cmd or not odom:
+        raise ValueError(f"{path}: no messages on {cmd_topic if not cmd else odom_topic}")
+    c, o = np.array(cmd), np.array(odom)
+    t0 = min(c[0, 0], o[0, 0])
+    return StepLog(c[:, 0] - t0, c[:, 1], c[:, 2], o[:, 0] - t0, o[:, 1], o[:, 2])
+
+
+def fit_step(t: Array, y: Array, step: float, channel: int = 0) -> StepFit:
+    """Fit (V1)'s step response ``y(t) = g step (1 - exp(-(t - d)/tau))`` (0 before ``d``; ``t`` from the step) by
+    scipy's least squares."""
+    t, y = np.asarray(t, float), np.asarray(y, float)
+    span = float(t[-1])
+
+    def model(tt, gain, delay, tau):
+        return lag_response(tt, step, tau, gain, delay)
+
+    p0 = (1.0, 0.0, max(span / 10, 1e-3))
+    (gain, delay, tau), cov = curve_fit(model, t, y, p0=p0, bounds=([1e-3, 0.0, 1e-6], [10.0, span, 10 * span + 1]),
+                                        maxfev=20000)
+    se = np.sqrt(np.clip(np.diag(cov), 0, None)) if np.isfinite(cov).all() else np.full(3, np.inf)
+    res = y - model(t, gain, delay, tau)
+    return StepFit(channel, float(step), float(gain), float(delay), float(tau),
+                   float(np.sqrt(np.mean(res**2)) / abs(step)), (float(se[0]), float(se[1]), float(se[2])))
+
+
+def step_fits(log: StepLog, min_step: float = 1e-6) -> list[StepFit]:
+    """Every step of the log's commands (a change held for at least 5 samples of the response), per channel, fitted
+    from the response's level just before it (the mean over :data:`SETTLE_S`)."""
+    fits = []
+    for c, (u, y) in enumerate(((log.v_cmd, log.v), (log.omega_cmd, log.omega))):
+        u, y = np.asarray(u, float), np.asarray(y, float)
+        changes = [i for i in range(1, len(u)) if abs(u[i] - u[i - 1]) > min_step]
+        if abs(u[0]) > min_step:
+            changes = [0, *changes]
+        ends = [*changes[1:], len(u)]
+        for i, e in zip(changes, ends, strict=True):
+            t0 = log.t_cmd[i]
+            t1 = log.t_cmd[e] if e < len(u) else math.inf
+            seg = (log.t >= t0) & (log.t < t1)
+            if seg.sum() < 5:
+                continue
+            before = (log.t < t0) & (log.t >= t0 - SETTLE_S)
+            y0 = float(y[before].mean()) if before.any() else 0.0
+            step = float(u[i] - (u[i - 1] if i > 0 else 0.0))
+            fits.append(fit_step(log.t[seg] - t0, y[seg] - y0, step, c))
+    return fits
+
+
+def interval_of(fits: list[StepFit], sigmas: float = 3.0):
+    """The interval model (:class:`visform.control.velocity_loop.VelocityLoop`): per channel the hull over the
+    steps' fits, each widened by ``sigmas`` standard errors (which scale with the fit's residual); a channel
+    without a step is the ideal loop. Gains kept > 0, dead times and time constants >= 0."""
+    from visform.control.velocity_loop import VelocityLoop
+
+    out = []
+    for c in range(2):
+        mine = [f for f in fits if f.channel == c]
+        if not mine:
+            out.append(((1.0, 1.0), (0.0, 0.0), (0.0, 0.0)))
+            continue
+        ch = []
+        for k, name in enumerate(("gain", "dead_time", "tau")):
+            lo = min(getattr(f, name) - sigmas * f.se[k] for f in mine)
+            hi = max(getattr(f, name) + sigmas * f.se[k] for f in mine)
+            ch.append((max(lo, 1e-3 if k == 0 else 0.0), hi))
+        out.append(tuple(ch))
+    return VelocityLoop(gain=(out[0][0], out[1][0]), dead_time=(out[0][1], out[1][1]), tau=(out[0][2], out[1][2]))
+
+
+def mujoco_fits(scenario, follower: int = 0, shares=(0.25, 0.5, 1.0)) -> list[StepFit]:
+    """The MuJoCo plant's step responses from rest (``shares`` of each limit, :func:`mujoco_step_response`), fitted;
+    a limit that is not declared: 0.5 m/s, 1.5 rad/s."""
+    lim = scenario.spec.limits
+    tops = (lim.v_max or 0.5, lim.omega_max or 1.5)
+    fits = []
+    for c, name in enumerate(("v", "omega")):
+        for share in shares:
+            step = share * tops[c]
+            t, sp, tu = mujoco_step_response(scenario, follower, **{name: step})
+            fits.append(fit_step(t, (sp, tu)[c], step, c))
+    return fits
+
+
+def loop_toml(loop, fits: list[StepFit], sigmas: float) -> str:
+    """The ``[limits]`` table to paste, with the steps it comes from as comments."""
+    rnd = lambda pair: [round(float(pair[0]), 4), round(float(pair[1]), 4)]  # noqa: E731
+    lines = [f"# identified from {len(fits)} steps: the hull of the per-step fits, widened by {sigmas:g} standard "
+             "errors"]
+    for f in fits:
+        lines.append(f"#   {'v' if f.channel == 0 else 'omega'} step {f.step:+.3g}: gain {f.gain:.3f}, dead time "
+                     f"{1e3 * f.dead_time:.1f} ms, tau {1e3 * f.tau:.1f} ms, residual {100 * f.rms:.1f} % rms")
+    table = (f"gain = [{rnd(loop.gain[0])}, {rnd(loop.gain[1])}], "
+             f"dead_time_s = [{rnd(loop.dead_time[0])}, {rnd(loop.dead_time[1])}], "
+             f"tau_s = [{rnd(loop.tau[0])}, {rnd(loop.tau[1])}]")
+    return "\n".join([*lines, "[limits]", f"velocity_loop = {{ {table} }}", ""])
+
+
 PLANT_TOLERANCE = 0.02  # largest departure from the declared lag, as a fraction of the step, the check accepts
 
 
@@ -117,4 +280,6 @@ def plant_check(scenario, follower: int = 0) -> list[str]:
     return problems
 
 
-__all__ = ["LagFit", "declared_mean", "fit_first_order_lag", "lag_response", "mujoco_step_response", "plant_check"]
+__all__ = ["CSV_COLUMNS", "LagFit", "StepFit", "StepLog", "declared_mean", "fit_first_order_lag", "fit_step",
+           "interval_of", "lag_response", "loop_toml", "mujoco_fits", "mujoco_step_response", "plant_check",
+           "read_bag_log", "read_csv_log", "step_fits"]

@@ -1,0 +1,145 @@
+"""`visform identify`: the velocity loop's interval model from step responses (sim/identify.py).
+
+The logs are synthetic, from a known first-order-plus-dead-time model written out here in closed form (each step's
+response superposed); noise from a seeded Generator. Recovered within stated tolerances: per step, gain within 1 %,
+dead time within 2 ms, tau within 3 ms; the printed interval contains the true member and pastes into a scenario.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+
+import numpy as np
+import pytest
+
+from visform import scenario as scn
+from visform._compat import tomllib
+from visform.sim import identify as idf
+
+
+def _seed() -> int:
+    return int(np.random.SeedSequence().entropy % 2**32)
+
+
+def _truth(rng):
+    return ((rng.uniform(0.85, 1.05), rng.uniform(0.0, 0.03), rng.uniform(0.01, 0.08)),
+            (rng.uniform(0.85, 1.05), rng.uniform(0.0, 0.02), rng.uniform(0.003, 0.03)))
+
+
+def _response(t, changes, g, d, tau):
+    """The model's output for commands that jump at ``changes = [(t_i, u_i)]`` from 0, each jump's response
+    ``g du (1 - e^{-(t - t_i - d)/tau})`` superposed."""
+    y, last = np.zeros_like(t), 0.0
+    for ti, u in changes:
+        r = np.clip(t - ti - d, 0, None)
+        y += g * (u - last) * -np.expm1(-r / tau)
+        last = u
+    return y
+
+
+def _held(t, changes):
+    out = np.zeros_like(t)
+    for ti, u in changes:
+        out[t >= ti] = u
+    return out
+
+
+V_STEPS = [(0.5, 0.3), (1.5, 0.0), (2.5, 0.5), (3.5, -0.2)]
+W_STEPS = [(4.5, 1.0), (5.5, 0.0), (6.5, -1.5)]
+
+
+def _log(rng, truth, dt=0.004, noise=0.003):
+    t = np.arange(0, 7.5, dt)
+    (gv, dv, tv), (gw, dw, tw) = truth
+    v = _response(t, V_STEPS, gv, dv, tv) + rng.normal(0, noise * 0.5, t.size)
+    w = _response(t, W_STEPS, gw, dw, tw) + rng.normal(0, noise * 1.5, t.size)
+    return t, _held(t, V_STEPS), _held(t, W_STEPS), v, w
+
+
+def _check(fits, truth, msg):
+    assert sorted({f.channel for f in fits}) == [0, 1] and len(fits) == len(V_STEPS) + len(W_STEPS), msg
+    for f in fits:
+        g, d, tau = truth[f.channel]
+        assert f.gain == pytest.approx(g, rel=0.01), (msg, f)
+        assert abs(f.dead_time - d) < 0.002 and abs(f.tau - tau) < 0.003, (msg, f)
+    loop = idf.interval_of(fits, 3.0)
+    member = np.array([list(truth[0]), list(truth[1])])
+    assert loop.contains(member), (msg, loop, member)
+    return loop, member
+
+
+def test_a_csv_log_gives_the_model_back(tmp_path):
+    seed = _seed()
+    rng = np.random.default_rng(seed)
+    truth = _truth(rng)
+    path = tmp_path / "steps.csv"
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(idf.CSV_COLUMNS)
+        w.writerows(zip(*_log(rng, truth), strict=True))
+    loop, member = _check(idf.step_fits(idf.read_csv_log(path)), truth, f"seed {seed}")
+    g, d, tau = loop.arrays()
+    # the interval: around the truth, within the stated tolerances of it
+    assert (np.abs(g - member[:, :1]) < 0.02 * member[:, :1]).all(), f"seed {seed}: {loop}"
+    assert (np.abs(d - member[:, 1:2]) < 0.004).all() and (np.abs(tau - member[:, 2:]) < 0.006).all(), loop
+
+
+def test_the_cli_prints_a_table_that_pastes_into_a_scenario(tmp_path):
+    from typer.testing import CliRunner
+
+    from visform.cli import app
+
+    rng = np.random.default_rng(7)
+    truth = ((0.95, 0.008, 0.05), (0.97, 0.005, 0.01))
+    path = tmp_path / "steps.csv"
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(idf.CSV_COLUMNS)
+        w.writerows(zip(*_log(rng, truth), strict=True))
+    r = CliRunner().invoke(app, ["identify", str(path)])
+    assert r.exit_code == 0, r.output
+    table = tomllib.loads(r.output)["limits"]["velocity_loop"]
+    toml = "{" + ", ".join(f"{k} = {v}" for k, v in table.items()) + "}"
+    s = scn.load("scenarios/paper_case1_50hz.toml", [f"limits.velocity_loop={toml}", "sim.velocity_loop_member='nominal'"])
+    p = np.asarray(s.loop_params())[0]
+    assert p["loop_gain"][0, 0] < 0.95 < p["loop_gain"][0, 1] and p["loop_tau"][1, 0] < 0.01 < p["loop_tau"][1, 1]
+    bad = CliRunner().invoke(app, ["identify", str(tmp_path / "missing.csv")])
+    assert bad.exit_code == 2 and "missing.csv" in bad.output
+
+
+def test_a_ros2_bag_of_twist_and_odometry_gives_the_model_back(tmp_path):
+    pytest.importorskip("rosbags", reason="the bag extra (installed by make test)")
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    seed = _seed()
+    rng = np.random.default_rng(seed)
+    truth = _truth(rng)
+    t, vc, wc, v, w = _log(rng, truth, dt=0.01)
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    T = ts.types
+    Twist, Vector3 = T["geometry_msgs/msg/Twist"], T["geometry_msgs/msg/Vector3"]
+    path = tmp_path / "bag"
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as wr:
+        cmd = wr.add_connection("/cmd_vel", Twist.__msgtype__, typestore=ts)
+        odom = wr.add_connection("/odom", T["nav_msgs/msg/Odometry"].__msgtype__, typestore=ts)
+        stamp = lambda x: T["builtin_interfaces/msg/Time"](sec=int(x), nanosec=int(round((x % 1) * 1e9)))  # noqa: E731
+        for i in range(0, len(t), 2):  # commands at 50 Hz
+            msg = Twist(linear=Vector3(x=float(vc[i]), y=0.0, z=0.0), angular=Vector3(x=0.0, y=0.0, z=float(wc[i])))
+            wr.write(cmd, int(round(t[i] * 1e9)) + 1, ts.serialize_cdr(msg, Twist.__msgtype__))
+        cov = np.zeros(36)
+        for i in range(len(t)):  # odometry at 100 Hz
+            tw = Twist(linear=Vector3(x=float(v[i]), y=0.0, z=0.0), angular=Vector3(x=0.0, y=0.0, z=float(w[i])))
+            pose = T["geometry_msgs/msg/PoseWithCovariance"](
+                pose=T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=0.0, y=0.0, z=0.0),
+                                                 orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0,
+                                                                                              w=1.0)),
+                covariance=cov)
+            m = T["nav_msgs/msg/Odometry"](header=T["std_msgs/msg/Header"](stamp=stamp(t[i]), frame_id="odom"),
+                                           child_frame_id="base_link", pose=pose,
+                                           twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=tw, covariance=cov))
+            wr.write(odom, int(round(t[i] * 1e9)) + 2, ts.serialize_cdr(m, m.__msgtype__))
+    log = idf.read_bag_log(path, "/cmd_vel", "/odom")
+    assert math.isclose(log.t[-1], t[-1], abs_tol=0.02)
+    _check(idf.step_fits(log), truth, f"seed {seed}")
