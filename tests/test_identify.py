@@ -143,3 +143,26 @@ def test_a_ros2_bag_of_twist_and_odometry_gives_the_model_back(tmp_path):
     log = idf.read_bag_log(path, "/cmd_vel", "/odom")
     assert math.isclose(log.t[-1], t[-1], abs_tol=0.02)
     _check(idf.step_fits(log), truth, f"seed {seed}")
+
+
+def test_the_envelope_holds_every_members_response_and_is_reached():
+    """:func:`identify.envelope` against (V1)'s closed form averaged over each sample by quadrature, for random
+    members of random intervals: inside; and its edges are members' responses."""
+    from scipy.integrate import quad
+
+    seed = _seed()
+    rng = np.random.default_rng(seed)
+    dt = 0.004
+    t = (np.arange(100) + 0.5) * dt
+    for _ in range(20):
+        g = tuple(np.sort(rng.uniform(0.85, 1.1, 2)))
+        d = tuple(np.sort(rng.uniform(0, 0.03, 2)))
+        tau = tuple(np.sort(rng.uniform(0.002, 0.08, 2)))
+        lo, hi = idf.envelope(t, 0.5, g, d, tau)
+        gm, dm, tm = rng.uniform(*g), rng.uniform(*d), rng.uniform(*tau)
+        y = np.array([quad(lambda s: float(_response(np.array([s]), [(0.0, 0.5)], gm, dm, tm)[0]), ti - dt / 2,
+                           ti + dt / 2, points=[dm])[0] / dt for ti in t])
+        assert (lo - 1e-9 <= y).all() and (y <= hi + 1e-9).all(), f"seed {seed}"
+        ref = np.array([quad(lambda s: float(_response(np.array([s]), [(0.0, 0.5)], g[0], d[1], tau[1])[0]),
+                             ti - dt / 2, ti + dt / 2, points=[d[1]])[0] / dt for ti in t])
+        np.testing.assert_allclose(lo, ref, atol=1e-9)

@@ -89,8 +89,8 @@ def declared_mean(t: Array, step: float, tau: float) -> Array:
     t = np.asarray(t, float)
     dt = float(t[1] - t[0]) if t.size > 1 else 0.0
     integral = batch(lag_mean_k, 2)
-    a1, _ = integral(t + 0.5 * dt, tau)
-    a0, _ = integral(t - 0.5 * dt, tau)
+    a1, _ = integral(np.maximum(t + 0.5 * dt, 0.0), tau)  # 0 before the step (a dead time shifts t below 0)
+    a0, _ = integral(np.maximum(t - 0.5 * dt, 0.0), tau)
     return step * (a1 - a0) / dt
 
 
@@ -255,31 +255,42 @@ def loop_toml(loop, fits: list[StepFit], sigmas: float) -> str:
     return "\n".join([*lines, "[limits]", f"velocity_loop = {{ {table} }}", ""])
 
 
-PLANT_TOLERANCE = 0.02  # largest departure from the declared lag, as a fraction of the step, the check accepts
+PLANT_TOLERANCE = 0.02  # largest departure from the declared model's envelope, as a fraction of the step
+
+
+def envelope(t: Array, step: float, gain, dead_time, tau) -> tuple[Array, Array]:
+    """The band of (V1)'s step responses from rest over every member of the intervals ``gain``, ``dead_time``,
+    ``tau`` (each ``(lo, hi)``), averaged over each sample as :func:`declared_mean`: a step response from rest grows
+    with the gain and falls with the dead time and the lag, so the band's edges are the two extreme members."""
+    t = np.asarray(t, float)
+    slow = gain[0] * declared_mean(t - dead_time[1], step, tau[1])
+    fast = gain[1] * declared_mean(t - dead_time[0], step, tau[0])
+    return np.minimum(slow, fast), np.maximum(slow, fast)
 
 
 def plant_check(scenario, follower: int = 0) -> list[str]:
-    """The MuJoCo plant against the velocity loop the scenario declares (``limits.velocity_lag_s``): step responses
-    in ``v`` and ``omega`` (half the limits, which it needs) from rest; what breaks the declared first-order lag, one
-    line each (empty: none). The certified law has no allowance for a velocity loop other than the declared one."""
+    """The MuJoCo plant against the velocity loop the scenario declares (``limits.velocity_lag_s`` or
+    ``limits.velocity_loop``): step responses in ``v`` and ``omega`` (half the limits, which it needs) from rest;
+    where they leave the declared model's band of responses (:func:`envelope`), one line each (empty: none)."""
     lim = scenario.spec.limits
-    tau = lim.velocity_lag_s
+    key = "limits.velocity_loop" if lim.velocity_loop is not None else "limits.velocity_lag_s"
+    g, d, tau = lim.loop().arrays()
     problems = []
     for c, (name, step) in enumerate((("v", 0.5 * lim.v_max), ("omega", 0.5 * lim.omega_max))):
         t, sp, tu = mujoco_step_response(scenario, follower, **{name: step})
         y = (sp, tu)[c]
-        declared = declared_mean(t, step, tau[c])
-        worst = float(np.abs(y - declared).max() / abs(step))
+        lo, hi = envelope(t, step, g[c], d[c], tau[c])
+        worst = float(np.maximum(lo - y, y - hi).max() / abs(step))
         if worst > PLANT_TOLERANCE:
-            fit = fit_first_order_lag(t, y, step)
+            fit = fit_step(t, y, step, c)
             problems.append(
-                f"limits.velocity_lag_s: MuJoCo's {name} step response departs from the declared lag "
-                f"(tau = {tau[c]:g} s) by up to {100 * worst:.0f} % of the step; its best first-order fit: "
-                f"tau = {fit.tau:.3g} s, gain {fit.gain:.3f}, dead time {1e3 * fit.delay:.0f} ms, residual "
-                f"{100 * fit.rms / abs(step):.0f} % rms")
+                f"{key}: MuJoCo's {name} step response leaves the declared model (gain {g[c].tolist()}, dead time "
+                f"{d[c].tolist()} s, tau {tau[c].tolist()} s) by up to {100 * worst:.0f} % of the step; its best fit: "
+                f"tau = {fit.tau:.3g} s, gain {fit.gain:.3f}, dead time {1e3 * fit.dead_time:.0f} ms, residual "
+                f"{100 * fit.rms:.0f} % rms (visform identify gives an interval model)")
     return problems
 
 
-__all__ = ["CSV_COLUMNS", "LagFit", "StepFit", "StepLog", "declared_mean", "fit_first_order_lag", "fit_step",
-           "interval_of", "lag_response", "loop_toml", "mujoco_fits", "mujoco_step_response", "plant_check",
+__all__ = ["CSV_COLUMNS", "LagFit", "StepFit", "StepLog", "declared_mean", "envelope", "fit_first_order_lag",
+           "fit_step", "interval_of", "lag_response", "loop_toml", "mujoco_fits", "mujoco_step_response", "plant_check",
            "read_bag_log", "read_csv_log", "step_fits"]
