@@ -140,7 +140,9 @@ def test_a_ros2_bag_of_twist_and_odometry_gives_the_model_back(tmp_path):
                                            child_frame_id="base_link", pose=pose,
                                            twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=tw, covariance=cov))
             wr.write(odom, int(round(t[i] * 1e9)) + 2, ts.serialize_cdr(m, m.__msgtype__))
-    log = idf.read_bag_log(path, "/cmd_vel", "/odom")
+    from visform.ros.bag import read_step_log
+
+    log = read_step_log(path, "/cmd_vel", "/odom")
     assert math.isclose(log.t[-1], t[-1], abs_tol=0.02)
     _check(idf.step_fits(log), truth, f"seed {seed}")
 

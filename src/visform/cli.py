@@ -576,7 +576,9 @@ def identify(
         elif source.suffix == ".toml":
             fits = idf.mujoco_fits(_load(_scenario_path(source), sets), follower)
         else:
-            fits = idf.step_fits(idf.read_bag_log(source, cmd_topic, odom_topic))
+            from visform.ros.bag import read_step_log
+
+            fits = idf.step_fits(read_step_log(source, cmd_topic, odom_topic))
         if not fits:
             _fail("no step found in the commands (a change held for at least 5 samples)", source)
         loop = idf.interval_of(fits, sigmas)

@@ -20,6 +20,7 @@ from visform.control.loop import (
 )
 from visform.control.ppc import make_params
 from visform.control.records import PARAMS, law_info, state_dtype
+from visform.control.velocity_loop import VelocityLoop
 from visform.jit import entry_point, kernel
 from visform.scenario.checks import height_bounds_problem, horizon_side_problem, image_problems, rho_inf_problems
 from visform.scenario.schema import ControllerConfig, LimitsConfig, ScenarioError, SimConfig, validate_model
@@ -201,16 +202,19 @@ class Follower:
         simulation parameters) but ``transform``; ``loop`` takes the other keywords of
         :func:`visform.control.loop.make_loop_params` (``latency_frames``, ``a_max``, ``alpha_max``,
         ``on_lost``, ``max_lost_frames``, ``noise_px``, ``lam_true``, ``leader_speed`` (default ``v_max``; the
-        certified law needs it given), ...). Every argument is checked, by the scenario files' validator where it is
-        a scenario key: a ValueError names the one that is wrong.
-        """
+        certified law needs it given), ``velocity_lag_s`` or ``velocity_loop`` (``[limits]``'s), ...). Every
+        argument is checked, by the scenario files' validator where it is a scenario key: a ValueError names it."""
         c = _checked(ControllerConfig, k1=k1, k2=k2, gamma=gamma, rho_inf_px=rho_inf_px, decay=decay,
                      height_bounds=height_bounds, transform=transform, funnel=funnel, law=law,
                      **{k: loop.pop(k) for k in _CONTROLLER_LOOP_KEYS if k in loop})
         sim = _checked(SimConfig, frame_rate_hz=frame_rate_hz,
                        latency_frames=loop.pop("latency_frames", _SIM.latency_frames))
+        vl = loop.pop("velocity_loop", None)  # [limits] velocity_loop: a table, or a VelocityLoop
         lim = _checked(LimitsConfig, v_max=v_max, omega_max=omega_max, a_max=loop.pop("a_max", None),
-                       alpha_max=loop.pop("alpha_max", None))
+                       alpha_max=loop.pop("alpha_max", None), velocity_lag_s=loop.pop("velocity_lag_s", None),
+                       velocity_loop=vl.as_toml() if isinstance(vl, VelocityLoop) else vl)
+        if lim.velocity_loop is not None or lim.velocity_lag_s is not None:
+            loop["velocity_loop"] = lim.loop()
         for k in ("v_max", "omega_max"):
             if getattr(lim, k) is None:
                 raise ValueError(f"{k}: a Follower's commands are limited: give a number > 0, got None")

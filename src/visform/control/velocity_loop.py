@@ -52,9 +52,14 @@ def lag_gap_k(T: float, tau: float) -> float:
     """The largest gap between ``int_0^t u_a`` and its chord ``(t/T) int_0^T u_a`` over ``[0, T]`` per unit of
     ``|u_a(0) - u_c|``, for a first-order lag of ``tau`` (0 for ``tau = 0``): ``b(t) - (t/T) b(T)`` at its maximum,
     where ``e^{-t/tau} = b(T)/T``."""
+    return gap_of_b_k(T, tau, lag_b_k(T, tau))
+
+
+@kernel
+def gap_of_b_k(T: float, tau: float, b: float) -> float:
+    """:func:`lag_gap_k` given ``b = b(tau)`` (:func:`lag_b_k`) already computed."""
     if not tau > 0:
         return 0.0
-    b = lag_b_k(T, tau)
     ts = -tau * math.log(b / T)
     return max(-tau * math.expm1(-ts / tau) - (ts / T) * b, 0.0)
 
@@ -76,13 +81,17 @@ def loop_split_k(T: float, g_lo: float, g_hi: float, d_hi: float, tau_lo: float,
     ``b``'s half-range, ``Kg = dg (T - b_n)`` and ``Kd = g_hi d_hi``; ``E_lo, E_hi`` the range of ``e^{-T/tau}`` and
     ``th = (T - d_hi) / T`` the least weight of this frame's command in the frame's end velocity (V3).
     With ``g = 1, d = 0, tau_lo = tau_hi``: the exact lag's ``(T - b, b, phi)``, bit for bit."""
-    b_lo, b_hi = lag_b_k(T, tau_lo), lag_b_k(T, tau_hi)
+    b_lo = lag_b_k(T, tau_lo)
+    one = tau_hi == tau_lo  # one time constant (the exact lag): half the transcendental calls
+    b_hi = b_lo if one else lag_b_k(T, tau_hi)
     b_n = 0.5 * (b_lo + b_hi)
     g_n = 0.5 * (g_lo + g_hi)
-    ph = gap_sup_k(T, tau_lo, tau_hi) + max(b_hi - b_n, b_n - b_lo)
+    tau_s = min(max(GAP_ARGMAX * T, tau_lo), tau_hi)  # where the chord gap is largest (gap_sup_k)
+    b_s = b_lo if tau_s == tau_lo else (b_hi if tau_s == tau_hi else lag_b_k(T, tau_s))
+    ph = gap_of_b_k(T, tau_s, b_s) + max(b_hi - b_n, b_n - b_lo)
     kg = max(g_hi - g_n, g_n - g_lo) * (T - b_n)
     e_lo = math.exp(-T / tau_lo) if tau_lo > 0 else 0.0
-    e_hi = math.exp(-T / tau_hi) if tau_hi > 0 else 0.0
+    e_hi = e_lo if one else (math.exp(-T / tau_hi) if tau_hi > 0 else 0.0)
     th = 1.0 if not d_hi > 0 else max(0.0, (T - d_hi) / T)
     return g_n * (T - b_n), b_n, ph, kg, g_hi * d_hi, e_lo, e_hi, th
 
@@ -178,5 +187,5 @@ class VelocityLoop:
                 "tau_s": [list(x) for x in self.tau]}
 
 
-__all__ = ["GAP_ARGMAX", "MEMBERS", "VelocityLoop", "end_range_k", "gap_sup_k", "lag_b_k", "lag_gap_k",
+__all__ = ["GAP_ARGMAX", "MEMBERS", "VelocityLoop", "end_range_k", "gap_of_b_k", "gap_sup_k", "lag_b_k", "lag_gap_k",
            "loop_split_k", "remainder_k"]

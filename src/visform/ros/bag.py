@@ -32,6 +32,7 @@ import numpy as np
 
 from visform.ros import STATE_TYPE, require, state_msg_text
 from visform.ros.core import camera_matrices, encode_png, funnel_ratio, yaw_quat
+from visform.sim.identify import StepLog
 
 
 def typestore():
@@ -232,3 +233,28 @@ def _swap_in_bag(tmp: Path, path: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
     else:
         os.replace(tmp, path)
+
+
+def read_step_log(path, cmd_topic: str = "/cmd_vel", odom_topic: str = "/odom"):
+    """A ROS 2 bag's ``geometry_msgs/msg/Twist`` commands (``linear.x``, ``angular.z``) and ``nav_msgs/msg/Odometry``
+    (``twist.twist``), stamped by the bag's receive times (rosbags, extra ``bag``), as the
+    :class:`visform.sim.identify.StepLog` that ``visform identify`` fits (docs/certified.md, section 7)."""
+    require("rosbags", "bag")
+
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    cmd, odom = [], []
+    with AnyReader([Path(path)], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        conns = [c for c in reader.connections if c.topic in (cmd_topic, odom_topic)]
+        for conn, t_ns, raw in reader.messages(connections=conns):
+            m = reader.deserialize(raw, conn.msgtype)
+            if conn.topic == cmd_topic:
+                cmd.append((t_ns * 1e-9, m.linear.x, m.angular.z))
+            else:
+                odom.append((t_ns * 1e-9, m.twist.twist.linear.x, m.twist.twist.angular.z))
+    if not cmd or not odom:
+        raise ValueError(f"{path}: no messages on {cmd_topic if not cmd else odom_topic}")
+    c, o = np.array(cmd), np.array(odom)
+    t0 = min(c[0, 0], o[0, 0])
+    return StepLog(c[:, 0] - t0, c[:, 1], c[:, 2], o[:, 0] - t0, o[:, 1], o[:, 2])

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 from scipy.optimize import curve_fit
@@ -140,31 +139,6 @@ def read_csv_log(path) -> StepLog:
     return StepLog(a["t"], a["v_cmd"], a["omega_cmd"], a["t"], a["v"], a["omega"])
 
 
-def read_bag_log(path, cmd_topic: str = "/cmd_vel", odom_topic: str = "/odom") -> StepLog:
-    """A ROS 2 bag's ``geometry_msgs/msg/Twist`` commands (``linear.x``, ``angular.z``) and ``nav_msgs/msg/Odometry``
-    (``twist.twist``), stamped by the bag's receive times (rosbags, extra ``bag``)."""
-    from visform.ros import require
-
-    require("rosbags", "bag")
-    from rosbags.highlevel import AnyReader
-    from rosbags.typesys import Stores, get_typestore
-
-    cmd, odom = [], []
-    with AnyReader([Path(path)], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
-        conns = [c for c in reader.connections if c.topic in (cmd_topic, odom_topic)]
-        for conn, t_ns, raw in reader.messages(connections=conns):
-            m = reader.deserialize(raw, conn.msgtype)
-            if conn.topic == cmd_topic:
-                cmd.append((t_ns * 1e-9, m.linear.x, m.angular.z))
-            else:
-                odom.append((t_ns * 1e-9, m.twist.twist.linear.x, m.twist.twist.angular.z))
-    if not cmd or not odom:
-        raise ValueError(f"{path}: no messages on {cmd_topic if not cmd else odom_topic}")
-    c, o = np.array(cmd), np.array(odom)
-    t0 = min(c[0, 0], o[0, 0])
-    return StepLog(c[:, 0] - t0, c[:, 1], c[:, 2], o[:, 0] - t0, o[:, 1], o[:, 2])
-
-
 def fit_step(t: Array, y: Array, step: float, channel: int = 0) -> StepFit:
     """Fit (V1)'s step response ``y(t) = g step (1 - exp(-(t - d)/tau))`` (0 before ``d``; ``t`` from the step) by
     scipy's least squares."""
@@ -212,19 +186,17 @@ def interval_of(fits: list[StepFit], sigmas: float = 3.0):
     without a step is the ideal loop. Gains kept > 0, dead times and time constants >= 0."""
     from visform.control.velocity_loop import VelocityLoop
 
-    out = []
+    names = ("gain", "dead_time", "tau")
+    ideal = {"gain": (1.0, 1.0), "dead_time": (0.0, 0.0), "tau": (0.0, 0.0)}
+    per = {k: [ideal[k], ideal[k]] for k in names}  # [channel] intervals of each parameter
     for c in range(2):
         mine = [f for f in fits if f.channel == c]
-        if not mine:
-            out.append(((1.0, 1.0), (0.0, 0.0), (0.0, 0.0)))
-            continue
-        ch = []
-        for k, name in enumerate(("gain", "dead_time", "tau")):
-            lo = min(getattr(f, name) - sigmas * f.se[k] for f in mine)
-            hi = max(getattr(f, name) + sigmas * f.se[k] for f in mine)
-            ch.append((max(lo, 1e-3 if k == 0 else 0.0), hi))
-        out.append(tuple(ch))
-    return VelocityLoop(gain=(out[0][0], out[1][0]), dead_time=(out[0][1], out[1][1]), tau=(out[0][2], out[1][2]))
+        for k, name in enumerate(names):
+            if mine:
+                lo = min(getattr(f, name) - sigmas * f.se[k] for f in mine)
+                hi = max(getattr(f, name) + sigmas * f.se[k] for f in mine)
+                per[name][c] = (max(lo, 1e-3 if k == 0 else 0.0), hi)
+    return VelocityLoop(**{k: tuple(v) for k, v in per.items()})
 
 
 def mujoco_fits(scenario, follower: int = 0, shares=(0.25, 0.5, 1.0)) -> list[StepFit]:
@@ -293,4 +265,4 @@ def plant_check(scenario, follower: int = 0) -> list[str]:
 
 __all__ = ["CSV_COLUMNS", "LagFit", "StepFit", "StepLog", "declared_mean", "envelope", "fit_first_order_lag",
            "fit_step", "interval_of", "lag_response", "loop_toml", "mujoco_fits", "mujoco_step_response", "plant_check",
-           "read_bag_log", "read_csv_log", "step_fits"]
+           "read_csv_log", "step_fits"]
