@@ -27,6 +27,7 @@ import shutil
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -248,7 +249,7 @@ def read_step_log(path, cmd_topic: str = "/cmd_vel", odom_topic: str = "/odom"):
     with AnyReader([Path(path)], default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
         conns = [c for c in reader.connections if c.topic in (cmd_topic, odom_topic)]
         for conn, t_ns, raw in reader.messages(connections=conns):
-            m = reader.deserialize(raw, conn.msgtype)
+            m: Any = reader.deserialize(raw, conn.msgtype)
             if conn.topic == cmd_topic:
                 cmd.append((t_ns * 1e-9, m.linear.x, m.angular.z))
             else:

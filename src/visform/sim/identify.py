@@ -196,7 +196,8 @@ def interval_of(fits: list[StepFit], sigmas: float = 3.0):
                 lo = min(getattr(f, name) - sigmas * f.se[k] for f in mine)
                 hi = max(getattr(f, name) + sigmas * f.se[k] for f in mine)
                 per[name][c] = (max(lo, 1e-3 if k == 0 else 0.0), hi)
-    return VelocityLoop(**{k: tuple(v) for k, v in per.items()})
+    g, d, tau = per["gain"], per["dead_time"], per["tau"]
+    return VelocityLoop(gain=(g[0], g[1]), dead_time=(d[0], d[1]), tau=(tau[0], tau[1]))
 
 
 def mujoco_fits(scenario, follower: int = 0, shares=(0.25, 0.5, 1.0)) -> list[StepFit]:
