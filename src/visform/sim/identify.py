@@ -118,6 +118,7 @@ class StepFit:
     tau: float  # s
     rms: float  # the residual, per unit of the step
     se: tuple[float, float, float]  # standard errors of gain, dead time, tau
+    dt: float = 0.0  # the log's sample period (median), s
 
 
 CSV_COLUMNS = ("t", "v_cmd", "omega_cmd", "v", "omega")
@@ -154,7 +155,8 @@ def fit_step(t: Array, y: Array, step: float, channel: int = 0) -> StepFit:
     se = np.sqrt(np.clip(np.diag(cov), 0, None)) if np.isfinite(cov).all() else np.full(3, np.inf)
     res = y - model(t, gain, delay, tau)
     return StepFit(channel, float(step), float(gain), float(delay), float(tau),
-                   float(np.sqrt(np.mean(res**2)) / abs(step)), (float(se[0]), float(se[1]), float(se[2])))
+                   float(np.sqrt(np.mean(res**2)) / abs(step)), (float(se[0]), float(se[1]), float(se[2])),
+                   float(np.median(np.diff(t))) if t.size > 1 else 0.0)
 
 
 def step_fits(log: StepLog, min_step: float = 1e-6) -> list[StepFit]:
@@ -182,8 +184,11 @@ def step_fits(log: StepLog, min_step: float = 1e-6) -> list[StepFit]:
 
 def interval_of(fits: list[StepFit], sigmas: float = 3.0):
     """The interval model (:class:`visform.control.velocity_loop.VelocityLoop`): per channel the hull over the
-    steps' fits, each widened by ``sigmas`` standard errors (which scale with the fit's residual); a channel
-    without a step is the ideal loop. Gains kept > 0, dead times and time constants >= 0."""
+    steps' fits, each widened by ``sigmas`` standard errors (which scale with the fit's residual) and by the
+    model's own error: the relative residual times the gain and the time constant, half a sample period on the dead
+    time (the dead time's kink makes the standard errors alone too small: measured on synthetic logs, the truth
+    fell outside 3 of them once in about 18 logs). A channel without a step is the ideal loop. Gains kept > 0, dead
+    times and time constants >= 0."""
     from visform.control.velocity_loop import VelocityLoop
 
     names = ("gain", "dead_time", "tau")
@@ -193,11 +198,16 @@ def interval_of(fits: list[StepFit], sigmas: float = 3.0):
         mine = [f for f in fits if f.channel == c]
         for k, name in enumerate(names):
             if mine:
-                lo = min(getattr(f, name) - sigmas * f.se[k] for f in mine)
-                hi = max(getattr(f, name) + sigmas * f.se[k] for f in mine)
+                lo = min(getattr(f, name) - sigmas * f.se[k] - _model_error(f, k) for f in mine)
+                hi = max(getattr(f, name) + sigmas * f.se[k] + _model_error(f, k) for f in mine)
                 per[name][c] = (max(lo, 1e-3 if k == 0 else 0.0), hi)
     g, d, tau = per["gain"], per["dead_time"], per["tau"]
     return VelocityLoop(gain=(g[0], g[1]), dead_time=(d[0], d[1]), tau=(tau[0], tau[1]))
+
+
+def _model_error(f: StepFit, k: int) -> float:
+    """The widening of :func:`interval_of` beyond the standard errors, parameter ``k`` (gain, dead time, tau)."""
+    return (f.rms * f.gain, 0.5 * f.dt, f.rms * f.tau)[k]
 
 
 def mujoco_fits(scenario, follower: int = 0, shares=(0.25, 0.5, 1.0)) -> list[StepFit]:
@@ -218,7 +228,7 @@ def loop_toml(loop, fits: list[StepFit], sigmas: float) -> str:
     """The ``[limits]`` table to paste, with the steps it comes from as comments."""
     rnd = lambda pair: [round(float(pair[0]), 4), round(float(pair[1]), 4)]  # noqa: E731
     lines = [f"# identified from {len(fits)} steps: the hull of the per-step fits, widened by {sigmas:g} standard "
-             "errors"]
+             "errors and the fits' residuals"]
     for f in fits:
         lines.append(f"#   {'v' if f.channel == 0 else 'omega'} step {f.step:+.3g}: gain {f.gain:.3f}, dead time "
                      f"{1e3 * f.dead_time:.1f} ms, tau {1e3 * f.tau:.1f} ms, residual {100 * f.rms:.1f} % rms")
