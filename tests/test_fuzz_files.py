@@ -81,7 +81,7 @@ def mutated(draw):
         old = parent[path[-1]]
         if action == "scale" and isinstance(old, float):  # a plausible value: the runs get exercised too
             parent[path[-1]] = old * draw(st.sampled_from([-1.0, 0.0, 0.1, 0.5, 2.0, 10.0, 1e3]))
-        elif action == "scale" and isinstance(old, list) and old and isinstance(old[0], float):
+        elif action == "scale" and isinstance(old, list) and old and all(isinstance(x, float) for x in old):
             parent[path[-1]] = [x * draw(st.sampled_from([-1.0, 0.5, 2.0, 10.0])) for x in old]
         elif action == "delete" and isinstance(parent, dict):
             del parent[path[-1]]

@@ -116,8 +116,8 @@ def test_the_robot_drives_at_its_command_without_stalls(seed=None):
     5 s, measured every 20 ms frame: from 0.5 s on (1 m/s takes 0.3 s at the motors' 3.6 m/s^2) the speed is within
     1 % of the command (the loaded tyre's rolling radius and the servo's droop: 0.7 %), both wheels on the floor in
     every frame, the chassis within 0.5 degrees of level, the path straight within 1 mm. Then random constant
-    commands (|v| + |omega| b/2 <= 1.8 m/s, under the wheels' 2.1 m/s): the realized speed and turn rate within 3 %
-    of the command in steady state (a turn needs the wheels to slip a little: the centre of mass is off the axle),
+    commands (|v| + |omega| b/2 <= 1.8 m/s, under the wheels' 2.1 m/s): the realized speed within 3 % and the turn
+    rate within 4 % of the command in steady state (a turn needs the wheels to slip a little: the centre of mass is off the axle),
     both wheels gripping."""
     seed = np.random.SeedSequence().entropy if seed is None else seed
     rng = np.random.default_rng(seed)
@@ -129,7 +129,8 @@ def test_the_robot_drives_at_its_command_without_stalls(seed=None):
         v = rng.choice([-1, 1]) * rng.uniform(0.2, 1.8 - abs(w) * 0.09)
         speed, turn, pitch, grip = _drive(_alone(), np.tile([v, w], (75, 1)), 0.02)
         assert grip.all(), f"seed {seed}: ({v:.3f}, {w:.3f})"
-        assert abs(speed[40:].mean() / v - 1) < 0.03 and abs(turn[40:].mean() / w - 1) < 0.03, f"seed {seed}"
+        # the turn rate's steady gain is 0.97-0.98 driving backwards (docs/plants.md): 4 %
+        assert abs(speed[40:].mean() / v - 1) < 0.03 and abs(turn[40:].mean() / w - 1) < 0.04, f"seed {seed}"
         assert np.ptp(speed[40:]) < 0.01 and np.ptp(turn[40:]) < 0.02, f"seed {seed}: steady, not chattering"
 
 

@@ -42,6 +42,7 @@ from visform.control.leader import drift_range_k, outward_k, prior_u_k, prod_ran
 from visform.control.ppc import decay_k
 from visform.control.records import Law
 from visform.control.sampled import sampled_funnel_d
+from visform.control.velocity_loop import end_range_k, loop_split_k, remainder_k
 from visform.jit import kernel
 
 LAW_CERTIFIED = int(Law.CERTIFIED)
@@ -81,13 +82,29 @@ def lag_mean_k(T: float, tau: float) -> tuple[float, float]:
 
 
 @kernel
-def lag_splits_k(prm) -> tuple[float, float, float, float, float, float]:
-    """:func:`lag_split_k` of both channels at the record's frame period, ``(av, bv, phv, aw, bw, phw)``: a frame's
-    kernels take it once (with a lag, each split costs three transcendental calls)."""
+def lag_splits_k(prm):
+    """The velocity loop's interval model over a frame, both channels
+    (:func:`visform.control.velocity_loop.loop_split_k` at the record's frame period):
+    ``(av, bv, phv, aw, bw, phw, kgv, kdv, elv, ehv, thv, kgw, kdw, elw, ehw, thw)``; ``int_0^T u_a = a u_c +
+    b u_a(0)`` of the nominal member, ``ph`` the chord gap's factor of (V2), ``kg, kd`` the gain's and the dead
+    time's, ``el, eh, th`` those of the end velocity (V3). A frame's kernels take it once (with a lag, each channel
+    costs a few transcendental calls). The exact lag ``velocity_lag_s``: its ``(a, b, phi)``."""
     T = prm["frame_period"]
-    av, bv, phv = lag_split_k(T, prm["velocity_lag"][0])
-    aw, bw, phw = lag_split_k(T, prm["velocity_lag"][1])
-    return av, bv, phv, aw, bw, phw
+    g, d, tau = prm["loop_gain"], prm["loop_dead_time"], prm["loop_tau"]
+    av, bv, phv, kgv, kdv, elv, ehv, thv = loop_split_k(T, g[0, 0], g[0, 1], d[0, 1], tau[0, 0], tau[0, 1])
+    aw, bw, phw, kgw, kdw, elw, ehw, thw = loop_split_k(T, g[1, 0], g[1, 1], d[1, 1], tau[1, 0], tau[1, 1])
+    return av, bv, phv, aw, bw, phw, kgv, kdv, elv, ehv, thv, kgw, kdw, elw, ehw, thw
+
+
+@kernel
+def end_ranges_k(prm, lag, vel) -> tuple[float, float, float, float]:
+    """(V3) of both channels: the range of the velocity at a frame's end, every member, for the ranges ``vel`` of
+    :func:`speeds_k` (commands, start velocities, previous commands): ``(va_lo, va_hi, wa_lo, wa_hi)``."""
+    g = prm["loop_gain"]
+    v0, v1 = end_range_k(g[0, 0], g[0, 1], lag[8], lag[9], lag[10], vel[2], vel[3], vel[0], vel[1], vel[8], vel[9])
+    w0, w1 = end_range_k(g[1, 0], g[1, 1], lag[13], lag[14], lag[15], vel[6], vel[7], vel[4], vel[5], vel[10],
+                         vel[11])
+    return v0, v1, w0, w1
 
 
 @kernel
@@ -193,17 +210,17 @@ def frame_terms_k(prm, plo: float, phi: float, qlo: float, qhi: float, vm: float
     """(C2) for the feature box ``[plo, phi] x [qlo, qhi]`` at a frame's start, the leader's ``u = w / h`` in ``ub``
     all through the frame (:func:`drift_range_k`).
 
-    ``vm, wm``: bounds on ``|v_a|, |omega_a|`` over the frame, ``dv, dw``: bounds on ``|u_a(0) - u_c|``, ``lag``:
-    :func:`lag_splits_k`. Returns the :class:`Reach`: the reference ``G_ref``, the middle of ``G``'s interval over
-    the enclosure ``B`` (:func:`enclosure_k`), the remainder ``R`` of (C2) per coordinate, the drift's shift
-    ``T c`` and ``B``, widened outward (:func:`outward_k`). ``ok`` False: no enclosure on the camera's side of the
-    horizon.
+    ``vm, wm``: bounds on ``|v_a|, |omega_a|`` over the frame, ``dv, dw``: the velocity loop's remainder (V2) per
+    channel (:func:`speeds_k`), ``lag``: :func:`lag_splits_k`. Returns the :class:`Reach`: the reference ``G_ref``,
+    the middle of ``G``'s interval over the enclosure ``B`` (:func:`enclosure_k`), the remainder ``R`` of (C2) per
+    coordinate, the drift's shift ``T c`` and ``B``, widened outward (:func:`outward_k`). ``ok`` False: no enclosure
+    on the camera's side of the horizon.
 
     With ``G_rad`` the half-width of ``G``'s interval over ``B``, ``|G|_B`` its largest magnitude there and the
     drift (L1) in ``c +- D`` over ``B``,
-    ``R_i = T (G_rad_i0 lam_2 vm + G_rad_i1 wm + D_i) + |G|_B,i0 lam_2 dv phi_v + |G|_B,i1 dw phi_w``, and ``Lin``
-    gains ``T c_i``. Built from intervals over ``B`` (not ``G`` at a point), the rows of (C3) are isotone in the box
-    and in ``ub`` (docs/certified.md, section 4): what holds for a box holds for every box inside it.
+    ``R_i = T (G_rad_i0 lam_2 vm + G_rad_i1 wm + D_i) + |G|_B,i0 lam_2 dv + |G|_B,i1 dw``, and ``Lin`` gains
+    ``T c_i``. Built from intervals over ``B`` (not ``G`` at a point), the rows of (C3) are isotone in the box and in
+    ``ub`` (docs/certified.md, section 4): what holds for a box holds for every box inside it.
     """
     ok, r0, r1 = enclosure_k(prm, plo, phi, qlo, qhi, vm, wm, ub)
     inf = math.inf
@@ -227,11 +244,10 @@ def terms_over_k(prm, box, enc, vm: float, wm: float, dv: float, dw: float, lag,
     d = drift_range_k(prm, pb_lo, pb_hi, qb_lo, qb_hi, ub)
     c0, c1 = 0.5 * (d[0] + d[1]), 0.5 * (d[2] + d[3])
     D0, D1 = 0.5 * (d[1] - d[0]), 0.5 * (d[3] - d[2])
-    phv, phw = lag[2], lag[5]
-    Ro0 = T * (rad00 * lam * vm + rad01 * wm) + a00 * lam * dv * phv + a01 * dw * phw
-    Ro1 = T * (rad10 * lam * vm + rad00 * wm) + a10 * lam * dv * phv + a00 * dw * phw
-    R0 = (T * (rad00 * lam * vm + rad01 * wm + D0) + a00 * lam * dv * phv + a01 * dw * phw)
-    R1 = (T * (rad10 * lam * vm + rad00 * wm + D1) + a10 * lam * dv * phv + a00 * dw * phw)
+    Ro0 = T * (rad00 * lam * vm + rad01 * wm) + a00 * lam * dv + a01 * dw
+    Ro1 = T * (rad10 * lam * vm + rad00 * wm) + a10 * lam * dv + a00 * dw
+    R0 = (T * (rad00 * lam * vm + rad01 * wm + D0) + a00 * lam * dv + a01 * dw)
+    R1 = (T * (rad10 * lam * vm + rad00 * wm + D1) + a10 * lam * dv + a00 * dw)
     if not math.isfinite(R0 + R1 + c0 + c1):
         return Reach(False, 0.0, 0.0, 0.0, 0.0, inf, inf, 0.0, 0.0, inf, inf, -inf, inf, -inf, inf)
     eb0, eb1 = outward_k(abs(box[0]) + abs(box[1])), outward_k(abs(box[2]) + abs(box[3]))
@@ -272,7 +288,7 @@ def own_move_k(prm, box, end, vel, lag, ub) -> tuple[float, float, float, float,
     ``(own_p_lo, own_p_hi, own_q_lo, own_q_hi)`` and that enclosure, widened outward; an infinite range when
     (C2) finds no enclosure. ``Lin`` ends exactly at ``int_0^T``, so ``Lin +- R_own`` holds it."""
     inf = math.inf
-    vm, wm, dv, dw = speeds_k(prm, vel)
+    vm, wm, dv, dw = speeds_k(prm, vel, lag)
     ok, r0, r1 = enclosure_k(prm, box[0], box[1], box[2], box[3], vm, wm, ub)
     if not ok:
         return -inf, inf, -inf, inf, -inf, inf, -inf, inf
@@ -322,17 +338,30 @@ def lin_range_k(prm, g0: float, g1: float, vel, lag) -> tuple[float, float]:
 
 
 @kernel
-def speeds_k(prm, vel) -> tuple[float, float, float, float]:
-    """``(vm, wm, dv, dw)`` of (C2) for the velocity ranges ``vel`` (as :func:`lin_range_k`): without a lag the
-    velocity is the command; with one it runs from the start velocity towards the command."""
-    vm = max(abs(vel[0]), abs(vel[1]))
-    wm = max(abs(vel[4]), abs(vel[5]))
-    if prm["velocity_lag"][0] > 0:
-        vm = max(vm, max(abs(vel[2]), abs(vel[3])))
-    if prm["velocity_lag"][1] > 0:
-        wm = max(wm, max(abs(vel[6]), abs(vel[7])))
-    dv = max(abs(vel[3] - vel[0]), abs(vel[2] - vel[1]))
-    dw = max(abs(vel[7] - vel[4]), abs(vel[6] - vel[5]))
+def _channel_speed(prm, c: int, u_lo: float, u_hi: float, a_lo: float, a_hi: float, p_lo: float,
+                   p_hi: float) -> float:
+    """A bound on one channel's ``|u_a|`` over a frame, every member: between the start velocity and the gains times
+    this frame's and (with a dead time) the previous frame's command (a first-order lag stays in their hull)."""
+    g_hi = prm["loop_gain"][c, 1]
+    m = g_hi * max(abs(u_lo), abs(u_hi))
+    if prm["loop_tau"][c, 1] > 0:
+        m = max(m, max(abs(a_lo), abs(a_hi)))
+    if prm["loop_dead_time"][c, 1] > 0:
+        m = max(m, g_hi * max(abs(p_lo), abs(p_hi)))
+    return m
+
+
+@kernel
+def speeds_k(prm, vel, lag) -> tuple[float, float, float, float]:
+    """``(vm, wm, dv, dw)`` of (C2) for the velocity ranges ``vel = (v_lo, v_hi, va_lo, va_hi, w_lo, w_hi, wa_lo,
+    wa_hi, vp_lo, vp_hi, wp_lo, wp_hi)`` (this frame's commands, the start velocities, the previous frame's
+    commands): ``vm, wm`` bound the velocities over the frame, ``dv, dw`` the velocity loop's remainder (V2)
+    (``lag``: :func:`lag_splits_k`; the exact lag: ``phi max|u_a(0) - u_c|``)."""
+    vm = _channel_speed(prm, 0, vel[0], vel[1], vel[2], vel[3], vel[8], vel[9])
+    wm = _channel_speed(prm, 1, vel[4], vel[5], vel[6], vel[7], vel[10], vel[11])
+    g = prm["loop_gain"]
+    dv = remainder_k(g[0, 0], g[0, 1], lag[6], lag[2], lag[7], vel[0], vel[1], vel[2], vel[3], vel[8], vel[9])
+    dw = remainder_k(g[1, 0], g[1, 1], lag[11], lag[5], lag[12], vel[4], vel[5], vel[6], vel[7], vel[10], vel[11])
     return vm, wm, dv, dw
 
 
@@ -356,11 +385,12 @@ class Carried(NamedTuple):
 
 @kernel
 def carry_k(prm, b0: float, b1: float, b2: float, b3: float, vel, lag, ub) -> Carried:
-    """(C1)'s one frame on: the box ``[b0, b1] x [b2, b3]`` carried over a frame by (C2) for every command and start
-    velocity in the ranges ``vel`` (as :func:`lin_range_k`; a sent command is a range of width 0), every 1/h and
-    the leader's ``u`` in ``ub``; with it the range of the frame's own move (``Lin +- R_own``: what the follower's
-    motion alone did, the observer's input, control/observer.py) and the enclosure. Widened outward."""
-    vm, wm, dv, dw = speeds_k(prm, vel)
+    """(C1)'s one frame on: the box ``[b0, b1] x [b2, b3]`` carried over a frame by (C2) for every command, start
+    velocity and previous command in the ranges ``vel`` (as :func:`speeds_k`; a sent command is a range of width 0),
+    every member of the velocity loop's interval, every 1/h and the leader's ``u`` in ``ub``; with it the range of
+    the frame's own move (``Lin +- R_own``: what the follower's motion alone did, the observer's input,
+    control/leader.py) and the enclosure. Widened outward."""
+    vm, wm, dv, dw = speeds_k(prm, vel, lag)
     r = frame_terms_k(prm, b0, b1, b2, b3, vm, wm, dv, dw, lag, ub)
     if not r.ok:
         return Carried(False, b0, b1, b2, b3, -math.inf, math.inf, -math.inf, math.inf, r.b0, r.b1, r.b2, r.b3)
@@ -385,26 +415,37 @@ def propagate_k(prm, b0: float, b1: float, b2: float, b3: float, vel, lag, ub):
 
 
 @kernel
-def propagate_box_k(prm, box, v: float, w: float, va0: float, wa0: float, lag, ub) -> bool:
-    """:func:`propagate_k` of the box array ``box`` (2, 2) with the command ``(v, omega)`` sent, from the start
-    velocity ``(va0, wa0)``, the leader's ``u`` in ``ub``, in place (``lag``: :func:`lag_splits_k`, taken once a
-    frame by the caller). False (box left as it was) when (C2) finds no enclosure."""
-    ok, a, b, c, d = propagate_k(prm, box[0, 0], box[0, 1], box[1, 0], box[1, 1],
-                                 (v, v, va0, va0, w, w, wa0, wa0), lag, ub)
+def _frame_ranges(hist, uah, j: int, before):
+    """The ranges of :func:`speeds_k` of the history's frame ``j``: its command, the range of its start velocity,
+    the command before it (``before``: the one before ``hist[0]``)."""
+    pv, pw = (hist[j - 1, 0], hist[j - 1, 1]) if j > 0 else (before[0], before[1])
+    v, w = hist[j, 0], hist[j, 1]
+    return (v, v, uah[j, 0, 0], uah[j, 0, 1], w, w, uah[j, 1, 0], uah[j, 1, 1], pv, pv, pw, pw)
+
+
+@kernel
+def propagate_box_k(prm, box, hist, uah, j: int, before, lag, ub) -> bool:
+    """:func:`propagate_k` of the box array ``box`` (2, 2) over the history's frame ``j`` (the law's ``hist``,
+    ``ua_hist``, ``cmd_before``: :func:`_frame_ranges`), the leader's ``u`` in ``ub``, in place (``lag``:
+    :func:`lag_splits_k`, taken once a frame by the caller). False (box left as it was) when (C2) finds no
+    enclosure."""
+    ok, a, b, c, d = propagate_k(prm, box[0, 0], box[0, 1], box[1, 0], box[1, 1], _frame_ranges(hist, uah, j, before),
+                                 lag, ub)
     if ok:
         box[0, 0], box[0, 1], box[1, 0], box[1, 1] = a, b, c, d
     return ok
 
 
 @kernel
-def velocity_bounds_k(prm, vel, trust):
+def velocity_bounds_k(prm, vel, trust, lag):
     """This frame's command box and the bounds (C2) needs, for start velocities and last commands in ranges:
     ``vel = (va_lo, va_hi, wa_lo, wa_hi, vp_lo, vp_hi, wp_lo, wp_hi)`` (the law: ranges of width 0).
 
     Returns ``(ok, vlo, vhi, wlo, whi, vm, wm, dv, dw)``: the command box ``[vlo, vhi] x [wlo, whi]`` common to every
     last command in the range (the speed limits times ``trust = (share of v_max, share of omega_max)``, each in
     (0, 1], the rate limits from the last command),
-    and ``vm, wm, dv, dw`` of :func:`speeds_k` over the union of their boxes. ``ok`` False: the box is empty (the
+    and ``vm, wm, dv, dw`` of :func:`speeds_k` over the union of their boxes (the last commands the previous
+    frame's). ``ok`` False: the box is empty (the
     rate limits keep the command out of the trust region)."""
     T = prm["frame_period"]
     vx, wx, a, al = trust[0] * prm["v_max"], trust[1] * prm["omega_max"], prm["a_max"] * T, prm["alpha_max"] * T
@@ -412,8 +453,8 @@ def velocity_bounds_k(prm, vel, trust):
     wlo, whi = max(-wx, vel[7] - al), min(wx, vel[6] + al)
     ok = vlo <= vhi and wlo <= whi
     union = (max(-vx, vel[4] - a), min(vx, vel[5] + a), vel[0], vel[1],
-             max(-wx, vel[6] - al), min(wx, vel[7] + al), vel[2], vel[3])
-    vm, wm, dv, dw = speeds_k(prm, union)
+             max(-wx, vel[6] - al), min(wx, vel[7] + al), vel[2], vel[3], vel[4], vel[5], vel[6], vel[7])
+    vm, wm, dv, dw = speeds_k(prm, union, lag)
     return ok, vlo, vhi, wlo, whi, vm, wm, dv, dw
 
 
@@ -555,19 +596,15 @@ def _next_remainder_k(prm, box, vel, cmd, lag, ub) -> tuple[bool, float, float]:
     in for any command of the region (:func:`propagate_k`), and the remainder (C2) of any frame that starts inside
     ``H`` at any speed within the limits: ``(ok, N0, N1)``."""
     vlo, vhi, wlo, whi = cmd
-    ok, h0, h1, h2, h3 = propagate_k(prm, box[0], box[1], box[2], box[3],
-                                     (vlo, vhi, vel[0], vel[1], wlo, whi, vel[2], vel[3]), lag, ub)
+    full = (vlo, vhi, vel[0], vel[1], wlo, whi, vel[2], vel[3], vel[4], vel[5], vel[6], vel[7])
+    ok, h0, h1, h2, h3 = propagate_k(prm, box[0], box[1], box[2], box[3], full, lag, ub)
     if not ok:
         return False, math.inf, math.inf
-    # the next frame: its last command in this region's box, its start velocity between this frame's
-    # start velocity and its command (the lag), trust at most 1
-    ua = (min(vlo, vel[0]), max(vhi, vel[1]), min(wlo, vel[2]), max(whi, vel[3]))
-    if not prm["velocity_lag"][0] > 0:
-        ua = (vlo, vhi, ua[2], ua[3])
-    if not prm["velocity_lag"][1] > 0:
-        ua = (ua[0], ua[1], wlo, whi)
+    # the next frame: its last command in this region's box, its start velocity in the range (V3) of this
+    # frame's end over every member, trust at most 1
+    ua = end_ranges_k(prm, lag, full)
     _, _, _, _, _, nvm, nwm, ndv, ndw = velocity_bounds_k(prm, (ua[0], ua[1], ua[2], ua[3], vlo, vhi, wlo, whi),
-                                                           (1.0, 1.0))
+                                                           (1.0, 1.0), lag)
     r = frame_terms_k(prm, h0, h1, h2, h3, nvm, nwm, ndv, ndw, lag, ub)
     return r.ok, r.R0, r.R1
 
@@ -594,7 +631,7 @@ def certify_box_k(prm, lp, box, f1, f2, vel, v_nom: float, w_nom: float, check_s
     sv = prm["v_max"] if math.isfinite(prm["v_max"]) else 1.0
     sw = prm["omega_max"] if math.isfinite(prm["omega_max"]) else 1.0
     for it in range(len(TRUST)):
-        ok, vlo, vhi, wlo, whi, vm, wm, dv, dw = velocity_bounds_k(prm, vel, TRUST[it])
+        ok, vlo, vhi, wlo, whi, vm, wm, dv, dw = velocity_bounds_k(prm, vel, TRUST[it], lag)
         if not ok:
             continue
         r = frame_terms_k(prm, box[0], box[1], box[2], box[3], vm, wm, dv, dw, lag, ub)
@@ -631,7 +668,8 @@ def width_k(prm, rect, L: int, m0: float, m1: float) -> tuple[float, float]:
     lag = lag_splits_k(prm)
     prior = prior_u_k(prm)
     vx, wx = prm["v_max"], prm["omega_max"]
-    vm, wm, dv, dw = speeds_k(prm, (-vx, vx, -vx, vx, -wx, wx, -wx, wx))
+    gv, gw = prm["loop_gain"][0, 1] * vx, prm["loop_gain"][1, 1] * wx  # the velocity loops' largest outputs
+    vm, wm, dv, dw = speeds_k(prm, (-vx, vx, -gv, gv, -wx, wx, -gw, gw, -vx, vx, -wx, wx), lag)
     spread = 0.5 * (prm["lam_hi"] - prm["lam_lo"]) * T * vm  # |G_i0| |lam_2 - lam_1| |int v_a| / 2 per |G_i0|
     # the law widens the measurement's box by outward_k of its edges (|z +- n| at most the image's extent E plus n)
     # and each carried box by outward_k of its edges and of Lin: bounded here by the image's extent and a frame's move
@@ -685,13 +723,15 @@ def cert_margin_k(prm, m0: float, m1: float, W0: float, W1: float) -> tuple[floa
     sp, sq = prm["s_star"][0], prm["s_star"][1]
     lag = lag_splits_k(prm)
     zero = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-    ok, vlo, vhi, wlo, whi, vm, wm, dv, dw = velocity_bounds_k(prm, zero, (1.0, 1.0))
-    ok2, h0, h1, h2, h3 = propagate_k(prm, sp - W0, sp + W0, sq - W1, sq + W1, (vlo, vhi, 0.0, 0.0, wlo, whi, 0.0, 0.0),
-                                      lag, prior_u_k(prm))
+    ok, vlo, vhi, wlo, whi, vm, wm, dv, dw = velocity_bounds_k(prm, zero, (1.0, 1.0), lag)
+    cmd = (vlo, vhi, 0.0, 0.0, wlo, whi, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    ok2, h0, h1, h2, h3 = propagate_k(prm, sp - W0, sp + W0, sq - W1, sq + W1, cmd, lag, prior_u_k(prm))
     if not (ok and ok2):
         return 0.0, 0.0
-    # the next frame's start velocity lies between rest and this command; its last command is this one
-    _, _, _, _, _, nvm, nwm, ndv, ndw = velocity_bounds_k(prm, (vlo, vhi, wlo, whi, vlo, vhi, wlo, whi), (1.0, 1.0))
+    # the next frame's start velocity in the range (V3) from rest towards this command; its last command this one
+    ua = end_ranges_k(prm, lag, cmd)
+    _, _, _, _, _, nvm, nwm, ndv, ndw = velocity_bounds_k(prm, (ua[0], ua[1], ua[2], ua[3], vlo, vhi, wlo, whi),
+                                                           (1.0, 1.0), lag)
     ok, _, _, _, _, N0, N1 = frame_reach_k(prm, h0, h1, h2, h3, nvm, nwm, ndv, ndw, lag)
     return (N0, N1) if ok else (0.0, 0.0)
 
@@ -709,7 +749,7 @@ def certify_k(prm, st, t: float, v_nom: float, w_nom: float) -> tuple[float, flo
     T = prm["frame_period"]
     b = st["box"]
     ua, cmd = st["ua"], st["cmd"]
-    vel = (ua[0], ua[0], ua[1], ua[1], cmd[0], cmd[0], cmd[1], cmd[1])
+    vel = (ua[0, 0], ua[0, 1], ua[1, 0], ua[1, 1], cmd[0], cmd[0], cmd[1], cmd[1])
     v, w, ok = certify_box_k(prm, st["lp"], (b[0, 0], b[0, 1], b[1, 0], b[1, 1]), cert_funnel_k(prm, t + T),
                              cert_funnel_k(prm, t + 2 * T), vel, v_nom, w_nom, True,
                              ld.u_now_k(prm, st, (st["hist"].shape[0] + 1) * T))
@@ -734,18 +774,18 @@ def image_clip_k(prm, z0: float, z1: float) -> tuple[float, float]:
 def box_update_k(prm, st, z0: float, z1: float, valid: bool) -> int:
     """(C1) at a frame: the leader's observer on the measurement (:func:`observe_capture_k`), then the box of the
     present feature from the last one carried a frame and the measurement's box carried from its capture
-    (``latency`` frames ago), and the present velocity after the lag, in the state record. Returns INCONSISTENT
+    (``latency`` frames ago), and the range of the present velocity (V3), in the state record. Returns INCONSISTENT
     when the two boxes do not meet (beyond the outward rounding of both, :func:`outward_k`) or the observer's
     do not (a declared bound does not hold), else 0."""
     T = prm["frame_period"]
-    box, hist, uah = st["box"], st["hist"], st["ua_hist"]
+    box, hist, uah, before = st["box"], st["hist"], st["ua_hist"], st["cmd_before"]
     L = hist.shape[0] - 1
-    lag = lag_splits_k(prm)  # once a frame: with a lag, three transcendental calls per channel
+    lag = lag_splits_k(prm)  # once a frame: with a lag, a few transcendental calls per channel
     flags = observe_capture_k(prm, st, z0, z1, valid, lag)
     ub = ld.u_now_k(prm, st, max(L, 1) * T)  # u over the last frame and since the capture
-    have = st["box_on"] and propagate_box_k(prm, box, hist[L, 0], hist[L, 1], uah[L, 0], uah[L, 1], lag, ub)
-    st["ua"][0] = lag_end_k(T, prm["velocity_lag"][0], hist[L, 0], uah[L, 0])
-    st["ua"][1] = lag_end_k(T, prm["velocity_lag"][1], hist[L, 1], uah[L, 1])
+    have = st["box_on"] and propagate_box_k(prm, box, hist, uah, L, before, lag, ub)
+    st["ua"][0, 0], st["ua"][0, 1], st["ua"][1, 0], st["ua"][1, 1] = end_ranges_k(
+        prm, lag, _frame_ranges(hist, uah, L, before))
     if valid:
         f, ok = _measured_box_k(prm, st, z0, z1, have, lag, ub)
         flags |= f
@@ -765,10 +805,10 @@ def observe_capture_k(prm, st, z0: float, z1: float, valid: bool, lag) -> int:
         return 0
     hist, uah, ob = st["hist"], st["ua_hist"], st["obs_box"]
     M = ob.shape[0] - 1
+    vel = _frame_ranges(hist, uah, 0, st["cmd_before"])
     n0, n1 = prm["noise_bound"][0], prm["noise_bound"][1]
     zb = (z0 - n0, z0 + n0, z1 - n1, z1 + n1)
     zb = (zb[0] - outward_k(zb[0]), zb[1] + outward_k(zb[1]), zb[2] - outward_k(zb[2]), zb[3] + outward_k(zb[3]))
-    vel = (hist[0, 0], hist[0, 0], uah[0, 0], uah[0, 0], hist[0, 1], hist[0, 1], uah[0, 1], uah[0, 1])
     c = Carried(False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     if st["obs_n"] > 0:
         c = carry_k(prm, ob[M, 0], ob[M, 1], ob[M, 2], ob[M, 3], vel, lag,
@@ -790,7 +830,7 @@ def observe_capture_k(prm, st, z0: float, z1: float, valid: bool, lag) -> int:
     else:
         own = own_move_k(prm, (ob[M, 0], ob[M, 1], ob[M, 2], ob[M, 3]), b, vel, lag,
                          ld.u_now_k(prm, st, prm["frame_period"]))
-    ld.record_k(st, b, (own[0], own[1], own[2], own[3]), (own[4], own[5], own[6], own[7]), speeds_k(prm, vel)[1])
+    ld.record_k(st, b, (own[0], own[1], own[2], own[3]), (own[4], own[5], own[6], own[7]), speeds_k(prm, vel, lag)[1])
     if not ld.observe_k(prm, st):
         flags |= INCONSISTENT
     return flags
@@ -811,7 +851,7 @@ def _measured_box_k(prm, st, z0: float, z1: float, have: bool, lag, ub) -> tuple
         m[r, 1] += outward_k(m[r, 1])
     carried = True
     for j in range(1, L + 1):
-        carried = carried and propagate_box_k(prm, m, hist[j, 0], hist[j, 1], uah[j, 0], uah[j, 1], lag, ub)
+        carried = carried and propagate_box_k(prm, m, hist, uah, j, st["cmd_before"], lag, ub)
     flags = 0
     if carried:
         if have:
