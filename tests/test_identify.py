@@ -168,3 +168,19 @@ def test_the_envelope_holds_every_members_response_and_is_reached():
         ref = np.array([quad(lambda s: float(_response(np.array([s]), [(0.0, 0.5)], g[0], d[1], tau[1])[0]),
                              ti - dt / 2, ti + dt / 2, points=[d[1]])[0] / dt for ti in t])
         np.testing.assert_allclose(lo, ref, atol=1e-9)
+
+
+def test_mujoco_is_stepped_as_a_rate_limited_law_drives_it_and_the_shipped_model_holds_its_fits():
+    """``largest_steps``: a rate-limited law changes its command by at most ``a_max T`` (``alpha_max T``) a frame,
+    so MuJoCo's plant is identified on such steps (the speed limit without rate limits); the velocity loop
+    scenarios/mujoco_certified.toml declares holds every step fit of MuJoCo's plant (within its own widening)."""
+    largest_steps, mujoco_fits = idf.largest_steps, idf.mujoco_fits
+    s = scn.load("scenarios/mujoco_certified.toml")
+    assert largest_steps(s) == pytest.approx((2.0 / 50.0, 10.0 / 50.0))
+    free = scn.load("scenarios/mujoco_certified.toml", ["limits.a_max=100.0", "limits.alpha_max=1000.0"])
+    assert largest_steps(free) == pytest.approx((0.5, 1.5))
+    g, d, tau = s.spec.limits.loop().arrays()
+    for f in mujoco_fits(s):
+        c = f.channel
+        assert g[c, 0] <= f.gain <= g[c, 1] and d[c, 0] <= f.dead_time <= d[c, 1] and tau[c, 0] <= f.tau <= tau[c, 1], f
+        assert abs(f.step) <= largest_steps(s)[c] + 1e-12

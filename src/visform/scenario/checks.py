@@ -393,8 +393,10 @@ def _leader_motion(s: Scenario) -> Problems:
         return []
     m = s.leader_motion()
     accel, turn = np.asarray(m.accel, float), np.asarray(m.turn_rate, float)
+    speed = s.leader_speed()
     out: Problems = []
-    open_ = [fm.follower_names[j] for j in cert if not (np.isfinite(accel[j]) and np.isfinite(turn[j]))]
+    open_ = [fm.follower_names[j] for j in cert
+             if speed[j] > 0 and not (np.isfinite(accel[j]) and np.isfinite(turn[j]))]  # a static leader has no drift
     if open_:
         out.append(("bounds.leader_accel", f"{', '.join(open_)}: the leader's acceleration or turn rate is unbounded "
                     "(a following leader without limits.a_max, or a declared leader_speed without them), so the "

@@ -210,11 +210,23 @@ def _model_error(f: StepFit, k: int) -> float:
     return (f.rms * f.gain, 0.5 * f.dt, f.rms * f.tau)[k]
 
 
+def largest_steps(scenario) -> tuple[float, float]:
+    """The largest command step from rest the scenario's law sends in one frame, per channel: the speed limit
+    (0.5 m/s, 1.5 rad/s where none is declared), or with a rate limit ``a_max T`` (``alpha_max T``), which a
+    rate-limited law never exceeds: a staircase of such steps is what the plant sees, so those are the steps its
+    velocity loop is identified and checked on (a larger step can saturate the motors, which the law never asks)."""
+    lim, T = scenario.spec.limits, 1.0 / scenario.spec.sim.frame_rate_hz
+    tops = [lim.v_max or 0.5, lim.omega_max or 1.5]
+    for c, rate in enumerate((lim.a_max, lim.alpha_max)):
+        if rate is not None:
+            tops[c] = min(tops[c], rate * T)
+    return tops[0], tops[1]
+
+
 def mujoco_fits(scenario, follower: int = 0, shares=(0.25, 0.5, 1.0)) -> list[StepFit]:
-    """The MuJoCo plant's step responses from rest (``shares`` of each limit, :func:`mujoco_step_response`), fitted;
-    a limit that is not declared: 0.5 m/s, 1.5 rad/s."""
-    lim = scenario.spec.limits
-    tops = (lim.v_max or 0.5, lim.omega_max or 1.5)
+    """The MuJoCo plant's step responses from rest (``shares`` of :func:`largest_steps`,
+    :func:`mujoco_step_response`), fitted."""
+    tops = largest_steps(scenario)
     fits = []
     for c, name in enumerate(("v", "omega")):
         for share in shares:
@@ -253,13 +265,14 @@ def envelope(t: Array, step: float, gain, dead_time, tau) -> tuple[Array, Array]
 
 def plant_check(scenario, follower: int = 0) -> list[str]:
     """The MuJoCo plant against the velocity loop the scenario declares (``limits.velocity_lag_s`` or
-    ``limits.velocity_loop``): step responses in ``v`` and ``omega`` (half the limits, which it needs) from rest;
+    ``limits.velocity_loop``): step responses in ``v`` and ``omega`` (half of :func:`largest_steps`) from rest;
     where they leave the declared model's band of responses (:func:`envelope`), one line each (empty: none)."""
     lim = scenario.spec.limits
     key = "limits.velocity_loop" if lim.velocity_loop is not None else "limits.velocity_lag_s"
     g, d, tau = lim.loop().arrays()
     problems = []
-    for c, (name, step) in enumerate((("v", 0.5 * lim.v_max), ("omega", 0.5 * lim.omega_max))):
+    tops = largest_steps(scenario)
+    for c, (name, step) in enumerate((("v", 0.5 * tops[0]), ("omega", 0.5 * tops[1]))):
         t, sp, tu = mujoco_step_response(scenario, follower, **{name: step})
         y = (sp, tu)[c]
         lo, hi = envelope(t, step, g[c], d[c], tau[c])
@@ -275,5 +288,6 @@ def plant_check(scenario, follower: int = 0) -> list[str]:
 
 
 __all__ = ["CSV_COLUMNS", "LagFit", "StepFit", "StepLog", "declared_mean", "envelope", "fit_first_order_lag",
-           "fit_step", "interval_of", "lag_response", "loop_toml", "mujoco_fits", "mujoco_step_response", "plant_check",
-           "read_csv_log", "step_fits"]
+           "fit_step",
+           "interval_of", "lag_response", "largest_steps", "loop_toml", "mujoco_fits", "mujoco_step_response",
+           "plant_check", "read_csv_log", "step_fits"]
