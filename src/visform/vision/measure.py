@@ -26,7 +26,7 @@ from visform.camera import Camera
 from visform.formation import Formation
 from visform.geometry import Array
 from visform.vision.detect import BallDetector, Detection, Pixels
-from visform.vision.scene import SceneConfig, Thing, World, camera_objects
+from visform.vision.scene import CameraView, SceneConfig, Thing, World, camera_view
 
 WRONG, AMBIGUOUS, OCCLUDED = 1, 2, 4
 OCCLUDED_FRACTION = 0.5
@@ -146,24 +146,25 @@ class SceneMeasurement:
         things = self.world.things(poses)
         return [self.image(j, poses, things) for j in range(len(self.formation.followers))]
 
-    def image(self, j: int, poses: Array, things: list[Thing]) -> Array:
-        """Follower j's camera image at the poses (a placed MuJoCo model: where it was last placed)."""
+    def image(self, j: int, poses: Array, things: list[Thing], view: CameraView | None = None) -> Array:
+        """Follower j's camera image at the poses (a placed MuJoCo model: where it was last placed); ``view`` its
+        :func:`visform.vision.scene.camera_view` of ``things`` where it was made already."""
         fi = int(self.formation.followers[j])
         if self.plant is not None:
             return self.plant.render(self.formation.names[fi])
         assert self.renderer is not None  # visform's renderer where there is no plant (__init__)
-        objs, _ = camera_objects(self.world, poses[fi], things, viewer=fi)
-        return self.renderer.render_scene(objs, poses[fi])
+        view = camera_view(self.world, poses[fi], things, viewer=fi) if view is None else view
+        return self.renderer.render_scene(view.objects, poses[fi])
 
-    def frame(self, j: int, poses: Array, things: list[Thing]) -> Pixels:
+    def frame(self, j: int, poses: Array, things: list[Thing], view: CameraView | None = None) -> Pixels:
         """Follower j's camera image as the detector reads it: with visform's renderer and ``roi``, a
         :class:`visform.vision.render.Frame` that renders the windows read (the pixels of :meth:`image` there, the
         same renderer draws); else :meth:`image`."""
         if self.renderer is None or not self.roi or self.keep_images:
-            return self.image(j, poses, things)
+            return self.image(j, poses, things, view)
         fi = int(self.formation.followers[j])
-        objs, _ = camera_objects(self.world, poses[fi], things, viewer=fi)
-        return self.renderer.frame(objs, poses[fi])
+        view = camera_view(self.world, poses[fi], things, viewer=fi) if view is None else view
+        return self.renderer.frame(view.objects, poses[fi])
 
     def measure(self, poses: Array, predicted: Array) -> tuple[Array, Array]:
         """``(pix (F, 2), flags (F,))`` for the true poses (N, 3) and the predicted features (F, 2)."""
@@ -179,13 +180,17 @@ class SceneMeasurement:
         flags = np.zeros(nF, int)
         for j in range(nF):
             fi, li = int(fol[j]), int(lead[j])
-            img = self.frame(j, poses, things)
+            view = None if self.renderer is None else camera_view(self.world, poses[fi], things, viewer=fi)
+            img = self.frame(j, poses, things, view)
             if self.keep_images:
                 self.last_images[j] = np.asarray(img)
             det = self._detect(j, img, predicted[j])
-            target = next(t for t in things if t.kind == "ball" and t.owner == li)
+            kt = next(k for k, t in enumerate(things) if t.kind == "ball" and t.owner == li)
+            target = things[kt]
             if self.plant is not None:  # MuJoCo's own state: the chassis' pitch and roll included
                 P = self.plant.ball_in_camera(self.formation.names[fi], self.formation.names[li])
+            elif view is not None:  # the ball's centre is its bounding centre
+                P = view.centers[kt]
             else:
                 P = self.world.to_camera(poses[fi], target.center)
             truth, r_true, in_view = self.truth(P, target.size[0])
@@ -198,7 +203,8 @@ class SceneMeasurement:
                     flags[j] |= AMBIGUOUS
                 if not in_view or np.hypot(*(det.center - truth)) > max(2.0, 0.5 * r_true):
                     flags[j] |= WRONG
-                self.last_sources[j] = self.source_of(poses[fi], fi, det.center, things)
+                self.last_sources[j] = self.source_of(poses[fi], fi, det.center, things,
+                                                      None if view is None else view.centers)
             else:
                 self.last_sources[j] = None
         self.counts["wrong_target_frames"] += (flags & WRONG) > 0
@@ -220,14 +226,20 @@ class SceneMeasurement:
         inside = 0 <= px[0] <= self.camera.width and 0 <= px[1] <= self.camera.height
         return px, float(r), bool(inside)
 
-    def source_of(self, pose: Array, viewer: int, center: Array, things: list[Thing]) -> tuple[str, int]:
+    def source_of(self, pose: Array, viewer: int, center: Array, things: list[Thing],
+                  centers: Array | None = None) -> tuple[str, int]:
         """``(kind, owner or distractor index)`` of the object whose image centre is nearest ``center``
-        (the first of equals; ``("none", -1)`` when nothing is in front of the camera)."""
-        cand = [t for t in things if t.owner != viewer]
-        if not cand:
+        (the first of equals; ``("none", -1)`` when nothing is in front of the camera). ``centers``: every Thing's
+        bounding centre in this camera's frame where known (:class:`visform.vision.scene.CameraView`)."""
+        idx = [k for k, t in enumerate(things) if t.owner != viewer]
+        if not idx:
             return ("none", -1)
-        C = np.array([t.center if t.shape != "cylinder" else t.center + [0, 0, t.size[1] / 2] for t in cand])
-        P = self.world.to_camera(pose, C)
+        if centers is None:
+            cand = [things[k] for k in idx]
+            C = np.array([t.center if t.shape != "cylinder" else t.center + [0, 0, t.size[1] / 2] for t in cand])
+            P = self.world.to_camera(pose, C)
+        else:
+            P = centers[idx]
         with np.errstate(divide="ignore", invalid="ignore"):
             px = self.camera.to_pixel(P[:, :2] / P[:, 2:3])
         d = np.hypot(px[:, 0] - center[0], px[:, 1] - center[1])
@@ -235,5 +247,5 @@ class SceneMeasurement:
         k = int(np.argmin(d))
         if not d[k] < np.inf:
             return ("none", -1)
-        t = cand[k]
+        t = things[idx[k]]
         return (t.kind, t.owner if t.owner >= 0 else t.index)

@@ -17,7 +17,7 @@ median height of the others. The camera frame is that of (10): ``[X, Y, Z] = [-y
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Annotated, Literal
+from typing import Annotated, Literal, NamedTuple
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
@@ -101,11 +101,21 @@ def rgb(color: tuple[int, ...]) -> tuple[int, int, int]:
     return (r, g, b)
 
 
+_RHO: dict[tuple[str, tuple[float, ...]], float] = {}
+
+
+def _bounding_radius(shape: str, size: tuple[float, ...]) -> float:
+    key = (shape, size)
+    if key not in _RHO:
+        _RHO[key] = (size[0] if shape == "sphere" else 0.5 * float(np.linalg.norm(size)) if shape == "box"
+                     else float(np.hypot(size[0], size[1] / 2)))
+    return _RHO[key]
+
+
 def bounding_spheres(things) -> tuple[np.ndarray, np.ndarray]:
     """Centres (n, 3) and radii (n,) of spheres that contain each object (a cylinder's centre at mid-height)."""
     C = np.array([t.center if t.shape != "cylinder" else t.center + [0.0, 0.0, t.size[1] / 2] for t in things])
-    rho = np.array([t.size[0] if t.shape == "sphere" else 0.5 * float(np.linalg.norm(t.size)) if t.shape == "box"
-                    else float(np.hypot(t.size[0], t.size[1] / 2)) for t in things])
+    rho = np.array([_bounding_radius(t.shape, t.size) for t in things])
     return C, rho
 
 
@@ -180,19 +190,15 @@ class World:
             )
             for k, d in enumerate(config.distractors)
         ]
+        self._parts: dict[int, tuple[float | None, tuple[tuple[float, float], ...], float | None]] = {}
 
-    def things(self, poses: Array) -> list[Thing]:
-        """Every object at the poses (N, 3): balls, bodies, then distractors."""
-        out = []
-        R = self.ball_radius
-        top = CHASSIS[2]
-        for i, (x, y, th) in enumerate(np.asarray(poses, float)):
+    def parts(self, i: int) -> tuple[float | None, tuple[tuple[float, float], ...], float | None]:
+        """Robot i's parts above its chassis, the same at every pose: its ball's height (None: no ball), its mast's
+        pieces ``(bottom, length)`` and its camera head's height (None: no camera). Computed once per robot."""
+        cache = self._parts
+        if i not in cache:
+            R, top = self.ball_radius, CHASSIS[2]
             zb = self.ball_z.get(i)
-            if zb is not None:
-                out.append(Thing("ball", "sphere", i, -1, np.array([x, y, zb]), (R,), 0.0, self.colors[i]))
-            if not self.config.bodies:
-                continue
-            out.append(Thing("chassis", "box", i, -1, np.array([x, y, top / 2]), CHASSIS, th, BODY_COLOR))
             zc = self.camera_height if i in self.has_camera else None
             # the mast from the chassis up to the ball and the camera head, never through the ball or
             # the head (nothing at the optical centre: MuJoCo cannot hide a robot's parts from its own camera)
@@ -200,11 +206,25 @@ class World:
                 [] if zc is None else [(zc - HEAD[2] / 2, zc + HEAD[2] / 2)]
             )
             end = max(h[0] for h in holes) if holes else top
-            for lo, hi in _subtract((top, end), holes):
-                if hi - lo > 1e-3:
-                    out.append(
-                        Thing("mast", "cylinder", i, -1, np.array([x, y, lo]), (MAST_RADIUS, hi - lo), 0.0, MAST_COLOR)
-                    )
+            mast = tuple((lo, hi - lo) for lo, hi in _subtract((top, end), holes) if hi - lo > 1e-3)
+            cache[i] = (zb, mast, zc)
+        return cache[i]
+
+    def things(self, poses: Array) -> list[Thing]:
+        """Every object at the poses (N, 3): balls, bodies, then distractors."""
+        out = []
+        R = self.ball_radius
+        bodies = self.config.bodies
+        for i, (x, y, th) in enumerate(np.asarray(poses, float)):
+            zb, mast, zc = self.parts(i)
+            if zb is not None:
+                out.append(Thing("ball", "sphere", i, -1, np.array([x, y, zb]), (R,), 0.0, self.colors[i]))
+            if not bodies:
+                continue
+            out.append(Thing("chassis", "box", i, -1, np.array([x, y, CHASSIS[2] / 2]), CHASSIS, th, BODY_COLOR))
+            for lo, length in mast:
+                out.append(Thing("mast", "cylinder", i, -1, np.array([x, y, lo]), (MAST_RADIUS, length), 0.0,
+                                 MAST_COLOR))
             if zc is not None:  # the head sits behind the optical centre (never in its own camera's view)
                 c, s = np.cos(th), np.sin(th)
                 off = -HEAD[0] / 2 - 0.005
@@ -327,64 +347,115 @@ def ray_hits(thing: Thing, o: Array, d: Array) -> Array:
 N_SEGMENTS = 24  # a cylinder is drawn as a 24-sided prism (a mast: 8)
 
 
+_LOCAL: dict[tuple[float, ...], Array] = {}
+
+
 def _box_corners(t: Thing) -> Array:
-    l, w, h = t.size
-    k = np.arange(8)
-    local = np.column_stack(
-        [np.where(k & 1, l / 2, -l / 2), np.where(k & 2, w / 2, -w / 2), np.where(k & 4, h / 2, -h / 2)]
-    )
+    if t.size not in _LOCAL:  # the corners about the centre, unrotated (once per size)
+        l, w, h = t.size
+        k = np.arange(8)
+        _LOCAL[t.size] = np.column_stack(
+            [np.where(k & 1, l / 2, -l / 2), np.where(k & 2, w / 2, -w / 2), np.where(k & 4, h / 2, -h / 2)]
+        )
     c, s = np.cos(t.yaw), np.sin(t.yaw)
-    return t.center + local @ np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]])
+    return t.center + _LOCAL[t.size] @ np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]])
 
 
 def _segments(t: Thing) -> int:
     return 8 if t.kind == "mast" else N_SEGMENTS
 
 
-def _cylinder_corners(t: Thing) -> Array:
-    r, h = t.size
-    n = _segments(t)
-    ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
-    ring = np.column_stack([r * np.cos(ang), r * np.sin(ang), np.zeros(n)])
-    return t.center + np.concatenate([ring, ring + [0, 0, h]])
+class CameraView(NamedTuple):
+    """The scene in one robot's camera: the objects drawn (:class:`~visform.vision.render.Sphere`,
+    :class:`~visform.vision.render.Solid`, :class:`~visform.vision.render.Segment`, camera frame), the Things they
+    came from, and every Thing's bounding centre in the camera frame (n, 3: :func:`bounding_spheres`' centres, a
+    cylinder's at mid-height), what the culling and :meth:`visform.vision.measure.SceneMeasurement.source_of` read."""
+
+    objects: list
+    sources: list[Thing]
+    centers: Array
+
+
+_PLANES: dict[object, Array] = {}
+
+
+def _side_planes(cam) -> Array:
+    """The unit normals (4, 3) of the camera's four side planes (into the view), once per camera."""
+    if cam not in _PLANES:
+        lo, hi = cam.normalize([0.0, 0.0]), cam.normalize([float(cam.width), float(cam.height)])
+        planes = np.array([[1, 0, -lo[0]], [-1, 0, hi[0]], [0, 1, -lo[1]], [0, -1, hi[1]]], float)
+        _PLANES[cam] = planes / np.linalg.norm(planes, axis=1)[:, None]
+    return _PLANES[cam]
+
+
+_RINGS: dict[tuple[float, float, int], Array] = {}
+
+
+def _cylinder_offsets(r: float, h: float, n: int) -> Array:
+    """A prism's vertices (2 n, 3) about its bottom centre: the ring of radius r at 0 and at h (once per size)."""
+    key = (r, h, n)
+    if key not in _RINGS:
+        ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
+        ring = np.column_stack([r * np.cos(ang), r * np.sin(ang), np.zeros(n)])
+        _RINGS[key] = np.concatenate([ring, ring + [0, 0, h]])
+    return _RINGS[key]
 
 
 def camera_objects(world: World, pose: Array, things: list[Thing], viewer: int | None = None):
     """The objects as :class:`~visform.vision.render.Sphere` / :class:`~visform.vision.render.Solid` in the
     camera frame of a robot at ``pose`` (the viewer's own parts left out), and the Things they came from."""
+    view = camera_view(world, pose, things, viewer)
+    return view.objects, view.sources
+
+
+def camera_view(world: World, pose: Array, things: list[Thing], viewer: int | None = None) -> CameraView:
+    """The scene in the camera of a robot at ``pose`` (:class:`CameraView`; the viewer's own parts left out): objects
+    culled by their bounding spheres (behind the camera or outside a side plane), every point of those kept taken
+    into the camera frame at once."""
     from visform.vision.render import Segment, Solid, Sphere, box_faces, cylinder_faces
 
-    objs, src = [], []
     cam = getattr(world, "camera", None)
-    keep = np.ones(len(things), bool)
-    if cam is not None and things:  # cull by bounding spheres: behind the camera or outside a side plane
-        lo, hi = cam.normalize([0.0, 0.0]), cam.normalize([float(cam.width), float(cam.height)])
-        planes = np.array([[1, 0, -lo[0]], [-1, 0, hi[0]], [0, 1, -lo[1]], [0, -1, hi[1]]], float)
-        planes /= np.linalg.norm(planes, axis=1)[:, None]
-        C, rho = bounding_spheres(things)
-        P = world.to_camera(pose, C)
-        keep = (P[:, 2] + rho >= 0.02) & ~(P @ planes.T < -rho[:, None]).any(axis=1)
-    for t, k in zip(things, keep):
-        if not k or (viewer is not None and t.owner == viewer):
+    if not things:
+        return CameraView([], [], np.zeros((0, 3)))
+    C, rho = bounding_spheres(things)
+    P = world.to_camera(pose, C)
+    keep = [True] * len(things)
+    if cam is not None:
+        keep = ((P[:, 2] + rho >= 0.02) & ~(P @ _side_planes(cam).T < -rho[:, None]).any(axis=1)).tolist()
+    kept, points = [], []
+    for k, (t, ok) in enumerate(zip(things, keep)):
+        if not ok or (viewer is not None and t.owner == viewer):
             continue
         if t.kind == "mast":
-            a = world.to_camera(pose, t.center)
-            b = world.to_camera(pose, t.center + [0.0, 0.0, t.size[1]])
-            objs.append(Segment(a, b, t.size[0], t.color))
+            points.append(np.stack([t.center, t.center + [0.0, 0.0, t.size[1]]]))
+        elif t.shape == "sphere":
+            if P[k, 2] <= t.size[0]:  # P[k]: the sphere's centre in the camera frame
+                continue
+            points.append(None)
+        elif t.shape == "box":
+            points.append(_box_corners(t))
+        else:
+            points.append(t.center + _cylinder_offsets(t.size[0], t.size[1], _segments(t)))
+        kept.append(k)
+    if not kept:
+        return CameraView([], [], P)
+    solids = [p for p in points if p is not None]
+    V = world.to_camera(pose, np.concatenate(solids)) if solids else P[:0]
+    objs, src, at = [], [], 0
+    for k, p in zip(kept, points):
+        t = things[k]
+        if p is None:
+            objs.append(Sphere(tuple(P[k]), t.size[0], t.color))
             src.append(t)
             continue
-        if t.shape == "sphere":
-            P = world.to_camera(pose, t.center)
-            if P[2] <= t.size[0]:
-                continue
-            objs.append(Sphere(tuple(P), t.size[0], t.color))
+        Vk, at = V[at : at + len(p)], at + len(p)
+        if t.kind == "mast":
+            objs.append(Segment(Vk[0], Vk[1], t.size[0], t.color))
+        elif (Vk[:, 2] <= 0).all():
+            continue
+        elif t.shape == "box":
+            objs.append(Solid(Vk, box_faces(), t.color))
         else:
-            V = world.to_camera(pose, _box_corners(t) if t.shape == "box" else _cylinder_corners(t))
-            if (V[:, 2] <= 0).all():
-                continue
-            if t.shape == "box":
-                objs.append(Solid(V, box_faces(), t.color))
-            else:
-                objs.append(Solid(V, cylinder_faces(_segments(t)), t.color, prism=True))
+            objs.append(Solid(Vk, cylinder_faces(_segments(t)), t.color, prism=True))
         src.append(t)
-    return objs, src
+    return CameraView(objs, src, P)
