@@ -15,6 +15,7 @@ pixel ``(row i, column j)`` covers ``[j, j+1] x [i, i+1]``, its centre is ``(j +
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -35,12 +36,25 @@ class Sphere:
     color: tuple[int, int, int] = ORANGE
 
 
+_KINV: dict[Camera, tuple[Array, Array]] = {}
+_EYE = np.eye(3)
+
+
+def inverse_intrinsics(camera: Camera) -> tuple[Array, Array]:
+    """``K^-1`` (3, 3) of a camera and its transpose (a view), once per camera."""
+    if camera not in _KINV:
+        Kinv = np.array([[1 / camera.fx, 0, -camera.cx / camera.fx], [0, 1 / camera.fy, -camera.cy / camera.fy],
+                         [0, 0, 1]])
+        _KINV[camera] = (Kinv, Kinv.T)
+    return _KINV[camera]
+
+
 def sphere_conic(camera: Camera, center: Array, radius: float) -> Array:
     """The 3x3 pixel conic of a sphere's image; ``u^T C u > 0`` inside (with the ball in front)."""
     P = np.asarray(center, float)
-    C = np.outer(P, P) - (P @ P - radius**2) * np.eye(3)
-    Kinv = np.array([[1 / camera.fx, 0, -camera.cx / camera.fx], [0, 1 / camera.fy, -camera.cy / camera.fy], [0, 0, 1]])
-    return Kinv.T @ C @ Kinv
+    C = np.outer(P, P) - (P @ P - radius**2) * _EYE
+    Kinv, KinvT = inverse_intrinsics(camera)
+    return KinvT @ C @ Kinv
 
 
 def conic_value(C: Array, m: Array, n: Array) -> tuple[Array, Array, Array]:
@@ -161,6 +175,27 @@ class Drawn:
     ops: list[DrawOp] | None = None
 
 
+def _floor_in(v: float, n: int) -> int:
+    """``floor(v)`` clipped to [0, n] (ValueError for NaN)."""
+    return 0 if v <= 0 else n if v >= n else min(max(math.floor(v), 0), n)
+
+
+def _ceil_in(v: float, n: int) -> int:
+    """``ceil(v) + 1`` clipped to [0, n] (ValueError for NaN)."""
+    return 0 if v <= -1 else n if v >= n else min(max(math.ceil(v) + 1, 0), n)
+
+
+def _fixed(v: float) -> int:
+    """An OpenCV coordinate in 1/16 px: ``round(clip(v, -1e5, 1e5) * 16)`` (half to even, as numpy's)."""
+    return round(min(max(v, -1e5), 1e5) * 16)
+
+
+def _distance(o) -> float:
+    """An object's centre's distance to the camera, ``numpy.linalg.norm``'s value (the painter's order)."""
+    c = np.asarray(o.center, float)
+    return math.sqrt(c.dot(c))
+
+
 def _meets(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> bool:
     return a[0] < b[1] and b[0] < a[1] and a[2] < b[3] and b[2] < a[3]
 
@@ -168,6 +203,8 @@ def _meets(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> bool:
 def _union(boxes: list[tuple[int, int, int, int]]) -> tuple[int, int, int, int]:
     if not boxes:
         return (0, 0, 0, 0)
+    if len(boxes) == 1:
+        return boxes[0]
     return (min(b[0] for b in boxes), max(b[1] for b in boxes), min(b[2] for b in boxes), max(b[3] for b in boxes))
 
 
@@ -217,6 +254,12 @@ class Renderer:
         self._fog = np.array([120.0, 116.0, 110.0])
         L = np.asarray(self.light, float)
         self._L = L / np.linalg.norm(L)
+        self._Lc = np.ascontiguousarray(self._L, float)
+        # floor_map's quarter-resolution intrinsics and the texels' scale
+        self._floor_K = (
+            np.array([[cam.fx / 4, 0, (cam.cx - 2.0) / 4], [0, cam.fy / 4, (cam.cy - 2.0 - self._row0) / 4], [0, 0, 1]]),
+            np.diag([1 / self._ppm, 1 / self._ppm, 1.0]),
+        )
 
     # ---- background ----
     def floor_map(self, pose: Array | None) -> Array:
@@ -227,8 +270,7 @@ class Renderer:
         c, s = np.cos(th), np.sin(th)
         # floor point (wx, wy) -> camera frame [X, Y, Z] = [s dx - c dy, h_c, c dx + s dy], (10)
         A = np.array([[s, -c, -s * px + c * py], [0, 0, self.camera_height], [c, s, -c * px - s * py]])
-        K = np.array([[cam.fx / 4, 0, (cam.cx - 2.0) / 4], [0, cam.fy / 4, (cam.cy - 2.0 - self._row0) / 4], [0, 0, 1]])
-        S = np.diag([1 / self._ppm, 1 / self._ppm, 1.0])
+        K, S = self._floor_K
         return np.ascontiguousarray(np.linalg.inv(K @ A @ S))
 
     def background_into(self, img: Array, Hinv: Array, box: tuple[int, int, int, int]) -> None:
@@ -262,12 +304,9 @@ class Renderer:
     def _box(self, lo_m: float, hi_m: float, lo_n: float, hi_n: float, margin: float) -> tuple[int, int, int, int]:
         """The pixel box (i0, i1, j0, j1) of OpenCV coordinates (pixel centres at integers) ``[lo, hi]`` widened by
         ``margin`` px, clipped to the image."""
-        W, H = self.camera.width, self.camera.height
-        j0 = int(min(max(np.floor(lo_m - margin), 0), W))
-        j1 = int(min(max(np.ceil(hi_m + margin) + 1, 0), W))
-        i0 = int(min(max(np.floor(lo_n - margin), 0), H))
-        i1 = int(min(max(np.ceil(hi_n + margin) + 1, 0), H))
-        return i0, i1, j0, j1
+        cam = self.camera
+        return (_floor_in(lo_n - margin, cam.height), _ceil_in(hi_n + margin, cam.height),
+                _floor_in(lo_m - margin, cam.width), _ceil_in(hi_m + margin, cam.width))
 
     def _poly(self, pts: Array, color) -> DrawOp:
         p = np.asarray(pts).reshape(-1, 2) / 16.0
@@ -285,12 +324,11 @@ class Renderer:
         if box is None:
             return []
         m0, m1, n0, n1 = box
-        j0, j1 = max(int(np.floor(m0)) - 2, 0), min(int(np.ceil(m1)) + 2, cam.width)
-        i0, i1 = max(int(np.floor(n0)) - 2, 0), min(int(np.ceil(n1)) + 2, cam.height)
+        j0, j1 = max(math.floor(m0) - 2, 0), min(math.ceil(m1) + 2, cam.width)
+        i0, i1 = max(math.floor(n0) - 2, 0), min(math.ceil(n1) + 2, cam.height)
         if j0 >= j1 or i0 >= i1:
             return []
-        return [DrawOp("sphere", (i0, i1, j0, j1), (np.ascontiguousarray(C, float), np.ascontiguousarray(P, float),
-                                                    float(s.radius), np.asarray(s.color, float)))]
+        return [DrawOp("sphere", (i0, i1, j0, j1), (C, P, float(s.radius), np.asarray(s.color, float)))]
 
     def solid_ops(self, s: Solid) -> list[DrawOp]:
         """The draws of a convex solid: its front faces, Lambert-shaded, anti-aliased."""
@@ -349,19 +387,21 @@ class Renderer:
     def segment_ops(self, s: Segment) -> list[DrawOp]:
         """The draw of a thin rod (clipped at Z = NEAR), its width its image's."""
         cam = self.camera
-        P = clip_near(np.array([s.a, s.b, s.b]))  # a degenerate triangle: the clipped segment's ends
-        if len(P) < 2:
-            return []
-        a, b = P[0], P[-1] if np.abs(P[-1] - P[0]).sum() > 0 else P[1]
+        if s.a[2] >= NEAR and s.b[2] >= NEAR:  # in front: clip_near gives the ends themselves
+            a, b = s.a, s.b
+        else:
+            P = clip_near(np.array([s.a, s.b, s.b]))  # a degenerate triangle: the clipped segment's ends
+            if len(P) < 2:
+                return []
+            a, b = P[0], P[-1] if np.abs(P[-1] - P[0]).sum() > 0 else P[1]
         z = max(min(a[2], b[2]), NEAR)
         width = max(int(round(2 * s.radius * 0.5 * (cam.fx + cam.fy) / z)), 1)
-        pa = (cam.fx * a[0] / a[2] + cam.cx - 0.5, cam.fy * a[1] / a[2] + cam.cy - 0.5)
-        pb = (cam.fx * b[0] / b[2] + cam.cx - 0.5, cam.fy * b[1] / b[2] + cam.cy - 0.5)
-        pa, pb = np.round(np.clip(pa, -1e5, 1e5) * 16).astype(int), np.round(np.clip(pb, -1e5, 1e5) * 16).astype(int)
-        lo, hi = np.minimum(pa, pb) / 16.0, np.maximum(pa, pb) / 16.0
-        box = self._box(lo[0], hi[0], lo[1], hi[1], 0.5 * width + 3.0)
-        color = (0.8 * np.asarray(s.color, float)).tolist()
-        return [DrawOp("line", box, (tuple(pa.tolist()), tuple(pb.tolist()), color, width))]
+        pa = (_fixed(cam.fx * a[0] / a[2] + cam.cx - 0.5), _fixed(cam.fy * a[1] / a[2] + cam.cy - 0.5))
+        pb = (_fixed(cam.fx * b[0] / b[2] + cam.cx - 0.5), _fixed(cam.fy * b[1] / b[2] + cam.cy - 0.5))
+        box = self._box(min(pa[0], pb[0]) / 16.0, max(pa[0], pb[0]) / 16.0, min(pa[1], pb[1]) / 16.0,
+                        max(pa[1], pb[1]) / 16.0, 0.5 * width + 3.0)
+        color = [0.8 * float(c) for c in s.color]
+        return [DrawOp("line", box, (pa, pb, color, width))]
 
     def object_ops(self, o) -> list[DrawOp]:
         """The draws of one object (camera frame): a :class:`Sphere`, :class:`Segment` or :class:`Solid`."""
@@ -376,18 +416,15 @@ class Renderer:
         vertices (a solid across the near plane: the whole image)."""
         cam = self.camera
         if not isinstance(o, Solid):
-            ops = self.object_ops(o)
-            if not ops:
-                return (0, 0, 0, 0)
-            b = np.array([op.box for op in ops])
-            return int(b[:, 0].min()), int(b[:, 1].max()), int(b[:, 2].min()), int(b[:, 3].max())
+            return _union([op.box for op in self.object_ops(o)])
         V = np.asarray(o.vertices, float)
-        if (V[:, 2] < NEAR).all():
+        z = V[:, 2]
+        if (z < NEAR).all():
             return (0, 0, 0, 0)
-        if not (V[:, 2] >= NEAR).all():
+        if not (z >= NEAR).all():
             return (0, cam.height, 0, cam.width)
-        m = cam.fx * V[:, 0] / V[:, 2] + cam.cx - 0.5
-        n = cam.fy * V[:, 1] / V[:, 2] + cam.cy - 0.5
+        m = cam.fx * V[:, 0] / z + cam.cx - 0.5
+        n = cam.fy * V[:, 1] / z + cam.cy - 0.5
         return self._box(float(m.min()), float(m.max()), float(n.min()), float(n.max()), 3.0)
 
     def items(self, objects: list) -> list[Drawn]:
@@ -395,7 +432,7 @@ class Renderer:
         exact for convex objects that do not interpenetrate and are not long compared with their gaps), with the
         pixels each may change; those that change none left out. A sphere's and a segment's draws are made now."""
         out = []
-        for o in sorted(objects, key=lambda o: -float(np.linalg.norm(o.center))):
+        for o in sorted(objects, key=lambda o: -_distance(o)):
             ops = None if isinstance(o, Solid) else self.object_ops(o)
             box = self.object_box(o) if ops is None else _union([op.box for op in ops])
             if box[0] < box[1] and box[2] < box[3]:
@@ -412,7 +449,7 @@ class Renderer:
             j0, j1 = max(op.box[2], box[2]), min(op.box[3], box[3])
             if i0 < i1 and j0 < j1:
                 cam = self.camera
-                kernels.composite_sphere(img, C, P, R, np.ascontiguousarray(self._L, float), color, float(cam.fx),
+                kernels.composite_sphere(img, C, P, R, self._Lc, color, float(cam.fx),
                                          float(cam.fy), float(cam.cx), float(cam.cy), i0, i1, j0, j1)
         elif op.kind == "poly":
             pts, color = op.args
