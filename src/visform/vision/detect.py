@@ -27,6 +27,7 @@ pixel column j has its centre at ``m = j + 0.5``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple, Protocol
 
@@ -104,11 +105,14 @@ def _median(x: Array) -> float:
     return float(np.partition(x, k)[k])
 
 
-def _solve3(A: Array, b: Array) -> Array:
+def _solve3(A: Array, b: Array) -> tuple[float, float, float]:
     """Solve a 3x3 system by Cramer's rule (numpy's solve costs ~50 us here); lstsq if singular."""
     with np.errstate(divide="ignore", invalid="ignore"):
-        x = np.array(kernels.cramer3(*A.ravel().tolist(), *b.tolist()))
-    return x if np.isfinite(x).all() else np.linalg.lstsq(A, b, rcond=None)[0]
+        x = kernels.solve3(A, b)
+    if math.isfinite(x[0]) and math.isfinite(x[1]) and math.isfinite(x[2]):
+        return x
+    u = np.linalg.lstsq(A, b, rcond=None)[0]
+    return float(u[0]), float(u[1]), float(u[2])
 
 
 def fit_circle(x: Array, y: Array, iterations: int = 5) -> tuple[float, float, float, Array]:
@@ -150,20 +154,19 @@ def fit_sphere_image(
     centre is ``(p, q)`` itself: no radius of the ball is needed, and the outward shift of the
     ellipse's centre never enters.
     """
-    f = 0.5 * (camera.fx + camera.fy)
-    s0 = camera.normalize(center0)
+    fx, fy, cx, cy = float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy)
+    f = 0.5 * (fx + fy)
     p, q, c, keep = kernels.sphere_fit(
-        np.ascontiguousarray(m, float), np.ascontiguousarray(n, float), float(camera.fx), float(camera.fy),
-        float(camera.cx), float(camera.cy), float(s0[0]), float(s0[1]), float(np.cos(np.arctan(radius0 / f))),
-        int(iterations))
-    return camera.to_pixel([p, q]), float(np.arccos(c)), keep
+        np.ascontiguousarray(m, float), np.ascontiguousarray(n, float), fx, fy, cx, cy, (float(center0[0]) - cx) / fx,
+        (float(center0[1]) - cy) / fy, float(np.cos(np.arctan(radius0 / f))), int(iterations))
+    return np.array([p * fx + cx, q * fy + cy]), float(np.arccos(c)), keep
 
 
 def sphere_image_residual(camera: Camera, m: Array, n: Array, center: Array, alpha: float) -> Array:
     """Distance (px, about) of silhouette points to the image of a sphere with centre image ``center`` and
     angular radius ``alpha``: ``(d . w - cos alpha) f / sin alpha`` (the residual of :func:`fit_sphere_image`)."""
-    d = np.stack([(np.asarray(m) - camera.cx) / camera.fx, (np.asarray(n) - camera.cy) / camera.fy, np.ones(len(m))])
-    d /= np.linalg.norm(d, axis=0)
+    d = kernels.unit_rays(np.ascontiguousarray(m, float), np.ascontiguousarray(n, float), float(camera.fx),
+                          float(camera.fy), float(camera.cx), float(camera.cy))
     s = camera.normalize(center)
     w = np.array([s[0], s[1], 1.0]) / np.sqrt(s @ s + 1.0)
     f = 0.5 * (camera.fx + camera.fy)
@@ -462,39 +465,33 @@ class BallDetector:
             return NOT_FOUND
         contrast = self._contrast(rgb[r0_:r1_, c0:c1])
         r_first = max(r0 - band, 0.5)
-        nk = int(np.ceil((r0 + band - r_first) / kernels.STEP))
+        nk = math.ceil((r0 + band - r_first) / kernels.STEP)
         ex, ey, ok = kernels.edge_points(contrast, float(gm), float(gn), float(r_first), nk, self._dirs, int(W), int(H),
                                          int(c0), int(r0_))
-        if ok.sum() < 8:
+        n_ok = int(np.count_nonzero(ok))
+        if n_ok < 8:
             return NOT_FOUND
-        xc, yc, r, inl = fit_circle(ex[ok], ey[ok], iterations=0 if self.camera is not None else 5)
-        if not np.isfinite([xc, yc, r]).all() or r <= 0:
+        x, y = ex[ok], ey[ok]
+        xc, yc, r, inl = fit_circle(x, y, iterations=0 if self.camera is not None else 5)
+        if not (math.isfinite(xc) and math.isfinite(yc) and math.isfinite(r)) or r <= 0:
             return NOT_FOUND
         center_fit = np.array([xc + 0.5, yc + 0.5])  # to the camera's pixel convention
         center = center_fit
         if self.camera is not None:
-            center, alpha, inl = fit_sphere_image(self.camera, ex[ok] + 0.5, ey[ok] + 0.5, center_fit, r)
-            res = sphere_image_residual(self.camera, ex[ok] + 0.5, ey[ok] + 0.5, center, alpha)
+            m, n = x + 0.5, y + 0.5
+            center, alpha, inl = fit_sphere_image(self.camera, m, n, center_fit, r)
+            res = sphere_image_residual(self.camera, m, n, center, alpha)
         else:
-            res = np.hypot(ex[ok] - xc, ey[ok] - yc) - r
-        if not np.isfinite(center).all():
+            res = np.hypot(x - xc, y - yc) - r
+        if not (math.isfinite(center[0]) and math.isfinite(center[1])):
             return NOT_FOUND
         ri = np.abs(res[inl])
-        resid = (
-            float(np.partition(ri, int(0.8 * (len(ri) - 1)))[int(0.8 * (len(ri) - 1))])
-            if len(ri) >= 3
-            else float("inf")
-        )
-        conf = float(ok.sum() / N_RAYS) * float(inl.mean()) * min(1.0, area / (np.pi * r * r) + 0.2)
-        return Detection(
-            True,
-            center,
-            r,
-            float(np.clip(conf, 0, 1)),
-            center_fit,
-            resid,
-            self.shape_ok(resid, r, float(inl.mean()), int(ok.sum())),
-        )
+        k = int(0.8 * (len(ri) - 1))
+        resid = float(np.partition(ri, k)[k]) if len(ri) >= 3 else float("inf")
+        inl_frac = float(np.count_nonzero(inl) / len(inl))
+        conf = float(n_ok / N_RAYS) * inl_frac * min(1.0, area / (np.pi * r * r) + 0.2)
+        return Detection(True, center, r, min(max(conf, 0.0), 1.0), center_fit, resid,
+                         self.shape_ok(resid, r, inl_frac, n_ok))
 
     @staticmethod
     def shape_ok(residual: float, radius: float, inlier_fraction: float, n_points: int) -> bool:

@@ -30,6 +30,25 @@ def cramer3(a, b_, c, d, e, f, g, h, i, x, y, z):
     )
 
 
+@kernel
+def solve3(A, b):
+    """:func:`cramer3` of a 3x3 system ``A u = b`` given as arrays."""
+    return cramer3(A[0, 0], A[0, 1], A[0, 2], A[1, 0], A[1, 1], A[1, 2], A[2, 0], A[2, 1], A[2, 2], b[0], b[1], b[2])
+
+
+@kernel(allocates=True)
+def unit_rays(m, n, fx, fy, cx, cy):
+    """The unit rays (3, K) through pixels ``(m, n)`` (K,): ``d / |d|`` with ``d = ((m - cx) / fx, (n - cy) / fy, 1)``,
+    ``|d|`` summed in the order of numpy's ``linalg.norm(d, axis=0)``."""
+    d = np.empty((3, len(m)))
+    for k in range(len(m)):
+        d0 = (m[k] - cx) / fx
+        d1 = (n[k] - cy) / fy
+        norm = np.sqrt(d0 * d0 + d1 * d1 + 1.0)
+        d[0, k], d[1, k], d[2, k] = d0 / norm, d1 / norm, 1.0 / norm
+    return d
+
+
 @kernel(allocates=True)
 def sphere_fit(m, n, fx, fy, cx, cy, p, q, c, iterations):
     """Gauss-Newton for the image of a sphere (see ``detect.fit_sphere_image``); returns (p, q, c, inliers)."""
