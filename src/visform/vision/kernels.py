@@ -169,6 +169,46 @@ def composite_sphere(img, C, P, R, L, color, fx, fy, cx, cy, i0, i1, j0, j1):
 
 
 @kernel
+def image_extent(V, fx, fy, cx, cy):
+    """The extent ``(m_min, m_max, n_min, n_max)`` of the images ``(fx X / Z + cx - 0.5, fy Y / Z + cy - 0.5)`` of
+    points ``V`` (K, 3) in front of the camera (OpenCV's coordinates: pixel centres at integers)."""
+    m0, m1, n0, n1 = np.inf, -np.inf, np.inf, -np.inf
+    for k in range(V.shape[0]):
+        m = fx * V[k, 0] / V[k, 2] + cx - 0.5
+        n = fy * V[k, 1] / V[k, 2] + cy - 0.5
+        m0, m1, n0, n1 = min(m0, m), max(m1, m), min(n0, n), max(n1, n)
+    return m0, m1, n0, n1
+
+
+@kernel(allocates=True)
+def camera_frame(x, y, c, s, hc, d):
+    """World points ``d`` (K, 3) in the camera frame of a robot at ``(x, y)`` heading ``(cos, sin) = (c, s)``, its
+    camera ``hc`` above the floor (10): ``[s dx - c dy, hc - z, c dx + s dy]``."""
+    out = np.empty((d.shape[0], 3))
+    for k in range(d.shape[0]):
+        dx, dy = d[k, 0] - x, d[k, 1] - y
+        out[k, 0] = s * dx - c * dy
+        out[k, 1] = hc - d[k, 2]
+        out[k, 2] = c * dx + s * dy
+    return out
+
+
+@kernel(allocates=True)
+def noise_bank(noise):
+    """The sensor noise's bank: ``clip(noise, 0, 255)`` and ``clip(-noise, 0, 255)`` as uint8 (truncated, as numpy's
+    ``astype``), in one pass (the renderer adds the first and subtracts the second)."""
+    pos = np.empty(noise.shape, np.uint8)
+    neg = np.empty(noise.shape, np.uint8)
+    a, b = noise.reshape(-1), pos.reshape(-1)
+    c = neg.reshape(-1)
+    for k in range(a.size):
+        v = a[k]
+        b[k] = np.uint8(min(max(v, 0.0), 255.0))
+        c[k] = np.uint8(min(max(-v, 0.0), 255.0))
+    return pos, neg
+
+
+@kernel
 def floor_quarter(out, Hinv, tex, fade, fog, a0, b0):
     """The floor at quarter resolution: ``out[b, a]`` (uint8 RGB) is quarter pixel ``(a0 + a, b0 + b)`` of the floor
     (the renderer's step).

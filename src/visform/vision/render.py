@@ -230,7 +230,7 @@ class Renderer:
         pad = 64
         if self.noise_sigma > 0:
             noise = rng.normal(0, self.noise_sigma, (cam.height + pad, cam.width + pad, 3))
-            self._bank = (np.clip(noise, 0, 255).astype(np.uint8), np.clip(-noise, 0, 255).astype(np.uint8))
+            self._bank = kernels.noise_bank(noise)  # clip(noise, 0, 255) and clip(-noise, 0, 255) as uint8
         # the horizon (y = 0) is the row through cy: sky above, floor below
         self._row0 = int(np.clip(np.ceil(cam.cy), 0, cam.height))
         y = (np.arange(cam.height) + 0.5 - cam.cy) / cam.fy
@@ -423,9 +423,9 @@ class Renderer:
             return (0, 0, 0, 0)
         if not (z >= NEAR).all():
             return (0, cam.height, 0, cam.width)
-        m = cam.fx * V[:, 0] / z + cam.cx - 0.5
-        n = cam.fy * V[:, 1] / z + cam.cy - 0.5
-        return self._box(float(m.min()), float(m.max()), float(n.min()), float(n.max()), 3.0)
+        m0, m1, n0, n1 = kernels.image_extent(np.ascontiguousarray(V), float(cam.fx), float(cam.fy), float(cam.cx),
+                                              float(cam.cy))
+        return self._box(m0, m1, n0, n1, 3.0)
 
     def items(self, objects: list) -> list[Drawn]:
         """A scene's objects (camera frame) far to near (painter's order by the distance to each object's centre:

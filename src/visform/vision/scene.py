@@ -237,6 +237,9 @@ class World:
         x, y, th = pose
         c, s = np.cos(th), np.sin(th)
         d = np.asarray(points, float)
+        if d.ndim == 2 and d.shape[1] == 3:  # the common case, compiled: the same arithmetic
+            return kernels.camera_frame(float(x), float(y), float(c), float(s), float(self.camera_height),
+                                        np.ascontiguousarray(d))
         dx, dy = d[..., 0] - x, d[..., 1] - y
         return np.stack([s * dx - c * dy, self.camera_height - d[..., 2], c * dx + s * dy], axis=-1)
 
