@@ -207,3 +207,114 @@ def test_videos_and_bags_get_whole_frames():
     res = simulate(s)
     for frame in scene_camera_frames(res, 0, s.scene(), fps=25.0):  # visform run --video's camera views
         assert isinstance(frame, np.ndarray) and frame.shape == (480, 640, 3)
+
+
+def _random_world(rng):
+    """A scenario's world with distractors of every shape, and random poses of its robots near the follower's view."""
+    from visform.vision.scene import World
+
+    s = _with_distractors("paper_case1_hw", ["measurement.source='rendered'"])
+    fm = s.formation
+    cfg = s.scene()
+    extra = (cfg.distractors[0].model_copy(update={"shape": "cylinder", "size": (0.04, 0.3), "position": (0.8, -0.3)}),)
+    cfg = cfg.model_copy(update={"distractors": cfg.distractors + extra})
+    world = World(fm, cfg, 0.04)
+    poses = np.array(s.poses0, float)
+    poses[:, :2] += rng.uniform(-0.6, 0.6, (len(poses), 2))
+    poses[:, 2] += rng.uniform(-0.8, 0.8, len(poses))
+    return world, poses
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True)
+    if isinstance(a, (tuple, list)):
+        return type(a) is type(b) and len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    return a == b or (a != a and b != b)
+
+
+def test_the_lean_draw_planning_is_the_numpy_forms():
+    """camera_view and Renderer.items against the forms they replaced (tests/vision_reference.py: one Thing at a time,
+    numpy's pixel arithmetic), on random poses of a scene with every shape, bit for bit: the same objects (camera
+    frame), painter's order, boxes and draws (a sphere's conic, a rod's ends and width, a solid's box)."""
+    from visform.vision.scene import camera_view
+    from vision_reference import camera_objects_ref, painter_order_ref, segment_draw_ref, solid_box_ref, sphere_box_ref
+
+    seed = secrets.randbits(32)
+    rng = np.random.default_rng(seed)
+    drawn = {"Sphere": 0, "Segment": 0, "Solid": 0}
+    for k in range(60):
+        world, poses = _random_world(rng)
+        cam = world.camera
+        rend = Renderer(cam, seed=k, camera_height=world.camera_height)
+        things = world.things(poses)
+        viewer = int(rng.integers(len(poses)))
+        view = camera_view(world, poses[viewer], things, viewer=viewer)
+        ref, src = camera_objects_ref(world, poses[viewer], things, viewer=viewer)
+        assert [t is u for t, u in zip(view.sources, src)] == [True] * len(src) == [True] * len(view.sources), seed
+        for o, r in zip(view.objects, ref):
+            assert type(o) is type(r) and all(_same(getattr(o, f), getattr(r, f)) for f in o.__dataclass_fields__), \
+                f"seed {seed}: scene {k}, {type(o).__name__}"
+        items = rend.items(view.objects)
+        kept = {id(it.obj) for it in items}
+        assert [id(it.obj) for it in items] == [id(o) for o in painter_order_ref(view.objects) if id(o) in kept], \
+            f"seed {seed}: scene {k}, painter's order"
+        for it in items:
+            o = it.obj
+            drawn[type(o).__name__] += 1
+            if isinstance(o, Sphere):
+                box, C = sphere_box_ref(cam, o)
+                assert it.box == box and np.array_equal(it.ops[0].args[0], C), f"seed {seed}: scene {k}, sphere"
+            elif isinstance(o, Segment):
+                box, args = segment_draw_ref(cam, o)
+                assert it.box == box and _same(it.ops[0].args, args), f"seed {seed}: scene {k}, rod"
+            else:
+                assert it.box == solid_box_ref(cam, o), f"seed {seed}: scene {k}, solid"
+    assert min(drawn.values()) > 0, drawn
+
+
+def test_the_lean_refinement_is_the_numpy_form():
+    """BallDetector._refine against the form it replaced (tests/vision_reference.py: numpy's circle fit, unit rays and
+    residual) on rendered balls of random sizes and places (some cut by the image's edge, some with a box touching
+    them), from coarse circles off by up to 3 px: every field of every Detection the same, bit for bit."""
+    from visform.vision.detect import BallDetector
+    from vision_reference import refine_ref
+
+    seed = secrets.randbits(32)
+    rng = np.random.default_rng(seed)
+    cam = Camera(616.0, 616.0, 320.0, 240.0, 640, 480)
+    found = 0
+    for k in range(80):
+        rend = Renderer(cam, noise_sigma=float(rng.uniform(0, 4)), seed=k)
+        P = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.35, 0.35), 1.0]) * rng.uniform(0.4, 3.0)
+        objs = [Sphere(tuple(P), float(rng.uniform(0.02, 0.08)))]
+        if k % 3 == 0:
+            V = P + 0.05 + np.column_stack([np.arange(8) & 1, (np.arange(8) >> 1) & 1, (np.arange(8) >> 2) & 1]) * 0.06
+            objs.append(Solid(V, box_faces(), (255, 110, 20)))
+        img = rend.render_scene(objs, (0.0, 0.0, 0.0))
+        m, n = cam.to_pixel(P[:2] / P[2])
+        r = 616.0 * objs[0].radius / np.sqrt(P @ P - objs[0].radius ** 2)
+        det = BallDetector(cam)
+        gm, gn, r0 = m - 0.5 + rng.uniform(-3, 3), n - 0.5 + rng.uniform(-3, 3), r * rng.uniform(0.85, 1.15)
+        got, want = det._refine(img, gm, gn, r0, np.pi * r0 * r0), refine_ref(det, img, gm, gn, r0, np.pi * r0 * r0)
+        if want is None:
+            assert not got.found, f"seed {seed}: ball {k}"
+            continue
+        found += 1
+        fields = (tuple(got.center.tolist()), got.radius, got.confidence, tuple(got.center_fit.tolist()), got.residual,
+                  got.sphere_like)
+        assert _same(fields, want), f"seed {seed}: ball {k}: {fields} != {want}"
+    assert found > 40
+
+
+def test_the_noise_bank_is_numpys_clipping():
+    """kernels.noise_bank against numpy's clip and cast, at sigmas up to past the uint8 range."""
+    from visform.vision import kernels
+
+    seed = secrets.randbits(32)
+    rng = np.random.default_rng(seed)
+    for sigma in (0.5, 2.0, 40.0, 400.0):
+        noise = rng.normal(0, sigma, (37, 53, 3))
+        pos, neg = kernels.noise_bank(noise)
+        assert np.array_equal(pos, np.clip(noise, 0, 255).astype(np.uint8)), f"seed {seed}: sigma {sigma}"
+        assert np.array_equal(neg, np.clip(-noise, 0, 255).astype(np.uint8)), f"seed {seed}: sigma {sigma}"

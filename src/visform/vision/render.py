@@ -257,7 +257,8 @@ class Renderer:
         self._Lc = np.ascontiguousarray(self._L, float)
         # floor_map's quarter-resolution intrinsics and the texels' scale
         self._floor_K = (
-            np.array([[cam.fx / 4, 0, (cam.cx - 2.0) / 4], [0, cam.fy / 4, (cam.cy - 2.0 - self._row0) / 4], [0, 0, 1]]),
+            np.array([[cam.fx / 4, 0, (cam.cx - 2.0) / 4], [0, cam.fy / 4, (cam.cy - 2.0 - self._row0) / 4],
+                      [0, 0, 1]]),
             np.diag([1 / self._ppm, 1 / self._ppm, 1.0]),
         )
 
@@ -265,7 +266,6 @@ class Renderer:
     def floor_map(self, pose: Array | None) -> Array:
         """The homography (3, 3) from the floor's quarter-resolution pixels to the checker's texels, seen from
         ``pose`` (x, y, theta); quarter pixel a's centre is the full image's ``m = 4 a + 2`` (centres at integers)."""
-        cam = self.camera
         px, py, th = (0.0, 0.0, 0.0) if pose is None else pose
         c, s = np.cos(th), np.sin(th)
         # floor point (wx, wy) -> camera frame [X, Y, Z] = [s dx - c dy, h_c, c dx + s dy], (10)
