@@ -31,6 +31,17 @@ def median_time(fn, repeat: int) -> tuple[float, object]:
     return statistics.median(times), out
 
 
+def median_times(fn, repeat: int) -> tuple[float, float]:
+    """Medians of ``repeat`` calls' wall and CPU (``time.process_time``: what a loaded machine disturbs less) seconds."""
+    wall, cpu = [], []
+    for _ in range(repeat):
+        t0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return statistics.median(wall), statistics.median(cpu)
+
+
 def bench_fig5(repeat: int = 5) -> None:
     s = scn.load(ROOT / "scenarios" / "paper_fig5.toml")
     fm = s.formation
@@ -337,8 +348,8 @@ def bench_mujoco_rtf(repeat: int = 3) -> None:
     """MuJoCo's physics at camera rate: one pair (paper_case1_hw, 50 Hz, its law) on the MuJoCo plant, real-time
     factors (simulated s per wall s, median of ``repeat``; goals 50x geometric, 10x rendered) for each source, against
     the kinematic plant with the same source through the same Python frame loop, in this process; the rendered source
-    also with whole frames (:func:`visform.sim.sources.whole_frames`, the same run) against the windows the detector
-    reads (the default); MuJoCo's renderer (37 ms a frame with Mesa's software EGL) once, for reference."""
+    also in CPU time, over a whole run, and with whole frames against the windows the detector reads
+    (:func:`_bench_rendered_rtf`); MuJoCo's renderer (37 ms a frame with Mesa's software EGL) once, for reference."""
     import os
 
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -349,7 +360,6 @@ def bench_mujoco_rtf(repeat: int = 3) -> None:
         return
     from visform.sim import measurement_model, run_generator, simulate
     from visform.sim.frames import simulate_sampled
-    from visform.sim.sources import whole_frames
 
     def python_loop(s):  # the kinematic plant through FrameLoop (not the compiled loop): the same per-frame path
         cfg = s.spec.sim
@@ -369,16 +379,38 @@ def bench_mujoco_rtf(repeat: int = 3) -> None:
         t_kin, _ = median_time(lambda s=kin: python_loop(s), repeat)
         print(f"  {source:9s}: {duration / t_mj:6.1f}x real time on MuJoCo ({1e3 * t_mj / (50 * duration):.2f} ms a "
               f"frame), kinematic plant {duration / t_kin:6.1f}x; ratio MuJoCo / kinematic {t_mj / t_kin:.2f}x")
-        if source == "rendered":  # the windows the detector reads (the default) against whole frames, the same run
-            with whole_frames():
-                t_whole, _ = median_time(lambda s=mj: simulate(s), repeat)
-                t_kin_whole, _ = median_time(lambda s=kin: python_loop(s), repeat)
-            print(f"  {'':9s}  rendering only the detector's windows: {duration / t_mj:.1f}x against "
-                  f"{duration / t_whole:.1f}x with whole frames on MuJoCo ({t_whole / t_mj:.2f}x faster), kinematic "
-                  f"{duration / t_kin:.1f}x against {duration / t_kin_whole:.1f}x ({t_kin_whole / t_kin:.2f}x)")
+        if source == "rendered":
+            _bench_rendered_rtf(mj, kin, duration, repeat, python_loop)
     s = scn.load(ROOT / "scenarios" / "paper_case1_hw.toml", ["measurement.source='mujoco'", "duration=0.5"])
     t_ref, _ = median_time(lambda: simulate(s), 1)
     print(f"  mujoco   : {0.5 / t_ref:6.1f}x real time with MuJoCo's renderer (reference, one run of 0.5 s)")
+
+
+def _bench_rendered_rtf(mj, kin, duration: float, repeat: int, python_loop) -> None:
+    """The rendered source's lines of :func:`bench_mujoco_rtf`: CPU time a frame; a whole run (paper_case1_hw's 30 s:
+    the renderer's noise bank, drawn once a run, spread over its frames); the windows the detector reads (the
+    default) against whole frames (:func:`visform.sim.sources.whole_frames`, the same run) in this process."""
+    from visform.sim import simulate
+    from visform.sim.sources import whole_frames
+
+    n = 50 * duration
+    w_mj, c_mj = median_times(lambda: simulate(mj), repeat)
+    w_kin, c_kin = median_times(lambda: python_loop(kin), repeat)
+    print(f"  {'':9s}  CPU time a frame: {1e3 * c_mj / n:.2f} ms on MuJoCo ({duration / c_mj:.1f}x real time in CPU "
+          f"time), {1e3 * c_kin / n:.2f} ms kinematic ({duration / c_kin:.1f}x)")
+    full = [scn.load(ROOT / "scenarios" / "paper_case1_hw.toml", ["measurement.source='rendered'", f"sim.plant='{p}'"])
+            for p in ("mujoco", "kinematic")]
+    T = full[0].spec.duration
+    w_full, c_full = median_times(lambda: simulate(full[0]), repeat)
+    w_fk, _ = median_times(lambda: python_loop(full[1]), repeat)
+    print(f"  {'':9s}  a whole run ({T:g} s, {round(50 * T)} frames): {T / w_full:.1f}x real time on MuJoCo "
+          f"({1e3 * c_full / (50 * T):.2f} ms CPU a frame), kinematic {T / w_fk:.1f}x")
+    with whole_frames():
+        w_whole, _ = median_times(lambda: simulate(mj), repeat)
+        w_kin_whole, _ = median_times(lambda: python_loop(kin), repeat)
+    print(f"  {'':9s}  rendering only the detector's windows: {duration / w_mj:.1f}x against "
+          f"{duration / w_whole:.1f}x with whole frames on MuJoCo ({w_whole / w_mj:.2f}x faster), kinematic "
+          f"{duration / w_kin:.1f}x against {duration / w_kin_whole:.1f}x ({w_kin_whole / w_kin:.2f}x)")
 
 
 def _sweep_file(d: Path, runs: int, engine: str, law: str = "sampled") -> Path:
