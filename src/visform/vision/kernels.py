@@ -196,15 +196,9 @@ def camera_frame(x, y, c, s, hc, d):
 @kernel(allocates=True)
 def noise_bank(noise):
     """The sensor noise's bank: ``clip(noise, 0, 255)`` and ``clip(-noise, 0, 255)`` as uint8 (truncated, as numpy's
-    ``astype``), in one pass (the renderer adds the first and subtracts the second)."""
-    pos = np.empty(noise.shape, np.uint8)
-    neg = np.empty(noise.shape, np.uint8)
-    a, b = noise.reshape(-1), pos.reshape(-1)
-    c = neg.reshape(-1)
-    for k in range(a.size):
-        v = a[k]
-        b[k] = np.uint8(min(max(v, 0.0), 255.0))
-        c[k] = np.uint8(min(max(-v, 0.0), 255.0))
+    ``astype``); compiled, each in one pass (whole-array forms: as fast as numpy's without the JIT)."""
+    pos = np.minimum(np.maximum(noise, 0.0), 255.0).astype(np.uint8)
+    neg = np.minimum(np.maximum(-noise, 0.0), 255.0).astype(np.uint8)
     return pos, neg
 
 
