@@ -30,6 +30,25 @@ def cramer3(a, b_, c, d, e, f, g, h, i, x, y, z):
     )
 
 
+@kernel
+def solve3(A, b):
+    """:func:`cramer3` of a 3x3 system ``A u = b`` given as arrays."""
+    return cramer3(A[0, 0], A[0, 1], A[0, 2], A[1, 0], A[1, 1], A[1, 2], A[2, 0], A[2, 1], A[2, 2], b[0], b[1], b[2])
+
+
+@kernel(allocates=True)
+def unit_rays(m, n, fx, fy, cx, cy):
+    """The unit rays (3, K) through pixels ``(m, n)`` (K,): ``d / |d|`` with ``d = ((m - cx) / fx, (n - cy) / fy, 1)``,
+    ``|d|`` summed in the order of numpy's ``linalg.norm(d, axis=0)``."""
+    d = np.empty((3, len(m)))
+    for k in range(len(m)):
+        d0 = (m[k] - cx) / fx
+        d1 = (n[k] - cy) / fy
+        norm = np.sqrt(d0 * d0 + d1 * d1 + 1.0)
+        d[0, k], d[1, k], d[2, k] = d0 / norm, d1 / norm, 1.0 / norm
+    return d
+
+
 @kernel(allocates=True)
 def sphere_fit(m, n, fx, fy, cx, cy, p, q, c, iterations):
     """Gauss-Newton for the image of a sphere (see ``detect.fit_sphere_image``); returns (p, q, c, inliers)."""
@@ -147,6 +166,40 @@ def composite_sphere(img, C, P, R, L, color, fx, fy, cx, cy, i0, i1, j0, j1):
             for c in range(3):
                 v = img[i, j, c] + alpha * (shade * color[c] - img[i, j, c]) + 0.5
                 img[i, j, c] = np.uint8(min(max(v, 0.0), 255.0))
+
+
+@kernel
+def image_extent(V, fx, fy, cx, cy):
+    """The extent ``(m_min, m_max, n_min, n_max)`` of the images ``(fx X / Z + cx - 0.5, fy Y / Z + cy - 0.5)`` of
+    points ``V`` (K, 3) in front of the camera (OpenCV's coordinates: pixel centres at integers)."""
+    m0, m1, n0, n1 = np.inf, -np.inf, np.inf, -np.inf
+    for k in range(V.shape[0]):
+        m = fx * V[k, 0] / V[k, 2] + cx - 0.5
+        n = fy * V[k, 1] / V[k, 2] + cy - 0.5
+        m0, m1, n0, n1 = min(m0, m), max(m1, m), min(n0, n), max(n1, n)
+    return m0, m1, n0, n1
+
+
+@kernel(allocates=True)
+def camera_frame(x, y, c, s, hc, d):
+    """World points ``d`` (K, 3) in the camera frame of a robot at ``(x, y)`` heading ``(cos, sin) = (c, s)``, its
+    camera ``hc`` above the floor (10): ``[s dx - c dy, hc - z, c dx + s dy]``."""
+    out = np.empty((d.shape[0], 3))
+    for k in range(d.shape[0]):
+        dx, dy = d[k, 0] - x, d[k, 1] - y
+        out[k, 0] = s * dx - c * dy
+        out[k, 1] = hc - d[k, 2]
+        out[k, 2] = c * dx + s * dy
+    return out
+
+
+@kernel(allocates=True)
+def noise_bank(noise):
+    """The sensor noise's bank: ``clip(noise, 0, 255)`` and ``clip(-noise, 0, 255)`` as uint8 (truncated, as numpy's
+    ``astype``); compiled, each in one pass (whole-array forms: as fast as numpy's without the JIT)."""
+    pos = np.minimum(np.maximum(noise, 0.0), 255.0).astype(np.uint8)
+    neg = np.minimum(np.maximum(-noise, 0.0), 255.0).astype(np.uint8)
+    return pos, neg
 
 
 @kernel
