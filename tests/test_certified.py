@@ -15,6 +15,7 @@ import pytest
 from scipy.integrate import quad, solve_ivp
 from scipy.optimize import minimize
 
+from paths import ROOT
 from visform import scenario as scn
 from visform.control import certified as cl
 from visform.control.proof import certify
@@ -238,12 +239,19 @@ def test_lag_fit_recovers_a_known_response():
         fit_first_order_lag(t[:3], y[:3], 0.3)
 
 
-def test_mujoco_plant_breaks_the_declared_lag():
-    """scenarios/mujoco_certified.toml: visform certify says beforehand that MuJoCo's velocity loop is not the
-    declared first-order lag (the kinematic plant with that lag and MuJoCo-free rendering keeps every frame)."""
+def test_mujoco_plant_is_checked_against_the_declared_velocity_loop():
+    """scenarios/mujoco_certified.toml: visform certify checks MuJoCo's step responses against the declared velocity
+    loop beforehand. The old first-order lag is broken by far (46 % of the step); the identified interval model the
+    file now declares is left by a few per cent of a 0.02 m/s step (the plant's chatter, docs/certified.md section 7),
+    still above the check's tolerance: refused, naming the key and the plant. (The kinematic plant, which runs a
+    member of the declared model, has nothing to say and the proof runs.)"""
     pytest.importorskip("mujoco")
+    text = (ROOT / "scenarios" / "mujoco_certified.toml").read_text()
+    line = next(x for x in text.splitlines() if x.startswith("velocity_loop ="))
+    (old,) = certify(scn.loads(text.replace(line, "velocity_lag_s = [0.06, 0.008]")))
+    assert not old.holds and "limits.velocity_lag_s" in old.reason and "MuJoCo" in old.reason
     (v,) = certify(scn.load("scenarios/mujoco_certified.toml"))
-    assert not v.holds and "limits.velocity_lag_s" in v.reason and "MuJoCo" in v.reason
+    assert not v.holds and "limits.velocity_loop" in v.reason and "MuJoCo" in v.reason
     # with visform's kinematic plant (which follows the declared lag) the plant check has nothing to say and the
     # proof runs (it does not prove this one: with a lag the start velocity is free in its cells, and at full speed
     # the transient leaves the funnel's reach; the old grid check said "certified" here, without a proof)
