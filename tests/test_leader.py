@@ -77,19 +77,23 @@ def test_drift_range_is_isotone_and_the_prior_is_the_speed_bound():
 
 
 def test_growth_bounds_random_leader_paths():
-    """(L2): a unicycle leader within (V, A, Omega), seen from a follower turning at most at wm, changes u = w / h
-    by at most rho(tau) per component over any tau (integrated exactly on a fine grid)."""
+    """(L2): a unicycle leader within (V, A, Omega) and at most one jump J of its speed (a stepped profile, a held
+    command), seen from a follower turning at most at wm, changes u = w / h by at most rho(tau) per component over
+    any tau (integrated exactly on a fine grid). Half the paths jump by the whole J: a rho without the jump fails."""
     rng = np.random.default_rng()
     seed = int(rng.integers(2**31))
     rng = np.random.default_rng(seed)
-    V, A, Om, wm, h = 0.8, 1.5, 1.2, 0.9, 0.27
-    prm = _prm(lam_hi=1 / h, V=V, A=A, Om=Om)
+    V, A, Om, wm, h, J = 0.8, 1.5, 1.2, 0.9, 0.27, 0.15
+    prm = _prm(lam_hi=1 / h, V=V, A=A, Om=Om, J=J)
     dt, n = 1e-3, 600
-    for _ in range(20):
+    for path in range(20):
         v, th, thf = rng.uniform(0, V), rng.uniform(-np.pi, np.pi), 0.0
+        k_jump = int(rng.integers(n)) if path % 2 else -1
         us = []
-        for _k in range(n):
+        for k in range(n):
             us.append(np.array([math.cos(th - thf), math.sin(th - thf)]) * v / h)
+            if k == k_jump:
+                v = v - J if v > V / 2 else v + J
             v = min(max(v + rng.choice([-A, A]) * dt, 0.0), V)
             th += rng.choice([-Om, Om]) * dt
             thf += rng.choice([-wm, wm]) * dt

@@ -38,7 +38,8 @@ import math
 from typing import NamedTuple
 
 from visform.control import leader as ld
-from visform.control.leader import drift_range_k, outward_k, prior_u_k, prod_range_k, sq_range_k
+from visform.control.intervals import outward_k, prod_range_k, sq_range_k
+from visform.control.leader import drift_range_k, prior_u_k
 from visform.control.ppc import decay_k
 from visform.control.records import Law
 from visform.control.sampled import sampled_funnel_d
@@ -280,19 +281,16 @@ def lens_k(prm, a, b, enc, sp: float, sq: float) -> tuple[float, float, float, f
 
 
 @kernel
-def own_move_k(prm, box, end, vel, lag, ub) -> tuple[float, float, float, float, float, float, float, float]:
+def own_move_k(prm, box, end, enc, vel, speeds, lag, ub):
     """The range of a frame's own move ``int G(s) [lam v_a, omega_a] dt`` (the follower's motion alone: what the
     leader's observer subtracts, control/leader.py) for a frame that starts in ``box`` and ends in ``end`` (both
-    ``(p_lo, p_hi, q_lo, q_hi)``) with the velocities ``vel`` (as :func:`lin_range_k`), over the enclosure of
-    :func:`enclosure_k` narrowed to what a trajectory from ``box`` to ``end`` can reach (:func:`lens_k`):
-    ``(own_p_lo, own_p_hi, own_q_lo, own_q_hi)`` and that enclosure, widened outward; an infinite range when
-    (C2) finds no enclosure. ``Lin`` ends exactly at ``int_0^T``, so ``Lin +- R_own`` holds it."""
+    ``(p_lo, p_hi, q_lo, q_hi)``) with the velocities ``vel`` (as :func:`lin_range_k`; ``speeds`` their
+    :func:`speeds_k`), over the frame's enclosure ``enc`` (:func:`carry_k`'s) narrowed to what a trajectory from
+    ``box`` to ``end`` can reach (:func:`lens_k`): ``(own_p_lo, own_p_hi, own_q_lo, own_q_hi)`` and that enclosure,
+    widened outward; an infinite range when (C2) finds nothing finite. ``Lin`` ends exactly at ``int_0^T``, so
+    ``Lin +- R_own`` holds it."""
     inf = math.inf
-    vm, wm, dv, dw = speeds_k(prm, vel, lag)
-    ok, r0, r1 = enclosure_k(prm, box[0], box[1], box[2], box[3], vm, wm, ub)
-    if not ok:
-        return -inf, inf, -inf, inf, -inf, inf, -inf, inf
-    enc = (box[0] - r0, box[1] + r0, box[2] - r1, box[3] + r1)
+    vm, wm, dv, dw = speeds
     rates = rates_k(prm, enc[0], enc[1], enc[2], enc[3], vm, wm, ub)
     e = lens_k(prm, box, end, enc, rates.speed_p, rates.speed_q)
     r = terms_over_k(prm, box, e, vm, wm, dv, dw, lag, ub)
@@ -373,10 +371,6 @@ class Carried(NamedTuple):
     p_hi: float
     q_lo: float
     q_hi: float
-    own_p_lo: float  # the range of the feature's own move over the frame, int G(s) [lam v_a, omega_a] dt
-    own_p_hi: float
-    own_q_lo: float
-    own_q_hi: float
     b0: float  # the frame's enclosure B (Reach.b0 ...)
     b1: float
     b2: float
@@ -387,23 +381,20 @@ class Carried(NamedTuple):
 def carry_k(prm, b0: float, b1: float, b2: float, b3: float, vel, lag, ub) -> Carried:
     """(C1)'s one frame on: the box ``[b0, b1] x [b2, b3]`` carried over a frame by (C2) for every command, start
     velocity and previous command in the ranges ``vel`` (as :func:`speeds_k`; a sent command is a range of width 0),
-    every member of the velocity loop's interval, every 1/h and the leader's ``u`` in ``ub``; with it the range of
-    the frame's own move (``Lin +- R_own``: what the follower's motion alone did, the observer's input,
-    control/leader.py) and the enclosure. Widened outward."""
+    every member of the velocity loop's interval, every 1/h and the leader's ``u`` in ``ub``; with it the frame's
+    enclosure (what :func:`own_move_k` narrows). Widened outward."""
     vm, wm, dv, dw = speeds_k(prm, vel, lag)
     r = frame_terms_k(prm, b0, b1, b2, b3, vm, wm, dv, dw, lag, ub)
     if not r.ok:
-        return Carried(False, b0, b1, b2, b3, -math.inf, math.inf, -math.inf, math.inf, r.b0, r.b1, r.b2, r.b3)
+        return Carried(False, b0, b1, b2, b3, r.b0, r.b1, r.b2, r.b3)
     lo0, hi0 = lin_range_k(prm, r.g00, r.g01, vel, lag)
     lo1, hi1 = lin_range_k(prm, r.g10, r.g11, vel, lag)
     n0, n1 = b0 + lo0 + r.c0 - r.R0, b1 + hi0 + r.c0 + r.R0
     n2, n3 = b2 + lo1 + r.c1 - r.R1, b3 + hi1 + r.c1 + r.R1
-    o0, o1, o2, o3 = lo0 - r.Ro0, hi0 + r.Ro0, lo1 - r.Ro1, hi1 + r.Ro1
     w0 = outward_k(r.c0) if r.c0 != 0.0 else 0.0  # no shift (the speed bound alone): the same bits as without it
     w1 = outward_k(r.c1) if r.c1 != 0.0 else 0.0
     return Carried(True, n0 - outward_k(n0) - outward_k(lo0) - w0, n1 + outward_k(n1) + outward_k(hi0) + w0,
                    n2 - outward_k(n2) - outward_k(lo1) - w1, n3 + outward_k(n3) + outward_k(hi1) + w1,
-                   o0 - outward_k(o0), o1 + outward_k(o1), o2 - outward_k(o2), o3 + outward_k(o3),
                    r.b0, r.b1, r.b2, r.b3)
 
 
@@ -806,13 +797,14 @@ def observe_capture_k(prm, st, z0: float, z1: float, valid: bool, lag) -> int:
     hist, uah, ob = st["hist"], st["ua_hist"], st["obs_box"]
     M = ob.shape[0] - 1
     vel = _frame_ranges(hist, uah, 0, st["cmd_before"])
+    speeds = speeds_k(prm, vel, lag)
     n0, n1 = prm["noise_bound"][0], prm["noise_bound"][1]
     zb = (z0 - n0, z0 + n0, z1 - n1, z1 + n1)
     zb = (zb[0] - outward_k(zb[0]), zb[1] + outward_k(zb[1]), zb[2] - outward_k(zb[2]), zb[3] + outward_k(zb[3]))
-    c = Carried(False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    ub = ld.u_now_k(prm, st, prm["frame_period"])  # u over the frame between the last capture and this one
+    c = Carried(False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     if st["obs_n"] > 0:
-        c = carry_k(prm, ob[M, 0], ob[M, 1], ob[M, 2], ob[M, 3], vel, lag,
-                    ld.u_now_k(prm, st, prm["frame_period"]))
+        c = carry_k(prm, ob[M, 0], ob[M, 1], ob[M, 2], ob[M, 3], vel, lag, ub)
     flags = 0
     if c.ok and valid:
         b = (max(c.p_lo, zb[0]), min(c.p_hi, zb[1]), max(c.q_lo, zb[2]), min(c.q_hi, zb[3]))
@@ -828,9 +820,9 @@ def observe_capture_k(prm, st, z0: float, z1: float, valid: bool, lag) -> int:
             return flags
         own = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     else:
-        own = own_move_k(prm, (ob[M, 0], ob[M, 1], ob[M, 2], ob[M, 3]), b, vel, lag,
-                         ld.u_now_k(prm, st, prm["frame_period"]))
-    ld.record_k(st, b, (own[0], own[1], own[2], own[3]), (own[4], own[5], own[6], own[7]), speeds_k(prm, vel, lag)[1])
+        own = own_move_k(prm, (ob[M, 0], ob[M, 1], ob[M, 2], ob[M, 3]), b, (c.b0, c.b1, c.b2, c.b3), vel, speeds, lag,
+                         ub)
+    ld.record_k(st, b, (own[0], own[1], own[2], own[3]), (own[4], own[5], own[6], own[7]), speeds[1])
     if not ld.observe_k(prm, st):
         flags |= INCONSISTENT
     return flags

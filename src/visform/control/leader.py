@@ -23,42 +23,12 @@ from __future__ import annotations
 
 import math
 
+from visform.control.intervals import div_range_k, outward_k, prod_range_k, sq_range_k
 from visform.control.records import N_OBS
 from visform.jit import kernel
 
-__all__ = ["N_OBS"]  # frames of boxes the observer keeps (records.state_dtype): windows of 1 to N_OBS frames
-ROUND_REL, ROUND_ABS = 1e-9, 1e-13  # outward rounding of every bound (outward_k)
-
-
-@kernel
-def outward_k(x: float) -> float:
-    """The margin by which a computed bound of size ``|x|`` is widened outward (docs/certified.md, section 2,
-    "Floating point"): ``ROUND_ABS + ROUND_REL |x|``, far above the rounding of the few dozen operations behind it."""
-    return ROUND_ABS + ROUND_REL * abs(x)
-
-
-@kernel
-def sq_range_k(lo: float, hi: float) -> tuple[float, float]:
-    """The range of ``x^2`` for ``x`` in ``[lo, hi]``."""
-    a, b = lo * lo, hi * hi
-    return (0.0 if lo <= 0.0 <= hi else min(a, b)), max(a, b)
-
-
-@kernel
-def prod_range_k(alo: float, ahi: float, blo: float, bhi: float) -> tuple[float, float]:
-    """The range of ``x y`` for ``x`` between ``alo`` and ``ahi``, ``y`` between ``blo`` and ``bhi`` (either order)."""
-    c1, c2, c3, c4 = alo * blo, alo * bhi, ahi * blo, ahi * bhi
-    return min(min(c1, c2), min(c3, c4)), max(max(c1, c2), max(c3, c4))
-
-
-@kernel
-def div_range_k(alo: float, ahi: float, blo: float, bhi: float) -> tuple[float, float]:
-    """The range of ``x / y`` for ``x`` in ``[alo, ahi]`` and ``y`` in ``[blo, bhi]``, which must not contain 0
-    (else the whole line), widened outward."""
-    if not (blo > 0.0 or bhi < 0.0):
-        return -math.inf, math.inf
-    lo, hi = prod_range_k(alo, ahi, 1.0 / bhi, 1.0 / blo)
-    return lo - outward_k(lo), hi + outward_k(hi)
+# N_OBS: the frames of boxes the observer keeps (records.state_dtype): windows of 1 to N_OBS frames
+__all__ = ["N_OBS", "span_frames"]
 
 
 @kernel
@@ -94,13 +64,29 @@ def drift_range_k(prm, plo: float, phi: float, qlo: float, qhi: float, ub) -> tu
 
 
 @kernel
+def growth_rates_k(prm, wm: float) -> tuple[float, float]:
+    """(L2)'s ``rho(tau) = s tau + j``: ``(s, j)``, the rate ``s = lam_hi |b| + wm lam_hi V`` with
+    ``|b| <= sqrt(A^2 + (V Omega)^2)`` (the leader's acceleration along and across its heading, its nonholonomic
+    constraint) and the follower turning at most at ``wm``, and the jump ``j = lam_hi J``."""
+    lam, V = prm["lam_hi"], prm["leader_speed"]
+    b = math.sqrt(prm["leader_accel"] ** 2 + (V * prm["leader_turn_rate"]) ** 2)
+    return lam * b + wm * lam * V, lam * prm["leader_jump"]
+
+
+@kernel
 def growth_k(prm, tau: float, wm: float) -> float:
     """``rho(tau)`` of (L2): how far a component of ``u`` can move in ``tau`` seconds while the follower turns at
     most at ``wm`` (inf when the leader's acceleration or turn rate is unbounded)."""
-    lam, V = prm["lam_hi"], prm["leader_speed"]
-    b = math.sqrt(prm["leader_accel"] ** 2 + (V * prm["leader_turn_rate"]) ** 2)
-    r = tau * (lam * b + wm * lam * V) + lam * 0.0 * prm["leader_jump"]
+    rate, jump = growth_rates_k(prm, wm)
+    r = tau * rate + jump
     return r + outward_k(r) if math.isfinite(r) else math.inf
+
+
+def span_frames(latency: int) -> int:
+    """The frames over which the observer assumes at most one jump ``J`` of the leader's speed (the windows of
+    (L3), the latency and the certificate's two frames, and one more): what a profile's ``speed_jump`` is taken
+    over (:meth:`visform.scenario.Scenario.leader_motion`)."""
+    return N_OBS + int(latency) + 3
 
 
 @kernel
@@ -176,9 +162,8 @@ def window_k(prm, st, m: int, ux, uy) -> tuple[float, float, float, float]:
         e0, e1, e2, e3 = min(e0, oe[j, 0]), max(e1, oe[j, 1]), min(e2, oe[j, 2]), max(e3, oe[j, 3])
         wm = max(wm, ow[j])
     mT = m * prm["frame_period"]
-    lam, V = prm["lam_hi"], prm["leader_speed"]
-    b = math.sqrt(prm["leader_accel"] ** 2 + (V * prm["leader_turn_rate"]) ** 2)
-    rbar = 0.5 * mT * mT * (lam * b + wm * lam * V) + mT * lam * prm["leader_jump"]  # int_0^{mT} rho
+    rate, jump = growth_rates_k(prm, wm)
+    rbar = 0.5 * mT * mT * rate + mT * jump  # int_0^{mT} rho
     pq_lo, pq_hi = prod_range_k(e0, e1, e2, e3)
     q2_lo, q2_hi = sq_range_k(e2, e3)
     qa = max(abs(e2), abs(e3))

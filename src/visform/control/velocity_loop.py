@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from visform.control.intervals import prod_range_k
 from visform.jit import kernel
 
 #: ``tau / T`` where a first-order lag's chord gap (:func:`lag_gap_k`) is largest: the gap is ``T psi(tau / T)``
@@ -106,8 +107,7 @@ def remainder_k(g_lo: float, g_hi: float, kg: float, ph: float, kd: float, u_lo:
         Kg max|u| + Ph max|u_a(0) - g u| + Kd max|u - u_p|                                       (V2)
 
     (the gain's deviation from the nominal one, the lag's chord gap and ``b``'s spread, the dead time's pulse)."""
-    gl, gh = min(min(g_lo * u_lo, g_lo * u_hi), min(g_hi * u_lo, g_hi * u_hi)), \
-        max(max(g_lo * u_lo, g_lo * u_hi), max(g_hi * u_lo, g_hi * u_hi))
+    gl, gh = prod_range_k(g_lo, g_hi, u_lo, u_hi)
     dm = max(a_hi - gl, gh - a_lo)
     jump = max(u_hi - p_lo, p_hi - u_lo)
     return kg * max(abs(u_lo), abs(u_hi)) + dm * ph + kd * jump
@@ -124,8 +124,7 @@ def end_range_k(g_lo: float, g_hi: float, e_lo: float, e_hi: float, th: float, a
     (``e_lo, e_hi, th`` of :func:`loop_split_k`); linear in ``c`` and in ``m``, so the range is at the ends.
     With ``g = 1, d = 0`` and one ``tau``: the exact lag's end ``u + (u_a(0) - u) e^{-T/tau}``, bit for bit."""
     m_lo, m_hi = min(u_lo, th * u_lo + (1.0 - th) * p_lo), max(u_hi, th * u_hi + (1.0 - th) * p_hi)
-    y_lo = min(min(g_lo * m_lo, g_lo * m_hi), min(g_hi * m_lo, g_hi * m_hi))
-    y_hi = max(max(g_lo * m_lo, g_lo * m_hi), max(g_hi * m_lo, g_hi * m_hi))
+    y_lo, y_hi = prod_range_k(g_lo, g_hi, m_lo, m_hi)
     lo = min(y_lo + (a_lo - y_lo) * e_lo, y_lo + (a_lo - y_lo) * e_hi)
     hi = max(y_hi + (a_hi - y_hi) * e_lo, y_hi + (a_hi - y_hi) * e_hi)
     return lo, hi

@@ -8,8 +8,9 @@ from typing import Any
 import numpy as np
 import tomli_w
 
+from visform.control.leader import span_frames
 from visform.control.loop import make_loop_params
-from visform.control.records import N_OBS, LeaderMotion
+from visform.control.records import LeaderMotion
 from visform.control.sampled import default_bandwidth
 from visform.formation import Formation
 from visform.scenario.schema import ControllerConfig, ScenarioFile
@@ -68,7 +69,7 @@ class Scenario:
         fm, spec = self.formation, self.spec
         b, lim = spec.bounds, spec.limits
         T = 1.0 / spec.sim.frame_rate_hz
-        span = (N_OBS + spec.sim.latency_frames + 3) * T
+        span = span_frames(spec.sim.latency_frames) * T
         driven = [int(i) for i in fm.driven]
         inf = float("inf")
         acc, turn, jump = [], [], []
