@@ -172,8 +172,10 @@ def test_the_envelope_holds_every_members_response_and_is_reached():
 
 def test_mujoco_is_stepped_as_a_rate_limited_law_drives_it_and_the_shipped_model_holds_its_fits():
     """``largest_steps``: a rate-limited law changes its command by at most ``a_max T`` (``alpha_max T``) a frame,
-    so MuJoCo's plant is identified on such steps (the speed limit without rate limits); the velocity loop
-    scenarios/mujoco_certified.toml declares holds every step fit of MuJoCo's plant (within its own widening)."""
+    so MuJoCo's plant is identified on such steps (the speed limit without rate limits). Then a freshness check, not
+    a check of the fit (the synthetic-log tests above are): the interval scenarios/mujoco_certified.toml declares
+    was printed by `visform identify` from this plant, and must still hold every step fit of it; a change to the
+    MuJoCo model or to identify that moves a fit out of it fails here (then run identify and update the file)."""
     largest_steps, mujoco_fits = idf.largest_steps, idf.mujoco_fits
     s = scn.load("scenarios/mujoco_certified.toml")
     assert largest_steps(s) == pytest.approx((2.0 / 50.0, 10.0 / 50.0))

@@ -17,8 +17,6 @@ from visform.camera import feature_k
 from visform.control import leader as ld
 from visform.control.records import PARAMS
 from visform.sim import scenarios as ss
-from visform.sim.frames import FrameLoop, make_source, n_frames_of, shared_arrays
-from visform.sim.plant import make_plant, plant_kind
 
 pytestmark = pytest.mark.xdist_group("certified")
 
@@ -105,13 +103,7 @@ def test_growth_bounds_random_leader_paths():
 
 def _loop(text: str):
     s = scn.loads(text)
-    fm, prm = s.formation, np.ascontiguousarray(s.loop_params())
-    cfg, m = s.spec.sim, ss.measurement_model(s)
-    sh = shared_arrays(fm, s.spec.duration, cfg.frame_rate_hz, cfg.output_rate_hz)
-    n = n_frames_of(s.spec.duration, cfg.frame_rate_hz)
-    p = make_plant(plant_kind(cfg.plant, m.source), fm, prm, s.poses0, m.ball_radius, s.scene())
-    return s, FrameLoop(fm, prm, p, make_source(m, fm, p, ss.run_generator(s), n, s.scene()), sh["schedule"],
-                        sh["t_out"])
+    return s, ss.frame_loop(s)
 
 
 def _scenario(rng, latency: int, rate: float, hostile: bool) -> str:

@@ -94,6 +94,16 @@ def _deviation(g, d, tau, u, up, a0, split, n=201):
     return float(np.abs(integral - ts / T * (A * u + B * a0)).max())
 
 
+def _bounds(g, d, tau, u, a, p):
+    """One channel's split over a frame for the intervals ``g, d, tau``, and its (V2) remainder and (V3) end range
+    for commands in ``u``, start velocities in ``a`` and previous commands in ``p`` (each ``(lo, hi)``)."""
+    split = vl.loop_split_k(T, g[0], g[1], d[1], tau[0], tau[1])
+    _, _, ph, kg, kd, e_lo, e_hi, th = split
+    bound = vl.remainder_k(g[0], g[1], kg, ph, kd, u[0], u[1], a[0], a[1], p[0], p[1])
+    end = vl.end_range_k(g[0], g[1], e_lo, e_hi, th, a[0], a[1], u[0], u[1], p[0], p[1])
+    return split, bound, end
+
+
 def test_remainder_and_end_range_hold_for_random_members():
     """(V2) and (V3) against (V1) integrated by scipy, for random intervals and members, commands and start velocities
     (the command ranges of width 0 and wider)."""
@@ -101,13 +111,10 @@ def test_remainder_and_end_range_hold_for_random_members():
     rng = np.random.default_rng(seed)
     for trial in range(50):
         (glo, ghi), (dlo, dhi), (tlo, thi) = _random_interval(rng)
-        split = vl.loop_split_k(T, glo, ghi, dhi, tlo, thi)
-        _, _, ph, kg, kd, e_lo, e_hi, th = split
         u_lo, u_hi = np.sort(rng.uniform(-1, 1, 2))
         a_lo, a_hi = np.sort(rng.uniform(-1.2, 1.2, 2))
         p_lo, p_hi = np.sort(rng.uniform(-1, 1, 2))
-        bound = vl.remainder_k(glo, ghi, kg, ph, kd, u_lo, u_hi, a_lo, a_hi, p_lo, p_hi)
-        end = vl.end_range_k(glo, ghi, e_lo, e_hi, th, a_lo, a_hi, u_lo, u_hi, p_lo, p_hi)
+        split, bound, end = _bounds((glo, ghi), (dlo, dhi), (tlo, thi), (u_lo, u_hi), (a_lo, a_hi), (p_lo, p_hi))
         for _ in range(4):
             g, d, tau = rng.uniform(glo, ghi), rng.uniform(dlo, dhi), rng.uniform(tlo, thi)
             u, a0, up = rng.uniform(u_lo, u_hi), rng.uniform(a_lo, a_hi), rng.uniform(p_lo, p_hi)
@@ -125,11 +132,8 @@ def test_an_adversary_over_the_member_finds_no_violation():
     rng = np.random.default_rng(seed)
     for trial in range(4):
         (glo, ghi), (dlo, dhi), (tlo, thi) = _random_interval(rng)
-        split = vl.loop_split_k(T, glo, ghi, dhi, tlo, thi)
-        _, _, ph, kg, kd, e_lo, e_hi, th = split
+        split, bound, end = _bounds((glo, ghi), (dlo, dhi), (tlo, thi), (-1, 1), (-1, 1), (-1, 1))
         box = [(glo, ghi), (dlo, dhi + 1e-15), (tlo, thi + 1e-15), (-1, 1), (-1, 1), (-1, 1)]
-        bound = vl.remainder_k(glo, ghi, kg, ph, kd, -1, 1, -1, 1, -1, 1)
-        end = vl.end_range_k(glo, ghi, e_lo, e_hi, th, -1, 1, -1, 1, -1, 1)
 
         def margin(x):
             g, d, tau, u, up, a0 = x

@@ -15,7 +15,8 @@ import numpy as np
 
 from visform.sim.continuous import simulate_continuous
 
-__all__ = ["batch_key", "measurement_model", "run_generator", "scene_source", "simulate", "simulate_batch"]
+__all__ = ["batch_key", "frame_loop", "measurement_model", "run_generator", "scene_source", "simulate",
+           "simulate_batch"]
 
 
 def simulate(scenario, progress=None):
@@ -39,6 +40,22 @@ def simulate(scenario, progress=None):
             progress=progress, scene=scenario.scene(), plant=cfg.plant,
         )
     raise ValueError(f"unknown sim.mode {cfg.mode!r}")
+
+
+def frame_loop(scenario):
+    """A sampled-mode scenario's :class:`visform.sim.frames.FrameLoop`, built as ``visform run`` builds it (its plant,
+    source, schedule and Generator): for a caller that steps it frame by frame and reads the controllers' states
+    between frames (``loop.st``), e.g. to check a law's estimates against the plant's truth."""
+    from visform.sim.frames import FrameLoop, make_source, n_frames_of, shared_arrays
+    from visform.sim.plant import make_plant, plant_kind
+
+    fm, cfg, m = scenario.formation, scenario.spec.sim, measurement_model(scenario)
+    prm = np.ascontiguousarray(scenario.loop_params())
+    sh = shared_arrays(fm, scenario.spec.duration, cfg.frame_rate_hz, cfg.output_rate_hz)
+    n = n_frames_of(scenario.spec.duration, cfg.frame_rate_hz)
+    p = make_plant(plant_kind(cfg.plant, m.source), fm, prm, scenario.poses0, m.ball_radius, scenario.scene())
+    source = make_source(m, fm, p, run_generator(scenario), n, scenario.scene())
+    return FrameLoop(fm, prm, p, source, sh["schedule"], sh["t_out"])
 
 
 def measurement_model(scenario):
