@@ -241,17 +241,22 @@ def test_lag_fit_recovers_a_known_response():
 
 def test_mujoco_plant_is_checked_against_the_declared_velocity_loop():
     """scenarios/mujoco_certified.toml: visform certify checks MuJoCo's step responses against the declared velocity
-    loop beforehand. The old first-order lag is broken by far (46 % of the step); the identified interval model the
-    file now declares is left by a few per cent of a 0.02 m/s step (the plant's chatter, docs/certified.md section 7),
-    still above the check's tolerance: refused, naming the key and the plant. (The kinematic plant, which runs a
-    member of the declared model, has nothing to say and the proof runs.)"""
+    loop beforehand, on steps identify does not fit (identify.HELD_OUT). The old first-order lag is broken by far
+    (46 % of the step); the identified interval without its disturbance (V1') is left by more than the tolerance
+    (the loop overshoots from a cruise, docs/certified.md section 7): refused, naming the key and the plant; with it
+    (what the file declares) the plant check passes and the proof runs. (The kinematic plant, which runs a member
+    of the declared model, has nothing to say either.)"""
     pytest.importorskip("mujoco")
     text = (ROOT / "scenarios" / "mujoco_certified.toml").read_text()
     line = next(x for x in text.splitlines() if x.startswith("velocity_loop ="))
     (old,) = certify(scn.loads(text.replace(line, "velocity_lag_s = [0.06, 0.008]")))
     assert not old.holds and "limits.velocity_lag_s" in old.reason and "MuJoCo" in old.reason
+    calm = line.split(", disturbance")[0] + " }"
+    assert "disturbance" in line and "disturbance" not in calm
+    (nod,) = certify(scn.loads(text.replace(line, calm)))
+    assert not nod.holds and "limits.velocity_loop" in nod.reason and "MuJoCo" in nod.reason
     (v,) = certify(scn.load("scenarios/mujoco_certified.toml"))
-    assert not v.holds and "limits.velocity_loop" in v.reason and "MuJoCo" in v.reason
+    assert "MuJoCo" not in v.reason and v.cells > 0, v.reason
     # with visform's kinematic plant (which follows the declared lag) the plant check has nothing to say and the
     # proof runs (it does not prove this one: with a lag the start velocity is free in its cells, and at full speed
     # the transient leaves the funnel's reach; the old grid check said "certified" here, without a proof)

@@ -43,7 +43,7 @@ from visform.control.leader import drift_range_k, prior_u_k
 from visform.control.ppc import decay_k
 from visform.control.records import Law
 from visform.control.sampled import sampled_funnel_d
-from visform.control.velocity_loop import end_range_k, loop_split_k, remainder_k
+from visform.control.velocity_loop import disturbed_k, end_range_k, loop_split_k, remainder_k
 from visform.jit import kernel
 
 LAW_CERTIFIED = int(Law.CERTIFIED)
@@ -354,13 +354,15 @@ def speeds_k(prm, vel, lag) -> tuple[float, float, float, float]:
     """``(vm, wm, dv, dw)`` of (C2) for the velocity ranges ``vel = (v_lo, v_hi, va_lo, va_hi, w_lo, w_hi, wa_lo,
     wa_hi, vp_lo, vp_hi, wp_lo, wp_hi)`` (this frame's commands, the start velocities, the previous frame's
     commands): ``vm, wm`` bound the velocities over the frame, ``dv, dw`` the velocity loop's remainder (V2)
-    (``lag``: :func:`lag_splits_k`; the exact lag: ``phi max|u_a(0) - u_c|``)."""
+    (``lag``: :func:`lag_splits_k`; the exact lag: ``phi max|u_a(0) - u_c|``), with (V1')'s disturbance
+    (:func:`visform.control.velocity_loop.disturbed_k`)."""
     vm = _channel_speed(prm, 0, vel[0], vel[1], vel[2], vel[3], vel[8], vel[9])
     wm = _channel_speed(prm, 1, vel[4], vel[5], vel[6], vel[7], vel[10], vel[11])
     g = prm["loop_gain"]
     dv = remainder_k(g[0, 0], g[0, 1], lag[6], lag[2], lag[7], vel[0], vel[1], vel[2], vel[3], vel[8], vel[9])
     dw = remainder_k(g[1, 0], g[1, 1], lag[11], lag[5], lag[12], vel[4], vel[5], vel[6], vel[7], vel[10], vel[11])
-    return vm, wm, dv, dw
+    e = prm["loop_disturbance"]
+    return disturbed_k(vm, wm, dv, dw, e[0], e[1], prm["frame_period"])
 
 
 class Carried(NamedTuple):

@@ -468,6 +468,7 @@ def make_loop_params(
     cbf_alpha: float | Array = rec.LOOP_DEFAULTS.cbf_alpha,
     drift_bound: Array | float = 0.0,
     velocity_lag: Array | float = 0.0, velocity_loop: VelocityLoop | None = None, plant_loop: Array | str = "worst",
+    plant_offset: Array | None = None,
     leader_speed: float | Array | None = None,
     leader_motion: rec.LeaderMotion = rec.LeaderMotion(),
     noise_bound_px: float | Array | None = None,
@@ -498,6 +499,7 @@ def make_loop_params(
     P.latency = int(latency_frames)
     _baseline_fields(P, sd_threshold, sd_beta, cbf_alpha, drift_bound)
     _loop_fields(P, velocity_lag, velocity_loop, plant_loop)
+    _offset_field(P, velocity_loop, plant_loop, plant_offset)
     _leader_fields(P, leader_speed, leader_motion)
     _certified_fields(P, focal, noise_bound_px, noise_px, quantize)
     return P
@@ -566,6 +568,7 @@ def _loop_fields(P: np.recarray, velocity_lag, velocity_loop: VelocityLoop | Non
         if not (np.isfinite(lag) & (lag >= 0)).all():
             raise ValueError("velocity_lag must be finite and >= 0 (s)")
         P.loop_gain, P.loop_dead_time, P.loop_tau = 1.0, 0.0, np.stack([lag, lag], -1)
+        P.loop_disturbance = 0.0
         exact = np.stack([np.ones_like(lag), np.zeros_like(lag), lag], -1)
         member = exact if isinstance(plant_loop, str) else np.asarray(plant_loop, float)
     else:
@@ -574,6 +577,7 @@ def _loop_fields(P: np.recarray, velocity_lag, velocity_loop: VelocityLoop | Non
             raise ValueError(f"velocity_loop.dead_time: the longest dead time must be below a frame period "
                              f"({float(T.min()):g} s), got {d[:, 1].max():g} s")
         P.loop_gain, P.loop_dead_time, P.loop_tau = g, d, tau
+        P.loop_disturbance = np.asarray(velocity_loop.disturbance, float)
         member = velocity_loop.member(plant_loop) if isinstance(plant_loop, str) else np.asarray(plant_loop, float)
     member = np.broadcast_to(member, shape + (2, 3))
     if not (np.isfinite(member).all() and (member[..., 0] > 0).all() and (member[..., 1:] >= 0).all()):
@@ -581,6 +585,19 @@ def _loop_fields(P: np.recarray, velocity_lag, velocity_loop: VelocityLoop | Non
     if (member[..., 1] >= T).any():
         raise ValueError("plant_loop: the dead time must be below a frame period")
     P.plant_loop = member
+
+
+def _offset_field(P: np.recarray, velocity_loop: VelocityLoop | None, plant_loop, plant_offset) -> None:
+    """(V1')'s disturbance the kinematic plant adds (``plant_offset`` (..., 2), else the named member's
+    :meth:`VelocityLoop.offset`, else none), checked: within the declared ``disturbance``."""
+    delta = np.zeros(2) if velocity_loop is None else np.asarray(velocity_loop.disturbance, float)
+    if plant_offset is None:
+        plant_offset = (velocity_loop.offset(plant_loop) if velocity_loop is not None and isinstance(plant_loop, str)
+                        and plant_loop != "random" else np.zeros(2))
+    off = np.broadcast_to(np.asarray(plant_offset, float), P.shape + (2,))
+    if not (np.isfinite(off).all() and (np.abs(off) <= delta).all()):
+        raise ValueError(f"plant_offset: must be finite and within the declared disturbance {delta.tolist()}")
+    P.plant_offset = off
 
 
 def _certified_fields(P: np.recarray, focal, noise_bound_px, noise_px, quantize) -> None:

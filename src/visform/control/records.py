@@ -182,6 +182,7 @@ PARAMS = np.dtype([
     ("loop_gain", "f8", (2, 2)),  # steady gain
     ("loop_dead_time", "f8", (2, 2)),  # dead time, s (below a frame period)
     ("loop_tau", "f8", (2, 2)),  # time constant of the first-order lag, s (0: none)
+    ("loop_disturbance", *_F2),  # (V1'): the velocity within this of a member's, (m/s, rad/s)
     ("leader_speed", "f8"),  # bound on the leader's speed, m/s
     ("leader_accel", "f8"),  # bound on the leader's acceleration, m/s^2 (inf: none; control/leader.py)
     ("leader_turn_rate", "f8"),  # bound on the leader's turn rate, rad/s (inf: none)
@@ -191,6 +192,7 @@ PARAMS = np.dtype([
     # the simulator's kinematic plant, read by no law: the member of the velocity loop it runs, [channel, (gain,
     # dead time s, tau s)] ([sim] velocity_loop_member)
     ("plant_loop", "f8", (2, 3)),
+    ("plant_offset", *_F2),  # and (V1')'s disturbance it adds to the member's velocity, constant (m/s, rad/s)
 ], align=True)
 
 

@@ -7,7 +7,12 @@ with a steady gain and a dead time,
 
 and the user declares intervals, ``g in [g_lo, g_hi]`` (> 0), ``d in [d_lo, d_hi]`` (``d_hi`` below a frame
 period: over a frame the delayed command is this frame's or the previous one's), ``tau in [tau_lo, tau_hi]``.
-``velocity_lag_s = [a, b]`` is the member ``g = 1, d = 0, tau = a`` (``b``) alone.
+``velocity_lag_s = [a, b]`` is the member ``g = 1, d = 0, tau = a`` (``b``) alone. A real loop is not exactly
+first order (MuJoCo's wheels chatter on contact): the robot's velocity is within a declared ``delta`` of a member's,
+
+    u_r(t) = u_a(t) + e(t),   |e(t)| <= delta,   u_a a member's response (V1)                          (V1')
+
+(``disturbance = [delta_v, delta_omega]``, 0 by default); :func:`disturbed_k` adds it to (C2)'s bounds.
 
 The certified law's enclosure (C2) takes a *nominal* member for its linear term and bounds the rest:
 
@@ -114,6 +119,20 @@ def remainder_k(g_lo: float, g_hi: float, kg: float, ph: float, kd: float, u_lo:
 
 
 @kernel
+def disturbed_k(vm: float, wm: float, dv: float, dw: float, delta_v: float, delta_w: float,
+                T: float) -> tuple[float, float, float, float]:
+    """(V1')'s bounds over a frame of ``T``: the speeds ``vm + delta_v``, ``wm + delta_w`` and the remainders (V2)
+    ``dv + delta_v T``, ``dw + delta_w T`` (``|int_0^t e| <= delta t <= delta T``). (V3) carries the member's
+    velocity ``u_a``, not ``u_r``: the disturbance never accumulates from frame to frame. ``delta = 0``: the same
+    bits."""
+    if delta_v > 0:
+        vm, dv = vm + delta_v, dv + delta_v * T
+    if delta_w > 0:
+        wm, dw = wm + delta_w, dw + delta_w * T
+    return vm, wm, dv, dw
+
+
+@kernel
 def end_range_k(g_lo: float, g_hi: float, e_lo: float, e_hi: float, th: float, a_lo: float, a_hi: float,
                 u_lo: float, u_hi: float, p_lo: float, p_hi: float) -> tuple[float, float]:
     """(V3) the range of the velocity at a frame's end over every member, from a start velocity in ``[a_lo, a_hi]``,
@@ -136,13 +155,18 @@ Interval = tuple[float, float]
 @dataclass(frozen=True)
 class VelocityLoop:
     """The declared interval model (V1), per channel ``(v, omega)``: ``gain``, ``dead_time`` (s) and ``tau`` (s),
-    each a pair of ``(lo, hi)`` intervals. :meth:`exact_lag` is the old ``velocity_lag_s``."""
+    each a pair of ``(lo, hi)`` intervals, and (V1')'s ``disturbance`` (m/s, rad/s). :meth:`exact_lag` is the old
+    ``velocity_lag_s``."""
 
     gain: tuple[Interval, Interval] = ((1.0, 1.0), (1.0, 1.0))
     dead_time: tuple[Interval, Interval] = ((0.0, 0.0), (0.0, 0.0))
     tau: tuple[Interval, Interval] = ((0.0, 0.0), (0.0, 0.0))
+    disturbance: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self):
+        for c, x in enumerate(self.disturbance):
+            if not (math.isfinite(x) and x >= 0):
+                raise ValueError(f"velocity_loop.disturbance[{c}]: must be finite and >= 0, got {x}")
         for name in ("gain", "dead_time", "tau"):
             for c, (lo, hi) in enumerate(getattr(self, name)):
                 if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
@@ -175,6 +199,21 @@ class VelocityLoop:
             return np.stack([rng.uniform(x[:, 0], x[:, 1]) for x in (g, d, tau)], -1)
         raise ValueError(f"velocity_loop_member: {which!r} is not one of {', '.join(MEMBERS)} (or explicit numbers)")
 
+    def offset(self, which: str, rng: np.random.Generator | None = None) -> np.ndarray:
+        """(V1')'s disturbance the kinematic plant adds to the member's velocity, (2,) constant over a run (one
+        admissible ``e(t)``): ``"nominal"`` none, ``"worst"`` ``-delta`` (slower than the member, turning right of
+        it), ``"random"`` uniform in ``[-delta, delta]`` (``rng`` needed; nothing drawn where ``delta = 0``)."""
+        delta = np.asarray(self.disturbance, float)
+        if which == "nominal" or not delta.any():
+            return np.zeros(2)
+        if which == "worst":
+            return -delta
+        if which == "random":
+            if rng is None:
+                raise ValueError("a random offset needs a Generator")
+            return rng.uniform(-delta, delta)
+        raise ValueError(f"velocity_loop_member: {which!r} is not one of {', '.join(MEMBERS)} (or explicit numbers)")
+
     def contains(self, member: np.ndarray) -> bool:
         """Whether the (2, 3) member lies in the interval."""
         m = np.asarray(member, float)
@@ -182,9 +221,13 @@ class VelocityLoop:
 
     def as_toml(self) -> dict:
         """The ``[limits] velocity_loop`` table of this model."""
-        return {"gain": [list(x) for x in self.gain], "dead_time_s": [list(x) for x in self.dead_time],
-                "tau_s": [list(x) for x in self.tau]}
+        d = {"gain": [list(x) for x in self.gain], "dead_time_s": [list(x) for x in self.dead_time],
+             "tau_s": [list(x) for x in self.tau]}
+        if any(self.disturbance):
+            d["disturbance"] = list(self.disturbance)
+        return d
 
 
-__all__ = ["GAP_ARGMAX", "MEMBERS", "VelocityLoop", "end_range_k", "gap_of_b_k", "gap_sup_k", "lag_b_k", "lag_gap_k",
+__all__ = ["GAP_ARGMAX", "MEMBERS", "VelocityLoop", "disturbed_k", "end_range_k", "gap_of_b_k", "gap_sup_k", "lag_b_k",
+           "lag_gap_k",
            "loop_split_k", "remainder_k"]

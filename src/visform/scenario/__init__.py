@@ -7,6 +7,7 @@ geometry, Assumptions 2 and 3, and names the field of every problem. ``--set`` k
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -29,13 +30,14 @@ from visform.scenario.schema import (
     plain_name,
     validate,
 )
+from visform.sim.plant import plant_kind
 
 __all__ = [
     "MAX_SAMPLES", "CameraConfig", "ControllerConfig", "ControllerOverride", "LimitsConfig", "MeasurementConfig",
     "OverrideError", "RobotConfig", "Scenario", "ScenarioError", "ScenarioFile", "SimConfig", "apply_overrides",
     "check", "did_you_mean", "from_dict", "get_key", "key_path", "load", "loads", "parse_value", "plain_name",
     "read_text", "set_key", "start_problems", "start_visible", "toml_value", "validate", "warnings",
-    "with_overrides",
+    "with_overrides", "with_plant_loop",
 ]
 
 
@@ -69,8 +71,37 @@ def loads(text: str, overrides: list[str] | None = None) -> Scenario:
 
 
 def from_dict(data: dict[str, Any], *, start: bool = True) -> Scenario:
-    """Validate a scenario given as a dict (the parsed TOML); ``start`` as in :func:`check`."""
-    return check(validate(data), start=start)
+    """Validate a scenario given as a dict (the parsed TOML); ``start`` as in :func:`check`. On MuJoCo's plant
+    without a declared velocity loop: :func:`with_plant_loop`."""
+    return with_plant_loop(check(validate(data), start=start), start=start)
+
+
+def with_plant_loop(s: Scenario, *, start: bool = True) -> Scenario:
+    """``s`` on MuJoCo's plant with neither ``limits.velocity_loop`` nor ``limits.velocity_lag_s``: ``s`` with the
+    interval model ``visform identify`` fits to that plant (:func:`visform.sim.identify.mujoco_fits`, docs/certified.md
+    section 7) as its ``[limits] velocity_loop``, and ``identified_loop`` set (``check``'s warnings say so). Identified
+    once per process for a plant (the limits, the frame rate, the ball and the robots' heights); without the mujoco
+    extra, ``s`` itself (the run then says which extra to install)."""
+    lim = s.spec.limits
+    if (lim.velocity_loop is not None or lim.velocity_lag_s is not None
+            or plant_kind(s.spec.sim.plant, s.spec.measurement.source) != "mujoco"):
+        return s
+    try:
+        import mujoco  # noqa: F401
+    except ImportError:
+        return s
+    key = (lim.model_dump_json(), s.spec.sim.frame_rate_hz, s.spec.measurement.ball_radius,
+           tuple(float(h) for h in s.formation.height), len(s.formation.names))
+    if key not in _IDENTIFIED:
+        from visform.sim.identify import interval_of, mujoco_fits
+
+        _IDENTIFIED[key] = interval_of(mujoco_fits(s))
+    d = s.spec.model_dump(mode="json", exclude_none=True)
+    d.setdefault("limits", {})["velocity_loop"] = _IDENTIFIED[key].as_toml()
+    return replace(check(validate(d), start=start), identified_loop=True)
+
+
+_IDENTIFIED: dict[tuple, Any] = {}  # with_plant_loop's models, per plant
 
 
 def with_overrides(s: Scenario, **controller: Any) -> Scenario:

@@ -380,6 +380,12 @@ def warnings(s: Scenario) -> Problems:
         if spec.measurement.source in ("rendered", "mujoco"):
             out += _disc_cut(s)
         out += _leader_motion(s)
+        if s.identified_loop:
+            vl = s.spec.limits.velocity_loop
+            out.append(("limits.velocity_loop", "none declared on MuJoCo's plant: the interval model "
+                        f"`visform identify` fits to it is used (gain {vl.gain}, dead_time_s {vl.dead_time_s}, "
+                        f"tau_s {vl.tau_s}, disturbance {vl.disturbance}); paste `visform identify SCENARIO`'s table to fix it"
+                        if vl is not None else "none declared on MuJoCo's plant"))
     return out
 
 

@@ -16,6 +16,7 @@ from visform.formation import Formation
 from visform.scenario.schema import ControllerConfig, ScenarioFile
 from visform.vision.scene import SceneConfig
 
+OFFSET_KEY = 87  # and its (V1') offset from SeedSequence(sim.seed, spawn_key + [OFFSET_KEY])
 MEMBER_KEY = 86  # a "random" velocity-loop member draws from SeedSequence(sim.seed, spawn_key + [MEMBER_KEY])
 
 
@@ -28,6 +29,8 @@ class Scenario:
     poses0: np.ndarray  # (N, 3)
     lam_hat0: np.ndarray  # (F,)
     controllers: tuple[ControllerConfig, ...]  # resolved, per follower
+    # [limits] velocity_loop identified from MuJoCo's plant, not declared (visform.scenario.with_plant_loop)
+    identified_loop: bool = False
 
     @property
     def name(self) -> str:
@@ -125,6 +128,7 @@ class Scenario:
             drift_bound=np.array([c.drift_bound_px_s for c in cs]) / fm.camera.focal,
             velocity_loop=lim.loop(),
             plant_loop=self.plant_loop(),
+            plant_offset=self.plant_offset(),
             leader_speed=self.leader_speed(),
             leader_motion=self.leader_motion(),
             noise_bound_px=self.noise_bound_px(),
@@ -140,6 +144,17 @@ class Scenario:
             return np.broadcast_to(np.array(which.array(), float), (F, 2, 3)).copy()
         rng = np.random.default_rng(np.random.SeedSequence(sim.seed, spawn_key=(*sim.spawn_key, MEMBER_KEY)))
         return np.stack([loop.member(which, rng) for _ in range(F)])
+
+    def plant_offset(self) -> np.ndarray:
+        """(F, 2) (V1')'s disturbance each follower's kinematic plant adds to its member's velocity
+        (:meth:`visform.control.velocity_loop.VelocityLoop.offset` of ``[sim] velocity_loop_member``; explicit
+        numbers: none; "random": uniform per follower from ``SeedSequence(seed, spawn_key + [OFFSET_KEY])``)."""
+        sim, F = self.spec.sim, len(self.formation.followers)
+        which, loop = sim.velocity_loop_member, self.spec.limits.loop()
+        if not isinstance(which, str):
+            return np.zeros((F, 2))
+        rng = np.random.default_rng(np.random.SeedSequence(sim.seed, spawn_key=(*sim.spawn_key, OFFSET_KEY)))
+        return np.stack([loop.offset(which, rng) for _ in range(F)])
 
     def scene(self):
         """What the rendered and MuJoCo cameras see besides the formation (:class:`visform.vision.scene.SceneConfig`:

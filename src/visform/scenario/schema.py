@@ -137,6 +137,8 @@ class VelocityLoopConfig(_Model):
     gain: IntervalPair = ((1.0, 1.0), (1.0, 1.0))
     dead_time_s: IntervalPair = ((0.0, 0.0), (0.0, 0.0))
     tau_s: IntervalPair = ((0.0, 0.0), (0.0, 0.0))
+    # (V1'): the robot's velocity within this of a member's, [m/s, rad/s] (the chatter of a real loop)
+    disturbance: Annotated[tuple[NonNeg, NonNeg], Strict(False)] = (0.0, 0.0)
 
     @model_validator(mode="after")
     def _intervals(self) -> VelocityLoopConfig:
@@ -149,7 +151,7 @@ class VelocityLoopConfig(_Model):
         return self
 
     def model(self) -> VelocityLoop:
-        return VelocityLoop(self.gain, self.dead_time_s, self.tau_s)
+        return VelocityLoop(self.gain, self.dead_time_s, self.tau_s, self.disturbance)
 
 
 class LimitsConfig(_Model):

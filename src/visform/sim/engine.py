@@ -230,13 +230,14 @@ def lagged_move_k(prm, fol, poses, heading, trig, u, ua, um, dq, dt: float) -> N
     time, time constant) of its interval (V1), from its held command ``u``; ``ua`` (N, 2) the velocities (updated),
     ``um`` scratch, ``dq`` (N, :data:`N_DELAY`) the dead time's state (the held command, the one before it, the time
     since each channel's changed; a command that changes is seen at the piece it first appears in). Each substep
-    moves on the arc of the substep's exact mean velocity (:func:`loop_piece_k`). With no lag, dead time or gain
+    moves on the arc of the substep's exact mean velocity (:func:`loop_piece_k`) plus the record's ``plant_offset``
+    ((V1')'s disturbance; ``ua`` stays the member's). With no offset, lag, dead time or gain
     other than 1 anywhere: :func:`move_k` on ``u`` itself."""
     lagged = False
     for j in range(fol.shape[0]):
-        m = prm[j]["plant_loop"]
+        m, off = prm[j]["plant_loop"], prm[j]["plant_offset"]
         for c in range(2):
-            lagged = lagged or m[c, 2] > 0 or m[c, 1] > 0 or m[c, 0] != 1.0
+            lagged = lagged or m[c, 2] > 0 or m[c, 1] > 0 or m[c, 0] != 1.0 or off[c] != 0.0
     if not lagged:
         move_k(poses, heading, trig, u, dt)
         for j in range(fol.shape[0]):
@@ -254,10 +255,11 @@ def lagged_move_k(prm, fol, poses, heading, trig, u, ua, um, dq, dt: float) -> N
     for _ in range(n):
         for j in range(fol.shape[0]):
             f = fol[j]
-            m = prm[j]["plant_loop"]
+            m, off = prm[j]["plant_loop"], prm[j]["plant_offset"]
             for c in range(2):
                 um[f, c], ua[f, c] = loop_piece_k(h, m[c, 0], m[c, 1], m[c, 2], u[f, c], dq[f, 2 + c], dq[f, 4 + c],
                                                   ua[f, c])
+                um[f, c] += off[c]  # (V1'): the robot's velocity within delta of the member's
                 dq[f, 4 + c] += h
         move_k(poses, heading, trig, um, h)
 

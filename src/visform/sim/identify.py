@@ -9,7 +9,7 @@ scenario given a step in ``v`` or ``omega`` from rest, its chassis velocity meas
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.optimize import curve_fit
@@ -52,28 +52,32 @@ def fit_first_order_lag(t: Array, y: Array, step: float) -> LagFit:
 
 
 def mujoco_step_response(scenario, follower: int = 0, v: float = 0.0, omega: float = 0.0, duration: float = 1.0,
-                         dt: float = 0.004) -> tuple[Array, Array, Array]:
-    """The follower's chassis velocity ``(t, v, omega)`` after a step command ``(v, omega)`` from rest, every
-    other robot at rest, on the MuJoCo plant of ``scenario`` (its start poses and ball)."""
+                         dt: float = 0.004, base: tuple[float, float] = (0.0, 0.0),
+                         settle: float = 0.0) -> tuple[Array, Array, Array]:
+    """The follower's chassis velocity ``(t, v, omega)`` after a step command ``(v, omega)``, every other robot at
+    rest, on the MuJoCo plant of ``scenario`` (its start poses and ball): from rest, or with ``base`` held for
+    ``settle`` s first (logged at ``t < 0``; the step then goes from ``base`` to ``base + (v, omega)`` at 0)."""
     from visform.sim.mujoco_plant import MujocoPlant
 
     fm = scenario.formation
     plant = MujocoPlant(fm, scenario.poses0, scenario.spec.measurement.ball_radius, scene=scenario.scene())
     f = int(fm.followers[follower])
     u = np.zeros((len(fm.names), 2))
-    u[f] = v, omega
-    n = int(round(duration / dt))
-    poses = [plant.poses()[f]]
-    for _ in range(n):
+    u[f] = base
+    m, n = int(round(settle / dt)), int(round(duration / dt))
+    poses = [plant.poses()[f].copy()]
+    for i in range(m + n):
+        if i == m:
+            u[f] = base[0] + v, base[1] + omega
         plant.advance(u, dt)
-        poses.append(plant.poses()[f])
+        poses.append(plant.poses()[f].copy())
     P = np.array(poses)
     d = np.diff(P, axis=0)
     th = np.unwrap(P[:, 2])
     turn = np.diff(th) / dt
     mid = th[:-1] + 0.5 * turn * dt  # the heading half-way through each step
     speed = (d[:, 0] * np.cos(mid) + d[:, 1] * np.sin(mid)) / dt
-    t = (np.arange(n) + 0.5) * dt
+    t = (np.arange(-m, n) + 0.5) * dt
     return t, speed, turn
 
 
@@ -119,6 +123,8 @@ class StepFit:
     rms: float  # the residual, per unit of the step
     se: tuple[float, float, float]  # standard errors of gain, dead time, tau
     dt: float = 0.0  # the log's sample period (median), s
+    peak: float = 0.0  # the largest residual, in the response's units (m/s, rad/s): (V1')'s disturbance seen
+    base: float = 0.0  # the command the step started from (a cruise; 0: from rest)
 
 
 CSV_COLUMNS = ("t", "v_cmd", "omega_cmd", "v", "omega")
@@ -156,7 +162,7 @@ def fit_step(t: Array, y: Array, step: float, channel: int = 0) -> StepFit:
     res = y - model(t, gain, delay, tau)
     return StepFit(channel, float(step), float(gain), float(delay), float(tau),
                    float(np.sqrt(np.mean(res**2)) / abs(step)), (float(se[0]), float(se[1]), float(se[2])),
-                   float(np.median(np.diff(t))) if t.size > 1 else 0.0)
+                   float(np.median(np.diff(t))) if t.size > 1 else 0.0, float(np.abs(res).max()))
 
 
 def step_fits(log: StepLog, min_step: float = 1e-6) -> list[StepFit]:
@@ -182,27 +188,47 @@ def step_fits(log: StepLog, min_step: float = 1e-6) -> list[StepFit]:
     return fits
 
 
+DISTURBANCE_MARGIN = 1.5  # (V1')'s disturbance: this times the largest residual of the steps' own fits
+
+
 def interval_of(fits: list[StepFit], sigmas: float = 3.0):
     """The interval model (:class:`visform.control.velocity_loop.VelocityLoop`): per channel the hull over the
     steps' fits, each widened by ``sigmas`` standard errors (which scale with the fit's residual) and by the
     model's own error: the relative residual times the gain and the time constant, half a sample period on the dead
     time (the dead time's kink makes the standard errors alone too small: measured on synthetic logs, the truth
     fell outside 3 of them once in about 18 logs). A channel without a step is the ideal loop. Gains kept > 0, dead
-    times and time constants >= 0."""
+    times and time constants >= 0.
+
+    (V1')'s disturbance: each step's response is its own fit's member (inside the hull) plus its residual, so
+    ``delta`` is the largest residual of the channel's fits (absolute: a plant's chatter does not scale with the
+    step), times :data:`DISTURBANCE_MARGIN` for inputs the log does not hold (:func:`plant_check` tries held-out
+    steps)."""
     from visform.control.velocity_loop import VelocityLoop
 
     names = ("gain", "dead_time", "tau")
     ideal = {"gain": (1.0, 1.0), "dead_time": (0.0, 0.0), "tau": (0.0, 0.0)}
     per = {k: [ideal[k], ideal[k]] for k in names}  # [channel] intervals of each parameter
+    delta = [0.0, 0.0]
     for c in range(2):
         mine = [f for f in fits if f.channel == c]
+        delta[c] = DISTURBANCE_MARGIN * max((f.peak for f in mine), default=0.0)
         for k, name in enumerate(names):
             if mine:
-                lo = min(getattr(f, name) - sigmas * f.se[k] - _model_error(f, k) for f in mine)
-                hi = max(getattr(f, name) + sigmas * f.se[k] + _model_error(f, k) for f in mine)
+                lo = min(getattr(f, name) - sigmas * _se(f, k) - _model_error(f, k) for f in mine)
+                hi = max(getattr(f, name) + sigmas * _se(f, k) + _model_error(f, k) for f in mine)
                 per[name][c] = (max(lo, 1e-3 if k == 0 else 0.0), hi)
     g, d, tau = per["gain"], per["dead_time"], per["tau"]
-    return VelocityLoop(gain=(g[0], g[1]), dead_time=(d[0], d[1]), tau=(tau[0], tau[1]))
+    return VelocityLoop(gain=(g[0], g[1]), dead_time=(d[0], d[1]), tau=(tau[0], tau[1]),
+                        disturbance=(delta[0], delta[1]))
+
+
+def _se(f: StepFit, k: int) -> float:
+    """A fit's standard error of parameter ``k``, at most a tenth of the gain, a sample period of dead time and the
+    larger of the time constant and a sample period: a step whose lag is below a sample (a reversal through zero
+    on MuJoCo) leaves the dead time and the lag unidentifiable apart, and scipy's covariance then says hundreds of
+    seconds."""
+    cap = (0.1 * f.gain, f.dt, max(f.tau, f.dt))[k]
+    return min(f.se[k], cap) if math.isfinite(f.se[k]) else cap
 
 
 def _model_error(f: StepFit, k: int) -> float:
@@ -223,16 +249,37 @@ def largest_steps(scenario) -> tuple[float, float]:
     return tops[0], tops[1]
 
 
-def mujoco_fits(scenario, follower: int = 0, shares=(0.25, 0.5, 1.0)) -> list[StepFit]:
-    """The MuJoCo plant's step responses from rest (``shares`` of :func:`largest_steps`,
-    :func:`mujoco_step_response`), fitted."""
-    tops = largest_steps(scenario)
+#: the steps :func:`mujoco_fits` fits: (share of :func:`largest_steps`, cruise as a share of the speed limit); from a
+#: cruise the loop is faster than from rest (no breakaway dead time) and overshoots, so both are in the hull
+FITTED = ((0.25, 0.0), (0.5, 0.0), (1.0, 0.0), (1.0, 0.5), (-1.0, 0.5))
+CRUISE_SETTLE_S = 0.5  # a cruise is held this long before its step (MuJoCo's loop settles in about 0.1 s)
+
+
+def cruise_step(scenario, follower: int, c: int, share: float,
+                cruise: float) -> tuple[Array, Array, float, float, Array]:
+    """One step of channel ``c`` on the MuJoCo plant (:func:`mujoco_step_response`): ``share`` of
+    :func:`largest_steps` from a cruise at ``cruise`` of the speed limit (0: from rest): ``(t, y, step, u0, before)``,
+    ``t`` from the step, ``y`` the channel's velocity after it, ``u0`` the cruise's command, ``before`` the velocity
+    over the :data:`SETTLE_S` before the step (empty from rest)."""
+    lim = scenario.spec.limits
+    step = share * largest_steps(scenario)[c]
+    base = [0.0, 0.0]
+    base[c] = cruise * ((lim.v_max or 0.5), (lim.omega_max or 1.5))[c]
+    t, sp, tu = mujoco_step_response(scenario, follower, **{("v", "omega")[c]: step}, base=(base[0], base[1]),
+                                     settle=CRUISE_SETTLE_S if cruise else 0.0)
+    after = t >= 0
+    return t[after], (sp, tu)[c][after], step, base[c], (sp, tu)[c][(t < 0) & (t >= -SETTLE_S)]
+
+
+def mujoco_fits(scenario, follower: int = 0, steps=FITTED) -> list[StepFit]:
+    """The MuJoCo plant's step responses (``steps``: :data:`FITTED`, :func:`cruise_step`), fitted from the level
+    before each step (the mean over :data:`SETTLE_S`)."""
     fits = []
-    for c, name in enumerate(("v", "omega")):
-        for share in shares:
-            step = share * tops[c]
-            t, sp, tu = mujoco_step_response(scenario, follower, **{name: step})
-            fits.append(fit_step(t, (sp, tu)[c], step, c))
+    for c in range(2):
+        for share, cruise in steps:
+            t, y, step, u0, before = cruise_step(scenario, follower, c, share, cruise)
+            fit = fit_step(t, y - (float(before.mean()) if before.size else 0.0), step, c)
+            fits.append(replace(fit, base=u0))
     return fits
 
 
@@ -240,13 +287,17 @@ def loop_toml(loop, fits: list[StepFit], sigmas: float) -> str:
     """The ``[limits]`` table to paste, with the steps it comes from as comments."""
     rnd = lambda pair: [round(float(pair[0]), 4), round(float(pair[1]), 4)]  # noqa: E731
     lines = [f"# identified from {len(fits)} steps: the hull of the per-step fits, widened by {sigmas:g} standard "
-             "errors and the fits' residuals"]
+             f"errors and the fits' residuals; disturbance {DISTURBANCE_MARGIN:g} x the largest residual"]
     for f in fits:
-        lines.append(f"#   {'v' if f.channel == 0 else 'omega'} step {f.step:+.3g}: gain {f.gain:.3f}, dead time "
-                     f"{1e3 * f.dead_time:.1f} ms, tau {1e3 * f.tau:.1f} ms, residual {100 * f.rms:.1f} % rms")
+        start = f" from {f.base:g}" if f.base else ""
+        lines.append(f"#   {'v' if f.channel == 0 else 'omega'} step {f.step:+.3g}{start}: gain {f.gain:.3f}, "
+                     f"dead time {1e3 * f.dead_time:.1f} ms, tau {1e3 * f.tau:.1f} ms, residual {100 * f.rms:.1f} "
+                     f"% rms, largest {f.peak:.2g}")
+    up = lambda x: float(f"{x:.2g}") if x == 0 or float(f"{x:.2g}") >= x else float(f"{x * 1.05:.2g}")  # noqa: E731
     table = (f"gain = [{rnd(loop.gain[0])}, {rnd(loop.gain[1])}], "
              f"dead_time_s = [{rnd(loop.dead_time[0])}, {rnd(loop.dead_time[1])}], "
-             f"tau_s = [{rnd(loop.tau[0])}, {rnd(loop.tau[1])}]")
+             f"tau_s = [{rnd(loop.tau[0])}, {rnd(loop.tau[1])}], "
+             f"disturbance = [{up(loop.disturbance[0])}, {up(loop.disturbance[1])}]")
     return "\n".join([*lines, "[limits]", f"velocity_loop = {{ {table} }}", ""])
 
 
@@ -263,31 +314,44 @@ def envelope(t: Array, step: float, gain, dead_time, tau) -> tuple[Array, Array]
     return np.minimum(slow, fast), np.maximum(slow, fast)
 
 
+HELD_OUT = ((0.75, 0.0), (-0.75, 0.75), (0.5, 0.25))  # plant_check's steps, none of FITTED (as FITTED's pairs)
+
+
 def plant_check(scenario, follower: int = 0) -> list[str]:
     """The MuJoCo plant against the velocity loop the scenario declares (``limits.velocity_lag_s`` or
-    ``limits.velocity_loop``): step responses in ``v`` and ``omega`` (half of :func:`largest_steps`) from rest;
-    where they leave the declared model's band of responses (:func:`envelope`), one line each (empty: none)."""
+    ``limits.velocity_loop``) on steps :func:`mujoco_fits` does not fit (:data:`HELD_OUT`): from rest, 3/4 of
+    :func:`largest_steps`, and the whole of it from a cruise at half the speed limit (measured from the level
+    the cruise is reached). Where a response leaves the declared model's band of responses (:func:`envelope`, from
+    the cruise the members' levels ``g u0`` added, widened by (V1')'s disturbance) by more than
+    :data:`PLANT_TOLERANCE` of the step, one line each (empty: none)."""
     lim = scenario.spec.limits
     key = "limits.velocity_loop" if lim.velocity_loop is not None else "limits.velocity_lag_s"
-    g, d, tau = lim.loop().arrays()
+    loop = lim.loop()
+    g, d, tau = loop.arrays()
     problems = []
-    tops = largest_steps(scenario)
-    for c, (name, step) in enumerate((("v", 0.5 * tops[0]), ("omega", 0.5 * tops[1]))):
-        t, sp, tu = mujoco_step_response(scenario, follower, **{name: step})
-        y = (sp, tu)[c]
-        lo, hi = envelope(t, step, g[c], d[c], tau[c])
-        worst = float(np.maximum(lo - y, y - hi).max() / abs(step))
-        if worst > PLANT_TOLERANCE:
-            fit = fit_step(t, y, step, c)
-            problems.append(
-                f"{key}: MuJoCo's {name} step response leaves the declared model (gain {g[c].tolist()}, dead time "
-                f"{d[c].tolist()} s, tau {tau[c].tolist()} s) by up to {100 * worst:.0f} % of the step; its best fit: "
-                f"tau = {fit.tau:.3g} s, gain {fit.gain:.3f}, dead time {1e3 * fit.dead_time:.0f} ms, residual "
-                f"{100 * fit.rms:.0f} % rms (visform identify gives an interval model)")
+    for c, name in enumerate(("v", "omega")):
+        for share, cruise in HELD_OUT:
+            t, y, step, u0, _ = cruise_step(scenario, follower, c, share, cruise)
+            # a member from the cruise: g u0 plus its step response; the band over the gains, and (V1')'s
+            # disturbance
+            lo, hi = envelope(t, step, g[c], d[c], tau[c])
+            lo, hi = lo + min(g[c, 0] * u0, g[c, 1] * u0), hi + max(g[c, 0] * u0, g[c, 1] * u0)
+            widen = loop.disturbance[c]
+            worst = float(np.maximum(lo - widen - y, y - hi - widen).max() / abs(step))
+            if worst > PLANT_TOLERANCE:
+                fit = fit_step(t, y - (g[c].mean() * u0), step, c)
+                where = f"from a cruise at {u0:g}" if cruise else "from rest"
+                problems.append(
+                    f"{key}: MuJoCo's {name} step response ({step:+.3g} {where}) leaves the declared model (gain "
+                    f"{g[c].tolist()}, dead time {d[c].tolist()} s, tau {tau[c].tolist()} s, disturbance "
+                    f"{loop.disturbance[c]:g}) by up to {100 * worst:.0f} % of the step; its best fit: tau = "
+                    f"{fit.tau:.3g} s, gain {fit.gain:.3f}, dead time {1e3 * fit.dead_time:.0f} ms, residual "
+                    f"{100 * fit.rms:.0f} % rms (visform identify gives an interval model)")
     return problems
 
 
 __all__ = ["CSV_COLUMNS", "LagFit", "StepFit", "StepLog", "declared_mean", "envelope", "fit_first_order_lag",
            "fit_step",
-           "interval_of", "lag_response", "largest_steps", "loop_toml", "mujoco_fits", "mujoco_step_response",
+           "cruise_step", "interval_of", "lag_response", "largest_steps", "loop_toml", "mujoco_fits",
+           "mujoco_step_response",
            "plant_check", "read_csv_log", "step_fits"]
