@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -186,3 +187,50 @@ def test_mujoco_is_stepped_as_a_rate_limited_law_drives_it_and_the_shipped_model
         c = f.channel
         assert g[c, 0] <= f.gain <= g[c, 1] and d[c, 0] <= f.dead_time <= d[c, 1] and tau[c, 0] <= f.tau <= tau[c, 1], f
         assert abs(f.step) <= largest_steps(s)[c] + 1e-12
+
+
+def test_the_disturbance_covers_a_bounded_chatter_on_every_step():
+    """(V1'): a loop whose velocity is a member's plus a bounded chatter ``e`` (a square wave of random period, an
+    amplitude up to 0.01 m/s / 0.03 rad/s, no Gaussian noise). Each step is its fit's member plus the residual, and
+    the fit's member is in the interval; the identified disturbance bounds every residual with the margin, and
+    covers ``|e|`` itself but for what the fit absorbs (at least 70 % of it); it stays within 3x the chatter."""
+    seed = _seed()
+    rng = np.random.default_rng(seed)
+    truth = _truth(rng)
+    t, vc, wc, v, w = _log(rng, truth, noise=0.0)
+    amp = (float(rng.uniform(0.002, 0.01)), float(rng.uniform(0.005, 0.03)))
+    period = rng.uniform(0.01, 0.1, 2)
+    v = v + amp[0] * np.sign(np.sin(2 * math.pi * t / period[0] + 0.3))
+    w = w + amp[1] * np.sign(np.sin(2 * math.pi * t / period[1] + 0.7))
+    fits = idf.step_fits(idf.StepLog(t, vc, wc, t, v, w))
+    loop = idf.interval_of(fits, 3.0)
+    for c in range(2):
+        peaks = [f.peak for f in fits if f.channel == c]
+        msg = f"seed {seed}, channel {c}, amp {amp[c]:g}, peaks {peaks}, delta {loop.disturbance[c]:g}"
+        assert loop.disturbance[c] == pytest.approx(idf.DISTURBANCE_MARGIN * max(peaks)), msg
+        assert 0.7 * amp[c] <= loop.disturbance[c] <= 3.0 * amp[c] + 1e-3, msg
+    t, vc, wc, v, w = _log(rng, truth, noise=0.0)
+    clean = idf.interval_of(idf.step_fits(idf.StepLog(t, vc, wc, t, v, w)), 3.0)
+    assert max(clean.disturbance) < 0.2 * min(amp), (seed, clean.disturbance)  # a first-order loop: next to none
+
+
+def test_a_mujoco_scenario_without_a_declared_loop_gets_the_identified_one():
+    """On MuJoCo's plant a scenario that declares no velocity loop gets the one `visform identify` prints, as if
+    declared; check says so; the plant check (held-out steps) accepts it; the kinematic plant's scenario is left
+    alone. Identified once per plant in a process."""
+    pytest.importorskip("mujoco")
+    base = scn.load("scenarios/mujoco_certified.toml")
+    text = Path("scenarios/mujoco_certified.toml").read_text()
+    line = next(x for x in text.splitlines() if x.startswith("velocity_loop ="))
+    s = scn.loads(text.replace(line, ""))
+    assert s.identified_loop and not base.identified_loop
+    want = idf.interval_of(idf.mujoco_fits(s))
+    got = s.spec.limits.loop()
+    assert got.gain == want.gain and got.tau == want.tau and got.disturbance == want.disturbance
+    assert any(f == "limits.velocity_loop" and "identify" in r for f, r in scn.warnings(s))
+    assert not any(f == "limits.velocity_loop" for f, r in scn.warnings(base))
+    assert idf.plant_check(s) == []
+    kin = scn.loads(text.replace(line, "").replace('source = "mujoco"', 'source = "geometric"'))
+    assert not kin.identified_loop and kin.spec.limits.velocity_loop is None
+    p = np.asarray(s.loop_params())[0]
+    assert p["loop_disturbance"].tolist() == list(want.disturbance)

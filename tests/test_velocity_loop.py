@@ -146,11 +146,14 @@ def test_an_adversary_over_the_member_finds_no_violation():
         assert min(min(corners), res.fun) >= -1e-12, f"seed {seed}, trial {trial}: {res.x}"
 
 
-def _rhs(t, y, lam, g, tau, target, vl_speed, th_rate, th0):
+def _rhs(t, y, lam, g, tau, target, vl_speed, th_rate, th0, dist=None):
     """(23) with each channel's velocity (V1) towards ``g target``: y = [p, q, v_a, w_a] (a channel without a lag
     is ``g target`` itself)."""
     p, q, va, wa = y
     va_, wa_ = (va if tau[0] > 0 else g[0] * target[0]), (wa if tau[1] > 0 else g[1] * target[1])
+    if dist is not None:  # (V1'): the robot's velocity within delta of the member's
+        ev, ew = dist(t)
+        va_, wa_ = va_ + ev, wa_ + ew
     th = th0 + th_rate * t
     f0 = -q * math.sin(th) - p * q * math.cos(th)
     f1 = -q * q * math.cos(th)
@@ -161,7 +164,7 @@ def _rhs(t, y, lam, g, tau, target, vl_speed, th_rate, th0):
     return [dp, dq, dva, dwa]
 
 
-def _frame(y0, lam, member, u, up, leader, ts):
+def _frame(y0, lam, member, u, up, leader, ts, dist=None):
     """One frame of (23) + (V1) by scipy, the dead times' switches as segment boundaries: the feature at ``ts`` and
     the velocities at the frame's end."""
     g, d, tau = member[:, 0], member[:, 1], member[:, 2]
@@ -170,7 +173,7 @@ def _frame(y0, lam, member, u, up, leader, ts):
     for t0, t1 in itertools.pairwise(cuts):
         target = [u[c] if t0 >= d[c] else up[c] for c in range(2)]
         sol = solve_ivp(_rhs, (t0, t1), y, method="Radau", rtol=1e-10, atol=1e-13, dense_output=True,
-                        args=(lam, g, tau, target, *leader))
+                        args=(lam, g, tau, target, *leader, dist))
         for i, t in enumerate(t_all):
             if t0 <= t <= t1:
                 out[i] = sol.sol(t)[:2]
@@ -179,48 +182,57 @@ def _frame(y0, lam, member, u, up, leader, ts):
     return np.array([out[i] for i in range(len(t_all))]), v_end
 
 
-def _loop_records(rng, interval=None):
+def _loop_records(rng, interval=None, delta=(0.0, 0.0), leader_speed=0.4):
     (gv, dv, tv), (gw, dw, tw) = interval or (_random_interval(rng), _random_interval(rng))
     table = (f"{{gain = [[{gv[0]}, {gv[1]}], [{gw[0]}, {gw[1]}]], dead_time_s = [[{dv[0]}, {dv[1]}], [{dw[0]}, "
-             f"{dw[1]}]], tau_s = [[{tv[0]}, {tv[1]}], [{tw[0]}, {tw[1]}]]}}")
+             f"{dw[1]}]], tau_s = [[{tv[0]}, {tv[1]}], [{tw[0]}, {tw[1]}]], disturbance = [{delta[0]}, {delta[1]}]}}")
     s = scn.load(CASE1, ["controller.law=\"certified\"", "controller.height_bounds=[0.25,0.3]",
-                         "bounds.leader_speed=0.4", f"limits.velocity_loop={table}"])
+                         f"bounds.leader_speed={leader_speed}", f"limits.velocity_loop={table}"])
     return np.asarray(s.loop_params())[0]
 
 
-def _check_frame(p, rng, member, msg):
+def _check_frame(p, rng, member, msg, dist=None, half=None, bounds=None) -> float:
     """(C2) and (C1)'s carry of one frame against (23) + (V1) for one member: a random box, command, previous
-    command, start velocity range (and a start velocity in it), 1/h and leader."""
+    command, start velocity range (and a start velocity in it), 1/h and leader; ``dist`` (V1')'s disturbance
+    ``t -> (e_v, e_w)``; ``bounds`` the records whose bounds are checked (default ``p``, which the plant follows).
+    Asserts containment unless ``bounds`` is given; returns the largest excess over the tube (<= 0: contained)."""
     c = p["s_star"] + rng.uniform(-0.05, 0.05, 2)
-    half = rng.uniform(0.0, 0.01, 2)
+    half = rng.uniform(0.0, 0.01, 2) if half is None else half
+    q = p if bounds is None else bounds
     box = np.array([[c[0] - half[0], c[0] + half[0]], [c[1] - half[1], c[1] + half[1]]])
     lim = np.array([p["v_max"], p["omega_max"]])
     u, up = rng.uniform(-lim, lim), rng.uniform(-lim, lim)
     ua = np.sort(rng.uniform(-lim * p["loop_gain"][:, 1], lim * p["loop_gain"][:, 1], (2, 2)), axis=0).T  # [c, lo/hi]
     a0 = rng.uniform(ua[:, 0], ua[:, 1])
-    lag_t = cl.lag_splits_k(p)
+    lag_t = cl.lag_splits_k(q)
     hist, uah = np.array([u]), ua[None].copy()
     vel = cl._frame_ranges(hist, uah, 0, up)
-    vm, wm, dv, dw = cl.speeds_k(p, vel, lag_t)
-    ok, g00, g01, g10, g11, R0, R1 = cl.frame_reach_k(p, box[0, 0], box[0, 1], box[1, 0], box[1, 1], vm, wm, dv, dw,
+    vm, wm, dv, dw = cl.speeds_k(q, vel, lag_t)
+    ok, g00, g01, g10, g11, R0, R1 = cl.frame_reach_k(q, box[0, 0], box[0, 1], box[1, 0], box[1, 1], vm, wm, dv, dw,
                                                       lag_t)
     assert ok, msg
     end = box.copy()
-    assert cl.propagate_box_k(p, end, hist, uah, 0, up, lag_t, cl.prior_u_k(p)), msg
-    end_v = cl.end_ranges_k(p, lag_t, vel)
+    assert cl.propagate_box_k(q, end, hist, uah, 0, up, lag_t, cl.prior_u_k(q)), msg
+    end_v = cl.end_ranges_k(q, lag_t, vel)
     ts = np.linspace(0, T, 11)
+    worst = -math.inf
     for _ in range(3):
         s0 = rng.uniform(box[:, 0], box[:, 1])
         lam = p["h_sign"] * rng.uniform(p["lam_lo"], p["lam_hi"])
         leader = (rng.uniform(0, p["leader_speed"]), rng.uniform(-3, 3), rng.uniform(-math.pi, math.pi))
-        s, v_end = _frame([s0[0], s0[1], a0[0], a0[1]], lam, member, u, up, leader, ts)
+        s, v_end = _frame([s0[0], s0[1], a0[0], a0[1]], lam, member, u, up, leader, ts, dist)
         for i, tt in enumerate(ts):
             lin0 = cl.lin_k(g00, g01, lam, u[0], u[1], a0[0], a0[1], lag_t) * tt / T
             lin1 = cl.lin_k(g10, g11, lam, u[0], u[1], a0[0], a0[1], lag_t) * tt / T
-            assert box[0, 0] + lin0 - R0 - 1e-12 <= s[i, 0] <= box[0, 1] + lin0 + R0 + 1e-12, (msg, tt)
-            assert box[1, 0] + lin1 - R1 - 1e-12 <= s[i, 1] <= box[1, 1] + lin1 + R1 + 1e-12, (msg, tt)
-        assert end[0, 0] <= s[-1, 0] <= end[0, 1] and end[1, 0] <= s[-1, 1] <= end[1, 1], msg
-        assert end_v[0] - 1e-12 <= v_end[0] <= end_v[1] + 1e-12 and end_v[2] - 1e-12 <= v_end[1] <= end_v[3] + 1e-12
+            worst = max(worst, box[0, 0] + lin0 - R0 - s[i, 0], s[i, 0] - box[0, 1] - lin0 - R0,
+                        box[1, 0] + lin1 - R1 - s[i, 1], s[i, 1] - box[1, 1] - lin1 - R1)
+            if bounds is None:
+                assert box[0, 0] + lin0 - R0 - 1e-12 <= s[i, 0] <= box[0, 1] + lin0 + R0 + 1e-12, (msg, tt)
+                assert box[1, 0] + lin1 - R1 - 1e-12 <= s[i, 1] <= box[1, 1] + lin1 + R1 + 1e-12, (msg, tt)
+        if bounds is None:
+            assert end[0, 0] <= s[-1, 0] <= end[0, 1] and end[1, 0] <= s[-1, 1] <= end[1, 1], msg
+            assert end_v[0] - 1e-12 <= v_end[0] <= end_v[1] + 1e-12 and end_v[2] - 1e-12 <= v_end[1] <= end_v[3] + 1e-12
+    return worst
 
 
 def test_enclosure_contains_the_trajectories_of_every_member():
@@ -233,6 +245,43 @@ def test_enclosure_contains_the_trajectories_of_every_member():
         g, d, tau = p["loop_gain"], p["loop_dead_time"], p["loop_tau"]
         member = np.stack([rng.uniform(x[:, 0], x[:, 1]) for x in (g, d, tau)], -1)
         _check_frame(p, rng, member, f"seed {seed}, trial {trial}, member {member.tolist()}")
+
+
+def _disturbance(rng, delta):
+    """An admissible (V1') disturbance ``t -> (e_v, e_w)``, ``|e| <= delta``: a constant at a bound, or a chatter
+    (a random frequency up to 5 cycles a frame, random phase)."""
+    if rng.random() < 0.5:
+        sign = rng.choice([-1.0, 1.0], 2)
+        return lambda t: (sign[0] * delta[0], sign[1] * delta[1])
+    f, ph = rng.uniform(0.5, 5.0, 2) * 2 * math.pi / T, rng.uniform(-math.pi, math.pi, 2)
+    return lambda t: (delta[0] * math.cos(f[0] * t + ph[0]), delta[1] * math.cos(f[1] * t + ph[1]))
+
+
+def test_enclosure_contains_every_member_with_a_disturbance():
+    """(V1'): the robot's velocity a member's plus any ``e(t)`` with ``|e| <= delta`` (constant at the bound, or a
+    chatter): (23) + (V1') by scipy stays in (C2)'s tube and ends in the carried box, for random intervals and
+    disturbances of up to 0.05 m/s and 0.3 rad/s. And the bound is not idle: with a static leader, one exact member
+    and a point box, the same disturbances leave the tube that ignores them (``disturbance = 0``) in some frame."""
+    seed = _seed()
+    rng = np.random.default_rng(seed)
+    for trial in range(20):
+        delta = (float(rng.uniform(0, 0.05)), float(rng.uniform(0, 0.3)))
+        p = _loop_records(rng, delta=delta)
+        g, d, tau = p["loop_gain"], p["loop_dead_time"], p["loop_tau"]
+        member = np.stack([rng.uniform(x[:, 0], x[:, 1]) for x in (g, d, tau)], -1)
+        _check_frame(p, rng, member, f"seed {seed}, trial {trial}, delta {delta}", dist=_disturbance(rng, delta))
+    exact = (((1.0, 1.0), (0.0, 0.0), (0.02, 0.02)), ((1.0, 1.0), (0.0, 0.0), (0.0, 0.0)))
+    delta = (0.05, 0.3)
+    p = _loop_records(rng, exact, delta=delta, leader_speed=0.0)
+    blind = _loop_records(rng, exact, leader_speed=0.0)
+    member = np.array([[1.0, 0.0, 0.02], [1.0, 0.0, 0.0]])
+    excess = []
+    for trial in range(6):
+        sign = rng.choice([-1.0, 1.0], 2)
+        dist = lambda t, s=sign: (s[0] * delta[0], s[1] * delta[1])  # noqa: E731
+        assert _check_frame(p, rng, member, f"seed {seed}, sharp {trial}", dist=dist, half=np.zeros(2)) <= 1e-12
+        excess.append(_check_frame(p, rng, member, "", dist=dist, half=np.zeros(2), bounds=blind))
+    assert max(excess) > 0, f"seed {seed}: the disturbance never left the tube that ignores it: {excess}"
 
 
 def test_enclosure_holds_at_every_extreme_member():
@@ -328,3 +377,34 @@ def test_the_kinematic_plant_runs_the_member():
         v_ref = 0.9 * 0.4 * -math.expm1(-max(t - 0.012, 0.0) / 0.05)
         w_ref = 1.05 * 0.8 if t > 0.004 else 0.0
         assert v == pytest.approx(v_ref, abs=1e-12) and w == pytest.approx(w_ref, abs=1e-12), t
+
+
+def test_the_kinematic_plant_runs_the_disturbance():
+    """(V1')'s member in the plant: "worst" adds ``-delta`` to the member's velocity (here the ideal loop: the robot
+    drives ``v - delta_v`` on an arc of ``omega - delta_w``), "nominal" nothing, "random" a constant within the
+    bounds per follower; the plant's ``velocity`` stays the member's."""
+    from visform.sim.plant import KinematicPlant
+
+    table = "{disturbance = [0.03, 0.2]}"
+    for which, off in (("worst", (-0.03, -0.2)), ("nominal", (0.0, 0.0))):
+        s = scn.load(CASE1, [f"limits.velocity_loop={table}", f"sim.velocity_loop_member='{which}'"])
+        prm = np.asarray(s.loop_params())
+        assert prm[0]["plant_offset"].tolist() == pytest.approx(list(off))
+        plant = KinematicPlant(prm, s.formation.followers, s.poses0)
+        f = int(s.formation.followers[0])
+        x0, y0, th0 = s.poses0[f]
+        u = np.zeros((len(s.poses0), 2))
+        u[f] = 0.4, 0.8
+        for _ in range(25):
+            plant.advance(u, 0.02)
+        v, w = 0.4 + off[0], 0.8 + off[1]
+        th = th0 + w * 0.5
+        want = (x0 + v / w * (math.sin(th) - math.sin(th0)), y0 - v / w * (math.cos(th) - math.cos(th0)), th)
+        assert plant.poses()[f].tolist() == pytest.approx(list(want), abs=1e-9), which
+        assert plant.state()["velocity"][f].tolist() == pytest.approx([0.4, 0.8])
+    r = scn.load(CASE1, [f"limits.velocity_loop={table}", "sim.velocity_loop_member='random'", "sim.spawn_key=[3, 1]"])
+    off = np.asarray(r.loop_params())["plant_offset"]
+    assert (np.abs(off) <= [0.03, 0.2]).all() and (off != 0).all()
+    with pytest.raises(ScenarioError) as err:
+        scn.load(CASE1, ["limits.velocity_loop={disturbance = [-0.01, 0.0]}"])
+    assert "limits.velocity_loop.disturbance" in str(err.value)
