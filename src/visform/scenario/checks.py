@@ -381,12 +381,16 @@ def warnings(s: Scenario) -> Problems:
             out += _disc_cut(s)
         out += _leader_motion(s)
         if s.identified_loop:
-            vl = s.spec.limits.velocity_loop
-            out.append(("limits.velocity_loop", "none declared on MuJoCo's plant: the interval model "
-                        f"`visform identify` fits to it is used (gain {vl.gain}, dead_time_s {vl.dead_time_s}, "
-                        f"tau_s {vl.tau_s}, disturbance {vl.disturbance}); paste `visform identify SCENARIO`'s table to fix it"
-                        if vl is not None else "none declared on MuJoCo's plant"))
+            out.append(("limits.velocity_loop", _identified(s.spec.limits.loop())))
     return out
+
+
+def _identified(loop) -> str:
+    """The warning of a velocity loop identified from MuJoCo's plant rather than declared."""
+    r = lambda x: np.round(np.asarray(x, float), 4).tolist()  # noqa: E731
+    return (f"none declared on MuJoCo's plant: the interval model `visform identify` fits to it is used (gain "
+            f"{r(loop.gain)}, dead_time_s {r(loop.dead_time)}, tau_s {r(loop.tau)}, disturbance "
+            f"{r(loop.disturbance)}); `visform identify SCENARIO` prints it to paste into [limits]")
 
 
 def _leader_motion(s: Scenario) -> Problems:

@@ -223,11 +223,12 @@ def interval_of(fits: list[StepFit], sigmas: float = 3.0):
 
 
 def _se(f: StepFit, k: int) -> float:
-    """A fit's standard error of parameter ``k``, at most a tenth of the gain, a sample period of dead time and the
-    larger of the time constant and a sample period: a step whose lag is below a sample (a reversal through zero
+    """A fit's standard error of parameter ``k``, at most a third of: a tenth of the gain, a sample period of dead
+    time, the larger of the time constant and a sample period (three of them, the default ``sigmas``, that much): a
+    step whose lag is below a sample (a reversal through zero
     on MuJoCo) leaves the dead time and the lag unidentifiable apart, and scipy's covariance then says hundreds of
     seconds."""
-    cap = (0.1 * f.gain, f.dt, max(f.tau, f.dt))[k]
+    cap = (0.1 * f.gain, f.dt, max(f.tau, f.dt))[k] / 3.0
     return min(f.se[k], cap) if math.isfinite(f.se[k]) else cap
 
 
