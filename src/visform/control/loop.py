@@ -498,8 +498,7 @@ def make_loop_params(
     P.v_max, P.omega_max, P.a_max, P.alpha_max = full(v_max), full(omega_max), full(a_max), full(alpha_max)
     P.latency = int(latency_frames)
     _baseline_fields(P, sd_threshold, sd_beta, cbf_alpha, drift_bound)
-    _loop_fields(P, velocity_lag, velocity_loop, plant_loop)
-    _offset_field(P, velocity_loop, plant_loop, plant_offset)
+    _loop_fields(P, velocity_lag, velocity_loop, plant_loop, plant_offset)
     _leader_fields(P, leader_speed, leader_motion)
     _certified_fields(P, focal, noise_bound_px, noise_px, quantize)
     return P
@@ -557,7 +556,7 @@ def _leader_fields(P: np.recarray, leader_speed, motion: rec.LeaderMotion) -> No
         setattr(P, name, x)
 
 
-def _loop_fields(P: np.recarray, velocity_lag, velocity_loop: VelocityLoop | None, plant_loop) -> None:
+def _loop_fields(P: np.recarray, velocity_lag, velocity_loop: VelocityLoop | None, plant_loop, plant_offset) -> None:
     """The velocity loop's interval model (control/velocity_loop.py; without ``velocity_loop``, ``velocity_lag`` (s,
     per channel) is the exact lag, its one member) and the member the kinematic plant runs (``plant_loop``: a name of
     :meth:`VelocityLoop.member`, or a (..., 2, 3) array ``[channel, (gain, dead time, tau)]``), checked."""
@@ -585,6 +584,7 @@ def _loop_fields(P: np.recarray, velocity_lag, velocity_loop: VelocityLoop | Non
     if (member[..., 1] >= T).any():
         raise ValueError("plant_loop: the dead time must be below a frame period")
     P.plant_loop = member
+    _offset_field(P, velocity_loop, plant_loop, plant_offset)
 
 
 def _offset_field(P: np.recarray, velocity_loop: VelocityLoop | None, plant_loop, plant_offset) -> None:
