@@ -221,7 +221,7 @@ class VelocityLoop:
 
     def as_toml(self) -> dict:
         """The ``[limits] velocity_loop`` table of this model."""
-        d = {"gain": [list(x) for x in self.gain], "dead_time_s": [list(x) for x in self.dead_time],
+        d: dict[str, list] = {"gain": [list(x) for x in self.gain], "dead_time_s": [list(x) for x in self.dead_time],
              "tau_s": [list(x) for x in self.tau]}
         if any(self.disturbance):
             d["disturbance"] = list(self.disturbance)
