@@ -223,7 +223,7 @@ def test_a_mujoco_scenario_without_a_declared_loop_gets_the_identified_one():
     text = Path("scenarios/mujoco_certified.toml").read_text()
     line = next(x for x in text.splitlines() if x.startswith("velocity_loop ="))
     s = scn.loads(text.replace(line, ""))
-    assert s.identified_loop and not base.identified_loop
+    assert "identify" in s.loop_note and not base.loop_note
     want = idf.interval_of(idf.mujoco_fits(s))
     got = s.spec.limits.loop()
     assert got.gain == want.gain and got.tau == want.tau and got.disturbance == want.disturbance
@@ -231,6 +231,14 @@ def test_a_mujoco_scenario_without_a_declared_loop_gets_the_identified_one():
     assert not any(f == "limits.velocity_loop" for f, r in scn.warnings(base))
     assert idf.plant_check(s) == []
     kin = scn.loads(text.replace(line, "").replace('source = "mujoco"', 'source = "geometric"'))
-    assert not kin.identified_loop and kin.spec.limits.velocity_loop is None
+    assert not kin.loop_note and kin.spec.limits.velocity_loop is None
+    paper = scn.loads(text.replace(line, "").replace('law = "certified"', 'law = "paper"'))
+    assert not paper.loop_note and paper.spec.limits.velocity_loop is None  # the paper's law reads no loop
+    # without rate limits the steps are the speed limits: MuJoCo's motors saturate and the fit's dead time passes a
+    # frame, which the law cannot take: the scenario loads with the ideal loop and the note says why
+    free = scn.load("scenarios/paper_case1_50hz.toml", ["measurement.source='mujoco'", "controller.law='certified'",
+                                                         "limits.v_max=0.5", "limits.omega_max=1.5"])
+    assert "not one the certified law takes" in free.loop_note and "dead_time_s" in free.loop_note
+    assert free.spec.limits.velocity_loop is None
     p = np.asarray(s.loop_params())[0]
     assert p["loop_disturbance"].tolist() == list(want.disturbance)

@@ -11,7 +11,10 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from visform._compat import tomllib
+from visform.control.records import law_info
 from visform.scenario.checks import MAX_SAMPLES, check, start_problems, start_visible, warnings
 from visform.scenario.model import Scenario
 from visform.scenario.overrides import apply_overrides, get_key, key_path, parse_value, set_key, toml_value
@@ -77,14 +80,17 @@ def from_dict(data: dict[str, Any], *, start: bool = True) -> Scenario:
 
 
 def with_plant_loop(s: Scenario, *, start: bool = True) -> Scenario:
-    """``s`` on MuJoCo's plant with neither ``limits.velocity_loop`` nor ``limits.velocity_lag_s``: ``s`` with the
-    interval model ``visform identify`` fits to that plant (:func:`visform.sim.identify.mujoco_fits`, docs/certified.md
-    section 7) as its ``[limits] velocity_loop``, and ``identified_loop`` set (``check``'s warnings say so). Identified
-    once per process for a plant (the limits, the frame rate, the ball and the robots' heights); without the mujoco
-    extra, ``s`` itself (the run then says which extra to install)."""
+    """``s`` on MuJoCo's plant with a certified law and neither ``limits.velocity_loop`` nor
+    ``limits.velocity_lag_s``: ``s`` with the interval model ``visform identify`` fits to that plant
+    (:func:`visform.sim.identify.mujoco_fits`, docs/certified.md section 7) as its ``[limits] velocity_loop``, and
+    ``loop_note`` saying so (``check``'s warnings print it); where that model is not one the law takes (a dead time
+    of a frame or more), ``s`` itself and the note says why. Identified once per process for a plant (the limits,
+    the frame rate, the ball and the robots' heights); without the mujoco extra, ``s`` itself (the run then says
+    which extra to install). Other laws do not read the loop: nothing is identified for them."""
     lim = s.spec.limits
     if (lim.velocity_loop is not None or lim.velocity_lag_s is not None
-            or plant_kind(s.spec.sim.plant, s.spec.measurement.source) != "mujoco"):
+            or plant_kind(s.spec.sim.plant, s.spec.measurement.source) != "mujoco"
+            or not any(law_info(c.law).certifies for c in s.controllers)):
         return s
     try:
         import mujoco  # noqa: F401
@@ -96,9 +102,22 @@ def with_plant_loop(s: Scenario, *, start: bool = True) -> Scenario:
         from visform.sim.identify import interval_of, mujoco_fits
 
         _IDENTIFIED[key] = interval_of(mujoco_fits(s))
+    loop = _IDENTIFIED[key]
     d = s.spec.model_dump(mode="json", exclude_none=True)
-    d.setdefault("limits", {})["velocity_loop"] = _IDENTIFIED[key].as_toml()
-    return replace(check(validate(d), start=start), identified_loop=True)
+    d.setdefault("limits", {})["velocity_loop"] = loop.as_toml()
+    r = lambda x: np.round(np.asarray(x, float), 4).tolist()  # noqa: E731
+    table = (f"gain {r(loop.gain)}, dead_time_s {r(loop.dead_time)}, tau_s {r(loop.tau)}, disturbance "
+             f"{r(loop.disturbance)}")
+    try:
+        out = check(validate(d), start=start)
+    except ScenarioError as exc:
+        return replace(s, loop_note=f"none declared on MuJoCo's plant, and the one `visform identify` fits to it "
+                                    f"({table}) is not one the certified law takes: {exc}; the law assumes the ideal "
+                                    "loop (declare a_max and alpha_max: smaller steps keep the motors off their "
+                                    "torque limit)")
+    return replace(out, loop_note=f"none declared on MuJoCo's plant: the interval model `visform identify` fits to "
+                                  f"it is used ({table}); `visform identify SCENARIO` prints it to paste into "
+                                  "[limits]")
 
 
 _IDENTIFIED: dict[tuple, Any] = {}  # with_plant_loop's models, per plant

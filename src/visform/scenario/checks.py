@@ -380,17 +380,9 @@ def warnings(s: Scenario) -> Problems:
         if spec.measurement.source in ("rendered", "mujoco"):
             out += _disc_cut(s)
         out += _leader_motion(s)
-        if s.identified_loop:
-            out.append(("limits.velocity_loop", _identified(s.spec.limits.loop())))
+        if s.loop_note:
+            out.append(("limits.velocity_loop", s.loop_note))
     return out
-
-
-def _identified(loop) -> str:
-    """The warning of a velocity loop identified from MuJoCo's plant rather than declared."""
-    r = lambda x: np.round(np.asarray(x, float), 4).tolist()  # noqa: E731
-    return (f"none declared on MuJoCo's plant: the interval model `visform identify` fits to it is used (gain "
-            f"{r(loop.gain)}, dead_time_s {r(loop.dead_time)}, tau_s {r(loop.tau)}, disturbance "
-            f"{r(loop.disturbance)}); `visform identify SCENARIO` prints it to paste into [limits]")
 
 
 def _leader_motion(s: Scenario) -> Problems:

@@ -29,8 +29,8 @@ class Scenario:
     poses0: np.ndarray  # (N, 3)
     lam_hat0: np.ndarray  # (F,)
     controllers: tuple[ControllerConfig, ...]  # resolved, per follower
-    # [limits] velocity_loop identified from MuJoCo's plant, not declared (visform.scenario.with_plant_loop)
-    identified_loop: bool = False
+    # what visform.scenario.with_plant_loop did of MuJoCo's velocity loop (check's warning; "": nothing)
+    loop_note: str = ""
 
     @property
     def name(self) -> str:
