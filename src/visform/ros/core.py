@@ -118,7 +118,7 @@ class FollowerCore:
         self._build()
 
     def _build(self) -> None:
-        from visform.vision.measure import LeaderTracker
+        from visform.vision.measure import LeaderTracker, expected_radius_px
         from visform.vision.scene import ORANGE
 
         self.follower = follower_for(self.scenario, self.robot)
@@ -127,7 +127,9 @@ class FollowerCore:
         self.leader = fm.names[int(fm.leader[fm.followers[j]])]
         # the simulator's detection policy: the leader's colour, the sphere test, the gate on the law's prediction
         self.tracker = LeaderTracker(fm.camera, self.scenario.scene().ball_color.get(self.leader, ORANGE),
-                                     fm.camera.to_pixel(fm.params.s_star[j]))
+                                     fm.camera.to_pixel(fm.params.s_star[j]), expected_radius_px=expected_radius_px(
+                                         fm.camera, fm.params.s_star[j], fm.height[j],
+                                         self.scenario.spec.measurement.ball_radius))
         self.law = LAWS[int(self.follower.params.law[0])]
         # the follower's state after each of its last latency + 1 steps: the simulator detects at the capture,
         # with the prediction of the state that had processed the capture latency + 1 frames earlier

@@ -204,6 +204,7 @@ class BallDetector:
         self.candidates: list[Detection] = []  # of the last full or window search (for the video)
         self.outside_gate: list[tuple[float, float, float]] = []  # blobs not refined: (m, n, r) coarse
         self._gate_now = self.gate_px
+        self._ratio_now = self.gate_radius_ratio
         cv2 = require_cv2()
         self._kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
         ang = np.linspace(0, 2 * np.pi, N_RAYS, endpoint=False)
@@ -219,6 +220,7 @@ class BallDetector:
         predicted_radius: float | None = None,
         gate: bool = True,
         gate_px: float | None = None,
+        radius_ratio: float | None = None,
     ) -> Detection:
         """Detect the ball in one frame (H, W, 3) uint8 RGB.
 
@@ -229,9 +231,11 @@ class BallDetector:
         taken and the detection marked ``ambiguous``. Without a prediction the tracked last
         detection serves as one (with ``tracking``); without either, the largest candidate is
         taken (``ambiguous`` when there are several). ``gate_px`` overrides the field for this call
-        (``inf``: take the candidate nearest ``predicted`` wherever it is, as when acquiring).
+        (``inf``: take the candidate nearest ``predicted`` wherever it is, as when acquiring), ``radius_ratio``
+        ``gate_radius_ratio``.
         """
         self._gate_now = self.gate_px if gate_px is None else float(gate_px)
+        self._ratio_now = self.gate_radius_ratio if radius_ratio is None else float(radius_ratio)
         H, W = rgb.shape[:2]
         if predicted is not None and not np.isfinite(predicted).all():
             predicted = None
@@ -303,7 +307,8 @@ class BallDetector:
             return False
         if predicted_radius is not None:
             q = det.radius / max(predicted_radius, 1e-9)
-            if not (1 / self.gate_radius_ratio <= q <= self.gate_radius_ratio):
+            ratio = self._ratio_now
+            if not (1 / ratio <= q <= ratio):
                 return False
         return True
 

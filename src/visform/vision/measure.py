@@ -32,18 +32,35 @@ WRONG, AMBIGUOUS, OCCLUDED = 1, 2, 4
 OCCLUDED_FRACTION = 0.5
 REACQUIRE_AFTER = 5  # frames without a detection after which the tracked position no longer gates
 RADIUS_MEMORY = 50  # frames the last radius keeps gating
+#: acquiring, a blob's radius must lie within this factor of the radius the leader's ball has at the desired feature
+#: (:func:`expected_radius_px`): sqrt(2), the geometric middle between the leader at its desired distance and a ball
+#: twice as far (a grand-leader in a column of equal spacings, half the radius)
+ACQUIRE_RADIUS_RATIO = 2**0.5
+
+
+def expected_radius_px(camera: Camera, s: ArrayLike, h: float, R: float) -> float:
+    """The image radius (px) of a ball of radius ``R`` whose centre is seen at the normalized feature ``s = (p, q)``
+    by a camera ``h`` above it ((10): the centre at depth ``Z = h / q``, ``P = Z (p, q, 1)``): ``f R / sqrt(|P|^2 -
+    R^2)``, f the mean focal length (the cone of rays tangent to the sphere, as :meth:`SceneMeasurement.truth`)."""
+    p, q = np.asarray(s, float)
+    Z = abs(h / q)
+    d2 = Z * Z * (1.0 + p * p + q * q)
+    return float(0.5 * (camera.fx + camera.fy) * R / np.sqrt(max(d2 - R * R, 1e-12)))
 
 
 class LeaderTracker:
     """One follower's detector of its leader's ball over frames: colour, shape, then the gate on where
     the follower's law expects the ball (:func:`visform.control.loop.predicted_next_k`), widening while the
-    ball stays lost; acquiring near the desired image position. The simulators (through
+    ball stays lost; acquiring near the desired image position, of the size the ball has there
+    (``expected_radius_px``, :func:`expected_radius_px`; None: any size). The simulators (through
     :class:`SceneMeasurement`) and a robot's node (visform.ros) run this one policy."""
 
-    def __init__(self, camera: Camera, ball_color, s_star_px: Array, detector_options: dict | None = None):
+    def __init__(self, camera: Camera, ball_color, s_star_px: Array, detector_options: dict | None = None,
+                 expected_radius_px: float | None = None):
         self.camera = camera
         self.detector = BallDetector(camera, ball_color=ball_color, **(detector_options or {}))
         self.s_star_px = np.asarray(s_star_px, float)
+        self.expected_radius = expected_radius_px
         self.radius = np.nan  # the last detected radius, px
         self.age = 10**9  # frames since the last detection
 
@@ -57,14 +74,26 @@ class LeaderTracker:
             d = det.detect(img, self.camera.to_pixel(predicted), r, gate_px=det.gate_px * grow)
         elif self.age <= REACQUIRE_AFTER:
             d = det.detect(img, None, r)  # the tracked last detection gates
-        else:  # acquiring: the sphere-like candidate nearest the desired image position
-            det.reset()
-            d = det.detect(img, self.s_star_px, None, gate_px=np.inf)
+        else:
+            d = self.acquire(img)
         if d.found:
             self.radius, self.age = d.radius, 0
         else:
             self.age += 1
         return d
+
+    def acquire(self, img: Pixels) -> Detection:
+        """Acquiring: the sphere-like candidate nearest the desired image position whose radius is within
+        :data:`ACQUIRE_RADIUS_RATIO` of the expected one (a farther ball of the leader's colour is smaller); where
+        none is, or no radius is expected, the nearest of any size."""
+        det = self.detector
+        det.reset()
+        if self.expected_radius is not None:
+            d = det.detect(img, self.s_star_px, self.expected_radius, gate_px=np.inf, radius_ratio=ACQUIRE_RADIUS_RATIO)
+            if d.found:
+                return d
+            det.reset()
+        return det.detect(img, self.s_star_px, None, gate_px=np.inf)
 
 
 class SceneMeasurement:
@@ -105,9 +134,10 @@ class SceneMeasurement:
         self.s_star_px = camera.to_pixel(formation.params.s_star)
         self.trackers = []
         for j, leader in enumerate(lead):
+            r_star = expected_radius_px(camera, formation.params.s_star[j], formation.height[j], ball_radius)
             try:
                 self.trackers.append(
-                    LeaderTracker(camera, self.world.colors[int(leader)], self.s_star_px[j], detector_options)
+                    LeaderTracker(camera, self.world.colors[int(leader)], self.s_star_px[j], detector_options, r_star)
                 )
             except ValueError as exc:
                 raise ValueError(f"robots[{int(leader)}].ball_color ({formation.names[int(leader)]!r}): {exc}") from exc
