@@ -380,7 +380,9 @@ def warnings(s: Scenario) -> Problems:
         if spec.measurement.source in ("rendered", "mujoco"):
             out += _disc_cut(s)
         out += _leader_motion(s)
-    return out
+    from visform.scenario.predict import problems
+
+    return out + problems(s)  # what predicts a failure, each with the number to change
 
 
 def _leader_motion(s: Scenario) -> Problems:
