@@ -183,7 +183,19 @@ def _print_run(s: scn.Scenario, res) -> None:
                   + (f"ball lost for good at t = {fm['lost_at_s']:.2f} s, " if fm.get("lost_at_s") is not None
                      else f"steady-state error {_num(sse, '.2f')} px, ")
                   + f"settling {'never' if st is None else f'{st:.2f} s'}, "
-                  f"FOV {'VIOLATED' if fm['fov_violated'] else 'kept'}", highlight=False)
+                  f"FOV {'VIOLATED' if fm['fov_violated'] else 'kept'}" + _identity_words(fm), highlight=False)
+
+
+IDENTITY = ("wrong_target_frames", "ambiguous_frames", "occluded_frames")  # the image sources' detector truth
+
+
+def _identity_words(fm: dict) -> str:
+    """``, WRONG TARGET in 152 frames, ambiguous 3, occluded 0`` where the source records the detector's truth."""
+    if "wrong_target_frames" not in fm:
+        return ""
+    w = fm["wrong_target_frames"]
+    return ((f", WRONG TARGET (another ball) in {w} frames" if w else ", target right in every frame")
+            + f", ambiguous {fm.get('ambiguous_frames', 0)}, occluded {fm.get('occluded_frames', 0)}")
 
 
 def _num(x, fmt: str) -> str:
@@ -263,9 +275,14 @@ def compare(
         for law, s in runs.items():
             res, _ = _simulate_and_save(s, tmp / law, figures, label=f" ({law})")
             for name, m in res.metrics()["followers"].items():
-                rows.append({"law": law, "follower": name, **{k: m[k] for k, _, _ in COMPARE_COLUMNS}})
+                rows.append({"law": law, "follower": name, **{k: m[k] for k, _, _ in COMPARE_COLUMNS},
+                             **{k: m[k] for k in IDENTITY if k in m}})
         _write_compare(tmp, rows, title, command)
     _print_compare(rows, title)
+    for r in rows:
+        if r.get("wrong_target_frames"):
+            out.print(f"{r['law']}: {r['follower']} took another ball for its leader's in {r['wrong_target_frames']} "
+                      "frames (wrong target)", markup=False, highlight=False)
     out.print(f"wrote {out_dir / 'compare.csv'}, {out_dir / 'compare.md'} and "
               f"{', '.join(str(out_dir / x / 'metrics.json') for x in names)}", markup=False, highlight=False)
     if report:
@@ -301,20 +318,25 @@ def _write_compare(folder: Path, rows: list[dict], title: str, command: str) -> 
     from visform.files import atomic_write
 
     buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=["law", "follower"] + [k for k, _, _ in COMPARE_COLUMNS])
+    w = csv.DictWriter(buf, fieldnames=["law", "follower"] + [k for k, _, _ in _columns(rows)])
     w.writeheader()
     w.writerows(rows)
     atomic_write(folder / "compare.csv", buf.getvalue())
     md = [f"**{title}** (`{command}`)", "",
-          "| law | follower | " + " | ".join(h for _, h, _ in COMPARE_COLUMNS) + " |",
-          "|---" * (2 + len(COMPARE_COLUMNS)) + "|"]
+          "| law | follower | " + " | ".join(h for _, h, _ in _columns(rows)) + " |",
+          "|---" * (2 + len(_columns(rows))) + "|"]
     for r in rows:
-        md.append(f"| {r['law']} | {r['follower']} | " + " | ".join(_compare_cells(r)) + " |")
+        md.append(f"| {r['law']} | {r['follower']} | " + " | ".join(_compare_cells(r, _columns(rows))) + " |")
     atomic_write(folder / "compare.md", "\n".join(md) + "\n")
 
 
-def _compare_cells(row: dict) -> list[str]:
-    return ["never" if row[k] is None else fmt.format(row[k]) for k, _, fmt in COMPARE_COLUMNS]
+def _columns(rows: list[dict]) -> list[tuple[str, str, str]]:
+    """:data:`COMPARE_COLUMNS`, and the detector's truth (wrong target, ambiguous, occluded frames) where recorded."""
+    return COMPARE_COLUMNS + (metric_columns(*IDENTITY) if any("wrong_target_frames" in r for r in rows) else [])
+
+
+def _compare_cells(row: dict, columns: list[tuple[str, str, str]] | None = None) -> list[str]:
+    return ["never" if row.get(k) is None else fmt.format(row[k]) for k, _, fmt in columns or COMPARE_COLUMNS]
 
 
 def _print_compare(rows: list[dict], title: str) -> None:
@@ -323,10 +345,10 @@ def _print_compare(rows: list[dict], title: str) -> None:
     table = Table(title=escape(title))
     table.add_column("law")
     table.add_column("follower")
-    for _, head, _ in COMPARE_COLUMNS:
+    for _, head, _ in _columns(rows):
         table.add_column(head, justify="right")
     for r in rows:
-        table.add_row(r["law"], r["follower"], *_compare_cells(r))
+        table.add_row(r["law"], r["follower"], *_compare_cells(r, _columns(rows)))
     Console(width=max(out.width, 160)).print(table)
 
 
@@ -355,6 +377,8 @@ def _print_summary(spec, results: Path, out_dir: Path) -> None:
     cols = ["parameter", "value", "runs", "followers", "violation_rate", "steady_state_error_px_median", "refused"]
     if any(math.isfinite(r["zero_uncertified_fraction"]) for r in rows):  # the certified law ran (NaN elsewhere)
         cols.append("zero_uncertified_fraction")
+    if rows and "wrong_target_runs" in rows[0]:  # image sources: the follower runs that chased another ball
+        cols.append("wrong_target_runs")
     if rows and "certified_fraction" in rows[0]:  # certify = true: the offline verdicts
         cols += ["certified_fraction", "violations_certified", "violation_rate_uncertified"]
     md = ["| " + " | ".join(cols) + " |", "|---" * len(cols) + "|"]

@@ -66,16 +66,39 @@ class ReportError(ValueError):
 
 
 # ---- verdicts and statistics ------------------------------------------------------------
-def verdict(fov_violated: Any, max_funnel_ratio: Any) -> tuple[str, str]:
-    """``(css class, words)`` of one follower: FOV lost, out of its funnel (ratio >= 1), or inside."""
+def verdict(fov_violated: Any, max_funnel_ratio: Any, wrong_target_frames: Any = None,
+            infeasible: str | None = None) -> tuple[str, str]:
+    """``(css class, words)`` of one follower: FOV lost, another ball chased (``wrong_target_frames`` > 0), a
+    formation ``visform check`` finds infeasible (``infeasible``: its reason), all red; out of its funnel (ratio >= 1,
+    amber), or inside (green)."""
     if _truthy(fov_violated):
         return "fov", "FOV lost"
+    wrong = _num(wrong_target_frames)
+    if wrong:
+        return "fov", f"chased another ball ({wrong:.0f} frames)"
+    if infeasible:
+        return "fov", "infeasible formation (visform check)"
     r = _num(max_funnel_ratio)
     if r is None:
         return "refused", "no result"
     if r >= 1.0:
         return "funnel", "left its funnel"
     return "ok", "inside its funnel"
+
+
+def infeasible_followers(folder: Path) -> dict[str, str]:
+    """Follower -> why ``visform check`` finds its formation infeasible, from the folder's scenario.resolved.toml
+    (:func:`visform.scenario.predict.infeasible_followers`; none without the file or where it does not load)."""
+    toml = Path(folder) / "scenario.resolved.toml"
+    if not toml.exists():
+        return {}
+    from visform import scenario as scn
+    from visform.scenario.predict import infeasible_followers as predicted
+
+    try:
+        return predicted(scn.load(toml))
+    except (scn.ScenarioError, ValueError):
+        return {}
 
 
 def _truthy(x: Any) -> bool:
@@ -182,6 +205,9 @@ METRIC_COLUMNS = {  # a follower's metric -> (column heading, format), for every
     "saturated_fraction": ("saturated", "{:.2f}"),
     "peak_abs_v": ("peak v", "{:.3g}"),
     "peak_abs_omega": ("peak omega", "{:.3g}"),
+    "wrong_target_frames": ("wrong target frames", "{:.0f}"),
+    "ambiguous_frames": ("ambiguous frames", "{:.0f}"),
+    "occluded_frames": ("occluded frames", "{:.0f}"),
 }
 
 
@@ -204,12 +230,16 @@ def _sim_words(sim: dict) -> str:
     return f"continuous ({sim.get('method', '?')})"
 
 
-def metrics_table(metrics: dict) -> str:
-    """The followers of one metrics.json, a row each with its verdict coloured."""
-    head = ["follower", "leader", "law", "verdict", "FOV"] + [h for _, h, _ in RUN_COLUMNS]
+def metrics_table(metrics: dict, infeasible: dict[str, str] | None = None) -> str:
+    """The followers of one metrics.json, a row each with its verdict coloured (``infeasible``: follower -> why
+    ``visform check`` finds its formation infeasible)."""
+    cols = RUN_COLUMNS + [c for c in metric_columns("wrong_target_frames", "ambiguous_frames", "occluded_frames")
+                          if any(c[0] in m for m in metrics["followers"].values())]
+    head = ["follower", "leader", "law", "verdict", "FOV"] + [h for _, h, _ in cols]
     rows = []
     for name, m in metrics["followers"].items():
-        cls, words = verdict(m.get("fov_violated"), m.get("max_funnel_ratio"))
+        cls, words = verdict(m.get("fov_violated"), m.get("max_funnel_ratio"), m.get("wrong_target_frames"),
+                             (infeasible or {}).get(name))
         cells = [
             html.escape(name),
             html.escape(str(m.get("leader", ""))),
@@ -217,7 +247,7 @@ def metrics_table(metrics: dict) -> str:
             words,
             "lost" if _truthy(m.get("fov_violated")) else "kept",
         ]
-        cells += [_fmt(m.get(k), f) for k, _, f in RUN_COLUMNS]
+        cells += [_fmt(m.get(k), f) for k, _, f in cols]
         rows.append((cls, name, cells))
     return _table(head, rows, left=3)
 
@@ -243,7 +273,10 @@ def run_body(folder: Path, *, heading: bool = True) -> tuple[str, dict]:
     """The sections of one run folder and its metrics."""
     folder = Path(folder)
     m = _read_json(folder / "metrics.json")
-    parts = [f"<h2>Followers</h2>{metrics_table(m)}" if heading else metrics_table(m)]
+    bad = infeasible_followers(folder)
+    table = metrics_table(m, bad) + "".join(f'<p class="sub">{html.escape(n)}: {html.escape(w)}</p>'
+                                            for n, w in bad.items())
+    parts = [f"<h2>Followers</h2>{table}" if heading else table]
     figs = _figures(folder)
     if figs:
         parts.append("<h2>Figures</h2>" + "".join(_img(p, p.stem) for p in figs))
@@ -302,11 +335,14 @@ def compare_report(folder: Path) -> str:
         raise ReportError(f"{folder / 'compare.csv'}: cannot read ({exc.strerror})") from None
     if not rows:
         raise ReportError(f"{folder / 'compare.csv'}: no rows")
-    head = ["law", "follower", "verdict", "FOV"] + [h for k, h, _ in RUN_COLUMNS if k in rows[0]]
-    keys = [(k, f) for k, _, f in RUN_COLUMNS if k in rows[0]]
+    cols = RUN_COLUMNS + metric_columns("wrong_target_frames", "ambiguous_frames", "occluded_frames")
+    head = ["law", "follower", "verdict", "FOV"] + [h for k, h, _ in cols if k in rows[0]]
+    keys = [(k, f) for k, _, f in cols if k in rows[0]]
+    bad = {law: infeasible_followers(folder / law) for law in dict.fromkeys(r["law"] for r in rows)}
     trs = []
     for r in rows:
-        cls, words = verdict(r.get("fov_violated"), r.get("max_funnel_ratio"))
+        cls, words = verdict(r.get("fov_violated"), r.get("max_funnel_ratio"), r.get("wrong_target_frames"),
+                             bad[r["law"]].get(r["follower"]))
         trs.append(
             (
                 cls,

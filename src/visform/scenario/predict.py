@@ -219,7 +219,8 @@ def noise_problems(s: Scenario) -> Problems:
         cert = law_info(c.law).certifies
         need = noise_floor_px(s, cert)
         if c.rho_inf_px < need:
-            own = spec.robots[int(i)].controller is not None and spec.robots[int(i)].controller.rho_inf_px is not None
+            over = spec.robots[int(i)].controller
+            own = over is not None and over.rho_inf_px is not None
             key = f"robots[{int(i)}].controller.rho_inf_px" if own else "controller.rho_inf_px"
             why = (f"{NOISE_SIGMAS:g} sigma of noise_px = {m.noise_px:g} px" + (" with quantization's 1/12 px^2"
                    if m.quantize else "") + (" and the detector's hard bound" if cert else ""))

@@ -41,7 +41,8 @@ def summarize(results: Path, sweep: Sweep) -> list[dict[str, Any]]:
     """
     keys = _compared_keys(sweep)
     names = (["run", "status", "law", "fov_violated", "max_funnel_ratio", "steady_state_error_px",
-              "uncertified_frames", "unmeasured_frames", "certified_from_s"] + [f"param.{k}" for k in keys])
+              "uncertified_frames", "unmeasured_frames", "certified_from_s", "wrong_target_frames"]
+             + [f"param.{k}" for k in keys])
     column, have = read_columns(results, names + ["certified"])
     cells = _Cells.of(column, have)
     params = {k: column(f"param.{k}") for k in keys}
@@ -94,6 +95,7 @@ class _Cells:
     uncert: np.ndarray  # frames without a certificate (0 but the certified law)
     certified: np.ndarray | None  # a sweep with certify = true: the offline verdict per follower run
     run: np.ndarray
+    wrong: np.ndarray | None = None  # image sources: frames in which the follower took another ball for its leader's
 
     @classmethod
     def of(cls, column, have: set[str]) -> _Cells:
@@ -102,7 +104,8 @@ class _Cells:
         law_cert = np.isin(column("law", ""), CERTIFYING) if "law" in have else np.ones(len(ok), bool)
         certified = column("certified", False).astype(bool) if "certified" in have else None
         return cls(ok, law_cert, violations(column)[0], column("steady_state_error_px", float("nan")).astype(float),
-                   _measured_uncertified(column).astype(float), certified, column("run", -1))
+                   _measured_uncertified(column).astype(float), certified, column("run", -1),
+                   column("wrong_target_frames", 0).astype(int) if "wrong_target_frames" in have else None)
 
     def row(self, parameter: str, value: str, sel: np.ndarray) -> dict[str, Any]:
         """The summary row of the rows ``sel`` (the refused ones counted apart)."""
@@ -116,6 +119,9 @@ class _Cells:
                "steady_state_error_px_median": float(np.nanmedian(sse[s])) if s.any() else nan,
                "refused": int((sel & ~self.ok).sum()),
                "zero_uncertified_fraction": float((uncert[sc] == 0).mean()) if sc.any() else nan}
+        if self.wrong is not None:  # the follower runs that chased another ball, and their frames
+            row["wrong_target_runs"] = int((self.wrong[s] > 0).sum())
+            row["wrong_target_frames"] = int(self.wrong[s].sum())
         if certified is not None:
             row["certified_fraction"] = float(certified[sc].mean()) if sc.any() else nan
             row["violations_certified"] = int(viol[sc & certified].sum()) if sc.any() else nan
