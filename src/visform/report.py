@@ -68,14 +68,14 @@ class ReportError(ValueError):
 # ---- verdicts and statistics ------------------------------------------------------------
 def verdict(fov_violated: Any, max_funnel_ratio: Any, wrong_target_frames: Any = None,
             infeasible: str | None = None) -> tuple[str, str]:
-    """``(css class, words)`` of one follower: FOV lost, another ball chased (``wrong_target_frames`` > 0), a
+    """``(css class, words)`` of one follower: another ball chased (``wrong_target_frames`` > 0), FOV lost, a
     formation ``visform check`` finds infeasible (``infeasible``: its reason), all red; out of its funnel (ratio >= 1,
     amber), or inside (green)."""
+    wrong = _num(wrong_target_frames)
+    if wrong:  # first: it explains a FOV lost after it (the FOV column says so)
+        return "fov", f"chased another ball ({wrong:.0f} frames)"
     if _truthy(fov_violated):
         return "fov", "FOV lost"
-    wrong = _num(wrong_target_frames)
-    if wrong:
-        return "fov", f"chased another ball ({wrong:.0f} frames)"
     if infeasible:
         return "fov", "infeasible formation (visform check)"
     r = _num(max_funnel_ratio)
