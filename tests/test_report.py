@@ -108,13 +108,17 @@ def test_run_report_embeds_every_figure_the_video_and_the_scenario(run_dir):
 
 
 def test_run_report_verdicts_follow_the_metrics(run_dir):
-    """Each follower's row class is the verdict the metrics give: ratio >= 1 out of the funnel, FOV lost, else ok."""
+    """Each follower's row class is the verdict the metrics give: ratio >= 1 out of the funnel, FOV lost or a formation
+    check finds infeasible (R8's leader R4 turns tighter than R8's 1 m, docs/report.md) red, else ok."""
     m = json.loads((run_dir / "metrics.json").read_text())["followers"]
     text = (run_dir / "report.html").read_text()
     rows = {f: c for c, f in re.findall(r'<tr class="(\w+)" data-follower="(\w+)"', text)}
     assert sorted(rows) == sorted(m)
+    bad = rp.infeasible_followers(run_dir)
+    assert list(bad) == ["R8"]
     for name, fm in m.items():
-        want = "fov" if fm["fov_violated"] else ("funnel" if fm["max_funnel_ratio"] >= 1 else "ok")
+        want = ("fov" if fm["fov_violated"] or name in bad
+                else ("funnel" if fm["max_funnel_ratio"] >= 1 else "ok"))
         assert rows[name] == want
     assert "funnel" in rows.values(), "the figure-eight case has a follower that leaves its funnel"
 

@@ -13,7 +13,7 @@ FIG8 = ROOT / "scenarios" / "figure_eight_tree.toml"
 def check(*args):
     r = runner.invoke(app, ["check", *map(str, args)])
     assert r.exit_code == 0, r.output
-    return r.output
+    return r.stdout  # the warnings go to stderr (and into the summary's own list)
 
 
 def test_the_figure_eight_tree_is_a_40_s_scenario_with_a_velocity_table():
@@ -93,8 +93,12 @@ def test_warnings():
                  "limits.v_max=0.5")
     assert "law 'paper' (a continuous-time design) at 30 Hz" in text
     assert "R1 drives at up to 1 m/s, faster than the followers' v_max = 0.5" in text
-    clean = check(FIG8)
-    assert "warnings: none" in clean
+    assert check(ROOT / "scenarios" / "leader_observer.toml").count("warnings: none") == 1
+    # the figure-eight tree: only what visform.scenario.predict finds (6 of its 7 followers leave their funnel)
+    fig8 = check(FIG8).split("warnings:")[1].splitlines()
+    warned = [ln for ln in fig8 if ln.startswith("  - ")]
+    assert len(warned) == 2, warned
+    assert warned[0].startswith("  - robots[7]: infeasible formation") and "sim.frame_rate_hz" in warned[1]
 
 
 def test_check_still_refuses_a_bad_file(tmp_path):

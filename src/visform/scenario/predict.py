@@ -120,8 +120,9 @@ def _spin_words(s: Scenario, j: int, ss: SteadyState) -> str:
     vl, wl = _leader_vw(s, ss, j)
     tight = np.abs(wl) * xs > np.abs(vl)
     k = int(np.argmax(tight)) if tight.any() else int(np.argmax(np.abs(ss.bearing[:, j] - ss.bearing[0, j])))
+    moving = np.abs(vl[k:]) >= 0.5 * np.median(np.abs(vl[k:]))  # a near-stop's radius is no path to set
     with np.errstate(divide="ignore"):
-        radius = float(np.min(np.abs(vl[k:] / wl[k:]), initial=np.inf))  # the tightest turn from then on
+        radius = float(np.min(np.abs(vl[k:] / wl[k:])[moving], initial=np.inf))  # the tightest turn from then on
     name, lead, i = fm.names[int(fm.followers[j])], fm.names[int(fm.leaders_of_followers[j])], int(fm.followers[j])
     return (f"infeasible formation: from t = {ss.t[k]:.2f} s {name}'s leader {lead} turns on a radius v / omega = "
             f"{abs(vl[k] / wl[k]) if wl[k] else np.inf:.3g} m (down to {radius:.3g} m later), shorter than the "
@@ -262,25 +263,33 @@ def frame_rate_problems(s: Scenario, ss: SteadyState | None = None) -> Problems:
         return []
     ss = steady_state(s) if ss is None else ss
     L, rate = spec.sim.latency_frames, spec.sim.frame_rate_hz
-    out: Problems = []
+    over = []  # (name, shift px, budget px, the frame rate that fits)
     for j, c in enumerate(s.controllers):
         budget = MOTION_SHARE * c.rho_inf_px
         shift = motion_shift_px(s, ss, j, (1 + L) / rate)
-        if shift <= budget:
-            continue
-        lo, hi = rate, 1e4  # the shift falls with the frame rate: bisection on it
-        if motion_shift_px(s, ss, j, (1 + L) / hi) > budget:
-            hi = float("inf")
-        else:
-            for _ in range(40):
-                mid = np.sqrt(lo * hi)
-                lo, hi = (mid, hi) if motion_shift_px(s, ss, j, (1 + L) / mid) > budget else (lo, mid)
-        name = s.formation.follower_names[j]
-        out.append(("sim.frame_rate_hz", f"{name}: its leader's motion moves the ball up to {shift:.3g} px in the "
-                    f"{1 + L} frame(s) before a command answers ({rate:g} Hz, latency {L}), more than half the "
-                    f"funnel's floor ({budget:.3g} of {c.rho_inf_px:g} px): raise frame_rate_hz to {hi:.3g} Hz"
-                    + ("" if L == 0 else " or lower latency_frames") + f" or rho_inf_px to {2 * shift:.3g} px"))
-    return out
+        if shift > budget:
+            over.append((s.formation.follower_names[j], shift, budget, _rate_that_fits(s, ss, j, budget)))
+    if not over:
+        return []
+    name, shift, budget, need = max(over, key=lambda x: x[3])
+    others = "" if len(over) == 1 else f" (also {', '.join(x[0] for x in over if x[0] != name)})"
+    return [("sim.frame_rate_hz", f"{name}{others}: its leader's motion moves the ball up to {shift:.3g} px in the "
+             f"{1 + L} frame(s) before a command answers ({rate:g} Hz, latency {L}), more than half the funnel's "
+             f"floor ({budget:.3g} of {2 * budget:g} px): raise frame_rate_hz to {need:.3g} Hz"
+             + ("" if L == 0 else " or lower latency_frames") + f" or rho_inf_px to {2 * shift:.3g} px")]
+
+
+def _rate_that_fits(s: Scenario, ss: SteadyState, j: int, budget: float) -> float:
+    """The frame rate (Hz) at which :func:`motion_shift_px` over ``1 + L`` frames is ``budget`` (bisection: the shift
+    falls with the rate); inf where even 10 kHz does not fit."""
+    L = s.spec.sim.latency_frames
+    lo, hi = s.spec.sim.frame_rate_hz, 1e4
+    if motion_shift_px(s, ss, j, (1 + L) / hi) > budget:
+        return float("inf")
+    for _ in range(40):
+        mid = float(np.sqrt(lo * hi))
+        lo, hi = (mid, hi) if motion_shift_px(s, ss, j, (1 + L) / mid) > budget else (lo, mid)
+    return hi
 
 
 def same_colour_problems(s: Scenario) -> Problems:

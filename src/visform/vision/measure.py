@@ -133,12 +133,10 @@ class SceneMeasurement:
         fol, lead = formation.followers, formation.leaders_of_followers
         self.s_star_px = camera.to_pixel(formation.params.s_star)
         self.trackers = []
-        for j, leader in enumerate(lead):
-            r_star = expected_radius_px(camera, formation.params.s_star[j], formation.height[j], ball_radius)
+        for j, (leader, q, h) in enumerate(zip(lead, formation.params.s_star, formation.height)):
             try:
-                self.trackers.append(
-                    LeaderTracker(camera, self.world.colors[int(leader)], self.s_star_px[j], detector_options, r_star)
-                )
+                self.trackers.append(LeaderTracker(camera, self.world.colors[int(leader)], self.s_star_px[j],
+                                                   detector_options, expected_radius_px(camera, q, h, ball_radius)))
             except ValueError as exc:
                 raise ValueError(f"robots[{int(leader)}].ball_color ({formation.names[int(leader)]!r}): {exc}") from exc
         self.detectors = [tr.detector for tr in self.trackers]
