@@ -139,6 +139,7 @@ def formation_problems(s: Scenario, ss: SteadyState | None = None) -> Problems:
     fm, lim = s.formation, s.spec.limits
     ss = steady_state(s) if ss is None else ss
     out: Problems = []
+    tight: dict[str, list[tuple[float, str, int, float, str]]] = {}  # limit -> (need, follower, first sample, ...)
     for j, i in enumerate(fm.followers):
         f, name = f"robots[{int(i)}]", fm.names[int(i)]
         v, w = ss.v[:, j], ss.omega[:, j]
@@ -154,16 +155,25 @@ def formation_problems(s: Scenario, ss: SteadyState | None = None) -> Problems:
                         f"nearer its leader's path (robots[{int(i)}].desired_position)"))
         for key, need, limit, unit in (("v_max", np.abs(v), lim.v_max, "m/s"),
                                        ("omega_max", np.abs(w), lim.omega_max, "rad/s")):
-            if limit is None or need.max() <= HEADROOM * limit:
-                continue
-            k = int(np.argmax(need > HEADROOM * limit))
-            worst = float(need.max())
-            what = "infeasible formation" if worst > limit else "little headroom"
-            out.append((f"limits.{key}", f"{what}: {name}'s steady state along its leader's path needs {key[:-4]} "
-                        f"= {worst:.3g} {unit} ({100 * worst / limit:.0f} % of {key} = {limit:g}) from t = "
-                        f"{ss.t[k]:.2f} s; raise {key} to {worst / HEADROOM:.3g} {unit} or slow the leader by "
-                        f"{100 * (1 - HEADROOM * limit / worst):.0f} %"))
+            if limit is not None and need.max() > HEADROOM * limit:
+                tight.setdefault(key, []).append((float(need.max()), name, int(np.argmax(need > HEADROOM * limit)),
+                                                  float(limit), unit))
+    for key, rows in tight.items():  # above the limit: one warning each (red in the report); below: one in all
+        above = sorted((r for r in rows if r[0] > r[3]), reverse=True)
+        near = sorted((r for r in rows if r[0] <= r[3]), reverse=True)
+        out += [(f"limits.{key}", _limit_words(key, r, ss, [])) for r in above]
+        if near:
+            out.append((f"limits.{key}", _limit_words(key, near[0], ss, [r[1] for r in near[1:]])))
     return out
+
+
+def _limit_words(key: str, row: tuple[float, str, int, float, str], ss: SteadyState, others: list[str]) -> str:
+    worst, name, k, limit, unit = row
+    return (f"{'infeasible formation' if worst > limit else 'little headroom'}: {name}'s steady state along its "
+            f"leader's path needs {key[:-4]} = {worst:.3g} {unit} ({100 * worst / limit:.0f} % of {key} = {limit:g}) "
+            f"from t = {ss.t[k]:.2f} s" + (f" (also {', '.join(others)})" if others else "")
+            + f"; raise {key} to {worst / HEADROOM:.3g} {unit} or slow the leader by "
+            f"{100 * (1 - HEADROOM * limit / worst):.0f} %")
 
 
 def infeasible_followers(s: Scenario) -> dict[str, str]:
