@@ -41,6 +41,16 @@ class SteadyState(NamedTuple):
     spins: Array  # (F,) bool: no equilibrium of theta somewhere (the leader turns tighter than x*)
 
 
+class _Need(NamedTuple):
+    """A follower's steady state near or above one limit."""
+
+    need: float  # the largest |v| or |omega| it needs
+    name: str
+    k: int  # the first sample above the headroom
+    limit: float
+    unit: str
+
+
 def _order(s: Scenario) -> list[int]:
     """The followers (indices j) leaders first."""
     fm = s.formation
@@ -139,7 +149,7 @@ def formation_problems(s: Scenario, ss: SteadyState | None = None) -> Problems:
     fm, lim = s.formation, s.spec.limits
     ss = steady_state(s) if ss is None else ss
     out: Problems = []
-    tight: dict[str, list[tuple[float, str, int, float, str]]] = {}  # limit -> (need, follower, first sample, ...)
+    tight: dict[str, list[_Need]] = {}  # limit -> (need, follower, first sample, ...)
     for j, i in enumerate(fm.followers):
         f, name = f"robots[{int(i)}]", fm.names[int(i)]
         v, w = ss.v[:, j], ss.omega[:, j]
@@ -156,19 +166,19 @@ def formation_problems(s: Scenario, ss: SteadyState | None = None) -> Problems:
         for key, need, limit, unit in (("v_max", np.abs(v), lim.v_max, "m/s"),
                                        ("omega_max", np.abs(w), lim.omega_max, "rad/s")):
             if limit is not None and need.max() > HEADROOM * limit:
-                tight.setdefault(key, []).append((float(need.max()), name, int(np.argmax(need > HEADROOM * limit)),
-                                                  float(limit), unit))
+                tight.setdefault(key, []).append(_Need(float(need.max()), name,
+                                                       int(np.argmax(need > HEADROOM * limit)), float(limit), unit))
     for key, rows in tight.items():  # above the limit: one warning each (red in the report); below: one in all
-        above = sorted((r for r in rows if r[0] > r[3]), reverse=True)
-        near = sorted((r for r in rows if r[0] <= r[3]), reverse=True)
-        out += [(f"limits.{key}", _limit_words(key, r, ss, [])) for r in above]
+        above = sorted((n for n in rows if n.need > n.limit), reverse=True)
+        near = sorted((n for n in rows if n.need <= n.limit), reverse=True)
+        out += [(f"limits.{key}", _limit_words(key, n, ss, [])) for n in above]
         if near:
-            out.append((f"limits.{key}", _limit_words(key, near[0], ss, [r[1] for r in near[1:]])))
+            out.append((f"limits.{key}", _limit_words(key, near[0], ss, [n.name for n in near[1:]])))
     return out
 
 
-def _limit_words(key: str, row: tuple[float, str, int, float, str], ss: SteadyState, others: list[str]) -> str:
-    worst, name, k, limit, unit = row
+def _limit_words(key: str, row: _Need, ss: SteadyState, others: list[str]) -> str:
+    worst, name, k, limit, unit = row.need, row.name, row.k, row.limit, row.unit
     return (f"{'infeasible formation' if worst > limit else 'little headroom'}: {name}'s steady state along its "
             f"leader's path needs {key[:-4]} = {worst:.3g} {unit} ({100 * worst / limit:.0f} % of {key} = {limit:g}) "
             f"from t = {ss.t[k]:.2f} s" + (f" (also {', '.join(others)})" if others else "")
