@@ -28,7 +28,7 @@ NOISE_SIGMAS = 4.0
 #: the leader's unpredicted image motion over the latency may take this fraction of the funnel's floor (the rest is
 #: the noise's)
 MOTION_SHARE = 0.5
-MAX_STEPS = 20_000  # the steady state's integration steps (the step grows on long runs)
+MAX_STEPS = 5_000  # the steady state's integration steps (the step grows on long runs: zero dynamics' x* / v ~ 1 s)
 
 
 class SteadyState(NamedTuple):
@@ -349,7 +349,9 @@ def same_colour_problems(s: Scenario) -> Problems:
 
 
 def problems(s: Scenario) -> Problems:
-    """Every prediction of this module, as :func:`visform.scenario.checks.warnings` lists them."""
-    ss = steady_state(s)
-    return (formation_problems(s, ss) + leader_speed_problems(s) + noise_problems(s) + frame_rate_problems(s, ss)
-            + same_colour_problems(s))
+    """Every prediction of this module, as :func:`visform.scenario.checks.warnings` lists them (extreme but valid
+    numbers overflow quietly, as in :func:`visform.scenario.checks.check`)."""
+    with np.errstate(all="ignore"):
+        ss = steady_state(s)
+        return (formation_problems(s, ss) + leader_speed_problems(s) + noise_problems(s)
+                + frame_rate_problems(s, ss) + same_colour_problems(s))
