@@ -59,8 +59,10 @@ def test_steady_state_against_the_closed_form_and_an_independent_integration():
     """F1's steady state on the circle: sin(theta) = omega x* / v, v1 = v cos(theta) (y* = 0); and the commands of
     steady_state, integrated with both unicycles by solve_ivp, keep the leader at (x*, y*) in F1's frame."""
     rng = np.random.default_rng(seed := int(np.random.SeedSequence().entropy % 2**32))
-    v, w, xs, ys = rng.uniform(0.3, 1.0), rng.uniform(-0.4, 0.4), rng.uniform(0.5, 1.0), rng.uniform(-0.3, 0.3)
+    v, xs, ys = rng.uniform(0.3, 1.0), rng.uniform(0.6, 1.0), rng.uniform(-0.25, 0.25)  # the ball in the image
+    w = rng.uniform(-0.8, 0.8) * v / xs  # a turn radius longer than x*: an equilibrium exists
     d = copy.deepcopy(COLUMN)
+    d["duration"] = 80.0  # theta settles with the time constant x* / (v cos theta), under 6 s here
     d["robots"] = d["robots"][:2]
     d["robots"][0]["velocity"] = [v, w]
     d["robots"][1].update(pose=[-xs, -ys, 0.0], desired_position=[xs, ys])
