@@ -382,7 +382,9 @@ def warnings(s: Scenario) -> Problems:
         out += _leader_motion(s)
         if s.loop_note:
             out.append(("limits.velocity_loop", s.loop_note))
-    return out
+    from visform.scenario.predict import problems
+
+    return out + problems(s)  # what predicts a failure, each with the number to change
 
 
 def _leader_motion(s: Scenario) -> Problems:
