@@ -6,11 +6,24 @@ the camera frame is ``[X, Y, Z] = [-y_lf, h, x_lf]`` (10), so ``p = X/Z`` grows 
 the image right and ``q = Y/Z`` grows downwards. ``h`` is the height of the ball
 *below* the optical centre (``h < 0``: ball above the camera). The image spans
 ``0 <= m <= width`` and ``0 <= n <= height`` pixels (7).
+
+Pixel centres: visform's pixel column j covers ``[j, j + 1]`` and has its centre at ``m = j + 0.5``; ROS
+(camera_info, calibration files) and OpenCV put it at ``j``. So visform's ``cx`` is ROS's ``cx + 0.5`` (the ROS
+default ``cx = 319.5`` of a 640 px image is visform's ``320.0``, the image centre), and every pixel handed to OpenCV
+is ``m - 0.5`` (:meth:`Camera.opencv_matrix`, :func:`camera_from_ros`, :func:`ros_intrinsics`).
+
+Lens distortion (docs/vision.md, "Cameras"): a :class:`Camera` may carry ROS camera_info's ``distortion_model`` and
+``D``: ``"plumb_bob"`` (k1, k2, p1, p2[, k3]) and ``"rational_polynomial"`` (k1, k2, p1, p2, k3, k4, k5, k6), OpenCV's
+standard model, or ``"equidistant"`` (fisheye k1..k4). The controller works in the ideal pinhole image of ``fx, fy,
+cx, cy``; :meth:`Camera.undistort` takes a raw image's pixel there and :meth:`Camera.distort` back, by OpenCV's
+functions (extra ``vision``, imported when a camera has a non-zero ``D``).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -18,10 +31,45 @@ from numpy.typing import ArrayLike
 from visform.geometry import Array
 from visform.jit import batch, kernel
 
+#: ROS camera_info's distortion models (``distortion_model``) and the numbers of coefficients each takes
+DISTORTION_MODELS: dict[str, tuple[int, ...]] = {
+    "none": (0,), "plumb_bob": (4, 5), "rational_polynomial": (8,), "equidistant": (4,)}
+#: OpenCV's undistortPoints iterations: until the step is below 1e-12 (normalized) or 100 steps; its default (5
+#: steps) leaves 0.01-0.1 px at a 640 x 480 image's corners for k1 = -0.28
+UNDISTORT_CRITERIA = (3, 100, 1e-12)  # cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS
+
+
+def require_cv2() -> Any:  # Any: OpenCV's bindings have partial type information
+    """Import OpenCV or say which extra installs it."""
+    try:
+        import cv2
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        raise ImportError("visform.vision and distorted cameras need OpenCV: pip install 'visform[vision]'") from exc
+    return cv2
+
+
+def distortion_problem(model: str, coefficients: tuple[float, ...]) -> str | None:
+    """Why a distortion model and its coefficients cannot be used (None: they can)."""
+    if model not in DISTORTION_MODELS:
+        names = ", ".join(DISTORTION_MODELS)
+        return f"distortion_model must be one of {names} (ROS camera_info's names), got {model!r}"
+    want = DISTORTION_MODELS[model]
+    if model == "none" and not any(coefficients):
+        return None
+    if len(coefficients) not in want:
+        return (f"{model} takes {' or '.join(map(str, want))} coefficients "
+                f"({'none' if model == 'none' else 'D'}), got {len(coefficients)}")
+    if not all(math.isfinite(c) for c in coefficients):
+        return f"the distortion coefficients must be finite, got {list(coefficients)}"
+    return None
+
 
 @dataclass(frozen=True)
 class Camera:
-    """Intrinsics ``fx = alpha_m``, ``fy = alpha_n``, ``cx = m0``, ``cy = n0`` (6), image size in px."""
+    """Intrinsics ``fx = alpha_m``, ``fy = alpha_n``, ``cx = m0``, ``cy = n0`` (6), image size in px; the lens'
+    ``distortion_model`` and coefficients ``distortion`` (ROS camera_info's ``D``; "none": a pinhole camera).
+
+    ``cx, cy`` are in visform's pixel convention (pixel centres at ``j + 0.5``: ROS's ``cx + 0.5``)."""
 
     fx: float
     fy: float
@@ -29,6 +77,83 @@ class Camera:
     cy: float
     width: int
     height: int
+    distortion_model: str = "none"
+    distortion: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        problem = distortion_problem(self.distortion_model, tuple(self.distortion))
+        if problem:
+            raise ValueError(problem)
+        object.__setattr__(self, "distortion", tuple(float(c) for c in self.distortion))
+
+    @property
+    def distorted(self) -> bool:
+        """Whether the lens distorts (a model with a non-zero coefficient)."""
+        return self.distortion_model != "none" and any(c != 0.0 for c in self.distortion)
+
+    def pinhole(self) -> Camera:
+        """The ideal pinhole camera of the same intrinsics (no distortion): the image the controller works in."""
+        return replace(self, distortion_model="none", distortion=()) if self.distortion_model != "none" else self
+
+    def opencv_matrix(self) -> Array:
+        """``K`` (3, 3) in OpenCV's (and ROS's) pixel convention: the principal point ``(cx - 0.5, cy - 0.5)``."""
+        return np.array([[self.fx, 0.0, self.cx - 0.5], [0.0, self.fy, self.cy - 0.5], [0.0, 0.0, 1.0]])
+
+    def undistort(self, pixel: ArrayLike) -> Array:
+        """Raw image pixels (..., 2) to the ideal pinhole image's (the lens' distortion removed): OpenCV's
+        ``undistortPoints`` (``fisheye.undistortPoints`` for "equidistant") iterated to 1e-12; the pixels
+        themselves (a copy) for an undistorted camera. NaN stays NaN."""
+        pixel = np.array(pixel, dtype=float)
+        if not self.distorted:
+            return pixel
+        return self._through_lens(pixel, inverse=True)
+
+    def distort(self, pixel: ArrayLike) -> Array:
+        """The ideal pinhole image's pixels (..., 2) to the raw image's: OpenCV's ``projectPoints`` of the rays
+        (``fisheye.distortPoints`` for "equidistant"); the pixels themselves (a copy) for an undistorted camera."""
+        pixel = np.array(pixel, dtype=float)
+        if not self.distorted:
+            return pixel
+        return self._through_lens(pixel, inverse=False)
+
+    def _through_lens(self, pixel: Array, inverse: bool) -> Array:
+        cv2 = require_cv2()
+        out = np.full(pixel.shape, np.nan)
+        flat, res = pixel.reshape(-1, 2), out.reshape(-1, 2)
+        ok = np.isfinite(flat).all(axis=1)
+        if not ok.any():
+            return out
+        K, D = self.opencv_matrix(), np.array(self.distortion, float)
+        fisheye = self.distortion_model == "equidistant"
+        if inverse:  # OpenCV's coordinates: pixel centres at integers
+            pts = (flat[ok] - 0.5).reshape(-1, 1, 2)
+            crit = (UNDISTORT_CRITERIA[0], UNDISTORT_CRITERIA[1], UNDISTORT_CRITERIA[2])
+            if fisheye:
+                u = cv2.fisheye.undistortPoints(pts, K, D, R=np.eye(3), P=K, criteria=crit)
+            else:
+                u = cv2.undistortPoints(pts, K, D, R=None, P=K, criteria=crit)
+            res[ok] = u.reshape(-1, 2) + 0.5
+        else:
+            s = (flat[ok] - np.array([self.cx, self.cy])) / self.focal  # normalized rays (8)
+            if fisheye:
+                d = cv2.fisheye.distortPoints(s.reshape(-1, 1, 2), K, D)
+            else:
+                rays = np.column_stack([s, np.ones(len(s))])
+                d, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), K, D)
+            res[ok] = d.reshape(-1, 2) + 0.5
+        return out
+
+    def raw_bounds(self, samples: int = 64) -> Array:
+        """``[[m_lo, m_hi], [n_lo, n_hi]]``: the box (ideal pinhole pixels) around the raw image's undistorted
+        border (what a distorted camera sees; the image box itself for a pinhole camera)."""
+        W, H = float(self.width), float(self.height)
+        t = np.linspace(0.0, 1.0, samples)
+        o, one = np.zeros_like(t), np.ones_like(t)
+        border = np.concatenate([np.column_stack([t * W, o]), np.column_stack([t * W, one * H]),
+                                 np.column_stack([o, t * H]), np.column_stack([one * W, t * H])])
+        u = self.undistort(border)
+        u = u[np.isfinite(u).all(axis=1)]
+        return np.stack([u.min(axis=0), u.max(axis=0)], axis=-1)
 
     @property
     def focal(self) -> Array:
@@ -166,3 +291,117 @@ def image_kinematics(
     lam = 1.0 / np.asarray(h, dtype=float)
     own = own_motion_rate(s, lam * np.asarray(v_f, float), np.asarray(omega_f, float))
     return own + (lam * np.asarray(v_l, float))[..., None] * leader_term(s, theta_lf)
+
+
+# ---------------------------------------------------------------- ROS's camera_info and calibration files
+class RosIntrinsics(NamedTuple):
+    """A camera as sensor_msgs/CameraInfo holds it (ROS's pixel convention): row-major ``K`` (9), ``D``, ``R`` (9),
+    ``P`` (12), the ``distortion_model``."""
+
+    K: list[float]
+    D: list[float]
+    R: list[float]
+    P: list[float]
+    distortion_model: str
+
+
+def camera_from_ros(K: ArrayLike, width: int, height: int, D: ArrayLike = (), distortion_model: str = "",
+                    P: ArrayLike | None = None, rectified: bool = False) -> Camera:
+    """The camera of a CameraInfo (or a calibration file): row-major ``K`` (ROS 1 ``K``, ROS 2 ``k``), ``D``, its
+    ``distortion_model`` ("" or an empty/zero ``D``: none), the image size; the principal point moved to visform's
+    pixel centres (``cx + 0.5``, ``cy + 0.5``). ``rectified``: the images are rectified (``image_rect``), so the
+    camera is ``P``'s pinhole, without distortion."""
+    K = [float(k) for k in np.asarray(K, float).ravel()]
+    if rectified:
+        if P is None or len(np.ravel(P)) != 12:
+            raise ValueError("rectified images: P (3 x 4) gives their camera, got none")
+        p = [float(v) for v in np.asarray(P, float).ravel()]
+        return Camera(p[0], p[5], p[2] + 0.5, p[6] + 0.5, int(width), int(height))
+    if len(K) != 9:
+        raise ValueError(f"K: 9 numbers (3 x 3, row-major), got {len(K)}")
+    d = tuple(float(c) for c in np.asarray(D, float).ravel())
+    model = distortion_model or "none"
+    if model == "none" or not any(d):
+        model, d = "none", ()
+    return Camera(K[0], K[4], K[2] + 0.5, K[5] + 0.5, int(width), int(height), model, d)
+
+
+def ros_intrinsics(camera: Camera) -> RosIntrinsics:
+    """:func:`camera_from_ros`'s inverse: ``K``, ``D``, ``R = I``, ``P = [K | 0]`` in ROS's pixel convention (a
+    pinhole camera: "plumb_bob" with five zeros, what ROS drivers publish)."""
+    c = camera
+    cx, cy = c.cx - 0.5, c.cy - 0.5
+    model, D = (c.distortion_model, list(c.distortion)) if c.distortion_model != "none" else ("plumb_bob", [0.0] * 5)
+    eye = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+    return RosIntrinsics([c.fx, 0.0, cx, 0.0, c.fy, cy, 0.0, 0.0, 1.0], D, eye,
+                         [c.fx, 0.0, cx, 0.0, 0.0, c.fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0], model)
+
+
+def _matrix(data: dict, key: str, rows: int, cols: int) -> list[float]:
+    """A ``{rows, cols, data}`` entry of a calibration file; ValueError naming the key."""
+    m = data.get(key)
+    if not isinstance(m, dict):
+        raise ValueError(f"{key}: a table {{rows, cols, data}} is needed, got {type(m).__name__}")
+    r, c, d = m.get("rows"), m.get("cols"), m.get("data")
+    if key == "distortion_coefficients":
+        rows, cols = 1, len(d) if isinstance(d, list) else -1
+    if r != rows or c != cols:
+        raise ValueError(f"{key}: must be {rows} x {cols}, got rows = {r!r}, cols = {c!r}")
+    if not isinstance(d, list) or len(d) != rows * cols:
+        raise ValueError(f"{key}.data: a list of {rows * cols} numbers is needed, got {d!r}"[:160])
+    bad = [x for x in d if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x)]
+    if bad:
+        raise ValueError(f"{key}.data: finite numbers only, got {bad[0]!r}")
+    return [float(x) for x in d]
+
+
+def parse_calibration(text: str) -> Camera:
+    """The camera of a ROS camera calibration YAML (what ``camera_calibration`` and camera_info_manager write:
+    ``image_width``, ``image_height``, ``camera_name``, ``camera_matrix``, ``distortion_model``,
+    ``distortion_coefficients``, ``rectification_matrix``, ``projection_matrix``), by :func:`camera_from_ros`.
+    ValueError naming the key and the reason."""
+    try:
+        import yaml
+    except ImportError as exc:  # pragma: no cover - a core dependency
+        raise ImportError("reading a calibration file needs PyYAML: pip install pyyaml") from exc
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise ValueError(f"not valid YAML: {exc}".replace("\n", " ")) from None
+    if not isinstance(data, dict):
+        raise ValueError(f"a calibration file is a YAML mapping, got {type(data).__name__}")
+    size = []
+    for key in ("image_width", "image_height"):
+        v = data.get(key)
+        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+            raise ValueError(f"{key}: a positive integer is needed, got {v!r}")
+        size.append(v)
+    K = _matrix(data, "camera_matrix", 3, 3)
+    if K[0] <= 0 or K[4] <= 0 or K[1] != 0 or K[3] != 0 or K[6:] != [0.0, 0.0, 1.0]:
+        raise ValueError(f"camera_matrix: must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, got {K}")
+    model = data.get("distortion_model", "plumb_bob")
+    if not isinstance(model, str):
+        raise ValueError(f"distortion_model: a name is needed, got {model!r}")
+    D = _matrix(data, "distortion_coefficients", 1, 0) if "distortion_coefficients" in data else []
+    for key, r, c in (("rectification_matrix", 3, 3), ("projection_matrix", 3, 4)):
+        if key in data:
+            _matrix(data, key, r, c)
+    if model not in DISTORTION_MODELS:
+        raise ValueError(f"distortion_model: {distortion_problem(model, ())}")
+    problem = distortion_problem(model, tuple(D)) if any(D) else None
+    if problem:
+        raise ValueError(f"distortion_coefficients: {problem}")
+    return camera_from_ros(K, size[0], size[1], D, model)
+
+
+def calibration_yaml(camera: Camera, name: str = "camera") -> str:
+    """A ROS camera calibration YAML of the camera (:func:`parse_calibration` reads it back)."""
+    r = ros_intrinsics(camera)
+
+    def block(key: str, rows: int, cols: int, data: list[float]) -> str:
+        return f"{key}:\n  rows: {rows}\n  cols: {cols}\n  data: [{', '.join(repr(float(x)) for x in data)}]\n"
+
+    return (f"image_width: {camera.width}\nimage_height: {camera.height}\ncamera_name: {name}\n"
+            + block("camera_matrix", 3, 3, r.K) + f"distortion_model: {r.distortion_model}\n"
+            + block("distortion_coefficients", 1, len(r.D), r.D) + block("rectification_matrix", 3, 3, r.R)
+            + block("projection_matrix", 3, 4, r.P))

@@ -31,8 +31,9 @@ from typing import Any
 
 import numpy as np
 
+from visform.camera import ros_intrinsics
 from visform.ros import STATE_TYPE, require, state_msg_text
-from visform.ros.core import camera_matrices, encode_png, funnel_ratio, yaw_quat
+from visform.ros.core import encode_png, funnel_ratio, yaw_quat
 from visform.sim.identify import StepLog
 
 
@@ -91,12 +92,14 @@ def _ns(t: float) -> int:
 
 
 def camera_info_msg(ts, camera, t: float, frame: str):
-    """sensor_msgs/msg/CameraInfo of the pinhole camera (no distortion)."""
+    """sensor_msgs/msg/CameraInfo of the camera: its lens' D, K and P in ROS's pixel convention
+    (:func:`visform.camera.ros_intrinsics`)."""
     c = camera
-    K, Pm = (np.array(m, float) for m in camera_matrices(c))
+    r = ros_intrinsics(c)
     return ts.types["sensor_msgs/msg/CameraInfo"](
-        header=_header(ts, t, frame), height=c.height, width=c.width, distortion_model="plumb_bob",
-        d=np.zeros(5), k=K, r=np.eye(3).ravel(), p=Pm, binning_x=0, binning_y=0,
+        header=_header(ts, t, frame), height=c.height, width=c.width, distortion_model=r.distortion_model,
+        d=np.array(r.D, float), k=np.array(r.K, float), r=np.array(r.R, float), p=np.array(r.P, float), binning_x=0,
+        binning_y=0,
         roi=ts.types["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False))
 
 
@@ -157,8 +160,9 @@ def write_bag(res, scenario, path: str | Path, *, images: str = "auto", camera_h
                                           typestore=ts) for r in followers]
                 c_info = [w.add_connection(f"/{r}/camera/camera_info", "sensor_msgs/msg/CameraInfo", typestore=ts)
                           for r in followers]
+            ox, oy = scenario.spec.camera.mount_offset  # (forward, left); the height the images are rendered from
             static = T["tf2_msgs/msg/TFMessage"](transforms=[
-                _transform(ts, 0.0, r, f"{r}/camera", 0, 0, height, OPTICAL_QUAT) for r in followers])
+                _transform(ts, 0.0, r, f"{r}/camera", ox, oy, height, OPTICAL_QUAT) for r in followers])
             w.write(c_static, 0, ts.serialize_cdr(static, "tf2_msgs/msg/TFMessage"))
             # time order within each topic is what readers need; samples first, then the frames
             _write_samples(w, ts, res, c_tf, c_cmd, c_state, leaders)

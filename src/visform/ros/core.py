@@ -19,10 +19,11 @@ from typing import TYPE_CHECKING, cast
 
 import numpy as np
 
-from visform.camera import Camera
+from visform.camera import Camera, camera_from_ros, ros_intrinsics
 from visform.control.follower import Follower
 from visform.control.loop import LAWS, initial_state
 from visform.scenario import Scenario
+from visform.scenario.schema import CALIBRATED_KEYS
 
 if TYPE_CHECKING:
     from visform.vision.measure import LeaderTracker, SceneMeasurement
@@ -39,15 +40,16 @@ def yaw_quat(theta: float) -> tuple[float, float, float, float]:
 
 
 def camera_matrices(camera: Camera) -> tuple[list[float], list[float]]:
-    """The row-major ``K`` (3 x 3) and ``P`` (3 x 4) of sensor_msgs/CameraInfo for the pinhole camera."""
-    c = camera
-    return ([c.fx, 0.0, c.cx, 0.0, c.fy, c.cy, 0.0, 0.0, 1.0],
-            [c.fx, 0.0, c.cx, 0.0, 0.0, c.fy, c.cy, 0.0, 0.0, 0.0, 1.0, 0.0])
+    """The row-major ``K`` (3 x 3) and ``P`` (3 x 4) of sensor_msgs/CameraInfo, in ROS's pixel convention
+    (:func:`visform.camera.ros_intrinsics`: the principal point at ``cx - 0.5``); its ``D``: ``ros_intrinsics``."""
+    r = ros_intrinsics(camera)
+    return r.K, r.P
 
 
-def camera_from_info(k, width: int, height: int) -> Camera:
-    """The pinhole camera of a CameraInfo's row-major ``K`` and image size (ROS 1 ``K``, ROS 2 ``k``)."""
-    return Camera(float(k[0]), float(k[4]), float(k[2]), float(k[5]), int(width), int(height))
+def camera_from_info(k, width: int, height: int, d=(), distortion_model: str = "") -> Camera:
+    """The camera of a CameraInfo (ROS 1 ``K``, ``D``; ROS 2 ``k``, ``d``): :func:`visform.camera.camera_from_ros`,
+    the lens' ``D`` kept and the principal point moved to visform's pixel centres (``cx + 0.5``)."""
+    return camera_from_ros(k, width, height, d, distortion_model)
 
 
 def diagnostic_values(core: FollowerCore, state: dict | None, step_s) -> list[tuple[str, str]]:
@@ -99,7 +101,10 @@ def with_camera(scenario: Scenario, camera: Camera) -> Scenario:
     from visform.scenario import from_dict
 
     d = scenario.spec.model_dump(mode="json", exclude_none=True)
-    d["camera"] = dict(fx=camera.fx, fy=camera.fy, cx=camera.cx, cy=camera.cy, width=camera.width, height=camera.height)
+    d["camera"] = {**{k: v for k, v in d["camera"].items() if k not in CALIBRATED_KEYS + ("calibration",)},
+                   **dict(fx=camera.fx, fy=camera.fy, cx=camera.cx, cy=camera.cy, width=camera.width,
+                          height=camera.height, distortion_model=camera.distortion_model,
+                          distortion=list(camera.distortion))}
     return from_dict(d)
 
 
@@ -152,7 +157,8 @@ class FollowerCore:
         is not restarted) or when they equal the scenario's."""
         c = self.camera
         same = all(math.isclose(getattr(c, k), getattr(camera, k), rel_tol=1e-9, abs_tol=1e-9)
-                   for k in ("fx", "fy", "cx", "cy", "width", "height"))
+                   for k in ("fx", "fy", "cx", "cy", "width", "height")) and (
+            c.distortion_model, c.distortion) == (camera.distortion_model, camera.distortion)
         if same or self.frames > 0:
             return False
         self.scenario = with_camera(self.scenario, camera)

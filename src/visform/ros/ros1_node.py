@@ -108,7 +108,7 @@ class _Follower:
 
     def on_info(self, msg) -> None:
         if self.use_info:
-            cam = camera_from_info(msg.K, msg.width, msg.height)
+            cam = camera_from_info(msg.K, msg.width, msg.height, msg.D, msg.distortion_model)
             with self.lock:
                 try:
                     if self.core.set_camera(cam):

@@ -14,12 +14,12 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy  # pyright: ignore[reportMis
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image  # pyright: ignore[reportMissingImports]
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension  # pyright: ignore[reportMissingImports]
 
+from visform.camera import ros_intrinsics
 from visform.ros.core import (
     STATE_ARRAY_FIELDS,
     FollowerCore,
     SilPlant,
     camera_from_info,
-    camera_matrices,
     decode_compressed,
     decode_image,
     diagnostic,
@@ -100,7 +100,7 @@ class FollowerNode(Node):
     def on_info(self, msg) -> None:
         if not self.use_camera_info:
             return
-        cam = camera_from_info(msg.k, msg.width, msg.height)
+        cam = camera_from_info(msg.k, msg.width, msg.height, msg.d, msg.distortion_model)
         try:
             if self.core.set_camera(cam):
                 self.get_logger().info(f"camera intrinsics from camera_info: {cam}")
@@ -192,9 +192,9 @@ class SimNode(Node):
         L = int(scenario.loop_params().latency[0])
         self.names, self.followers = fm.names, followers
         cam = fm.camera
-        K, P = camera_matrices(cam)
-        self.info = CameraInfo(height=cam.height, width=cam.width, distortion_model="plumb_bob", k=K, p=P,
-                               r=[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0], d=[0.0] * 5)  # the header per frame
+        ros = ros_intrinsics(cam)  # ROS's pixel convention, the lens' D
+        self.info = CameraInfo(height=cam.height, width=cam.width, distortion_model=ros.distortion_model, k=ros.K,
+                               p=ros.P, r=ros.R, d=ros.D)  # the header per frame
         self.reply_timeout = reply_timeout
         self.pub_img = [self.create_publisher(Image, f"/{r}/camera/image_raw", 10) for r in followers]
         self.pub_info = [self.create_publisher(CameraInfo, f"/{r}/camera/camera_info", 10) for r in followers]

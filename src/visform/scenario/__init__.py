@@ -34,7 +34,7 @@ __all__ = [
     "MAX_SAMPLES", "CameraConfig", "ControllerConfig", "ControllerOverride", "LimitsConfig", "MeasurementConfig",
     "OverrideError", "RobotConfig", "Scenario", "ScenarioError", "ScenarioFile", "SimConfig", "apply_overrides",
     "check", "did_you_mean", "from_dict", "get_key", "key_path", "load", "loads", "parse_value", "plain_name",
-    "read_text", "set_key", "start_problems", "start_visible", "toml_value", "validate", "warnings",
+    "read_text", "resolve_paths", "set_key", "start_problems", "start_visible", "toml_value", "validate", "warnings",
     "with_overrides",
 ]
 
@@ -57,15 +57,28 @@ def load(path: str | Path, overrides: list[str] | None = None) -> Scenario:
 
     ``overrides`` are ``KEY=VALUE`` strings applied first (see :func:`apply_overrides`).
     """
-    return loads(read_text(path), overrides)
+    return loads(read_text(path), overrides, base_dir=Path(path).parent)
 
 
-def loads(text: str, overrides: list[str] | None = None) -> Scenario:
+def loads(text: str, overrides: list[str] | None = None, base_dir: str | Path | None = None) -> Scenario:
+    """A scenario from its TOML text; ``base_dir``: the folder relative file names in it are relative to
+    (``[camera] calibration``; None: the working directory)."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError([("", f"not valid TOML: {exc}")]) from None
-    return from_dict(apply_overrides(data, overrides or []))
+    return from_dict(resolve_paths(apply_overrides(data, overrides or []), base_dir))
+
+
+def resolve_paths(data: Any, base_dir: str | Path | None) -> Any:
+    """``data`` (a parsed scenario) with ``[camera] calibration`` made absolute against ``base_dir``."""
+    cam = data.get("camera") if isinstance(data, dict) else None
+    if base_dir is None or not isinstance(cam, dict) or not isinstance(cam.get("calibration"), str):
+        return data
+    path = Path(cam["calibration"]).expanduser()
+    if not path.is_absolute() and cam["calibration"]:
+        path = Path(base_dir) / path
+    return {**data, "camera": {**cam, "calibration": str(path)}}
 
 
 def from_dict(data: dict[str, Any], *, start: bool = True) -> Scenario:

@@ -191,7 +191,9 @@ def _desired_feature(f: str, r: RobotConfig, h: float, cam, bad) -> tuple[str, n
             bad((f"{f}.desired_position", f"the leader must be in front of the camera (x = {xd:g} <= 0)"))
             return None
         return key, desired_feature(np.array([xd, yd]), h)
-    s = np.array(r.desired_feature, float) if key == "desired_feature" else cam.normalize(r.desired_feature_px)
+    # a pixel of the raw image: the lens' distortion removed (visform.camera.Camera.undistort)
+    s = np.array(r.desired_feature, float) if key == "desired_feature" else cam.normalize(
+        cam.undistort(r.desired_feature_px))
     side = horizon_side_problem(s[1], h)
     if side:
         bad((f"{f}.{key}", side))

@@ -144,12 +144,15 @@ class Scenario:
     def scene(self):
         """What the rendered and MuJoCo cameras see besides the formation (:class:`visform.vision.scene.SceneConfig`:
         ball colours, distractors)."""
+        cam = self.spec.camera
         return SceneConfig(ball_color={r.name: r.ball_color for r in self.spec.robots if r.ball_color is not None},
-                           distractors=tuple(self.spec.distractors))
+                           distractors=tuple(self.spec.distractors), camera_height=cam.mount_height,
+                           camera_offset=cam.mount_offset)
 
     def resolved(self) -> dict[str, Any]:
         """The scenario with every default filled in (each follower's controller resolved)."""
         d = self.spec.model_dump(mode="json", exclude_none=True)
+        d["camera"] = self.spec.camera.values()  # a calibration file's values, not its name
         fol = {int(i): j for j, i in enumerate(self.formation.followers)}
         for i, r in enumerate(d["robots"]):
             if i in fol:

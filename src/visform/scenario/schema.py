@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import difflib
 import re
+from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Literal, Optional, TypeVar, Union
 
 from pydantic import (
@@ -23,7 +24,7 @@ from pydantic import (
 )
 from pydantic_core import ErrorDetails
 
-from visform.camera import Camera
+from visform.camera import Camera, distortion_problem, parse_calibration
 from visform.control.records import LOOP_DEFAULTS, MAX_LATENCY, OnLost, law_names, names
 from visform.control.velocity_loop import VelocityLoop
 from visform.vision.scene import RGB, DistractorConfig
@@ -193,16 +194,75 @@ class BoundsConfig(_Model):
     noise_px: NonNeg | None = None  # hard bound on the detector's error, px; None: noise_max_px, else 4 noise_px
 
 
+#: the [camera] keys a calibration file gives
+CALIBRATED_KEYS = ("fx", "fy", "cx", "cy", "width", "height", "distortion_model", "distortion")
+
+
 class CameraConfig(_Model):
-    fx: Pos = 616.0
+    """``[camera]`` (docs/vision.md, "Cameras"). Pixel convention: visform's pixel centres are at ``j + 0.5`` (the
+    image spans ``[0, width]``), ROS's and OpenCV's at ``j``: ``cx`` here is ROS's / OpenCV's ``cx + 0.5`` (the ROS
+    default 319.5 of a 640 px image is 320.0); a calibration file is converted on reading."""
+
+    fx: Pos = 616.0  # px
     fy: Pos = 616.0
-    cx: Fin = 320.0
-    cy: Fin = 240.0
+    cx: Fin = 320.0  # px, visform's convention: ROS's cx + 0.5
+    cy: Fin = 240.0  # px, ROS's cy + 0.5
     width: Annotated[int, Field(gt=0, le=100_000)] = 640
     height: Annotated[int, Field(gt=0, le=100_000)] = 480
+    # the lens (ROS camera_info's names): "plumb_bob" D = [k1, k2, p1, p2, k3] (or 4), "rational_polynomial"
+    # [k1, k2, p1, p2, k3, k4, k5, k6], "equidistant" (fisheye) [k1, k2, k3, k4]; the detected ball centre and
+    # desired_feature_px are undistorted with it, the rendered and MuJoCo images distorted
+    distortion_model: Literal["none", "plumb_bob", "rational_polynomial", "equidistant"] = "none"
+    distortion: Annotated[list[Fin], Field(max_length=8)] = []
+    # a ROS camera calibration YAML (camera_calibration's, camera_info_manager's): fx, fy, cx, cy (converted to
+    # visform's pixel centres), width, height, distortion_model and distortion from it; a key also given here
+    # replaces the file's. A relative path is relative to the scenario file's folder
+    calibration: Annotated[str, Field(min_length=1)] | None = None
+    # the camera's optical centre on the robot: height above the floor (m; None: the scene's default, high enough
+    # for every ball to clear the robots) and (forward, left) offset from the robot's centre (m). The rendered and
+    # MuJoCo cameras and the bag's tf tree use them; the geometric source and the law keep the paper's camera on
+    # the axle (a non-zero offset is a model error they see only through images)
+    mount_height: Pos | None = None
+    mount_offset: Vec2 = (0.0, 0.0)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _calibration_file(cls, data: Any) -> Any:
+        """The calibration file's keys under the ones given (read here: its errors name ``calibration``)."""
+        if not isinstance(data, dict) or not isinstance(data.get("calibration"), str):
+            return data
+        cam = read_calibration(data["calibration"])
+        return {**dict(fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, width=cam.width, height=cam.height,
+                       distortion_model=cam.distortion_model, distortion=list(cam.distortion)), **data}
+
+    @model_validator(mode="after")
+    def _lens(self) -> CameraConfig:
+        problem = distortion_problem(self.distortion_model, tuple(self.distortion))
+        if problem:
+            raise ValueError(f"distortion: {problem}")
+        return self
 
     def camera(self) -> Camera:
-        return Camera(self.fx, self.fy, self.cx, self.cy, self.width, self.height)
+        return Camera(self.fx, self.fy, self.cx, self.cy, self.width, self.height, self.distortion_model,
+                      tuple(self.distortion))
+
+    def values(self) -> dict[str, Any]:
+        """The keys without ``calibration`` (its values in their place): what a resolved scenario writes."""
+        return self.model_dump(mode="json", exclude={"calibration"}, exclude_none=True)
+
+
+def read_calibration(path: str) -> Camera:
+    """The camera of a ROS calibration YAML at ``path``; ValueError ``calibration: PATH: KEY: reason``."""
+    try:
+        text = Path(path).read_bytes().decode("utf-8")
+    except OSError as exc:
+        raise ValueError(f"calibration: cannot read {path}: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"calibration: {path} is not UTF-8 text (byte {exc.start})") from None
+    try:
+        return parse_calibration(text)
+    except ValueError as exc:
+        raise ValueError(f"calibration: {path}: {exc}") from None
 
 
 class ControllerConfig(_Model):

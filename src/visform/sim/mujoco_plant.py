@@ -25,7 +25,8 @@ from visform.camera import Camera
 from visform.formation import Formation
 from visform.geometry import Array
 from visform.sim.engine import set_heading_k
-from visform.vision import require_mujoco
+from visform.vision import require_cv2, require_mujoco
+from visform.vision.render import LENS_INTERPOLATION, lens_for
 from visform.vision.scene import SceneConfig, World, ball_heights, camera_height_for
 
 __all__ = ["ROBOT", "TIMESTEP", "MujocoPlant", "RobotModel", "ball_heights", "camera_height_for", "import_mujoco",
@@ -113,8 +114,18 @@ def _wheel(name: str, side: str, y: float, m: RobotModel) -> str:
     )
 
 
-def _robot_body(i: int, name: str, pose: Array, parts_at_origin, camera_height: float | None, fovy: float,
-                m: RobotModel = ROBOT) -> str:
+def camera_xml(camera: Camera) -> str:
+    """The intrinsics of an MJCF camera: MuJoCo's ``resolution``, ``focalpixel`` and ``principalpixel`` (the principal
+    point's offset from the image centre, ``(W/2 - cx, H/2 - cy)``: MuJoCo's images put visform's ``cx`` there,
+    pixel centres at ``j + 0.5``; tests/test_camera_calibration.py measures it), on a sensor of 10 um pixels."""
+    c = camera
+    return (f'resolution="{c.width} {c.height}" focalpixel="{c.fx!r} {c.fy!r}" '
+            f'principalpixel="{c.width / 2 - c.cx!r} {c.height / 2 - c.cy!r}" sensorsize="{c.width * 1e-5!r} '
+            f'{c.height * 1e-5!r}"')
+
+
+def _robot_body(i: int, name: str, pose: Array, parts_at_origin, camera_height: float | None, intrinsics: str,
+                m: RobotModel = ROBOT, offset: tuple[float, float] = (0.0, 0.0)) -> str:
     """The MJCF body of robot ``name`` at ``pose``: chassis (``m``'s mass, centre and inertia), casters, two driven
     wheels, its visual parts (``parts_at_origin``, scene Things built at the origin), and with ``camera_height`` its
     camera."""
@@ -135,8 +146,8 @@ def _robot_body(i: int, name: str, pose: Array, parts_at_origin, camera_height: 
         parts.append(_visual_geom(t, WHEEL_RADIUS, f"{name}_ball" if t.kind == "ball" else ""))
     if camera_height is not None:
         parts.append(
-            f'<camera name="{name}_cam" pos="0 0 {camera_height - WHEEL_RADIUS}" xyaxes="0 -1 0 0 0 1" '
-            f'fovy="{fovy}"/>'
+            f'<camera name="{name}_cam" pos="{offset[0]} {offset[1]} {camera_height - WHEEL_RADIUS}" '
+            f'xyaxes="0 -1 0 0 0 1" {intrinsics}/>'
         )
     parts.append("</body>")
     return "\n".join(parts)
@@ -154,10 +165,9 @@ def model_xml(
 ) -> str:
     """The MJCF of the formation at its initial poses: every robot with its body and ball (the scene's
     colours), every follower's camera, the scene's distractors (:class:`visform.vision.scene.SceneConfig`); every
-    robot the physical ``robot``, MuJoCo's time step ``timestep`` (s)."""
-    if abs(camera.cx - camera.width / 2) > 1e-6 or abs(camera.cy - camera.height / 2) > 1e-6 or camera.fx != camera.fy:
-        raise ValueError("source = 'mujoco' needs fx = fy and the principal point at the image centre")
-    fovy = np.degrees(2 * np.arctan(camera.height / 2 / camera.fy))
+    robot the physical ``robot``, MuJoCo's time step ``timestep`` (s). A distorted camera renders its pinhole
+    canvas (:func:`visform.vision.render.lens_for`), which :meth:`MujocoPlant.render` takes through the lens."""
+    pinhole = lens_for(camera).canvas if camera.distorted else camera
     world = World(formation, scene or SceneConfig(), ball_radius, camera_height)
     camera_height = world.camera_height
     for l, zb in world.ball_z.items():
@@ -167,7 +177,8 @@ def model_xml(
     # every robot's visual parts, built at the origin, in its body frame (origin at the wheel axis)
     at_origin = world.things(np.zeros((len(formation.names), 3)))
     bodies = [_robot_body(i, name, poses0[i], [t for t in at_origin if t.owner == i],
-                          camera_height if i in followers else None, fovy, robot)
+                          camera_height if i in followers else None, camera_xml(pinhole), robot,
+                          world.config.camera_offset)
               for i, name in enumerate(formation.names)]
     distractors = "\n".join(_visual_geom(t, 0.0, f"distractor{t.index}") for t in world.distractors)
     acts = "\n".join(
@@ -178,7 +189,7 @@ def model_xml(
     )
     return f"""<mujoco model="visform">
 <option timestep="{timestep}" integrator="implicitfast"/>
-<visual><global offwidth="{camera.width}" offheight="{camera.height}"/><quality shadowsize="0"/>
+<visual><global offwidth="{pinhole.width}" offheight="{pinhole.height}"/><quality shadowsize="0"/>
 <headlight ambient=".45 .45 .45" diffuse=".6 .6 .6"/></visual>
 <asset><texture name="grid" type="2d" builtin="checker" rgb1=".59 .57 .55" rgb2=".37 .36 .35" width="512" height="512"/>
 <texture name="sky" type="skybox" builtin="gradient" rgb1=".55 .69 .82" rgb2=".35 .45 .6" width="64" height="64"/>
@@ -210,7 +221,8 @@ class MujocoPlant:
         self._mj = mujoco
         self.formation = formation
         cam = formation.camera
-        self.camera_height = camera_height or camera_height_for(formation, ball_radius)
+        self.camera_height = camera_height or getattr(scene, "camera_height", None) or camera_height_for(
+            formation, ball_radius)
         self.model = mujoco.MjModel.from_xml_string(
             model_xml(formation, np.asarray(poses0, float), cam, ball_radius, self.camera_height, scene, robot,
                       timestep))
@@ -286,9 +298,16 @@ class MujocoPlant:
         return np.array([p[0], -p[1], -p[2]])
 
     def render(self, follower_name: str) -> Array:
-        """The RGB image of a follower's camera (H, W, 3) uint8."""
+        """The RGB image of a follower's camera (H, W, 3) uint8 (a distorted camera's: MuJoCo's image of the pinhole
+        canvas through the lens, :class:`visform.vision.render.Lens`)."""
+        cam = self.formation.camera
+        lens = lens_for(cam) if cam.distorted else None
         if self._renderer is None:
-            cam = self.formation.camera
-            self._renderer = self._mj.Renderer(self.model, cam.height, cam.width)
+            size = cam if lens is None else lens.canvas
+            self._renderer = self._mj.Renderer(self.model, size.height, size.width)
         self._renderer.update_scene(self.data, camera=self._id("camera", f"{follower_name}_cam"))
-        return self._renderer.render()
+        img = self._renderer.render()
+        if lens is None:
+            return img
+        cv2 = require_cv2()
+        return cv2.remap(img, lens.map_x, lens.map_y, LENS_INTERPOLATION, borderMode=cv2.BORDER_CONSTANT)

@@ -8,14 +8,9 @@ from __future__ import annotations
 import os
 from typing import Any
 
+from visform.camera import require_cv2  # OpenCV, or the error naming the extra
 
-def require_cv2():
-    """Import OpenCV or say which extra installs it."""
-    try:
-        import cv2
-    except ImportError as exc:  # pragma: no cover - depends on the environment
-        raise ImportError("visform.vision needs OpenCV: pip install 'visform[vision]'") from exc
-    return cv2
+__all__ = ["require_cv2", "require_mujoco"]
 
 
 def require_mujoco() -> Any:  # Any: mujoco's bindings have no type information

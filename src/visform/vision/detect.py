@@ -23,6 +23,13 @@ starts in a window around the last detection and falls back to the full frame.
 
 Pixel coordinates follow :class:`visform.camera.Camera`: the image spans ``[0, W] x [0, H]``,
 pixel column j has its centre at ``m = j + 0.5``.
+
+A camera with lens distortion (:attr:`visform.camera.Camera.distorted`): the search, the tracking and the circle fit
+work in the raw image; the edge points are undistorted (:meth:`visform.camera.Camera.undistort`) before the sphere
+fit, so the sphere's image is exact in the ideal pinhole image, and :attr:`Detection.center` is that image's pixel
+(what the controller reads). Undistorting the edge points rather than the fitted centre: the lens bends the
+silhouette unevenly across a ball, which moves a centre fitted in the raw image off the true one by up to tenths of
+a pixel near the image's corners. Predictions (``predicted``) are in the pinhole image too.
 """
 
 from __future__ import annotations
@@ -220,7 +227,26 @@ class BallDetector:
         gate: bool = True,
         gate_px: float | None = None,
     ) -> Detection:
-        """Detect the ball in one frame (H, W, 3) uint8 RGB.
+        """:meth:`detect_raw` in the ideal pinhole image (the same without distortion): ``predicted`` taken to the
+        raw image, the centre found (:attr:`Detection.center`) undistorted."""
+        cam = self.camera
+        if cam is None or not cam.distorted:
+            return self.detect_raw(rgb, predicted, predicted_radius, gate, gate_px)
+        if predicted is not None:
+            predicted = cam.distort(predicted)
+        det = self.detect_raw(rgb, predicted, predicted_radius, gate, gate_px)
+        return det._replace(center=cam.undistort(det.center)) if det.found else det
+
+    def detect_raw(
+        self,
+        rgb: Pixels,
+        predicted: Array | None = None,
+        predicted_radius: float | None = None,
+        gate: bool = True,
+        gate_px: float | None = None,
+    ) -> Detection:
+        """Detect the ball in one frame (H, W, 3) uint8 RGB, in the raw image's pixels (``predicted`` and the
+        centre; the centre is the raw image of the sphere's centre with a distorted camera).
 
         Candidates are the blobs of the ball's colour whose silhouette is the image of a sphere
         (:meth:`shape_ok`). With ``predicted`` (m, n) px (and ``predicted_radius``), only those
@@ -478,9 +504,16 @@ class BallDetector:
         center_fit = np.array([xc + 0.5, yc + 0.5])  # to the camera's pixel convention
         center = center_fit
         if self.camera is not None:
+            cam = self.camera
             m, n = x + 0.5, y + 0.5
-            center, alpha, inl = fit_sphere_image(self.camera, m, n, center_fit, r)
-            res = sphere_image_residual(self.camera, m, n, center, alpha)
+            c0 = center_fit
+            if cam.distorted:  # the sphere's image is exact in the ideal pinhole image (the module's docstring)
+                u = cam.undistort(np.column_stack([np.concatenate([m, c0[:1]]), np.concatenate([n, c0[1:]])]))
+                m, n, c0 = u[:-1, 0], u[:-1, 1], u[-1]
+            center, alpha, inl = fit_sphere_image(cam, m, n, c0, r)
+            res = sphere_image_residual(cam, m, n, center, alpha)
+            if cam.distorted:
+                center = cam.distort(center)  # back to the raw image, where the detector works (detect undistorts)
         else:
             res = np.hypot(x - xc, y - yc) - r
         if not (math.isfinite(center[0]) and math.isfinite(center[1])):

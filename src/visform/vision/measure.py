@@ -153,8 +153,9 @@ class SceneMeasurement:
         if self.plant is not None:
             return self.plant.render(self.formation.names[fi])
         assert self.renderer is not None  # visform's renderer where there is no plant (__init__)
-        view = camera_view(self.world, poses[fi], things, viewer=fi) if view is None else view
-        return self.renderer.render_scene(view.objects, poses[fi])
+        pose = self.world.camera_pose(poses[fi])
+        view = camera_view(self.world, pose, things, viewer=fi) if view is None else view
+        return self.renderer.render_scene(view.objects, pose)
 
     def frame(self, j: int, poses: Array, things: list[Thing], view: CameraView | None = None) -> Pixels:
         """Follower j's camera image as the detector reads it: with visform's renderer and ``roi``, a
@@ -163,8 +164,9 @@ class SceneMeasurement:
         if self.renderer is None or not self.roi or self.keep_images:
             return self.image(j, poses, things, view)
         fi = int(self.formation.followers[j])
-        view = camera_view(self.world, poses[fi], things, viewer=fi) if view is None else view
-        return self.renderer.frame(view.objects, poses[fi])
+        pose = self.world.camera_pose(poses[fi])
+        view = camera_view(self.world, pose, things, viewer=fi) if view is None else view
+        return self.renderer.frame(view.objects, pose)
 
     def measure(self, poses: Array, predicted: Array) -> tuple[Array, Array]:
         """``(pix (F, 2), flags (F,))`` for the true poses (N, 3) and the predicted features (F, 2)."""
@@ -180,7 +182,8 @@ class SceneMeasurement:
         flags = np.zeros(nF, int)
         for j in range(nF):
             fi, li = int(fol[j]), int(lead[j])
-            view = None if self.renderer is None else camera_view(self.world, poses[fi], things, viewer=fi)
+            pose = self.world.camera_pose(poses[fi])  # where its camera is ([camera] mount_offset)
+            view = None if self.renderer is None else camera_view(self.world, pose, things, viewer=fi)
             img = self.frame(j, poses, things, view)
             if self.keep_images:
                 self.last_images[j] = np.asarray(img)
@@ -192,7 +195,7 @@ class SceneMeasurement:
             elif view is not None:  # the ball's centre is its bounding centre
                 P = view.centers[kt]
             else:
-                P = self.world.to_camera(poses[fi], target.center)
+                P = self.world.to_camera(pose, target.center)
             truth, r_true, in_view = self.truth(P, target.size[0])
             self.last_truth[j] = truth
             if in_view and self.world.occluded_fraction(poses, fi, target, things) >= OCCLUDED_FRACTION:
@@ -203,7 +206,7 @@ class SceneMeasurement:
                     flags[j] |= AMBIGUOUS
                 if not in_view or np.hypot(*(det.center - truth)) > max(2.0, 0.5 * r_true):
                     flags[j] |= WRONG
-                self.last_sources[j] = self.source_of(poses[fi], fi, det.center, things,
+                self.last_sources[j] = self.source_of(pose, fi, det.center, things,
                                                       None if view is None else view.centers)
             else:
                 self.last_sources[j] = None
@@ -221,9 +224,10 @@ class SceneMeasurement:
         radius (px), and whether it is in front of the camera and its centre's image inside the frame."""
         if P[2] <= R:
             return np.array([np.nan, np.nan]), float("nan"), False
-        px = self.camera.to_pixel(P[:2] / P[2])
+        px = self.camera.to_pixel(P[:2] / P[2])  # the ideal pinhole image's (what the detector reports)
         r = 0.5 * (self.camera.fx + self.camera.fy) * R / np.sqrt(max(P @ P - R * R, 1e-12))
-        inside = 0 <= px[0] <= self.camera.width and 0 <= px[1] <= self.camera.height
+        raw = self.camera.distort(px)  # where the raw image has it
+        inside = 0 <= raw[0] <= self.camera.width and 0 <= raw[1] <= self.camera.height
         return px, float(r), bool(inside)
 
     def source_of(self, pose: Array, viewer: int, center: Array, things: list[Thing],

@@ -11,6 +11,13 @@ blur and sensor noise (from a seeded bank).
 
 Pixel convention (as :class:`visform.camera.Camera`): the image spans ``[0, width] x [0, height]``,
 pixel ``(row i, column j)`` covers ``[j, j+1] x [i, i+1]``, its centre is ``(j + 0.5, i + 0.5)``.
+
+A camera with lens distortion (:attr:`visform.camera.Camera.distorted`): the frame is the ideal pinhole image of a
+canvas large enough for everything the raw image sees (:class:`Lens`), resampled through the lens by
+``cv2.remap`` at each raw pixel's undistorted place (OpenCV's ``undistortPoints``, the inverse of what
+``initUndistortRectifyMap`` tabulates), then the sensor noise. Remapping the whole image, rather than bending the
+ball's outline, distorts everything the camera sees (floor, bodies, other balls, occlusions) by the one map the
+detector undoes; what it costs is bilinear resampling (a fraction of a pixel of blur, positions to 1/32 px).
 """
 
 from __future__ import annotations
@@ -227,6 +234,11 @@ class Renderer:
         cam = self.camera
         rng = np.random.default_rng(self.seed)
         self._rng = rng
+        self._lens: Lens | None = lens_for(cam) if cam.distorted else None
+        self._canvas: Renderer | None = None  # a distorted camera's: the pinhole canvas' renderer (no noise)
+        if self._lens is not None:
+            self._canvas = Renderer(self._lens.canvas, 0.0, self.blur_sigma_px, self.camera_height, self.checker_m,
+                                    self.light, self.seed)
         pad = 64
         if self.noise_sigma > 0:
             noise = rng.normal(0, self.noise_sigma, (cam.height + pad, cam.width + pad, 3))
@@ -515,7 +527,19 @@ class Renderer:
         if self._bank is not None:
             oi, oj = self._rng.integers(0, 64, 2)
             offset = (int(oi), int(oj))
+        if self._canvas is not None and self._lens is not None:  # a distorted camera: through the lens
+            return LensFrame(self, self._canvas.frame(objects, pose), self._lens, offset)
         return Frame(self, self.items(objects), self.floor_map(pose), offset, (cam.height, cam.width, 3))
+
+    def add_noise(self, img: Array, offset: tuple[int, int], box: tuple[int, int, int, int]) -> None:
+        """The sensor noise (from the bank, at ``offset``) into ``img[i0:i1, j0:j1]`` in place."""
+        if self._bank is None:
+            return
+        cv2 = require_cv2()
+        i0, i1, j0, j1 = box
+        oi, oj = offset
+        out = cv2.add(img[i0:i1, j0:j1], self._bank[0][oi + i0 : oi + i1, oj + j0 : oj + j1])
+        img[i0:i1, j0:j1] = cv2.subtract(out, self._bank[1][oi + i0 : oi + i1, oj + j0 : oj + j1])
 
     def render_window(self, img: Array, items: list[Drawn], Hinv: Array, offset: tuple[int, int],
                       box: tuple[int, int, int, int]) -> None:
@@ -538,10 +562,7 @@ class Renderer:
         if self.blur_sigma_px > 0:
             sub = cv2.GaussianBlur(img[e[0] : e[1], e[2] : e[3]], (0, 0), self.blur_sigma_px)
             img[i0:i1, j0:j1] = sub[i0 - e[0] : i1 - e[0], j0 - e[2] : j1 - e[2]]
-        if self._bank is not None:
-            oi, oj = offset
-            out = cv2.add(img[i0:i1, j0:j1], self._bank[0][oi + i0 : oi + i1, oj + j0 : oj + j1])
-            img[i0:i1, j0:j1] = cv2.subtract(out, self._bank[1][oi + i0 : oi + i1, oj + j0 : oj + j1])
+        self.add_noise(img, offset, box)
 
     def render(self, spheres: list[Sphere], pose: Array | None = None) -> Array:
         """The frame: background from ``pose``, the spheres far to near, blur, noise."""
@@ -610,3 +631,68 @@ class Frame:
     def __array__(self, dtype=None, copy=None) -> Array:
         img = self.full()
         return img if dtype is None else img.astype(dtype)
+
+
+class Lens(NamedTuple):
+    """A distorted camera's raw image as a resampling of a pinhole ``canvas`` (same focal lengths, larger, the
+    principal point moved by ``shift`` px): ``map_x``, ``map_y`` (H, W) float32 are each raw pixel centre's place in
+    the canvas, in OpenCV's coordinates (pixel centres at integers), what ``cv2.remap`` reads."""
+
+    canvas: Camera
+    shift: tuple[int, int]
+    map_x: Array
+    map_y: Array
+
+
+_LENSES: dict[Camera, Lens] = {}
+LENS_MARGIN_PX = 3  # canvas pixels around what the raw image sees (bilinear reads one more)
+LENS_MAX_SCALE = 3.0  # the canvas reaches at most this many image sizes beyond each side (a fisheye's rim: black)
+LENS_INTERPOLATION = 1  # cv2.INTER_LINEAR
+
+
+def lens_for(camera: Camera) -> Lens:
+    """The :class:`Lens` of a distorted camera (once per camera): the canvas around the undistorted raw image
+    (:meth:`visform.camera.Camera.raw_bounds`), and every raw pixel centre ``(j + 0.5, i + 0.5)`` undistorted."""
+    if camera not in _LENSES:
+        W, H = camera.width, camera.height
+        box = camera.raw_bounds()
+        lim = LENS_MAX_SCALE * np.array([W, H], float)
+        lo = np.minimum(np.floor(np.maximum(box[:, 0], -lim)) - LENS_MARGIN_PX, 0.0).astype(int)
+        hi = np.maximum(np.ceil(np.minimum(box[:, 1], lim + [W, H])) + LENS_MARGIN_PX, [W, H]).astype(int)
+        shift = (int(-lo[0]), int(-lo[1]))
+        canvas = Camera(camera.fx, camera.fy, camera.cx + shift[0], camera.cy + shift[1], int(hi[0] - lo[0]),
+                        int(hi[1] - lo[1]))
+        jj, ii = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+        u = camera.undistort(np.stack([jj, ii], axis=-1))
+        u = np.where(np.isfinite(u), u, -1e4)  # no ray: outside the canvas (black)
+        mx = np.ascontiguousarray(u[..., 0] - 0.5 + shift[0], np.float32)
+        my = np.ascontiguousarray(u[..., 1] - 0.5 + shift[1], np.float32)
+        _LENSES[camera] = Lens(canvas, shift, mx, my)
+    return _LENSES[camera]
+
+
+class LensFrame(Frame):
+    """A distorted camera's :class:`Frame`: each window read is the remap of the canvas' frame ``source`` (its
+    windows rendered where the window's map reads), then the sensor noise; the pixels of the whole frame there, bit
+    for bit (each raw pixel reads its own 2 x 2 canvas pixels)."""
+
+    def __init__(self, renderer: Renderer, source: Frame, lens: Lens, offset: tuple[int, int]):
+        cam = renderer.camera
+        super().__init__(renderer, [], np.eye(3), offset, (cam.height, cam.width, 3))
+        self.source, self.lens = source, lens
+
+    def _render(self, box: tuple[int, int, int, int]) -> None:
+        cv2 = require_cv2()
+        H, W = self.shape[:2]
+        if (box[1] - box[0]) * (box[3] - box[2]) > 0.5 * H * W:
+            box = (0, H, 0, W)
+        i0, i1, j0, j1 = box
+        mx, my = self.lens.map_x[i0:i1, j0:j1], self.lens.map_y[i0:i1, j0:j1]
+        CH, CW = self.source.shape[:2]
+        a0, a1 = _floor_in(float(mx.min()) - 1, CW), _ceil_in(float(mx.max()) + 1, CW)
+        b0, b1 = _floor_in(float(my.min()) - 1, CH), _ceil_in(float(my.max()) + 1, CH)
+        src = self.source.window(b0, b1, a0, a1) if a0 < a1 and b0 < b1 else self.source.img
+        self.img[i0:i1, j0:j1] = cv2.remap(src, mx, my, LENS_INTERPOLATION, borderMode=cv2.BORDER_CONSTANT)
+        self.renderer.add_noise(self.img, self.offset, box)
+        self.box = box
+        self.rendered_px += (i1 - i0) * (j1 - j0)

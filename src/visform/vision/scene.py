@@ -69,6 +69,7 @@ class SceneConfig(_Model):
     ball_color: dict[str, RGB] = {}  # robot name -> colour; absent robots: ORANGE
     distractors: tuple[DistractorConfig, ...] = ()
     camera_height: Annotated[float, Field(gt=0)] | None = None  # None: camera_height_for
+    camera_offset: tuple[float, float] = (0.0, 0.0)  # the optical centre's (forward, left) offset on the robot, m
     bodies: bool = True  # draw every robot's chassis, mast and camera head (robots occlude balls)
     every_robot_has_a_ball: bool = True  # also the robots nobody follows
 
@@ -227,13 +228,25 @@ class World:
                                  MAST_COLOR))
             if zc is not None:  # the head sits behind the optical centre (never in its own camera's view)
                 c, s = np.cos(th), np.sin(th)
-                off = -HEAD[0] / 2 - 0.005
-                out.append(Thing("head", "box", i, -1, np.array([x + c * off, y + s * off, zc]), HEAD, th, BODY_COLOR))
+                ox, oy = self.config.camera_offset
+                off = ox - HEAD[0] / 2 - 0.005
+                out.append(Thing("head", "box", i, -1, np.array([x + c * off - s * oy, y + s * off + c * oy, zc]), HEAD,
+                                 th, BODY_COLOR))
         out.extend(self.distractors)
         return out
 
+    def camera_pose(self, pose: Array) -> Array:
+        """Where a robot at ``pose`` (x, y, theta) has its camera: ``pose`` moved by ``camera_offset`` (forward, left)
+        in its own frame (``pose`` itself without an offset)."""
+        ox, oy = self.config.camera_offset
+        if ox == 0.0 and oy == 0.0:
+            return pose
+        x, y, th = pose
+        c, s = np.cos(th), np.sin(th)
+        return np.array([x + c * ox - s * oy, y + s * ox + c * oy, th])
+
     def to_camera(self, pose: Array, points: Array) -> Array:
-        """World points (..., 3) into the camera frame of a robot at ``pose`` (10)."""
+        """World points (..., 3) into the camera frame (10) of a camera at ``pose`` (a robot's :meth:`camera_pose`)."""
         x, y, th = pose
         c, s = np.cos(th), np.sin(th)
         d = np.asarray(points, float)
@@ -244,7 +257,8 @@ class World:
         return np.stack([s * dx - c * dy, self.camera_height - d[..., 2], c * dx + s * dy], axis=-1)
 
     def ray_to_world(self, pose: Array, rays: Array) -> tuple[Array, Array]:
-        """Camera-frame ray directions (K, 3) to a world origin (3,) and world directions (K, 3)."""
+        """Camera-frame ray directions (K, 3) of a camera at ``pose`` to a world origin (3,) and world directions
+        (K, 3)."""
         x, y, th = pose
         c, s = np.cos(th), np.sin(th)
         X, Y, Z = rays[:, 0], rays[:, 1], rays[:, 2]
@@ -264,7 +278,7 @@ class World:
         cylinder against the cone); most frames have none (:func:`visform.vision.kernels.occluded`).
         """
         things = self.things(poses) if things is None else things
-        pose = np.ascontiguousarray(np.asarray(poses, float)[viewer])
+        pose = np.ascontiguousarray(self.camera_pose(np.asarray(poses, float)[viewer]), float)
         shapes, C, S, Y = pack([th for th in things if th is not target and th.owner != viewer])
         return float(kernels.occluded(pose, self.camera_height, np.asarray(target.center, float), float(target.size[0]),
                                       shapes, C, S, Y, int(n_rays)))
@@ -383,9 +397,14 @@ _PLANES: dict[object, Array] = {}
 
 
 def _side_planes(cam) -> Array:
-    """The unit normals (4, 3) of the camera's four side planes (into the view), once per camera."""
+    """The unit normals (4, 3) of the camera's four side planes (into the view), once per camera (a distorted
+    camera's: around what its raw image sees, :meth:`visform.camera.Camera.raw_bounds`)."""
     if cam not in _PLANES:
         lo, hi = cam.normalize([0.0, 0.0]), cam.normalize([float(cam.width), float(cam.height)])
+        if cam.distorted:
+            box = cam.raw_bounds()
+            lo = cam.normalize(np.minimum(box[:, 0], 0.0) - 2.0)
+            hi = cam.normalize(np.maximum(box[:, 1], [cam.width, cam.height]) + 2.0)
         planes = np.array([[1, 0, -lo[0]], [-1, 0, hi[0]], [0, 1, -lo[1]], [0, -1, hi[1]]], float)
         _PLANES[cam] = planes / np.linalg.norm(planes, axis=1)[:, None]
     return _PLANES[cam]
