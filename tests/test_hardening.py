@@ -219,9 +219,11 @@ def test_a_non_utf8_scenario_is_an_error(tmp_path):
     assert r.exit_code == 2 and "not UTF-8" in r.output
 
 
-def test_mujoco_with_an_off_centre_camera_is_refused_by_check():
-    e = refused(['measurement.source="mujoco"', "camera.cx=300.0"], CASE1_50)
-    assert e.problems[0][0] == "camera" and "principal point" in e.problems[0][1]
+def test_mujoco_with_an_off_centre_camera_is_accepted_by_check():
+    # MuJoCo's cameras take any principal point (visform.sim.mujoco_plant.camera_xml; tests/test_camera_calibration.py
+    # measures where MuJoCo draws the ball)
+    s = scn.load(CASE1_50, ['measurement.source="mujoco"', "camera.cx=300.0", "camera.fy=600.0"])
+    assert (s.formation.camera.cx, s.formation.camera.fy) == (300.0, 600.0)
 
 
 @pytest.mark.parametrize("body, field", [

@@ -121,8 +121,7 @@ def test_mujoco_source_without_plant_key_is_mujoco_physics():
 def test_plant_key_is_checked():
     with pytest.raises(scn.ScenarioError, match="sim.plant"):
         _load("sim.plant='unicycle'")
-    with pytest.raises(scn.ScenarioError, match="principal point"):  # MuJoCo's physics needs its camera too
-        _load("sim.plant='mujoco'", "camera.cx=300.0")
+    assert _load("sim.plant='mujoco'", "camera.cx=300.0").formation.camera.cx == 300.0  # any principal point
     from visform.sim.frames import simulate_sampled_batch
 
     s = _load("sim.plant='mujoco'")

@@ -65,6 +65,9 @@ def copy_out(name: str, dest: Path, *, overwrite: bool = False) -> list[Path]:
         raise scn.ScenarioError([("", f"no shipped scenario or sweep named {name!r}{hint} (visform list)")])
     src = _dir(kind) / f"{name}.toml"
     files = {Path(dest) / src.name: src.read_text()}
+    m = re.search(r'^calibration\s*=\s*"([^"/]+)"', files[Path(dest) / src.name], flags=re.M)
+    if kind == "scenarios" and m:  # its camera calibration file, beside it
+        files[Path(dest) / m.group(1)] = (src.parent / m.group(1)).read_text()
     if kind == "sweeps":
         text = files.pop(Path(dest) / src.name)
         m = re.search(r'^base\s*=\s*"([^"]+)"', text, flags=re.M)

@@ -273,13 +273,8 @@ def _sizes(spec: ScenarioFile, bad) -> None:
 
 
 def _mujoco(spec: ScenarioFile, formation: Formation, bad) -> None:
-    """What MuJoCo (``source`` or ``plant = "mujoco"``) needs of the camera and the heights (checked here, not after
-    simulating)."""
-    cam = spec.camera
-    if cam.fx != cam.fy or abs(cam.cx - cam.width / 2) > 1e-6 or abs(cam.cy - cam.height / 2) > 1e-6:
-        bad(("camera", f"MuJoCo (source or plant = 'mujoco') needs fx = fy and the principal point at the image centre "
-             f"(cx = {cam.width / 2:g}, cy = {cam.height / 2:g}); got fx = {cam.fx:g}, fy = {cam.fy:g}, "
-             f"cx = {cam.cx:g}, cy = {cam.cy:g}"))
+    """What MuJoCo (``source`` or ``plant = "mujoco"``) needs of the heights (checked here, not after simulating); any
+    intrinsics and lens (:func:`visform.sim.mujoco_plant.camera_xml`)."""
     from visform.sim.mujoco_plant import ball_heights
 
     try:
