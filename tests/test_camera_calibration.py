@@ -10,8 +10,8 @@ import shutil
 
 import numpy as np
 import pytest
-from paths import ROOT, SCENARIOS
 
+from paths import ROOT, SCENARIOS
 from visform import scenario as scn
 from visform.camera import Camera, calibration_yaml, camera_from_ros, desired_feature, parse_calibration, ros_intrinsics
 
