@@ -127,8 +127,9 @@ def test_mujoco_takes_the_ros_default_calibration_and_any_principal_point():
     from visform.vision.detect import BallDetector
 
     for cam in (camera_from_ros([616.0, 0, 319.5, 0, 616.0, 239.5, 0, 0, 1], 640, 480),
-                Camera(600.0, 630.0, 301.25, 251.5, 640, 480)):
-        d = with_camera(dict(fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, width=cam.width, height=cam.height))
+                Camera(600.0, 630.0, 301.25, 251.5, 640, 480), lens("plumb_bob")):  # and through a lens
+        d = with_camera(dict(fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, width=cam.width, height=cam.height,
+                             distortion_model=cam.distortion_model, distortion=list(cam.distortion)))
         d["measurement"] = {"source": "mujoco"}
         d["sim"] = {"mode": "sampled", "frame_rate_hz": 30.0}
         s = scn.from_dict(d)
@@ -138,6 +139,8 @@ def test_mujoco_takes_the_ros_default_calibration_and_any_principal_point():
         truth = cam.to_pixel(P[:2] / P[2])
         det = BallDetector(cam, tracking=False).detect(img)
         assert det.found and np.hypot(*(det.center - truth)) < 0.3, (cam, det.center, truth)
+        if cam.distorted:  # the raw image is MuJoCo's pinhole canvas through the lens: the ball is where D puts it
+            assert np.hypot(*(det.center_fit - cam.distort(truth))) < 1.0 < np.hypot(*(cam.distort(truth) - truth))
 
 
 # ---------------------------------------------------------------- calibration files
