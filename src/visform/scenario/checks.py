@@ -194,6 +194,11 @@ def _desired_feature(f: str, r: RobotConfig, h: float, cam, bad) -> tuple[str, n
     # a pixel of the raw image: the lens' distortion removed (visform.camera.Camera.undistort)
     s = np.array(r.desired_feature, float) if key == "desired_feature" else cam.normalize(
         cam.undistort(r.desired_feature_px))
+    if key == "desired_feature_px" and cam.distorted and not (
+            np.isfinite(s).all() and np.hypot(*(cam.distort(cam.to_pixel(s)) - r.desired_feature_px)) < 0.01):
+        bad((f"{f}.{key}", "the lens (camera.distortion) maps no ray to this pixel: its model does not invert "
+             "there (check the coefficients)"))
+        return None
     side = horizon_side_problem(s[1], h)
     if side:
         bad((f"{f}.{key}", side))
