@@ -117,10 +117,10 @@ def test_bag_topics_counts_values(run, reader):
     hi = np.stack([c["follower.upper_p"], c["follower.upper_q"]], 1)
     ratio = np.max(np.where(e >= 0, e / hi, e / lo), axis=1)
     np.testing.assert_allclose([m.funnel_ratio for m in st], ratio, rtol=1e-8)
-    # camera_info: the scenario's intrinsics
+    # camera_info: the scenario's intrinsics in ROS's pixel convention (centres at j, visform's at j + 0.5)
     ci = msgs["/follower/camera/camera_info"][0][1]
     assert (ci.width, ci.height) == (640, 480)
-    np.testing.assert_allclose(np.asarray(ci.k).reshape(3, 3), [[616, 0, 320], [0, 616, 240], [0, 0, 1]])
+    np.testing.assert_allclose(np.asarray(ci.k).reshape(3, 3), [[616, 0, 319.5], [0, 616, 239.5], [0, 0, 1]])
 
 
 def _projected_pixel(c, r):
