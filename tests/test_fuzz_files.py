@@ -34,7 +34,8 @@ def _short(d):
     return d
 
 
-BASES = {p.stem: _short(tomllib.loads(p.read_text())) for p in SCENARIOS}
+# a calibration file named relative to its scenario: made absolute (the fuzz writes the scenario elsewhere)
+BASES = {p.stem: _short(scn.resolve_paths(tomllib.loads(p.read_text()), p.parent)) for p in SCENARIOS}
 
 
 def _paths(node, prefix=()):
