@@ -371,3 +371,25 @@ def test_shipped_scenario_copies_out_with_its_calibration(tmp_path):
     assert sorted(p.name for p in files) == ["turtlebot_camera.yaml", "turtlebot_v.toml"]
     assert scn.load(tmp_path / "turtlebot_v.toml").formation.camera.distortion == PB
     shutil.rmtree(tmp_path)
+
+
+def test_software_in_the_loop_through_a_lens_with_epoch_stamps_is_visform_run():
+    # the follower nodes' logic fed the SIL's distorted images with ROS clock stamps (1.7e9 s): the same run as
+    # visform run of the scenario (measured: equal to the last bit), inside its funnel
+    from visform.ros.core import FollowerCore, SilPlant
+    from visform.sim.scenarios import simulate
+
+    s = scn.load(SCENARIOS / "turtlebot_v.toml", ["duration=2.0"])
+    assert s.formation.camera.distorted and s.spec.measurement.source == "rendered"
+    plant = SilPlant(s)
+    cores = [FollowerCore(s, r) for r in s.formation.follower_names]
+    queue = [np.zeros((len(cores), 2)) for _ in range(int(s.loop_params().latency[0]))]
+    while not plant.done:
+        imgs = plant.images()
+        queue.append(np.array([core.step_image(img, 1.7e9 + plant.t())[:2] for core, img in zip(cores, imgs)]))
+        plant.advance(queue.pop(0))
+    sil, ref = plant.result(), simulate(s)
+    for k in ("poses", "s", "v", "omega"):
+        np.testing.assert_allclose(getattr(sil, k), getattr(ref, k), rtol=0, atol=1e-9, err_msg=k)
+    for name in s.formation.follower_names:
+        assert sil.metrics()["followers"][name]["max_funnel_ratio"] < 1.0
