@@ -241,8 +241,10 @@ def test_the_desired_pixel_of_a_v_formation_is_undistorted():
                     distortion=list(PB))
     robots = [{"name": "L", "pose": [0.0, 0.0, 0.0], "velocity": [0.15, 0.0]}]
     want = []
-    for k, side in enumerate((1.0, -1.0)):  # a V: one follower each side, 0.6-0.9 m behind, 0.25-0.35 m aside
-        pos = np.array([rng.uniform(0.6, 0.9), side * rng.uniform(0.25, 0.35)])
+    # a V: one follower each side, 0.7-0.9 m behind, 0.25-0.33 m aside (the ball inside the pinhole image's box, which
+    # the checks and the geometric source take as the field of view: docs/vision.md, "Cameras")
+    for k, side in enumerate((1.0, -1.0)):
+        pos = np.array([rng.uniform(0.7, 0.9), side * rng.uniform(0.25, 0.33)])
         s_star = desired_feature(pos, -0.15)
         raw = model_distort(cam, s_star[None])[0]  # where the user sees the ball in the raw image
         moved = np.hypot(*(raw - cam.to_pixel(s_star)))
@@ -276,8 +278,17 @@ def test_rendered_images_through_a_k1_minus_0_28_lens_give_the_undistorted_truth
     cam = lens("plumb_bob")
     rend = Renderer(cam, noise_sigma=2.0, seed=seed)
     errs, centre_only, ignored = [], [], []
-    for _ in range(30):
-        P, truth = ball_in_sky(cam, rng, (0.6, 1.35))  # 17-40 px balls
+    # the adversary's places first: the raw image's corners above the horizon, where the lens bends most, for the
+    # nearest and the farthest ball; then random ones. Balls of 20-40 px (a 4 cm ball 0.6-1.2 m away)
+    corners = []
+    for Z in (0.6, 1.2):
+        r = cam.fx * 0.04 / Z
+        for m in (r + 8, cam.width - r - 8):
+            for n in (r + 8, cam.cy - r - 8):
+                s = cam.normalize(cam.undistort([m, n]))
+                corners.append((np.array([s[0] * Z, s[1] * Z, Z]), cam.to_pixel(s)))
+    for k in range(38):
+        P, truth = corners[k] if k < len(corners) else ball_in_sky(cam, rng, (0.6, 1.2))
         img = rend.render([Sphere(tuple(P), 0.04)])
         det = BallDetector(cam, tracking=False).detect(img)
         raw = BallDetector(cam.pinhole(), tracking=False).detect(img)  # the lens ignored (its shape test may fail)
