@@ -404,3 +404,15 @@ def test_software_in_the_loop_through_a_lens_with_epoch_stamps_is_visform_run():
         np.testing.assert_allclose(getattr(sil, k), getattr(ref, k), rtol=0, atol=1e-9, err_msg=k)
     for name in s.formation.follower_names:
         assert sil.metrics()["followers"][name]["max_funnel_ratio"] < 1.0
+
+
+def test_a_sweep_over_a_calibrated_base_carries_the_files_values(tmp_path):
+    from visform.sweep.spec import load_sweep
+
+    shutil.copy(SCENARIOS / "turtlebot_v.toml", tmp_path / "base.toml")
+    shutil.copy(SCENARIOS / "turtlebot_camera.yaml", tmp_path / "turtlebot_camera.yaml")
+    (tmp_path / "sw.toml").write_text('name = "sw"\nbase = "base.toml"\nruns = 1\n[grid]\n"sim.seed" = [0, 1]\n')
+    sw = load_sweep(tmp_path / "sw.toml")
+    (tmp_path / "turtlebot_camera.yaml").unlink()  # the sweep runs from its base's text alone
+    cam = scn.loads(sw.base_text).formation.camera
+    assert "calibration" not in sw.base_text and cam.distortion == PB and cam.cx == 320.0

@@ -10,6 +10,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import tomli_w
+
 from visform._compat import tomllib
 from visform.scenario.checks import MAX_SAMPLES, check, start_problems, start_visible, warnings
 from visform.scenario.model import Scenario
@@ -28,14 +30,15 @@ from visform.scenario.schema import (
     did_you_mean,
     plain_name,
     validate,
+    validate_model,
 )
 
 __all__ = [
     "MAX_SAMPLES", "CameraConfig", "ControllerConfig", "ControllerOverride", "LimitsConfig", "MeasurementConfig",
     "OverrideError", "RobotConfig", "Scenario", "ScenarioError", "ScenarioFile", "SimConfig", "apply_overrides",
-    "check", "did_you_mean", "from_dict", "get_key", "key_path", "load", "loads", "parse_value", "plain_name",
-    "read_text", "resolve_paths", "set_key", "start_problems", "start_visible", "toml_value", "validate", "warnings",
-    "with_overrides",
+    "check", "did_you_mean", "from_dict", "get_key", "inline_calibration", "key_path", "load", "loads", "parse_value",
+    "plain_name", "read_text", "resolve_paths", "set_key", "start_problems", "start_visible", "toml_value", "validate",
+    "warnings", "with_overrides",
 ]
 
 
@@ -68,6 +71,20 @@ def loads(text: str, overrides: list[str] | None = None, base_dir: str | Path | 
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError([("", f"not valid TOML: {exc}")]) from None
     return from_dict(resolve_paths(apply_overrides(data, overrides or []), base_dir))
+
+
+def inline_calibration(text: str, base_dir: str | Path) -> str:
+    """A scenario's text with ``[camera] calibration`` replaced by the file's values (a sweep keeps its base's text,
+    which runs elsewhere); the text itself when it names no file or is not TOML (its parse reports that)."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError:
+        return text
+    cam = data.get("camera")
+    if not isinstance(cam, dict) or "calibration" not in cam:
+        return text
+    spec = validate_model(CameraConfig, resolve_paths(data, base_dir)["camera"])
+    return tomli_w.dumps({**data, "camera": spec.values()})
 
 
 def resolve_paths(data: Any, base_dir: str | Path | None) -> Any:

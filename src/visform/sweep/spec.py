@@ -200,7 +200,7 @@ def load_sweep(path: str | Path, engine: str | None = None) -> Sweep:
     engine = engine_name(engine or f.engine)
     base = (path.parent / f.base).resolve()
     try:
-        text = scn.read_text(base, "base scenario")
+        text = scn.inline_calibration(scn.read_text(base, "base scenario"), base.parent)  # its camera file's values
     except scn.ScenarioError as exc:
         raise scn.ScenarioError([("base", exc.problems[0][1])]) from None
     for k in (*f.grid, *f.random):
