@@ -157,7 +157,8 @@ def summary_lines(s: scn.Scenario) -> list[str]:
     lines = [
         f"{spec.name}: valid. {spec.duration:g} s, {len(fm.names)} robots, {len(fm.followers)} followers; {how}",
         f"camera {cam.width}x{cam.height}, f = ({cam.fx:g}, {cam.fy:g}) px, principal point ({cam.cx:g}, {cam.cy:g})"
-        + (f", lens {cam.distortion_model} D = [{', '.join(f'{d:g}' for d in cam.distortion)}]" if cam.distorted else "")
+        + (f", lens {cam.distortion_model} D = [{', '.join(f'{d:g}' for d in cam.distortion)}]"
+           if cam.distorted else "")
         + f"; limits: {limits}",
     ]
     if sim.mode == "sampled":
