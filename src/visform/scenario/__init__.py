@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import tomli_w
 
 from visform._compat import tomllib
 from visform.control.records import law_info
@@ -32,15 +33,16 @@ from visform.scenario.schema import (
     did_you_mean,
     plain_name,
     validate,
+    validate_model,
 )
 from visform.sim.plant import plant_kind
 
 __all__ = [
     "MAX_SAMPLES", "CameraConfig", "ControllerConfig", "ControllerOverride", "LimitsConfig", "MeasurementConfig",
     "OverrideError", "RobotConfig", "Scenario", "ScenarioError", "ScenarioFile", "SimConfig", "apply_overrides",
-    "check", "did_you_mean", "from_dict", "get_key", "key_path", "load", "loads", "parse_value", "plain_name",
-    "read_text", "set_key", "start_problems", "start_visible", "toml_value", "validate", "warnings",
-    "with_overrides", "with_plant_loop",
+    "check", "did_you_mean", "from_dict", "get_key", "inline_calibration", "key_path", "load", "loads", "parse_value",
+    "plain_name", "read_text", "resolve_paths", "set_key", "start_problems", "start_visible", "toml_value", "validate",
+    "warnings", "with_overrides", "with_plant_loop",
 ]
 
 
@@ -62,15 +64,42 @@ def load(path: str | Path, overrides: list[str] | None = None) -> Scenario:
 
     ``overrides`` are ``KEY=VALUE`` strings applied first (see :func:`apply_overrides`).
     """
-    return loads(read_text(path), overrides)
+    return loads(read_text(path), overrides, base_dir=Path(path).parent)
 
 
-def loads(text: str, overrides: list[str] | None = None) -> Scenario:
+def loads(text: str, overrides: list[str] | None = None, base_dir: str | Path | None = None) -> Scenario:
+    """A scenario from its TOML text; ``base_dir``: the folder relative file names in it are relative to
+    (``[camera] calibration``; None: the working directory)."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError([("", f"not valid TOML: {exc}")]) from None
-    return from_dict(apply_overrides(data, overrides or []))
+    return from_dict(resolve_paths(apply_overrides(data, overrides or []), base_dir))
+
+
+def inline_calibration(text: str, base_dir: str | Path) -> str:
+    """A scenario's text with ``[camera] calibration`` replaced by the file's values (a sweep keeps its base's text,
+    which runs elsewhere); the text itself when it names no file or is not TOML (its parse reports that)."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError:
+        return text
+    cam = data.get("camera")
+    if not isinstance(cam, dict) or "calibration" not in cam:
+        return text
+    spec = validate_model(CameraConfig, resolve_paths(data, base_dir)["camera"])
+    return tomli_w.dumps({**data, "camera": spec.values()})
+
+
+def resolve_paths(data: Any, base_dir: str | Path | None) -> Any:
+    """``data`` (a parsed scenario) with ``[camera] calibration`` made absolute against ``base_dir``."""
+    cam = data.get("camera") if isinstance(data, dict) else None
+    if base_dir is None or not isinstance(cam, dict) or not isinstance(cam.get("calibration"), str):
+        return data
+    path = Path(cam["calibration"]).expanduser()
+    if not path.is_absolute() and cam["calibration"]:
+        path = Path(base_dir) / path
+    return {**data, "camera": {**cam, "calibration": str(path)}}
 
 
 def from_dict(data: dict[str, Any], *, start: bool = True) -> Scenario:

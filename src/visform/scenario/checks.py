@@ -191,7 +191,14 @@ def _desired_feature(f: str, r: RobotConfig, h: float, cam, bad) -> tuple[str, n
             bad((f"{f}.desired_position", f"the leader must be in front of the camera (x = {xd:g} <= 0)"))
             return None
         return key, desired_feature(np.array([xd, yd]), h)
-    s = np.array(r.desired_feature, float) if key == "desired_feature" else cam.normalize(r.desired_feature_px)
+    # a pixel of the raw image: the lens' distortion removed (visform.camera.Camera.undistort)
+    s = np.array(r.desired_feature, float) if key == "desired_feature" else cam.normalize(
+        cam.undistort(r.desired_feature_px))
+    if key == "desired_feature_px" and cam.distorted and not (
+            np.isfinite(s).all() and np.hypot(*(cam.distort(cam.to_pixel(s)) - r.desired_feature_px)) < 0.01):
+        bad((f"{f}.{key}", "the lens (camera.distortion) maps no ray to this pixel: its model does not invert "
+             "there (check the coefficients)"))
+        return None
     side = horizon_side_problem(s[1], h)
     if side:
         bad((f"{f}.{key}", side))
@@ -271,13 +278,8 @@ def _sizes(spec: ScenarioFile, bad) -> None:
 
 
 def _mujoco(spec: ScenarioFile, formation: Formation, bad) -> None:
-    """What MuJoCo (``source`` or ``plant = "mujoco"``) needs of the camera and the heights (checked here, not after
-    simulating)."""
-    cam = spec.camera
-    if cam.fx != cam.fy or abs(cam.cx - cam.width / 2) > 1e-6 or abs(cam.cy - cam.height / 2) > 1e-6:
-        bad(("camera", f"MuJoCo (source or plant = 'mujoco') needs fx = fy and the principal point at the image centre "
-             f"(cx = {cam.width / 2:g}, cy = {cam.height / 2:g}); got fx = {cam.fx:g}, fy = {cam.fy:g}, "
-             f"cx = {cam.cx:g}, cy = {cam.cy:g}"))
+    """What MuJoCo (``source`` or ``plant = "mujoco"``) needs of the heights (checked here, not after simulating); any
+    intrinsics and lens (:func:`visform.sim.mujoco_plant.camera_xml`)."""
     from visform.sim.mujoco_plant import ball_heights
 
     try:
