@@ -233,10 +233,10 @@ class BallDetector:
         raw image, the centre found (:attr:`Detection.center`) undistorted."""
         cam = self.camera
         if cam is None or not cam.distorted:
-            return self.detect_raw(rgb, predicted, predicted_radius, gate, gate_px)
+            return self.detect_raw(rgb, predicted, predicted_radius, gate, gate_px, radius_ratio)
         if predicted is not None:
             predicted = cam.distort(predicted)
-        det = self.detect_raw(rgb, predicted, predicted_radius, gate, gate_px)
+        det = self.detect_raw(rgb, predicted, predicted_radius, gate, gate_px, radius_ratio)
         return det._replace(center=cam.undistort(det.center)) if det.found else det
 
     def detect_raw(
@@ -246,6 +246,7 @@ class BallDetector:
         predicted_radius: float | None = None,
         gate: bool = True,
         gate_px: float | None = None,
+        radius_ratio: float | None = None,
     ) -> Detection:
         """Detect the ball in one frame (H, W, 3) uint8 RGB, in the raw image's pixels (``predicted`` and the
         centre; the centre is the raw image of the sphere's centre with a distorted camera).
