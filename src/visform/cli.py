@@ -6,19 +6,22 @@ import math
 import signal
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, NoReturn, Optional
+from typing import TYPE_CHECKING, Annotated, NoReturn, Optional
 
 import typer
 from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-from visform import scenario as scn
 from visform.cli_options import ScenarioArg, SetOption
 from visform.control.records import law_names
 from visform.files import OutputError, json_dumps_strict, whole_dir
 from visform.report import metric_columns
-from visform.scenario.checks import law_problems
+
+# the scenario package (pydantic, numpy, numba's kernels) is imported by the commands that read one, inside
+# them: `visform --help` and `visform CMD --help` load none of it (tests/test_cli.py)
+if TYPE_CHECKING:
+    from visform import scenario as scn
 
 app = typer.Typer(
     help="visform: vision-only leader-follower formation control with a prescribed-performance funnel.\n\n"
@@ -63,6 +66,8 @@ def _fail(message: str, where: str | Path | None = None, code: int = 2) -> NoRet
 
 def _fail_scenario(exc: scn.ScenarioError, where: str | Path) -> NoReturn:
     """A scenario error: blamed on the file, or on the command line (``--set``, ``--out``, ...)."""
+    from visform import scenario as scn
+
     first = exc.problems[0][0] if exc.problems else ""
     if isinstance(exc, scn.OverrideError):
         _fail(str(exc), "--set")
@@ -70,11 +75,14 @@ def _fail_scenario(exc: scn.ScenarioError, where: str | Path) -> NoReturn:
 
 
 def _warn(s: scn.Scenario) -> None:
+    from visform import scenario as scn
+
     for field, reason in scn.warnings(s):
         err.print(f"[yellow]warning[/yellow]: {escape(field)}: {escape(reason)}", soft_wrap=True, highlight=False)
 
 
 def _scenario_path(arg: Path, kind: str = "scenarios") -> Path:
+    from visform import scenario as scn
     from visform import shipped
 
     try:
@@ -84,6 +92,8 @@ def _scenario_path(arg: Path, kind: str = "scenarios") -> Path:
 
 
 def _load(path: Path, sets: list[str] | None = None, **overrides) -> scn.Scenario:
+    from visform import scenario as scn
+
     try:
         s = scn.load(path, sets)
         return scn.with_overrides(s, **overrides) if overrides else s
@@ -275,6 +285,9 @@ def compare(
 def _compare_laws(laws: str | None, base: scn.Scenario) -> list[str]:
     """The laws ``--laws`` names (checked); without it, the compared ones (:data:`visform.control.records.LAW_INFO`)
     that the scenario can run; ``all``: every law it can run, each one left out named on stderr with the reason."""
+    from visform import scenario as scn
+    from visform.scenario.checks import law_problems
+
     if laws is None:
         return [x for x in law_names(compared=True) if not law_problems(x, base.spec)]
     every = law_names()
@@ -331,6 +344,7 @@ def _print_compare(rows: list[dict], title: str) -> None:
 
 
 def _sweep_spec(sweep_file: Path, engine: str | None):
+    from visform import scenario as scn
     from visform import sweep as sw
 
     path = _scenario_path(sweep_file, "sweeps")
@@ -403,6 +417,7 @@ def _dry_run(spec, workers: int | None) -> None:
 
 
 def _rerun(sweep_dir: Path, row: int, figures: bool) -> None:
+    from visform import scenario as scn
     from visform import sweep as sw
     from visform.sim import simulate_batch
 
@@ -432,6 +447,7 @@ def _rerun(sweep_dir: Path, row: int, figures: bool) -> None:
 
 def _prepare_sweep_dir(spec, out_dir: Path, sweep_file: Path, *, resume: bool, force: bool) -> None:
     """The sweep's output folder, checked and made ready (``visform.sweep.prepare_dir``) before the first run."""
+    from visform import scenario as scn
     from visform import sweep as sw
     from visform.files import check_output_dir
 
@@ -471,6 +487,7 @@ def sweep(
     """Run a Monte Carlo sweep into DIR/results.parquet (resumable) and summarize it."""
     from rich.progress import MofNCompleteColumn, TimeRemainingColumn
 
+    from visform import scenario as scn
     from visform import sweep as sw
 
     if rerun is not None:
@@ -621,6 +638,7 @@ def copy(
     force: Annotated[bool, typer.Option(help="Overwrite existing files.")] = False,
 ) -> None:
     """Copy a shipped scenario (or a sweep with its base scenario) out to edit."""
+    from visform import scenario as scn
     from visform import shipped
 
     try:

@@ -13,12 +13,10 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from visform import scenario as scn
 from visform.cli_options import SetOption
-from visform.ros.ros2_node import run_sim
 
-# visform.ros.core and .bag (the controller core, the bag writer: about 40 ms) are imported where a command needs
-# them: visform.cli imports this module when it starts
+# visform.ros.core and .bag (the controller core, the bag writer: about 40 ms), the scenario package and the
+# simulator's node are imported where a command needs them: visform.cli imports this module when it starts
 
 ros2_app = typer.Typer(help="ROS 2 (rclpy) nodes: the follower and the software-in-the-loop simulator.",
                        no_args_is_help=True, add_completion=False)
@@ -30,6 +28,8 @@ ROS_ARGS = {"allow_extra_args": True, "ignore_unknown_options": True}
 
 
 def _scenario(path: Path, sets: list[str] | None):
+    from visform import scenario as scn
+
     try:
         return scn.load(path, sets)
     except scn.ScenarioError as exc:
@@ -98,6 +98,8 @@ def ros2_sim(
     sets: SetOption = None,
 ) -> None:
     """Software in the loop: publish each follower's camera and the poses, integrate the cmd_vel received."""
+    from visform.ros.ros2_node import run_sim
+
     s = _scenario(scenario, sets)
     try:
         res = run_sim(s, lockstep=lockstep, reply_timeout=reply_timeout, ros_args=list(ctx.args))
