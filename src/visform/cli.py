@@ -139,6 +139,9 @@ def run(
     figures: Annotated[bool, typer.Option(help="Write the PNG figures.")] = True,
     video: Annotated[bool, typer.Option(help="Write MP4s of each follower's camera view and of the formation "
                                               "(needs the vision extra).")] = False,
+    video_quality: Annotated[Optional[int], typer.Option(
+        min=0, max=51, help="--video's quality, x264's constant rate factor: 0 (lossless) ... 51 (worst); lower is "
+        "sharper and larger. Default 28 (visform.vision.video.DEFAULT_CRF).")] = None,
     bag: Annotated[Optional[Path], typer.Option(
         "--bag", help="Also write the run as a ROS 2 bag (MCAP) into this folder: /tf, cmd_vel, state, camera "
         "images (needs the bag extra).")] = None,
@@ -167,7 +170,8 @@ def run(
                           transient=True) as bar:
                 task = bar.add_task("videos", total=1.0)
                 files.update(save_videos(res, tmp, ball_radius=s.spec.measurement.ball_radius, scene=s.scene(),
-                                         progress=lambda f: bar.update(task, completed=f)))
+                                         progress=lambda f: bar.update(task, completed=f),
+                                         **({} if video_quality is None else {"crf": video_quality})))
     files = {k: out_dir / Path(p).relative_to(tmp) for k, p in files.items()}
     if bag is not None:
         from visform.ros.cli import write_bag_cli

@@ -61,6 +61,27 @@ def atomic_write(path: Path, data: str | bytes) -> None:
         raise
 
 
+@contextlib.contextmanager
+def atomic_file(path: Path, suffix: str = ".tmp") -> Iterator[Path]:
+    """A temporary path beside ``path`` for another writer (a program such as ffmpeg) to write ``path`` through:
+    when the block ends cleanly the file is synced, given the mode a plain ``open`` would give and renamed to
+    ``path``; an exception removes it. As with :func:`atomic_write`, an interrupted writer leaves the old file or
+    none, never a part of a new one under the name (a kill leaves only the hidden ``.NAME.*SUFFIX``)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        with open(tmp, "rb+") as f:
+            os.fchmod(f.fileno(), file_mode())
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
 def finite_or_none(obj: Any) -> Any:
     """``obj`` with every non-finite float (NaN, inf) replaced by None, recursively (dicts, lists, tuples)."""
     if isinstance(obj, float):

@@ -3,8 +3,10 @@
 The page reads only the files the commands wrote (metrics.json, scenario.resolved.toml,
 compare.csv, summary.json, results.parquet, fig_*.png, camera_*.mp4): nothing is simulated
 again. Figures and videos are embedded as data URIs, the style sheet inline; the page has
-no script and loads nothing from the network. Each follower's verdict is coloured:
-inside its funnel (green), out of its funnel with the ball kept in view (amber), field of
+no script and loads nothing from the network. A video larger than :data:`EMBED_VIDEO_MAX_BYTES`, or one past
+:data:`EMBED_VIDEOS_MAX_BYTES` of a run's videos together, is linked instead (a relative link to the file in
+the run folder: the page stays small and loads nothing; keep it beside the folder's videos). Each follower's
+verdict is coloured: inside its funnel (green), out of its funnel with the ball kept in view (amber), field of
 view lost (red).
 """
 
@@ -18,6 +20,7 @@ import math
 import shlex
 from pathlib import Path
 from typing import Any
+from urllib.parse import quote
 
 import numpy as np
 
@@ -37,6 +40,10 @@ FIGURE_ORDER = (
     "fig_formation_error",
 )
 WORST_RUNS = 10
+#: the largest video embedded in a page (bytes; base64 makes it a third larger); a larger one is linked
+EMBED_VIDEO_MAX_BYTES = 4 * 2**20
+#: the most bytes of one run's videos embedded in a page: the videos after that (in page order) are linked
+EMBED_VIDEOS_MAX_BYTES = 8 * 2**20
 
 CSS = """
 body { font-family: system-ui, -apple-system, "Segoe UI", Roboto, sans-serif; margin: 1.5em auto; max-width: 1520px;
@@ -228,15 +235,25 @@ def _figures(folder: Path) -> list[Path]:
 
 
 def _videos(folder: Path) -> str:
+    """The run's videos: each embedded (a data URI) up to :data:`EMBED_VIDEO_MAX_BYTES`, and while the embedded
+    ones stay within :data:`EMBED_VIDEOS_MAX_BYTES` together; the others linked, with their size."""
     vids = sorted(folder.glob("camera_*.mp4")) + sorted(folder.glob("formation.mp4"))
     if not vids:
         return ""
-    items = "".join(
-        f'<figure><video controls muted preload="metadata" src="{_data_uri(v, "video/mp4")}"></video>'
-        f"<figcaption>{html.escape(v.name)}</figcaption></figure>"
-        for v in vids
-    )
-    return f'<h2>Camera views</h2><div class="videos">{items}</div>'
+    items, embedded = [], 0
+    for v in vids:
+        size = v.stat().st_size
+        cap = html.escape(v.name)
+        if size <= EMBED_VIDEO_MAX_BYTES and embedded + size <= EMBED_VIDEOS_MAX_BYTES:
+            embedded += size
+            items.append(f'<figure><video controls muted preload="metadata" src="{_data_uri(v, "video/mp4")}">'
+                         f"</video><figcaption>{cap}</figcaption></figure>")
+        else:
+            items.append(f'<figure class="linked"><a href="{html.escape(quote(v.name))}">{cap}</a>'
+                         f"<figcaption>{size / 2**20:.1f} MiB: linked, not embedded (the page embeds videos up "
+                         f"to {EMBED_VIDEO_MAX_BYTES / 2**20:g} MiB each, {EMBED_VIDEOS_MAX_BYTES / 2**20:g} MiB a run)"
+                         "</figcaption></figure>")
+    return f'<h2>Camera views</h2><div class="videos">{"".join(items)}</div>'
 
 
 def run_body(folder: Path, *, heading: bool = True) -> tuple[str, dict]:
