@@ -528,6 +528,11 @@ elif __name__ == "__main__":
     from vision import bench_scene_vision  # noqa: E402  (benchmarks/vision.py: the whole scene)
 
     bench_scene_vision()
+    from startup import bench_startup  # noqa: E402  (benchmarks/startup.py: the command line's start)
+    from video import bench_video  # noqa: E402  (benchmarks/video.py: visform run --video against the run)
+
+    bench_startup()
+    bench_video()
     from ros import bench_ros  # noqa: E402  (benchmarks/ros.py: the node's latency, needs the ros2 venv)
 
     bench_ros()
