@@ -1,4 +1,4 @@
-"""A fast start (issue 24): the help of every command loads none of the heavy libraries.
+"""A fast start (issue 24): the help of every command loads none of the heavy libraries (numpy included).
 
 Structural, not timed: each case runs in a fresh interpreter and reads ``sys.modules`` after it. The times
 themselves are in ``make bench`` (benchmarks/startup.py).
@@ -12,7 +12,7 @@ import sys
 
 import pytest
 
-HEAVY = ("numba", "llvmlite", "matplotlib", "pyarrow", "scipy", "cv2", "mujoco", "ray", "visform.sim",
+HEAVY = ("numpy", "numba", "llvmlite", "matplotlib", "pyarrow", "scipy", "cv2", "mujoco", "ray", "visform.sim",
          "visform.scenario", "visform.camera", "visform.jit")
 
 PROBE = """

@@ -14,7 +14,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
 from visform.cli_options import ScenarioArg, SetOption
-from visform.control.records import law_names
+from visform.control.laws import law_names
 from visform.files import OutputError, json_dumps_strict, whole_dir
 from visform.report import metric_columns
 

@@ -22,8 +22,6 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import quote
 
-import numpy as np
-
 from visform._compat import tomllib
 from visform.files import atomic_write
 
@@ -285,6 +283,8 @@ def run_report(folder: Path) -> str:
 # ---- a comparison -----------------------------------------------------------------------
 def _compare_plot(rows: list[dict]) -> bytes:
     """Max funnel ratio per follower, one bar per law; the funnel edge at 1."""
+    import numpy as np  # here, not at the top: the CLI imports this module to start (no numpy)
+
     from visform import figures
 
     plt = figures.plt
@@ -362,6 +362,8 @@ def compare_report(folder: Path) -> str:
 # ---- a sweep ----------------------------------------------------------------------------
 def _violation_plot(key: str, rows: list[dict]) -> bytes:
     """Violation rate per value of one swept key with its 95 % Wilson interval (followers as trials)."""
+    import numpy as np  # here, not at the top: the CLI imports this module to start (no numpy)
+
     from visform import figures
 
     plt = figures.plt
@@ -398,6 +400,8 @@ def _violation_count(r: dict) -> tuple[int, int]:
 
 def _wilson_errors(rows: list[dict]):
     """``(rate, yerr)`` of summary rows: the rate and its 95 % Wilson interval as error bars."""
+    import numpy as np  # here, not at the top: the CLI imports this module to start (no numpy)
+
     rate = np.array([_num(r["violation_rate"]) if _num(r["violation_rate"]) is not None else np.nan for r in rows])
     from visform.sweep.summary import wilson_interval
 
@@ -459,6 +463,8 @@ def _sweep_sources(sweep_file: Path | None) -> tuple[str, str | None, str | None
 
 def _followers_section(col: dict, ok, fov, ratio, viol) -> str:
     """Per follower over all runs: verdict, violations with their Wilson interval, median steady state, worst ratio."""
+    import numpy as np  # here, not at the top: the CLI imports this module to start (no numpy)
+
     from visform.sweep.summary import wilson_interval
 
     head = ["follower", "verdict", "runs", "violations", "violation rate", "95 % Wilson", "median steady px",
@@ -509,6 +515,8 @@ def _keys_section(summary: list[dict]) -> str:
 
 def _worst_section(col: dict, params: list[str], ok, fov, ratio, runs, base: str, folder: Path) -> str:
     """The WORST_RUNS worst runs, each with the commands that rerun it."""
+    import numpy as np  # here, not at the top: the CLI imports this module to start (no numpy)
+
     score = np.where(ok, np.where(fov, np.inf, np.nan_to_num(ratio, nan=-np.inf)), -np.inf)
     worst: dict[int, tuple[float, int]] = {}
     for i, (r, sc) in enumerate(zip(runs.tolist(), score.tolist())):
@@ -543,6 +551,8 @@ def _worst_section(col: dict, params: list[str], ok, fov, ratio, runs, base: str
 
 def sweep_report(folder: Path, sweep_file: Path | None = None) -> str:
     """The page of a sweep folder: per follower, per swept key, the worst runs, and the files it came from."""
+    import numpy as np  # here, not at the top: the CLI imports this module to start (no numpy)
+
     folder = Path(folder)
     summary = _read_json(folder / "summary.json") if (folder / "summary.json").exists() else []
     results = folder / "results.parquet"
