@@ -9,6 +9,7 @@ Alone: ``.venv/bin/python benchmarks/startup.py``. Where the time goes: ``python
 
 from __future__ import annotations
 
+import resource
 import statistics
 import subprocess
 import sys
@@ -20,17 +21,24 @@ ROOT = Path(__file__).resolve().parents[1]
 CLI = "from visform.cli import app; app()"  # what the console script `visform` runs
 
 
-def _median_wall(argv: list[str], repeat: int) -> float:
-    times = []
+def _cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def _median_wall(argv: list[str], repeat: int) -> tuple[float, float]:
+    """Medians of wall and CPU seconds of ``repeat`` fresh processes (CPU: what a loaded machine disturbs less)."""
+    wall, cpu = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        c0, t0 = _cpu(), time.perf_counter()
         subprocess.run(argv, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(_cpu() - c0)
+    return statistics.median(wall), statistics.median(cpu)
 
 
 def bench_startup(repeat: int = 7, report=print) -> dict:
-    """Medians of ``repeat`` fresh processes (s): the floor (Python, and Python importing Typer and Rich), the
+    """Medians of ``repeat`` fresh processes (wall and CPU s): the floor (Python, and Python importing Typer and Rich), the
     help pages, ``check`` of the paper's Fig. 5 and ``run`` of 1 s of it at 50 Hz (no figures)."""
     py = sys.executable
     fig5 = str(ROOT / "scenarios" / "paper_fig5.toml")
@@ -48,8 +56,8 @@ def bench_startup(repeat: int = 7, report=print) -> dict:
         }
         got = {name: _median_wall(argv, repeat) for name, argv in cases.items()}
     report(f"start-up, median of {repeat} fresh processes (goal: help and check under 0.3 s):")
-    for name, t in got.items():
-        report(f"  {name:48s} {t:6.3f} s  ({t / got['python -c pass']:5.1f}x python's own start)")
+    for name, (t, c) in got.items():
+        report(f"  {name:48s} {t:6.3f} s wall, {c:6.3f} s CPU  ({t / got['python -c pass'][0]:5.1f}x python's own start)")
     return got
 
 
