@@ -186,3 +186,31 @@ def test_the_report_links_videos_past_the_size_limit(tmp_path):
     assert 'href="camera_b.mp4"' in text and 'href="camera_d.mp4"' in text  # over one, past the budget
     assert 'href="camera_a.mp4"' not in text and 'href="camera_c.mp4"' not in text
     assert len(text) < 1.4 * (one + total - one) + 200_000  # the linked ones add only a line each
+
+
+def test_an_encoder_failing_as_it_finishes_is_raised_without_a_hang(tmp_path, monkeypatch):
+    """ffmpeg's error at the end (after the last frame) reaches the caller; the file is removed."""
+    real = video._writer_module()
+
+    class Failing:
+        @staticmethod
+        def write_frames(*a, **k):
+            gen = real.write_frames(*a, **k)
+
+            def wrapped():
+                item = yield
+                gen.send(None)
+                try:
+                    while True:
+                        gen.send(item)
+                        item = yield
+                except GeneratorExit:
+                    gen.close()
+                    raise OSError("ffmpeg failed while finishing") from None
+
+            return wrapped()
+
+    monkeypatch.setattr(video, "_writer_module", lambda: Failing)
+    with pytest.raises(OSError, match="finishing"):
+        video.write_mp4(tmp_path / "a.mp4", noisy_frames(3, 5), fps=25.0)
+    assert list(tmp_path.iterdir()) == []

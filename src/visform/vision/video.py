@@ -96,7 +96,7 @@ class Mp4Writer:
     def _encode(self, size: tuple[int, int]) -> None:
         """The thread: ffmpeg's pipe fed from the queue until the end mark (None); after an error or an abort
         the queue is still emptied (the drawing thread never waits on a full queue)."""
-        gen = None
+        gen, ended = None, False
         try:
             # imageio-ffmpeg's parameters are typed from their defaults: it documents a float fps and quality None
             gen = _writer_module().write_frames(
@@ -107,13 +107,14 @@ class Mp4Writer:
             while (item := self._q.get()) is not None:
                 if not self._abort:
                     gen.send(item)
-            gen.close()
+            ended = True
+            gen.close()  # ffmpeg finishes the file (an error of its own is raised here)
         except BaseException as exc:  # handed to the drawing thread
             self._error = exc
             if gen is not None:
                 with contextlib.suppress(BaseException):
                     gen.close()
-            while self._q.get() is not None:
+            while not ended and self._q.get() is not None:
                 pass
 
     def __exit__(self, exc_type, exc, tb) -> bool:
