@@ -3,8 +3,10 @@
 The page reads only the files the commands wrote (metrics.json, scenario.resolved.toml,
 compare.csv, summary.json, results.parquet, fig_*.png, camera_*.mp4): nothing is simulated
 again. Figures and videos are embedded as data URIs, the style sheet inline; the page has
-no script and loads nothing from the network. Each follower's verdict is coloured:
-inside its funnel (green), out of its funnel with the ball kept in view (amber), field of
+no script and loads nothing from the network. A video larger than :data:`EMBED_VIDEO_MAX_BYTES`, or one past
+:data:`EMBED_VIDEOS_MAX_BYTES` of a run's videos together, is linked instead (a relative link to the file in
+the run folder: the page stays small and loads nothing; keep it beside the folder's videos). Each follower's
+verdict is coloured: inside its funnel (green), out of its funnel with the ball kept in view (amber), field of
 view lost (red).
 """
 
@@ -18,8 +20,7 @@ import math
 import shlex
 from pathlib import Path
 from typing import Any
-
-import numpy as np
+from urllib.parse import quote
 
 from visform._compat import tomllib
 from visform.files import atomic_write
@@ -37,6 +38,10 @@ FIGURE_ORDER = (
     "fig_formation_error",
 )
 WORST_RUNS = 10
+#: the largest video embedded in a page (bytes; base64 makes it a third larger); a larger one is linked
+EMBED_VIDEO_MAX_BYTES = 4 * 2**20
+#: the most bytes of one run's videos embedded in a page: the videos after that (in page order) are linked
+EMBED_VIDEOS_MAX_BYTES = 8 * 2**20
 
 CSS = """
 body { font-family: system-ui, -apple-system, "Segoe UI", Roboto, sans-serif; margin: 1.5em auto; max-width: 1520px;
@@ -258,15 +263,25 @@ def _figures(folder: Path) -> list[Path]:
 
 
 def _videos(folder: Path) -> str:
+    """The run's videos: each embedded (a data URI) up to :data:`EMBED_VIDEO_MAX_BYTES`, and while the embedded
+    ones stay within :data:`EMBED_VIDEOS_MAX_BYTES` together; the others linked, with their size."""
     vids = sorted(folder.glob("camera_*.mp4")) + sorted(folder.glob("formation.mp4"))
     if not vids:
         return ""
-    items = "".join(
-        f'<figure><video controls muted preload="metadata" src="{_data_uri(v, "video/mp4")}"></video>'
-        f"<figcaption>{html.escape(v.name)}</figcaption></figure>"
-        for v in vids
-    )
-    return f'<h2>Camera views</h2><div class="videos">{items}</div>'
+    items, embedded = [], 0
+    for v in vids:
+        size = v.stat().st_size
+        cap = html.escape(v.name)
+        if size <= EMBED_VIDEO_MAX_BYTES and embedded + size <= EMBED_VIDEOS_MAX_BYTES:
+            embedded += size
+            items.append(f'<figure><video controls muted preload="metadata" src="{_data_uri(v, "video/mp4")}">'
+                         f"</video><figcaption>{cap}</figcaption></figure>")
+        else:
+            items.append(f'<figure class="linked"><a href="{html.escape(quote(v.name))}">{cap}</a>'
+                         f"<figcaption>{size / 2**20:.1f} MiB: linked, not embedded (the page embeds videos up "
+                         f"to {EMBED_VIDEO_MAX_BYTES / 2**20:g} MiB each, {EMBED_VIDEOS_MAX_BYTES / 2**20:g} MiB a run)"
+                         "</figcaption></figure>")
+    return f'<h2>Camera views</h2><div class="videos">{"".join(items)}</div>'
 
 
 def run_body(folder: Path, *, heading: bool = True) -> tuple[str, dict]:
@@ -301,6 +316,8 @@ def run_report(folder: Path) -> str:
 # ---- a comparison -----------------------------------------------------------------------
 def _compare_plot(rows: list[dict]) -> bytes:
     """Max funnel ratio per follower, one bar per law; the funnel edge at 1."""
+    import numpy as np  # here, not at the top: the CLI imports this module to start (no numpy)
+
     from visform import figures
 
     plt = figures.plt
@@ -381,6 +398,8 @@ def compare_report(folder: Path) -> str:
 # ---- a sweep ----------------------------------------------------------------------------
 def _violation_plot(key: str, rows: list[dict]) -> bytes:
     """Violation rate per value of one swept key with its 95 % Wilson interval (followers as trials)."""
+    import numpy as np  # here, not at the top: the CLI imports this module to start (no numpy)
+
     from visform import figures
 
     plt = figures.plt
@@ -417,6 +436,8 @@ def _violation_count(r: dict) -> tuple[int, int]:
 
 def _wilson_errors(rows: list[dict]):
     """``(rate, yerr)`` of summary rows: the rate and its 95 % Wilson interval as error bars."""
+    import numpy as np  # here, not at the top: the CLI imports this module to start (no numpy)
+
     rate = np.array([_num(r["violation_rate"]) if _num(r["violation_rate"]) is not None else np.nan for r in rows])
     from visform.sweep.summary import wilson_interval
 
@@ -478,6 +499,8 @@ def _sweep_sources(sweep_file: Path | None) -> tuple[str, str | None, str | None
 
 def _followers_section(col: dict, ok, fov, ratio, viol) -> str:
     """Per follower over all runs: verdict, violations with their Wilson interval, median steady state, worst ratio."""
+    import numpy as np  # here, not at the top: the CLI imports this module to start (no numpy)
+
     from visform.sweep.summary import wilson_interval
 
     head = ["follower", "verdict", "runs", "violations", "violation rate", "95 % Wilson", "median steady px",
@@ -528,6 +551,8 @@ def _keys_section(summary: list[dict]) -> str:
 
 def _worst_section(col: dict, params: list[str], ok, fov, ratio, runs, base: str, folder: Path) -> str:
     """The WORST_RUNS worst runs, each with the commands that rerun it."""
+    import numpy as np  # here, not at the top: the CLI imports this module to start (no numpy)
+
     score = np.where(ok, np.where(fov, np.inf, np.nan_to_num(ratio, nan=-np.inf)), -np.inf)
     worst: dict[int, tuple[float, int]] = {}
     for i, (r, sc) in enumerate(zip(runs.tolist(), score.tolist())):
@@ -562,6 +587,8 @@ def _worst_section(col: dict, params: list[str], ok, fov, ratio, runs, base: str
 
 def sweep_report(folder: Path, sweep_file: Path | None = None) -> str:
     """The page of a sweep folder: per follower, per swept key, the worst runs, and the files it came from."""
+    import numpy as np  # here, not at the top: the CLI imports this module to start (no numpy)
+
     folder = Path(folder)
     summary = _read_json(folder / "summary.json") if (folder / "summary.json").exists() else []
     results = folder / "results.parquet"
