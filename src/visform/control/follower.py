@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
@@ -13,6 +14,7 @@ from visform.camera import Camera, desired_feature
 from visform.control.certified import UNCERTIFIED, UNMEASURED
 from visform.control.loop import (
     initial_state,
+    law_funnel,
     law_funnel_k,
     make_loop_params,
     predicted_next_k,
@@ -25,12 +27,14 @@ from visform.jit import entry_point, kernel
 from visform.scenario.checks import height_bounds_problem, horizon_side_problem, image_problems, rho_inf_problems
 from visform.scenario.schema import ControllerConfig, LimitsConfig, ScenarioError, SimConfig, validate_model
 
-#: the scenario files' defaults ([controller], [sim]): the Follower's too, except ``transform`` (see
-#: :meth:`Follower.from_desired_feature`)
+#: the scenario files' defaults ([controller]): the Follower's too, except ``transform`` and ``law`` (see
+#: :meth:`Follower.from_desired_feature`; [sim]'s frame rate and latency it requires)
 _CONTROLLER = ControllerConfig()
-_SIM = SimConfig()
 #: the keywords of :func:`~visform.control.loop.make_loop_params` a Follower takes that are [controller] keys:
 #: checked by :class:`~visform.scenario.schema.ControllerConfig`, as a scenario file's are
+#: a stamp more frames than this after the previous frame's restarts the controller (:meth:`Follower.update`):
+#: about 55 minutes at 30 Hz; shorter gaps are stepped frame by frame (a few microseconds each)
+RESTART_AFTER_FRAMES = 100_000
 _CONTROLLER_LOOP_KEYS = ("on_lost", "max_lost_frames", "bandwidth", "drift_psd", "ibvs_gain", "sd_threshold",
                          "cbf_alpha")
 
@@ -50,6 +54,15 @@ class FollowerInfo(NamedTuple):
     cmd_raw: tuple[float, float]  # the law's command before the limits
     certified: bool | None = None  # law = "certified": this frame's command carries the certificate (else None)
     measured: bool | None = None  # law = "certified": a valid measurement has arrived (this frame or before; else None)
+    # the frame's stamp against the previous frame's (Follower.update's time base): a duplicate (less than half a
+    # period after it, equal included) or a backwards stamp (before it) steps nothing and returns the previous
+    # frame's command and info with the flag set; ``skipped``: the frames missing before this one (a gap of k
+    # periods: k - 1), stepped as lost before it; ``restarted``: the gap was longer than RESTART_AFTER_FRAMES, the
+    # controller started again from its initial state with this stamp as its first
+    duplicate: bool = False
+    backwards: bool = False
+    skipped: int = 0
+    restarted: bool = False
 
 
 @kernel
@@ -59,14 +72,16 @@ def _predicted(P, S):
 
 @kernel
 def _update(P, S, z0: float, z1: float, t: float):
-    """:func:`step_k` on the follower's records: its command, :class:`FollowerInfo`'s fields up to ``cmd_raw`` and the
-    certified law's flags (plain tuples: numba boxes a named tuple for Python several times slower)."""
+    """:func:`step_k` on the follower's records: its command, :class:`FollowerInfo`'s fields up to ``cmd_raw``, the
+    certified law's flags and the detector's gate for a later frame (:func:`predicted_next_k` after the step, as
+    the simulator's frame loop computes it) (plain tuples: numba boxes a named tuple for Python several times
+    slower)."""
     r = step_k(P[0], S[0], z0, z1, t)
     lo0, lo1, hi0, hi1 = law_funnel_k(P[0], max(t, 0.0) if math.isfinite(t) else 0.0)
     e = (r.s_p - P[0]["s_star"][0], r.s_q - P[0]["s_star"][1])
     info = (r.valid, r.saturated, r.clamped, r.lam_hat, (r.s_p, r.s_q), e, (lo0, lo1), (hi0, hi1), S[0]["lost"],
             (r.v_raw, r.omega_raw))
-    return r.v, r.omega, info, S[0]["flags"]
+    return r.v, r.omega, info, S[0]["flags"], predicted_next_k(P[0], S[0])
 
 
 def _plain(value: Any) -> Any:
@@ -122,8 +137,10 @@ def _derived(params: Any) -> dict[str, Any]:
         certifies = law_info(records["law"][0]).certifies
     except ValueError as exc:
         raise ValueError(f"params: {exc}") from None
-    return {"_records": records, "_certified": certifies,
-            "_latency": latency, "_latency_s": latency * float(records["frame_period"][0]), "_step_state": None}
+    T = float(records["frame_period"][0])
+    return {"_records": records, "_certified": certifies, "_T": T,
+            "_latency": latency, "_latency_s": latency * T, "_step_state": None,
+            "_gates": None}
 
 
 @dataclass
@@ -132,20 +149,23 @@ class Follower:
 
     Example, in a robot loop running at camera rate::
 
-        ctrl = Follower.from_desired_pixel(camera, (474.0, 32.1), h_sign=-1, law="sampled",
-                                           frame_rate_hz=50, latency_frames=1, v_max=0.5, omega_max=1.5)
+        ctrl = Follower.from_desired_pixel(camera, (474.0, 32.1), h_sign=-1, frame_rate_hz=30,
+                                           latency_frames=1, v_max=0.22, omega_max=2.0)   # the sampled law
+        # or the very controller `visform run` runs for robot R2:  Follower.from_scenario("scn.toml", "R2")
         while True:
-            m, n = detect_ball(frame)            # pixels; None when not found
-            v, omega, info = ctrl.update((m, n), t)                      # t: now, when (v, omega) goes out
-            # or, with the frame's capture stamp: ctrl.update((m, n), capture_time=stamp)
+            m, n, stamp = detect_ball(frame)      # pixels (None when not found); the image's capture stamp (s)
+            v, omega, info = ctrl.update((m, n), capture_time=stamp)    # stamps in any epoch (time.time(), ROS)
 
-    ``t`` is the present frame's time, when the command goes out; the pixel was captured ``latency_frames``
-    frames earlier (``t - latency_frames T``), as in the simulators.
+    The time base (:func:`~visform.control.loop.step_k`'s, the simulators' and the ROS node's: one definition):
+    the law's time ``t`` is the present frame's, when its command goes out, counted from the first frame
+    (``t = k T`` at frame ``k``); the measurement it acts on was captured ``latency_frames`` frames earlier, at
+    ``t - latency_frames T``. See :meth:`update`.
 
     Everything at the edges (lost ball, non-finite or out-of-image input, the error outside
-    the funnel, the limits, clock jumps) is decided in :func:`~visform.control.loop.step_k`,
-    as in the simulators. The limits ``v_max`` and ``omega_max`` are required; the transformation
-    defaults to ``"centered"`` (no steady-state bias; ``transform="paper"`` for the paper's).
+    the funnel, the limits) is decided in :func:`~visform.control.loop.step_k`, as in the simulators;
+    the stamps (duplicate, backwards, gaps) in :meth:`update`. The limits ``v_max`` and ``omega_max``, the
+    frame rate and the latency are required; the law defaults to ``"sampled"``, the transformation to
+    ``"centered"`` (no steady-state bias; ``transform="paper"`` for the paper's).
     """
 
     camera: Camera
@@ -158,7 +178,11 @@ class Follower:
     _step_state: Any = field(init=False, repr=False, default=None)  # the state array it was resolved for
     _step_dtype: Any = field(init=False, repr=False, default=None)  # and that array's dtype object
     _latency: int = field(init=False, repr=False, default=0)
+    _T: float = field(init=False, repr=False, default=0.0)  # the record's frame period
     _latency_s: float = field(init=False, repr=False, default=0.0)  # latency_frames T (the record's frame period)
+    _origin: float = field(init=False, repr=False, default=0.0)  # the present time of the law's frame 0 (update)
+    _last: Any = field(init=False, repr=False, default=None)  # (state array, FollowerInfo) of the last step
+    _gates: Any = field(init=False, repr=False, default=None)  # the predictions after the last latency + 1 steps
 
     def __setattr__(self, name: str, value: Any) -> None:
         if name == "params":  # at construction and whenever params are replaced: what update reads from them,
@@ -192,23 +216,34 @@ class Follower:
         # robot wants the bias-free transformation (docs/errata.md, 2)
         transform: str = "centered",
         funnel: str = _CONTROLLER.funnel,
-        frame_rate_hz: float = _SIM.frame_rate_hz,
-        law: str = _CONTROLLER.law,
+        frame_rate_hz: float | None = None,
+        latency_frames: int | None = None,
+        # not [controller]'s "paper" either: the paper's law is unstable at camera rate (docs/sampled.md)
+        law: str = "sampled",
         **loop: Any,
     ) -> Follower:
         """Controller for the desired normalized feature ``s* = (p*, q*)``.
 
-        The defaults are a scenario file's (:class:`~visform.scenario.schema.ControllerConfig`: the paper's
-        simulation parameters) but ``transform``; ``loop`` takes the other keywords of
-        :func:`visform.control.loop.make_loop_params` (``latency_frames``, ``a_max``, ``alpha_max``,
+        ``frame_rate_hz`` (the camera's frame rate, Hz) and ``latency_frames`` (the frames from an image's capture
+        to its command going out, 0 if within the frame) are required: nothing is assumed about the camera's
+        clock. The law defaults to ``"sampled"`` (docs/sampled.md: the paper's law, ``law="paper"``, is unstable
+        at camera rate), the transformation to ``"centered"``; the other defaults are a scenario file's
+        (:class:`~visform.scenario.schema.ControllerConfig`: the paper's simulation parameters). ``loop`` takes
+        the other keywords of :func:`visform.control.loop.make_loop_params` (``a_max``, ``alpha_max``,
         ``on_lost``, ``max_lost_frames``, ``noise_px``, ``lam_true``, ``leader_speed`` (default ``v_max``; the
         certified law needs it given), ``velocity_lag_s`` or ``velocity_loop`` (``[limits]``'s), ...). Every
-        argument is checked, by the scenario files' validator where it is a scenario key: a ValueError names it."""
+        argument is checked, by the scenario files' validator where it is a scenario key: a ValueError names it.
+        :meth:`from_scenario` builds a scenario file's controller instead."""
+        for name, value, what in (("frame_rate_hz", frame_rate_hz, "the camera's frame rate in Hz (the law steps "
+                                   "its filter, funnel and rate limits by 1 / frame_rate_hz)"),
+                                  ("latency_frames", latency_frames, "the frames from an image's capture to its "
+                                   "command going out (0 if within the frame)")):
+            if value is None:
+                raise ValueError(f"{name}: required, {what}; a Follower assumes no camera timing")
         c = _checked(ControllerConfig, k1=k1, k2=k2, gamma=gamma, rho_inf_px=rho_inf_px, decay=decay,
                      height_bounds=height_bounds, transform=transform, funnel=funnel, law=law,
                      **{k: loop.pop(k) for k in _CONTROLLER_LOOP_KEYS if k in loop})
-        sim = _checked(SimConfig, frame_rate_hz=frame_rate_hz,
-                       latency_frames=loop.pop("latency_frames", _SIM.latency_frames))
+        sim = _checked(SimConfig, frame_rate_hz=frame_rate_hz, latency_frames=latency_frames)
         vl = loop.pop("velocity_loop", None)  # [limits] velocity_loop: a table, or a VelocityLoop
         lim = _checked(LimitsConfig, v_max=v_max, omega_max=omega_max, a_max=loop.pop("a_max", None),
                        alpha_max=loop.pop("alpha_max", None), velocity_lag_s=loop.pop("velocity_lag_s", None),
@@ -245,6 +280,29 @@ class Follower:
         """Controller for a desired leader position ``(x_d, y_d)`` in the follower frame, given h."""
         return cls.from_desired_feature(camera, desired_feature(position, h), h_sign=float(np.sign(h)), **kw)
 
+    @classmethod
+    def from_scenario(cls, scenario: Any, robot: str, sets: list[str] | None = None) -> Follower:
+        """The controller ``visform run`` runs for follower ``robot`` of a sampled-mode scenario: a file's path, a
+        shipped scenario's name (``paper_fig5_30hz``) or a loaded :class:`~visform.scenario.Scenario`, with
+        ``sets`` (``KEY=VALUE`` strings, as ``--set``) applied first. The robot's record of
+        ``Scenario.loop_params()``, the very record the simulators step (law, gains, funnel, lost-ball policy,
+        limits, velocity loop, latency, frame rate, filter, declared bounds) and the scenario's camera. A robot
+        that is not a follower, or a continuous-mode scenario (no frames to run), is a ValueError naming it."""
+        from visform import scenario as scn
+        from visform.shipped import resolve
+
+        if isinstance(scenario, scn.Scenario):
+            s = scenario if not sets else scn.from_dict(scn.apply_overrides(
+                scenario.spec.model_dump(mode="json", exclude_none=True), list(sets)))
+        else:
+            s = scn.load(resolve(scenario), list(sets or []))
+        if s.spec.sim.mode != "sampled":
+            raise ValueError(f"sim.mode: scenario {s.name!r} is {s.spec.sim.mode!r}: visform run integrates it in "
+                             "continuous time, with no frames; a robot runs per frame: sets=['sim.mode=\"sampled\"']")
+        j = follower_index(s, robot, "robot")
+        params = s.loop_params()[j:j + 1].copy()  # the follower's record, an array of one
+        return cls(s.formation.camera, params, initial_state(params), 1.0 / s.spec.sim.frame_rate_hz)
+
     @property
     def lam_hat(self) -> float:
         """The current estimate of 1/h."""
@@ -258,19 +316,71 @@ class Follower:
         p, q = _predicted(self._records, self.state if state is None else state)
         return float(p), float(q)
 
+    def gate(self) -> tuple[float, float]:
+        """Where the law expects the ball in the next image to arrive, normalized (NaN: no estimate yet): the
+        detector's gate (:class:`visform.vision.measure.LeaderTracker`), as the simulator computes it: the
+        prediction made after the frame before that image's capture, ``latency_frames + 1`` steps ago."""
+        gates = self._gates
+        return gates[0] if gates is not None and len(gates) == self._latency + 1 else (math.nan, math.nan)
+
     def update(self, measurement: ArrayLike | None, t: float | None = None, *, capture_time: float | None = None,
                normalized: bool = False) -> tuple[float, float, FollowerInfo]:
         """One frame: the ball's pixel ``(m, n)`` (normalized with ``normalized=True``; None if not found).
 
-        Its time, exactly one of: ``t``, the present frame's time (s), when the command returned goes out (the
-        pixel was captured ``latency_frames`` frames earlier, at ``t - latency_frames T``: the simulators'
-        convention, :func:`visform.control.loop.step_k`); or ``capture_time``, the pixel's capture stamp (s),
-        taken as ``t = capture_time + latency_frames T``. Both or neither: a ValueError naming them.
+        Its time, exactly one of (seconds, any epoch: ``time.time()``, a ROS stamp, 0): ``capture_time``, the
+        image's capture stamp; or ``t``, the present time, when the command returned goes out (the image was
+        captured ``latency_frames`` frames earlier). Both or neither, or a stamp that is not a finite number: a
+        ValueError naming them.
+
+        The time base: the law's time is counted from the first frame, the present time of its frame 0. With
+        ``t``, the first ``t`` is that frame: the law runs at ``t - first t``. With ``capture_time``, the first
+        image is the first the law can act on, ``latency_frames`` frames after frame 0, as in the simulator
+        (whose latency buffer is empty for its first ``latency_frames`` frames): its first call steps those
+        frames with no measurement, then the image at ``(capture_time - first capture_time) + latency_frames T``.
+        Subtracting the first stamp is exact in float64 (Sterbenz); an epoch stamp of 1.7e9 s is itself rounded
+        to 2.4e-7 s (its ulp), far below any frame period.
+
+        Each stamp is placed against the previous frame's (the state's ``t_prev``, so a state put back resumes
+        its own clock) in frame periods ``T``, rounded to the nearest: 0 (less than ``T / 2`` later, equal
+        included) is a duplicate and before is backwards: nothing is stepped (the filter never steps twice for
+        one frame), the previous frame's command and info come back with ``info.duplicate`` or
+        ``info.backwards`` set. ``k > 1`` periods is a gap: its ``k - 1`` missing frames are stepped as lost
+        (``info.skipped``), as if given None at ``t_prev + i T``, then this one. A gap of more than
+        ``RESTART_AFTER_FRAMES`` frames restarts the controller (``info.restarted``; this stamp is its first).
+        A fresh state (:func:`~visform.control.loop.initial_state`) starts a new time base at its first stamp.
         Anything that is not two finite numbers inside the image counts as lost."""
         if (t is None) == (capture_time is None):
             raise ValueError("update: give exactly one of t (the present frame's time, when the command goes out) "
                              "and capture_time (the pixel's capture stamp, t - latency_frames T), got "
                              + ("both" if t is not None else "neither"))
+        z0, z1 = self._normalized(measurement, normalized)
+        name, value = ("t", t) if capture_time is None else ("capture_time", capture_time)
+        stamp = _seconds(name, value)
+        offset = 0.0 if capture_time is None else self._latency_s
+        S = self._resolved()
+        restarted = False
+        if not math.isfinite(S[0]["t_prev"]):  # a fresh state: this stamp is its first
+            self._start(stamp, capture_time is not None)
+        now = (stamp - self._origin) + offset
+        dt = now - float(S[0]["t_prev"])  # NaN: nothing stepped yet (the first t, or no latency)
+        frames = 1 if math.isnan(dt) else math.floor(dt / self._T + 0.5) if dt >= 0 else -1
+        if frames <= 0:
+            return self._ignored(S, duplicate=frames == 0)
+        skipped = frames - 1
+        if skipped > RESTART_AFTER_FRAMES:
+            self.state = S = initial_state(self._records)
+            S = self._resolved()
+            self._start(stamp, capture_time is not None)
+            now, restarted = offset, True
+        else:
+            t_prev = float(S[0]["t_prev"])
+            for i in range(1, frames):
+                self._step_once(S, math.nan, math.nan, t_prev + i * self._T)
+        v, omega, info = self._step_once(S, z0, z1, now)
+        return v, omega, info._replace(skipped=skipped, restarted=restarted)
+
+    def _normalized(self, measurement: Any, normalized: bool) -> tuple[float, float]:
+        """The measurement as a normalized feature (NaN: not two numbers)."""
         z0 = z1 = math.nan
         if measurement is not None:
             try:
@@ -282,14 +392,10 @@ class Follower:
             if not normalized:
                 cam = self.camera
                 z0, z1 = (z0 - cam.cx) / cam.fx, (z1 - cam.cy) / cam.fy
-        try:
-            if capture_time is None:
-                assert t is not None  # exactly one of t and capture_time (checked above)
-                t = float(t)
-            else:
-                t = float(capture_time) + self._latency_s
-        except (TypeError, ValueError):
-            t = math.nan
+        return z0, z1
+
+    def _resolved(self) -> np.ndarray:
+        """The state, checked, with the compiled step resolved for it."""
         S = self.state
         # the compiled step reads S as the array it was resolved for: a replaced state, or one reshaped or
         # retyped in place, is checked and resolved again (S, not self.state, goes in: another thread may swap it)
@@ -299,13 +405,74 @@ class Follower:
                     and S.shape == (1,) and S.flags.c_contiguous and S.flags.writeable and S.flags.aligned):
                 raise ValueError(f"state: a writeable (1,) array of state_dtype({self._latency}) (initial_state), "
                                  f"got {type(S).__name__} {getattr(S, 'dtype', None)} {getattr(S, 'shape', None)}")
-            self._step = entry_point(_update, self._records, S, z0, z1, t)
+            self._step = entry_point(_update, self._records, S, 0.0, 0.0, 0.0)
             self._step_state, self._step_dtype = S, S.dtype
-        v, omega, fields, flags = self._step(self._records, S, z0, z1, t)
+        return S
+
+    def _start(self, stamp: float, capture: bool) -> None:
+        """A new time base at ``stamp``: with a capture stamp, the frames before the first image the law can act
+        on (the simulator's empty latency buffer) are stepped with no measurement, at ``t = 0, T, ...``."""
+        self._origin, self._gates = stamp, deque(maxlen=self._latency + 1)
+        S = self._resolved()
+        for i in range(self._latency if capture else 0):
+            self._step_once(S, math.nan, math.nan, i * self._T)
+
+    def _step_once(self, S: np.ndarray, z0: float, z1: float, t: float) -> tuple[float, float, FollowerInfo]:
+        """One compiled step at the law's time ``t``; the command and its info (kept for an ignored frame)."""
+        v, omega, fields, flags, gate = self._step(self._records, S, z0, z1, t)
         cert = measured = None
         if self._certified:  # every frame of the certified law is certified or flagged (no box: UNCERTIFIED)
             cert, measured = not flags & UNCERTIFIED, not flags & UNMEASURED
-        return float(v), float(omega), FollowerInfo(*fields, certified=cert, measured=measured)
+        info = FollowerInfo(*fields, certified=cert, measured=measured)
+        self._last = (S, info)
+        if self._gates is None:
+            self._gates = deque(maxlen=self._latency + 1)
+        self._gates.append((float(gate[0]), float(gate[1])))
+        return float(v), float(omega), info
+
+    def _ignored(self, S: np.ndarray, duplicate: bool) -> tuple[float, float, FollowerInfo]:
+        """A duplicate or backwards stamp: nothing stepped; the command sent last and the last step's info,
+        flagged (a state put back that this Follower has not stepped: its own numbers, the funnel at its time)."""
+        st = S[0]
+        last = self._last
+        if last is not None and last[0] is S:
+            info = last[1]
+        else:
+            lo, hi = law_funnel(self._records, float(st["t_prev"]))
+            flags = int(st["flags"])
+            nan2 = (math.nan, math.nan)
+            info = FollowerInfo(False, False, False, self.lam_hat, nan2, nan2, (float(lo[0, 0]), float(lo[0, 1])),
+                                (float(hi[0, 0]), float(hi[0, 1])), int(st["lost"]),
+                                (float(st["cmd"][0]), float(st["cmd"][1])),
+                                certified=not flags & UNCERTIFIED if self._certified else None,
+                                measured=not flags & UNMEASURED if self._certified else None)
+        return (float(st["cmd"][0]), float(st["cmd"][1]),
+                info._replace(duplicate=duplicate, backwards=not duplicate, skipped=0, restarted=False))
 
 
-__all__ = ["Follower", "FollowerInfo"]
+def follower_index(scenario: Any, robot: str, name: str = "--robot") -> int:
+    """The follower index (into ``scenario.formation.followers``) of robot ``robot``; a ValueError naming
+    ``name`` (the argument that gave it) and the followers there are."""
+    fm = scenario.formation
+    followers = fm.follower_names
+    if robot not in fm.names:
+        raise ValueError(f"{name}: no robot named {robot!r} in scenario {scenario.name!r} "
+                         f"(followers: {', '.join(followers)})")
+    if robot not in followers:
+        raise ValueError(f"{name}: {robot!r} has no leader in scenario {scenario.name!r}: it is driven, not a "
+                         f"follower (followers: {', '.join(followers)})")
+    return followers.index(robot)
+
+
+def _seconds(name: str, value: Any) -> float:
+    """A stamp as float seconds; a ValueError naming it when it is not a finite number."""
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        x = math.nan
+    if not math.isfinite(x):
+        raise ValueError(f"{name}: a stamp is a finite number of seconds, got {value!r}")
+    return x
+
+
+__all__ = ["RESTART_AFTER_FRAMES", "Follower", "FollowerInfo", "follower_index"]

@@ -1,27 +1,26 @@
 """What a ROS node does, without the middleware: the follower's per-image step, image conversions,
 and the software-in-the-loop plant. The ROS 2 and ROS 1 nodes are thin shells around these.
 
-Time convention (the simulator's, :mod:`visform.sim.frames` and :func:`visform.control.loop.step_k`): the
-controller's ``t`` is the present frame's time, when the command goes out; an image captured at ``stamp`` is
-given as ``capture_time = stamp - first stamp`` (:meth:`visform.control.Follower.update`), so its command goes
-out at ``t = capture_time + latency_frames T``. Before the first image's step the controller is stepped
-``latency_frames`` times with no measurement, at ``t = 0, T, ...``, as the simulator's empty latency buffer does.
-So a node fed the simulator's images gives the simulator's commands, one frame later each.
+Time convention: :meth:`visform.control.Follower.update`'s (the simulator's, :func:`visform.control.loop.step_k`),
+which the node calls with each image's stamp as ``capture_time`` (any epoch: it subtracts its first stamp, steps
+the ``latency_frames`` frames before the first image with no measurement, as the simulator's empty latency buffer
+does, and flags duplicate, backwards and gapped stamps). So a node fed the simulator's images gives the simulator's
+commands, one frame later each, and a user's own loop that calls ``update(pixel, capture_time=stamp)`` is the node.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from collections import deque
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, cast
 
 import numpy as np
 
 from visform.camera import Camera
+from visform.control import follower as robot_api
 from visform.control.follower import Follower
-from visform.control.loop import LAWS, initial_state
+from visform.control.loop import LAWS
 from visform.scenario import Scenario
 
 if TYPE_CHECKING:
@@ -67,23 +66,12 @@ def diagnostic_values(core: FollowerCore, state: dict | None, step_s) -> list[tu
 
 def follower_index(scenario: Scenario, robot: str) -> int:
     """The follower index (into ``scenario.formation.followers``) of robot ``robot``; ValueError naming it."""
-    fm = scenario.formation
-    followers = fm.follower_names
-    if robot not in fm.names:
-        raise ValueError(f"--robot: no robot named {robot!r} in scenario {scenario.name!r} "
-                         f"(followers: {', '.join(followers)})")
-    if robot not in followers:
-        raise ValueError(f"--robot: {robot!r} has no leader in scenario {scenario.name!r}: it is driven, not a "
-                         f"follower (followers: {', '.join(followers)})")
-    return followers.index(robot)
+    return robot_api.follower_index(scenario, robot, "--robot")
 
 
 def follower_for(scenario: Scenario, robot: str) -> Follower:
-    """The :class:`visform.Follower` of robot ``robot`` with the scenario's settings: its slice of
-    ``scenario.loop_params()`` (law, gains, funnel, lost-ball policy, limits, latency, filter)."""
-    j = follower_index(scenario, robot)
-    params = scenario.loop_params()[j:j + 1].copy()  # the follower's record, an array of one
-    return Follower(scenario.formation.camera, params, initial_state(params), 1.0 / scenario.spec.sim.frame_rate_hz)
+    """:meth:`visform.Follower.from_scenario`: the controller ``visform run`` runs for robot ``robot``."""
+    return Follower.from_scenario(scenario, robot)
 
 
 def funnel_ratio(e, lower, upper) -> float:
@@ -111,7 +99,6 @@ class FollowerCore:
     robot: str
     follower: Follower = field(init=False)
     tracker: LeaderTracker = field(init=False)
-    _t0: float | None = field(default=None, init=False)
     frames: int = field(default=0, init=False)
 
     def __post_init__(self) -> None:
@@ -129,9 +116,6 @@ class FollowerCore:
         self.tracker = LeaderTracker(fm.camera, self.scenario.scene().ball_color.get(self.leader, ORANGE),
                                      fm.camera.to_pixel(fm.params.s_star[j]))
         self.law = LAWS[int(self.follower.params.law[0])]
-        # the follower's state after each of its last latency + 1 steps: the simulator detects at the capture,
-        # with the prediction of the state that had processed the capture latency + 1 frames earlier
-        self._history: deque = deque(maxlen=self.latency + 1)
 
     @property
     def camera(self) -> Camera:
@@ -164,23 +148,16 @@ class FollowerCore:
         if rgb.shape[:2] != (self.camera.height, self.camera.width):
             raise ValueError(f"image is {rgb.shape[1]}x{rgb.shape[0]}, the camera is "
                              f"{self.camera.width}x{self.camera.height} (scenario [camera] or CameraInfo)")
-        predicted = self.follower.predicted(self._history[0]) if self.frames else (math.nan, math.nan)
-        pix = np.asarray(self.tracker.find(rgb, predicted).center, float)
+        # the simulator's gate: the prediction after the frame before this image's capture (Follower.gate)
+        pix = np.asarray(self.tracker.find(rgb, self.follower.gate()).center, float)
         return self.step_pixel(pix, stamp)
 
     def step_pixel(self, pix, stamp: float) -> tuple[float, float, dict]:
         """One measurement: the ball's pixel (m, n) (NaN or None: not found) captured at ``stamp``."""
         pix = np.full(2, np.nan) if pix is None else np.asarray(pix, float)
-        T, L = self.frame_period, self.latency
-        if self._t0 is None:
-            self._t0 = float(stamp)
-            for i in range(L):  # the simulator's empty latency buffer: the frames at t = 0, T, ... before it
-                self.follower.update(None, t=i * T)
-                self._history.append(self.follower.state.copy())
         found = bool(np.isfinite(pix).all())
-        # the command goes out at t = capture_time + L T (Follower.update)
-        v, w, info = self.follower.update(pix if found else None, capture_time=float(stamp) - self._t0)
-        self._history.append(self.follower.state.copy())
+        # the time base, the frames before the first image and the stamps' checks: Follower.update's
+        v, w, info = self.follower.update(pix if found else None, capture_time=float(stamp))
         self.frames += 1
         return v, w, self.state(info, pix, v, w)
 
