@@ -81,16 +81,16 @@ m = batch.follower_metrics(scns, [np.random.default_rng(s.spec.sim.seed) for s i
 cam = Camera(616.0, 616.0, 320.0, 240.0, 640, 480)
 cmds = []
 for law in ("paper", "sampled", "ibvs"):
-    f = Follower.from_desired_pixel(cam, (474.0, 32.1), h_sign=-1, law=law, latency_frames=1, v_max=0.5,
+    f = Follower.from_desired_pixel(cam, (474.0, 32.1), h_sign=-1, law=law, frame_rate_hz=50.0, latency_frames=1, v_max=0.5,
                                     omega_max=1.5, a_max=3.0, lam_true=-3.7, transform="paper")
     for k in range(60):
         z = None if k % 17 == 5 else (470.0 + 3 * np.sin(0.3 * k), 40.0 - k * 0.2)
         cmds.append(f.update(z, 0.02 * k)[:2])
 # the certified law: its flags (certified, measured) and counters, the frames before the first measurement included
-f = Follower.from_desired_pixel(cam, (474.0, 32.1), h_sign=-1, law="certified", latency_frames=2, v_max=0.5,
+f = Follower.from_desired_pixel(cam, (474.0, 32.1), h_sign=-1, law="certified", frame_rate_hz=50.0, latency_frames=2, v_max=0.5,
                                 omega_max=1.5, leader_speed=0.2, height_bounds=(0.2, 0.35), transform="paper")
-for k in range(40):
-    z = None if k < 2 or k % 13 == 7 else (470.0 + 3 * np.sin(0.3 * k), 40.0 - k * 0.2)  # k < 2: no image yet
+for k in range(2, 40):  # the first image's call steps the 2 frames of latency before it (no image yet)
+    z = None if k % 13 == 7 else (470.0 + 3 * np.sin(0.3 * k), 40.0 - k * 0.2)
     v, w, info = f.update(z, capture_time=0.02 * (k - 2))
     cmds.append([v, w, info.certified, info.measured])
 m += batch.follower_metrics(certified_scenarios(), [np.random.default_rng(0)], parallel=False)

@@ -216,13 +216,15 @@ def test_follower_api_certified():
 
     cam = Camera(616, 616, 320, 240, 640, 480)
     with pytest.raises(ValueError, match="leader_speed"):
-        Follower.from_desired_pixel(cam, (320, 55), h_sign=-1, law="certified", v_max=0.5, omega_max=1.5)
+        Follower.from_desired_pixel(cam, (320, 55), h_sign=-1, law="certified", v_max=0.5, omega_max=1.5,
+                                    frame_rate_hz=50.0, latency_frames=0)
     f = Follower.from_desired_pixel(cam, (320, 55), h_sign=-1, law="certified", v_max=0.5, omega_max=1.5,
+                                    frame_rate_hz=50.0, latency_frames=0,
                                     leader_speed=0.0, height_bounds=(0.25, 0.3), noise_px=0.5)
     v, w, info = f.update((330.0, 80.0), 0.0)
     assert info.certified is True and math.isfinite(v) and math.isfinite(w)
-    for bad in [(math.nan, 1.0), (1e300, -1e300), None]:
-        v, w, info = f.update(bad, 0.02)
+    for k, bad in enumerate([(math.nan, 1.0), (1e300, -1e300), None]):
+        v, w, info = f.update(bad, 0.02 * (k + 1))
         assert math.isfinite(v) and math.isfinite(w) and abs(v) <= 0.5 and abs(w) <= 1.5
     assert f.params.law[0] == Law.CERTIFIED
 

@@ -12,10 +12,14 @@ from hypothesis import strategies as st
 from visform import Camera, Follower
 
 CAM = Camera(616.0, 616.0, 320.0, 240.0, 640, 480)
-GOOD = dict(h_sign=-1, v_max=0.5, omega_max=1.5, a_max=2.0, alpha_max=6.0, frame_rate_hz=50.0)
+GOOD = dict(h_sign=-1, v_max=0.5, omega_max=1.5, a_max=2.0, alpha_max=6.0, frame_rate_hz=50.0, latency_frames=0)
+TIMING = dict(frame_rate_hz=50.0, latency_frames=1)
 
 wild = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.sampled_from([0.0, -0.0, 1e300, -1e300, 1e-300]),
                  st.integers(-10**6, 10**6))
+# a stamp: any finite number of seconds (a non-finite one is refused: test_a_stamp_that_is_not_a_finite_number...)
+stamps = st.one_of(st.floats(allow_nan=False, allow_infinity=False), st.sampled_from([0.0, -0.0, 1e300, -1e300]),
+                   st.integers(-10**6, 10**6))
 anything = st.one_of(wild, st.none(), st.booleans(), st.text(max_size=3), st.lists(wild, max_size=3),
                      st.tuples(wild), st.tuples(wild, wild, wild))
 
@@ -38,7 +42,7 @@ def test_a_desired_pixel_outside_the_image_or_across_the_horizon_is_refused(pixe
 
 
 @settings(max_examples=150, deadline=None)
-@given(law=st.sampled_from(["paper", "sampled", "ibvs"]), frames=st.lists(st.tuples(anything, wild), min_size=1,
+@given(law=st.sampled_from(["paper", "sampled", "ibvs"]), frames=st.lists(st.tuples(anything, stamps), min_size=1,
                                                                            max_size=8))
 def test_update_gives_a_finite_command_inside_the_limits_and_the_rate_limit_whatever_it_is_fed(law, frames):
     ctrl = Follower.from_desired_pixel(CAM, (474.0, 32.1), law=law, lam_true=-3.7, **GOOD)
@@ -48,22 +52,44 @@ def test_update_gives_a_finite_command_inside_the_limits_and_the_rate_limit_what
         assert type(v) is float and type(w) is float and type(info.lam_hat) is float
         assert math.isfinite(v) and math.isfinite(w)
         assert abs(v) <= 0.5 and abs(w) <= 1.5
-        # the rate limits use the frame period, never a clock difference (a jump or NaN time changes nothing)
-        assert abs(v - prev[0]) <= 2.0 / 50 + 1e-12 and abs(w - prev[1]) <= 6.0 / 50 + 1e-12
+        # the rate limits use the frame period, never a clock difference: one frame's change per frame stepped
+        # (a gap's missing frames are stepped; a restart starts from the zero command; an ignored stamp: none)
+        n = 0 if info.duplicate or info.backwards else 1 + info.skipped
+        if info.restarted:
+            prev, n = (0.0, 0.0), 1
+        assert abs(v - prev[0]) <= n * 2.0 / 50 + 1e-12 and abs(w - prev[1]) <= n * 6.0 / 50 + 1e-12
         prev = (v, w)
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf, "now", None, (0.0,)])
+def test_a_stamp_that_is_not_a_finite_number_is_refused_naming_it_and_changes_nothing(bad):
+    ctrl = Follower.from_desired_pixel(CAM, (474.0, 32.1), **GOOD)
+    ctrl.update((470.0, 40.0), 0.0)
+    saved = ctrl.state.copy()
+    key = "capture_time"
+    with pytest.raises(ValueError, match=key if bad is not None else "exactly one"):
+        ctrl.update((470.0, 40.0), capture_time=bad)
+    if bad is not None:
+        with pytest.raises(ValueError, match="^t: "):
+            ctrl.update((470.0, 40.0), bad)
+    assert all(np.array_equal(ctrl.state[k], saved[k], equal_nan=True) for k in saved.dtype.names)
 
 
 def test_a_scalar_or_a_short_tuple_is_not_a_pixel():
     ctrl = Follower.from_desired_pixel(CAM, (474.0, 32.1), **GOOD)
-    for z in (5.0, (430.0,), (430.0, 20.0, 1.0), "ab", np.array([[430.0, 20.0]])):
-        assert not ctrl.update(z, 0.0)[2].valid
+    for k, z in enumerate((5.0, (430.0,), (430.0, 20.0, 1.0), "ab", np.array([[430.0, 20.0]]))):
+        info = ctrl.update(z, 0.02 * k)[2]
+        assert not info.valid and info.lost == k + 1 and not info.duplicate
 
 
 def test_the_defaults_are_the_safe_ones():
-    ctrl = Follower.from_desired_pixel(CAM, (474.0, 32.1), h_sign=-1, v_max=0.5, omega_max=1.5)
+    from visform.control.records import Law
+
+    ctrl = Follower.from_desired_pixel(CAM, (474.0, 32.1), h_sign=-1, v_max=0.5, omega_max=1.5, **TIMING)
     assert ctrl.params.centered[0] == 1  # no steady-state bias unless the paper's transform is asked for
+    assert ctrl.params.law[0] == Law.SAMPLED  # the paper's law is unstable at camera rate (docs/sampled.md)
     with pytest.raises(TypeError):
-        Follower.from_desired_pixel(CAM, (474.0, 32.1), h_sign=-1)  # the limits are required
+        Follower.from_desired_pixel(CAM, (474.0, 32.1), h_sign=-1, **TIMING)  # the limits are required
 
 
 @pytest.mark.parametrize("law", ["paper", "sampled", "certified"])
@@ -72,9 +98,9 @@ def test_a_restored_state_copy_replays_the_same_commands_and_a_foreign_state_is_
     # state array (a saved copy put back) is checked and resolved again, so replaying from it gives the same bits
     extra = dict(leader_speed=0.5, height_bounds=(0.25, 0.3)) if law == "certified" else {}
     ctrl = Follower.from_desired_pixel(CAM, (474.0, 32.1), h_sign=-1, law=law, latency_frames=1, v_max=0.5,
-                                       omega_max=1.5, noise_px=0.5, **extra)
+                                       omega_max=1.5, noise_px=0.5, frame_rate_hz=50.0, **extra)
     other = Follower.from_desired_pixel(CAM, (474.0, 32.1), h_sign=-1, law=law, latency_frames=1, v_max=0.5,
-                                        omega_max=1.5, noise_px=0.5, **extra)
+                                        omega_max=1.5, noise_px=0.5, frame_rate_hz=50.0, **extra)
     rng = np.random.default_rng(3)
     zs = [tuple(z) for z in np.array([440.0, 60.0]) + rng.normal(0, 2.0, (40, 2))]
     for k, z in enumerate(zs[:20]):
@@ -90,7 +116,7 @@ def test_a_restored_state_copy_replays_the_same_commands_and_a_foreign_state_is_
     revived = pickle.loads(pickle.dumps(ctrl))  # a controller moved to another process (its state with it)
     assert [revived.update(z, 0.02 * (20 + k))[:2] for k, z in enumerate(zs[20:])] == first
     wrong = Follower.from_desired_pixel(CAM, (474.0, 32.1), h_sign=-1, law=law, latency_frames=3, v_max=0.5,
-                                        omega_max=1.5, **extra).state  # another latency: another record layout
+                                        omega_max=1.5, frame_rate_hz=50.0, **extra).state  # another latency: another record layout
     for bad in (wrong, saved[["t_prev"]], np.concatenate([saved, saved]), saved.view(np.uint8), "state"):
         ctrl.state = bad
         with pytest.raises(ValueError, match="state"):
@@ -115,19 +141,20 @@ def test_a_restored_state_copy_replays_the_same_commands_and_a_foreign_state_is_
 
 def test_replaced_params_take_effect_and_wrong_ones_are_refused():
     # update reads a compiled copy of the records: replacing params must refresh it (it was silently ignored)
-    ctrl = Follower.from_desired_pixel(CAM, (474.0, 32.1), h_sign=-1, v_max=0.5, omega_max=1.5)
+    ctrl = Follower.from_desired_pixel(CAM, (474.0, 32.1), h_sign=-1, v_max=0.5, omega_max=1.5, law="paper",
+                                    frame_rate_hz=50.0, latency_frames=0)
     v, _, _ = ctrl.update((300.0, 100.0), 0.1)
-    assert v == 0.5  # far from the target: saturated at v_max
+    assert v == pytest.approx(0.5, rel=1e-15)  # far from the target: saturated at v_max (scaled: to an ulp)
     slow = ctrl.params.copy()
     slow.v_max = 0.05
     ctrl.params = slow
     v, _, _ = ctrl.update((300.0, 100.0), 0.12)
-    assert v == 0.05
+    assert v == pytest.approx(0.05, rel=1e-15)
     for bad in (np.concatenate([slow, slow]), np.zeros(1, [("v_max", "f8")]), "params"):
         with pytest.raises(ValueError, match="params"):
             ctrl.params = bad
         assert ctrl.params is slow  # refused: nothing changed
-    assert ctrl.update((300.0, 100.0), 0.14)[0] == 0.05
+    assert ctrl.update((300.0, 100.0), 0.14)[0] == pytest.approx(0.05, rel=1e-15)
 
 
 @pytest.mark.parametrize("key, value", [
@@ -156,10 +183,14 @@ def test_the_defaults_are_the_scenario_files_but_the_transform():
     from visform.scenario import ControllerConfig, SimConfig
 
     c, sig = ControllerConfig(), inspect.signature(Follower.from_desired_feature).parameters
-    for k in ("k1", "k2", "gamma", "rho_inf_px", "decay", "height_bounds", "funnel", "law"):
+    for k in ("k1", "k2", "gamma", "rho_inf_px", "decay", "height_bounds", "funnel"):
         assert sig[k].default == getattr(c, k)
-    assert sig["frame_rate_hz"].default == SimConfig().frame_rate_hz
-    assert sig["transform"].default == "centered" != c.transform  # on purpose: a robot wants no steady-state bias
-    p = Follower.from_desired_pixel(CAM, (474.0, 32.1), h_sign=-1, v_max=0.5, omega_max=1.5).params[0]
+    # on purpose: a robot wants no steady-state bias, and a law that is stable at camera rate (docs/sampled.md);
+    # the camera's timing is the robot's, never the scenario files' defaults
+    assert sig["transform"].default == "centered" != c.transform
+    assert sig["law"].default == "sampled" != c.law
+    assert sig["frame_rate_hz"].default is None and sig["latency_frames"].default is None
+    assert SimConfig().frame_rate_hz == 50.0
+    p = Follower.from_desired_pixel(CAM, (474.0, 32.1), h_sign=-1, v_max=0.5, omega_max=1.5, **TIMING).params[0]
     assert (p.max_lost, p.on_lost, p.ibvs_gain, p.drift_psd, p.sd_threshold, p.cbf_alpha) == (
         c.max_lost_frames, OnLost[c.on_lost.upper()], c.ibvs_gain, c.drift_psd, c.sd_threshold, c.cbf_alpha)

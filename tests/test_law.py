@@ -150,8 +150,8 @@ def test_follower_wrapper_in_a_hand_written_loop_converges_on_a_static_leader():
     from visform.camera import feature
     from visform.geometry import relative_pose, unicycle_arc
 
-    ctrl = Follower.from_desired_position(CAM, (0.8, -0.2), h=-0.27, frame_rate_hz=1000.0, on_lost="stop",
-                                          transform="paper", v_max=10.0, omega_max=10.0)
+    ctrl = Follower.from_desired_position(CAM, (0.8, -0.2), h=-0.27, frame_rate_hz=1000.0, latency_frames=0,
+                                          law="paper", on_lost="stop", transform="paper", v_max=10.0, omega_max=10.0)
     leader, me = np.zeros(3), np.array([-0.9, 0.3, 0.1])
     dt = 1e-3
     for k in range(6000):

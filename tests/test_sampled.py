@@ -94,7 +94,7 @@ def frames(ctrl, zs, t0=0.0, T=0.02):
 def test_lost_ball_stop_hold_coast_and_reacquisition(law):
     s_star = np.array([0.25, -0.3375])
     z = s_star + np.array([0.05, 0.02])
-    kw = dict(h_sign=-1, law=law, frame_rate_hz=50.0, max_lost_frames=3, v_max=5.0, omega_max=5.0)
+    kw = dict(h_sign=-1, law=law, frame_rate_hz=50.0, latency_frames=0, max_lost_frames=3, v_max=5.0, omega_max=5.0)
     seen = [z] * 5
     res = {}
     for mode in ("stop", "hold", "coast"):
@@ -114,9 +114,9 @@ def test_lost_ball_stop_hold_coast_and_reacquisition(law):
 
 def test_non_finite_and_out_of_image_measurements_count_as_lost():
     ctrl = Follower.from_desired_feature(CAM, [0.25, -0.3375], h_sign=-1, law="sampled", on_lost="stop", v_max=5.0,
-                                         omega_max=5.0)
-    for z in ([np.nan, 0.1], [np.inf, -0.2], [0.9, -0.3], [0.2, -0.5]):
-        v, w, info = ctrl.update(z, 0.1, normalized=True)
+                                         omega_max=5.0, frame_rate_hz=50.0, latency_frames=0)
+    for k, z in enumerate(([np.nan, 0.1], [np.inf, -0.2], [0.9, -0.3], [0.2, -0.5])):
+        v, w, info = ctrl.update(z, 0.1 + 0.02 * k, normalized=True)
         assert not info.valid and (v, w) == (0.0, 0.0)
     assert info.lost == 4
 

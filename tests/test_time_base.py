@@ -38,8 +38,8 @@ def _follower(s: scn.Scenario, j: int = 0) -> Follower:
 
 
 def test_update_takes_exactly_one_of_t_and_capture_time():
-    f = Follower.from_desired_pixel(CAM, (474.0, 32.1), h_sign=-1, law="sampled", latency_frames=1, v_max=0.5,
-                                    omega_max=1.5)
+    f = Follower.from_desired_pixel(CAM, (474.0, 32.1), h_sign=-1, law="sampled", frame_rate_hz=50.0,
+                                    latency_frames=1, v_max=0.5, omega_max=1.5)
     for kw in ({}, {"t": 0.0, "capture_time": 0.0}):
         with pytest.raises(ValueError, match="t .*capture_time"):
             f.update((470.0, 40.0), **kw)
@@ -69,6 +69,7 @@ def test_capture_time_and_present_time_loops_give_the_simulators_commands_and_co
     z = res.z[mid, 0]  # what the controller was given at frame k (captured at frame k - L; NaN: nothing)
     f_now, f_cap = _follower(s), _follower(s)
     cmd_now, cmd_cap, valid, certified, measured = [], [], [], [], []
+    assert not np.isfinite(z[:L]).any()  # the simulator's latency buffer: nothing for the first L frames
     for k in range(n):
         zk = None if not np.isfinite(z[k]).all() else (float(z[k, 0]), float(z[k, 1]))
         v, w, info = f_now.update(zk, k * T, normalized=True)  # t: the present frame's time
@@ -76,12 +77,13 @@ def test_capture_time_and_present_time_loops_give_the_simulators_commands_and_co
         valid.append(info.valid)
         certified.append(info.certified)
         measured.append(info.measured)
-        v, w, info_c = f_cap.update(zk, capture_time=(k - L) * T, normalized=True)  # its capture, L frames earlier
-        cmd_cap.append((v, w))
-        assert info_c == info
+        if k >= L:  # its capture, L frames earlier: the first capture's call steps the L empty frames before it
+            v, w, info_c = f_cap.update(zk, capture_time=(k - L) * T, normalized=True)
+            cmd_cap.append((v, w))
+            assert info_c == info
     fol = s.formation.followers[0]
     sim_cmd = np.stack([res.v[mid, fol], res.omega[mid, fol]], axis=1)
-    assert np.array_equal(np.array(cmd_cap), np.array(cmd_now))
+    assert np.array_equal(np.array(cmd_cap), np.array(cmd_now)[L:])
     assert np.array_equal(np.array(cmd_now), sim_cmd)  # bit for bit
     # the counts by hand from the per-frame flags
     valid, certified, measured = np.array(valid), np.array(certified), np.array(measured)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import sys
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
@@ -363,10 +364,10 @@ class Follower:
             self._start(stamp, capture_time is not None)
         now = (stamp - self._origin) + offset
         dt = now - float(S[0]["t_prev"])  # NaN: nothing stepped yet (the first t, or no latency)
-        frames = 1 if math.isnan(dt) else math.floor(dt / self._T + 0.5) if dt >= 0 else -1
-        if frames <= 0:
-            return self._ignored(S, duplicate=frames == 0)
-        skipped = frames - 1
+        if dt < 0 or dt < self._T / 2:  # (NaN compares False: nothing stepped yet, the first frame)
+            return self._ignored(S, duplicate=dt >= 0)
+        ratio = 1.0 if math.isnan(dt) else dt / self._T
+        skipped = math.floor(ratio + 0.5) - 1 if math.isfinite(ratio) else sys.maxsize
         if skipped > RESTART_AFTER_FRAMES:
             self.state = S = initial_state(self._records)
             S = self._resolved()
@@ -374,7 +375,7 @@ class Follower:
             now, restarted = offset, True
         else:
             t_prev = float(S[0]["t_prev"])
-            for i in range(1, frames):
+            for i in range(1, skipped + 1):
                 self._step_once(S, math.nan, math.nan, t_prev + i * self._T)
         v, omega, info = self._step_once(S, z0, z1, now)
         return v, omega, info._replace(skipped=skipped, restarted=restarted)
