@@ -90,7 +90,7 @@ for law in ("paper", "sampled", "ibvs"):
 f = Follower.from_desired_pixel(cam, (474.0, 32.1), h_sign=-1, law="certified", frame_rate_hz=50.0, latency_frames=2, v_max=0.5,
                                 omega_max=1.5, leader_speed=0.2, height_bounds=(0.2, 0.35), transform="paper")
 for k in range(2, 40):  # the first image's call steps the 2 frames of latency before it (no image yet)
-    z = None if k % 13 == 7 else (470.0 + 3 * np.sin(0.3 * k), 40.0 - k * 0.2)
+    z = None if k in (2, 3) or k % 13 == 7 else (470.0 + 3 * np.sin(0.3 * k), 40.0 - k * 0.2)  # then 2 not found
     v, w, info = f.update(z, capture_time=0.02 * (k - 2))
     cmds.append([v, w, info.certified, info.measured])
 m += batch.follower_metrics(certified_scenarios(), [np.random.default_rng(0)], parallel=False)
@@ -119,7 +119,7 @@ def test_plain_python_runs_the_same_kernels_to_the_same_bits():
             assert same(a[name], b[name]), (name, a[name], b[name])
     cert = out["0"]["metrics"][-1]["follower"]  # the certified law's counters were exercised
     assert cert["unmeasured_frames"] >= 2 and cert["uncertified_frames"] >= cert["unmeasured_frames"]
-    flags = [tuple(c[2:]) for c in out["0"]["cmds"][-40:]]
+    flags = [tuple(c[2:]) for c in out["0"]["cmds"][-38:]]
     assert flags[:2] == [(False, False)] * 2 and (True, True) in flags
 
 
