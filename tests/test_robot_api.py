@@ -121,7 +121,7 @@ def test_a_backwards_stamp_is_flagged_and_ignored(law):
         prev = a.update(z, t=EPOCH + k * T32)
         twin.update(z, t=EPOCH + k * T32)
     saved = a.state.copy()
-    for back in (19 - 0.6, 5, 19 - 1e-9, -1e6):
+    for back in (19 - 0.6, 5, 19 - 1e-3, -1e6):  # (1e-9 T: below a 1.7e9 s stamp's resolution)
         v, w, info = a.update(zs[0], t=EPOCH + back * T32)
         assert (v, w) == prev[:2] and info.backwards and not info.duplicate and info.skipped == 0
         assert _same_state(a.state, saved)
@@ -151,7 +151,7 @@ def test_a_gap_counts_its_missing_frames_as_lost_as_if_given_none(law, periods, 
     info = a.update(None, capture_time=EPOCH + (19 + periods + 1) * T32)[2]
     assert info.lost == 1 and info.skipped == 0
     c = _follower(law)
-    c.update(zs[0], t=0.0)
+    c.update((445.0, 55.0), t=0.0)
     assert c.update(None, t=(skipped + 1) * T32)[2].lost == skipped + 1
 
 
@@ -186,7 +186,7 @@ def test_the_camera_timing_is_required_and_named():
     with pytest.raises(ValueError, match="^latency_frames: required"):
         Follower.from_desired_pixel(CAM, (474.0, 32.1), frame_rate_hz=30.0, **kw)
     with pytest.raises(ValueError, match="^frame_rate_hz"):
-        Follower.from_desired_position(CAM, (0.8, -0.2), h=-0.27, **kw)
+        Follower.from_desired_position(CAM, (0.8, -0.2), h=-0.27, v_max=0.5, omega_max=1.5)
 
 
 def test_the_default_law_is_the_sampled_one_and_the_papers_is_selectable():
