@@ -201,8 +201,10 @@ SHORT = ["duration=2.0"]
 
 
 def _sampled_sets(name: str) -> list[str]:
+    """2 s of the scenario (1 s of MuJoCo's: its start alone is ~5 s), a continuous one run at camera rate."""
     s = scn.load(shipped.resolve(name), SHORT)
-    return SHORT + ([] if s.spec.sim.mode == "sampled" else ['sim.mode="sampled"'])
+    short = ["duration=1.0"] if s.spec.measurement.source == "mujoco" else SHORT
+    return short + ([] if s.spec.sim.mode == "sampled" else ['sim.mode="sampled"'])
 
 
 def test_from_scenario_refuses_a_continuous_scenario_and_a_robot_that_is_not_a_follower():
@@ -237,11 +239,18 @@ def test_from_scenario_gives_frame_for_frame_the_commands_of_visform_run(name):
                for k, zk in enumerate(z)]
         assert np.array_equal(np.array(got), run), (name, robot)
         # a robot's loop: capture stamps in the ROS epoch; the first capture is frame 0's, acted on at frame L
-        b = Follower.from_scenario(s, robot)
-        got = [b.update(None if not np.isfinite(zk).all() else zk, capture_time=EPOCH + c * T, normalized=True)[:2]
-               for c, zk in enumerate(z[L:])]
-        # equal but for the stamps' rounding (2**-22 s at 1.7e9 s), which moves the funnel's time that much
-        np.testing.assert_allclose(np.array(got), run[L:], rtol=0, atol=1e-7, err_msg=f"{name} {robot}")
+        b, ref = Follower.from_scenario(s, robot), Follower.from_scenario(s, robot)
+        zz = [None if not np.isfinite(zk).all() else zk for zk in z]
+        got = [b.update(zk, capture_time=EPOCH + c * T, normalized=True)[:2] for c, zk in enumerate(zz[L:])]
+        # the time base by its definition, computed here: frame k's time is (stamp - first stamp) + L T, the L
+        # frames before the first capture empty, at 0, T, ...
+        times = [k * T for k in range(L)] + [((EPOCH + c * T) - EPOCH) + L * T for c in range(n - L)]
+        assert max(abs(x - k * T) for k, x in enumerate(times)) <= 2.0 ** -22  # a 1.7e9 s stamp's rounding
+        want = [ref.update(zk, t=x, normalized=True)[:2] for zk, x in zip(zz, times)][L:]
+        assert got == want, (name, robot)
+        # against visform run: the stamps' rounding moves the law's time by up to 2**-22 s; measured 2.7e-6 at most
+        # (paper_fig5 under the paper's law, whose loop gain near its funnel's end is ~1e4 /s), 1e-7 elsewhere
+        np.testing.assert_allclose(np.array(got), run[L:], rtol=0, atol=1e-5, err_msg=f"{name} {robot}")
         assert np.abs(run).max() > 0  # the follower moved
 
 
