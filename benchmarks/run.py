@@ -157,6 +157,7 @@ def random_loop(law: str, n: int, rng: np.random.Generator, **kw):
 def bench_follower(n: int = 20_000) -> None:
     """``Follower.update`` per call from Python, each law, against the pure-Python reference law in the same run."""
     from visform import Camera, Follower
+    from visform.control.loop import initial_state
 
     cam = Camera(616.0, 616.0, 320.0, 240.0, 640, 480)
     rng = np.random.default_rng(15)
@@ -186,12 +187,13 @@ def bench_follower(n: int = 20_000) -> None:
     for law, extra in laws.items():
         extra = dict(extra)
         ctrl = Follower.from_desired_pixel(cam, (474.0, 32.1), h_sign=-1, law=extra.pop("law", law),
-                                           latency_frames=1, v_max=0.5, omega_max=1.5, noise_px=0.5,
-                                           lam_true=-1 / 0.27, **extra)
+                                           frame_rate_hz=50.0, latency_frames=1, v_max=0.5, omega_max=1.5,
+                                           noise_px=0.5, lam_true=-1 / 0.27, **extra)
 
         def loop(c=ctrl):
+            c.state = initial_state(c.params)  # a fresh run each time: its first stamp starts its time base
             for k, z in enumerate(zs):
-                c.update(z, 0.5 + 1e-9 * k)  # the funnel at t = 0.5 s, as the reference
+                c.update(z, 0.02 * k)  # one frame each (a repeated stamp would be a duplicate, not stepped)
 
         loop()
         t, _ = median_time(loop, 3)

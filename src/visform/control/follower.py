@@ -33,6 +33,7 @@ from visform.scenario.schema import ControllerConfig, LimitsConfig, ScenarioErro
 _CONTROLLER = ControllerConfig()
 #: the keywords of :func:`~visform.control.loop.make_loop_params` a Follower takes that are [controller] keys:
 #: checked by :class:`~visform.scenario.schema.ControllerConfig`, as a scenario file's are
+_new_tuple = tuple.__new__
 #: a stamp more frames than this after the previous frame's restarts the controller (:meth:`Follower.update`):
 #: about 55 minutes at 30 Hz; shorter gaps are stepped frame by frame (a few microseconds each)
 RESTART_AFTER_FRAMES = 100_000
@@ -184,6 +185,7 @@ class Follower:
     _origin: float = field(init=False, repr=False, default=0.0)  # the present time of the law's frame 0 (update)
     _last: Any = field(init=False, repr=False, default=None)  # (state array, FollowerInfo) of the last step
     _gates: Any = field(init=False, repr=False, default=None)  # the predictions after the last latency + 1 steps
+    _t_prev: Any = field(init=False, repr=False, default=None)  # the state's t_prev field (a view)
 
     def __setattr__(self, name: str, value: Any) -> None:
         if name == "params":  # at construction and whenever params are replaced: what update reads from them,
@@ -213,47 +215,32 @@ class Follower:
         rho_inf_px: float = _CONTROLLER.rho_inf_px,
         decay: float = _CONTROLLER.decay,
         height_bounds: ArrayLike = _CONTROLLER.height_bounds,
-        # not [controller]'s "paper" on purpose: a scenario file reproduces the paper (its figures, its bias), a
-        # robot wants the bias-free transformation (docs/errata.md, 2)
+        # not [controller]'s "paper"s on purpose: a scenario file reproduces the paper (its figures, its bias), a
+        # robot wants the bias-free transformation (docs/errata.md, 2) and a law stable at camera rate
         transform: str = "centered",
         funnel: str = _CONTROLLER.funnel,
         frame_rate_hz: float | None = None,
         latency_frames: int | None = None,
-        # not [controller]'s "paper" either: the paper's law is unstable at camera rate (docs/sampled.md)
         law: str = "sampled",
         **loop: Any,
     ) -> Follower:
         """Controller for the desired normalized feature ``s* = (p*, q*)``.
 
-        ``frame_rate_hz`` (the camera's frame rate, Hz) and ``latency_frames`` (the frames from an image's capture
-        to its command going out, 0 if within the frame) are required: nothing is assumed about the camera's
-        clock. The law defaults to ``"sampled"`` (docs/sampled.md: the paper's law, ``law="paper"``, is unstable
-        at camera rate), the transformation to ``"centered"``; the other defaults are a scenario file's
-        (:class:`~visform.scenario.schema.ControllerConfig`: the paper's simulation parameters). ``loop`` takes
+        ``frame_rate_hz`` (Hz) and ``latency_frames`` (from an image's capture to its command, 0 if within the
+        frame) are required: nothing is assumed about the camera. The law defaults to ``"sampled"`` (the paper's,
+        ``law="paper"``, is unstable at camera rate: docs/sampled.md), the transformation to ``"centered"``, the
+        rest to a scenario file's (:class:`~visform.scenario.schema.ControllerConfig`). ``loop`` takes
         the other keywords of :func:`visform.control.loop.make_loop_params` (``a_max``, ``alpha_max``,
         ``on_lost``, ``max_lost_frames``, ``noise_px``, ``lam_true``, ``leader_speed`` (default ``v_max``; the
         certified law needs it given), ``velocity_lag_s`` or ``velocity_loop`` (``[limits]``'s), ...). Every
         argument is checked, by the scenario files' validator where it is a scenario key: a ValueError names it.
         :meth:`from_scenario` builds a scenario file's controller instead."""
-        for name, value, what in (("frame_rate_hz", frame_rate_hz, "the camera's frame rate in Hz (the law steps "
-                                   "its filter, funnel and rate limits by 1 / frame_rate_hz)"),
-                                  ("latency_frames", latency_frames, "the frames from an image's capture to its "
-                                   "command going out (0 if within the frame)")):
-            if value is None:
-                raise ValueError(f"{name}: required, {what}; a Follower assumes no camera timing")
+        _required(frame_rate_hz, latency_frames)
         c = _checked(ControllerConfig, k1=k1, k2=k2, gamma=gamma, rho_inf_px=rho_inf_px, decay=decay,
                      height_bounds=height_bounds, transform=transform, funnel=funnel, law=law,
                      **{k: loop.pop(k) for k in _CONTROLLER_LOOP_KEYS if k in loop})
         sim = _checked(SimConfig, frame_rate_hz=frame_rate_hz, latency_frames=latency_frames)
-        vl = loop.pop("velocity_loop", None)  # [limits] velocity_loop: a table, or a VelocityLoop
-        lim = _checked(LimitsConfig, v_max=v_max, omega_max=omega_max, a_max=loop.pop("a_max", None),
-                       alpha_max=loop.pop("alpha_max", None), velocity_lag_s=loop.pop("velocity_lag_s", None),
-                       velocity_loop=vl.as_toml() if isinstance(vl, VelocityLoop) else vl)
-        if lim.velocity_loop is not None or lim.velocity_lag_s is not None:
-            loop["velocity_loop"] = lim.loop()
-        for k in ("v_max", "omega_max"):
-            if getattr(lim, k) is None:
-                raise ValueError(f"{k}: a Follower's commands are limited: give a number > 0, got None")
+        lim = _limits(v_max, omega_max, loop)
         s = _desired(camera, s_star, h_sign, c)
         if loop.get("leader_speed") is None:
             if law_info(c.law).certifies:
@@ -322,7 +309,10 @@ class Follower:
         detector's gate (:class:`visform.vision.measure.LeaderTracker`), as the simulator computes it: the
         prediction made after the frame before that image's capture, ``latency_frames + 1`` steps ago."""
         gates = self._gates
-        return gates[0] if gates is not None and len(gates) == self._latency + 1 else (math.nan, math.nan)
+        if gates is None or len(gates) < self._latency + 1:
+            return math.nan, math.nan
+        p, q = gates[0]
+        return float(p), float(q)
 
     def update(self, measurement: ArrayLike | None, t: float | None = None, *, capture_time: float | None = None,
                normalized: bool = False) -> tuple[float, float, FollowerInfo]:
@@ -355,30 +345,37 @@ class Follower:
                              "and capture_time (the pixel's capture stamp, t - latency_frames T), got "
                              + ("both" if t is not None else "neither"))
         z0, z1 = self._normalized(measurement, normalized)
-        name, value = ("t", t) if capture_time is None else ("capture_time", capture_time)
-        stamp = _seconds(name, value)
-        offset = 0.0 if capture_time is None else self._latency_s
-        S = self._resolved()
-        restarted = False
-        if not math.isfinite(S[0]["t_prev"]):  # a fresh state: this stamp is its first
-            self._start(stamp, capture_time is not None)
-        now = (stamp - self._origin) + offset
-        dt = now - float(S[0]["t_prev"])  # NaN: nothing stepped yet (the first t, or no latency)
-        if dt < 0 or dt < self._T / 2:  # (NaN compares False: nothing stepped yet, the first frame)
+        capture = capture_time is not None
+        stamp = _stamp("capture_time", capture_time) if capture else _stamp("t", t)
+        S = self.state
+        if S is not self._step_state or S.shape != (1,) or S.dtype is not self._step_dtype or not S.flags.writeable:
+            self._resolve(S)
+        t_prev = float(self._t_prev[0])  # a view of the state's field: the last frame's time
+        if t_prev != t_prev:  # NaN: a fresh state, this stamp is its first
+            self._start(S, stamp, capture)
+            t_prev = float(self._t_prev[0])
+        now = (stamp - self._origin) + (self._latency_s if capture else 0.0)
+        dt = now - t_prev  # NaN: nothing stepped yet (the first t, or no latency)
+        if dt < self._T / 2:  # a duplicate (within half a period, equal included) or backwards: nothing stepped
             return self._ignored(S, duplicate=dt >= 0)
-        ratio = 1.0 if math.isnan(dt) else dt / self._T
+        if not dt >= 1.5 * self._T:  # the next frame (NaN: the first)
+            return self._step_once(S, z0, z1, now)
+        return self._after_gap(S, z0, z1, stamp, capture, now, t_prev)
+
+    def _after_gap(self, S: np.ndarray, z0: float, z1: float, stamp: float, capture: bool, now: float,
+                   t_prev: float) -> tuple[float, float, FollowerInfo]:
+        """A frame more than one period after the last: the missing frames stepped as lost, then this one; or,
+        after more than RESTART_AFTER_FRAMES of them, the controller started again at this stamp."""
+        ratio = (now - t_prev) / self._T
         skipped = math.floor(ratio + 0.5) - 1 if math.isfinite(ratio) else sys.maxsize
         if skipped > RESTART_AFTER_FRAMES:
             self.state = S = initial_state(self._records)
-            S = self._resolved()
-            self._start(stamp, capture_time is not None)
-            now, restarted = offset, True
-        else:
-            t_prev = float(S[0]["t_prev"])
-            for i in range(1, skipped + 1):
-                self._step_once(S, math.nan, math.nan, t_prev + i * self._T)
-        v, omega, info = self._step_once(S, z0, z1, now)
-        return v, omega, info._replace(skipped=skipped, restarted=restarted)
+            self._resolve(S)
+            self._start(S, stamp, capture)
+            return self._step_once(S, z0, z1, self._latency_s if capture else 0.0, skipped, True)
+        for i in range(1, skipped + 1):
+            self._step_once(S, math.nan, math.nan, t_prev + i * self._T)
+        return self._step_once(S, z0, z1, now, skipped)
 
     def _normalized(self, measurement: Any, normalized: bool) -> tuple[float, float]:
         """The measurement as a normalized feature (NaN: not two numbers)."""
@@ -395,40 +392,38 @@ class Follower:
                 z0, z1 = (z0 - cam.cx) / cam.fx, (z1 - cam.cy) / cam.fy
         return z0, z1
 
-    def _resolved(self) -> np.ndarray:
-        """The state, checked, with the compiled step resolved for it."""
-        S = self.state
+    def _resolve(self, S: Any) -> None:
+        """Check the state and resolve the compiled step for it."""
         # the compiled step reads S as the array it was resolved for: a replaced state, or one reshaped or
         # retyped in place, is checked and resolved again (S, not self.state, goes in: another thread may swap it)
-        if (S is not self._step_state or S.shape != (1,) or S.dtype is not self._step_dtype
-                or not S.flags.writeable):
-            if not (isinstance(S, np.ndarray) and S.dtype == state_dtype(self._latency)
-                    and S.shape == (1,) and S.flags.c_contiguous and S.flags.writeable and S.flags.aligned):
-                raise ValueError(f"state: a writeable (1,) array of state_dtype({self._latency}) (initial_state), "
-                                 f"got {type(S).__name__} {getattr(S, 'dtype', None)} {getattr(S, 'shape', None)}")
-            self._step = entry_point(_update, self._records, S, 0.0, 0.0, 0.0)
-            self._step_state, self._step_dtype = S, S.dtype
-        return S
+        if not (isinstance(S, np.ndarray) and S.dtype == state_dtype(self._latency)
+                and S.shape == (1,) and S.flags.c_contiguous and S.flags.writeable and S.flags.aligned):
+            raise ValueError(f"state: a writeable (1,) array of state_dtype({self._latency}) (initial_state), "
+                             f"got {type(S).__name__} {getattr(S, 'dtype', None)} {getattr(S, 'shape', None)}")
+        self._step = entry_point(_update, self._records, S, 0.0, 0.0, 0.0)
+        self._step_state, self._step_dtype, self._t_prev = S, S.dtype, S["t_prev"]
 
-    def _start(self, stamp: float, capture: bool) -> None:
+    def _start(self, S: np.ndarray, stamp: float, capture: bool) -> None:
         """A new time base at ``stamp``: with a capture stamp, the frames before the first image the law can act
         on (the simulator's empty latency buffer) are stepped with no measurement, at ``t = 0, T, ...``."""
         self._origin, self._gates = stamp, deque(maxlen=self._latency + 1)
-        S = self._resolved()
         for i in range(self._latency if capture else 0):
             self._step_once(S, math.nan, math.nan, i * self._T)
 
-    def _step_once(self, S: np.ndarray, z0: float, z1: float, t: float) -> tuple[float, float, FollowerInfo]:
+    def _step_once(self, S: np.ndarray, z0: float, z1: float, t: float, skipped: int = 0,
+                   restarted: bool = False) -> tuple[float, float, FollowerInfo]:
         """One compiled step at the law's time ``t``; the command and its info (kept for an ignored frame)."""
         v, omega, fields, flags, gate = self._step(self._records, S, z0, z1, t)
         cert = measured = None
         if self._certified:  # every frame of the certified law is certified or flagged (no box: UNCERTIFIED)
             cert, measured = not flags & UNCERTIFIED, not flags & UNMEASURED
-        info = FollowerInfo(*fields, certified=cert, measured=measured)
+        # tuple.__new__: a NamedTuple's own __new__ (a Python function of 16 arguments) costs twice as much
+        info = _new_tuple(FollowerInfo, (*fields, cert, measured, False, False, skipped, restarted))
         self._last = (S, info)
-        if self._gates is None:
-            self._gates = deque(maxlen=self._latency + 1)
-        self._gates.append((float(gate[0]), float(gate[1])))
+        gates = self._gates
+        if gates is None:
+            gates = self._gates = deque(maxlen=self._latency + 1)
+        gates.append(gate)
         return float(v), float(omega), info
 
     def _ignored(self, S: np.ndarray, duplicate: bool) -> tuple[float, float, FollowerInfo]:
@@ -451,6 +446,42 @@ class Follower:
                 info._replace(duplicate=duplicate, backwards=not duplicate, skipped=0, restarted=False))
 
 
+def _stamp(name: str, value: Any) -> float:
+    """A stamp as float seconds; a ValueError naming it when it is not a finite number."""
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        x = math.nan
+    if not math.isfinite(x):
+        raise ValueError(f"{name}: a stamp is a finite number of seconds, got {value!r}")
+    return x
+
+
+def _limits(v_max: Any, omega_max: Any, loop: dict[str, Any]) -> LimitsConfig:
+    """``[limits]`` of a Follower's keywords (taken out of ``loop``; its velocity loop put back as a
+    :class:`VelocityLoop`), checked by the scenario files' validator; the speed limits required."""
+    vl = loop.pop("velocity_loop", None)  # [limits] velocity_loop: a table, or a VelocityLoop
+    lim = _checked(LimitsConfig, v_max=v_max, omega_max=omega_max, a_max=loop.pop("a_max", None),
+                   alpha_max=loop.pop("alpha_max", None), velocity_lag_s=loop.pop("velocity_lag_s", None),
+                   velocity_loop=vl.as_toml() if isinstance(vl, VelocityLoop) else vl)
+    if lim.velocity_loop is not None or lim.velocity_lag_s is not None:
+        loop["velocity_loop"] = lim.loop()
+    for k in ("v_max", "omega_max"):
+        if getattr(lim, k) is None:
+            raise ValueError(f"{k}: a Follower's commands are limited: give a number > 0, got None")
+    return lim
+
+
+def _required(frame_rate_hz: Any, latency_frames: Any) -> None:
+    """The camera's timing, which a Follower never assumes: a ValueError naming what is missing."""
+    for name, value, what in (("frame_rate_hz", frame_rate_hz, "the camera's frame rate in Hz (the law steps its "
+                               "filter, funnel and rate limits by 1 / frame_rate_hz)"),
+                              ("latency_frames", latency_frames, "the frames from an image's capture to its "
+                               "command going out (0 if within the frame)")):
+        if value is None:
+            raise ValueError(f"{name}: required, {what}; a Follower assumes no camera timing")
+
+
 def follower_index(scenario: Any, robot: str, name: str = "--robot") -> int:
     """The follower index (into ``scenario.formation.followers``) of robot ``robot``; a ValueError naming
     ``name`` (the argument that gave it) and the followers there are."""
@@ -463,17 +494,6 @@ def follower_index(scenario: Any, robot: str, name: str = "--robot") -> int:
         raise ValueError(f"{name}: {robot!r} has no leader in scenario {scenario.name!r}: it is driven, not a "
                          f"follower (followers: {', '.join(followers)})")
     return followers.index(robot)
-
-
-def _seconds(name: str, value: Any) -> float:
-    """A stamp as float seconds; a ValueError naming it when it is not a finite number."""
-    try:
-        x = float(value)
-    except (TypeError, ValueError):
-        x = math.nan
-    if not math.isfinite(x):
-        raise ValueError(f"{name}: a stamp is a finite number of seconds, got {value!r}")
-    return x
 
 
 __all__ = ["RESTART_AFTER_FRAMES", "Follower", "FollowerInfo", "follower_index"]
