@@ -328,8 +328,8 @@ class Follower:
         image is the first the law can act on, ``latency_frames`` frames after frame 0, as in the simulator
         (whose latency buffer is empty for its first ``latency_frames`` frames): its first call steps those
         frames with no measurement, then the image at ``(capture_time - first capture_time) + latency_frames T``.
-        Subtracting the first stamp is exact in float64 (Sterbenz); an epoch stamp of 1.7e9 s is itself rounded
-        to 2.4e-7 s (its ulp), far below any frame period.
+        Subtracting the first stamp is exact in float64 for stamps within a factor 2 of it (Sterbenz: any epoch
+        stamp); an epoch stamp of 1.7e9 s is itself rounded to 2.4e-7 s (its ulp), far below any frame period.
 
         Each stamp is placed against the previous frame's (the state's ``t_prev``, so a state put back resumes
         its own clock) in frame periods ``T``, rounded to the nearest: 0 (less than ``T / 2`` later, equal
