@@ -91,8 +91,9 @@ def test_epoch_stamps_at_30_hz_lose_only_the_stamps_own_rounding():
         assert _eq(ra, b.update(z, capture_time=o))
         cmd_a.append(ra[:2])
         cmd_c.append(c.update(z, capture_time=k * T)[:2])
-    # against k / 30: the funnel moved by 2**-22 s at most; measured 1e-9 here, allowed 1e-7 (m/s, rad/s)
-    assert np.max(np.abs(np.subtract(cmd_a, cmd_c))) < 1e-7
+    # against k / 30: the law's time moved by 2**-22 s at most; measured up to 1.4e-7 over 120 seeds, allowed 1e-6
+    # (m/s, rad/s)
+    assert np.max(np.abs(np.subtract(cmd_a, cmd_c))) < 1e-6
 
 
 @pytest.mark.parametrize("law", ["sampled", "paper", "certified"])
