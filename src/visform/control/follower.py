@@ -142,7 +142,7 @@ def _derived(params: Any) -> dict[str, Any]:
     T = float(records["frame_period"][0])
     return {"_records": records, "_certified": certifies, "_T": T,
             "_latency": latency, "_latency_s": latency * T, "_step_state": None,
-            "_gates": None}
+            "_gates": None, "_memo": [None]}
 
 
 @dataclass
@@ -183,7 +183,7 @@ class Follower:
     _T: float = field(init=False, repr=False, default=0.0)  # the record's frame period
     _latency_s: float = field(init=False, repr=False, default=0.0)  # latency_frames T (the record's frame period)
     _origin: float = field(init=False, repr=False, default=0.0)  # the present time of the law's frame 0 (update)
-    _last: Any = field(init=False, repr=False, default=None)  # (state array, FollowerInfo) of the last step
+    _memo: Any = field(init=False, repr=False, default=None)  # [(state array, FollowerInfo) of the last step]
     _gates: Any = field(init=False, repr=False, default=None)  # the predictions after the last latency + 1 steps
     _t_prev: Any = field(init=False, repr=False, default=None)  # the state's t_prev field (a view)
 
@@ -346,7 +346,9 @@ class Follower:
                              + ("both" if t is not None else "neither"))
         z0, z1 = self._normalized(measurement, normalized)
         capture = capture_time is not None
-        stamp = _stamp("capture_time", capture_time) if capture else _stamp("t", t)
+        stamp: Any = capture_time if capture else t
+        if type(stamp) is not float or stamp - stamp != 0.0:  # (a finite float passes as it is)
+            stamp = _stamp("capture_time" if capture else "t", stamp)
         S = self.state
         if S is not self._step_state or S.shape != (1,) or S.dtype is not self._step_dtype or not S.flags.writeable:
             self._resolve(S)
@@ -419,7 +421,7 @@ class Follower:
             cert, measured = not flags & UNCERTIFIED, not flags & UNMEASURED
         # tuple.__new__: a NamedTuple's own __new__ (a Python function of 16 arguments) costs twice as much
         info = _new_tuple(FollowerInfo, (*fields, cert, measured, False, False, skipped, restarted))
-        self._last = (S, info)
+        self._memo[0] = (S, info)  # (a list's item: Follower.__setattr__ is a Python call per attribute set)
         gates = self._gates
         if gates is None:
             gates = self._gates = deque(maxlen=self._latency + 1)
@@ -430,7 +432,7 @@ class Follower:
         """A duplicate or backwards stamp: nothing stepped; the command sent last and the last step's info,
         flagged (a state put back that this Follower has not stepped: its own numbers, the funnel at its time)."""
         st = S[0]
-        last = self._last
+        last = self._memo[0]
         if last is not None and last[0] is S:
             info = last[1]
         else:
