@@ -55,6 +55,12 @@ def test_robot_must_be_a_follower(robot, needle):
     assert r.exit_code == 2 and needle in " ".join(r.output.split()) and "followers: follower" in r.output
 
 
+def test_a_continuous_scenario_is_refused_by_the_follower_node_naming_sim_mode():
+    # the node's controller is Follower.from_scenario's: visform run has no frames of a continuous scenario
+    r = runner.invoke(app, ["ros2", "follower", str(ROOT / "scenarios" / "paper_case2.toml"), "--robot", "follower"])
+    assert r.exit_code == 2 and "sim.mode" in r.output and "continuous" in r.output
+
+
 def test_core_imports_no_middleware():
     code = ("import sys, visform, visform.cli, visform.sim, visform.ros.core; "
             "bad = [m for m in ('rclpy', 'rospy', 'rosbags', 'mcap') if m in sys.modules]; print(bad); "

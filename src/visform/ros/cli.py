@@ -47,10 +47,13 @@ Robot = Annotated[str, typer.Option("--robot", "-r",
 
 
 def _check_robot(s, robot: str) -> None:
+    """The robot a follower, and the scenario one with frames (the node's controller is Follower.from_scenario's)."""
+    from visform.control.follower import Follower
     from visform.ros.core import follower_index
 
     try:
         follower_index(s, robot)
+        Follower.from_scenario(s, robot)
     except ValueError as exc:
         _fail(exc)
 
