@@ -16,6 +16,7 @@ from visform.formation import Formation
 from visform.scenario.schema import ControllerConfig, ScenarioFile
 from visform.vision.scene import SceneConfig
 
+OFFSET_KEY = 87  # and its (V1') offset from SeedSequence(sim.seed, spawn_key + [OFFSET_KEY])
 MEMBER_KEY = 86  # a "random" velocity-loop member draws from SeedSequence(sim.seed, spawn_key + [MEMBER_KEY])
 
 
@@ -28,6 +29,8 @@ class Scenario:
     poses0: np.ndarray  # (N, 3)
     lam_hat0: np.ndarray  # (F,)
     controllers: tuple[ControllerConfig, ...]  # resolved, per follower
+    # what visform.scenario.with_plant_loop did of MuJoCo's velocity loop (check's warning; "": nothing)
+    loop_note: str = ""
 
     @property
     def name(self) -> str:
@@ -125,6 +128,7 @@ class Scenario:
             drift_bound=np.array([c.drift_bound_px_s for c in cs]) / fm.camera.focal,
             velocity_loop=lim.loop(),
             plant_loop=self.plant_loop(),
+            plant_offset=self.plant_offset(),
             leader_speed=self.leader_speed(),
             leader_motion=self.leader_motion(),
             noise_bound_px=self.noise_bound_px(),
@@ -141,15 +145,29 @@ class Scenario:
         rng = np.random.default_rng(np.random.SeedSequence(sim.seed, spawn_key=(*sim.spawn_key, MEMBER_KEY)))
         return np.stack([loop.member(which, rng) for _ in range(F)])
 
+    def plant_offset(self) -> np.ndarray:
+        """(F, 2) (V1')'s disturbance each follower's kinematic plant adds to its member's velocity
+        (:meth:`visform.control.velocity_loop.VelocityLoop.offset` of ``[sim] velocity_loop_member``; explicit
+        numbers: none; "random": uniform per follower from ``SeedSequence(seed, spawn_key + [OFFSET_KEY])``)."""
+        sim, F = self.spec.sim, len(self.formation.followers)
+        which, loop = sim.velocity_loop_member, self.spec.limits.loop()
+        if not isinstance(which, str):
+            return np.zeros((F, 2))
+        rng = np.random.default_rng(np.random.SeedSequence(sim.seed, spawn_key=(*sim.spawn_key, OFFSET_KEY)))
+        return np.stack([loop.offset(which, rng) for _ in range(F)])
+
     def scene(self):
         """What the rendered and MuJoCo cameras see besides the formation (:class:`visform.vision.scene.SceneConfig`:
         ball colours, distractors)."""
+        cam = self.spec.camera
         return SceneConfig(ball_color={r.name: r.ball_color for r in self.spec.robots if r.ball_color is not None},
-                           distractors=tuple(self.spec.distractors))
+                           distractors=tuple(self.spec.distractors), camera_height=cam.mount_height,
+                           camera_offset=cam.mount_offset)
 
     def resolved(self) -> dict[str, Any]:
         """The scenario with every default filled in (each follower's controller resolved)."""
         d = self.spec.model_dump(mode="json", exclude_none=True)
+        d["camera"] = self.spec.camera.values()  # a calibration file's values, not its name
         fol = {int(i): j for j, i in enumerate(self.formation.followers)}
         for i, r in enumerate(d["robots"]):
             if i in fol:

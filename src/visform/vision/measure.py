@@ -32,18 +32,35 @@ WRONG, AMBIGUOUS, OCCLUDED = 1, 2, 4
 OCCLUDED_FRACTION = 0.5
 REACQUIRE_AFTER = 5  # frames without a detection after which the tracked position no longer gates
 RADIUS_MEMORY = 50  # frames the last radius keeps gating
+#: acquiring, a blob's radius must lie within this factor of the radius the leader's ball has at the desired feature
+#: (:func:`expected_radius_px`): sqrt(2), the geometric middle between the leader at its desired distance and a ball
+#: twice as far (a grand-leader in a column of equal spacings, half the radius)
+ACQUIRE_RADIUS_RATIO = 2**0.5
+
+
+def expected_radius_px(camera: Camera, s: ArrayLike, h: float, R: float) -> float:
+    """The image radius (px) of a ball of radius ``R`` whose centre is seen at the normalized feature ``s = (p, q)``
+    by a camera ``h`` above it ((10): the centre at depth ``Z = h / q``, ``P = Z (p, q, 1)``): ``f R / sqrt(|P|^2 -
+    R^2)``, f the mean focal length (the cone of rays tangent to the sphere, as :meth:`SceneMeasurement.truth`)."""
+    p, q = np.asarray(s, float)
+    Z = abs(h / q)
+    d2 = Z * Z * (1.0 + p * p + q * q)
+    return float(0.5 * (camera.fx + camera.fy) * R / np.sqrt(max(d2 - R * R, 1e-12)))
 
 
 class LeaderTracker:
     """One follower's detector of its leader's ball over frames: colour, shape, then the gate on where
     the follower's law expects the ball (:func:`visform.control.loop.predicted_next_k`), widening while the
-    ball stays lost; acquiring near the desired image position. The simulators (through
+    ball stays lost; acquiring near the desired image position, of the size the ball has there
+    (``expected_radius_px``, :func:`expected_radius_px`; None: any size). The simulators (through
     :class:`SceneMeasurement`) and a robot's node (visform.ros) run this one policy."""
 
-    def __init__(self, camera: Camera, ball_color, s_star_px: Array, detector_options: dict | None = None):
+    def __init__(self, camera: Camera, ball_color, s_star_px: Array, detector_options: dict | None = None,
+                 expected_radius_px: float | None = None):
         self.camera = camera
         self.detector = BallDetector(camera, ball_color=ball_color, **(detector_options or {}))
         self.s_star_px = np.asarray(s_star_px, float)
+        self.expected_radius = expected_radius_px
         self.radius = np.nan  # the last detected radius, px
         self.age = 10**9  # frames since the last detection
 
@@ -57,14 +74,26 @@ class LeaderTracker:
             d = det.detect(img, self.camera.to_pixel(predicted), r, gate_px=det.gate_px * grow)
         elif self.age <= REACQUIRE_AFTER:
             d = det.detect(img, None, r)  # the tracked last detection gates
-        else:  # acquiring: the sphere-like candidate nearest the desired image position
-            det.reset()
-            d = det.detect(img, self.s_star_px, None, gate_px=np.inf)
+        else:
+            d = self.acquire(img)
         if d.found:
             self.radius, self.age = d.radius, 0
         else:
             self.age += 1
         return d
+
+    def acquire(self, img: Pixels) -> Detection:
+        """Acquiring: the sphere-like candidate nearest the desired image position whose radius is within
+        :data:`ACQUIRE_RADIUS_RATIO` of the expected one (a farther ball of the leader's colour is smaller); where
+        none is, or no radius is expected, the nearest of any size."""
+        det = self.detector
+        det.reset()
+        if self.expected_radius is not None:
+            d = det.detect(img, self.s_star_px, self.expected_radius, gate_px=np.inf, radius_ratio=ACQUIRE_RADIUS_RATIO)
+            if d.found:
+                return d
+            det.reset()
+        return det.detect(img, self.s_star_px, None, gate_px=np.inf)
 
 
 class SceneMeasurement:
@@ -104,11 +133,10 @@ class SceneMeasurement:
         fol, lead = formation.followers, formation.leaders_of_followers
         self.s_star_px = camera.to_pixel(formation.params.s_star)
         self.trackers = []
-        for j, leader in enumerate(lead):
+        for j, (leader, q, h) in enumerate(zip(lead, formation.params.s_star, formation.height)):
             try:
-                self.trackers.append(
-                    LeaderTracker(camera, self.world.colors[int(leader)], self.s_star_px[j], detector_options)
-                )
+                self.trackers.append(LeaderTracker(camera, self.world.colors[int(leader)], self.s_star_px[j],
+                                                   detector_options, expected_radius_px(camera, q, h, ball_radius)))
             except ValueError as exc:
                 raise ValueError(f"robots[{int(leader)}].ball_color ({formation.names[int(leader)]!r}): {exc}") from exc
         self.detectors = [tr.detector for tr in self.trackers]
@@ -153,8 +181,9 @@ class SceneMeasurement:
         if self.plant is not None:
             return self.plant.render(self.formation.names[fi])
         assert self.renderer is not None  # visform's renderer where there is no plant (__init__)
-        view = camera_view(self.world, poses[fi], things, viewer=fi) if view is None else view
-        return self.renderer.render_scene(view.objects, poses[fi])
+        pose = self.world.camera_pose(poses[fi])
+        view = camera_view(self.world, pose, things, viewer=fi) if view is None else view
+        return self.renderer.render_scene(view.objects, pose)
 
     def frame(self, j: int, poses: Array, things: list[Thing], view: CameraView | None = None) -> Pixels:
         """Follower j's camera image as the detector reads it: with visform's renderer and ``roi``, a
@@ -163,8 +192,9 @@ class SceneMeasurement:
         if self.renderer is None or not self.roi or self.keep_images:
             return self.image(j, poses, things, view)
         fi = int(self.formation.followers[j])
-        view = camera_view(self.world, poses[fi], things, viewer=fi) if view is None else view
-        return self.renderer.frame(view.objects, poses[fi])
+        pose = self.world.camera_pose(poses[fi])
+        view = camera_view(self.world, pose, things, viewer=fi) if view is None else view
+        return self.renderer.frame(view.objects, pose)
 
     def measure(self, poses: Array, predicted: Array) -> tuple[Array, Array]:
         """``(pix (F, 2), flags (F,))`` for the true poses (N, 3) and the predicted features (F, 2)."""
@@ -180,7 +210,8 @@ class SceneMeasurement:
         flags = np.zeros(nF, int)
         for j in range(nF):
             fi, li = int(fol[j]), int(lead[j])
-            view = None if self.renderer is None else camera_view(self.world, poses[fi], things, viewer=fi)
+            pose = self.world.camera_pose(poses[fi])  # where its camera is ([camera] mount_offset)
+            view = None if self.renderer is None else camera_view(self.world, pose, things, viewer=fi)
             img = self.frame(j, poses, things, view)
             if self.keep_images:
                 self.last_images[j] = np.asarray(img)
@@ -192,7 +223,7 @@ class SceneMeasurement:
             elif view is not None:  # the ball's centre is its bounding centre
                 P = view.centers[kt]
             else:
-                P = self.world.to_camera(poses[fi], target.center)
+                P = self.world.to_camera(pose, target.center)
             truth, r_true, in_view = self.truth(P, target.size[0])
             self.last_truth[j] = truth
             if in_view and self.world.occluded_fraction(poses, fi, target, things) >= OCCLUDED_FRACTION:
@@ -203,7 +234,7 @@ class SceneMeasurement:
                     flags[j] |= AMBIGUOUS
                 if not in_view or np.hypot(*(det.center - truth)) > max(2.0, 0.5 * r_true):
                     flags[j] |= WRONG
-                self.last_sources[j] = self.source_of(poses[fi], fi, det.center, things,
+                self.last_sources[j] = self.source_of(pose, fi, det.center, things,
                                                       None if view is None else view.centers)
             else:
                 self.last_sources[j] = None
@@ -221,9 +252,10 @@ class SceneMeasurement:
         radius (px), and whether it is in front of the camera and its centre's image inside the frame."""
         if P[2] <= R:
             return np.array([np.nan, np.nan]), float("nan"), False
-        px = self.camera.to_pixel(P[:2] / P[2])
+        px = self.camera.to_pixel(P[:2] / P[2])  # the ideal pinhole image's (what the detector reports)
         r = 0.5 * (self.camera.fx + self.camera.fy) * R / np.sqrt(max(P @ P - R * R, 1e-12))
-        inside = 0 <= px[0] <= self.camera.width and 0 <= px[1] <= self.camera.height
+        raw = self.camera.distort(px)  # where the raw image has it
+        inside = 0 <= raw[0] <= self.camera.width and 0 <= raw[1] <= self.camera.height
         return px, float(r), bool(inside)
 
     def source_of(self, pose: Array, viewer: int, center: Array, things: list[Thing],
