@@ -287,9 +287,15 @@ class Follower:
         if s.spec.sim.mode != "sampled":
             raise ValueError(f"sim.mode: scenario {s.name!r} is {s.spec.sim.mode!r}: visform run integrates it in "
                              "continuous time, with no frames; a robot runs per frame: sets=['sim.mode=\"sampled\"']")
-        j = follower_index(s, robot, "robot")
-        params = s.loop_params()[j:j + 1].copy()  # the follower's record, an array of one
-        return cls(s.formation.camera, params, initial_state(params), 1.0 / s.spec.sim.frame_rate_hz)
+        return cls.of_record(s, robot, "robot")
+
+    @classmethod
+    def of_record(cls, scenario: Any, robot: str, name: str = "robot") -> Follower:
+        """The Follower of robot ``robot``'s record of ``scenario.loop_params()`` and the scenario's camera, in any
+        ``sim.mode`` (:meth:`from_scenario` checks that first; the ROS node's core builds with this too)."""
+        j = follower_index(scenario, robot, name)
+        params = scenario.loop_params()[j:j + 1].copy()  # the follower's record, an array of one
+        return cls(scenario.formation.camera, params, initial_state(params), 1.0 / scenario.spec.sim.frame_rate_hz)
 
     @property
     def lam_hat(self) -> float:

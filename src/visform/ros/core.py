@@ -72,8 +72,9 @@ def follower_index(scenario: Scenario, robot: str) -> int:
 
 
 def follower_for(scenario: Scenario, robot: str) -> Follower:
-    """:meth:`visform.Follower.from_scenario`: the controller ``visform run`` runs for robot ``robot``."""
-    return Follower.from_scenario(scenario, robot)
+    """The controller ``visform run`` runs for robot ``robot`` (:meth:`visform.Follower.from_scenario`'s, which
+    also refuses a continuous-mode scenario: ``visform ros2 follower`` does, a library caller may run one)."""
+    return Follower.of_record(scenario, robot, "--robot")
 
 
 def funnel_ratio(e, lower, upper) -> float:
