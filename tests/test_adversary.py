@@ -286,7 +286,9 @@ def test_mutant_believing_a_wider_image_is_caught():
     key = "C_hi" if side > 0 else "C_lo"
     law = {key: prm[key].copy()}
     law[key][0, 0] = 3.0 * rho
-    res = _search(cfg, int(rng.integers(2**31)), budget=600, duration=1.5, law_changes=law)
+    # the search stops at its first violation; 600 runs missed it for ADVERSARY_SEED=249473472 (best image ratio
+    # 0.991), 1800 find it there in seconds
+    res = _search(cfg, int(rng.integers(2**31)), budget=1800, duration=1.5, law_changes=law)
     msg = _describe(cfg, seed, res)
     assert res.violations > 0, msg
     r = res.violation
