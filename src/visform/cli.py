@@ -578,12 +578,18 @@ def certify(
     scenario: ScenarioArg,
     as_json: Annotated[bool, typer.Option("--json", help="Print the verdicts as JSON.")] = False,
     sets: SetOption = None,
+    suggest: Annotated[bool, typer.Option("--suggest", help="Also print a [controller]/[bounds]/[sim] block that "
+                                          "certifies, found by a stated rule and proved before it is printed.")
+                       ] = False,
 ) -> None:
     """Say per follower whether the certified law's guarantee holds for the bounds the scenario declares; if not,
-    which bound breaks it and the largest frame period and latency at which it would (docs/certified.md).
-    Exit status 1 when some follower is not certified."""
+    each breaking bound's value at which it would hold (bisection on the proof) and the largest frame period and
+    latency (docs/certified.md, section 4). Exit status 1 when some follower is not certified as declared."""
+    from dataclasses import asdict
+
+    from visform.control import proof
     from visform.control.proof import certify as run_certify
-    from visform.control.proof import verdict_line
+    from visform.control.proof import threshold_line, verdict_line
 
     s = _load(_scenario_path(scenario), sets)
     _warn(s)
@@ -591,12 +597,19 @@ def certify(
         verdicts = run_certify(s)
     except ValueError as exc:
         _fail(str(exc), scenario)
+    sg = proof.suggest(s, verdicts) if suggest else None
     if as_json:
-        out.print(json_dumps_strict({"scenario": s.name, "followers": [v.as_dict() for v in verdicts]}, indent=2),
-                  markup=False, highlight=False)
+        doc = {"scenario": s.name, "followers": [v.as_dict() for v in verdicts]}
+        if sg is not None:
+            doc["suggestion"] = asdict(sg)
+        out.print(json_dumps_strict(doc, indent=2), markup=False, highlight=False)
     else:
         for v in verdicts:
             out.print(verdict_line(v), markup=False, highlight=False)
+            for th in v.thresholds:
+                out.print(threshold_line(th), markup=False, highlight=False)
+        if sg is not None:
+            out.print(proof.suggestion_toml(sg), markup=False, highlight=False, end="")
     if not all(v.holds for v in verdicts):
         raise typer.Exit(1)
 

@@ -25,9 +25,11 @@ it hold, and the largest frame period and latency at which it would.
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from dataclasses import asdict, dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -346,6 +348,23 @@ def prove_k(prm, st, reach, m0: float, m1: float, blocks, min_size: float, stack
 
 
 @dataclass
+class Threshold:
+    """One declared bound's value at which the proof holds, everything else as declared (:func:`thresholds`): the
+    bracket ``holds_at`` (proved to hold) and ``fails_at`` (the next value tried toward the declared one, proved to
+    fail), both found by bisection on the proof between the declared value and the search's far end."""
+
+    key: str  # the scenario key to set ("robots[i].controller.X" where that robot has its own X)
+    what: str  # which value it is ("smallest funnel floor", ...)
+    unit: str
+    declared: float
+    search: list[float]  # [the declared value, the far end searched]
+    holds_at: float | None = None  # None: not even at the far end (or no range to search)
+    fails_at: float | None = None
+    proofs: int = 0
+    note: str = ""  # why there was nothing to search
+
+
+@dataclass
 class Verdict:
     """``visform certify``'s answer for one follower (docs/certified.md, section 4)."""
 
@@ -368,6 +387,7 @@ class Verdict:
     smallest_cell_px: float | None = None  # the smallest cell of box centres the proof split down to (px)
     seconds: float = 0.0  # the proof's time (without the analysis)
     failed_cell: dict | None = None  # the cell it failed on (frames, centres in normalized units, velocities)
+    thresholds: list[Threshold] = field(default_factory=list)  # where it fails: each bound's value that holds
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -561,21 +581,28 @@ def _largest_latency(prm: np.ndarray, s0, duration: float, min_size: float, up_t
     return best
 
 
-def certify(scenario, analyse: bool = True) -> list[Verdict]:
-    """The offline certificate of every follower of a sampled-mode :class:`visform.scenario.Scenario`, computed for
-    the certified law with the bounds the scenario declares (whatever law it runs). ``analyse``: also the bounds
-    that break it and the largest frame period and latency (a few dozen checks more)."""
-    if scenario.spec.sim.mode != "sampled":
-        raise ValueError("the certificate is for a robot loop: set [sim] mode = \"sampled\" (and a frame rate)")
-    plant: list[str] | None = None  # MuJoCo's plant against the declared lag, checked once, when first needed
-    # whatever law the follower runs, the records of the certified law (its cert_margin)
+def _records(scenario) -> tuple[np.ndarray, np.ndarray, float]:
+    """Whatever law each follower runs, the records of the certified law (its cert_margin), the true start features
+    and the proof's resolution (normalized units)."""
     prm_all = np.array(scenario.loop_params(), copy=True).reshape(-1)
     prm_all["law"] = Law.CERTIFIED
     set_cert_margins_k(prm_all)
     fm = scenario.formation
     _, s0_all = fm.observe(scenario.poses0)
+    return prm_all, s0_all, RESOLUTION_PX / float(fm.camera.fx)
+
+
+def certify(scenario, analyse: bool = True) -> list[Verdict]:
+    """The offline certificate of every follower of a sampled-mode :class:`visform.scenario.Scenario`, computed for
+    the certified law with the bounds the scenario declares (whatever law it runs). ``analyse``: also the bounds
+    that break it, the largest frame period and latency and, where it fails, each bound's value at which it would
+    hold (:func:`thresholds`; a few dozen proofs more)."""
+    if scenario.spec.sim.mode != "sampled":
+        raise ValueError("the certificate is for a robot loop: set [sim] mode = \"sampled\" (and a frame rate)")
+    plant: list[str] | None = None  # MuJoCo's plant against the declared lag, checked once, when first needed
+    prm_all, s0_all, min_size = _records(scenario)
+    fm = scenario.formation
     duration = scenario.spec.duration
-    min_size = RESOLUTION_PX / float(fm.camera.fx)
     out = []
     for j, name in enumerate(fm.follower_names):
         prm = prm_all[j:j + 1]
@@ -617,6 +644,8 @@ def certify(scenario, analyse: bool = True) -> list[Verdict]:
             out.append(v)
             continue
         _analyse(v, prm, 1.0 / float(fm.height[j]), s0, duration, min_size, float(fm.camera.fx))
+        if not v.holds:
+            v.thresholds = thresholds(scenario, j)
         out.append(v)
     return out
 
@@ -643,6 +672,253 @@ def _json_float(x) -> float | None:
     return x if math.isfinite(x) else None
 
 
+class Knob(NamedTuple):
+    """A declared bound :func:`thresholds` searches: its scenario key and which way relaxes it."""
+
+    key: str
+    what: str
+    unit: str
+    raise_helps: bool  # True: a larger value is the relaxation (floor, frame rate)
+    geometric: bool  # bisected on a log scale (a range of ratios), else linear (a range down to 0)
+    integer: bool
+
+
+#: the searched bounds, in :func:`suggest`'s order: the controller's own tuning first (free to change), then the
+#: camera's pipeline (hardware), then the promises about the world (the detector's error, the leader's speed)
+KNOBS = (
+    Knob("controller.rho_inf_px", "smallest funnel floor", "px", True, True, False),
+    Knob("controller.decay", "largest decay (a slower funnel)", "1/s", False, True, False),
+    Knob("sim.frame_rate_hz", "smallest frame rate", "Hz", True, True, True),
+    Knob("sim.latency_frames", "largest latency", "frames", False, False, True),
+    Knob("bounds.noise_px", "largest noise bound", "px", False, False, False),
+    Knob("bounds.leader_speed", "largest leader speed", "m/s", False, False, False),
+)
+SEARCH_DIGITS = 3  # every value tried is rounded to 3 significant digits (integers: whole): what is proved is printed
+SEARCH_PROOFS = 12  # proofs per bound at most (the bisection stops sooner once the rounded midpoint is an end)
+FRAME_RATE_UP_TO = 8.0  # the frame rate searched up to 8 x the declared one (latency in frames kept)
+DECAY_DOWN_TO = 1 / 64  # the decay searched down to 1/64 of the declared one
+EDGE_SHARE = 0.95  # the funnel floor searched up to 0.95 of the target's distance from the nearest image edge
+
+
+@dataclass
+class Suggestion:
+    """:func:`suggest`'s answer: scenario keys to set, and whether the scenario with them is proved."""
+
+    changes: dict  # scenario key -> value (empty: none needed, or none found)
+    holds: bool  # the full proof (certify, every follower) of the scenario with the changes
+    rule: str  # how it was found
+    proofs: int = 0
+
+
+def _with_keys(scenario, changes: dict):
+    """The scenario with ``changes`` (scenario key -> value) set and validated again; None where it is refused."""
+    from visform import scenario as scn
+    from visform.scenario.overrides import set_key
+
+    d = scenario.spec.model_dump(mode="json", exclude_none=True)
+    try:
+        for k, v in changes.items():
+            set_key(d, k, v)
+        return scn.from_dict(d)
+    except scn.ScenarioError:
+        return None
+
+
+def _proves(scenario, changes: dict, follower: int | None = None) -> bool:
+    """The full proof (as :func:`certify`, at its resolution) of follower ``follower`` (None: every follower, as
+    ``certify`` without its analysis) with ``changes``; False where the changed scenario is refused."""
+    t = _with_keys(scenario, changes)
+    if t is None:
+        return False
+    if follower is None:
+        return all(v.holds for v in certify(t, analyse=False))
+    prm_all, s0_all, min_size = _records(t)
+    return prove(prm_all[follower:follower + 1], s0_all[follower], t.spec.duration, min_size).holds
+
+
+def _knob_key(scenario, j: int, knob: Knob) -> str:
+    """The key that sets ``knob`` for follower ``j``: a robot's own ``[robots.controller]`` value where it has one."""
+    if not knob.key.startswith("controller."):
+        return knob.key
+    name = scenario.formation.follower_names[j]
+    robots = scenario.spec.model_dump(mode="json", exclude_none=True)["robots"]
+    i = next(i for i, r in enumerate(robots) if r["name"] == name)
+    field_name = knob.key.split(".", 1)[1]
+    return f"robots[{i}].{knob.key}" if field_name in (robots[i].get("controller") or {}) else knob.key
+
+
+def _declared(scenario, j: int, knob: Knob) -> float:
+    c, sim = scenario.controllers[j], scenario.spec.sim
+    return float({"controller.rho_inf_px": lambda: c.rho_inf_px, "controller.decay": lambda: c.decay,
+                  "sim.frame_rate_hz": lambda: sim.frame_rate_hz, "sim.latency_frames": lambda: sim.latency_frames,
+                  "bounds.noise_px": scenario.noise_bound_px,
+                  "bounds.leader_speed": lambda: scenario.leader_speed()[j]}[knob.key]())
+
+
+def _ideal(scenario, j: int, knob: Knob, declared: float) -> float:
+    """The far end of ``knob``'s search (before :func:`_far_end` pulls it back to what the scenario admits)."""
+    if knob.key == "controller.rho_inf_px":
+        prm = _records(scenario)[0][j]
+        C = np.minimum(np.ravel(prm["C_lo"]), np.ravel(prm["C_hi"])) * np.asarray(scenario.formation.camera.focal)
+        return EDGE_SHARE * float(np.min(C))
+    if knob.key == "controller.decay":
+        return declared * DECAY_DOWN_TO
+    if knob.key == "sim.frame_rate_hz":
+        return declared * FRAME_RATE_UP_TO
+    fm = scenario.formation
+    lead, driven = int(fm.leaders_of_followers[j]), [int(i) for i in fm.driven]
+    if knob.key == "bounds.leader_speed" and lead in driven:  # a driven leader keeps its own motion: its speed
+        return float(np.abs(fm.profiles[driven.index(lead)].values[:, 0]).max(initial=0.0))
+    return 0.0
+
+
+def search_value(knob: Knob, a: float, b: float, t: float):
+    """The value a fraction ``t`` of the way from ``a`` (``t = 0``: exactly) to ``b``, rounded as searched."""
+    if t == 0.0:
+        return int(a) if knob.integer else a
+    x = a * (b / a) ** t if knob.geometric and a > 0 and b > 0 else a + (b - a) * t
+    return int(round(x)) if knob.integer else float(f"{x:.{SEARCH_DIGITS}g}")
+
+
+def _far_end(scenario, knob: Knob, key: str, a: float, b: float) -> float | None:
+    """``b``, or the first of the points halfway back towards ``a`` that the scenario's validation admits."""
+    for _ in range(12):
+        x = search_value(knob, a, b, 1.0)
+        if x == search_value(knob, a, a, 1.0):
+            return None
+        if _with_keys(scenario, {key: x}) is not None:
+            return float(x)
+        b = a + 0.5 * (b - a)
+    return None
+
+
+def bisect_search(values_at, proves, budget: int) -> tuple[dict | None, dict, int]:
+    """The changes ``values_at(t)`` nearest ``t = 0`` (the declared values, which fail) that ``proves`` holds, by
+    bisection on ``t`` in ``[0, 1]`` from ``t = 1``: ``(holds, fails a step beyond, proofs)``; ``(None, ...)`` when
+    not even ``t = 1`` holds."""
+    good_v, bad_v = values_at(1.0), values_at(0.0)
+    n = 1
+    if not proves(good_v):
+        return None, bad_v, n
+    good, bad = 1.0, 0.0
+    while n < budget:
+        mid = 0.5 * (good + bad)
+        v = values_at(mid)
+        if v in (good_v, bad_v):
+            break
+        n += 1
+        if proves(v):
+            good, good_v = mid, v
+        else:
+            bad, bad_v = mid, v
+    return good_v, bad_v, n
+
+
+def thresholds(scenario, j: int) -> list[Threshold]:
+    """Follower ``j``'s value of each bound of :data:`KNOBS` at which the proof holds, everything else as declared:
+    bisection (at most ``SEARCH_PROOFS`` proofs, values rounded to ``SEARCH_DIGITS`` significant digits) between
+    the declared value and the far end (the funnel floor up to ``EDGE_SHARE`` of the nearest image edge, the decay
+    down to ``DECAY_DOWN_TO`` of it, the frame rate up to ``FRAME_RATE_UP_TO`` times it, the latency, noise bound
+    and leader speed down to 0, the leader speed down to a driven leader's own largest speed; pulled back to what the
+    scenario admits). Assumes the declared values fail."""
+    out = []
+    for knob in KNOBS:
+        key, a = _knob_key(scenario, j, knob), _declared(scenario, j, knob)
+        b = _far_end(scenario, knob, key, a, _ideal(scenario, j, knob, a))
+        th = Threshold(key, knob.what, knob.unit, a, [a, a if b is None else b])
+        if b is None:
+            th.note = "at its end of the range already, or no other value admitted by the scenario"
+        else:
+            good, bad, th.proofs = bisect_search(lambda t, k=knob, a=a, b=b, key=key: {key: search_value(k, a, b, t)},
+                                           lambda ch: _proves(scenario, ch, j), SEARCH_PROOFS)
+            th.holds_at, th.fails_at = (None, None) if good is None else (float(good[key]), float(bad[key]))
+        out.append(th)
+    return out
+
+
+def _merged(parts: list[tuple[Knob, str, float]]) -> dict:
+    """Changes from ``(knob, key, value)`` of several followers: where they share a key, the most relaxed value."""
+    out: dict = {}
+    for knob, key, x in parts:
+        if key in out:
+            x = max(out[key], x) if knob.raise_helps else min(out[key], x)
+        out[key] = x
+    return out
+
+
+def suggest(scenario, verdicts: list[Verdict]) -> Suggestion:
+    """Scenario keys that make the proof hold for every follower, by a stated rule: one bound of :data:`KNOBS` at a
+    time, in that order, at the value its :class:`Threshold` found (the most relaxed over the failing followers);
+    else two at a time (in that order of pairs), moved together by the same fraction ``t`` of their search ranges,
+    the smallest ``t`` that holds by bisection. Every suggestion is the full proof of every follower of the
+    scenario with the changes (:func:`certify` without its analysis) before it is returned as holding."""
+    failing = [(j, v) for j, v in enumerate(verdicts) if not v.holds]
+    if not failing:
+        return Suggestion({}, True, "proved as declared: nothing to change")
+    if any(not v.thresholds for _, v in failing):
+        why = next(v.reason for _, v in failing if not v.thresholds)
+        return Suggestion({}, False, f"no search: {why}")
+    n = 0
+    for i, knob in enumerate(KNOBS):
+        ths = [v.thresholds[i] for _, v in failing]
+        if any(th.holds_at is None for th in ths):
+            continue
+        changes = _merged([(knob, th.key, int(x) if knob.integer else x) for th in ths
+                           if (x := th.holds_at) is not None])
+        n += 1
+        if _proves(scenario, changes):
+            return Suggestion(changes, True, f"one bound: {knob.key} (the first of {len(KNOBS)} in order that holds)",
+                              n)
+    for a, b in itertools.combinations(range(len(KNOBS)), 2):
+        pair = [(KNOBS[i], v.thresholds[i]) for i in (a, b) for _, v in failing]
+        if any(th.note for _, th in pair):
+            continue
+
+        def at(t: float, pair=pair) -> dict:
+            return _merged([(k, th.key, search_value(k, th.declared, th.search[1], t)) for k, th in pair])
+
+        good, _, m = bisect_search(at, lambda ch: _proves(scenario, ch), SEARCH_PROOFS)
+        n += m
+        if good is not None:
+            return Suggestion(good, True, f"two bounds: {KNOBS[a].key} and {KNOBS[b].key}, each moved the same "
+                                          "fraction of its search range", n)
+    return Suggestion({}, False, "no single bound and no pair within their search ranges makes it hold", n)
+
+
+def suggestion_toml(sg: Suggestion) -> str:
+    """A suggestion as the TOML to set in the scenario (tables ``[controller]``, ``[bounds]``, ``[sim]``; a robot's
+    own controller key as the ``--set`` that sets it)."""
+    from visform.scenario.overrides import toml_value
+
+    lines = [f"# visform certify --suggest: {sg.rule}; "
+             + ("proved for every follower with these values" if sg.holds else "not proved")]
+    tables: dict[str, list[str]] = {}
+    for key, x in sg.changes.items():
+        table, _, name = key.rpartition(".")
+        if table in ("controller", "bounds", "sim"):
+            tables.setdefault(table, []).append(f"{name} = {toml_value(x)}")
+        else:
+            lines.append(f"# --set {key}={toml_value(x)}")
+    for table in ("controller", "bounds", "sim"):
+        if table in tables:
+            lines += [f"[{table}]", *tables[table]]
+    if any(k.startswith("bounds.") for k in sg.changes):
+        lines.append("# a [bounds] value is a promise: the detector's error and every leader must keep to it")
+    return "\n".join(lines) + "\n"
+
+
+def threshold_line(th: Threshold) -> str:
+    """One line of ``visform certify``'s answer for a bound that breaks the proof."""
+    now = f"now {th.declared:g} {th.unit}"
+    lo, hi = sorted(th.search)
+    if th.note:
+        return f"  {th.key}: {th.what}: not searched ({th.note}; {now})"
+    if th.holds_at is None:
+        return f"  {th.key}: {th.what}: no value in [{lo:g}, {hi:g}] {th.unit} ({now}; {th.proofs} proof)"
+    return (f"  {th.key}: {th.what}: {th.holds_at:g} {th.unit} (proved; fails at {th.fails_at:g}; {now}; "
+            f"{th.proofs} proofs)")
+
+
 def verdict_line(v: Verdict) -> str:
     """One line of ``visform certify``'s answer for a follower."""
     head = f"{v.follower} (of {v.leader}): "
@@ -655,6 +931,13 @@ def verdict_line(v: Verdict) -> str:
         line = head + f"not certified: {v.reason}"
     else:
         line = head + f"not certified from t = {v.fails_at_s:.3g} s: {v.reason}"
+    if v.thresholds:  # each bound's value is on its own line (threshold_line); here the relaxations without one
+        searched = tuple(k.key for k in KNOBS)
+        rest = [b for b in v.breaks if not b.startswith(searched)]
+        if rest:
+            line += "; at the ideal (no value searched) it holds with " + (" and " if v.breaks_together else " or "
+                                                                          ).join(rest)
+        return line
     if v.breaks:
         line += "; holds with " + (" and " if v.breaks_together else " or ").join(v.breaks) + " relaxed"
     if v.max_frame_period_s is not None:
@@ -671,4 +954,5 @@ def verdict_line(v: Verdict) -> str:
     return line
 
 
-__all__ = ["Verdict", "certify", "check", "verdict_line"]
+__all__ = ["Suggestion", "Threshold", "Verdict", "certify", "check", "suggest", "suggestion_toml", "threshold_line",
+           "thresholds", "verdict_line"]
