@@ -687,6 +687,7 @@ class Knob(NamedTuple):
 #: camera's pipeline (hardware), then the promises about the world (the detector's error, the leader's speed)
 KNOBS = (
     Knob("controller.rho_inf_px", "smallest funnel floor", "px", True, True, False),
+    Knob("controller.horizon_margin_px", "smallest horizon margin", "px", True, False, False),
     Knob("controller.decay", "largest decay (a slower funnel)", "1/s", False, True, False),
     Knob("sim.frame_rate_hz", "smallest frame rate", "Hz", True, True, True),
     Knob("sim.latency_frames", "largest latency", "frames", False, False, True),
@@ -750,6 +751,7 @@ def _knob_key(scenario, j: int, knob: Knob) -> str:
 def _declared(scenario, j: int, knob: Knob) -> float:
     c, sim = scenario.controllers[j], scenario.spec.sim
     return float({"controller.rho_inf_px": lambda: c.rho_inf_px, "controller.decay": lambda: c.decay,
+                  "controller.horizon_margin_px": lambda: c.horizon_margin_px,
                   "sim.frame_rate_hz": lambda: sim.frame_rate_hz, "sim.latency_frames": lambda: sim.latency_frames,
                   "bounds.noise_px": scenario.noise_bound_px,
                   "bounds.leader_speed": lambda: scenario.leader_speed()[j]}[knob.key]())
@@ -761,6 +763,10 @@ def _ideal(scenario, j: int, knob: Knob, declared: float) -> float:
         prm = _records(scenario)[0][j]
         C = np.minimum(np.ravel(prm["C_lo"]), np.ravel(prm["C_hi"])) * np.asarray(scenario.formation.camera.focal)
         return EDGE_SHARE * float(np.min(C))
+    if knob.key == "controller.horizon_margin_px":  # up to EDGE_SHARE of the room between the target and the floor
+        c, fy = scenario.controllers[j], float(scenario.formation.camera.focal[1])
+        room = abs(float(_records(scenario)[0][j]["s_star"][1])) * fy - c.rho_inf_px
+        return max(declared, EDGE_SHARE * room)
     if knob.key == "controller.decay":
         return declared * DECAY_DOWN_TO
     if knob.key == "sim.frame_rate_hz":
@@ -850,8 +856,9 @@ def suggest(scenario, verdicts: list[Verdict]) -> Suggestion:
     """Scenario keys that make the proof hold for every follower, by a stated rule: one bound of :data:`KNOBS` at a
     time, in that order, at the value its :class:`Threshold` found (the most relaxed over the failing followers);
     else two at a time (in that order of pairs), moved together by the same fraction ``t`` of their search ranges,
-    the smallest ``t`` that holds by bisection. Every suggestion is the full proof of every follower of the
-    scenario with the changes (:func:`certify` without its analysis) before it is returned as holding."""
+    the smallest ``t`` that holds by bisection; else all of them together, the same way. Every suggestion is the
+    full proof of every follower of the scenario with the changes (:func:`certify` without its analysis) before it
+    is returned as holding."""
     failing = [(j, v) for j, v in enumerate(verdicts) if not v.holds]
     if not failing:
         return Suggestion({}, True, "proved as declared: nothing to change")
@@ -869,20 +876,24 @@ def suggest(scenario, verdicts: list[Verdict]) -> Suggestion:
         if _proves(scenario, changes):
             return Suggestion(changes, True, f"one bound: {knob.key} (the first of {len(KNOBS)} in order that holds)",
                               n)
-    for a, b in itertools.combinations(range(len(KNOBS)), 2):
-        pair = [(KNOBS[i], v.thresholds[i]) for i in (a, b) for _, v in failing]
-        if any(th.note for _, th in pair):
+    groups = [*itertools.combinations(range(len(KNOBS)), 2), tuple(range(len(KNOBS)))]
+    for group in groups:
+        moved = [(KNOBS[i], v.thresholds[i]) for i in group for _, v in failing]
+        moved = [(k, th) for k, th in moved if not th.note]  # a bound at its end already stays
+        if len(group) == 2 and len(moved) < 2 * len(failing):
             continue
 
-        def at(t: float, pair=pair) -> dict:
-            return _merged([(k, th.key, search_value(k, th.declared, th.search[1], t)) for k, th in pair])
+        def at(t: float, moved=moved) -> dict:
+            return _merged([(k, th.key, search_value(k, th.declared, th.search[1], t)) for k, th in moved])
 
         good, _, m = bisect_search(at, lambda ch: _proves(scenario, ch), SEARCH_PROOFS)
         n += m
         if good is not None:
-            return Suggestion(good, True, f"two bounds: {KNOBS[a].key} and {KNOBS[b].key}, each moved the same "
-                                          "fraction of its search range", n)
-    return Suggestion({}, False, "no single bound and no pair within their search ranges makes it hold", n)
+            what = (f"two bounds: {KNOBS[group[0]].key} and {KNOBS[group[1]].key}" if len(group) == 2
+                    else f"all {len(KNOBS)} bounds together")
+            return Suggestion(good, True, f"{what}, each moved the same fraction of its search range", n)
+    return Suggestion({}, False, f"no single bound, no pair and not all {len(KNOBS)} together within their search "
+                                 "ranges make it hold", n)
 
 
 def suggestion_toml(sg: Suggestion) -> str:
