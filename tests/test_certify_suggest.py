@@ -26,7 +26,7 @@ pytestmark = pytest.mark.xdist_group("certified")
 
 PROVED = SCENARIOS / "certificate_proved.toml"  # proved as shipped (0.05 m/s leader bound, decay 0.05)
 VALUE = re.compile(r"^  (\S+): [^:]+: (\S+) \S+ \(proved; fails at (\S+); now (\S+) ")
-NONE = re.compile(r"^  (\S+): [^:]+: no value in \[(\S+), (\S+)\] \S+ \(now (\S+) ")
+NONE = re.compile(r"^  (\S+): [^:]+: no value in \[\S+, \S+\] \S+ \(fails at (\S+), halfway .*; now (\S+) ")
 
 
 def _broken(tmp_path, **changes) -> tuple[object, dict]:
@@ -61,9 +61,8 @@ def _check_output(path, data: dict, text: str) -> list[str]:
             assert not _holds(path, f"{key}={fails_at}"), line  # and not a step beyond it
             valued.append(key)
         elif m := NONE.match(line):
-            key, a, b, now = m.groups()
-            far = a if float(b) == float(now) else b
-            assert not _holds(path, f"{key}={far}"), line  # not even at the far end of the range searched
+            key, far, now = m.groups()
+            assert float(far) != float(now) and not _holds(path, f"{key}={far}"), line  # not at the far end
     block = text[text.index("# visform certify --suggest"):]
     assert "proved for every follower" in block
     merged = _merge(data, tomllib.loads(block))

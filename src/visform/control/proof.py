@@ -351,7 +351,8 @@ def prove_k(prm, st, reach, m0: float, m1: float, blocks, min_size: float, stack
 class Threshold:
     """One declared bound's value at which the proof holds, everything else as declared (:func:`thresholds`): the
     bracket ``holds_at`` (proved to hold) and ``fails_at`` (the next value tried toward the declared one, proved to
-    fail), both found by bisection on the proof between the declared value and the search's far end."""
+    fail), both found by bisection on the proof between the declared value and the search's far end (or halfway or
+    a quarter of the way there, :func:`bisect_search`)."""
 
     key: str  # the scenario key to set ("robots[i].controller.X" where that robot has its own X)
     what: str  # which value it is ("smallest funnel floor", ...)
@@ -695,6 +696,7 @@ KNOBS = (
     Knob("bounds.leader_speed", "largest leader speed", "m/s", False, False, False),
 )
 SEARCH_DIGITS = 3  # every value tried is rounded to 3 significant digits (integers: whole): what is proved is printed
+START_FRACTIONS = (1.0, 0.5, 0.25)  # where a search starts: the far end, then halfway and a quarter of the way there
 SEARCH_PROOFS = 12  # proofs per bound at most (the bisection stops sooner once the rounded midpoint is an end)
 FRAME_RATE_UP_TO = 8.0  # the frame rate searched up to 8 x the declared one (latency in frames kept)
 DECAY_DOWN_TO = 1 / 64  # the decay searched down to 1/64 of the declared one
@@ -799,14 +801,19 @@ def _far_end(scenario, knob: Knob, key: str, a: float, b: float) -> float | None
 
 
 def bisect_search(values_at, proves, budget: int) -> tuple[dict | None, dict, int]:
-    """The changes ``values_at(t)`` nearest ``t = 0`` (the declared values, which fail) that ``proves`` holds, by
-    bisection on ``t`` in ``[0, 1]`` from ``t = 1``: ``(holds, fails a step beyond, proofs)``; ``(None, ...)`` when
-    not even ``t = 1`` holds."""
-    good_v, bad_v = values_at(1.0), values_at(0.0)
-    n = 1
-    if not proves(good_v):
+    """The changes ``values_at(t)`` nearest ``t = 0`` (the declared values, which fail) that ``proves`` holds:
+    ``t`` of ``START_FRACTIONS`` tried in turn (the far end first: a bound such as the horizon margin can break the
+    proof again at its far end), then bisection between the first that holds and 0: ``(holds, fails a step beyond,
+    proofs)``; ``(None, declared, proofs)`` when none of the starts holds."""
+    good_v, bad_v = None, values_at(0.0)
+    good, bad, n = 1.0, 0.0, 0
+    for good in START_FRACTIONS:
+        good_v = values_at(good)
+        n += 1
+        if proves(good_v):
+            break
+    else:
         return None, bad_v, n
-    good, bad = 1.0, 0.0
     while n < budget:
         mid = 0.5 * (good + bad)
         v = values_at(mid)
@@ -925,7 +932,8 @@ def threshold_line(th: Threshold) -> str:
     if th.note:
         return f"  {th.key}: {th.what}: not searched ({th.note}; {now})"
     if th.holds_at is None:
-        return f"  {th.key}: {th.what}: no value in [{lo:g}, {hi:g}] {th.unit} ({now}; {th.proofs} proof)"
+        return (f"  {th.key}: {th.what}: no value in [{lo:g}, {hi:g}] {th.unit} (fails at {th.search[1]:g}, halfway "
+                f"and a quarter of the way there; {now}; {th.proofs} proofs)")
     return (f"  {th.key}: {th.what}: {th.holds_at:g} {th.unit} (proved; fails at {th.fails_at:g}; {now}; "
             f"{th.proofs} proofs)")
 
