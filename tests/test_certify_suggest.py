@@ -26,7 +26,7 @@ pytestmark = pytest.mark.xdist_group("certified")
 
 PROVED = SCENARIOS / "certificate_proved.toml"  # proved as shipped (0.05 m/s leader bound, decay 0.05)
 VALUE = re.compile(r"^  (\S+): [^:]+: (\S+) \S+ \(proved; fails at (\S+); now (\S+) ")
-NONE = re.compile(r"^  (\S+): [^:]+: no value in \[\S+, \S+\] \S+ \(fails at (\S+), halfway .*; now (\S+) ")
+NONE = re.compile(r"^  (\S+): [^:]+: no value in \[\S+, \S+\] \S+ \(fails at ([^,;]+)[^;]*; now (\S+) ")
 
 
 def _broken(tmp_path, **changes) -> tuple[object, dict]:
@@ -85,7 +85,7 @@ def test_bisection_brackets_a_random_threshold():
             ok = lambda ch: ch["x"] >= star  # noqa: E731
         else:
             ok = lambda ch: ch["x"] <= star  # noqa: E731
-        good, bad, n = proof.bisect_search(lambda t: {"x": proof.search_value(knob, a, b, t)}, ok, proof.SEARCH_PROOFS)
+        good, bad, n, _ = proof.bisect_search(lambda t: {"x": proof.search_value(knob, a, b, t)}, ok, proof.SEARCH_PROOFS)
         if not ok({"x": proof.search_value(knob, a, b, 1.0)}):
             assert good is None, seed
             continue

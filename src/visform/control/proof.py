@@ -362,6 +362,7 @@ class Threshold:
     holds_at: float | None = None  # None: not even at the far end (or no range to search)
     fails_at: float | None = None
     proofs: int = 0
+    tried: list[float] = field(default_factory=list)  # the starts of the search proved to fail (far end first)
     note: str = ""  # why there was nothing to search
 
 
@@ -800,20 +801,25 @@ def _far_end(scenario, knob: Knob, key: str, a: float, b: float) -> float | None
     return None
 
 
-def bisect_search(values_at, proves, budget: int) -> tuple[dict | None, dict, int]:
+def bisect_search(values_at, proves, budget: int) -> tuple[dict | None, dict, int, list[dict]]:
     """The changes ``values_at(t)`` nearest ``t = 0`` (the declared values, which fail) that ``proves`` holds:
     ``t`` of ``START_FRACTIONS`` tried in turn (the far end first: a bound such as the horizon margin can break the
-    proof again at its far end), then bisection between the first that holds and 0: ``(holds, fails a step beyond,
-    proofs)``; ``(None, declared, proofs)`` when none of the starts holds."""
+    proof again at its far end; a start that rounds to one already tried is skipped), then bisection between the
+    first that holds and 0: ``(holds, fails a step beyond, proofs, the starts that failed)``; ``(None, declared,
+    proofs, starts)`` when none of the starts holds."""
     good_v, bad_v = None, values_at(0.0)
-    good, bad, n = 1.0, 0.0, 0
+    good, bad, n, failed = 1.0, 0.0, 0, []
     for good in START_FRACTIONS:
-        good_v = values_at(good)
+        v = values_at(good)
+        if v == bad_v or v in failed:
+            continue
         n += 1
-        if proves(good_v):
+        if proves(v):
+            good_v = v
             break
-    else:
-        return None, bad_v, n
+        failed.append(v)
+    if good_v is None:
+        return None, bad_v, n, failed
     while n < budget:
         mid = 0.5 * (good + bad)
         v = values_at(mid)
@@ -824,7 +830,7 @@ def bisect_search(values_at, proves, budget: int) -> tuple[dict | None, dict, in
             good, good_v = mid, v
         else:
             bad, bad_v = mid, v
-    return good_v, bad_v, n
+    return good_v, bad_v, n, failed
 
 
 def thresholds(scenario, j: int) -> list[Threshold]:
@@ -842,9 +848,11 @@ def thresholds(scenario, j: int) -> list[Threshold]:
         if b is None:
             th.note = "at its end of the range already, or no other value admitted by the scenario"
         else:
-            good, bad, th.proofs = bisect_search(lambda t, k=knob, a=a, b=b, key=key: {key: search_value(k, a, b, t)},
-                                           lambda ch: _proves(scenario, ch, j), SEARCH_PROOFS)
+            good, bad, th.proofs, failed = bisect_search(
+                lambda t, k=knob, a=a, b=b, key=key: {key: search_value(k, a, b, t)},
+                lambda ch: _proves(scenario, ch, j), SEARCH_PROOFS)
             th.holds_at, th.fails_at = (None, None) if good is None else (float(good[key]), float(bad[key]))
+            th.tried = [float(f[key]) for f in failed]
         out.append(th)
     return out
 
@@ -893,7 +901,7 @@ def suggest(scenario, verdicts: list[Verdict]) -> Suggestion:
         def at(t: float, moved=moved) -> dict:
             return _merged([(k, th.key, search_value(k, th.declared, th.search[1], t)) for k, th in moved])
 
-        good, _, m = bisect_search(at, lambda ch: _proves(scenario, ch), SEARCH_PROOFS)
+        good, _, m, _ = bisect_search(at, lambda ch: _proves(scenario, ch), SEARCH_PROOFS)
         n += m
         if good is not None:
             what = (f"two bounds: {KNOBS[group[0]].key} and {KNOBS[group[1]].key}" if len(group) == 2
@@ -932,8 +940,9 @@ def threshold_line(th: Threshold) -> str:
     if th.note:
         return f"  {th.key}: {th.what}: not searched ({th.note}; {now})"
     if th.holds_at is None:
-        return (f"  {th.key}: {th.what}: no value in [{lo:g}, {hi:g}] {th.unit} (fails at {th.search[1]:g}, halfway "
-                f"and a quarter of the way there; {now}; {th.proofs} proofs)")
+        tried = ", ".join(f"{x:g}" for x in th.tried)
+        return (f"  {th.key}: {th.what}: no value in [{lo:g}, {hi:g}] {th.unit} (fails at {tried}; {now}; "
+                f"{th.proofs} proof{'s' if th.proofs > 1 else ''})")
     return (f"  {th.key}: {th.what}: {th.holds_at:g} {th.unit} (proved; fails at {th.fails_at:g}; {now}; "
             f"{th.proofs} proofs)")
 
