@@ -25,8 +25,8 @@ from visform.control.proof import KNOBS, certify
 pytestmark = pytest.mark.xdist_group("certified")
 
 PROVED = SCENARIOS / "certificate_proved.toml"  # proved as shipped (0.05 m/s leader bound, decay 0.05)
-VALUE = re.compile(r"^  (\S+): [^:]+: (\S+) \S+ \(proved; fails at (\S+); now (\S+) ")
-NONE = re.compile(r"^  (\S+): [^:]+: no value in \[\S+, \S+\] \S+ \(fails at ([^,;]+)[^;]*; now (\S+) ")
+VALUE = re.compile(r"^  (\S+): [^:]+: (\S+) \S+ \(proved; not proved at (\S+); now (\S+) ")
+NONE = re.compile(r"^  (\S+): [^:]+: no value in \[\S+, \S+\] \S+ \(not proved at ([^,;]+)[^;]*; now (\S+) ")
 
 
 def _broken(tmp_path, **changes) -> tuple[object, dict]:

@@ -350,9 +350,10 @@ def prove_k(prm, st, reach, m0: float, m1: float, blocks, min_size: float, stack
 @dataclass
 class Threshold:
     """One declared bound's value at which the proof holds, everything else as declared (:func:`thresholds`): the
-    bracket ``holds_at`` (proved to hold) and ``fails_at`` (the next value tried toward the declared one, proved to
-    fail), both found by bisection on the proof between the declared value and the search's far end (or halfway or
-    a quarter of the way there, :func:`bisect_search`)."""
+    bracket ``holds_at`` (proved to hold) and ``fails_at`` (the next value tried toward the declared one, not proved:
+    a cell without a certified command, or undecided after ``MAX_CELLS``), both found by bisection on the proof
+    between the declared value and the search's far end (or halfway or a quarter of the way there,
+    :func:`bisect_search`)."""
 
     key: str  # the scenario key to set ("robots[i].controller.X" where that robot has its own X)
     what: str  # which value it is ("smallest funnel floor", ...)
@@ -362,7 +363,7 @@ class Threshold:
     holds_at: float | None = None  # None: not even at the far end (or no range to search)
     fails_at: float | None = None
     proofs: int = 0
-    tried: list[float] = field(default_factory=list)  # the starts of the search proved to fail (far end first)
+    tried: list[float] = field(default_factory=list)  # the starts of the search not proved (far end first)
     note: str = ""  # why there was nothing to search
 
 
@@ -941,9 +942,9 @@ def threshold_line(th: Threshold) -> str:
         return f"  {th.key}: {th.what}: not searched ({th.note}; {now})"
     if th.holds_at is None:
         tried = ", ".join(f"{x:g}" for x in th.tried)
-        return (f"  {th.key}: {th.what}: no value in [{lo:g}, {hi:g}] {th.unit} (fails at {tried}; {now}; "
+        return (f"  {th.key}: {th.what}: no value in [{lo:g}, {hi:g}] {th.unit} (not proved at {tried}; {now}; "
                 f"{th.proofs} proof{'s' if th.proofs > 1 else ''})")
-    return (f"  {th.key}: {th.what}: {th.holds_at:g} {th.unit} (proved; fails at {th.fails_at:g}; {now}; "
+    return (f"  {th.key}: {th.what}: {th.holds_at:g} {th.unit} (proved; not proved at {th.fails_at:g}; {now}; "
             f"{th.proofs} proofs)")
 
 
