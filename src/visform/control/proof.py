@@ -693,7 +693,7 @@ KNOBS = (
     Knob("controller.horizon_margin_px", "smallest horizon margin", "px", True, False, False),
     Knob("controller.decay", "largest decay (a slower funnel)", "1/s", False, True, False),
     Knob("sim.frame_rate_hz", "smallest frame rate", "Hz", True, True, True),
-    Knob("sim.latency_frames", "largest latency", "frames", False, False, True),
+    Knob("sim.latency_frames", "largest latency", "frame(s)", False, False, True),
     Knob("bounds.noise_px", "largest noise bound", "px", False, False, False),
     Knob("bounds.leader_speed", "largest leader speed", "m/s", False, False, False),
 )
