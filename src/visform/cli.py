@@ -16,7 +16,7 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from visform.cli_options import ScenarioArg, SetOption
 from visform.control.laws import law_names
 from visform.files import OutputError, json_dumps_strict, whole_dir
-from visform.report import metric_columns
+from visform.report import COMPARE_COLUMNS, metric_cell, metric_columns, recommend, recommendation_words
 
 # the scenario package (pydantic, numpy, numba's kernels) is imported by the commands that read one, inside
 # them: `visform --help` and `visform CMD --help` load none of it (tests/test_cli.py)
@@ -252,9 +252,6 @@ def _simulate_and_save(s: scn.Scenario, out_dir: Path, figures: bool, label: str
     return res, files
 
 
-COMPARE_COLUMNS = metric_columns("fov_violated", "max_funnel_ratio", "max_paper_funnel_ratio", "settling_time_s",
-                                 "steady_state_error_px", "peak_abs_v", "peak_abs_omega", "saturated_fraction",
-                                 "lost_frames")
 
 
 @app.command()
@@ -263,7 +260,8 @@ def compare(
     laws: Annotated[Optional[str], typer.Option(
         help=f"Comma-separated laws ({', '.join(law_names())}), or all: every law the scenario can run (the others "
         f"are named, with the reason). Default: {', '.join(law_names(compared=True))}, each where the scenario's "
-        "mode runs it.")] = None,
+        "mode runs it; certified (with its uncertified frames) where named or with all. The table's last line "
+        "recommends a law by a stated rule (docs/report.md).")] = None,
     out_dir: Annotated[Optional[Path], typer.Option(
         "--out", "-o", help="Output folder (default runs/NAME-compare).")] = None,
     figures: Annotated[bool, typer.Option(help="Write the PNG figures of every run.")] = False,
@@ -271,7 +269,8 @@ def compare(
     sets: SetOption = None,
     report: ReportOption = False,
 ) -> None:
-    """Run one scenario with each law (same seed); write DIR/LAW/metrics.json, DIR/compare.csv; print the table."""
+    """Run one scenario with each law (same seed); write DIR/LAW/metrics.json, DIR/compare.csv; print the table and
+    the law recommended for the scenario: inside the funnel, then certified, then formation error, then smoothness."""
     path = _scenario_path(scenario)
     extra = {"transform": transform} if transform else {}
     base = _load(path, sets, **extra)
@@ -289,10 +288,10 @@ def compare(
         for law, s in runs.items():
             res, _ = _simulate_and_save(s, tmp / law, figures, label=f" ({law})")
             for name, m in res.metrics()["followers"].items():
-                rows.append({"law": law, "follower": name, **{k: m[k] for k, _, _ in COMPARE_COLUMNS},
-                             **{k: m[k] for k in IDENTITY if k in m}})
+                rows.append(_compare_row(law, name, m, res.info.get("frames")))
         _write_compare(tmp, rows, title, command)
     _print_compare(rows, title)
+    out.print(recommendation_words(recommend(rows)), markup=False, highlight=False)
     for r in rows:
         if r.get("wrong_target_frames"):
             out.print(f"{r['law']}: {r['follower']} took another ball for its leader's in {r['wrong_target_frames']} "
@@ -301,6 +300,16 @@ def compare(
               f"{', '.join(str(out_dir / x / 'metrics.json') for x in names)}", markup=False, highlight=False)
     if report:
         out.print(f"wrote {_write_report(out_dir)}", markup=False, highlight=False)
+
+
+def _compare_row(law: str, follower: str, m: dict, frames: int | None) -> dict:
+    """A follower's row of compare.csv: its metrics of :data:`COMPARE_COLUMNS` (``uncertified_frames`` None for a law
+    without a certificate), the detector's truth where recorded, the run's frames."""
+    row = {"law": law, "follower": follower, "frames": frames, **{k: m[k] for k, _, _ in COMPARE_COLUMNS},
+           **{k: m[k] for k in IDENTITY if k in m}}
+    if law not in law_names(certifies=True):
+        row["uncertified_frames"] = None
+    return row
 
 
 def _compare_laws(laws: str | None, base: scn.Scenario) -> list[str]:
@@ -335,7 +344,7 @@ def _write_compare(folder: Path, rows: list[dict], title: str, command: str) -> 
     from visform.files import atomic_write
 
     buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=["law", "follower"] + [k for k, _, _ in _columns(rows)])
+    w = csv.DictWriter(buf, fieldnames=["law", "follower", "frames"] + [k for k, _, _ in _columns(rows)])
     w.writeheader()
     w.writerows(rows)
     atomic_write(folder / "compare.csv", buf.getvalue())
@@ -344,6 +353,7 @@ def _write_compare(folder: Path, rows: list[dict], title: str, command: str) -> 
           "|---" * (2 + len(_columns(rows))) + "|"]
     for r in rows:
         md.append(f"| {r['law']} | {r['follower']} | " + " | ".join(_compare_cells(r, _columns(rows))) + " |")
+    md += ["", recommendation_words(recommend(rows))]
     atomic_write(folder / "compare.md", "\n".join(md) + "\n")
 
 
@@ -353,7 +363,7 @@ def _columns(rows: list[dict]) -> list[tuple[str, str, str]]:
 
 
 def _compare_cells(row: dict, columns: list[tuple[str, str, str]] | None = None) -> list[str]:
-    return ["never" if row.get(k) is None else fmt.format(row[k]) for k, _, fmt in columns or COMPARE_COLUMNS]
+    return [metric_cell(row, k, fmt) for k, _, fmt in columns or COMPARE_COLUMNS]
 
 
 def _print_compare(rows: list[dict], title: str) -> None:
@@ -366,7 +376,7 @@ def _print_compare(rows: list[dict], title: str) -> None:
         table.add_column(head, justify="right")
     for r in rows:
         table.add_row(r["law"], r["follower"], *_compare_cells(r, _columns(rows)))
-    Console(width=max(out.width, 160)).print(table)
+    Console(width=max(out.width, 200)).print(table)
 
 
 def _sweep_spec(sweep_file: Path, engine: str | None):

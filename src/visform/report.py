@@ -19,7 +19,7 @@ import json
 import math
 import shlex
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 from urllib.parse import quote
 
 from visform._compat import tomllib
@@ -213,7 +213,14 @@ METRIC_COLUMNS = {  # a follower's metric -> (column heading, format), for every
     "wrong_target_frames": ("wrong target frames", "{:.0f}"),
     "ambiguous_frames": ("ambiguous frames", "{:.0f}"),
     "occluded_frames": ("occluded frames", "{:.0f}"),
+    "uncertified_frames": ("uncertified frames", "{:.0f}"),
+    "rate_limited_fraction": ("rate-limited", "{:.2f}"),
+    "rms_dv_per_frame": ("RMS dv/frame", "{:.3g}"),
+    "rms_domega_per_frame": ("RMS dω/frame", "{:.3g}"),
 }
+# what a table shows where a metric has no value (None), when that is not "never"
+NONE_WORDS = {"uncertified_frames": "no certificate", "rate_limited_fraction": "no limit",
+              "formation_error_final_m": "ball lost", "rms_dv_per_frame": "n/a", "rms_domega_per_frame": "n/a"}
 
 
 def metric_columns(*keys: str) -> list[tuple[str, str, str]]:
@@ -223,7 +230,21 @@ def metric_columns(*keys: str) -> list[tuple[str, str, str]]:
 
 RUN_COLUMNS = metric_columns("max_funnel_ratio", "max_paper_funnel_ratio", "settling_time_s", "steady_state_error_px",
                              "max_error_px", "lambda_hat_final", "lambda_true", "formation_error_final_m",
-                             "lost_frames", "saturated_fraction", "peak_abs_v", "peak_abs_omega")
+                             "lost_frames", "saturated_fraction", "peak_abs_v", "peak_abs_omega",
+                             "rate_limited_fraction", "rms_dv_per_frame", "rms_domega_per_frame")
+# visform compare's table (compare.csv, compare.md, the terminal, the page), in the order its recommendation reads it
+COMPARE_COLUMNS = metric_columns("fov_violated", "max_funnel_ratio", "uncertified_frames", "formation_error_final_m",
+                                 "rate_limited_fraction", "rms_dv_per_frame", "rms_domega_per_frame",
+                                 "saturated_fraction", "max_paper_funnel_ratio", "settling_time_s",
+                                 "steady_state_error_px", "peak_abs_v", "peak_abs_omega", "lost_frames")
+
+
+def metric_cell(row: dict, key: str, fmt: str) -> str:
+    """One metric of a row as a table shows it (:data:`NONE_WORDS` where it has no value, else "never")."""
+    x = row.get(key)
+    if _num(x) is None and (x is None or x in ("", "None")):
+        return NONE_WORDS.get(key, "never")
+    return _fmt(x, fmt)
 
 
 def _sim_words(sim: dict) -> str:
@@ -252,7 +273,7 @@ def metrics_table(metrics: dict, infeasible: dict[str, str] | None = None) -> st
             words,
             "lost" if _truthy(m.get("fov_violated")) else "kept",
         ]
-        cells += [_fmt(m.get(k), f) for k, _, f in cols]
+        cells += [metric_cell(m, k, f) for k, _, f in cols]
         rows.append((cls, name, cells))
     return _table(head, rows, left=3)
 
@@ -314,6 +335,93 @@ def run_report(folder: Path) -> str:
 
 
 # ---- a comparison -----------------------------------------------------------------------
+#: formation errors (m) this close to the best count as equal in a recommendation: smoothness decides between them
+FORMATION_TIE_M = 0.01
+RULE = ("inside the funnel (no FOV loss, funnel ratio < 1, no wrong target, every follower), then certified "
+        f"(fewest uncertified frames), then formation error (the worst follower's, ties within {FORMATION_TIE_M:g} m), "
+        "then smoothness (the worst follower's rate-limited fraction, then RMS dv, RMS domega per frame)")
+
+
+class Standing(NamedTuple):
+    """One law's run of a comparison, as :func:`recommend` ranks it (over its followers)."""
+
+    law: str
+    inside: bool  # every follower: no FOV loss, funnel ratio < 1, no wrong-target frame
+    uncertified: float  # frames without a certificate, all followers (every frame for a law without one; inf unknown)
+    formation_error_m: float  # the worst follower's final formation error (inf: a ball lost for good)
+    chatter: tuple[float, float, float]  # the worst rate-limited fraction (0: no limit), RMS dv, RMS domega
+
+
+class Recommendation(NamedTuple):
+    """The best law of a comparison by :data:`RULE`, the step of the rule that chose it, and every law's standing."""
+
+    law: str
+    decided_by: str  # "inside the funnel", "certified", "formation error", "smoothness" or "a tie (first listed)"
+    standings: list[Standing]
+
+
+def _worst(rows: list[dict], key: str, none: float) -> float:
+    vals = [_num(r.get(key)) for r in rows]
+    return max((none if v is None else v) for v in vals) if vals else none
+
+
+def standing(law: str, rows: list[dict]) -> Standing:
+    """The :class:`Standing` of one law from its followers' rows of compare.csv (or metrics.json's, with ``law``,
+    ``frames``: the run's frames, and ``uncertified_frames`` None for a law without a certificate)."""
+    inside = all(not _truthy(r.get("fov_violated")) and _worst([r], "max_funnel_ratio", math.inf) < 1
+                 and not _num(r.get("wrong_target_frames")) for r in rows)
+    if law in _certifying():
+        unc = sum(_num(r.get("uncertified_frames")) or 0.0 for r in rows)
+    else:  # no certificate: every frame uncertified (a continuous run: unknown, the same for every law)
+        frames = [_num(r.get("frames")) for r in rows]
+        unc = math.fsum(f if f is not None else math.inf for f in frames) if frames else math.inf
+    chatter = (_worst(rows, "rate_limited_fraction", 0.0), _worst(rows, "rms_dv_per_frame", math.inf),
+               _worst(rows, "rms_domega_per_frame", math.inf))
+    return Standing(law, inside, unc, _worst(rows, "formation_error_final_m", math.inf), chatter)
+
+
+def recommend(rows: list[dict]) -> Recommendation:
+    """The best law of a comparison's rows (one per law and follower) by :data:`RULE`: among the laws, those inside
+    the funnel (all laws when none is), of those the fewest uncertified frames, of those the formation errors within
+    :data:`FORMATION_TIE_M` of the best, of those the smoothest (lexicographic chatter); the first listed if still
+    tied."""
+    laws = list(dict.fromkeys(r["law"] for r in rows))
+    cands = [standing(law, [r for r in rows if r["law"] == law]) for law in laws]
+    every = list(cands)
+    steps = (("inside the funnel", lambda c: [x for x in c if x.inside] or c),
+             ("certified", lambda c: [x for x in c if x.uncertified == min(y.uncertified for y in c)]),
+             ("formation error", lambda c: [x for x in c if x.formation_error_m
+                                            <= min(y.formation_error_m for y in c) + FORMATION_TIE_M]),
+             ("smoothness", lambda c: [x for x in c if x.chatter == min(y.chatter for y in c)]))
+    if len(cands) == 1:
+        return Recommendation(cands[0].law, "the only law compared", every)
+    for name, keep in steps:
+        cands = keep(cands)
+        if len(cands) == 1:
+            return Recommendation(cands[0].law, name, every)
+    return Recommendation(cands[0].law, "a tie (first listed)", every)
+
+
+def recommendation_words(rec: Recommendation) -> str:
+    """``recommended for this scenario: sampled (chosen by: inside the funnel; ...)``, with the rule."""
+    best = next(s for s in rec.standings if s.law == rec.law)
+    inside = [s.law for s in rec.standings if s.inside]
+    facts = ["inside the funnel" if best.inside else "outside the funnel (no law stays inside)",
+             ("no certificate" if best.law not in _certifying() else
+              f"{best.uncertified:.0f} uncertified frames" if math.isfinite(best.uncertified) else "uncertified"),
+             f"formation error {best.formation_error_m:.3f} m" if math.isfinite(best.formation_error_m)
+             else "a ball lost",
+             f"rate-limited {best.chatter[0]:.0%} of frames, RMS dv {best.chatter[1]:.3g} m/s per frame"]
+    return (f"recommended for this scenario: {rec.law} (decided by {rec.decided_by}; {', '.join(facts)}; inside "
+            f"the funnel: {', '.join(inside) or 'none'}). Rule: {RULE}.")
+
+
+def _certifying() -> tuple[str, ...]:
+    from visform.control.laws import law_names
+
+    return law_names(certifies=True)
+
+
 def _compare_plot(rows: list[dict]) -> bytes:
     """Max funnel ratio per follower, one bar per law; the funnel edge at 1."""
     import numpy as np  # here, not at the top: the CLI imports this module to start (no numpy)
@@ -352,7 +460,10 @@ def compare_report(folder: Path) -> str:
         raise ReportError(f"{folder / 'compare.csv'}: cannot read ({exc.strerror})") from None
     if not rows:
         raise ReportError(f"{folder / 'compare.csv'}: no rows")
-    cols = RUN_COLUMNS + metric_columns("wrong_target_frames", "ambiguous_frames", "occluded_frames")
+    cols = [c for c in COMPARE_COLUMNS if c[0] != "fov_violated"] + metric_columns(
+        "wrong_target_frames", "ambiguous_frames", "occluded_frames")
+    if "uncertified_frames" not in rows[0]:  # a compare.csv from before the recommendation: the run's columns
+        cols = RUN_COLUMNS + cols[len(COMPARE_COLUMNS) - 1:]
     head = ["law", "follower", "verdict", "FOV"] + [h for k, h, _ in cols if k in rows[0]]
     keys = [(k, f) for k, _, f in cols if k in rows[0]]
     bad = {law: infeasible_followers(folder / law) for law in dict.fromkeys(r["law"] for r in rows)}
@@ -370,11 +481,12 @@ def compare_report(folder: Path) -> str:
                     words,
                     "lost" if _truthy(r.get("fov_violated")) else "kept",
                 ]
-                + [_fmt(r.get(k), f) for k, f in keys],
+                + [metric_cell(r, k, f) for k, f in keys],
             )
         )
     parts = [
         f"<h2>Laws and followers</h2>{_table(head, trs, left=2)}",
+        f'<p class="recommend"><b>{html.escape(recommendation_words(recommend(rows)))}</b></p>',
         _img(_compare_plot(rows), "max funnel ratio per law"),
     ]
     laws = list(dict.fromkeys(r["law"] for r in rows))

@@ -67,7 +67,7 @@ def follower_metrics(scenarios, rngs, poses0=None, parallel: bool = True) -> lis
     h = np.stack([s.formation.height for s in scenarios]).astype(float)
     st = initial_state(prm)
     acc = np.zeros((B, F), ACC)
-    counts = np.zeros((B, F, N_COUNTS), np.int64)
+    counts = np.zeros((B, F, N_COUNTS))
     poses0 = np.ascontiguousarray(poses0)
     sensor = Sensor(sh["cam"], sh["fov"], bool(sp.measurement.quantize), noise_px, burst, p_start)
     with np.errstate(all="ignore"):
@@ -77,7 +77,7 @@ def follower_metrics(scenarios, rngs, poses0=None, parallel: bool = True) -> lis
     leaders = [fm.names[i] for i in fm.leaders_of_followers]
     out = []
     for b in range(B):
-        c = counter_dict(counts[b], n_frames, float(prm[b]["frame_period"][0]))
+        c = counter_dict(counts[b], n_frames, prm[b])
         out.append(follower_rows(acc[b], sh["t_out"], names, leaders, [LAWS[i] for i in prm[b]["law"]],
                                  1.0 / h[b], c))
     return out

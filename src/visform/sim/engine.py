@@ -50,12 +50,16 @@ from visform.sim.metrics import Sample, accumulate_k, reset_k
 INFO_COLUMNS = (*STEP_COLUMNS, "z_p", "z_q")
 N_INFO = len(INFO_COLUMNS)
 I_ZP, I_ZQ = N_STEP, N_STEP + 1
-# columns of a run's per-follower frame counts: lost, saturated, clamped frames; the certified law's uncertified,
-# inconsistent and unmeasured (before the first valid measurement, counted in uncertified too) ones; the frames
-# stepped; the index of the frame after the last uncertified one (every frame from it on certified: 0 when none was
-# uncertified, the frames stepped when the last one was not)
-(C_LOST, C_SAT, C_CLAMPED, C_UNCERTIFIED, C_INCONSISTENT, C_UNMEASURED, C_FRAMES, C_CERTIFIED_FROM) = range(8)
-N_COUNTS = 8
+# columns of a run's per-follower frame counts (float64: whole numbers, and two sums): lost, saturated, clamped
+# frames; the certified law's uncertified, inconsistent and unmeasured (before the first valid measurement, counted in
+# uncertified too) ones; the frames stepped; the index of the frame after the last uncertified one (every frame from
+# it on certified: 0 when none was uncertified, the frames stepped when the last one was not); the chatter
+# (:func:`count_change_k`): the frames whose command changed by a rate limit, the sums of the squared changes of v
+# and omega from the frame before
+(C_LOST, C_SAT, C_CLAMPED, C_UNCERTIFIED, C_INCONSISTENT, C_UNMEASURED, C_FRAMES, C_CERTIFIED_FROM,
+ C_RATE_LIMITED, C_DV2, C_DW2) = range(11)
+N_COUNTS = 11
+RATE_LIMIT_TOL = 1e-9  # a change of at least (1 - RATE_LIMIT_TOL) a_max T counts as at the rate limit
 
 
 class Tree(NamedTuple):
@@ -146,9 +150,24 @@ def dropout_k(bursts: int, u: float, p_start: float, burst_len: int) -> tuple[bo
 
 
 @kernel(inline=True)
+def count_change_k(prm, counts, j: int, dv: float, dw: float) -> None:
+    """The chatter of follower ``j``'s frame (parameter record ``prm``): its command changed by ``(dv, dw)`` from
+    the frame before (from rest at the first frame). Counts the frame as rate-limited when ``|dv| >= a_max T
+    (1 - RATE_LIMIT_TOL)`` or ``|dw| >= alpha_max T (1 - RATE_LIMIT_TOL)`` (an infinite limit, none declared,
+    never), and adds ``dv^2``, ``dw^2`` to the sums (README, 'Metrics': rate-limited fraction, RMS change)."""
+    T = prm["frame_period"]
+    tol = 1.0 - RATE_LIMIT_TOL
+    at_limit = abs(dv) >= prm["a_max"] * T * tol or abs(dw) >= prm["alpha_max"] * T * tol
+    counts[j, C_RATE_LIMITED] += 1 if at_limit else 0
+    counts[j, C_DV2] += dv * dv
+    counts[j, C_DW2] += dw * dw
+
+
+@kernel(inline=True)
 def count_frame_k(counts, j: int, r, flags: int) -> None:
-    """One frame of follower ``j`` into its counts (the ``C_*`` columns): the :class:`~visform.control.loop.Step`
-    ``r`` and the certified law's ``flags`` (:mod:`visform.control.certified`)."""
+    """One frame of follower ``j`` into its counts (the ``C_*`` columns but the chatter's, :func:`count_change_k`):
+    the :class:`~visform.control.loop.Step` ``r`` and the certified law's ``flags``
+    (:mod:`visform.control.certified`)."""
     counts[j, C_LOST] += 0 if r.valid else 1
     counts[j, C_SAT] += 1 if r.saturated else 0
     counts[j, C_CLAMPED] += 1 if r.clamped else 0
@@ -165,13 +184,24 @@ def control_frame_k(prm, st, z, t: float, info, counts) -> None:
     """:func:`visform.control.loop.step_k` for every follower on measurements ``z`` (F, 2);
     ``info`` (F, N_INFO) gets its outputs and the measurement (the ``I_*`` columns), ``counts`` (F, N_COUNTS) the
     lost, saturated, clamped frames, the certified law's uncertified, inconsistent and unmeasured ones, the frames
-    and the frame from which every frame was certified (:func:`count_frame_k`)."""
+    and the frame from which every frame was certified (:func:`count_frame_k`), and the chatter
+    (:func:`count_change_k`)."""
     for j in range(prm.shape[0]):
+        v_prev, w_prev = st[j]["cmd"][0], st[j]["cmd"][1]  # the command sent at the frame before (0: at rest)
         r = step_k(prm[j], st[j], z[j, 0], z[j, 1], t)
+        count_change_k(prm[j], counts, j, r.v - v_prev, r.omega - w_prev)
         store_step_k(info, j, r)
         info[j, I_ZP] = z[j, 0]
         info[j, I_ZQ] = z[j, 1]
         count_frame_k(counts, j, r, st[j]["flags"])  # the flags: written by the certified law alone
+
+
+@kernel
+def commanded_changes_k(prm, counts, prev, cmd) -> None:
+    """:func:`count_change_k` for every follower of a frame whose commands ``cmd`` (F, 2) were given from outside
+    (the ROS software in the loop); ``prev`` (F, 2) the commands held before them."""
+    for j in range(prm.shape[0]):
+        count_change_k(prm[j], counts, j, cmd[j, 0] - prev[j, 0], cmd[j, 1] - prev[j, 1])
 
 
 @kernel
@@ -423,9 +453,10 @@ def run_serial_k(prm, st, h, poses0, tree, timeline, sensor, draws, acc, counts)
         _run_of_batch(b, prm, st, h, poses0, tree, timeline, sensor, draws, acc, counts)
 
 
-__all__ = ["C_CERTIFIED_FROM", "C_CLAMPED", "C_FRAMES", "C_INCONSISTENT", "C_LOST", "C_SAT", "C_UNCERTIFIED",
-           "C_UNMEASURED", "I_CLAMPED", "I_LAM", "I_SAT", "I_SP", "I_SQ", "I_V", "I_VALID", "I_VRAW", "I_W", "I_WRAW",
-           "I_ZP", "I_ZQ", "INFO_COLUMNS", "N_COUNTS", "N_INFO", "NO_RECORD", "Draws", "Record", "Sensor", "Timeline",
-           "Tree", "Workspace", "control_frame_k", "count_frame_k", "dropout_k", "geometric_pixel_k", "lagged_move_k",
-           "loop_piece_k", "move_k", "reset_delay_k", "run_batch_k", "run_k", "run_serial_k", "sample_k",
-           "set_heading_k", "workspace_k"]
+__all__ = ["C_CERTIFIED_FROM", "C_CLAMPED", "C_DV2", "C_DW2", "C_FRAMES", "C_INCONSISTENT", "C_LOST",
+           "C_RATE_LIMITED", "C_SAT", "C_UNCERTIFIED", "C_UNMEASURED", "I_CLAMPED", "I_LAM", "I_SAT",
+           "I_SP", "I_SQ", "I_V", "I_VALID", "I_VRAW", "I_W", "I_WRAW", "I_ZP", "I_ZQ", "INFO_COLUMNS",
+           "N_COUNTS", "N_INFO", "NO_RECORD", "RATE_LIMIT_TOL", "Draws", "Record", "Sensor", "Timeline",
+           "Tree", "Workspace", "commanded_changes_k", "control_frame_k", "count_change_k", "count_frame_k",
+           "dropout_k", "geometric_pixel_k", "lagged_move_k", "loop_piece_k", "move_k", "reset_delay_k",
+           "run_batch_k", "run_k", "run_serial_k", "sample_k", "set_heading_k", "workspace_k"]

@@ -95,15 +95,20 @@ def truncate_noise(noise: Array, noise_px: float | Array, noise_max_px: float | 
     return np.clip(noise, -c, c, out=noise)
 
 
-def counter_dict(counts: Array, n_frames: int, frame_period: float) -> dict:
-    """A run's frame counts (F, N_COUNTS) by name, as :func:`visform.sim.metrics.follower_rows` reads them:
-    ``certified_from_s`` is the time ``k T`` of the frame from which every frame was certified (NaN when the last
-    one was not; 0 for the laws without a certificate too, which follower_rows reports as None)."""
+def counter_dict(counts: Array, n_frames: int, prm: np.ndarray) -> dict:
+    """A run's frame counts (F, N_COUNTS) by name, as :func:`visform.sim.metrics.follower_rows` reads them (``prm``
+    (F,) the followers' parameter records): ``certified_from_s`` is the time ``k T`` of the frame from which every
+    frame was certified (NaN when the last one was not; 0 for the laws without a certificate too, which follower_rows
+    reports as None); the chatter's counts, and ``rate_limits``: whether a follower declares a rate limit
+    (``a_max`` or ``alpha_max`` finite)."""
     start = counts[:, engine.C_CERTIFIED_FROM]
     return {"lost": counts[:, engine.C_LOST], "saturated": counts[:, engine.C_SAT],
             "clamped": counts[:, engine.C_CLAMPED], "uncertified": counts[:, engine.C_UNCERTIFIED],
             "inconsistent": counts[:, engine.C_INCONSISTENT], "unmeasured": counts[:, engine.C_UNMEASURED],
-            "certified_from_s": np.where(start < n_frames, start * frame_period, np.nan),
+            "certified_from_s": np.where(start < n_frames, start * float(prm["frame_period"][0]), np.nan),
+            "rate_limited": counts[:, engine.C_RATE_LIMITED], "dv_sq": counts[:, engine.C_DV2],
+            "domega_sq": counts[:, engine.C_DW2],
+            "rate_limits": np.isfinite(prm["a_max"]) | np.isfinite(prm["alpha_max"]),
             "frames": n_frames}
 
 
@@ -193,13 +198,13 @@ class Recording:
     rel: Array  # (T, F, 3) true relative poses
     info: Array  # (T, F, engine.N_INFO) the last frame's step outputs and measurement
     acc: np.ndarray  # (F,) metrics accumulators
-    counts: Array  # (F, engine.N_COUNTS) frame counts (engine.C_*)
+    counts: Array  # (F, engine.N_COUNTS) frame counts and the chatter's sums (engine.C_*), float64
     flags: Array | None = None  # (F, 3) frames of a wrong target, ambiguous, occluded (rendered and MuJoCo sources)
 
     @classmethod
     def empty(cls, n_out: int, n: int, f: int) -> Recording:
         return cls(np.zeros((n_out, n, 3)), np.zeros((n_out, n, 2)), np.zeros((n_out, f, 3)),
-                   np.zeros((n_out, f, engine.N_INFO)), np.zeros(f, ACC), np.zeros((f, engine.N_COUNTS), np.int64))
+                   np.zeros((n_out, f, engine.N_INFO)), np.zeros(f, ACC), np.zeros((f, engine.N_COUNTS)))
 
     def arrays(self) -> engine.Record:
         """The arrays the compiled run stores its output samples in."""
@@ -331,7 +336,10 @@ class FrameLoop:
 
     def commanded(self, cmd: Array, lam_hat: Array | None = None) -> Array:
         """Commands ``cmd`` (F, 2) given from outside (and the ``lam_hat`` (F,) reported, else NaN): what frame k
-        records of its step; nothing else of it is known. Returns ``cmd``."""
+        records of its step (and its chatter, the change from the commands held before); nothing else of it is
+        known. Returns ``cmd``."""
+        engine.commanded_changes_k(self.prm, self.rec.counts, np.ascontiguousarray(self.u[self.fol], float),
+                                   np.ascontiguousarray(cmd, float))
         self.info[:] = np.nan
         self.info[:, engine.I_V:engine.I_W + 1] = cmd
         self.info[:, engine.I_LAM] = np.nan if lam_hat is None else lam_hat
@@ -472,7 +480,7 @@ def simulation_result(fm: Formation, prm: np.ndarray, t_out: Array, rec: Recordi
     s = feature(rel, fm.height)
     lower, upper = law_funnel(prm, t_out[:, None])
     pl, pu = paper_funnel(prm, t_out[:, None])  # the paper's (16)-(19), as max_paper_funnel_ratio measures
-    counters = counter_dict(rec.counts, n_frames, float(prm["frame_period"][0]))
+    counters = counter_dict(rec.counts, n_frames, prm)
     if rec.flags is not None:
         counters.update(wrong_target=rec.flags[:, 0], ambiguous=rec.flags[:, 1], occluded=rec.flags[:, 2])
     return SimulationResult(

@@ -17,6 +17,11 @@ Frame counts (sampled runs; the law ``certified`` alone has the last four): ``un
 from the first command on without a certificate; ``unmeasured_frames``, those before the first valid measurement
 (included in ``uncertified_frames``); ``inconsistent_frames``; ``certified_from_s``, the frame time ``k T`` from
 which every later frame was certified (None when the last frame was not).
+
+Chatter (sampled runs, every frame's command against the one before it, from rest at the first;
+:func:`visform.sim.engine.count_change_k`): ``rate_limited_fraction``, the fraction of frames whose command changed by
+a rate limit (``|dv| >= a_max T (1 - 1e-9)`` or ``|domega| >= alpha_max T (1 - 1e-9)``; None where neither limit is
+declared); ``rms_dv_per_frame`` and ``rms_domega_per_frame``, the RMS change of v (m/s) and omega (rad/s) per frame.
 """
 
 from __future__ import annotations
@@ -190,12 +195,24 @@ def follower_rows(acc: np.ndarray, t: np.ndarray, names: list[str], leaders: lis
             "saturated_fraction": float(c["saturated"][j] / frames) if frames else 0.0,
             "peak_abs_v": _finite(a["peak_v"]),
             "peak_abs_omega": _finite(a["peak_w"]),
+            **_chatter(c, j, frames),
         }
         for key in ("wrong_target", "ambiguous", "occluded"):  # rendered and MuJoCo sources: the detector's truth
             if key in c:
                 row[f"{key}_frames"] = int(c[key][j])
         out[name] = row
     return out
+
+
+def _chatter(c: dict, j: int, frames: int) -> dict:
+    """Follower ``j``'s chatter from a sampled run's frame counts: the fraction of frames whose command changed by a
+    rate limit (None where it declares none), the RMS change of v and of omega from one frame to the next (None in
+    a run without frames: continuous)."""
+    if not frames or "rate_limited" not in c:
+        return {"rate_limited_fraction": None, "rms_dv_per_frame": None, "rms_domega_per_frame": None}
+    return {"rate_limited_fraction": float(c["rate_limited"][j] / frames) if c["rate_limits"][j] else None,
+            "rms_dv_per_frame": _finite(math.sqrt(c["dv_sq"][j] / frames)),
+            "rms_domega_per_frame": _finite(math.sqrt(c["domega_sq"][j] / frames))}
 
 
 def _finite(x: float) -> float | None:

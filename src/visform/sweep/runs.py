@@ -19,7 +19,8 @@ from visform.sweep.spec import Sweep
 METRIC_KEYS = ("fov_violated", "max_funnel_ratio", "max_paper_funnel_ratio", "steady_state_error_px",
                "settling_time_s", "lambda_hat_final", "formation_error_final_m", "saturated_fraction",
                "lost_frames", "funnel_clamped_frames", "uncertified_frames", "inconsistent_frames",
-               "unmeasured_frames", "certified_from_s", "peak_abs_v", "peak_abs_omega")
+               "unmeasured_frames", "certified_from_s", "peak_abs_v", "peak_abs_omega", "rate_limited_fraction",
+               "rms_dv_per_frame", "rms_domega_per_frame")
 
 # with ``certify = true``: each follower's offline verdict (visform.control.proof.certify, analyse=False)
 # for the run's scenario (its drawn keys and start poses): the certified law's guarantee for the declared bounds
