@@ -376,7 +376,7 @@ def _print_compare(rows: list[dict], title: str) -> None:
         table.add_column(head, justify="right")
     for r in rows:
         table.add_row(r["law"], r["follower"], *_compare_cells(r, _columns(rows)))
-    Console(width=max(out.width, 200)).print(table)
+    Console(width=max(out.width, 230)).print(table)
 
 
 def _sweep_spec(sweep_file: Path, engine: str | None):
@@ -402,15 +402,18 @@ def _print_summary(spec, results: Path, out_dir: Path) -> None:
 
     rows = sw.summarize(results, spec)
     pngs = sw.plot_summary(rows, out_dir)
-    cols = ["parameter", "value", "runs", "followers", "violation_rate", "steady_state_error_px_median", "refused"]
+    head = sw.headline_words(sw.headline(results))
+    cols = ["parameter", "value", "runs", "followers", "violation_rate", "fov_lost_rate", "funnel_left_rate",
+            "formation_error_m_median", "steady_state_error_px_median", "refused"]
     if any(math.isfinite(r["zero_uncertified_fraction"]) for r in rows):  # the certified law ran (NaN elsewhere)
         cols.append("zero_uncertified_fraction")
     if rows and "wrong_target_runs" in rows[0]:  # image sources: the follower runs that chased another ball
         cols.append("wrong_target_runs")
     if rows and "certified_fraction" in rows[0]:  # certify = true: the offline verdicts
         cols += ["certified_fraction", "violations_certified", "violation_rate_uncertified"]
-    md = ["| " + " | ".join(cols) + " |", "|---" * len(cols) + "|"]
-    table = Table(title=f"{escape(spec.name)}: violation rate (FOV lost or funnel ratio >= 1) and steady-state error")
+    md = [head, "", "| " + " | ".join(cols) + " |", "|---" * len(cols) + "|"]
+    table = Table(title=f"{escape(spec.name)}: violations (FOV lost, or the funnel left with the ball kept), "
+                  "formation and steady-state error")
     for c in cols:
         table.add_column(c, justify="left" if c in ("parameter", "value") else "right")
     for r in rows:
@@ -424,7 +427,19 @@ def _print_summary(spec, results: Path, out_dir: Path) -> None:
     atomic_write(out_dir / "summary.md", "\n".join(md) + "\n")
     atomic_write(out_dir / "summary.json", json_dumps_strict(rows, indent=2) + "\n")
     Console(width=max(out.width, 140 + 24 * (len(cols) - 7))).print(table)
+    out.print(head, markup=False, highlight=False)
     if sound is not None:
+        _print_soundness(sound)
+    out.print(f"wrote {results}, {out_dir / 'summary.md'} and {len(pngs)} plot(s)", markup=False, highlight=False)
+
+
+def _print_soundness(sound: dict) -> None:
+    """The offline certificate's line of a sweep with certify = true (:func:`visform.sweep.soundness`)."""
+    if not sound["follower_runs"]:  # the certified law did not run: the verdicts alone
+        out.print(f"offline proof: the certificate (the certified law's, on each run's scenario) holds for "
+                  f"{sound['certified_any_law']} of {sound['follower_runs_any_law']} follower runs; the certified "
+                  "law did not run, so there is no soundness count", markup=False, highlight=False)
+    else:
         out.print(f"offline proof: {sound['certified']} of {sound['follower_runs']} follower runs of the "
                   f"certified law proved ({_fmt(sound['certified_fraction'])}), "
                   f"{sound['violations_certified']} of them violating (95 % upper bound on the rate "
@@ -434,7 +449,6 @@ def _print_summary(spec, results: Path, out_dir: Path) -> None:
                   f"online in {sound['all_frames_certified']}, {sound['violations_all_frames_certified']} of them "
                   f"violating; violation rate of the unproved {_fmt(sound['violation_rate_uncertified'])} "
                   f"({sound['violations_uncertified']} of {sound['uncertified']})", markup=False, highlight=False)
-    out.print(f"wrote {results}, {out_dir / 'summary.md'} and {len(pngs)} plot(s)", markup=False, highlight=False)
 
 
 def _dry_run(spec, workers: int | None) -> None:

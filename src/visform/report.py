@@ -213,13 +213,13 @@ METRIC_COLUMNS = {  # a follower's metric -> (column heading, format), for every
     "wrong_target_frames": ("wrong target frames", "{:.0f}"),
     "ambiguous_frames": ("ambiguous frames", "{:.0f}"),
     "occluded_frames": ("occluded frames", "{:.0f}"),
-    "uncertified_frames": ("uncertified frames", "{:.0f}"),
+    "uncertified_frames": ("uncert. frames", "{:.0f}"),
     "rate_limited_fraction": ("rate-limited", "{:.2f}"),
     "rms_dv_per_frame": ("RMS dv/frame", "{:.3g}"),
     "rms_domega_per_frame": ("RMS dω/frame", "{:.3g}"),
 }
 # what a table shows where a metric has no value (None), when that is not "never"
-NONE_WORDS = {"uncertified_frames": "no certificate", "rate_limited_fraction": "no limit",
+NONE_WORDS = {"uncertified_frames": "no cert.", "rate_limited_fraction": "no limit",
               "formation_error_final_m": "ball lost", "rms_dv_per_frame": "n/a", "rms_domega_per_frame": "n/a"}
 
 
@@ -350,6 +350,7 @@ class Standing(NamedTuple):
     uncertified: float  # frames without a certificate, all followers (every frame for a law without one; inf unknown)
     formation_error_m: float  # the worst follower's final formation error (inf: a ball lost for good)
     chatter: tuple[float, float, float]  # the worst rate-limited fraction (0: no limit), RMS dv, RMS domega
+    rate_limits: bool = True  # a follower declares a rate limit (else the fraction is 0 by definition)
 
 
 class Recommendation(NamedTuple):
@@ -377,7 +378,8 @@ def standing(law: str, rows: list[dict]) -> Standing:
         unc = math.fsum(f if f is not None else math.inf for f in frames) if frames else math.inf
     chatter = (_worst(rows, "rate_limited_fraction", 0.0), _worst(rows, "rms_dv_per_frame", math.inf),
                _worst(rows, "rms_domega_per_frame", math.inf))
-    return Standing(law, inside, unc, _worst(rows, "formation_error_final_m", math.inf), chatter)
+    limits = any(_num(r.get("rate_limited_fraction")) is not None for r in rows)
+    return Standing(law, inside, unc, _worst(rows, "formation_error_final_m", math.inf), chatter, limits)
 
 
 def recommend(rows: list[dict]) -> Recommendation:
@@ -411,7 +413,8 @@ def recommendation_words(rec: Recommendation) -> str:
               f"{best.uncertified:.0f} uncertified frames" if math.isfinite(best.uncertified) else "uncertified"),
              f"formation error {best.formation_error_m:.3f} m" if math.isfinite(best.formation_error_m)
              else "a ball lost",
-             f"rate-limited {best.chatter[0]:.0%} of frames, RMS dv {best.chatter[1]:.3g} m/s per frame"]
+             (f"rate-limited in {best.chatter[0]:.0%} of frames" if best.rate_limits else "no rate limit declared")
+             + (f", RMS dv {best.chatter[1]:.3g} m/s per frame" if math.isfinite(best.chatter[1]) else "")]
     return (f"recommended for this scenario: {rec.law} (decided by {rec.decided_by}; {', '.join(facts)}; inside "
             f"the funnel: {', '.join(inside) or 'none'}). Rule: {RULE}.")
 
@@ -613,9 +616,10 @@ def _followers_section(col: dict, ok, fov, ratio, viol) -> str:
     """Per follower over all runs: verdict, violations with their Wilson interval, median steady state, worst ratio."""
     import numpy as np  # here, not at the top: the CLI imports this module to start (no numpy)
 
-    from visform.sweep.summary import wilson_interval
+    from visform.sweep.summary import split_counts, wilson_interval
 
-    head = ["follower", "verdict", "runs", "violations", "violation rate", "95 % Wilson", "median steady px",
+    head = ["follower", "verdict", "runs", "violations", "violation rate", "95 % Wilson", "lost the ball",
+            "left the funnel (ball kept)", "median formation err m", "largest formation err m", "median steady px",
             "worst funnel ratio"]
     sse = col["steady_state_error_px"]
     fol = np.array(col["follower"])
@@ -625,12 +629,17 @@ def _followers_section(col: dict, ok, fov, ratio, viol) -> str:
         n, k = int(s.sum()), int(viol[s].sum())
         lo, hi = wilson_interval(k, n)
         worst = float(np.nanmax(np.where(fov[s], np.inf, ratio[s]))) if n else float("nan")
+        sp = split_counts(s, fov, viol, col["formation_error_final_m"])
         cls, words = (
             ("ok", "no violation")
             if k == 0
             else (("fov", "FOV lost in some runs") if (fov & s).any() else ("funnel", "left its funnel in some runs"))
         )
         trs.append((cls, f, [html.escape(f), words, str(n), str(k), _fmt(k / n if n else None), f"[{lo:.3f}, {hi:.3f}]",
+                             f"{sp['fov_lost']} ({_fmt(sp['fov_lost_rate'], '{:.1%}')})",
+                             f"{sp['funnel_left']} ({_fmt(sp['funnel_left_rate'], '{:.1%}')})",
+                             _fmt(sp["formation_error_m_median"], "{:.3f}"),
+                             _fmt(sp["formation_error_m_max"], "{:.3f}"),
                              _fmt(np.nanmedian(sse[s]) if n else None, "{:.2f}"),
                              "FOV lost" if math.isinf(worst) else _fmt(worst)]))
     return f"<h2>Followers, over all runs</h2>{_table(head, trs, left=2)}"
@@ -707,13 +716,15 @@ def sweep_report(folder: Path, sweep_file: Path | None = None) -> str:
     if not results.exists():
         raise ReportError(f"{folder}: no results.parquet (is this a sweep folder?)")
     # the same reader and violation rule as the summary (pyarrow when it reads: an error names the extra)
-    from visform.sweep.summary import read_columns, violations
+    from visform.sweep.summary import headline, headline_words, read_columns, violations
 
-    names = ["run", "follower", "status", "fov_violated", "max_funnel_ratio", "steady_state_error_px"]
+    names = ["run", "follower", "status", "fov_violated", "max_funnel_ratio", "steady_state_error_px",
+             "formation_error_final_m"]
     column, have = read_columns(results, names, prefix="param.")
     params = sorted(n for n in have if n.startswith("param."))
     col = {n: column(n) for n in ["run", "follower", "status", *params]}
-    col["steady_state_error_px"] = column("steady_state_error_px", float("nan")).astype(float)
+    for n in ("steady_state_error_px", "formation_error_final_m"):
+        col[n] = column(n, float("nan")).astype(float)
     ok = column("status", "") == "ok"
     fov = column("fov_violated", False).astype(bool)
     viol, ratio = violations(column)
@@ -727,11 +738,8 @@ def sweep_report(folder: Path, sweep_file: Path | None = None) -> str:
     if base_text is not None:
         parts.append(_details(f"Base scenario ({Path(base).name})", _pre(base_text)))
     name = folder.name[: -len("-sweep")] if folder.name.endswith("-sweep") else folder.name
-    n_runs, refused = len(np.unique(runs)), len(np.unique(runs[~ok]))
-    sub = (
-        f"sweep folder {folder}: {n_runs} runs ({refused} refused), {int(ok.sum())} follower results, "
-        f"{int(viol.sum())} violations"
-    )
+    n_runs = len(np.unique(runs))
+    sub = f"sweep folder {folder}: {n_runs} runs; {headline_words(headline(results))}"
     return _page(f"{name}: sweep", sub, "".join(parts))
 
 

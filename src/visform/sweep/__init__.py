@@ -52,10 +52,11 @@ from visform.sweep.runs import (
 from visform.sweep.seeding import draw_run, draw_value
 from visform.sweep.spec import ENGINES, Sweep, check_sweep, load_sweep
 from visform.sweep.store import gather, load_dir, prepare_dir, read_manifest
-from visform.sweep.summary import plot_summary, soundness, summarize
+from visform.sweep.summary import headline, headline_words, plot_summary, soundness, summarize
 
 __all__ = [
     "ENGINES", "METRIC_KEYS", "Sweep", "check_sweep", "draw_run", "draw_value", "dry_run", "estimate_seconds",
-    "gather", "load_dir", "load_sweep", "plot_summary", "prepare_dir", "read_manifest", "refuse_bad_starts",
-    "run_chunk", "run_scenario", "run_scenario_of", "run_sweep", "scn", "soundness", "summarize",
+    "gather", "headline", "headline_words", "load_dir", "load_sweep", "plot_summary", "prepare_dir",
+    "read_manifest", "refuse_bad_starts", "run_chunk", "run_scenario", "run_scenario_of", "run_sweep", "scn",
+    "soundness", "summarize",
 ]

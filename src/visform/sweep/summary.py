@@ -41,7 +41,8 @@ def summarize(results: Path, sweep: Sweep) -> list[dict[str, Any]]:
     """
     keys = _compared_keys(sweep)
     names = (["run", "status", "law", "fov_violated", "max_funnel_ratio", "steady_state_error_px",
-              "uncertified_frames", "unmeasured_frames", "certified_from_s", "wrong_target_frames"]
+              "formation_error_final_m", "uncertified_frames", "unmeasured_frames", "certified_from_s",
+              "wrong_target_frames"]
              + [f"param.{k}" for k in keys])
     column, have = read_columns(results, names + ["certified"])
     cells = _Cells.of(column, have)
@@ -60,10 +61,10 @@ def summarize(results: Path, sweep: Sweep) -> list[dict[str, Any]]:
 
 
 def _compared_keys(sweep: Sweep) -> list[str]:
-    """The swept keys a summary compares: a one-value grid key (a setting held fixed across the sweep) has nothing
-    to compare, nor has a perturbation (of a start pose, say) or a drawn path (a table, not a number)."""
-    return [k for k, v in sweep.grid.items() if len(v) > 1] + [k for k, d in sweep.random.items()
-                                                               if "perturb" not in d and "path" not in d]
+    """The swept keys a summary compares: a one-value grid key or choice (a setting held fixed across the sweep) has
+    nothing to compare, nor has a perturbation (of a start pose, say) or a drawn path (a table, not a number)."""
+    return [k for k, v in sweep.grid.items() if len(v) > 1] + [
+        k for k, d in sweep.random.items() if "perturb" not in d and "path" not in d and len(d.get("choice", "ab")) > 1]
 
 
 def _key_groups(sweep: Sweep, key: str, col: np.ndarray) -> Iterator[tuple[str, np.ndarray]]:
@@ -91,7 +92,9 @@ class _Cells:
     ok: np.ndarray  # the run was not refused
     law_cert: np.ndarray  # the certified law's row (the certificate's columns speak of it)
     viol: np.ndarray  # a violation
+    fov: np.ndarray  # the ball lost (out of view at some sample): a violation
     sse: np.ndarray  # steady-state error (px)
+    ferr: np.ndarray  # final formation error (m; NaN: the ball lost for good)
     uncert: np.ndarray  # frames without a certificate (0 but the certified law)
     certified: np.ndarray | None  # a sweep with certify = true: the offline verdict per follower run
     run: np.ndarray
@@ -103,7 +106,10 @@ class _Cells:
         # a results file from before the law column: every row, as then
         law_cert = np.isin(column("law", ""), CERTIFYING) if "law" in have else np.ones(len(ok), bool)
         certified = column("certified", False).astype(bool) if "certified" in have else None
-        return cls(ok, law_cert, violations(column)[0], column("steady_state_error_px", float("nan")).astype(float),
+        nan = float("nan")
+        return cls(ok, law_cert, violations(column)[0], column("fov_violated", False).astype(bool),
+                   column("steady_state_error_px", nan).astype(float),
+                   column("formation_error_final_m", nan).astype(float),
                    _measured_uncertified(column).astype(float), certified, column("run", -1),
                    column("wrong_target_frames", 0).astype(int) if "wrong_target_frames" in have else None)
 
@@ -116,18 +122,66 @@ class _Cells:
         row = {"parameter": parameter, "value": value, "runs": int(len(np.unique(self.run[sel]))),
                "followers": int(s.sum()), "violations": int(viol[s].sum()),
                "violation_rate": float(viol[s].mean()) if s.any() else nan,
-               "steady_state_error_px_median": float(np.nanmedian(sse[s])) if s.any() else nan,
+               **split_counts(s, self.fov, viol, self.ferr),
+               "steady_state_error_px_median": _nan_stat(np.nanmedian, sse[s]),
                "refused": int((sel & ~self.ok).sum()),
                "zero_uncertified_fraction": float((uncert[sc] == 0).mean()) if sc.any() else nan}
         if self.wrong is not None:  # the follower runs that chased another ball, and their frames
             row["wrong_target_runs"] = int((self.wrong[s] > 0).sum())
             row["wrong_target_frames"] = int(self.wrong[s].sum())
-        if certified is not None:
-            row["certified_fraction"] = float(certified[sc].mean()) if sc.any() else nan
+        if certified is not None:  # the verdict is the certified law's for the run's scenario, whatever law it runs
+            row["certified_fraction"] = float(certified[s].mean()) if s.any() else nan
             row["violations_certified"] = int(viol[sc & certified].sum()) if sc.any() else nan
             u = sc & ~certified
             row["violation_rate_uncertified"] = float(viol[u].mean()) if u.any() else nan
         return row
+
+
+def _nan_stat(f, x: np.ndarray) -> float:
+    """``f`` (np.nanmedian, np.nanmax) of ``x``; NaN where no value is finite (without numpy's warning)."""
+    x = x[np.isfinite(x)]
+    return float(f(x)) if x.size else float("nan")
+
+
+def split_counts(s: np.ndarray, fov: np.ndarray, viol: np.ndarray, ferr: np.ndarray) -> dict[str, Any]:
+    """The violations of the follower runs ``s`` split: the ball lost (``fov_lost``: out of view at some sample) and
+    the funnel left with the ball kept (``funnel_left``: funnel ratio >= 1); their rates (they add up to the
+    violation rate); the final formation error's median and largest (m, the runs with the ball at the end)."""
+    n = int(s.sum())
+    lost, left = int((s & fov).sum()), int((s & viol & ~fov).sum())
+    return {"fov_lost": lost, "fov_lost_rate": lost / n if n else float("nan"), "funnel_left": left,
+            "funnel_left_rate": left / n if n else float("nan"),
+            "formation_error_m_median": _nan_stat(np.nanmedian, ferr[s]),
+            "formation_error_m_max": _nan_stat(np.nanmax, ferr[s])}
+
+
+def headline(results: Path) -> dict[str, Any]:
+    """The sweep in one line's numbers, over every follower run not refused (:func:`split_counts`): how many lost
+    the ball, how many left the funnel with the ball kept, how many stayed inside, the final formation error; the
+    runs refused."""
+    column, _ = read_columns(results, ["run", "status", "fov_violated", "max_funnel_ratio",
+                                       "formation_error_final_m"])
+    ok = column("status", "") == "ok"
+    viol = violations(column)[0]
+    out = {"follower_runs": int(ok.sum()), "refused_runs": int(len(np.unique(column("run", -1)[~ok])))}
+    out.update(split_counts(ok, column("fov_violated", False).astype(bool), viol,
+                            column("formation_error_final_m", float("nan")).astype(float)))
+    out["inside"] = int((ok & ~viol).sum())
+    return out
+
+
+def headline_words(h: dict[str, Any]) -> str:
+    """``400 follower runs: lost the ball in 0 (0 %), left the funnel (ball kept) in 384 (96 %), inside in 16;
+    final formation error median 0.012 m, largest 0.028 m`` (:func:`headline`)."""
+    n = h["follower_runs"]
+    pct = (lambda k: f"{100 * k / n:.3g} %") if n else (lambda k: "n/a")  # noqa: E731
+    err = (f"final formation error median {h['formation_error_m_median']:.3g} m, largest "
+           f"{h['formation_error_m_max']:.3g} m" if math.isfinite(h["formation_error_m_median"])
+           else "no final formation error (every ball lost)")
+    refused = f" ({h['refused_runs']} runs refused)" if h.get("refused_runs") else ""
+    return (f"{n} follower runs{refused}: lost the ball in {h['fov_lost']} ({pct(h['fov_lost'])}), left the funnel "
+            f"with the ball kept in {h['funnel_left']} ({pct(h['funnel_left'])}), inside the funnel in "
+            f"{h['inside']} ({pct(h['inside'])}); {err}")
 
 
 def _numbers(labels: list[str]) -> list[float] | None:
@@ -262,7 +316,8 @@ def soundness(results: Path) -> dict[str, Any]:
     column, have = read_columns(results, names)
     if "certified" not in have:
         raise ValueError(f"{results} has no 'certified' column: run the sweep with certify = true")
-    ok = (column("status", "") == "ok") & np.isin(column("law", ""), CERTIFYING)  # certify = true writes law
+    every = column("status", "") == "ok"
+    ok = every & np.isin(column("law", ""), CERTIFYING)  # certify = true writes law
     viol, ratio = violations(column)
     cert = column("certified", False).astype(bool) & ok
     unc = ok & ~cert
@@ -275,6 +330,9 @@ def soundness(results: Path) -> dict[str, Any]:
         "refused_rows": int((column("status", "") != "ok").sum()),
         "certified": int(cert.sum()),
         "certified_fraction": float(cert.sum() / ok.sum()) if ok.any() else float("nan"),
+        # the verdict on every follower run's scenario, whatever law ran it (a sweep of the sampled law, say)
+        "follower_runs_any_law": int(every.sum()),
+        "certified_any_law": int((column("certified", False).astype(bool) & every).sum()),
         "violations_certified": int(bad.size),
         # "0 violations" out of n is a bound, not a zero: the 95 % Wilson upper end of the violation rate
         "violation_rate_certified_upper95": wilson_interval(int(bad.size), int(cert.sum()))[1],
