@@ -211,9 +211,10 @@ def test_a_run_gives_the_same_numbers_whatever_ran_before_it_in_the_process(tmp_
 
 
 def test_the_summary_counts_the_certificate_over_the_certified_law_alone(tmp_path):
-    # a grid of two laws with certify = true: the paper law's cells get no certificate columns (its rows have no
-    # uncertified frames to count: 'every frame certified' would be vacuous there), the certified law's do,
-    # and they equal the same counts taken by hand from results.parquet
+    # a grid of two laws with certify = true: the paper law's cells get no online certificate columns (its rows have
+    # no uncertified frames to count: 'every frame certified' would be vacuous there) but the offline verdict's
+    # fraction (the certified law's guarantee for each run's scenario, whatever law runs it); the certified law's
+    # cells get all of them, and they equal the same counts taken by hand from results.parquet
     import tomli_w
 
     d = tomllib.loads(small(tmp_path, runs=6, duration=1.0).read_text())
@@ -224,7 +225,9 @@ def test_the_summary_counts_the_certificate_over_the_certified_law_alone(tmp_pat
     rows = [x for x in pq.read_table(res).to_pylist() if x["status"] == "ok"]
     assert {x["law"] for x in rows} == {"paper", "certified"}  # the law column, written in every sweep
     cells = {r["value"]: r for r in sw.summarize(res, spec) if r["parameter"] == "controller.law"}
-    assert np.isnan(cells["paper"]["certified_fraction"]) and np.isnan(cells["paper"]["zero_uncertified_fraction"])
+    assert np.isnan(cells["paper"]["zero_uncertified_fraction"]) and np.isnan(cells["paper"]["violations_certified"])
+    assert cells["paper"]["certified_fraction"] == pytest.approx(
+        np.mean([x["certified"] for x in rows if x["law"] == "paper"]))
     mine = [x for x in rows if x["law"] == "certified"]
     c = cells["certified"]
     assert c["certified_fraction"] == pytest.approx(np.mean([x["certified"] for x in mine]))

@@ -92,13 +92,13 @@ class _Cells:
     ok: np.ndarray  # the run was not refused
     law_cert: np.ndarray  # the certified law's row (the certificate's columns speak of it)
     viol: np.ndarray  # a violation
-    fov: np.ndarray  # the ball lost (out of view at some sample): a violation
     sse: np.ndarray  # steady-state error (px)
-    ferr: np.ndarray  # final formation error (m; NaN: the ball lost for good)
     uncert: np.ndarray  # frames without a certificate (0 but the certified law)
     certified: np.ndarray | None  # a sweep with certify = true: the offline verdict per follower run
     run: np.ndarray
     wrong: np.ndarray | None = None  # image sources: frames in which the follower took another ball for its leader's
+    fov: np.ndarray | None = None  # the ball lost (out of view at some sample): a violation (None: never)
+    ferr: np.ndarray | None = None  # final formation error (m; NaN: the ball lost for good; None: unknown)
 
     @classmethod
     def of(cls, column, have: set[str]) -> _Cells:
@@ -107,11 +107,10 @@ class _Cells:
         law_cert = np.isin(column("law", ""), CERTIFYING) if "law" in have else np.ones(len(ok), bool)
         certified = column("certified", False).astype(bool) if "certified" in have else None
         nan = float("nan")
-        return cls(ok, law_cert, violations(column)[0], column("fov_violated", False).astype(bool),
-                   column("steady_state_error_px", nan).astype(float),
-                   column("formation_error_final_m", nan).astype(float),
+        return cls(ok, law_cert, violations(column)[0], column("steady_state_error_px", nan).astype(float),
                    _measured_uncertified(column).astype(float), certified, column("run", -1),
-                   column("wrong_target_frames", 0).astype(int) if "wrong_target_frames" in have else None)
+                   column("wrong_target_frames", 0).astype(int) if "wrong_target_frames" in have else None,
+                   column("fov_violated", False).astype(bool), column("formation_error_final_m", nan).astype(float))
 
     def row(self, parameter: str, value: str, sel: np.ndarray) -> dict[str, Any]:
         """The summary row of the rows ``sel`` (the refused ones counted apart)."""
@@ -122,7 +121,8 @@ class _Cells:
         row = {"parameter": parameter, "value": value, "runs": int(len(np.unique(self.run[sel]))),
                "followers": int(s.sum()), "violations": int(viol[s].sum()),
                "violation_rate": float(viol[s].mean()) if s.any() else nan,
-               **split_counts(s, self.fov, viol, self.ferr),
+               **split_counts(s, np.zeros(len(s), bool) if self.fov is None else self.fov, viol,
+                              np.full(len(s), nan) if self.ferr is None else self.ferr),
                "steady_state_error_px_median": _nan_stat(np.nanmedian, sse[s]),
                "refused": int((sel & ~self.ok).sum()),
                "zero_uncertified_fraction": float((uncert[sc] == 0).mean()) if sc.any() else nan}
