@@ -410,7 +410,7 @@ def recommendation_words(rec: Recommendation) -> str:
     inside = [s.law for s in rec.standings if s.inside]
     facts = ["inside the funnel" if best.inside else "outside the funnel (no law stays inside)",
              ("no certificate" if best.law not in _certifying() else
-              f"{best.uncertified:.0f} uncertified frames" if math.isfinite(best.uncertified) else "uncertified"),
+              f"uncertified frames {best.uncertified:.0f}" if math.isfinite(best.uncertified) else "uncertified"),
              f"formation error {best.formation_error_m:.3f} m" if math.isfinite(best.formation_error_m)
              else "a ball lost",
              (f"rate-limited in {best.chatter[0]:.0%} of frames" if best.rate_limits else "no rate limit declared")
