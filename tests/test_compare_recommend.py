@@ -236,3 +236,21 @@ def test_compare_help_lists_every_law_certified_included():
 
     text = " ".join(runner.invoke(app, ["compare", "--help"]).output.split())
     assert all(law in text for law in law_names()) and "certified (with its uncertified frames)" in text
+
+
+def test_commands_given_from_outside_count_the_same_chatter_as_the_laws_own():
+    # the ROS simulator holds commands from outside (FrameLoop.commanded): given the commands a run's own controllers
+    # sent, frame by frame, its chatter counts equal that run's
+    from visform.sim import engine
+    from visform.sim.scenarios import frame_loop
+
+    s = scn.load(SCENARIOS / "paper_fig5_50hz.toml", ["duration=1.0", "limits.a_max=1.5", "limits.alpha_max=4.0"])
+    own, outside = frame_loop(s), frame_loop(s)
+    while not own.done:
+        cmd = own.control(own.measure()).copy()
+        own.hold(cmd)
+        outside.hold(outside.commanded(cmd))
+    cols = [engine.C_RATE_LIMITED, engine.C_DV2, engine.C_DW2]
+    a, b = own.recording().counts[:, cols], outside.recording().counts[:, cols]
+    np.testing.assert_array_equal(a, b)
+    assert a[:, 0].min() > 0  # the limits were reached
