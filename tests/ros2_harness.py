@@ -26,6 +26,14 @@ def _node_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "visform.cli", *args]
 
 
+def _level(x) -> int:
+    return int.from_bytes(x.level, "little") if isinstance(x.level, bytes) else int(x.level)
+
+
+def _status(x) -> tuple[int, str, list[str]]:
+    return (_level(x), x.message, [kv.key for kv in x.values])
+
+
 def publish(frames_path: str, out_path: str, scenario: str, robot: str, t0: float, sets: list[str]) -> None:
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
@@ -41,7 +49,8 @@ def publish(frames_path: str, out_path: str, scenario: str, robot: str, t0: floa
     T = float(np.load(frames_path)["T"])
     set_args = [x for s in sets for x in ("--set", s)]
     node_proc = subprocess.Popen(_node_cmd("ros2", "follower", scenario, "--robot", robot, *set_args,
-                                           "--ros-args", "-p", "image_timeout:=0.3", "--log-level", "warn"))
+                                           "--ros-args", "-p", "image_timeout:=0.3", "-p", "image_qos:=reliable",
+                                           "--log-level", "warn"))  # reliable: every frame (best effort: test_rate)
     rclpy.init()
     n = Node("visform_test_publisher")
     qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
@@ -65,9 +74,7 @@ def publish(frames_path: str, out_path: str, scenario: str, robot: str, t0: floa
     n.create_subscription(Float64MultiArray, f"/{robot}/visform_state", on_state, 50)
     diags: list[tuple[int, str, list[str]]] = []
     n.create_subscription(DiagnosticArray, "/diagnostics",
-                          lambda m: diags.extend((int.from_bytes(x.level, "little") if isinstance(x.level, bytes)
-                                                  else int(x.level), x.message, [kv.key for kv in x.values])
-                                                 for x in m.status), 10)
+                          lambda m: diags.extend(_status(x) for x in m.status if x.name == f"visform: {robot}"), 10)
     result = {"ok": False}
     try:
         deadline = time.monotonic() + 60
@@ -132,6 +139,78 @@ def publish(frames_path: str, out_path: str, scenario: str, robot: str, t0: floa
             json.dump(result, f)
 
 
+def rate(frames_path: str, out_path: str, scenario: str, robot: str, rate_hz: float, sets: list[str]) -> None:
+    """A camera driver as they are: images and camera_info with rclpy's sensor-data QoS (best effort), published in
+    real time at ``rate_hz`` (stamps 1/rate_hz apart), not waiting for replies, to a follower node with its default
+    parameters; the replies (cmd_vel_stamped) and every /diagnostics status of the node go to OUT.json."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from geometry_msgs.msg import TwistStamped
+    from rclpy.node import Node
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import CameraInfo, Image
+
+    from visform import scenario as scn
+    from visform.camera import ros_intrinsics
+
+    frames = np.load(frames_path)["frames"]
+    set_args = [x for s in sets for x in ("--set", s)]
+    node_proc = subprocess.Popen(_node_cmd("ros2", "follower", scenario, "--robot", robot, *set_args,
+                                           "--ros-args", "-p", "image_timeout:=5.0", "--log-level", "warn"))
+    cam = scn.load(scenario, sets).formation.camera
+    ros = ros_intrinsics(cam)
+    info = CameraInfo(height=cam.height, width=cam.width, distortion_model=ros.distortion_model, k=ros.K, p=ros.P,
+                      r=ros.R, d=ros.D)
+    rclpy.init()
+    n = Node("visform_test_camera_driver")
+    pub = n.create_publisher(Image, f"/{robot}/camera/image_raw", qos_profile_sensor_data)
+    pub_info = n.create_publisher(CameraInfo, f"/{robot}/camera/camera_info", qos_profile_sensor_data)
+    replies: list[tuple[float, float, float]] = []
+    n.create_subscription(TwistStamped, f"/{robot}/cmd_vel_stamped", lambda m: replies.append(
+        (m.header.stamp.sec + m.header.stamp.nanosec * 1e-9, m.twist.linear.x, m.twist.angular.z)), 50)
+    diags: list[tuple[float, str, int, str, dict]] = []  # (time since the first image, name, level, message, values)
+    w_start = [float("inf")]
+    n.create_subscription(DiagnosticArray, "/diagnostics", lambda m: diags.extend(
+        (time.monotonic() - w_start[0], x.name, _level(x), x.message, {kv.key: kv.value for kv in x.values})
+        for x in m.status if x.name.startswith(f"visform: {robot}")), 10)
+    result: dict = {"ok": False}
+    try:
+        deadline = time.monotonic() + 60
+        while pub.get_subscription_count() == 0 or n.count_publishers(f"/{robot}/cmd_vel_stamped") == 0:
+            rclpy.spin_once(n, timeout_sec=0.05)
+            assert time.monotonic() < deadline, "the follower node did not come up"
+            assert node_proc.poll() is None, f"the follower node exited with {node_proc.returncode}"
+        time.sleep(0.5)
+        t0, dt = 2000.0, 1.0 / rate_hz
+        w_start[0] = time.monotonic()
+        for k, img in enumerate(frames):
+            while time.monotonic() < w_start[0] + k * dt:  # real time at rate_hz
+                rclpy.spin_once(n, timeout_sec=max(0.0, min(0.005, w_start[0] + k * dt - time.monotonic())))
+            t = t0 + k * dt
+            msg = Image(height=img.shape[0], width=img.shape[1], encoding="rgb8", step=img.shape[1] * 3)
+            msg.data = img.tobytes()
+            msg.header.stamp.sec, msg.header.stamp.nanosec = int(t), int(round((t - int(t)) * 1e9))
+            msg.header.frame_id = f"{robot}/camera"
+            info.header = msg.header
+            pub_info.publish(info)
+            pub.publish(msg)
+        w0 = time.monotonic()
+        while time.monotonic() - w0 < 1.0:
+            rclpy.spin_once(n, timeout_sec=0.02)
+        result = {"ok": True, "sent": len(frames), "replies": replies, "diags": diags,
+                  "publish_s": len(frames) * dt}
+    finally:
+        node_proc.send_signal(signal.SIGTERM)
+        try:
+            node_proc.wait(10)
+        except subprocess.TimeoutExpired:
+            node_proc.kill()
+        n.destroy_node()
+        rclpy.try_shutdown()
+        with open(out_path, "w") as f:
+            json.dump(result, f)
+
+
 def sim(scenario: str, out_dir: str, sets: list[str], flags: list[str]) -> int:
     """The processes of launch/formation.launch.py (formation_commands), the simulator writing out_dir."""
     from visform import scenario as scn
@@ -158,6 +237,9 @@ if __name__ == "__main__":
     if what == "publish":
         frames, out, scenario, robot, t0, *sets = sys.argv[2:]
         publish(frames, out, scenario, robot, float(t0), sets)
+    elif what == "rate":
+        frames, out, scenario, robot, rate_hz, *sets = sys.argv[2:]
+        rate(frames, out, scenario, robot, float(rate_hz), sets)
     elif what == "sim":
         scenario, out_dir, *sets = sys.argv[2:]
         flags = [x for x in sets if x.startswith("--")]

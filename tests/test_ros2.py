@@ -121,6 +121,44 @@ def test_follower_node_over_dds(tmp_path):
     assert res["node_rc"] == 0
 
 
+@pytest.mark.parametrize("camera_hz", [15.0, 30.0])
+def test_best_effort_camera_and_image_rate(tmp_path, camera_hz):
+    """A camera driver as they publish (rclpy's sensor-data QoS: best effort, for images and camera_info) in real
+    time, the node with its default parameters and a 30 Hz scenario: commands come back for (nearly) every image
+    and camera_info arrives; a 15 Hz camera gets a WARN on /diagnostics naming both rates, a 30 Hz one an OK."""
+    _ready()
+    frames = _frames()[:45]  # 3 s at 15 Hz, 1.5 s at 30 Hz
+    np.savez(tmp_path / "frames.npz", frames=frames, T=T)
+    out = tmp_path / "out.json"
+    # the shipped Fast DDS profile (a 16 MB shared-memory segment): with Fast DDS's default 512 kB one, a 921,600 B
+    # image goes over UDP in fragments and best effort loses many (16 and 22 of 45 arrived here, docs/ros.md)
+    env = _env() | {"FASTDDS_DEFAULT_PROFILES_FILE": str(ROOT / "src/visform/ros/fastdds/large_images.xml")}
+    r = subprocess.run(in_netns([str(ROS2_PY), str(ROOT / "tests" / "ros2_harness.py"), "rate",
+                                 str(tmp_path / "frames.npz"), str(out), str(SCENARIO), "follower", str(camera_hz),
+                                 "sim.frame_rate_hz=30"]),
+                       env=env, cwd=ROOT, capture_output=True, text=True, timeout=240)
+    assert out.exists(), r.stdout + r.stderr
+    res = json.loads(out.read_text())
+    assert res["ok"], r.stdout + r.stderr
+    cmds = np.array([x[1:] for x in res["replies"]])
+    # best effort on loopback may drop a message under load; a reliable-only subscription gets none at all
+    assert len(cmds) >= 0.9 * res["sent"], (len(cmds), res["sent"])
+    assert np.isfinite(cmds).all() and np.abs(cmds).max() > 0.01
+    cam = [d for d in res["diags"] if d[1] == "visform: follower: camera"]
+    assert cam, res["diags"]
+    assert int(cam[-1][4]["camera_info_received"]) > 0  # camera_info over best effort too
+    # judged once a second of stamps is in the window (1 Hz diagnostics; the last ones are after the images)
+    judged = [d for d in cam if float(d[4]["image_rate_hz"]) == float(d[4]["image_rate_hz"])]
+    assert judged, cam
+    hz = float(judged[-1][4]["image_rate_hz"])
+    assert abs(hz - camera_hz) < 0.02 * camera_hz  # from the stamps: exact but for their nanoseconds
+    if camera_hz == 15.0:
+        assert all(d[2] == 1 for d in judged)  # WARN
+        assert "15.0 Hz" in judged[-1][3] and "30 Hz" in judged[-1][3]
+    else:
+        assert all(d[2] == 0 for d in judged)  # OK
+
+
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
 def test_software_in_the_loop(tmp_path, mode):
     """paper_case2_50hz (rendered camera, shortened to 8 s) closed through the simulator node and the follower

@@ -120,3 +120,38 @@ def test_launch_description_compiles_and_lists_the_formation():
     assert [n for n, _ in cmds] == ["follower_R2", "follower_R3", "follower_R4", "follower_R5", "sim"]
     assert cmds[0][1] == ["visform", "ros2", "follower", "f.toml", "--robot", "R2"]
     assert [n for n, _ in formation_commands("f.toml", s, sim=False)][-1] == "follower_R5"
+
+
+def test_image_rate_from_stamps_and_its_diagnostic():
+    """The measured rate of jittered stamps (any epoch) with duplicates and steps back mixed in is the true rate
+    (to the jitter's share of the window); WARN exactly when it is more than 10 % off the declared rate."""
+    from visform.ros.core import ImageRate, check_qos, rate_diagnostic
+
+    seed = int(np.random.SeedSequence().entropy % 2**32)
+    rng = np.random.default_rng(seed)
+    for _ in range(50):
+        hz, t0 = rng.uniform(5, 120), rng.uniform(0, 2e9)
+        r = ImageRate()
+        stamps = t0 + np.arange(400) / hz + rng.uniform(-0.1, 0.1, 400) / hz
+        for k, t in enumerate(stamps):
+            r.add(float(t))
+            if k % 7 == 3:
+                r.add(float(t))  # a duplicate
+                r.add(float(t) - 0.5 / hz)  # a step back
+        # (n - 1) intervals over the window; the two end stamps' jitter moves the span by 0.2 / hz at most
+        n = len(r.stamps)
+        assert n >= 2 * hz - 1, seed
+        assert abs(r.hz() - hz) <= hz * 0.2 / (n - 1 - 0.2) + 1e-9, seed
+    assert np.isnan(ImageRate().hz())
+    for declared in rng.uniform(5, 100, 20):
+        f = rng.uniform(0.0, 0.099)
+        assert rate_diagnostic(declared * (1 - f), declared)[0] == "OK"
+        assert rate_diagnostic(declared * (1 + f), declared)[0] == "OK"
+        assert rate_diagnostic(declared * (1 - f - 0.002), declared)[0] == ("WARN" if f + 0.002 > 0.1 else "OK")
+        assert rate_diagnostic(declared * 1.11, declared)[0] == "WARN"
+    level, msg = rate_diagnostic(15.0, 30.0)
+    assert level == "WARN" and "15.0 Hz" in msg and "sim.frame_rate_hz is 30 Hz" in msg
+    assert rate_diagnostic(float("nan"), 30.0)[0] == "OK"
+    assert check_qos("image_qos", "sensor_data") == "sensor_data"
+    with pytest.raises(ValueError, match="camera_info_qos: must be one of sensor_data, best_effort, reliable"):
+        check_qos("camera_info_qos", "fast")

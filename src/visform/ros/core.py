@@ -199,6 +199,61 @@ def diagnostic(state: dict | None, timed_out: bool, error: str | None, image_tim
     return "OK", "tracking"
 
 
+# the QoS of the camera subscriptions (ROS 2 parameters ``image_qos`` and ``camera_info_qos``): ``sensor_data`` is
+# rclpy's qos_profile_sensor_data (best effort, keep last 5, volatile), what camera drivers publish with; a best-effort
+# subscription also takes a reliable publisher's messages, a reliable one takes nothing from a best-effort publisher
+QOS_CHOICES = ("sensor_data", "best_effort", "reliable")
+
+
+def check_qos(parameter: str, value: str) -> str:
+    """``value`` when it is one of :data:`QOS_CHOICES`, else ValueError naming the parameter and the choices."""
+    if value not in QOS_CHOICES:
+        raise ValueError(f"{parameter}: must be one of {', '.join(QOS_CHOICES)}, got {value!r}")
+    return value
+
+
+RATE_TOLERANCE = 0.1  # the image rate may differ from the declared frame rate by this fraction before a WARN
+
+
+@dataclass
+class ImageRate:
+    """The camera's measured frame rate from the images' stamps (the camera's clock, not the arrival times: a
+    lock-step simulator or a loaded machine changes when images arrive, not when they were captured).
+
+    The rate over the last ``window_s`` seconds of stamps: (frames - 1) / (newest - oldest stamp); a stamp not after
+    the newest one (a duplicate, a step back) is not counted."""
+
+    window_s: float = 2.0
+    stamps: list[float] = field(default_factory=list)
+
+    def add(self, stamp: float) -> None:
+        if self.stamps and not stamp > self.stamps[-1]:
+            return
+        self.stamps.append(stamp)
+        while stamp - self.stamps[0] > self.window_s:
+            self.stamps.pop(0)
+
+    def hz(self, min_frames: int = 5, min_span_s: float = 0.5) -> float:
+        """The measured rate, NaN until ``min_frames`` stamps over at least ``min_span_s`` are in the window."""
+        span = self.stamps[-1] - self.stamps[0] if self.stamps else 0.0
+        if len(self.stamps) < min_frames or span < min_span_s:
+            return math.nan
+        return (len(self.stamps) - 1) / span
+
+
+def rate_diagnostic(measured_hz: float, declared_hz: float, tolerance: float = RATE_TOLERANCE) -> tuple[str, str]:
+    """The image rate's diagnostic status ``(level, message)``: WARN when ``measured_hz`` differs from the scenario's
+    ``sim.frame_rate_hz`` by more than ``tolerance`` of it (the controller's gains and funnel are for that rate)."""
+    if not math.isfinite(measured_hz):
+        return "OK", "image rate: not measured yet"
+    off = abs(measured_hz - declared_hz) / declared_hz
+    if off > tolerance:
+        return "WARN", (f"image rate {measured_hz:.1f} Hz, the scenario's sim.frame_rate_hz is {declared_hz:g} Hz "
+                        f"(off by {100 * off:.0f} % > {100 * tolerance:g} %): the controller is tuned for "
+                        f"{declared_hz:g} Hz")
+    return "OK", f"image rate {measured_hz:.1f} Hz (declared {declared_hz:g} Hz)"
+
+
 def warm_up(scenario: Scenario, robot: str) -> None:
     """Run a throwaway copy of the node's step once on a rendered frame (the ball at the desired
     feature), so that the first real frame does not pay for compilation and first-call costs."""

@@ -10,7 +10,7 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue  # pyright: ignore[reportMissingImports]
 from geometry_msgs.msg import PoseStamped, Twist, TwistStamped  # pyright: ignore[reportMissingImports]
 from rclpy.node import Node  # pyright: ignore[reportMissingImports]
-from rclpy.qos import QoSProfile, ReliabilityPolicy  # pyright: ignore[reportMissingImports]
+from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data  # pyright: ignore[reportMissingImports]
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image  # pyright: ignore[reportMissingImports]
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension  # pyright: ignore[reportMissingImports]
 
@@ -18,12 +18,15 @@ from visform.camera import ros_intrinsics
 from visform.ros.core import (
     STATE_ARRAY_FIELDS,
     FollowerCore,
+    ImageRate,
     SilPlant,
     camera_from_info,
+    check_qos,
     decode_compressed,
     decode_image,
     diagnostic,
     diagnostic_values,
+    rate_diagnostic,
     state_array,
     warm_up,
     yaw_quat,
@@ -57,12 +60,14 @@ def _state_type():
     return VisformState
 
 
-def _qos(kind: str, depth: int = 10) -> QoSProfile:
-    """The images' QoS: ``reliable`` or ``best_effort`` (the ``image_qos`` parameter)."""
-    if kind not in ("reliable", "best_effort"):
-        raise ValueError(f"image_qos: must be reliable or best_effort, got {kind!r}")
-    rel = ReliabilityPolicy.RELIABLE if kind == "reliable" else ReliabilityPolicy.BEST_EFFORT
-    return QoSProfile(depth=depth, reliability=rel)
+def _qos(parameter: str, kind: str) -> QoSProfile:
+    """A camera subscription's QoS (the ``image_qos`` and ``camera_info_qos`` parameters, :data:`QOS_CHOICES`):
+    ``sensor_data`` is rclpy's ``qos_profile_sensor_data`` (best effort, keep last 5), ``best_effort`` the same,
+    ``reliable`` reliable, keep last 10."""
+    check_qos(parameter, kind)
+    if kind == "reliable":
+        return QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+    return qos_profile_sensor_data
 
 
 class FollowerNode(Node):
@@ -74,7 +79,8 @@ class FollowerNode(Node):
         warm_up(scenario, robot)
         self.core = FollowerCore(scenario, robot)
         self.image_timeout = float(self.declare_parameter("image_timeout", 0.25).value)
-        qos = _qos(str(self.declare_parameter("image_qos", "reliable").value))
+        qos = _qos("image_qos", str(self.declare_parameter("image_qos", "sensor_data").value))
+        info_qos = _qos("camera_info_qos", str(self.declare_parameter("camera_info_qos", "sensor_data").value))
         self.use_camera_info = bool(self.declare_parameter("use_camera_info", True).value)
         self.pub_cmd = self.create_publisher(Twist, "cmd_vel", 10)
         self.pub_cmd_st = self.create_publisher(TwistStamped, "cmd_vel_stamped", 10)
@@ -83,7 +89,10 @@ class FollowerNode(Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_subscription(Image, "camera/image_raw", self.on_image, qos)
         self.create_subscription(CompressedImage, "camera/image_raw/compressed", self.on_compressed, qos)
-        self.create_subscription(CameraInfo, "camera/camera_info", self.on_info, 10)
+        self.create_subscription(CameraInfo, "camera/camera_info", self.on_info, info_qos)
+        self.rate = ImageRate()  # the camera's frame rate from the stamps (a WARN when off the scenario's)
+        self.rate_warned = False
+        self.infos = 0  # camera_info messages received
         self.last_image = None  # monotonic time of the last image
         self.started = time.monotonic()
         self.timed_out = False
@@ -98,6 +107,7 @@ class FollowerNode(Node):
 
     # ---- inputs ----
     def on_info(self, msg) -> None:
+        self.infos += 1
         if not self.use_camera_info:
             return
         cam = camera_from_info(msg.k, msg.width, msg.height, msg.d, msg.distortion_model)
@@ -117,6 +127,7 @@ class FollowerNode(Node):
         t_in = time.perf_counter()
         self.last_image = time.monotonic()
         self.timed_out = False
+        self.rate.add(_stamp_s(header.stamp))
         try:
             rgb = decode()
             v, w, state = self.core.step_image(rgb, _stamp_s(header.stamp))
@@ -174,8 +185,22 @@ class FollowerNode(Node):
         st.values = [KeyValue(key=k, value=v) for k, v in diagnostic_values(self.core, s, self.step_s)]
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()
-        arr.status = [st]
+        arr.status = [st, self.rate_status()]
         return arr
+
+    def rate_status(self):
+        """The camera's status: the measured image rate against the scenario's frame rate (WARN off by > 10 %)."""
+        hz, declared = self.rate.hz(), 1.0 / self.core.frame_period
+        level, msg = rate_diagnostic(hz, declared)
+        if level == "WARN" and not self.rate_warned:
+            self.get_logger().warning(msg)
+        self.rate_warned = level == "WARN"
+        st = DiagnosticStatus(name=f"visform: {self.robot}: camera", hardware_id=self.robot, message=msg)
+        st.level = getattr(DiagnosticStatus, level)
+        st.values = [KeyValue(key="image_rate_hz", value=f"{hz:.3f}"),
+                     KeyValue(key="frame_rate_hz", value=f"{declared:g}"),
+                     KeyValue(key="camera_info_received", value=str(self.infos))]
+        return st
 
     def publish_diagnostics(self) -> None:
         self.pub_diag.publish(self.diagnostics())

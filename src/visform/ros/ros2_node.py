@@ -11,8 +11,11 @@ Follower node ``visform_follower`` in namespace ``/R`` (R: the robot's name; rem
   where that package is built, else std_msgs/Float64MultiArray in the order of
   :data:`visform.ros.core.STATE_ARRAY_FIELDS`), and ``/diagnostics`` (diagnostic_msgs) at 1 Hz;
 * ROS parameters: ``image_timeout`` (s, default 0.25): no image for that long -> zero command,
-  repeated at frame rate, diagnostics ERROR; ``image_qos`` (``reliable`` or ``best_effort``);
-  ``use_camera_info`` (default true).
+  repeated at frame rate, diagnostics ERROR; ``image_qos`` and ``camera_info_qos`` (``sensor_data``, the default:
+  rclpy's qos_profile_sensor_data, best effort, keep last 5; ``best_effort``; ``reliable``);
+  ``use_camera_info`` (default true);
+* ``/diagnostics`` also carries ``visform: R: camera``: the image rate measured from the stamps, WARN when it is
+  more than 10 % off the scenario's ``sim.frame_rate_hz``.
 * On shutdown (SIGINT, SIGTERM) it publishes a zero command before it leaves.
 """
 
