@@ -218,7 +218,7 @@ def sim(scenario: str, out_dir: str, sets: list[str], flags: list[str]) -> int:
 
     cmds = formation_commands(scenario, scn.load(scenario, sets), sets=sets, executable=_node_cmd())
     *followers, (_, sim_cmd) = cmds
-    nodes = [subprocess.Popen([*cmd, "--ros-args", "--log-level", "warn"]) for _, cmd in followers]
+    nodes = [subprocess.Popen([*cmd, "--log-level", "warn"]) for _, cmd in followers]  # cmd ends in --ros-args -p
     try:
         return subprocess.run([*sim_cmd, "--out", out_dir, "--reply-timeout", "60", *flags], timeout=600).returncode
     finally:

@@ -80,28 +80,45 @@ def test_bag_topics_counts_values(run, reader):
     assert json.loads((out / "run" / "metrics.json").read_text())["followers"]["follower"]["fov_violated"] is False
     n_frames = round(DURATION * 50)
     assert n_out == round(DURATION * 100) + 1
-    for topic in ("/tf", "/follower/cmd_vel", "/follower/visform_state"):
+    for topic in ("/tf", "/follower/visform_state"):
         assert len(msgs[topic]) == n_out, topic
-    for topic in ("/follower/camera/image_raw/compressed", "/follower/camera/camera_info"):
+    for topic in ("/follower/camera/image_raw/compressed", "/follower/camera/camera_info", "/follower/cmd_vel"):
         assert len(msgs[topic]) == n_frames, topic
     assert len(msgs["/tf_static"]) == 1
-    # log times are the run's times
-    t = np.array([tn for tn, _ in msgs["/follower/cmd_vel"]]) * 1e-9
-    np.testing.assert_allclose(t, c["t"], atol=1e-9)
-    # cmd_vel = the follower's (v, omega) column
+    # log times are the run's times: samples for /tf, frames for cmd_vel
+    np.testing.assert_allclose(np.array([tn for tn, _ in msgs["/tf"]]) * 1e-9, c["t"], atol=1e-9)
+    t_cmd = np.array([tn for tn, _ in msgs["/follower/cmd_vel"]]) * 1e-9
+    np.testing.assert_allclose(t_cmd, np.arange(n_frames) / 50, atol=1e-9)
+    # cmd_vel at frame k = the follower's (v, omega) column at every sample of (k T, (k + 1) T] (held over the frame)
     v = np.array([m.linear.x for _, m in msgs["/follower/cmd_vel"]])
     w = np.array([m.angular.z for _, m in msgs["/follower/cmd_vel"]])
-    np.testing.assert_allclose(v, c["follower.v"], rtol=1e-9, atol=1e-12)
-    np.testing.assert_allclose(w, c["follower.omega"], rtol=1e-9, atol=1e-12)
-    # /tf: every robot's pose (yaw from the quaternion)
+    for k in range(n_frames):
+        held = (c["t"] > k / 50 + 1e-9) & (c["t"] <= (k + 1) / 50 + 1e-9)
+        assert held.sum() == 2, k
+        np.testing.assert_allclose(c["follower.v"][held], v[k], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(c["follower.omega"][held], w[k], rtol=1e-9, atol=1e-12)
+    assert v[0] == 0 and w[0] == 0 and np.abs(v[1:]).max() > 0.05  # latency 1: nothing over the first frame
+    # REP 105 frames: map -> R/odom (static), R/odom -> R/base_link (/tf), F/base_link -> F/camera (static)
+    static = {x.child_frame_id: x for x in msgs["/tf_static"][0][1].transforms}
+    assert {k: x.header.frame_id for k, x in static.items()} == {
+        "leader/odom": "map", "follower/odom": "map", "follower/camera": "follower/base_link"}
+    cam_tf = static["follower/camera"].transform
+    assert (cam_tf.rotation.x, cam_tf.rotation.y, cam_tf.rotation.z, cam_tf.rotation.w) == (-0.5, 0.5, -0.5, 0.5)
+    # the composition map -> odom -> base_link, as 4x4 matrices from the quaternions, is the csv's pose
     for name in ("leader", "follower"):
-        tr = [next(x for x in m.transforms if x.child_frame_id == name) for _, m in msgs["/tf"]]
-        assert all(x.header.frame_id == "world" for x in tr)
-        np.testing.assert_allclose([x.transform.translation.x for x in tr], c[f"{name}.x"], rtol=1e-9, atol=1e-12)
-        np.testing.assert_allclose([x.transform.translation.y for x in tr], c[f"{name}.y"], rtol=1e-9, atol=1e-12)
-        yaw = [2 * math.atan2(x.transform.rotation.z, x.transform.rotation.w) for x in tr]
-        dth = np.angle(np.exp(1j * (np.array(yaw) - c[f"{name}.theta"])))
+        m_odom = _matrix(static[f"{name}/odom"].transform)
+        tr = [next(x for x in m.transforms if x.child_frame_id == f"{name}/base_link") for _, m in msgs["/tf"]]
+        assert all(x.header.frame_id == f"{name}/odom" for x in tr)
+        world = np.array([m_odom @ _matrix(x.transform) for x in tr])
+        np.testing.assert_allclose(world[:, 0, 3], c[f"{name}.x"], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(world[:, 1, 3], c[f"{name}.y"], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(world[:, 2, 3], 0.0, atol=1e-15)
+        yaw = np.arctan2(world[:, 1, 0], world[:, 0, 0])
+        dth = np.angle(np.exp(1j * (yaw - c[f"{name}.theta"])))
         np.testing.assert_allclose(dth, 0, atol=1e-9)
+    # odometry starts at zero (where the robot started)
+    first = next(x for x in msgs["/tf"][0][1].transforms if x.child_frame_id == "follower/base_link").transform
+    assert abs(first.translation.x) < 1e-12 and abs(first.translation.y) < 1e-12 and abs(first.rotation.z) < 1e-12
     # state: error, funnel, lambda_hat; the funnel ratio recomputed from the csv's columns
     st = [m for _, m in msgs["/follower/visform_state"]]
     assert {m.robot for m in st} == {"follower"} and {m.leader for m in st} == {"leader"}
@@ -121,6 +138,18 @@ def test_bag_topics_counts_values(run, reader):
     ci = msgs["/follower/camera/camera_info"][0][1]
     assert (ci.width, ci.height) == (640, 480)
     np.testing.assert_allclose(np.asarray(ci.k).reshape(3, 3), [[616, 0, 319.5], [0, 616, 239.5], [0, 0, 1]])
+
+
+def _matrix(tf) -> np.ndarray:
+    """The 4x4 homogeneous matrix of a geometry_msgs Transform (the quaternion's rotation matrix written out)."""
+    q, p = tf.rotation, tf.translation
+    x, y, z, w = q.x, q.y, q.z, q.w
+    m = np.eye(4)
+    m[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                 [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                 [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
+    m[:3, 3] = (p.x, p.y, p.z)
+    return m
 
 
 def _projected_pixel(c, r):

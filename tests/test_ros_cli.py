@@ -118,7 +118,9 @@ def test_launch_description_compiles_and_lists_the_formation():
     s = scn.load(ROOT / "scenarios" / "paper_fig5_50hz.toml")
     cmds = formation_commands("f.toml", s)
     assert [n for n, _ in cmds] == ["follower_R2", "follower_R3", "follower_R4", "follower_R5", "sim"]
-    assert cmds[0][1] == ["visform", "ros2", "follower", "f.toml", "--robot", "R2"]
+    assert cmds[0][1] == ["visform", "ros2", "follower", "f.toml", "--robot", "R2", "--ros-args", "-p",
+                          "image_qos:=reliable", "-p", "camera_info_qos:=reliable"]  # the simulator's lock-step
+    assert formation_commands("f.toml", s, sim=False)[0][1] == ["visform", "ros2", "follower", "f.toml", "--robot", "R2"]
     assert [n for n, _ in formation_commands("f.toml", s, sim=False)][-1] == "follower_R5"
 
 
@@ -155,3 +157,63 @@ def test_image_rate_from_stamps_and_its_diagnostic():
     assert check_qos("image_qos", "sensor_data") == "sensor_data"
     with pytest.raises(ValueError, match="camera_info_qos: must be one of sensor_data, best_effort, reliable"):
         check_qos("camera_info_qos", "fast")
+
+
+def test_controller_settings_as_parameters():
+    """[controller] keys set on the node's core: before the first frame any key, giving Follower.from_scenario's
+    controller with that --set, frame for frame; while running only the safe ones, the state kept; invalid values
+    refused with the schema's message naming the key."""
+    from visform import Follower
+    from visform import scenario as scn
+    from visform.ros.core import RUNTIME_SAFE, FollowerCore, controller_parameter_types, controller_settings
+
+    seed = int(np.random.SeedSequence().entropy % 2**32)
+    rng = np.random.default_rng(seed)
+    s = scn.load(SCENARIO)
+    types = controller_parameter_types()
+    assert set(types) == set(controller_settings(s, "follower"))
+    assert (types["k1"], types["gamma"], types["law"], types["max_lost_frames"], types["bandwidth"]) == (
+        tuple, float, str, int, float)
+    star = np.array(s.formation.camera.to_pixel(s.formation.params.s_star[0]))
+    pixels = star + rng.normal(0, 20, (40, 2))
+    # before the first frame: any key (here the law's filter bandwidth and k1)
+    core = FollowerCore(s, "follower")
+    assert core.set_controller({"bandwidth": 6.0, "k1": [0.01, 0.004]})
+    ref = Follower.from_scenario(SCENARIO, "follower", ["controller.bandwidth=6.0", "controller.k1=[0.01, 0.004]"])
+    for k, p in enumerate(pixels[:20]):
+        v, w, _ = core.step_pixel(p, 500.0 + k / 50)
+        assert (v, w) == ref.update(p, capture_time=500.0 + k / 50)[:2], seed
+    # while running: safe keys; the state is kept and the new record is the schema's for those values. The paper's
+    # law here: the sampled law's command does not use k1, k2 or the funnel's floor (its verdict does)
+    paper = ['controller.law="paper"']
+    s = scn.load(SCENARIO, paper)
+    core, plain = FollowerCore(s, "follower"), FollowerCore(s, "follower")
+    for c in (core, plain):
+        assert c.set_controller({"bandwidth": 6.0, "k1": [0.01, 0.004]})
+        for k, p in enumerate(pixels[:20]):
+            c.step_pixel(p, 500.0 + k / 50)
+    before = core.follower.state.copy()
+    assert core.set_controller({"rho_inf_px": 9.0, "decay": 0.3, "k1": (0.01, 0.004), "k2": [0.03, 0.02]})
+    for name in before.dtype.names:  # field by field (a copy's padding bytes are not the state)
+        assert before[name].tobytes() == core.follower.state[name].tobytes(), name
+    want = Follower.from_scenario(SCENARIO, "follower", [*paper, "controller.bandwidth=6.0", "controller.k1=[0.01, 0.004]",
+                                                         "controller.rho_inf_px=9.0", "controller.decay=0.3",
+                                                         "controller.k2=[0.03, 0.02]"]).params
+    for name in want.dtype.names:
+        assert want[name].tobytes() == core.follower.params[name].tobytes(), name
+    diff = 0.0
+    for k, p in enumerate(pixels[20:], start=20):
+        a = core.step_pixel(p, 500.0 + k / 50)
+        b = plain.step_pixel(p, 500.0 + k / 50)
+        assert np.isfinite(a[:2]).all()
+        diff = max(diff, abs(a[0] - b[0]) + abs(a[1] - b[1]))
+    assert diff > 1e-6, seed  # the new funnel acts
+    # refused: an invalid value (the schema's message), an unsafe key while running, an unknown key
+    with pytest.raises(ValueError, match=r"robots\[1\]\.controller\.gamma: Input should be greater than 0"):
+        core.set_controller({"gamma": -1.0})
+    with pytest.raises(ValueError, match=r"controller\.law: cannot change while the node runs"):
+        core.set_controller({"law": "sampled"})
+    with pytest.raises(ValueError, match=r"controller\.gains: not a \[controller\] key"):
+        core.set_controller({"gains": 1.0})
+    assert "law" not in RUNTIME_SAFE and {"rho_inf_px", "decay", "k1", "k2"} <= RUNTIME_SAFE
+    assert controller_settings(core.scenario, "follower")["rho_inf_px"] == 9.0

@@ -4,18 +4,22 @@ PlotJuggler and replay into the follower node.
 Topics (times are the run's, from 0 s; ``R`` is a robot's name):
 
 ======================================  ==============================  ====================================
-``/tf``                                 tf2_msgs/msg/TFMessage          ``world -> R`` for every robot, output rate
-``/tf_static``                          tf2_msgs/msg/TFMessage          ``F -> F/camera`` (optical frame), once
-``/R/cmd_vel``                          geometry_msgs/msg/Twist         each follower's command, output rate
+``/tf``                                 tf2_msgs/msg/TFMessage          ``R/odom -> R/base_link``, output rate
+``/tf_static``                          tf2_msgs/msg/TFMessage          ``map -> R/odom``, ``F/base_link -> F/camera``
+``/R/cmd_vel``                          geometry_msgs/msg/Twist         each follower's command, once per frame
 ``/R/visform_state``                    visform_msgs/msg/VisformState   each follower's state, output rate
 ``/R/camera/image_raw/compressed``      sensor_msgs/msg/CompressedImage  PNG (lossless), frame rate
 ``/R/camera/camera_info``               sensor_msgs/msg/CameraInfo      frame rate, with the images
 ======================================  ==============================  ====================================
 
-``cmd_vel`` and ``visform_state`` are the rows of ``timeseries.csv`` (the command held at that
-sample, the true error and funnel bounds, ``lambda_hat``); images are the follower's camera at
-each frame, rendered again from the recorded poses with the simulator's renderer seed and order,
-so for ``source = "rendered"`` they are the very images the simulated detector saw (for
+The frames are REP 105's, one tree per robot (:func:`visform.ros.core.static_transforms`, :func:`odom_transforms`):
+``map -> R/odom`` at the robot's start pose, ``R/odom -> R/base_link`` its pose from there, ``F/base_link -> F/camera``
+the camera mount (``[camera] mount_offset``, the height the images are rendered from) into the optical frame.
+``cmd_vel`` is one message per frame, as the node publishes it: at frame k's time, the command the robot holds over
+frame k (the node's reply to the image ``latency_frames`` earlier; zero over the first ``latency_frames`` frames).
+``visform_state`` is the rows of ``timeseries.csv`` (the true error and funnel bounds, ``lambda_hat``); images are
+the follower's camera at each frame, rendered again from the recorded poses with the simulator's renderer seed and
+order, so for ``source = "rendered"`` they are the very images the simulated detector saw (for
 ``"mujoco"`` they are visform's renderer's view of the same poses, not MuJoCo's pixels).
 """
 
@@ -33,7 +37,7 @@ import numpy as np
 
 from visform.camera import ros_intrinsics
 from visform.ros import STATE_TYPE, require, state_msg_text
-from visform.ros.core import encode_png, funnel_ratio, yaw_quat
+from visform.ros.core import camera_mount, encode_png, funnel_ratio, odom_transforms, static_transforms
 from visform.sim.identify import StepLog
 
 
@@ -113,8 +117,10 @@ def _transform(ts, t: float, parent: str, child: str, x: float, y: float, z: flo
                                                        w=float(quat[3]))))
 
 
-# base frame (x forward, y left, z up) -> optical frame (z forward, x right, y down), as ROS cameras publish
-OPTICAL_QUAT = (-0.5, 0.5, -0.5, 0.5)
+def _tf_message(ts, t: float, transforms):
+    """tf2_msgs/msg/TFMessage of :class:`visform.ros.core.FrameTransform` s at time ``t``."""
+    return ts.types["tf2_msgs/msg/TFMessage"](transforms=[
+        _transform(ts, t, f.parent, f.child, f.x, f.y, f.z, f.quat) for f in transforms])
 
 
 def write_bag(res, scenario, path: str | Path, *, images: str = "auto", camera_height: float | None = None,
@@ -135,14 +141,11 @@ def write_bag(res, scenario, path: str | Path, *, images: str = "auto", camera_h
     if res.info.get("mode") != "sampled":
         raise ValueError("--bag: a bag records a robot loop: the scenario needs sim.mode = \"sampled\"")
     ts = typestore()
-    T = ts.types
     fm = res.formation
     src = res.info.get("source", "geometric")
-    if camera_height is None:
-        from visform.sim.mujoco_plant import camera_height_for  # as scene_source: the simulator where it renders
-
-        camera_height = scenario.scene().camera_height or camera_height_for(fm, scenario.spec.measurement.ball_radius)
-    height = camera_height
+    ox, oy, height = camera_mount(scenario)
+    if camera_height is not None:
+        height = camera_height
     with_images = images == "png" or (images == "auto" and src in ("rendered", "mujoco"))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -160,12 +163,11 @@ def write_bag(res, scenario, path: str | Path, *, images: str = "auto", camera_h
                                           typestore=ts) for r in followers]
                 c_info = [w.add_connection(f"/{r}/camera/camera_info", "sensor_msgs/msg/CameraInfo", typestore=ts)
                           for r in followers]
-            ox, oy = scenario.spec.camera.mount_offset  # (forward, left); the height the images are rendered from
-            static = T["tf2_msgs/msg/TFMessage"](transforms=[
-                _transform(ts, 0.0, r, f"{r}/camera", ox, oy, height, OPTICAL_QUAT) for r in followers])
+            static = _tf_message(ts, 0.0, static_transforms(fm.names, followers, scenario.poses0, (ox, oy, height)))
             w.write(c_static, 0, ts.serialize_cdr(static, "tf2_msgs/msg/TFMessage"))
             # time order within each topic is what readers need; samples first, then the frames
-            _write_samples(w, ts, res, c_tf, c_cmd, c_state, leaders)
+            _write_samples(w, ts, res, scenario.poses0, c_tf, c_state, leaders)
+            _write_commands(w, ts, res, c_cmd)
             if with_images:
                 _write_images(w, ts, res, scenario, c_img, c_info, progress)
         _swap_in_bag(tmp, path)
@@ -174,8 +176,32 @@ def write_bag(res, scenario, path: str | Path, *, images: str = "auto", camera_h
     return path
 
 
-def _write_samples(w, ts, res, c_tf, c_cmd, c_state, leaders: list[str]) -> None:
-    """Every output sample: /tf of every robot, each follower's cmd_vel and visform_state."""
+def _held_samples(t_out: np.ndarray, n_frames: int, T: float) -> np.ndarray:
+    """The first output sample inside each frame k's interval (k T, (k + 1) T], where frame k's command is held;
+    ValueError when a frame has none."""
+    k = np.arange(n_frames) * T
+    idx = np.minimum(np.searchsorted(t_out, k + 1e-9, side="right"), len(t_out) - 1)
+    if not np.all((t_out[idx] > k + 1e-9) & (t_out[idx] <= k + T + 1e-9)):
+        raise ValueError("sim.output_rate_hz: bag commands need an output sample in every frame (an output rate "
+                         "at least frame_rate_hz)")
+    return idx
+
+
+def _write_commands(w, ts, res, c_cmd) -> None:
+    """Each follower's cmd_vel once per frame, at the frame's time: the command held over that frame."""
+    T = ts.types
+    fr = float(res.info["frame_rate_hz"])
+    idx = _held_samples(res.t, int(res.info["frames"]), 1.0 / fr)
+    for k, r_ in enumerate(idx):
+        for j, i in enumerate(res.formation.followers):
+            v, om = float(res.v[r_, i]), float(res.omega[r_, i])
+            tw = T["geometry_msgs/msg/Twist"](linear=T["geometry_msgs/msg/Vector3"](x=v, y=0.0, z=0.0),
+                                              angular=T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=om))
+            w.write(c_cmd[j], _ns(k / fr), ts.serialize_cdr(tw, "geometry_msgs/msg/Twist"))
+
+
+def _write_samples(w, ts, res, poses0, c_tf, c_state, leaders: list[str]) -> None:
+    """Every output sample: /tf of every robot (``R/odom -> R/base_link``), each follower's visform_state."""
     T = ts.types
     fm = res.formation
     cam = fm.camera
@@ -185,16 +211,10 @@ def _write_samples(w, ts, res, c_tf, c_cmd, c_state, leaders: list[str]) -> None
     z = getattr(res, "z", None)
     for r_, t in enumerate(res.t):
         t = float(t)
-        tf = T["tf2_msgs/msg/TFMessage"](transforms=[
-            _transform(ts, t, "world", name, res.poses[r_, i, 0], res.poses[r_, i, 1], 0.0,
-                       yaw_quat(res.poses[r_, i, 2]))
-            for i, name in enumerate(fm.names)])
+        tf = _tf_message(ts, t, odom_transforms(fm.names, res.poses[r_], poses0))
         w.write(c_tf, _ns(t), ts.serialize_cdr(tf, "tf2_msgs/msg/TFMessage"))
         for j, i in enumerate(fm.followers):
             v, om = float(res.v[r_, i]), float(res.omega[r_, i])
-            tw = T["geometry_msgs/msg/Twist"](linear=T["geometry_msgs/msg/Vector3"](x=v, y=0.0, z=0.0),
-                                              angular=T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=om))
-            w.write(c_cmd[j], _ns(t), ts.serialize_cdr(tw, "geometry_msgs/msg/Twist"))
             e = res.e[r_, j]
             lo, hi = res.lower[r_, j], res.upper[r_, j]
             ratio = funnel_ratio(e, lo, hi)

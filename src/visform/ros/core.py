@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, cast
+from typing import TYPE_CHECKING, NamedTuple, cast
 
 import numpy as np
 
@@ -22,7 +22,7 @@ from visform.control import follower as robot_api
 from visform.control.follower import Follower
 from visform.control.loop import LAWS
 from visform.scenario import Scenario
-from visform.scenario.schema import CALIBRATED_KEYS
+from visform.scenario.schema import CALIBRATED_KEYS, ControllerConfig
 
 if TYPE_CHECKING:
     from visform.vision.measure import LeaderTracker, SceneMeasurement
@@ -36,6 +36,56 @@ STATE_ARRAY_FIELDS = ("valid", "lost_frames", "clamped", "saturated", "pixel_m",
 def yaw_quat(theta: float) -> tuple[float, float, float, float]:
     """The quaternion (x, y, z, w) of a rotation by theta about z."""
     return (0.0, 0.0, math.sin(theta / 2), math.cos(theta / 2))
+
+
+# REP 105 frames, one tree per robot under the fixed frame: ``map -> R/odom`` (where R started: its odometry's
+# origin), ``R/odom -> R/base_link`` (the robot's pose from its start), ``R/base_link -> R/camera`` (the optical frame)
+MAP_FRAME = "map"
+# base frame (x forward, y left, z up) -> optical frame (z forward, x right, y down), as ROS cameras publish
+OPTICAL_QUAT = (-0.5, 0.5, -0.5, 0.5)
+
+
+class FrameTransform(NamedTuple):
+    """One tf transform: ``child``'s pose in ``parent`` (translation in m, rotation as a quaternion x, y, z, w)."""
+
+    parent: str
+    child: str
+    x: float
+    y: float
+    z: float
+    quat: tuple[float, float, float, float]
+
+
+def odom_transforms(names, poses, poses0) -> list[FrameTransform]:
+    """``R/odom -> R/base_link`` for every robot: its pose (x, y, theta) in the frame where it started (``poses0``),
+    the odometry a real base would report (exact here: a simulator's odometry does not drift)."""
+    out = []
+    for name, (x, y, th), (x0, y0, th0) in zip(names, np.asarray(poses, float), np.asarray(poses0, float)):
+        c, s = math.cos(th0), math.sin(th0)
+        dx, dy = x - x0, y - y0
+        out.append(FrameTransform(f"{name}/odom", f"{name}/base_link", c * dx + s * dy, -s * dx + c * dy, 0.0,
+                                  yaw_quat(th - th0)))
+    return out
+
+
+def camera_mount(scenario: Scenario) -> tuple[float, float, float]:
+    """Each follower's camera on its base: ``[camera] mount_offset`` (forward, left) and the height the images are
+    rendered from (the scene's camera height, else MuJoCo's for the ball's height: the simulator's)."""
+    from visform.sim.mujoco_plant import camera_height_for  # as scene_source: the simulator where it renders
+
+    fm = scenario.formation
+    h = scenario.scene().camera_height or camera_height_for(fm, scenario.spec.measurement.ball_radius)
+    ox, oy = scenario.spec.camera.mount_offset
+    return float(ox), float(oy), float(h)
+
+
+def static_transforms(names, followers, poses0, mount: tuple[float, float, float]) -> list[FrameTransform]:
+    """``map -> R/odom`` for every robot (its start pose) and ``F/base_link -> F/camera`` for every follower F (the
+    camera mount: forward, left, height, in m; the optical frame's rotation)."""
+    out = [FrameTransform(MAP_FRAME, f"{n}/odom", float(x0), float(y0), 0.0, yaw_quat(float(th0)))
+           for n, (x0, y0, th0) in zip(names, np.asarray(poses0, float))]
+    ox, oy, h = mount
+    return out + [FrameTransform(f"{f}/base_link", f"{f}/camera", ox, oy, h, OPTICAL_QUAT) for f in followers]
 
 
 def camera_matrices(camera: Camera) -> tuple[list[float], list[float]]:
@@ -97,6 +147,69 @@ def with_camera(scenario: Scenario, camera: Camera) -> Scenario:
     return from_dict(d)
 
 
+# The follower's [controller] settings as ROS parameters ``controller.<key>`` (docs/ros.md, "Parameters"): each key
+# of visform.scenario.schema.ControllerConfig, typed from its annotation, validated by the scenario's schema. Safe to
+# change while the node runs: what changes neither the state's layout nor the law's structure (gains, adaptation,
+# the funnel's floor and decay, the lost-ball count, the baselines' gains), taken at the next frame with the state
+# kept. The others (the law, transformation, funnel shape, height bounds, the sampled law's filter design, the
+# lost-ball policy) only before the first frame: the running controller is not restarted.
+CONTROLLER_PARAMETER_PREFIX = "controller."
+RUNTIME_SAFE = frozenset({"k1", "k2", "gamma", "rho_inf_px", "decay", "max_lost_frames", "ibvs_gain", "cbf_alpha",
+                          "sd_threshold", "drift_bound_px_s"})
+
+
+def _plain_type(annotation) -> type:
+    """The value type behind a pydantic annotation (Annotated, Optional, Literal unwrapped): float, int, bool, str
+    or tuple (a pair)."""
+    import typing
+
+    origin, args = typing.get_origin(annotation), typing.get_args(annotation)
+    if origin is typing.Annotated:
+        return _plain_type(args[0])
+    if origin is typing.Literal:
+        return type(args[0])
+    if origin in (tuple, list):
+        return tuple
+    if args:  # a Union: its first non-None member
+        return _plain_type(next(a for a in args if a is not type(None)))
+    return annotation
+
+
+def controller_parameter_types() -> dict[str, type]:
+    """Each [controller] key's ROS parameter type (float: double, int: integer, bool, str: string, tuple:
+    double array), from ControllerConfig's annotations."""
+    return {k: _plain_type(f.annotation) for k, f in ControllerConfig.model_fields.items()}
+
+
+def controller_settings(scenario: Scenario, robot: str) -> dict:
+    """Robot ``robot``'s [controller] settings: the scenario's [controller], its ``robots.controller`` keys over
+    them (None: not set, as the schema's optional keys)."""
+    i = scenario.formation.names.index(robot)
+    over = scenario.spec.robots[i].controller
+    out = scenario.spec.controller.model_dump()
+    out.update({k: v for k, v in (over.model_dump() if over is not None else {}).items() if v is not None})
+    return out
+
+
+def _known(changes: dict) -> None:
+    unknown = sorted(set(changes) - set(ControllerConfig.model_fields))
+    if unknown:
+        raise ValueError(f"{CONTROLLER_PARAMETER_PREFIX}{unknown[0]}: not a [controller] key")
+
+
+def with_controller(scenario: Scenario, robot: str, changes: dict) -> Scenario:
+    """The scenario with ``changes`` (controller keys) in robot ``robot``'s ``[robots.controller]``, validated again
+    by the scenario's schema (ScenarioError naming the key: ``robots[1].controller.k1: ...``)."""
+    from visform.scenario import from_dict
+
+    _known(changes)
+    d = scenario.spec.model_dump(mode="json", exclude_none=True)
+    i = scenario.formation.names.index(robot)
+    d["robots"][i]["controller"] = {**d["robots"][i].get("controller", {}),
+                                    **{k: list(v) if isinstance(v, tuple) else v for k, v in changes.items()}}
+    return from_dict(d)
+
+
 @dataclass
 class FollowerCore:
     """One follower's node logic: image (or pixel) and stamp in, ``(v, omega, state)`` out."""
@@ -152,6 +265,34 @@ class FollowerCore:
         self._build()
         return True
 
+    def set_controller(self, changes: dict) -> bool:
+        """Change [controller] settings (``{key: value}``) of this robot: validated by the scenario's schema
+        (ValueError with its message); before the first frame, any key (the controller is rebuilt); after it,
+        only :data:`RUNTIME_SAFE` keys, taken from the next frame with the state kept. Returns True when
+        something changed."""
+        _known(changes)
+        now = controller_settings(self.scenario, self.robot)
+        changes = {k: v for k, v in changes.items() if _plain(v) != _plain(now.get(k))}
+        if not changes:
+            return False
+        locked = sorted(k for k in changes if k not in RUNTIME_SAFE)
+        if self.frames > 0 and locked:
+            safe = ", ".join(sorted(RUNTIME_SAFE))
+            raise ValueError(f"{CONTROLLER_PARAMETER_PREFIX}{locked[0]}: cannot change while the node runs (it "
+                             f"changes the controller's state or law; safe at run time: {safe}); set it in the "
+                             "scenario or at start (--ros-args -p)")
+        scenario = with_controller(self.scenario, self.robot, changes)
+        if self.frames == 0:
+            self.scenario = scenario
+            self._build()
+            return True
+        new = Follower.of_record(scenario, self.robot, "--robot")
+        if new.state.dtype != self.follower.state.dtype:  # pragma: no cover - RUNTIME_SAFE keeps the layout
+            raise ValueError("controller: the change would change the controller's state layout")
+        self.follower.params = new.params  # checked first (Follower.__setattr__); the state kept
+        self.scenario = scenario
+        return True
+
     def step_image(self, rgb: np.ndarray, stamp: float) -> tuple[float, float, dict]:
         """One camera frame (H, W, 3) uint8 RGB captured at ``stamp`` (s)."""
         if rgb.shape[:2] != (self.camera.height, self.camera.width):
@@ -182,6 +323,13 @@ class FollowerCore:
             feature=s_hat.tolist(), error=e.tolist(), error_px=(e * f).tolist(), lower=lo.tolist(), upper=hi.tolist(),
             funnel_ratio=funnel_ratio(e, lo, hi), lambda_hat=float(info.lam_hat), v=float(v), omega=float(w),
         )
+
+
+def _plain(v):
+    """A setting comparable across ROS and pydantic (arrays and tuples as lists of floats)."""
+    if isinstance(v, (tuple, list, np.ndarray)):
+        return [float(x) for x in v]
+    return v
 
 
 def diagnostic(state: dict | None, timed_out: bool, error: str | None, image_timeout: float) -> tuple[str, str]:
@@ -419,7 +567,10 @@ def formation_commands(scenario_path: str, scenario: Scenario, *, sim: bool = Tr
     and, with ``sim``, the simulator node (last). ``launch/formation.launch.py`` starts these."""
     exe = list(executable or ["visform"])
     set_args = [x for s in sets or [] for x in ("--set", s)]
-    out = [(f"follower_{r}", [*exe, "ros2", "follower", scenario_path, "--robot", r, *set_args])
+    # with the simulator: reliable images (its lock-step waits for every frame's reply; a best-effort subscription
+    # loses large images over UDP, docs/ros.md "QoS"); on robots the followers keep their sensor-data default
+    qos = ["--ros-args", "-p", "image_qos:=reliable", "-p", "camera_info_qos:=reliable"] if sim else []
+    out = [(f"follower_{r}", [*exe, "ros2", "follower", scenario_path, "--robot", r, *set_args, *qos])
            for r in scenario.formation.follower_names]
     if sim:
         out.append(("sim", [*exe, "ros2", "sim", scenario_path, *set_args]))

@@ -9,25 +9,40 @@ from collections import deque
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue  # pyright: ignore[reportMissingImports]
 from geometry_msgs.msg import PoseStamped, Twist, TwistStamped  # pyright: ignore[reportMissingImports]
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult  # pyright: ignore[reportMissingImports]
 from rclpy.node import Node  # pyright: ignore[reportMissingImports]
-from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data  # pyright: ignore[reportMissingImports]
+from rclpy.parameter import Parameter  # pyright: ignore[reportMissingImports]
+from rclpy.qos import (  # pyright: ignore[reportMissingImports]
+    DurabilityPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+    qos_profile_sensor_data,
+)
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image  # pyright: ignore[reportMissingImports]
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension  # pyright: ignore[reportMissingImports]
 
 from visform.camera import ros_intrinsics
 from visform.ros.core import (
+    CONTROLLER_PARAMETER_PREFIX,
+    MAP_FRAME,
+    RUNTIME_SAFE,
     STATE_ARRAY_FIELDS,
     FollowerCore,
     ImageRate,
     SilPlant,
     camera_from_info,
+    camera_mount,
     check_qos,
+    controller_parameter_types,
+    controller_settings,
     decode_compressed,
     decode_image,
     diagnostic,
     diagnostic_values,
+    odom_transforms,
     rate_diagnostic,
     state_array,
+    static_transforms,
     warm_up,
     yaw_quat,
 )
@@ -70,6 +85,20 @@ def _qos(parameter: str, kind: str) -> QoSProfile:
     return qos_profile_sensor_data
 
 
+_ROS_TYPE = {float: Parameter.Type.DOUBLE, int: Parameter.Type.INTEGER, bool: Parameter.Type.BOOL,
+             str: Parameter.Type.STRING, tuple: Parameter.Type.DOUBLE_ARRAY}
+
+
+def _to_ros(value, typ: type):
+    """A [controller] value as its ROS parameter's value (pairs as lists of doubles)."""
+    return [float(x) for x in value] if typ is tuple else typ(value)
+
+
+def _from_ros(p):
+    """A ROS parameter's value as the schema takes it (a double array as a list of floats)."""
+    return [float(x) for x in p.value] if p.type_ == Parameter.Type.DOUBLE_ARRAY else p.value
+
+
 class FollowerNode(Node):
     """The follower node (docs/ros.md): camera images in, cmd_vel, visform_state and diagnostics out."""
 
@@ -79,8 +108,11 @@ class FollowerNode(Node):
         warm_up(scenario, robot)
         self.core = FollowerCore(scenario, robot)
         self.image_timeout = float(self.declare_parameter("image_timeout", 0.25).value)
-        qos = _qos("image_qos", str(self.declare_parameter("image_qos", "sensor_data").value))
-        info_qos = _qos("camera_info_qos", str(self.declare_parameter("camera_info_qos", "sensor_data").value))
+        fixed = ParameterDescriptor(read_only=True, description="the subscription's QoS: sensor_data, best_effort "
+                                    "or reliable (at start only)")
+        qos = _qos("image_qos", str(self.declare_parameter("image_qos", "sensor_data", fixed).value))
+        info_qos = _qos("camera_info_qos", str(self.declare_parameter("camera_info_qos", "sensor_data", fixed).value))
+        self.declare_controller_parameters()
         self.use_camera_info = bool(self.declare_parameter("use_camera_info", True).value)
         self.pub_cmd = self.create_publisher(Twist, "cmd_vel", 10)
         self.pub_cmd_st = self.create_publisher(TwistStamped, "cmd_vel_stamped", 10)
@@ -104,6 +136,41 @@ class FollowerNode(Node):
         self.get_logger().info(
             f"visform follower {robot} (leader {self.core.leader}, law {self.core.law}, "
             f"{1 / self.core.frame_period:g} Hz, latency {self.core.latency} frame(s)) on {self.get_namespace()}")
+
+    # ---- parameters ----
+    def declare_controller_parameters(self) -> None:
+        """``controller.<key>`` for every [controller] key, the robot's value (unset where the scenario leaves it
+        to its default); values given at start (``--ros-args -p``) go through the schema before the first frame,
+        later ones through :meth:`on_set_parameters`."""
+        types, now = controller_parameter_types(), controller_settings(self.core.scenario, self.robot)
+        given = {}
+        for key, typ in types.items():
+            safe = "changeable while running" if key in RUNTIME_SAFE else "at start only"
+            desc = ParameterDescriptor(description=f"[controller] {key} (visform scenario schema; {safe})")
+            value = now[key]
+            p = self.declare_parameter(CONTROLLER_PARAMETER_PREFIX + key,
+                                       _ROS_TYPE[typ] if value is None else _to_ros(value, typ), desc)
+            if p.type_ != Parameter.Type.NOT_SET:
+                given[key] = _from_ros(p)
+        # set_controller takes only what differs from the scenario; a ValueError (the schema's message) stops the node
+        changed = {k: v for k, v in given.items() if v != (list(now[k]) if isinstance(now[k], tuple) else now[k])}
+        if self.core.set_controller(changed):
+            self.get_logger().info(f"controller settings from parameters: {changed}")
+        self.add_on_set_parameters_callback(self.on_set_parameters)
+
+    def on_set_parameters(self, params):
+        """Controller settings changed at run time: validated by the scenario's schema, refused with its message,
+        and only the :data:`RUNTIME_SAFE` keys once the first frame is in."""
+        changes = {p.name[len(CONTROLLER_PARAMETER_PREFIX):]: _from_ros(p) for p in params
+                   if p.name.startswith(CONTROLLER_PARAMETER_PREFIX)}
+        if not changes:
+            return SetParametersResult(successful=True)
+        try:
+            if self.core.set_controller(changes):
+                self.get_logger().info(f"controller settings changed: {changes}")
+        except ValueError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        return SetParametersResult(successful=True)
 
     # ---- inputs ----
     def on_info(self, msg) -> None:
@@ -223,8 +290,14 @@ class SimNode(Node):
         self.reply_timeout = reply_timeout
         self.pub_img = [self.create_publisher(Image, f"/{r}/camera/image_raw", 10) for r in followers]
         self.pub_info = [self.create_publisher(CameraInfo, f"/{r}/camera/camera_info", 10) for r in followers]
-        if TFMessage is not None:
+        self.poses0 = scenario.poses0
+        if TFMessage is not None:  # REP 105 frames (docs/ros.md, "Frames"), the bags' tree
             self.pub_tf = self.create_publisher(TFMessage, "/tf", 10)
+            latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                                 reliability=ReliabilityPolicy.RELIABLE)
+            self.pub_tf_static = self.create_publisher(TFMessage, "/tf_static", latched)
+            self.pub_tf_static.publish(self.tf_message(
+                0.0, static_transforms(fm.names, followers, self.poses0, camera_mount(scenario))))
         else:
             self.get_logger().warning("tf2_msgs is not installed: robot poses go to /R/pose (PoseStamped), not /tf")
             self.pub_pose = [self.create_publisher(PoseStamped, f"/{r}/pose", 10) for r in fm.names]
@@ -268,23 +341,28 @@ class SimNode(Node):
         self.publish_poses(t)
         self.sent = self.plant.k
 
+    @staticmethod
+    def tf_message(t: float, transforms):
+        """A TFMessage of :class:`visform.ros.core.FrameTransform` s stamped ``t``."""
+        out = TFMessage()  # pyright: ignore[reportOptionalCall]
+        for f in transforms:
+            tr = TransformStamped()
+            _to_stamp(tr.header.stamp, t)
+            tr.header.frame_id, tr.child_frame_id = f.parent, f.child
+            tr.transform.translation.x, tr.transform.translation.y, tr.transform.translation.z = f.x, f.y, f.z
+            q = tr.transform.rotation
+            q.x, q.y, q.z, q.w = (float(c) for c in f.quat)
+            out.transforms.append(tr)
+        return out
+
     def publish_poses(self, t: float) -> None:
-        if TFMessage is not None:
-            out = TFMessage()
-            for i, r in enumerate(self.names):
-                tr = TransformStamped()
-                _to_stamp(tr.header.stamp, t)
-                tr.header.frame_id, tr.child_frame_id = "world", r
-                x, y, th = self.plant.poses[0, i]
-                tr.transform.translation.x, tr.transform.translation.y = float(x), float(y)
-                _, _, tr.transform.rotation.z, tr.transform.rotation.w = yaw_quat(th)
-                out.transforms.append(tr)
-            self.pub_tf.publish(out)
+        if TFMessage is not None:  # R/odom -> R/base_link per robot (map -> R/odom is on /tf_static)
+            self.pub_tf.publish(self.tf_message(t, odom_transforms(self.names, self.plant.poses[0], self.poses0)))
             return
-        for i in range(len(self.names)):
+        for i in range(len(self.names)):  # no tf2_msgs (the pip wheels): each robot's pose in the map frame
             p = PoseStamped()
             _to_stamp(p.header.stamp, t)
-            p.header.frame_id = "world"
+            p.header.frame_id = MAP_FRAME
             x, y, th = self.plant.poses[0, i]
             p.pose.position.x, p.pose.position.y = float(x), float(y)
             _, _, p.pose.orientation.z, p.pose.orientation.w = yaw_quat(th)
