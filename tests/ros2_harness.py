@@ -198,7 +198,7 @@ def rate(frames_path: str, out_path: str, scenario: str, robot: str, rate_hz: fl
         while time.monotonic() - w0 < 1.0:
             rclpy.spin_once(n, timeout_sec=0.02)
         result = {"ok": True, "sent": len(frames), "replies": replies, "diags": diags,
-                  "publish_s": len(frames) * dt}
+                  "publish_s": len(frames) * dt, "parameters": _set_parameters(n, f"/{robot}/visform_follower")}
     finally:
         node_proc.send_signal(signal.SIGTERM)
         try:
@@ -209,6 +209,36 @@ def rate(frames_path: str, out_path: str, scenario: str, robot: str, rate_hz: fl
         rclpy.try_shutdown()
         with open(out_path, "w") as f:
             json.dump(result, f)
+
+
+def _set_parameters(n, node_name: str) -> dict:
+    """Set controller parameters of the running node one at a time (rclpy's parameter client): each result's
+    (successful, reason), then the values read back."""
+    import rclpy
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+
+    client = AsyncParameterClient(n, node_name)
+    assert client.wait_for_services(timeout_sec=10.0), "no parameter services"
+
+    def wait(fut):
+        w0 = time.monotonic()
+        while not fut.done():
+            rclpy.spin_once(n, timeout_sec=0.02)
+            assert time.monotonic() - w0 < 10, "no parameter reply"
+        return fut.result()
+    out = {}
+    for name, value in [("controller.rho_inf_px", 9.0), ("controller.k1", [0.01, 0.004]), ("controller.gamma", -1.0),
+                        ("controller.law", "paper"), ("image_qos", "reliable")]:
+        r = wait(client.set_parameters([Parameter(name, value=value)])).results[0]
+        out[name] = (bool(r.successful), r.reason)
+    got = wait(client.get_parameters(["controller.rho_inf_px", "controller.k1", "controller.gamma",
+                                      "controller.law"])).values
+    out["values"] = [[v.double_value, list(v.double_array_value), v.double_value, v.string_value][i]
+                     for i, v in enumerate(got)]
+    names = wait(client.list_parameters(prefixes=["controller"], depth=0)).result.names
+    out["declared"] = sorted(names)
+    return out
 
 
 def sim(scenario: str, out_dir: str, sets: list[str], flags: list[str]) -> int:

@@ -152,6 +152,19 @@ def test_best_effort_camera_and_image_rate(tmp_path, camera_hz):
     assert judged, cam
     hz = float(judged[-1][4]["image_rate_hz"])
     assert abs(hz - camera_hz) < 0.02 * camera_hz  # from the stamps: exact but for their nanoseconds
+    # controller parameters set while the node runs: safe keys taken, invalid values and unsafe keys refused with
+    # the schema's message; read-only QoS refused; the values read back; every [controller] key declared
+    prm = res["parameters"]
+    assert prm["controller.rho_inf_px"] == [True, ""] and prm["controller.k1"] == [True, ""]
+    assert not prm["controller.gamma"][0] and "controller.gamma: Input should be greater than 0" in prm[
+        "controller.gamma"][1]
+    assert not prm["controller.law"][0] and "controller.law: cannot change while the node runs" in prm[
+        "controller.law"][1]
+    assert not prm["image_qos"][0]
+    assert prm["values"] == [9.0, [0.01, 0.004], 0.5, "sampled"]
+    from visform.scenario.schema import ControllerConfig
+
+    assert prm["declared"] == sorted(f"controller.{k}" for k in ControllerConfig.model_fields)  # every key
     if camera_hz == 15.0:
         assert all(d[2] == 1 for d in judged)  # WARN
         assert "15.0 Hz" in judged[-1][3] and "30 Hz" in judged[-1][3]
