@@ -217,3 +217,42 @@ def test_controller_settings_as_parameters():
         core.set_controller({"gains": 1.0})
     assert "law" not in RUNTIME_SAFE and {"rho_inf_px", "decay", "k1", "k2"} <= RUNTIME_SAFE
     assert controller_settings(core.scenario, "follower")["rho_inf_px"] == 9.0
+
+
+def test_ament_package_for_ros2_run(tmp_path):
+    """src/visform/ros/ros2_pkg is an ament_python package (format 3) named visform with the runtime dependencies,
+    its setup.py's metadata (setuptools egg_info, as colcon runs it) gives the executables follower and sim in
+    lib/visform, and they are visform's ros2 commands (their help, which needs no rclpy)."""
+    import configparser
+    import shutil
+    import xml.etree.ElementTree as ET
+
+    pkg = ROOT / "src" / "visform" / "ros" / "ros2_pkg"
+    root = ET.parse(pkg / "package.xml").getroot()
+    assert root.tag == "package" and root.get("format") == "3"
+    assert root.findtext("name") == "visform"
+    assert root.findtext("export/build_type") == "ament_python"
+    assert {"rclpy", "sensor_msgs", "geometry_msgs", "std_msgs", "diagnostic_msgs"} <= {
+        e.text for e in root.findall("exec_depend")}
+    assert (pkg / "resource" / "visform").exists()
+    cfg = configparser.ConfigParser()
+    cfg.read(pkg / "setup.cfg")
+    assert cfg["install"]["install_scripts"] == "$base/lib/visform"  # where `ros2 run visform X` looks
+    assert cfg["develop"]["script_dir"] == "$base/lib/visform"
+    work = tmp_path / "ros" / "ros2_pkg"
+    shutil.copytree(pkg, work)
+    shutil.copytree(pkg.parent / "launch", tmp_path / "ros" / "launch")
+    r = subprocess.run([sys.executable, "setup.py", "-q", "egg_info", "--egg-base", str(tmp_path)], cwd=work,
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    entry = configparser.ConfigParser()
+    entry.read(tmp_path / "visform.egg-info" / "entry_points.txt")
+    scripts = dict(entry["console_scripts"])
+    assert scripts == {"follower": "visform.ros.cli:ros2_run_follower", "sim": "visform.ros.cli:ros2_run_sim"}
+    for name, target in scripts.items():
+        mod, fn = target.split(":")
+        code = f"import sys; sys.argv = ['{name}', '--help']; from {mod} import {fn}; {fn}()"
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+        assert r.returncode == 0, r.stderr
+        assert f"ros2 run visform {name}" in r.stdout
+        assert ("--robot" in r.stdout) == (name == "follower")

@@ -137,3 +137,18 @@ def write_bag_cli(res, s, path: Path, console: Console, images: str = "auto") ->
     except (ImportError, ValueError) as exc:
         console.print(f"[red]error[/red]: {escape(str(exc))}", soft_wrap=True, highlight=False)
         raise typer.Exit(2) from None
+
+
+def ros2_run_follower() -> None:
+    """``ros2 run visform follower SCENARIO --robot R [--ros-args ...]``: ``visform ros2 follower`` (the ament
+    package's executable, src/visform/ros/ros2_pkg)."""
+    import sys
+
+    ros2_app(["follower", *sys.argv[1:]], prog_name="ros2 run visform follower")
+
+
+def ros2_run_sim() -> None:
+    """``ros2 run visform sim SCENARIO [--ros-args ...]``: ``visform ros2 sim``."""
+    import sys
+
+    ros2_app(["sim", *sys.argv[1:]], prog_name="ros2 run visform sim")
