@@ -14,6 +14,8 @@ Follower node ``visform_follower`` in namespace ``/R`` (R: the robot's name; rem
   repeated at frame rate, diagnostics ERROR; ``image_qos`` and ``camera_info_qos`` (``sensor_data``, the default:
   rclpy's qos_profile_sensor_data, best effort, keep last 5; ``best_effort``; ``reliable``);
   ``use_camera_info`` (default true);
+* ``controller.<key>`` for every [controller] key of the scenario schema (typed from it, validated by it at start
+  and at run time; :data:`visform.ros.core.RUNTIME_SAFE` keys changeable while running; docs/ros.md);
 * ``/diagnostics`` also carries ``visform: R: camera``: the image rate measured from the stamps, WARN when it is
   more than 10 % off the scenario's ``sim.frame_rate_hz``.
 * On shutdown (SIGINT, SIGTERM) it publishes a zero command before it leaves.
