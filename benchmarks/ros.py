@@ -102,7 +102,7 @@ def _publisher(frames_path: str, out_path: str, rate_hz: float, fifo: bool = Fal
     rt = ["chrt", "-f", "10"] if fifo else []
     what = ([__file__, "--echo"] if echo else
             ["-m", "visform.cli", "ros2", "follower", str(SCENARIO), "--robot", "follower",
-             "--ros-args", "--log-level", "warn"])
+             "--ros-args", "-p", "image_qos:=reliable", "--log-level", "warn"])  # reliable: the numbers before
     node = subprocess.Popen([*rt, "taskset", "-c", "0", sys.executable, *what],
                             env={**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"})
     rclpy.init()
