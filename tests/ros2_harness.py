@@ -229,7 +229,8 @@ def _set_parameters(n, node_name: str) -> dict:
         return fut.result()
     out = {}
     for name, value in [("controller.rho_inf_px", 9.0), ("controller.k1", [0.01, 0.004]), ("controller.gamma", -1.0),
-                        ("controller.law", "paper"), ("image_qos", "reliable")]:
+                        ("controller.law", "paper"), ("image_qos", "reliable"),
+                        ("image_timeout", 1.0)]:
         r = wait(client.set_parameters([Parameter(name, value=value)])).results[0]
         out[name] = (bool(r.successful), r.reason)
     got = wait(client.get_parameters(["controller.rho_inf_px", "controller.k1", "controller.gamma",

@@ -160,7 +160,7 @@ def test_best_effort_camera_and_image_rate(tmp_path, camera_hz):
         "controller.gamma"][1]
     assert not prm["controller.law"][0] and "controller.law: cannot change while the node runs" in prm[
         "controller.law"][1]
-    assert not prm["image_qos"][0]
+    assert not prm["image_qos"][0] and not prm["image_timeout"][0]  # read at start only: read-only
     assert prm["values"] == [9.0, [0.01, 0.004], 0.5, "sampled"]
     from visform.scenario.schema import ControllerConfig
 

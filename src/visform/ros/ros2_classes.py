@@ -107,13 +107,14 @@ class FollowerNode(Node):
         self.robot = robot
         warm_up(scenario, robot)
         self.core = FollowerCore(scenario, robot)
-        self.image_timeout = float(self.declare_parameter("image_timeout", 0.25).value)
+        at_start = ParameterDescriptor(read_only=True, description="read at start only")
+        self.image_timeout = float(self.declare_parameter("image_timeout", 0.25, at_start).value)
         fixed = ParameterDescriptor(read_only=True, description="the subscription's QoS: sensor_data, best_effort "
                                     "or reliable (at start only)")
         qos = _qos("image_qos", str(self.declare_parameter("image_qos", "sensor_data", fixed).value))
         info_qos = _qos("camera_info_qos", str(self.declare_parameter("camera_info_qos", "sensor_data", fixed).value))
         self.declare_controller_parameters()
-        self.use_camera_info = bool(self.declare_parameter("use_camera_info", True).value)
+        self.use_camera_info = bool(self.declare_parameter("use_camera_info", True, at_start).value)
         self.pub_cmd = self.create_publisher(Twist, "cmd_vel", 10)
         self.pub_cmd_st = self.create_publisher(TwistStamped, "cmd_vel_stamped", 10)
         self.state_type = _state_type()
