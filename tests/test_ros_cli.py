@@ -211,6 +211,12 @@ def test_controller_settings_as_parameters():
     # refused: an invalid value (the schema's message), an unsafe key while running, an unknown key
     with pytest.raises(ValueError, match=r"robots\[1\]\.controller\.gamma: Input should be greater than 0"):
         core.set_controller({"gamma": -1.0})
+    # a funnel that the present error would be outside at the next frame: refused, nothing changed
+    params = core.follower.params.copy()
+    with pytest.raises(ValueError, match=r"controller\.decay: the present error would be outside the new funnel"):
+        core.set_controller({"rho_inf_px": 0.01, "decay": 50.0})
+    assert core.follower.params.tobytes() == params.tobytes()
+    assert controller_settings(core.scenario, "follower")["rho_inf_px"] == 9.0
     with pytest.raises(ValueError, match=r"controller\.law: cannot change while the node runs"):
         core.set_controller({"law": "sampled"})
     with pytest.raises(ValueError, match=r"controller\.gains: not a \[controller\] key"):

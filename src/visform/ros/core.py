@@ -219,6 +219,7 @@ class FollowerCore:
     follower: Follower = field(init=False)
     tracker: LeaderTracker = field(init=False)
     frames: int = field(default=0, init=False)
+    last_error: np.ndarray = field(default_factory=lambda: np.full(2, np.nan), init=False)
 
     def __post_init__(self) -> None:
         self._build()
@@ -289,9 +290,22 @@ class FollowerCore:
         new = Follower.of_record(scenario, self.robot, "--robot")
         if new.state.dtype != self.follower.state.dtype:  # pragma: no cover - RUNTIME_SAFE keeps the layout
             raise ValueError("controller: the change would change the controller's state layout")
+        self._check_funnel(new.params, sorted(changes))
         self.follower.params = new.params  # checked first (Follower.__setattr__); the state kept
         self.scenario = scenario
         return True
+
+    def _check_funnel(self, params, keys: list[str]) -> None:
+        """ValueError when the last frame's error is outside the funnel ``params`` give at the next frame (a
+        run-time change must not put the error outside the funnel at once; a lost ball's NaN error: no check)."""
+        from visform.control.loop import law_funnel
+
+        t_next = float(self.follower.state["t_prev"][0]) + self.frame_period
+        lo, hi = law_funnel(params, np.array([t_next]))
+        ratio = funnel_ratio(self.last_error, np.asarray(lo, float).reshape(2), np.asarray(hi, float).reshape(2))
+        if ratio >= 1:
+            raise ValueError(f"{CONTROLLER_PARAMETER_PREFIX}{keys[0]}: the present error would be outside the new "
+                             f"funnel (ratio {ratio:.2f} >= 1 at the next frame): change it in smaller steps")
 
     def step_image(self, rgb: np.ndarray, stamp: float) -> tuple[float, float, dict]:
         """One camera frame (H, W, 3) uint8 RGB captured at ``stamp`` (s)."""
@@ -309,6 +323,7 @@ class FollowerCore:
         # the time base, the frames before the first image and the stamps' checks: Follower.update's
         v, w, info = self.follower.update(pix if found else None, capture_time=float(stamp))
         self.frames += 1
+        self.last_error = np.asarray(info.e, float)  # the funnel check of a run-time change (set_controller)
         return v, w, self.state(info, pix, v, w)
 
     def state(self, info, pix, v: float, w: float) -> dict:
