@@ -118,5 +118,147 @@ def test_launch_description_compiles_and_lists_the_formation():
     s = scn.load(ROOT / "scenarios" / "paper_fig5_50hz.toml")
     cmds = formation_commands("f.toml", s)
     assert [n for n, _ in cmds] == ["follower_R2", "follower_R3", "follower_R4", "follower_R5", "sim"]
-    assert cmds[0][1] == ["visform", "ros2", "follower", "f.toml", "--robot", "R2"]
+    assert cmds[0][1] == ["visform", "ros2", "follower", "f.toml", "--robot", "R2", "--ros-args", "-p",
+                          "image_qos:=reliable", "-p", "camera_info_qos:=reliable"]  # the simulator's lock-step
+    assert formation_commands("f.toml", s, sim=False)[0][1] == ["visform", "ros2", "follower", "f.toml", "--robot", "R2"]
     assert [n for n, _ in formation_commands("f.toml", s, sim=False)][-1] == "follower_R5"
+
+
+def test_image_rate_from_stamps_and_its_diagnostic():
+    """The measured rate of jittered stamps (any epoch) with duplicates and steps back mixed in is the true rate
+    (to the jitter's share of the window); WARN exactly when it is more than 10 % off the declared rate."""
+    from visform.ros.core import ImageRate, check_qos, rate_diagnostic
+
+    seed = int(np.random.SeedSequence().entropy % 2**32)
+    rng = np.random.default_rng(seed)
+    for _ in range(50):
+        hz, t0 = rng.uniform(5, 120), rng.uniform(0, 2e9)
+        r = ImageRate()
+        stamps = t0 + np.arange(400) / hz + rng.uniform(-0.1, 0.1, 400) / hz
+        for k, t in enumerate(stamps):
+            r.add(float(t))
+            if k % 7 == 3:
+                r.add(float(t))  # a duplicate
+                r.add(float(t) - 0.5 / hz)  # a step back
+        # (n - 1) intervals over the window; the two end stamps' jitter moves the span by 0.2 / hz at most
+        n = len(r.stamps)
+        assert n >= 2 * hz - 1, seed
+        assert abs(r.hz() - hz) <= hz * 0.2 / (n - 1 - 0.2) + 1e-9, seed
+    assert np.isnan(ImageRate().hz())
+    for declared in rng.uniform(5, 100, 20):
+        f = rng.uniform(0.0, 0.099)
+        assert rate_diagnostic(declared * (1 - f), declared)[0] == "OK"
+        assert rate_diagnostic(declared * (1 + f), declared)[0] == "OK"
+        assert rate_diagnostic(declared * (1 - f - 0.002), declared)[0] == ("WARN" if f + 0.002 > 0.1 else "OK")
+        assert rate_diagnostic(declared * 1.11, declared)[0] == "WARN"
+    level, msg = rate_diagnostic(15.0, 30.0)
+    assert level == "WARN" and "15.0 Hz" in msg and "sim.frame_rate_hz is 30 Hz" in msg
+    assert rate_diagnostic(float("nan"), 30.0)[0] == "OK"
+    assert check_qos("image_qos", "sensor_data") == "sensor_data"
+    with pytest.raises(ValueError, match="camera_info_qos: must be one of sensor_data, best_effort, reliable"):
+        check_qos("camera_info_qos", "fast")
+
+
+def test_controller_settings_as_parameters():
+    """[controller] keys set on the node's core: before the first frame any key, giving Follower.from_scenario's
+    controller with that --set, frame for frame; while running only the safe ones, the state kept; invalid values
+    refused with the schema's message naming the key."""
+    from visform import Follower
+    from visform import scenario as scn
+    from visform.ros.core import RUNTIME_SAFE, FollowerCore, controller_parameter_types, controller_settings
+
+    seed = int(np.random.SeedSequence().entropy % 2**32)
+    rng = np.random.default_rng(seed)
+    s = scn.load(SCENARIO)
+    types = controller_parameter_types()
+    assert set(types) == set(controller_settings(s, "follower"))
+    assert (types["k1"], types["gamma"], types["law"], types["max_lost_frames"], types["bandwidth"]) == (
+        tuple, float, str, int, float)
+    star = np.array(s.formation.camera.to_pixel(s.formation.params.s_star[0]))
+    pixels = star + rng.normal(0, 20, (40, 2))
+    # before the first frame: any key (here the law's filter bandwidth and k1)
+    core = FollowerCore(s, "follower")
+    assert core.set_controller({"bandwidth": 6.0, "k1": [0.01, 0.004]})
+    ref = Follower.from_scenario(SCENARIO, "follower", ["controller.bandwidth=6.0", "controller.k1=[0.01, 0.004]"])
+    for k, p in enumerate(pixels[:20]):
+        v, w, _ = core.step_pixel(p, 500.0 + k / 50)
+        assert (v, w) == ref.update(p, capture_time=500.0 + k / 50)[:2], seed
+    # while running: safe keys; the state is kept and the new record is the schema's for those values. The paper's
+    # law here: the sampled law's command does not use k1, k2 or the funnel's floor (its verdict does)
+    paper = ['controller.law="paper"']
+    s = scn.load(SCENARIO, paper)
+    core, plain = FollowerCore(s, "follower"), FollowerCore(s, "follower")
+    for c in (core, plain):
+        assert c.set_controller({"bandwidth": 6.0, "k1": [0.01, 0.004]})
+        for k, p in enumerate(pixels[:20]):
+            c.step_pixel(p, 500.0 + k / 50)
+    before = core.follower.state.copy()
+    assert core.set_controller({"rho_inf_px": 9.0, "decay": 0.3, "k1": (0.01, 0.004), "k2": [0.03, 0.02]})
+    for name in before.dtype.names:  # field by field (a copy's padding bytes are not the state)
+        assert before[name].tobytes() == core.follower.state[name].tobytes(), name
+    want = Follower.from_scenario(SCENARIO, "follower", [*paper, "controller.bandwidth=6.0", "controller.k1=[0.01, 0.004]",
+                                                         "controller.rho_inf_px=9.0", "controller.decay=0.3",
+                                                         "controller.k2=[0.03, 0.02]"]).params
+    for name in want.dtype.names:
+        assert want[name].tobytes() == core.follower.params[name].tobytes(), name
+    diff = 0.0
+    for k, p in enumerate(pixels[20:], start=20):
+        a = core.step_pixel(p, 500.0 + k / 50)
+        b = plain.step_pixel(p, 500.0 + k / 50)
+        assert np.isfinite(a[:2]).all()
+        diff = max(diff, abs(a[0] - b[0]) + abs(a[1] - b[1]))
+    assert diff > 1e-6, seed  # the new funnel acts
+    # refused: an invalid value (the schema's message), an unsafe key while running, an unknown key
+    with pytest.raises(ValueError, match=r"robots\[1\]\.controller\.gamma: Input should be greater than 0"):
+        core.set_controller({"gamma": -1.0})
+    # a funnel that the present error would be outside at the next frame: refused, nothing changed
+    params = core.follower.params.copy()
+    with pytest.raises(ValueError, match=r"controller\.decay: the present error would be outside the new funnel"):
+        core.set_controller({"rho_inf_px": 0.01, "decay": 50.0})
+    assert core.follower.params.tobytes() == params.tobytes()
+    assert controller_settings(core.scenario, "follower")["rho_inf_px"] == 9.0
+    with pytest.raises(ValueError, match=r"controller\.law: cannot change while the node runs"):
+        core.set_controller({"law": "sampled"})
+    with pytest.raises(ValueError, match=r"controller\.gains: not a \[controller\] key"):
+        core.set_controller({"gains": 1.0})
+    assert "law" not in RUNTIME_SAFE and {"rho_inf_px", "decay", "k1", "k2"} <= RUNTIME_SAFE
+    assert controller_settings(core.scenario, "follower")["rho_inf_px"] == 9.0
+
+
+def test_ament_package_for_ros2_run(tmp_path):
+    """src/visform/ros/ros2_pkg is an ament_python package (format 3) named visform with the runtime dependencies,
+    its setup.py's metadata (setuptools egg_info, as colcon runs it) gives the executables follower and sim in
+    lib/visform, and they are visform's ros2 commands (their help, which needs no rclpy)."""
+    import configparser
+    import shutil
+    import xml.etree.ElementTree as ET
+
+    pkg = ROOT / "src" / "visform" / "ros" / "ros2_pkg"
+    root = ET.parse(pkg / "package.xml").getroot()
+    assert root.tag == "package" and root.get("format") == "3"
+    assert root.findtext("name") == "visform"
+    assert root.findtext("export/build_type") == "ament_python"
+    assert {"rclpy", "sensor_msgs", "geometry_msgs", "std_msgs", "diagnostic_msgs"} <= {
+        e.text for e in root.findall("exec_depend")}
+    assert (pkg / "resource" / "visform").exists()
+    cfg = configparser.ConfigParser()
+    cfg.read(pkg / "setup.cfg")
+    assert cfg["install"]["install_scripts"] == "$base/lib/visform"  # where `ros2 run visform X` looks
+    assert cfg["develop"]["script_dir"] == "$base/lib/visform"
+    work = tmp_path / "ros" / "ros2_pkg"
+    shutil.copytree(pkg, work)
+    shutil.copytree(pkg.parent / "launch", tmp_path / "ros" / "launch")
+    r = subprocess.run([sys.executable, "setup.py", "-q", "egg_info", "--egg-base", str(tmp_path)], cwd=work,
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    entry = configparser.ConfigParser()
+    entry.read(tmp_path / "visform.egg-info" / "entry_points.txt")
+    scripts = dict(entry["console_scripts"])
+    assert scripts == {"follower": "visform.ros.cli:ros2_run_follower", "sim": "visform.ros.cli:ros2_run_sim"}
+    for name, target in scripts.items():
+        mod, fn = target.split(":")
+        code = f"import sys; sys.argv = ['{name}', '--help']; from {mod} import {fn}; {fn}()"
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT)
+        assert r.returncode == 0, r.stderr
+        assert f"ros2 run visform {name}" in r.stdout
+        assert ("--robot" in r.stdout) == (name == "follower")

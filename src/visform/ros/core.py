@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, cast
+from typing import TYPE_CHECKING, NamedTuple, cast
 
 import numpy as np
 
@@ -22,7 +22,7 @@ from visform.control import follower as robot_api
 from visform.control.follower import Follower
 from visform.control.loop import LAWS
 from visform.scenario import Scenario
-from visform.scenario.schema import CALIBRATED_KEYS
+from visform.scenario.schema import CALIBRATED_KEYS, ControllerConfig
 
 if TYPE_CHECKING:
     from visform.vision.measure import LeaderTracker, SceneMeasurement
@@ -36,6 +36,56 @@ STATE_ARRAY_FIELDS = ("valid", "lost_frames", "clamped", "saturated", "pixel_m",
 def yaw_quat(theta: float) -> tuple[float, float, float, float]:
     """The quaternion (x, y, z, w) of a rotation by theta about z."""
     return (0.0, 0.0, math.sin(theta / 2), math.cos(theta / 2))
+
+
+# REP 105 frames, one tree per robot under the fixed frame: ``map -> R/odom`` (where R started: its odometry's
+# origin), ``R/odom -> R/base_link`` (the robot's pose from its start), ``R/base_link -> R/camera`` (the optical frame)
+MAP_FRAME = "map"
+# base frame (x forward, y left, z up) -> optical frame (z forward, x right, y down), as ROS cameras publish
+OPTICAL_QUAT = (-0.5, 0.5, -0.5, 0.5)
+
+
+class FrameTransform(NamedTuple):
+    """One tf transform: ``child``'s pose in ``parent`` (translation in m, rotation as a quaternion x, y, z, w)."""
+
+    parent: str
+    child: str
+    x: float
+    y: float
+    z: float
+    quat: tuple[float, float, float, float]
+
+
+def odom_transforms(names, poses, poses0) -> list[FrameTransform]:
+    """``R/odom -> R/base_link`` for every robot: its pose (x, y, theta) in the frame where it started (``poses0``),
+    the odometry a real base would report (exact here: a simulator's odometry does not drift)."""
+    out = []
+    for name, (x, y, th), (x0, y0, th0) in zip(names, np.asarray(poses, float), np.asarray(poses0, float)):
+        c, s = math.cos(th0), math.sin(th0)
+        dx, dy = x - x0, y - y0
+        out.append(FrameTransform(f"{name}/odom", f"{name}/base_link", c * dx + s * dy, -s * dx + c * dy, 0.0,
+                                  yaw_quat(th - th0)))
+    return out
+
+
+def camera_mount(scenario: Scenario) -> tuple[float, float, float]:
+    """Each follower's camera on its base: ``[camera] mount_offset`` (forward, left) and the height the images are
+    rendered from (the scene's camera height, else MuJoCo's for the ball's height: the simulator's)."""
+    from visform.sim.mujoco_plant import camera_height_for  # as scene_source: the simulator where it renders
+
+    fm = scenario.formation
+    h = scenario.scene().camera_height or camera_height_for(fm, scenario.spec.measurement.ball_radius)
+    ox, oy = scenario.spec.camera.mount_offset
+    return float(ox), float(oy), float(h)
+
+
+def static_transforms(names, followers, poses0, mount: tuple[float, float, float]) -> list[FrameTransform]:
+    """``map -> R/odom`` for every robot (its start pose) and ``F/base_link -> F/camera`` for every follower F (the
+    camera mount: forward, left, height, in m; the optical frame's rotation)."""
+    out = [FrameTransform(MAP_FRAME, f"{n}/odom", float(x0), float(y0), 0.0, yaw_quat(float(th0)))
+           for n, (x0, y0, th0) in zip(names, np.asarray(poses0, float))]
+    ox, oy, h = mount
+    return out + [FrameTransform(f"{f}/base_link", f"{f}/camera", ox, oy, h, OPTICAL_QUAT) for f in followers]
 
 
 def camera_matrices(camera: Camera) -> tuple[list[float], list[float]]:
@@ -97,6 +147,69 @@ def with_camera(scenario: Scenario, camera: Camera) -> Scenario:
     return from_dict(d)
 
 
+# The follower's [controller] settings as ROS parameters ``controller.<key>`` (docs/ros.md, "Parameters"): each key
+# of visform.scenario.schema.ControllerConfig, typed from its annotation, validated by the scenario's schema. Safe to
+# change while the node runs: what changes neither the state's layout nor the law's structure (gains, adaptation,
+# the funnel's floor and decay, the lost-ball count, the baselines' gains), taken at the next frame with the state
+# kept. The others (the law, transformation, funnel shape, height bounds, the sampled law's filter design, the
+# lost-ball policy) only before the first frame: the running controller is not restarted.
+CONTROLLER_PARAMETER_PREFIX = "controller."
+RUNTIME_SAFE = frozenset({"k1", "k2", "gamma", "rho_inf_px", "decay", "max_lost_frames", "ibvs_gain", "cbf_alpha",
+                          "sd_threshold", "drift_bound_px_s"})
+
+
+def _plain_type(annotation) -> type:
+    """The value type behind a pydantic annotation (Annotated, Optional, Literal unwrapped): float, int, bool, str
+    or tuple (a pair)."""
+    import typing
+
+    origin, args = typing.get_origin(annotation), typing.get_args(annotation)
+    if origin is typing.Annotated:
+        return _plain_type(args[0])
+    if origin is typing.Literal:
+        return type(args[0])
+    if origin in (tuple, list):
+        return tuple
+    if args:  # a Union: its first non-None member
+        return _plain_type(next(a for a in args if a is not type(None)))
+    return annotation
+
+
+def controller_parameter_types() -> dict[str, type]:
+    """Each [controller] key's ROS parameter type (float: double, int: integer, bool, str: string, tuple:
+    double array), from ControllerConfig's annotations."""
+    return {k: _plain_type(f.annotation) for k, f in ControllerConfig.model_fields.items()}
+
+
+def controller_settings(scenario: Scenario, robot: str) -> dict:
+    """Robot ``robot``'s [controller] settings: the scenario's [controller], its ``robots.controller`` keys over
+    them (None: not set, as the schema's optional keys)."""
+    i = scenario.formation.names.index(robot)
+    over = scenario.spec.robots[i].controller
+    out = scenario.spec.controller.model_dump()
+    out.update({k: v for k, v in (over.model_dump() if over is not None else {}).items() if v is not None})
+    return out
+
+
+def _known(changes: dict) -> None:
+    unknown = sorted(set(changes) - set(ControllerConfig.model_fields))
+    if unknown:
+        raise ValueError(f"{CONTROLLER_PARAMETER_PREFIX}{unknown[0]}: not a [controller] key")
+
+
+def with_controller(scenario: Scenario, robot: str, changes: dict) -> Scenario:
+    """The scenario with ``changes`` (controller keys) in robot ``robot``'s ``[robots.controller]``, validated again
+    by the scenario's schema (ScenarioError naming the key: ``robots[1].controller.k1: ...``)."""
+    from visform.scenario import from_dict
+
+    _known(changes)
+    d = scenario.spec.model_dump(mode="json", exclude_none=True)
+    i = scenario.formation.names.index(robot)
+    d["robots"][i]["controller"] = {**d["robots"][i].get("controller", {}),
+                                    **{k: list(v) if isinstance(v, tuple) else v for k, v in changes.items()}}
+    return from_dict(d)
+
+
 @dataclass
 class FollowerCore:
     """One follower's node logic: image (or pixel) and stamp in, ``(v, omega, state)`` out."""
@@ -106,6 +219,7 @@ class FollowerCore:
     follower: Follower = field(init=False)
     tracker: LeaderTracker = field(init=False)
     frames: int = field(default=0, init=False)
+    last_error: np.ndarray = field(default_factory=lambda: np.full(2, np.nan), init=False)
 
     def __post_init__(self) -> None:
         self._build()
@@ -152,6 +266,47 @@ class FollowerCore:
         self._build()
         return True
 
+    def set_controller(self, changes: dict) -> bool:
+        """Change [controller] settings (``{key: value}``) of this robot: validated by the scenario's schema
+        (ValueError with its message); before the first frame, any key (the controller is rebuilt); after it,
+        only :data:`RUNTIME_SAFE` keys, taken from the next frame with the state kept. Returns True when
+        something changed."""
+        _known(changes)
+        now = controller_settings(self.scenario, self.robot)
+        changes = {k: v for k, v in changes.items() if _plain(v) != _plain(now.get(k))}
+        if not changes:
+            return False
+        locked = sorted(k for k in changes if k not in RUNTIME_SAFE)
+        if self.frames > 0 and locked:
+            safe = ", ".join(sorted(RUNTIME_SAFE))
+            raise ValueError(f"{CONTROLLER_PARAMETER_PREFIX}{locked[0]}: cannot change while the node runs (it "
+                             f"changes the controller's state or law; safe at run time: {safe}); set it in the "
+                             "scenario or at start (--ros-args -p)")
+        scenario = with_controller(self.scenario, self.robot, changes)
+        if self.frames == 0:
+            self.scenario = scenario
+            self._build()
+            return True
+        new = Follower.of_record(scenario, self.robot, "--robot")
+        if new.state.dtype != self.follower.state.dtype:  # pragma: no cover - RUNTIME_SAFE keeps the layout
+            raise ValueError("controller: the change would change the controller's state layout")
+        self._check_funnel(new.params, sorted(changes))
+        self.follower.params = new.params  # checked first (Follower.__setattr__); the state kept
+        self.scenario = scenario
+        return True
+
+    def _check_funnel(self, params, keys: list[str]) -> None:
+        """ValueError when the last frame's error is outside the funnel ``params`` give at the next frame (a
+        run-time change must not put the error outside the funnel at once; a lost ball's NaN error: no check)."""
+        from visform.control.loop import law_funnel
+
+        t_next = float(self.follower.state["t_prev"][0]) + self.frame_period
+        lo, hi = law_funnel(params, np.array([t_next]))
+        ratio = funnel_ratio(self.last_error, np.asarray(lo, float).reshape(2), np.asarray(hi, float).reshape(2))
+        if ratio >= 1:
+            raise ValueError(f"{CONTROLLER_PARAMETER_PREFIX}{keys[0]}: the present error would be outside the new "
+                             f"funnel (ratio {ratio:.2f} >= 1 at the next frame): change it in smaller steps")
+
     def step_image(self, rgb: np.ndarray, stamp: float) -> tuple[float, float, dict]:
         """One camera frame (H, W, 3) uint8 RGB captured at ``stamp`` (s)."""
         if rgb.shape[:2] != (self.camera.height, self.camera.width):
@@ -168,6 +323,7 @@ class FollowerCore:
         # the time base, the frames before the first image and the stamps' checks: Follower.update's
         v, w, info = self.follower.update(pix if found else None, capture_time=float(stamp))
         self.frames += 1
+        self.last_error = np.asarray(info.e, float)  # the funnel check of a run-time change (set_controller)
         return v, w, self.state(info, pix, v, w)
 
     def state(self, info, pix, v: float, w: float) -> dict:
@@ -184,6 +340,13 @@ class FollowerCore:
         )
 
 
+def _plain(v):
+    """A setting comparable across ROS and pydantic (arrays and tuples as lists of floats)."""
+    if isinstance(v, (tuple, list, np.ndarray)):
+        return [float(x) for x in v]
+    return v
+
+
 def diagnostic(state: dict | None, timed_out: bool, error: str | None, image_timeout: float) -> tuple[str, str]:
     """The node's diagnostic_msgs status: ``(level, message)``, level one of ``OK``, ``WARN``, ``ERROR``."""
     if timed_out:
@@ -197,6 +360,61 @@ def diagnostic(state: dict | None, timed_out: bool, error: str | None, image_tim
     if state["clamped"]:
         return "WARN", "error outside the funnel"
     return "OK", "tracking"
+
+
+# the QoS of the camera subscriptions (ROS 2 parameters ``image_qos`` and ``camera_info_qos``): ``sensor_data`` is
+# rclpy's qos_profile_sensor_data (best effort, keep last 5, volatile), what camera drivers publish with; a best-effort
+# subscription also takes a reliable publisher's messages, a reliable one takes nothing from a best-effort publisher
+QOS_CHOICES = ("sensor_data", "best_effort", "reliable")
+
+
+def check_qos(parameter: str, value: str) -> str:
+    """``value`` when it is one of :data:`QOS_CHOICES`, else ValueError naming the parameter and the choices."""
+    if value not in QOS_CHOICES:
+        raise ValueError(f"{parameter}: must be one of {', '.join(QOS_CHOICES)}, got {value!r}")
+    return value
+
+
+RATE_TOLERANCE = 0.1  # the image rate may differ from the declared frame rate by this fraction before a WARN
+
+
+@dataclass
+class ImageRate:
+    """The camera's measured frame rate from the images' stamps (the camera's clock, not the arrival times: a
+    lock-step simulator or a loaded machine changes when images arrive, not when they were captured).
+
+    The rate over the last ``window_s`` seconds of stamps: (frames - 1) / (newest - oldest stamp); a stamp not after
+    the newest one (a duplicate, a step back) is not counted."""
+
+    window_s: float = 2.0
+    stamps: list[float] = field(default_factory=list)
+
+    def add(self, stamp: float) -> None:
+        if self.stamps and not stamp > self.stamps[-1]:
+            return
+        self.stamps.append(stamp)
+        while stamp - self.stamps[0] > self.window_s:
+            self.stamps.pop(0)
+
+    def hz(self, min_frames: int = 5, min_span_s: float = 0.5) -> float:
+        """The measured rate, NaN until ``min_frames`` stamps over at least ``min_span_s`` are in the window."""
+        span = self.stamps[-1] - self.stamps[0] if self.stamps else 0.0
+        if len(self.stamps) < min_frames or span < min_span_s:
+            return math.nan
+        return (len(self.stamps) - 1) / span
+
+
+def rate_diagnostic(measured_hz: float, declared_hz: float, tolerance: float = RATE_TOLERANCE) -> tuple[str, str]:
+    """The image rate's diagnostic status ``(level, message)``: WARN when ``measured_hz`` differs from the scenario's
+    ``sim.frame_rate_hz`` by more than ``tolerance`` of it (the controller's gains and funnel are for that rate)."""
+    if not math.isfinite(measured_hz):
+        return "OK", "image rate: not measured yet"
+    off = abs(measured_hz - declared_hz) / declared_hz
+    if off > tolerance:
+        return "WARN", (f"image rate {measured_hz:.1f} Hz, the scenario's sim.frame_rate_hz is {declared_hz:g} Hz "
+                        f"(off by {100 * off:.0f} % > {100 * tolerance:g} %): the controller is tuned for "
+                        f"{declared_hz:g} Hz")
+    return "OK", f"image rate {measured_hz:.1f} Hz (declared {declared_hz:g} Hz)"
 
 
 def warm_up(scenario: Scenario, robot: str) -> None:
@@ -364,7 +582,10 @@ def formation_commands(scenario_path: str, scenario: Scenario, *, sim: bool = Tr
     and, with ``sim``, the simulator node (last). ``launch/formation.launch.py`` starts these."""
     exe = list(executable or ["visform"])
     set_args = [x for s in sets or [] for x in ("--set", s)]
-    out = [(f"follower_{r}", [*exe, "ros2", "follower", scenario_path, "--robot", r, *set_args])
+    # with the simulator: reliable images (its lock-step waits for every frame's reply; a best-effort subscription
+    # loses large images over UDP, docs/ros.md "QoS"); on robots the followers keep their sensor-data default
+    qos = ["--ros-args", "-p", "image_qos:=reliable", "-p", "camera_info_qos:=reliable"] if sim else []
+    out = [(f"follower_{r}", [*exe, "ros2", "follower", scenario_path, "--robot", r, *set_args, *qos])
            for r in scenario.formation.follower_names]
     if sim:
         out.append(("sim", [*exe, "ros2", "sim", scenario_path, *set_args]))
