@@ -303,7 +303,8 @@ def _sampled_on_its_side_of_the_horizon(d, inside: bool):
     # sgn(h) q > 0; where it does not, visform check / run warn on limits.v_max and the run still finishes with
     # finite commands (no claim on the ball: it is lost in about 2.5 % of the followers run without limits)
     s = scn.from_dict(d)
-    warned = [f for f, _ in scn.warnings(s) if f == "limits.v_max"]
+    # the S7 warning (check's others on limits.v_max, e.g. a leader faster than its follower, are not its subject)
+    warned = [f for f, r in scn.warnings(s) if f == "limits.v_max" and "sampled law's precondition" in r]
     assert warned == ([] if inside else ["limits.v_max"])
     res, side = _runs_to_the_end(s)
     if inside:
