@@ -230,15 +230,19 @@ def test_follower_api_certified():
 
 
 def test_lag_fit_recovers_a_known_response():
-    from visform.sim.identify import fit_first_order_lag
+    from visform.sim.identify import fit_step
 
     t = np.linspace(0, 0.5, 200)
     y = 0.3 * 0.95 * -np.expm1(-np.clip(t - 0.01, 0, None) / 0.04) + np.random.default_rng(0).normal(0, 1e-4, t.size)
-    fit = fit_first_order_lag(t, y, 0.3)
+    fit = fit_step(t, y, 0.3)
     assert fit.tau == pytest.approx(0.04, rel=0.02) and fit.gain == pytest.approx(0.95, rel=0.01)
-    assert fit.delay == pytest.approx(0.01, abs=1e-3) and fit.rms < 1e-3
+    assert fit.dead_time == pytest.approx(0.01, abs=1e-3) and fit.rms * 0.3 < 1e-3  # rms per unit of the step
     with pytest.raises(ValueError):
-        fit_first_order_lag(t[:3], y[:3], 0.3)
+        fit_step(t[:3], y[:3], 0.3)
+    with pytest.raises(ValueError):
+        fit_step(t, np.where(t > 0.2, np.nan, y), 0.3)
+    with pytest.raises(ValueError):
+        fit_step(t, y, 0.0)
 
 
 def test_mujoco_plant_is_checked_against_the_declared_velocity_loop():

@@ -1,9 +1,10 @@
-"""The velocity loop's response, identified from a step: the ``[limits] velocity_lag_s`` the certified law
-declares (docs/certified.md, section 6).
+"""The velocity loop's interval model (V1)-(V1'), identified from step responses: the ``[limits] velocity_loop``
+``visform identify`` prints (docs/certified.md, section 7).
 
-:func:`fit_first_order_lag` fits ``y(t) = y_inf (1 - exp(-(t - t0) / tau))`` to a logged step response (scipy's
-least squares); :func:`mujoco_step_response` logs one from the MuJoCo plant (extra ``mujoco``): a follower of a
-scenario given a step in ``v`` or ``omega`` from rest, its chassis velocity measured from its poses.
+:func:`fit_step` fits ``y(t) = g step (1 - exp(-(t - d) / tau))`` to one step (scipy's least squares);
+:func:`step_fits` finds the steps of a log (CSV, a ROS 2 bag), :func:`mujoco_fits` steps the MuJoCo plant
+(:func:`cruise_step`, extra ``mujoco``), :func:`interval_of` makes the interval and its disturbance, and
+:func:`plant_check` tries the declared model on steps no fit saw.
 """
 
 from __future__ import annotations
@@ -17,38 +18,11 @@ from scipy.optimize import curve_fit
 from visform.geometry import Array
 
 
-@dataclass(frozen=True)
-class LagFit:
-    tau: float  # s
-    gain: float  # y_inf / the step
-    delay: float  # s, dead time before the response starts
-    rms: float  # residual of the fit, in the response's units
-    peak_error: float  # largest residual
-
-
 def lag_response(t: Array, step: float, tau: float, gain: float = 1.0, delay: float = 0.0) -> Array:
     """The fitting model: a first-order lag's response to ``step`` from rest with a gain and a dead time,
     ``gain step (1 - exp(-(t - delay)/tau))``, 0 before ``delay`` (``tau = 0``: the step itself)."""
     r = np.clip(np.asarray(t, float) - delay, 0.0, None)
     return gain * step * -np.expm1(-r / max(tau, 1e-12))
-
-
-def fit_first_order_lag(t: Array, y: Array, step: float) -> LagFit:
-    """Fit ``y(t) = g step (1 - exp(-(t - d)/tau))`` for ``t >= d`` (0 before) to a step response."""
-    t, y = np.asarray(t, float), np.asarray(y, float)
-    if t.shape != y.shape or t.size < 5 or not np.isfinite(t).all() or not np.isfinite(y).all():
-        raise ValueError("a step response needs t and y of the same length (at least 5 finite samples)")
-    if step == 0:
-        raise ValueError("the step must be nonzero")
-
-    def model(tt, tau, gain, delay):
-        return lag_response(tt, step, tau, gain, delay)
-
-    p0 = (max((t[-1] - t[0]) / 10, 1e-3), 1.0, 0.0)
-    bounds = ([1e-6, 0.0, 0.0], [10 * (t[-1] - t[0]) + 1, 10.0, t[-1] - t[0]])
-    (tau, gain, delay), _ = curve_fit(model, t - t[0], y, p0=p0, bounds=bounds, maxfev=20000)
-    res = y - model(t - t[0], tau, gain, delay)
-    return LagFit(float(tau), float(gain), float(delay), float(np.sqrt(np.mean(res**2))), float(np.abs(res).max()))
 
 
 def mujoco_step_response(scenario, follower: int = 0, v: float = 0.0, omega: float = 0.0, duration: float = 1.0,
@@ -150,6 +124,10 @@ def fit_step(t: Array, y: Array, step: float, channel: int = 0) -> StepFit:
     """Fit (V1)'s step response ``y(t) = g step (1 - exp(-(t - d)/tau))`` (0 before ``d``; ``t`` from the step) by
     scipy's least squares."""
     t, y = np.asarray(t, float), np.asarray(y, float)
+    if t.shape != y.shape or t.size < 5 or not np.isfinite(t).all() or not np.isfinite(y).all():
+        raise ValueError("a step response needs t and y of the same length (at least 5 finite samples)")
+    if step == 0:
+        raise ValueError("the step must be nonzero")
     span = float(t[-1])
 
     def model(tt, gain, delay, tau):
@@ -351,8 +329,7 @@ def plant_check(scenario, follower: int = 0) -> list[str]:
     return problems
 
 
-__all__ = ["CSV_COLUMNS", "LagFit", "StepFit", "StepLog", "declared_mean", "envelope", "fit_first_order_lag",
-           "fit_step",
+__all__ = ["CSV_COLUMNS", "StepFit", "StepLog", "declared_mean", "envelope", "fit_step",
            "cruise_step", "interval_of", "lag_response", "largest_steps", "loop_toml", "mujoco_fits",
            "mujoco_step_response",
            "plant_check", "read_csv_log", "step_fits"]
