@@ -242,3 +242,18 @@ def test_a_mujoco_scenario_without_a_declared_loop_gets_the_identified_one():
     assert free.spec.limits.velocity_loop is None
     p = np.asarray(s.loop_params())[0]
     assert p["loop_disturbance"].tolist() == list(want.disturbance)
+
+
+def test_the_printed_disturbance_is_never_below_the_identified_one():
+    """loop_toml rounds the disturbance up to two significant digits: pasted, it still covers what was identified
+    (fresh random values over eight decades)."""
+    from visform.control.velocity_loop import VelocityLoop
+
+    seed = _seed()
+    rng = np.random.default_rng(seed)
+    for x in 10 ** rng.uniform(-6, 2, (200, 2)):
+        loop = VelocityLoop(disturbance=(float(x[0]), float(x[1])))
+        printed = tomllib.loads(idf.loop_toml(loop, [], 3.0))["limits"]["velocity_loop"]["disturbance"]
+        for c in range(2):
+            assert x[c] <= printed[c] <= 1.1 * x[c] and len(f"{printed[c]:.2e}".split("e")[0].rstrip("0")) <= 3, (
+                seed, x, printed)

@@ -262,6 +262,14 @@ def mujoco_fits(scenario, follower: int = 0, steps=FITTED) -> list[StepFit]:
     return fits
 
 
+def _ceil2(x: float) -> float:
+    """``x`` rounded up to two significant digits (a printed disturbance is never below the identified one)."""
+    if not x > 0:
+        return 0.0
+    e = math.floor(math.log10(x)) - 1
+    return float(f"{math.ceil(x / 10.0**e) * 10.0**e:.2g}")
+
+
 def loop_toml(loop, fits: list[StepFit], sigmas: float) -> str:
     """The ``[limits]`` table to paste, with the steps it comes from as comments."""
     rnd = lambda pair: [round(float(pair[0]), 4), round(float(pair[1]), 4)]  # noqa: E731
@@ -272,11 +280,10 @@ def loop_toml(loop, fits: list[StepFit], sigmas: float) -> str:
         lines.append(f"#   {'v' if f.channel == 0 else 'omega'} step {f.step:+.3g}{start}: gain {f.gain:.3f}, "
                      f"dead time {1e3 * f.dead_time:.1f} ms, tau {1e3 * f.tau:.1f} ms, residual {100 * f.rms:.1f} "
                      f"% rms, largest {f.peak:.2g}")
-    up = lambda x: float(f"{x:.2g}") if x == 0 or float(f"{x:.2g}") >= x else float(f"{x * 1.05:.2g}")  # noqa: E731
     table = (f"gain = [{rnd(loop.gain[0])}, {rnd(loop.gain[1])}], "
              f"dead_time_s = [{rnd(loop.dead_time[0])}, {rnd(loop.dead_time[1])}], "
              f"tau_s = [{rnd(loop.tau[0])}, {rnd(loop.tau[1])}], "
-             f"disturbance = [{up(loop.disturbance[0])}, {up(loop.disturbance[1])}]")
+             f"disturbance = [{_ceil2(loop.disturbance[0])}, {_ceil2(loop.disturbance[1])}]")
     return "\n".join([*lines, "[limits]", f"velocity_loop = {{ {table} }}", ""])
 
 
