@@ -156,6 +156,34 @@ def test_a_gap_counts_its_missing_frames_as_lost_as_if_given_none(law, periods, 
     assert c.update(None, t=(skipped + 1) * T32)[2].lost == skipped + 1
 
 
+def _stamp_kinds(f: Follower, stamps) -> tuple[int, int, int]:
+    """The duplicates, backwards stamps and skipped frames ``f`` counts over ``stamps`` (a ball always found)."""
+    dup = back = skipped = 0
+    for s in stamps:
+        info = f.update((450.0, 60.0), capture_time=float(s))[2]
+        dup, back, skipped = dup + info.duplicate, back + info.backwards, skipped + info.skipped
+    return dup, back, skipped
+
+
+def test_stamp_jitter_within_a_quarter_period_and_a_camera_off_its_declared_rate_count_no_false_frames():
+    # each stamp is placed against the previous one's, not against a grid: a 29.97 Hz camera declared at 30 Hz
+    # accumulates no drift over 10 minutes (18000 frames, epoch stamps), and jitter |j_k| <= a T keeps neighbours
+    # r T + j_k - j_(k-1) in (T / 2, 3 T / 2) when r + 2 a < 3 / 2 and r - 2 a > 1 / 2 (r = 30 / 29.97 = 1.001:
+    # a < 0.2495; at 0.2499 every other pair is 1.5008 T apart, a gap). The adversary: alternating signs at the
+    # bound (the widest neighbour spread), and fresh uniform jitter
+    T = 1.0 / 30.0
+    rng = np.random.default_rng(_seed())
+    k = np.arange(18000)
+    epoch = float(np.floor(1.7e9 + 1e6 * rng.random()))  # a time.time_ns() / 1e9 stamp
+    for jit in (0.249 * (-1.0) ** k, rng.uniform(-0.249, 0.249, k.size)):
+        stamps = epoch + k / 29.97 + jit * T
+        assert _stamp_kinds(_follower(rate=30.0), stamps) == (0, 0, 0)
+    # where it stops holding: alternating jitter of 0.26 T puts every other neighbour pair 0.48 T apart (a
+    # duplicate, its measurement dropped) and the next 1.52 T apart (a frame counted as lost that was not)
+    dup, back, skipped = _stamp_kinds(_follower(rate=30.0), epoch + k[:300] / 30.0 + 0.26 * (-1.0) ** k[:300] * T)
+    assert back == 0 and dup > 100 and skipped > 100
+
+
 def test_a_very_long_gap_restarts_the_controller():
     from visform.control.follower import RESTART_AFTER_FRAMES
 

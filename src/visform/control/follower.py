@@ -345,6 +345,11 @@ class Follower:
         (``info.skipped``), as if given None at ``t_prev + i T``, then this one. A gap of more than
         ``RESTART_AFTER_FRAMES`` frames restarts the controller (``info.restarted``; this stamp is its first).
         A fresh state (:func:`~visform.control.loop.initial_state`) starts a new time base at its first stamp.
+        Against the previous stamp, not a grid: a camera off its declared rate (29.97 Hz declared 30) drifts
+        nothing; stamp jitter of up to about ``T / 4`` either way (``(3/2 - r) / 2`` periods for a true period
+        ``r T``) counts no false frame, but beyond it neighbours come less than ``T / 2`` apart (a real frame
+        dropped as a duplicate) or more than ``3 T / 2`` (a frame stepped as lost): measured at uniform
+        +-0.4 T jitter, 8 % and 11 % of frames (tests/test_robot_api.py, the jitter test).
         Anything that is not two finite numbers inside the image counts as lost."""
         if (t is None) == (capture_time is None):
             raise ValueError("update: give exactly one of t (the present frame's time, when the command goes out) "
