@@ -96,14 +96,23 @@ def test_epoch_stamps_at_30_hz_lose_only_the_stamps_own_rounding():
     assert np.max(np.abs(np.subtract(cmd_a, cmd_c))) < 1e-6
 
 
+def _twins(law: str, zs: list, capture: bool = False) -> tuple[Follower, Follower, tuple]:
+    """Two followers of ``law`` fed the same ``zs``, frame ``k`` stamped ``EPOCH + k T32`` (a capture stamp with
+    ``capture``, else ``t``); and the last result."""
+    a, twin = _follower(law), _follower(law)
+    key = "capture_time" if capture else "t"
+    prev: tuple = ()
+    for k, z in enumerate(zs):
+        prev = a.update(z, **{key: EPOCH + k * T32})
+        twin.update(z, **{key: EPOCH + k * T32})
+    return a, twin, prev
+
+
 @pytest.mark.parametrize("law", ["sampled", "paper", "certified"])
 @pytest.mark.parametrize("early", [0.0, 0.3])
 def test_a_duplicate_stamp_steps_nothing_and_returns_the_previous_command_flagged(law, early):
     zs = _pixels(_seed(), 30)
-    a, twin = _follower(law), _follower(law)
-    for k, z in enumerate(zs[:20]):
-        prev = a.update(z, capture_time=EPOCH + k * T32)
-        twin.update(z, capture_time=EPOCH + k * T32)
+    a, twin, prev = _twins(law, zs[:20], capture=True)
     saved = a.state.copy()
     # the same frame again (equal stamp, or less than half a period later), with another measurement
     v, w, info = a.update((400.0, 90.0), capture_time=EPOCH + (19 + early) * T32)
@@ -117,10 +126,7 @@ def test_a_duplicate_stamp_steps_nothing_and_returns_the_previous_command_flagge
 @pytest.mark.parametrize("law", ["sampled", "paper", "certified"])
 def test_a_backwards_stamp_is_flagged_and_ignored(law):
     zs = _pixels(_seed(), 30)
-    a, twin = _follower(law), _follower(law)
-    for k, z in enumerate(zs[:20]):
-        prev = a.update(z, t=EPOCH + k * T32)
-        twin.update(z, t=EPOCH + k * T32)
+    a, twin, prev = _twins(law, zs[:20])
     saved = a.state.copy()
     for back in (19 - 0.6, 5, 19 - 1e-3, -1e6):  # (1e-9 T: below a 1.7e9 s stamp's resolution)
         v, w, info = a.update(zs[0], t=EPOCH + back * T32)
@@ -134,10 +140,7 @@ def test_a_backwards_stamp_is_flagged_and_ignored(law):
 @pytest.mark.parametrize("periods, skipped", [(2, 1), (2.4, 1), (2.6, 2), (5, 4), (1.4, 0)])
 def test_a_gap_counts_its_missing_frames_as_lost_as_if_given_none(law, periods, skipped):
     zs = _pixels(_seed(), 40)
-    a, b = _follower(law), _follower(law)
-    for k, z in enumerate(zs[:20]):
-        a.update(z, capture_time=EPOCH + k * T32)
-        b.update(z, capture_time=EPOCH + k * T32)
+    a, b, _ = _twins(law, zs[:20], capture=True)
     for i in range(1, skipped + 1):  # b is told each missing frame was not found
         lost = b.update(None, capture_time=EPOCH + (19 + i) * T32)[2]
         assert lost.lost >= i
