@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, NamedTuple, cast
 
@@ -387,14 +388,14 @@ class ImageRate:
     the newest one (a duplicate, a step back) is not counted."""
 
     window_s: float = 2.0
-    stamps: list[float] = field(default_factory=list)
+    stamps: deque[float] = field(default_factory=deque)  # (oldest first: each stamp leaves in O(1), per image)
 
     def add(self, stamp: float) -> None:
         if self.stamps and not stamp > self.stamps[-1]:
             return
         self.stamps.append(stamp)
         while stamp - self.stamps[0] > self.window_s:
-            self.stamps.pop(0)
+            self.stamps.popleft()
 
     def hz(self, min_frames: int = 5, min_span_s: float = 0.5) -> float:
         """The measured rate, NaN until ``min_frames`` stamps over at least ``min_span_s`` are in the window."""
