@@ -96,14 +96,23 @@ def test_epoch_stamps_at_30_hz_lose_only_the_stamps_own_rounding():
     assert np.max(np.abs(np.subtract(cmd_a, cmd_c))) < 1e-6
 
 
+def _twins(law: str, zs: list, capture: bool = False) -> tuple[Follower, Follower, tuple]:
+    """Two followers of ``law`` fed the same ``zs``, frame ``k`` stamped ``EPOCH + k T32`` (a capture stamp with
+    ``capture``, else ``t``); and the last result."""
+    a, twin = _follower(law), _follower(law)
+    key = "capture_time" if capture else "t"
+    prev: tuple = ()
+    for k, z in enumerate(zs):
+        prev = a.update(z, **{key: EPOCH + k * T32})
+        twin.update(z, **{key: EPOCH + k * T32})
+    return a, twin, prev
+
+
 @pytest.mark.parametrize("law", ["sampled", "paper", "certified"])
 @pytest.mark.parametrize("early", [0.0, 0.3])
 def test_a_duplicate_stamp_steps_nothing_and_returns_the_previous_command_flagged(law, early):
     zs = _pixels(_seed(), 30)
-    a, twin = _follower(law), _follower(law)
-    for k, z in enumerate(zs[:20]):
-        prev = a.update(z, capture_time=EPOCH + k * T32)
-        twin.update(z, capture_time=EPOCH + k * T32)
+    a, twin, prev = _twins(law, zs[:20], capture=True)
     saved = a.state.copy()
     # the same frame again (equal stamp, or less than half a period later), with another measurement
     v, w, info = a.update((400.0, 90.0), capture_time=EPOCH + (19 + early) * T32)
@@ -117,10 +126,7 @@ def test_a_duplicate_stamp_steps_nothing_and_returns_the_previous_command_flagge
 @pytest.mark.parametrize("law", ["sampled", "paper", "certified"])
 def test_a_backwards_stamp_is_flagged_and_ignored(law):
     zs = _pixels(_seed(), 30)
-    a, twin = _follower(law), _follower(law)
-    for k, z in enumerate(zs[:20]):
-        prev = a.update(z, t=EPOCH + k * T32)
-        twin.update(z, t=EPOCH + k * T32)
+    a, twin, prev = _twins(law, zs[:20])
     saved = a.state.copy()
     for back in (19 - 0.6, 5, 19 - 1e-3, -1e6):  # (1e-9 T: below a 1.7e9 s stamp's resolution)
         v, w, info = a.update(zs[0], t=EPOCH + back * T32)
@@ -134,10 +140,7 @@ def test_a_backwards_stamp_is_flagged_and_ignored(law):
 @pytest.mark.parametrize("periods, skipped", [(2, 1), (2.4, 1), (2.6, 2), (5, 4), (1.4, 0)])
 def test_a_gap_counts_its_missing_frames_as_lost_as_if_given_none(law, periods, skipped):
     zs = _pixels(_seed(), 40)
-    a, b = _follower(law), _follower(law)
-    for k, z in enumerate(zs[:20]):
-        a.update(z, capture_time=EPOCH + k * T32)
-        b.update(z, capture_time=EPOCH + k * T32)
+    a, b, _ = _twins(law, zs[:20], capture=True)
     for i in range(1, skipped + 1):  # b is told each missing frame was not found
         lost = b.update(None, capture_time=EPOCH + (19 + i) * T32)[2]
         assert lost.lost >= i
@@ -154,6 +157,34 @@ def test_a_gap_counts_its_missing_frames_as_lost_as_if_given_none(law, periods, 
     c = _follower(law)
     c.update((445.0, 55.0), t=0.0)
     assert c.update(None, t=(skipped + 1) * T32)[2].lost == skipped + 1
+
+
+def _stamp_kinds(f: Follower, stamps) -> tuple[int, int, int]:
+    """The duplicates, backwards stamps and skipped frames ``f`` counts over ``stamps`` (a ball always found)."""
+    dup = back = skipped = 0
+    for s in stamps:
+        info = f.update((450.0, 60.0), capture_time=float(s))[2]
+        dup, back, skipped = dup + info.duplicate, back + info.backwards, skipped + info.skipped
+    return dup, back, skipped
+
+
+def test_stamp_jitter_within_a_quarter_period_and_a_camera_off_its_declared_rate_count_no_false_frames():
+    # each stamp is placed against the previous one's, not against a grid: a 29.97 Hz camera declared at 30 Hz
+    # accumulates no drift over 10 minutes (18000 frames, epoch stamps), and jitter |j_k| <= a T keeps neighbours
+    # r T + j_k - j_(k-1) in (T / 2, 3 T / 2) when r + 2 a < 3 / 2 and r - 2 a > 1 / 2 (r = 30 / 29.97 = 1.001:
+    # a < 0.2495; at 0.2499 every other pair is 1.5008 T apart, a gap). The adversary: alternating signs at the
+    # bound (the widest neighbour spread), and fresh uniform jitter
+    T = 1.0 / 30.0
+    rng = np.random.default_rng(_seed())
+    k = np.arange(18000)
+    epoch = float(np.floor(1.7e9 + 1e6 * rng.random()))  # a time.time_ns() / 1e9 stamp
+    for jit in (0.249 * (-1.0) ** k, rng.uniform(-0.249, 0.249, k.size)):
+        stamps = epoch + k / 29.97 + jit * T
+        assert _stamp_kinds(_follower(rate=30.0), stamps) == (0, 0, 0)
+    # where it stops holding: alternating jitter of 0.26 T puts every other neighbour pair 0.48 T apart (a
+    # duplicate, its measurement dropped) and the next 1.52 T apart (a frame counted as lost that was not)
+    dup, back, skipped = _stamp_kinds(_follower(rate=30.0), epoch + k[:300] / 30.0 + 0.26 * (-1.0) ** k[:300] * T)
+    assert back == 0 and dup > 100 and skipped > 100
 
 
 def test_a_very_long_gap_restarts_the_controller():
