@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from visform.camera import desired_feature, feature
+from visform.camera import desired_feature, desired_position, feature
 from visform.control.ppc import make_params
 from visform.control.records import law_info, law_names
 from visform.formation import Formation, VelocityProfile
@@ -431,7 +431,7 @@ def nearest_distances(s: Scenario) -> np.ndarray:
     fm = s.formation
     with np.errstate(all="ignore"):
         rel = relative_pose(s.poses0[fm.leader[fm.followers]], s.poses0[fm.followers])
-        x_star = np.abs(fm.height / fm.params.s_star[:, 1])
+        x_star = desired_position(fm.params.s_star, fm.height)[:, 0]
         x0 = rel[:, 0]
         return np.where(x0 > 0, np.minimum(x0, x_star), x_star)
 

@@ -13,6 +13,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from visform.camera import desired_position
 from visform.control.records import law_info
 from visform.geometry import Array, relative_pose
 from visform.scenario.model import Scenario
@@ -81,8 +82,7 @@ def steady_state(s: Scenario) -> SteadyState:
     dt = min(0.02, 1.0 / spec.sim.frame_rate_hz) if spec.sim.mode == "sampled" else 0.02
     dt = max(dt, spec.duration / MAX_STEPS)
     t = np.arange(0.0, spec.duration + 0.5 * dt, dt)
-    xs = np.abs(fm.height / fm.params.s_star[:, 1])  # (10): x* = h / q*
-    ys = -fm.params.s_star[:, 0] * xs
+    xs, ys = desired_position(fm.params.s_star, fm.height).T  # (10): x* = h / q*, y* = -p* x*
     F = len(fm.followers)
     pos = {int(i): j for j, i in enumerate(fm.followers)}
     driven = {int(i): k for k, i in enumerate(fm.driven)}
@@ -126,7 +126,7 @@ def _leader_vw(s: Scenario, ss: SteadyState, j: int) -> tuple[Array, Array]:
 def _spin_words(s: Scenario, j: int, ss: SteadyState) -> str:
     """Why follower j has no steady state: its leader's turn radius against x*, where it is first shorter."""
     fm = s.formation
-    xs = abs(float(fm.height[j] / fm.params.s_star[j, 1]))
+    xs = float(desired_position(fm.params.s_star[j], fm.height[j])[0])  # (10): x* = h / q*
     vl, wl = _leader_vw(s, ss, j)
     tight = np.abs(wl) * xs > np.abs(vl)
     k = int(np.argmax(tight)) if tight.any() else int(np.argmax(np.abs(ss.bearing[:, j] - ss.bearing[0, j])))
@@ -271,7 +271,7 @@ def motion_shift_px(s: Scenario, ss: SteadyState, j: int, tau: float) -> float:
     n = max(int(round(tau / dt)), 1)
     D = float(np.hypot(*(V[n:] - V[:-n]).T).max(initial=0.0)) if len(V) > n else 0.0
     fm = s.formation
-    xs = abs(float(fm.height[j] / fm.params.s_star[j, 1]))
+    xs = float(desired_position(fm.params.s_star[j], fm.height[j])[0])  # (10): x* = h / q*
     return max(fm.camera.fx, fm.camera.fy) * D * tau / xs
 
 
