@@ -12,6 +12,7 @@ from typer.testing import CliRunner
 
 from visform import report as rp
 from visform import scenario as scn
+from visform._compat import tomllib
 from visform.cli import app
 from visform.scenario import predict
 
@@ -148,3 +149,30 @@ def test_the_shipped_scenarios_that_warn(scenarios_dir):
     assert {f for f, _ in fig8} == {"robots[7]", "sim.frame_rate_hz"}
     orange = predict.problems(scn.load(scenarios_dir / "orange_column.toml"))
     assert [f for f, _ in orange] == ["robots[0].ball_color"]
+
+
+def test_an_echelon_on_the_figure_eight_reverses_and_spins_as_predicted(tmp_path, scenarios_dir):
+    """A scenario the predictions were not tuned on: four followers in an echelon (each 0.8 m behind and 0.4 m to the
+    left of its leader, y* != 0, a chain four deep) behind figure_eight_tree's leader. check says C (third) reverses
+    and D (fourth) has no steady state (its heading spins against C's); the simulated run (the law, not the ideal
+    steady state) shows both: C's and D's speed goes negative and D's heading turns more than half a turn against
+    C's. (The run keeps D's ball: the warning names the ideal formation's failure, not a lost ball.)"""
+    base = tomllib.loads((scenarios_dir / "figure_eight_tree.toml").read_text())
+    c, sn = np.cos(0.7854), np.sin(0.7854)
+    robots, prev = [base["robots"][0]], "R1"
+    for k, name in enumerate("ABCD", start=1):  # start poses on the desired ones, along R1's heading
+        x, y = 0.8 * k, 0.4 * k
+        robots.append({"name": name, "leader": prev, "pose": [-x * c - y * sn, -x * sn + y * c, 0.7854],
+                       "height": 0.3, "desired_position": [0.8, 0.4]})
+        prev = name
+    d = {**base, "robots": robots}
+    warns = predict.formation_problems(scn.from_dict(d))
+    assert [f for f, _ in warns] == ["robots[3]", "robots[4]"], warns
+    assert "reverses" in warns[0][1] and warns[1][1].startswith("infeasible formation")
+    path, out = tmp_path / "echelon.toml", tmp_path / "run"
+    path.write_text(tomli_w.dumps(d))
+    r = runner.invoke(app, ["run", str(path), "--out", str(out), "--no-figures"])
+    assert r.exit_code == 0, r.output
+    ts = np.genfromtxt(out / "timeseries.csv", delimiter=",", names=True)
+    assert ts["Cv"].min() < 0 and ts["Dv"].min() < 0
+    assert np.ptp(np.unwrap(ts["Dtheta"]) - np.unwrap(ts["Ctheta"])) > np.pi
