@@ -315,7 +315,7 @@ def _rate_that_fits(s: Scenario, ss: SteadyState, j: int, budget: float) -> floa
 def same_colour_problems(s: Scenario) -> Problems:
     """Rendered and MuJoCo sources: the balls of a follower's leader's colour, other than the leader's, in its image
     at t = 0 (it may acquire one of them), with their image radius against the leader's expected one."""
-    from visform.vision.measure import ACQUIRE_RADIUS_RATIO, expected_radius_px
+    from visform.vision.measure import ACQUIRE_RADIUS_RATIO, ball_image, expected_radius_px
     from visform.vision.scene import World
 
     spec, fm = s.spec, s.formation
@@ -332,12 +332,9 @@ def same_colour_problems(s: Scenario) -> Problems:
             if k in (i, a) or world.colors[k] != world.colors[a]:
                 continue
             P = world.to_camera(s.poses0[i], np.array([[*s.poses0[k, :2], world.ball_z[k]]]))[0]
-            if P[2] <= R:
+            (m, n), r, seen = ball_image(cam, P, R)  # as the simulator's truth has it (a distorted lens included)
+            if not seen:
                 continue
-            m, n = cam.to_pixel(P[:2] / P[2])
-            if not (0 <= m <= cam.width and 0 <= n <= cam.height):
-                continue
-            r = float(cam.fx * R / np.sqrt(max(P @ P - R * R, 1e-12)))
             size = ("the acquisition gate's size test rejects it" if not 1 / ACQUIRE_RADIUS_RATIO <= r / r_star
                     <= ACQUIRE_RADIUS_RATIO else "the acquisition gate's size test cannot tell them apart")
             out.append((f"robots[{k}].ball_color", f"{fm.names[i]} sees {fm.names[k]}'s ball, of its leader "

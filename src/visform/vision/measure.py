@@ -48,6 +48,19 @@ def expected_radius_px(camera: Camera, s: ArrayLike, h: float, R: float) -> floa
     return float(0.5 * (camera.fx + camera.fy) * R / np.sqrt(max(d2 - R * R, 1e-12)))
 
 
+def ball_image(camera: Camera, P: Array, R: float) -> tuple[Array, float, bool]:
+    """The true image (m, n) of a ball's centre ``P`` (camera frame) of radius ``R`` (the ideal pinhole image's, what
+    the detector reports), its apparent radius (px: the cone of rays tangent to the sphere, f the mean focal length),
+    and whether it is in front of the camera and its centre inside the raw (distorted) image."""
+    if P[2] <= R:
+        return np.array([np.nan, np.nan]), float("nan"), False
+    px = camera.to_pixel(P[:2] / P[2])
+    r = 0.5 * (camera.fx + camera.fy) * R / np.sqrt(max(P @ P - R * R, 1e-12))
+    raw = camera.distort(px)  # where the raw image has it
+    inside = 0 <= raw[0] <= camera.width and 0 <= raw[1] <= camera.height
+    return px, float(r), bool(inside)
+
+
 class LeaderTracker:
     """One follower's detector of its leader's ball over frames: colour, shape, then the gate on where
     the follower's law expects the ball (:func:`visform.control.loop.predicted_next_k`), widening while the
@@ -250,13 +263,7 @@ class SceneMeasurement:
     def truth(self, P: Array, R: float) -> tuple[Array, float, bool]:
         """The true image (m, n) of a ball's centre ``P`` (camera frame) of radius ``R``, its apparent
         radius (px), and whether it is in front of the camera and its centre's image inside the frame."""
-        if P[2] <= R:
-            return np.array([np.nan, np.nan]), float("nan"), False
-        px = self.camera.to_pixel(P[:2] / P[2])  # the ideal pinhole image's (what the detector reports)
-        r = 0.5 * (self.camera.fx + self.camera.fy) * R / np.sqrt(max(P @ P - R * R, 1e-12))
-        raw = self.camera.distort(px)  # where the raw image has it
-        inside = 0 <= raw[0] <= self.camera.width and 0 <= raw[1] <= self.camera.height
-        return px, float(r), bool(inside)
+        return ball_image(self.camera, P, R)
 
     def source_of(self, pose: Array, viewer: int, center: Array, things: list[Thing],
                   centers: Array | None = None) -> tuple[str, int]:
