@@ -176,3 +176,19 @@ def test_an_echelon_on_the_figure_eight_reverses_and_spins_as_predicted(tmp_path
     ts = np.genfromtxt(out / "timeseries.csv", delimiter=",", names=True)
     assert ts["Cv"].min() < 0 and ts["Dv"].min() < 0
     assert np.ptp(np.unwrap(ts["Dtheta"]) - np.unwrap(ts["Ctheta"])) > np.pi
+
+
+def test_a_same_colour_ball_seen_through_a_barrel_lens(scenarios_dir):
+    """orange_column with F2 turned 0.5 rad left: L's ball's pinhole pixel is past the right edge (m > 640), but a
+    barrel lens (plumb_bob k1 = -0.3) draws it inside the raw image, where the detector can find it: warned with the
+    lens, not without. The raw pixel by hand: m_raw = cx + (m - cx) (1 + k1 r^2), r^2 = x^2 + y^2 of the normalized
+    pinhole point."""
+    d = tomllib.loads((scenarios_dir / "orange_column.toml").read_text())
+    d["robots"][2]["pose"] = [0.0, 0.0, 0.5]
+    assert predict.same_colour_problems(scn.from_dict(d)) == []  # outside the pinhole image
+    d["camera"] = {"distortion_model": "plumb_bob", "distortion": [-0.3, 0.0, 0.0, 0.0, 0.0]}
+    warns = predict.same_colour_problems(scn.from_dict(d))
+    assert [f for f, _ in warns] == ["robots[0].ball_color"], warns
+    m, n = numbers(warns[0][1].split(" at (")[1])[:2]
+    x, y = (m - 320.0) / 616.0, (n - 240.0) / 616.0
+    assert m > 640 and 0 <= 320.0 + 616.0 * x * (1 - 0.3 * (x * x + y * y)) <= 640
