@@ -141,6 +141,10 @@ def test_the_recommendation_follows_its_rule_on_random_tables():
                                    and r["wrong_target_frames"] == "0" for r in mine), where
             assert s.uncertified == (sum(int(r["uncertified_frames"]) for r in mine) if law == "certified"
                                      else 500 * len(mine)), where
+            ferr = [float(r["formation_error_final_m"]) if r["formation_error_final_m"] else np.inf for r in mine]
+            assert s.formation_error_m == max(ferr), where  # the worst follower's; a lost ball: inf
+            assert s.chatter == tuple(max(float(r[k]) for r in mine) for k in (
+                "rate_limited_fraction", "rms_dv_per_frame", "rms_domega_per_frame")), where
         pool = [x for x in laws if st[x].inside] or laws
         assert rec.law in pool, where
         pool = [x for x in pool if st[x].uncertified == min(st[y].uncertified for y in pool)]
