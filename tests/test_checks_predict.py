@@ -192,3 +192,16 @@ def test_a_same_colour_ball_seen_through_a_barrel_lens(scenarios_dir):
     m, n = numbers(warns[0][1].split(" at (")[1])[:2]
     x, y = (m - 320.0) / 616.0, (n - 240.0) / 616.0
     assert m > 640 and 0 <= 320.0 + 616.0 * x * (1 - 0.3 * (x * x + y * y)) <= 640
+
+
+def test_zero_dynamics_holds_the_leader_still_in_eq_5():
+    """zero_dynamics' (v, omega) put into visform.geometry.relative_kinematics (eq. (5)) give x' = y' = 0 and its
+    theta', on fresh random leaders, angles and desired positions."""
+    from visform.geometry import relative_kinematics
+
+    rng = np.random.default_rng(seed := int(np.random.SeedSequence().entropy % 2**32))
+    vl, wl, th = rng.uniform(-1, 1, 50), rng.uniform(-2, 2, 50), rng.uniform(-np.pi, np.pi, 50)
+    xs, ys = rng.uniform(0.2, 2.0, 50), rng.uniform(-1.0, 1.0, 50)
+    v, w, dth = predict.zero_dynamics(vl, wl, th, xs, ys)
+    d = relative_kinematics(np.stack([xs, ys, th], -1), vl, wl, v, w)
+    assert np.allclose(d[:, :2], 0.0, atol=1e-12) and np.allclose(d[:, 2], dth, atol=1e-12), seed
