@@ -262,11 +262,12 @@ def _leader_velocity(s: Scenario, ss: SteadyState, j: int) -> Array:
     return np.column_stack([v * np.cos(psi), v * np.sin(psi)])
 
 
-def motion_shift_px(s: Scenario, ss: SteadyState, j: int, tau: float) -> float:
+def motion_shift_px(s: Scenario, ss: SteadyState, j: int, tau: float, V: Array | None = None) -> float:
     """The image shift (px) of follower j's leader's ball that its law cannot foresee over ``tau`` s: the leader's
     velocity changes by at most ``D(tau) = max_t |V(t + tau) - V(t)|`` within it (a step, an acceleration, a turn
-    rotating V), which moves the ball by at most ``D tau`` sideways or in depth, ``f D tau / x*`` px ((10))."""
-    V = _leader_velocity(s, ss, j)
+    rotating V), which moves the ball by at most ``D tau`` sideways or in depth, ``f D tau / x*`` px ((10)).
+    ``V``: :func:`_leader_velocity` where already computed."""
+    V = _leader_velocity(s, ss, j) if V is None else V
     dt = ss.t[1] - ss.t[0] if len(ss.t) > 1 else tau
     n = max(int(round(tau / dt)), 1)
     D = float(np.hypot(*(V[n:] - V[:-n]).T).max(initial=0.0)) if len(V) > n else 0.0
@@ -285,10 +286,10 @@ def frame_rate_problems(s: Scenario, ss: SteadyState | None = None) -> Problems:
     L, rate = spec.sim.latency_frames, spec.sim.frame_rate_hz
     over = []  # (name, shift px, budget px, the frame rate that fits)
     for j, c in enumerate(s.controllers):
-        budget = MOTION_SHARE * c.rho_inf_px
-        shift = motion_shift_px(s, ss, j, (1 + L) / rate)
+        budget, V = MOTION_SHARE * c.rho_inf_px, _leader_velocity(s, ss, j)
+        shift = motion_shift_px(s, ss, j, (1 + L) / rate, V)
         if shift > budget:
-            over.append((s.formation.follower_names[j], shift, budget, _rate_that_fits(s, ss, j, budget)))
+            over.append((s.formation.follower_names[j], shift, budget, _rate_that_fits(s, ss, j, budget, V)))
     if not over:
         return []
     name, shift, budget, need = max(over, key=lambda x: x[3])
@@ -299,16 +300,16 @@ def frame_rate_problems(s: Scenario, ss: SteadyState | None = None) -> Problems:
              + ("" if L == 0 else " or lower latency_frames") + f" or rho_inf_px to {2 * shift:.3g} px")]
 
 
-def _rate_that_fits(s: Scenario, ss: SteadyState, j: int, budget: float) -> float:
+def _rate_that_fits(s: Scenario, ss: SteadyState, j: int, budget: float, V: Array) -> float:
     """The frame rate (Hz) at which :func:`motion_shift_px` over ``1 + L`` frames is ``budget`` (bisection: the shift
-    falls with the rate); inf where even 10 kHz does not fit."""
+    falls with the rate); inf where even 10 kHz does not fit. ``V``: :func:`_leader_velocity`."""
     L = s.spec.sim.latency_frames
     lo, hi = s.spec.sim.frame_rate_hz, 1e4
-    if motion_shift_px(s, ss, j, (1 + L) / hi) > budget:
+    if motion_shift_px(s, ss, j, (1 + L) / hi, V) > budget:
         return float("inf")
     for _ in range(40):
         mid = float(np.sqrt(lo * hi))
-        lo, hi = (mid, hi) if motion_shift_px(s, ss, j, (1 + L) / mid) > budget else (lo, mid)
+        lo, hi = (mid, hi) if motion_shift_px(s, ss, j, (1 + L) / mid, V) > budget else (lo, mid)
     return hi
 
 
