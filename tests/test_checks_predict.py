@@ -12,6 +12,7 @@ from typer.testing import CliRunner
 
 from visform import report as rp
 from visform import scenario as scn
+from visform._compat import tomllib
 from visform.cli import app
 from visform.scenario import predict
 
@@ -148,3 +149,59 @@ def test_the_shipped_scenarios_that_warn(scenarios_dir):
     assert {f for f, _ in fig8} == {"robots[7]", "sim.frame_rate_hz"}
     orange = predict.problems(scn.load(scenarios_dir / "orange_column.toml"))
     assert [f for f, _ in orange] == ["robots[0].ball_color"]
+
+
+def test_an_echelon_on_the_figure_eight_reverses_and_spins_as_predicted(tmp_path, scenarios_dir):
+    """A scenario the predictions were not tuned on: four followers in an echelon (each 0.8 m behind and 0.4 m to the
+    left of its leader, y* != 0, a chain four deep) behind figure_eight_tree's leader. check says C (third) reverses
+    and D (fourth) has no steady state (its heading spins against C's); the simulated run (the law, not the ideal
+    steady state) shows both: C's and D's speed goes negative and D's heading turns more than half a turn against
+    C's. (The run keeps D's ball: the warning names the ideal formation's failure, not a lost ball.)"""
+    base = tomllib.loads((scenarios_dir / "figure_eight_tree.toml").read_text())
+    c, sn = np.cos(0.7854), np.sin(0.7854)
+    robots, prev = [base["robots"][0]], "R1"
+    for k, name in enumerate("ABCD", start=1):  # start poses on the desired ones, along R1's heading
+        x, y = 0.8 * k, 0.4 * k
+        robots.append({"name": name, "leader": prev, "pose": [-x * c - y * sn, -x * sn + y * c, 0.7854],
+                       "height": 0.3, "desired_position": [0.8, 0.4]})
+        prev = name
+    d = {**base, "robots": robots}
+    warns = predict.formation_problems(scn.from_dict(d))
+    assert [f for f, _ in warns] == ["robots[3]", "robots[4]"], warns
+    assert "reverses" in warns[0][1] and warns[1][1].startswith("infeasible formation")
+    path, out = tmp_path / "echelon.toml", tmp_path / "run"
+    path.write_text(tomli_w.dumps(d))
+    r = runner.invoke(app, ["run", str(path), "--out", str(out), "--no-figures"])
+    assert r.exit_code == 0, r.output
+    ts = np.genfromtxt(out / "timeseries.csv", delimiter=",", names=True)
+    assert ts["Cv"].min() < 0 and ts["Dv"].min() < 0
+    assert np.ptp(np.unwrap(ts["Dtheta"]) - np.unwrap(ts["Ctheta"])) > np.pi
+
+
+def test_a_same_colour_ball_seen_through_a_barrel_lens(scenarios_dir):
+    """orange_column with F2 turned 0.5 rad left: L's ball's pinhole pixel is past the right edge (m > 640), but a
+    barrel lens (plumb_bob k1 = -0.3) draws it inside the raw image, where the detector can find it: warned with the
+    lens, not without. The raw pixel by hand: m_raw = cx + (m - cx) (1 + k1 r^2), r^2 = x^2 + y^2 of the normalized
+    pinhole point."""
+    d = tomllib.loads((scenarios_dir / "orange_column.toml").read_text())
+    d["robots"][2]["pose"] = [0.0, 0.0, 0.5]
+    assert predict.same_colour_problems(scn.from_dict(d)) == []  # outside the pinhole image
+    d["camera"] = {"distortion_model": "plumb_bob", "distortion": [-0.3, 0.0, 0.0, 0.0, 0.0]}
+    warns = predict.same_colour_problems(scn.from_dict(d))
+    assert [f for f, _ in warns] == ["robots[0].ball_color"], warns
+    m, n = numbers(warns[0][1].split(" at (")[1])[:2]
+    x, y = (m - 320.0) / 616.0, (n - 240.0) / 616.0
+    assert m > 640 and 0 <= 320.0 + 616.0 * x * (1 - 0.3 * (x * x + y * y)) <= 640
+
+
+def test_zero_dynamics_holds_the_leader_still_in_eq_5():
+    """zero_dynamics' (v, omega) put into visform.geometry.relative_kinematics (eq. (5)) give x' = y' = 0 and its
+    theta', on fresh random leaders, angles and desired positions."""
+    from visform.geometry import relative_kinematics
+
+    rng = np.random.default_rng(seed := int(np.random.SeedSequence().entropy % 2**32))
+    vl, wl, th = rng.uniform(-1, 1, 50), rng.uniform(-2, 2, 50), rng.uniform(-np.pi, np.pi, 50)
+    xs, ys = rng.uniform(0.2, 2.0, 50), rng.uniform(-1.0, 1.0, 50)
+    v, w, dth = predict.zero_dynamics(vl, wl, th, xs, ys)
+    d = relative_kinematics(np.stack([xs, ys, th], -1), vl, wl, v, w)
+    assert np.allclose(d[:, :2], 0.0, atol=1e-12) and np.allclose(d[:, 2], dth, atol=1e-12), seed

@@ -13,6 +13,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from visform.camera import desired_position
 from visform.control.records import law_info
 from visform.geometry import Array, relative_pose
 from visform.scenario.model import Scenario
@@ -81,8 +82,7 @@ def steady_state(s: Scenario) -> SteadyState:
     dt = min(0.02, 1.0 / spec.sim.frame_rate_hz) if spec.sim.mode == "sampled" else 0.02
     dt = max(dt, spec.duration / MAX_STEPS)
     t = np.arange(0.0, spec.duration + 0.5 * dt, dt)
-    xs = np.abs(fm.height / fm.params.s_star[:, 1])  # (10): x* = h / q*
-    ys = -fm.params.s_star[:, 0] * xs
+    xs, ys = desired_position(fm.params.s_star, fm.height).T  # (10): x* = h / q*, y* = -p* x*
     F = len(fm.followers)
     pos = {int(i): j for j, i in enumerate(fm.followers)}
     driven = {int(i): k for k, i in enumerate(fm.driven)}
@@ -126,7 +126,7 @@ def _leader_vw(s: Scenario, ss: SteadyState, j: int) -> tuple[Array, Array]:
 def _spin_words(s: Scenario, j: int, ss: SteadyState) -> str:
     """Why follower j has no steady state: its leader's turn radius against x*, where it is first shorter."""
     fm = s.formation
-    xs = abs(float(fm.height[j] / fm.params.s_star[j, 1]))
+    xs = float(desired_position(fm.params.s_star[j], fm.height[j])[0])  # (10): x* = h / q*
     vl, wl = _leader_vw(s, ss, j)
     tight = np.abs(wl) * xs > np.abs(vl)
     k = int(np.argmax(tight)) if tight.any() else int(np.argmax(np.abs(ss.bearing[:, j] - ss.bearing[0, j])))
@@ -262,16 +262,17 @@ def _leader_velocity(s: Scenario, ss: SteadyState, j: int) -> Array:
     return np.column_stack([v * np.cos(psi), v * np.sin(psi)])
 
 
-def motion_shift_px(s: Scenario, ss: SteadyState, j: int, tau: float) -> float:
+def motion_shift_px(s: Scenario, ss: SteadyState, j: int, tau: float, V: Array | None = None) -> float:
     """The image shift (px) of follower j's leader's ball that its law cannot foresee over ``tau`` s: the leader's
     velocity changes by at most ``D(tau) = max_t |V(t + tau) - V(t)|`` within it (a step, an acceleration, a turn
-    rotating V), which moves the ball by at most ``D tau`` sideways or in depth, ``f D tau / x*`` px ((10))."""
-    V = _leader_velocity(s, ss, j)
+    rotating V), which moves the ball by at most ``D tau`` sideways or in depth, ``f D tau / x*`` px ((10)).
+    ``V``: :func:`_leader_velocity` where already computed."""
+    V = _leader_velocity(s, ss, j) if V is None else V
     dt = ss.t[1] - ss.t[0] if len(ss.t) > 1 else tau
     n = max(int(round(tau / dt)), 1)
     D = float(np.hypot(*(V[n:] - V[:-n]).T).max(initial=0.0)) if len(V) > n else 0.0
     fm = s.formation
-    xs = abs(float(fm.height[j] / fm.params.s_star[j, 1]))
+    xs = float(desired_position(fm.params.s_star[j], fm.height[j])[0])  # (10): x* = h / q*
     return max(fm.camera.fx, fm.camera.fy) * D * tau / xs
 
 
@@ -285,10 +286,10 @@ def frame_rate_problems(s: Scenario, ss: SteadyState | None = None) -> Problems:
     L, rate = spec.sim.latency_frames, spec.sim.frame_rate_hz
     over = []  # (name, shift px, budget px, the frame rate that fits)
     for j, c in enumerate(s.controllers):
-        budget = MOTION_SHARE * c.rho_inf_px
-        shift = motion_shift_px(s, ss, j, (1 + L) / rate)
+        budget, V = MOTION_SHARE * c.rho_inf_px, _leader_velocity(s, ss, j)
+        shift = motion_shift_px(s, ss, j, (1 + L) / rate, V)
         if shift > budget:
-            over.append((s.formation.follower_names[j], shift, budget, _rate_that_fits(s, ss, j, budget)))
+            over.append((s.formation.follower_names[j], shift, budget, _rate_that_fits(s, ss, j, budget, V)))
     if not over:
         return []
     name, shift, budget, need = max(over, key=lambda x: x[3])
@@ -299,23 +300,23 @@ def frame_rate_problems(s: Scenario, ss: SteadyState | None = None) -> Problems:
              + ("" if L == 0 else " or lower latency_frames") + f" or rho_inf_px to {2 * shift:.3g} px")]
 
 
-def _rate_that_fits(s: Scenario, ss: SteadyState, j: int, budget: float) -> float:
+def _rate_that_fits(s: Scenario, ss: SteadyState, j: int, budget: float, V: Array) -> float:
     """The frame rate (Hz) at which :func:`motion_shift_px` over ``1 + L`` frames is ``budget`` (bisection: the shift
-    falls with the rate); inf where even 10 kHz does not fit."""
+    falls with the rate); inf where even 10 kHz does not fit. ``V``: :func:`_leader_velocity`."""
     L = s.spec.sim.latency_frames
     lo, hi = s.spec.sim.frame_rate_hz, 1e4
-    if motion_shift_px(s, ss, j, (1 + L) / hi) > budget:
+    if motion_shift_px(s, ss, j, (1 + L) / hi, V) > budget:
         return float("inf")
     for _ in range(40):
         mid = float(np.sqrt(lo * hi))
-        lo, hi = (mid, hi) if motion_shift_px(s, ss, j, (1 + L) / mid) > budget else (lo, mid)
+        lo, hi = (mid, hi) if motion_shift_px(s, ss, j, (1 + L) / mid, V) > budget else (lo, mid)
     return hi
 
 
 def same_colour_problems(s: Scenario) -> Problems:
     """Rendered and MuJoCo sources: the balls of a follower's leader's colour, other than the leader's, in its image
     at t = 0 (it may acquire one of them), with their image radius against the leader's expected one."""
-    from visform.vision.measure import ACQUIRE_RADIUS_RATIO, expected_radius_px
+    from visform.vision.measure import ACQUIRE_RADIUS_RATIO, ball_image, expected_radius_px
     from visform.vision.scene import World
 
     spec, fm = s.spec, s.formation
@@ -332,12 +333,9 @@ def same_colour_problems(s: Scenario) -> Problems:
             if k in (i, a) or world.colors[k] != world.colors[a]:
                 continue
             P = world.to_camera(s.poses0[i], np.array([[*s.poses0[k, :2], world.ball_z[k]]]))[0]
-            if P[2] <= R:
+            (m, n), r, seen = ball_image(cam, P, R)  # as the simulator's truth has it (a distorted lens included)
+            if not seen:
                 continue
-            m, n = cam.to_pixel(P[:2] / P[2])
-            if not (0 <= m <= cam.width and 0 <= n <= cam.height):
-                continue
-            r = float(cam.fx * R / np.sqrt(max(P @ P - R * R, 1e-12)))
             size = ("the acquisition gate's size test rejects it" if not 1 / ACQUIRE_RADIUS_RATIO <= r / r_star
                     <= ACQUIRE_RADIUS_RATIO else "the acquisition gate's size test cannot tell them apart")
             out.append((f"robots[{k}].ball_color", f"{fm.names[i]} sees {fm.names[k]}'s ball, of its leader "
