@@ -229,27 +229,8 @@ class BallDetector:
         gate_px: float | None = None,
         radius_ratio: float | None = None,
     ) -> Detection:
-        """:meth:`detect_raw` in the ideal pinhole image (the same without distortion): ``predicted`` taken to the
-        raw image, the centre found (:attr:`Detection.center`) undistorted."""
-        cam = self.camera
-        if cam is None or not cam.distorted:
-            return self.detect_raw(rgb, predicted, predicted_radius, gate, gate_px, radius_ratio)
-        if predicted is not None:
-            predicted = cam.distort(predicted)
-        det = self.detect_raw(rgb, predicted, predicted_radius, gate, gate_px, radius_ratio)
-        return det._replace(center=cam.undistort(det.center)) if det.found else det
-
-    def detect_raw(
-        self,
-        rgb: Pixels,
-        predicted: Array | None = None,
-        predicted_radius: float | None = None,
-        gate: bool = True,
-        gate_px: float | None = None,
-        radius_ratio: float | None = None,
-    ) -> Detection:
-        """Detect the ball in one frame (H, W, 3) uint8 RGB, in the raw image's pixels (``predicted`` and the
-        centre; the centre is the raw image of the sphere's centre with a distorted camera).
+        """Detect the ball in one frame (H, W, 3) uint8 RGB; ``predicted`` and the centre found
+        (:attr:`Detection.center`) in the ideal pinhole image (the raw image's pixels without distortion).
 
         Candidates are the blobs of the ball's colour whose silhouette is the image of a sphere
         (:meth:`shape_ok`). With ``predicted`` (m, n) px (and ``predicted_radius``), only those
@@ -259,10 +240,23 @@ class BallDetector:
         detection serves as one (with ``tracking``); without either, the largest candidate is
         taken (``ambiguous`` when there are several). ``gate_px`` overrides the field for this call
         (``inf``: take the candidate nearest ``predicted`` wherever it is, as when acquiring), ``radius_ratio``
-        ``gate_radius_ratio``.
+        ``gate_radius_ratio``. With a distorted camera the search works in the raw image (``predicted`` distorted
+        there, the centre undistorted back; :attr:`candidates` and :attr:`Detection.center_fit` stay raw).
         """
         self._gate_now = self.gate_px if gate_px is None else float(gate_px)
         self._ratio_now = self.gate_radius_ratio if radius_ratio is None else float(radius_ratio)
+        cam = self.camera
+        if cam is None or not cam.distorted:
+            return self._detect_raw(rgb, predicted, predicted_radius, gate)
+        if predicted is not None:
+            predicted = cam.distort(predicted)
+        det = self._detect_raw(rgb, predicted, predicted_radius, gate)
+        return det._replace(center=cam.undistort(det.center)) if det.found else det
+
+    def _detect_raw(self, rgb: Pixels, predicted: Array | None, predicted_radius: float | None, gate: bool
+                    ) -> Detection:
+        """:meth:`detect` in the raw image's pixels (``predicted`` and the centre: with a distorted camera the
+        raw image of the sphere's centre), under the gate :meth:`detect` set."""
         H, W = rgb.shape[:2]
         if predicted is not None and not np.isfinite(predicted).all():
             predicted = None
@@ -330,7 +324,7 @@ class BallDetector:
     def _in_gate(self, det: Detection, predicted, predicted_radius) -> bool:
         if predicted is None:
             return True
-        if np.hypot(*(det.center - predicted)) > getattr(self, "_gate_now", self.gate_px) + 0.5 * det.radius:
+        if np.hypot(*(det.center - predicted)) > self._gate_now + 0.5 * det.radius:
             return False
         if predicted_radius is not None:
             q = det.radius / max(predicted_radius, 1e-9)
