@@ -93,3 +93,29 @@ def test_sweep_summary_counts_the_runs_that_chased_another_ball():
                    np.arange(n), wrong)
     row = cells.row("k", "v", np.ones(n, bool))
     assert row["wrong_target_runs"] == 2 and row["wrong_target_frames"] == 10
+
+
+@pytest.mark.parametrize("ratio", [0.6, 1.6, 1.2, 0.85])
+def test_the_acquisition_size_test_against_a_second_ball_of_the_leaders_colour_nearer_s_star(ratio):
+    """Clutter: the leader's ball at its desired distance but off ``s*``, another of its colour nearer ``s*`` at
+    ``ratio`` times that distance. Outside ``[1/sqrt(2), sqrt(2)]`` (radius ``r0 / ratio``, the size test's band
+    widened by ``1/cos`` of the small off-axis angle) the other is refused and the leader's taken; inside it the two
+    cannot be told apart by size: the nearer to ``s*`` is taken, and the detection is marked ambiguous."""
+    from visform.vision.render import ORANGE, Renderer, Sphere
+
+    rng = np.random.default_rng(seed := int(np.random.SeedSequence().entropy % 2**32))
+    cam = Camera(616.0, 616.0, 320.0, 240.0, 640, 480)
+    R, h, Z = 0.04, -0.15, 1.0
+    s_star = np.array([0.0, h / Z])
+    r0 = measure.expected_radius_px(cam, s_star, h, R)
+    p_lead, p_other = rng.uniform(0.15, 0.2), rng.uniform(-0.1, -0.06)  # > 2 radii apart in the image
+    lead, other = (p_lead * Z, h, Z), (p_other * Z * ratio, h, Z * ratio)
+    img = Renderer(cam, noise_sigma=2.0, seed=seed).render([Sphere(lead, R, ORANGE), Sphere(other, R, ORANGE)])
+    det = measure.LeaderTracker(cam, ORANGE, cam.to_pixel(s_star), None, r0).acquire(img)
+    truth = {name: cam.to_pixel(np.array([P[0] / P[2], P[1] / P[2]])) for name, P in (("lead", lead), ("other", other))}
+    took = min(truth, key=lambda k: float(np.hypot(*(det.center - truth[k]))))
+    assert det.found and np.hypot(*(det.center - truth[took])) < 1.0, seed
+    if not 2**-0.5 <= ratio <= 2**0.5:
+        assert took == "lead" and not det.ambiguous, seed
+    else:
+        assert took == "other" and det.ambiguous, seed
