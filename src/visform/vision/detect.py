@@ -241,7 +241,7 @@ class BallDetector:
         taken (``ambiguous`` when there are several). ``gate_px`` overrides the field for this call
         (``inf``: take the candidate nearest ``predicted`` wherever it is, as when acquiring), ``radius_ratio``
         ``gate_radius_ratio``. With a distorted camera the search works in the raw image (``predicted`` distorted
-        there, the centre undistorted back; :attr:`candidates` and :attr:`Detection.center_fit` stay raw).
+        there, the centre undistorted back; ``candidates`` and :attr:`Detection.center_fit` stay raw).
         """
         self._gate_now = self.gate_px if gate_px is None else float(gate_px)
         self._ratio_now = self.gate_radius_ratio if radius_ratio is None else float(radius_ratio)
