@@ -192,6 +192,13 @@ def _ceil_in(v: float, n: int) -> int:
     return 0 if v <= -1 else n if v >= n else min(max(math.ceil(v) + 1, 0), n)
 
 
+def opencv_pixels(camera: Camera, V: Array) -> Array:
+    """The images (n, 2) of camera-frame points ``V`` (n, 3) in OpenCV's drawing coordinates: the pinhole pixel
+    (:meth:`visform.camera.Camera.to_pixel` of ``(X / Z, Y / Z)``) less 0.5 (pixel centres at integers)."""
+    return np.column_stack([camera.fx * V[:, 0] / V[:, 2] + camera.cx - 0.5,
+                            camera.fy * V[:, 1] / V[:, 2] + camera.cy - 0.5])
+
+
 def _fixed(v: float) -> int:
     """An OpenCV coordinate in 1/16 px: ``round(clip(v, -1e5, 1e5) * 16)`` (half to even, as numpy's)."""
     return round(min(max(v, -1e5), 1e5) * 16)
@@ -352,7 +359,7 @@ class Renderer:
         all_front = (V[:, 2] >= NEAR).all()
         UV = np.zeros((0, 2), np.int32)
         if all_front:  # pixel m -> OpenCV's coordinate m - 0.5 (pixel centres at integers), 4 fractional bits
-            uv = np.column_stack([cam.fx * V[:, 0] / V[:, 2] + cam.cx - 0.5, cam.fy * V[:, 1] / V[:, 2] + cam.cy - 0.5])
+            uv = opencv_pixels(cam, V)
             lo, hi = uv.min(axis=0), uv.max(axis=0)
             if hi[0] < -1 or hi[1] < -1 or lo[0] > cam.width or lo[1] > cam.height:
                 return []  # outside the image
@@ -389,9 +396,7 @@ class Renderer:
                     Q = clip_near(P[f])
                     if len(Q) < 3:
                         continue
-                    uv = np.column_stack(
-                        [cam.fx * Q[:, 0] / Q[:, 2] + cam.cx - 0.5, cam.fy * Q[:, 1] / Q[:, 2] + cam.cy - 0.5]
-                    )
+                    uv = opencv_pixels(cam, Q)
                     pts = np.round(np.clip(uv, -1e5, 1e5) * 16).astype(np.int32)
                 ops.append(self._poly(pts, (shade[f] * col).tolist()))
         return ops
@@ -408,8 +413,8 @@ class Renderer:
             a, b = P[0], P[-1] if np.abs(P[-1] - P[0]).sum() > 0 else P[1]
         z = max(min(a[2], b[2]), NEAR)
         width = max(int(round(2 * s.radius * 0.5 * (cam.fx + cam.fy) / z)), 1)
-        pa = (_fixed(cam.fx * a[0] / a[2] + cam.cx - 0.5), _fixed(cam.fy * a[1] / a[2] + cam.cy - 0.5))
-        pb = (_fixed(cam.fx * b[0] / b[2] + cam.cx - 0.5), _fixed(cam.fy * b[1] / b[2] + cam.cy - 0.5))
+        ends = opencv_pixels(cam, np.array([a, b], float))
+        pa, pb = ((_fixed(float(u)), _fixed(float(v))) for u, v in ends)
         box = self._box(min(pa[0], pb[0]) / 16.0, max(pa[0], pb[0]) / 16.0, min(pa[1], pb[1]) / 16.0,
                         max(pa[1], pb[1]) / 16.0, 0.5 * width + 3.0)
         color = [0.8 * float(c) for c in s.color]
@@ -501,9 +506,7 @@ class Renderer:
         tex = cv2.copyMakeBorder(pattern, m, m, m, m, cv2.BORDER_CONSTANT, value=255)
         c = P.mean(axis=0)
         outer = c + (P - c) * (k + 2 * m) / k  # the white margin's corners
-        uv = np.column_stack(
-            [cam.fx * outer[:, 0] / outer[:, 2] + cam.cx - 0.5, cam.fy * outer[:, 1] / outer[:, 2] + cam.cy - 0.5]
-        ).astype(np.float32)
+        uv = opencv_pixels(cam, outer).astype(np.float32)
         n = tex.shape[0]
         src = np.array([[-0.5, -0.5], [n - 0.5, -0.5], [n - 0.5, n - 0.5], [-0.5, n - 0.5]], np.float32)
         H = cv2.getPerspectiveTransform(src, uv)
