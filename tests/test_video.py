@@ -214,3 +214,22 @@ def test_an_encoder_failing_as_it_finishes_is_raised_without_a_hang(tmp_path, mo
     with pytest.raises(OSError, match="finishing"):
         video.write_mp4(tmp_path / "a.mp4", noisy_frames(3, 5), fps=25.0)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_lens_cameras_views_mark_the_ball_where_the_raw_image_has_it(monkeypatch):
+    """scenarios/turtlebot_v.toml (k1 = -0.28): the views are the raw images, so the detection (a pinhole pixel) is
+    marked through the lens, on the candidate it is (the candidates are found in the raw image), and the truth too."""
+    s = scn.load(ROOT / "scenarios" / "turtlebot_v.toml", ["duration=0.3"])
+    res = simulate(s)
+    cam = res.formation.camera
+    assert cam.distorted
+    seen = []
+    monkeypatch.setattr(video, "annotate_candidates", lambda img, ann, det, truth=None: seen.append((ann, det, truth)))
+    for _ in video.scene_views(res, s.scene(), ball_radius=s.spec.measurement.ball_radius):
+        pass
+    found = [(ann, det, truth) for ann, det, truth in seen if det.found]
+    assert found
+    for ann, det, truth in found:
+        gap = min(float(np.hypot(*(c.center - det.center))) for c in ann.candidates)
+        assert gap < 0.5, gap  # it was the pinhole pixel, 6-11 px off the raw ball
+        assert np.hypot(*(cam.undistort(truth) - cam.undistort(det.center))) < 1.0

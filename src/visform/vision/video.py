@@ -151,6 +151,13 @@ def sample_indices(res: SimulationResult, fps: float) -> np.ndarray:
 def _funnel_box(cv2, img, cam, s_star, lower, upper) -> None:
     """The law's funnel around the desired feature, drawn as a box (red) into ``img``."""
     lo, hi = cam.to_pixel(s_star + lower), cam.to_pixel(s_star + upper)
+    if cam.distorted:  # the box of the pinhole image, drawn where the raw image has it (its sides bent)
+        t = np.linspace(0.0, 1.0, 16)[:, None]
+        a, b = np.array([lo[0], hi[1]]), np.array([hi[0], lo[1]])
+        box = np.concatenate([lo + t * (a - lo), a + t * (hi - a), hi + t * (b - hi), b + t * (lo - b)])
+        raw = np.round(np.clip(cam.distort(box), -1e5, 1e5) - 0.5).astype(np.int32)
+        cv2.polylines(img, [raw.reshape(-1, 1, 2)], True, (255, 40, 40), 1, cv2.LINE_AA)
+        return
     cv2.rectangle(img, (int(round(lo[0])), int(round(lo[1]))), (int(round(hi[0])), int(round(hi[1]))), (255, 40, 40),
                   1, cv2.LINE_AA)
 
@@ -243,7 +250,9 @@ def annotate_scene_view(cv2, res: SimulationResult, src: SceneMeasurement, j: in
     fm = res.formation
     cam = fm.camera
     s_star = fm.params.s_star[j]
-    star_px = cam.to_pixel(s_star)
+    # the image is the raw one: the pinhole pixels (the desired point, the detection, the truth) drawn through the lens
+    star_px = cam.distort(cam.to_pixel(s_star))
+    pix, truth = cam.distort(pix), cam.distort(src.last_truth[j])
     img = np.ascontiguousarray(src.last_images[j])
     # every candidate of the frame (the tracked detector examines only the gate): a full search to draw
     ann = BallDetector(cam, ball_color=src.detectors[j].ball_color, tracking=False)
@@ -251,7 +260,7 @@ def annotate_scene_view(cv2, res: SimulationResult, src: SceneMeasurement, j: in
     _funnel_box(cv2, img, cam, s_star, res.lower[k, j], res.upper[k, j])
     cv2.drawMarker(img, (int(round(star_px[0])), int(round(star_px[1]))), (255, 255, 0), cv2.MARKER_CROSS, 12, 1)
     det = Detection(True, pix, float(src.trackers[j].radius), 1.0, pix) if np.isfinite(pix).all() else NOT_FOUND
-    annotate_candidates(img, ann, det, src.last_truth[j])
+    annotate_candidates(img, ann, det, truth)
     tags = [name for bit, name in ((WRONG, "WRONG TARGET"), (AMBIGUOUS, "ambiguous"), (OCCLUDED, "occluded"))
             if flags & bit]
     text = f"{fm.follower_names[j]}  t = {res.t[k]:5.2f} s  {' '.join(tags)}"
