@@ -171,7 +171,7 @@ def camera_frames(res: SimulationResult, follower: int, fps: float = 25.0, ball_
     rend = Renderer(cam, seed=follower)
     det = BallDetector(cam)
     s_star = fm.params.s_star[follower]
-    star_px = cam.to_pixel(s_star)
+    star_px = cam.distort(cam.to_pixel(s_star))  # the raw image's (the pinhole pixel through the lens)
     fi = fm.followers[follower]
     P = camera_point(res.rel[:, follower], fm.height[follower])
     for k in sample_indices(res, fps):
@@ -182,7 +182,8 @@ def camera_frames(res: SimulationResult, follower: int, fps: float = 25.0, ball_
         cv2.drawMarker(img, (int(round(star_px[0])), int(round(star_px[1]))), (255, 255, 0), cv2.MARKER_CROSS, 12, 1)
         d = det.detect(img)
         if d.found:
-            c = (int(round(d.center[0])), int(round(d.center[1])))
+            raw = cam.distort(d.center)
+            c = (int(round(raw[0])), int(round(raw[1])))
             cv2.circle(img, c, int(round(d.radius)), (0, 255, 0), 1, cv2.LINE_AA)
             cv2.drawMarker(img, c, (0, 255, 0), cv2.MARKER_TILTED_CROSS, 8, 1)
         text = f"{fm.follower_names[follower]}  t = {res.t[k]:5.2f} s  e = {res.pixel_error()[k, follower]:6.2f} px"
