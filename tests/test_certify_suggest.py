@@ -80,11 +80,14 @@ def test_bisection_brackets_a_random_threshold():
         a = float(rng.uniform(1, 100)) if not knob.integer else int(rng.integers(1, 200))
         b = a * float(rng.uniform(1.5, 8)) if knob.raise_helps else a * float(rng.uniform(0, 0.9))
         b = round(b) if knob.integer else b
+        if knob.integer and not knob.raise_helps:
+            b = min(b, a - 1)  # a range of one point (a = 1 rounded to b = 1) has nothing to search
         star = float(rng.uniform(min(a, b), max(a, b)))
         if knob.raise_helps:
             ok = lambda ch: ch["x"] >= star  # noqa: E731
         else:
             ok = lambda ch: ch["x"] <= star  # noqa: E731
+        assert not ok({"x": proof.search_value(knob, a, b, 0.0)}), (seed, knob, a, b, star)  # the declared value fails
         good, bad, n, _ = proof.bisect_search(lambda t: {"x": proof.search_value(knob, a, b, t)}, ok, proof.SEARCH_PROOFS)
         if not ok({"x": proof.search_value(knob, a, b, 1.0)}):
             assert good is None, seed
